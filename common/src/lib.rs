@@ -1,0 +1,18 @@
+//! expo's pure core. Photometric maths (exposure, response, synthesis, calibration) are plain
+//! functions on plain types; dataset readers and writers are the only file IO. This crate never
+//! opens a socket.
+
+pub mod dataset;
+pub mod error;
+pub mod exposure;
+pub mod image;
+pub mod imageio;
+pub mod response;
+pub mod synth;
+pub mod synthetic;
+pub mod trajectory;
+
+pub use error::{Error, Result};
+pub use exposure::{Exposure, ExposureBounds};
+pub use image::Image;
+pub use response::{Response, ResponseLut};

@@ -1,0 +1,298 @@
+//! Camera response: the inverse response `G(I) = ln e + ln E` sampled at the 256 pixel levels
+//! (I = z/255), its 65536-entry 16-bit lookup, and the inverse lookup synthesis uses.
+//!
+//! Interpolation (documented because results depend on it): `G` between the 256 samples is
+//! *piecewise linear* in the normalised pixel value, so the 16-bit lookup `g16[v]` is that line
+//! evaluated at `z = v * 255 / 65535`. (The reference fits a smoothing quintic spline instead; a
+//! spline need not be monotone, a polyline through strictly increasing samples always is.) The
+//! inverse of a strictly increasing polyline is again a polyline; [`ResponseLut`] samples it at
+//! 65537 points evenly spaced in `G` and interpolates linearly between them, which is exact inside
+//! each segment and within a small fraction of a 16-bit level next to the 255 kinks.
+
+use crate::{Error, Result};
+use serde::Deserialize;
+use std::path::{Path, PathBuf};
+
+/// Number of pixel levels a response file samples.
+pub const LEVELS: usize = 256;
+/// Number of entries in the forward 16-bit lookup.
+pub const LUT_SIZE: usize = 65536;
+/// Number of samples of the inverse (one more than the forward lookup, so both ends are hit).
+const INV_SIZE: usize = LUT_SIZE + 1;
+
+/// A strictly increasing inverse response: `g[z] = ln(e * E)` for 8-bit level z.
+#[derive(Clone, Debug, PartialEq)]
+pub struct Response {
+    g: Vec<f64>,
+}
+
+#[derive(Deserialize)]
+struct GFuncFile {
+    g_func: Vec<f64>,
+}
+
+impl Response {
+    /// Checks 256 finite, strictly increasing samples. `origin` names the file in errors.
+    pub fn from_samples(g: Vec<f64>, origin: &Path) -> Result<Self> {
+        if g.len() != LEVELS {
+            return Err(Error::Field {
+                path: origin.into(),
+                field: "g_func".into(),
+                msg: format!("expected {LEVELS} values, got {}", g.len()),
+            });
+        }
+        if let Some(i) = g.iter().position(|v| !v.is_finite()) {
+            return Err(Error::Field {
+                path: origin.into(),
+                field: format!("g_func[{i}]"),
+                msg: format!("{} is not finite", g[i]),
+            });
+        }
+        for i in 1..LEVELS {
+            if g[i] <= g[i - 1] {
+                return Err(Error::NonMonotone {
+                    path: origin.into(),
+                    index: i,
+                    prev: g[i - 1],
+                    value: g[i],
+                });
+            }
+        }
+        Ok(Response { g })
+    }
+
+    /// Reads the paper's `g_func` YAML (`g_func: [256 values]`).
+    pub fn from_g_func_yaml(path: &Path) -> Result<Self> {
+        let text = std::fs::read_to_string(path).map_err(|e| Error::io(path, e))?;
+        Self::parse_g_func_yaml(&text, path)
+    }
+
+    pub fn parse_g_func_yaml(text: &str, origin: &Path) -> Result<Self> {
+        // OpenCV FileStorage writes a `%YAML:1.0` directive serde_yaml rejects; skip it.
+        let body: String = text
+            .lines()
+            .filter(|l| !l.trim_start().starts_with("%YAML"))
+            .collect::<Vec<_>>()
+            .join("\n");
+        let file: GFuncFile = serde_yaml::from_str(&body).map_err(|e| Error::Field {
+            path: origin.into(),
+            field: "g_func".into(),
+            msg: match e.location() {
+                Some(l) => format!("line {}: {e}", l.line()),
+                None => e.to_string(),
+            },
+        })?;
+        Self::from_samples(file.g_func, origin)
+    }
+
+    /// Reads a DSO-style `pcalib.txt`: 256 linear irradiance values (whitespace separated), one
+    /// per 8-bit level; `G = ln(value)`. A zero first value (DSO's usual black level) is taken as
+    /// half the second, so its logarithm stays finite.
+    pub fn from_pcalib(path: &Path) -> Result<Self> {
+        let text = std::fs::read_to_string(path).map_err(|e| Error::io(path, e))?;
+        Self::parse_pcalib(&text, path)
+    }
+
+    pub fn parse_pcalib(text: &str, origin: &Path) -> Result<Self> {
+        let mut values = Vec::with_capacity(LEVELS);
+        for (lineno, line) in text.lines().enumerate() {
+            for tok in line.split_whitespace() {
+                let v: f64 = tok.parse().map_err(|_| Error::Parse {
+                    path: origin.into(),
+                    line: lineno + 1,
+                    msg: format!("value {} `{tok}` is not a number", values.len()),
+                })?;
+                values.push((v, lineno + 1));
+            }
+        }
+        if values.len() != LEVELS {
+            return Err(Error::Field {
+                path: origin.into(),
+                field: "pcalib".into(),
+                msg: format!("expected {LEVELS} values, got {}", values.len()),
+            });
+        }
+        if values[0].0 == 0.0 && values[1].0 > 0.0 {
+            values[0].0 = values[1].0 / 2.0;
+        }
+        if let Some(&(v, line)) = values.iter().find(|(v, _)| !(*v > 0.0 && v.is_finite())) {
+            return Err(Error::Parse {
+                path: origin.into(),
+                line,
+                msg: format!("irradiance {v} must be positive and finite"),
+            });
+        }
+        Self::from_samples(values.iter().map(|(v, _)| v.ln()).collect(), origin)
+    }
+
+    /// Reads either format: a `.yaml`/`.yml` g_func file, anything else as a pcalib file.
+    pub fn from_file(path: &Path) -> Result<Self> {
+        match path.extension().and_then(|e| e.to_str()) {
+            Some("yaml" | "yml") => Self::from_g_func_yaml(path),
+            _ => Self::from_pcalib(path),
+        }
+    }
+
+    /// The response a sequence ships: `pcalib.txt` or `crf.yaml` beside `cam0.txt`.
+    pub fn find_beside(seq_dir: &Path) -> Option<PathBuf> {
+        ["pcalib.txt", "crf.yaml"]
+            .iter()
+            .map(|n| seq_dir.join(n))
+            .find(|p| p.is_file())
+    }
+
+    /// Linear response `G = ln(I)` (with the same black-level rule as pcalib): the naive baseline
+    /// that ignores the camera's curve.
+    pub fn linear() -> Self {
+        let mut g: Vec<f64> = (0..LEVELS).map(|z| (z as f64 / 255.0).ln()).collect();
+        g[0] = (0.5f64 / 255.0).ln();
+        Response { g }
+    }
+
+    pub fn samples(&self) -> &[f64] {
+        &self.g
+    }
+
+    /// `G` at normalised pixel value `i` in [0, 1] (piecewise linear between samples).
+    pub fn g(&self, i: f64) -> f64 {
+        let z = (i.clamp(0.0, 1.0)) * 255.0;
+        let k = (z.floor() as usize).min(LEVELS - 2);
+        let f = z - k as f64;
+        self.g[k] + f * (self.g[k + 1] - self.g[k])
+    }
+
+    /// Exact inverse of [`Response::g`]: the normalised pixel value whose log irradiance is `y`,
+    /// clipped to [0, 1] outside the response's range.
+    pub fn inverse(&self, y: f64) -> f64 {
+        if y <= self.g[0] {
+            return 0.0;
+        }
+        if y >= self.g[LEVELS - 1] {
+            return 1.0;
+        }
+        // Largest k with g[k] <= y.
+        let k = self.g.partition_point(|&v| v <= y) - 1;
+        let k = k.min(LEVELS - 2);
+        let f = (y - self.g[k]) / (self.g[k + 1] - self.g[k]);
+        (k as f64 + f) / 255.0
+    }
+
+    /// The paper's file format.
+    pub fn to_g_func_yaml(&self) -> String {
+        let vals: Vec<String> = self.g.iter().map(|v| format!("{v:.15}")).collect();
+        format!("g_func: [{}]\n", vals.join(", "))
+    }
+
+    pub fn lut(&self) -> ResponseLut {
+        ResponseLut::new(self)
+    }
+}
+
+/// The 16-bit lookups of a [`Response`], pre-scaled so that synthesis is one add per pixel in
+/// "inverse-table index" space: `u = (G(v) - G(0)) * scale`.
+#[derive(Clone, Debug)]
+pub struct ResponseLut {
+    /// `G(v)` in inverse-index units, for every 16-bit value v.
+    g16_index: Vec<f32>,
+    /// Inverse samples: 16-bit level (real) at `G = G(0) + k / scale`, k = 0..=65536.
+    inv: Vec<f32>,
+    /// Index units per unit of log irradiance.
+    scale: f64,
+    g_lo: f64,
+    g_hi: f64,
+}
+
+impl ResponseLut {
+    pub fn new(r: &Response) -> Self {
+        let g_lo = r.g[0];
+        let g_hi = r.g[LEVELS - 1];
+        let scale = (INV_SIZE - 1) as f64 / (g_hi - g_lo);
+        let g16_index = (0..LUT_SIZE)
+            .map(|v| ((r.g(v as f64 / 65535.0) - g_lo) * scale) as f32)
+            .collect();
+        let mut inv = Vec::with_capacity(INV_SIZE);
+        let mut k = 0usize;
+        for j in 0..INV_SIZE {
+            let y = g_lo + j as f64 / scale;
+            while k < LEVELS - 2 && r.g[k + 1] <= y {
+                k += 1;
+            }
+            let f = ((y - r.g[k]) / (r.g[k + 1] - r.g[k])).clamp(0.0, 1.0);
+            inv.push(((k as f64 + f) / 255.0 * 65535.0) as f32);
+        }
+        ResponseLut {
+            g16_index,
+            inv,
+            scale,
+            g_lo,
+            g_hi,
+        }
+    }
+
+    /// `G(v)` for a 16-bit pixel value, in log irradiance.
+    pub fn g16(&self, v: u16) -> f64 {
+        self.g_lo + self.g16_index[v as usize] as f64 / self.scale
+    }
+
+    /// The log-irradiance range `[G(0), G(65535)]`.
+    pub fn range(&self) -> (f64, f64) {
+        (self.g_lo, self.g_hi)
+    }
+
+    /// `log(e1/e0)` expressed as a shift in inverse-index units.
+    #[inline]
+    pub(crate) fn index_shift(&self, dlog: f64) -> f32 {
+        (dlog * self.scale) as f32
+    }
+
+    /// One pixel of synthesis: the 16-bit value whose `G` is `G(v) + shift` (clipped).
+    #[inline(always)]
+    pub(crate) fn map(&self, v: u16, shift: f32) -> u16 {
+        const TOP: f32 = (INV_SIZE - 1) as f32;
+        let u = (self.g16_index[v as usize] + shift).clamp(0.0, TOP);
+        let i = (u as usize).min(INV_SIZE - 2);
+        let f = u - i as f32;
+        let a = self.inv[i];
+        let b = self.inv[i + 1];
+        (a + f * (b - a) + 0.5) as u16
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn demo() -> Response {
+        Response::from_samples(
+            (0..256).map(|z| ((z as f64 + 1.0) / 256.0).ln()).collect(),
+            Path::new("t"),
+        )
+        .unwrap()
+    }
+
+    #[test]
+    fn inverse_undoes_g() {
+        let r = demo();
+        for i in [0.0, 0.001, 0.1, 0.5, 0.77, 0.999, 1.0] {
+            assert!((r.inverse(r.g(i)) - i).abs() < 1e-12, "{i}");
+        }
+    }
+
+    #[test]
+    fn identity_shift_is_identity() {
+        let lut = demo().lut();
+        for v in (0..=65535u32).step_by(97) {
+            let out = lut.map(v as u16, 0.0);
+            assert!((out as i32 - v as i32).abs() <= 1, "{v} -> {out}");
+        }
+    }
+
+    #[test]
+    fn yaml_round_trip() {
+        let r = demo();
+        let back = Response::parse_g_func_yaml(&r.to_g_func_yaml(), Path::new("t.yaml")).unwrap();
+        for (a, b) in r.samples().iter().zip(back.samples()) {
+            assert!((a - b).abs() < 1e-12);
+        }
+    }
+}

@@ -1,0 +1,65 @@
+#!/usr/bin/env bash
+# Installs what a fresh Debian 12 machine lacks to build and run expo, idempotently:
+#   - Debian packages: OpenCV 4.6 (+ clang for the opencv crate's bindings), Aravis 0.8 and its
+#     fake GigE Vision camera, pkg-config and libusb (Aravis's .pc file needs both);
+#   - PyPI's torch==2.13.0 (the libtorch that tch 0.26 checks for) in a virtualenv kept per user
+#     under ~/.cache, so a new clone finds it instead of downloading 4.7 GB again;
+#   - .cargo/config.toml in the checkout (git-ignored), pointing tch at that libtorch and giving
+#     every binary an rpath to it, so nobody exports LD_LIBRARY_PATH.
+# A second run checks and returns in about a second.
+set -euo pipefail
+
+root="$(cd "$(dirname "${BASH_SOURCE[0]}")/.." && pwd)"
+torch_version="2.13.0"
+venv="${EXPO_VENV:-${XDG_CACHE_HOME:-$HOME/.cache}/expo/venv-torch-$torch_version}"
+log() { printf '[setup] %s\n' "$*" >&2; }
+
+# --- Debian packages -------------------------------------------------------------------------
+debs=(libopencv-dev clang libclang-dev libaravis-dev aravis-tools libusb-1.0-0-dev pkg-config python3-venv)
+missing=()
+for p in "${debs[@]}"; do
+  dpkg-query -W -f='${Status}' "$p" 2>/dev/null | grep -q "install ok installed" || missing+=("$p")
+done
+if ((${#missing[@]})); then
+  as_root=()
+  [ "$(id -u)" = 0 ] || as_root=(sudo)
+  log "installing Debian packages: ${missing[*]}"
+  "${as_root[@]}" apt-get update -q
+  DEBIAN_FRONTEND=noninteractive "${as_root[@]}" apt-get install -y -q --no-install-recommends "${missing[@]}"
+fi
+
+# --- libtorch from PyPI ----------------------------------------------------------------------
+# torch's own dist-info says which version is installed; reading it is instant, importing is not.
+site_of() { ls -d "$venv"/lib/python3*/site-packages 2>/dev/null | head -n 1; }
+have_torch() {
+  local site; site="$(site_of)"
+  [ -n "$site" ] && [ -d "$site/torch-$torch_version.dist-info" ] && [ -f "$site/torch/lib/libtorch_cpu.so" ]
+}
+if ! have_torch; then
+  log "installing torch==$torch_version into $venv (a few GB, once per machine)"
+  mkdir -p "$(dirname "$venv")"
+  python3 -m venv "$venv"
+  "$venv/bin/python" -m pip install -q --upgrade pip
+  "$venv/bin/python" -m pip install -q --progress-bar off "torch==$torch_version"
+  have_torch || { log "torch $torch_version is not in $venv after installing it"; exit 1; }
+fi
+torch_dir="$(site_of)/torch"
+
+# --- cargo configuration for this checkout ---------------------------------------------------
+mkdir -p "$root/.cargo"
+cfg="$root/.cargo/config.toml"
+want="$(cat <<CFG
+# Written by scripts/setup.sh for this machine; not committed. Re-run the script to refresh it.
+[env]
+LIBTORCH = "$torch_dir"
+
+[target.x86_64-unknown-linux-gnu]
+# Binaries and tests find libtorch (and the CUDA libraries beside it) without LD_LIBRARY_PATH.
+rustflags = ["-C", "link-arg=-Wl,-rpath,$torch_dir/lib", "-C", "link-arg=-Wl,--disable-new-dtags"]
+CFG
+)"
+if [ ! -f "$cfg" ] || [ "$(cat "$cfg")" != "$want" ]; then
+  printf '%s\n' "$want" >"$cfg"
+  log "wrote $cfg"
+fi
+log "ready (torch $torch_version at $torch_dir)"
