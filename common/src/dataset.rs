@@ -48,27 +48,14 @@ pub fn parse_cam0(text: &str, origin: &Path) -> Result<Vec<Row>> {
             continue;
         }
         let fields: Vec<&str> = content.split_whitespace().collect();
-        let err = |msg: String| Error::Parse {
-            path: origin.into(),
-            line,
-            msg,
-        };
+        let err = |msg: String| Error::Parse { path: origin.into(), line, msg };
         if fields.len() != 4 {
-            return Err(err(format!(
-                "expected 4 fields `image_id timestamp expo_t_us gain_db`, got {}",
-                fields.len()
-            )));
+            return Err(err(format!("expected 4 fields `image_id timestamp expo_t_us gain_db`, got {}", fields.len())));
         }
-        let image_id: u64 = fields[0].parse().map_err(|_| {
-            err(format!(
-                "image_id `{}` is not a non-negative integer",
-                fields[0]
-            ))
-        })?;
+        let image_id: u64 =
+            fields[0].parse().map_err(|_| err(format!("image_id `{}` is not a non-negative integer", fields[0])))?;
         let num = |k: usize, name: &str| -> Result<f64> {
-            let v: f64 = fields[k]
-                .parse()
-                .map_err(|_| err(format!("{name} `{}` is not a number", fields[k])))?;
+            let v: f64 = fields[k].parse().map_err(|_| err(format!("{name} `{}` is not a number", fields[k])))?;
             if !v.is_finite() {
                 return Err(err(format!("{name} `{}` is not finite", fields[k])));
             }
@@ -80,13 +67,7 @@ pub fn parse_cam0(text: &str, origin: &Path) -> Result<Vec<Row>> {
         if expo_t_us <= 0.0 {
             return Err(err(format!("expo_t_us {expo_t_us} must be positive")));
         }
-        rows.push(Row {
-            line,
-            image_id,
-            timestamp,
-            expo_t_us,
-            gain_db,
-        });
+        rows.push(Row { line, image_id, timestamp, expo_t_us, gain_db });
     }
     Ok(rows)
 }
@@ -105,10 +86,7 @@ pub fn exposure_states(rows: &[Row]) -> Vec<Exposure> {
             _ => states.push((e, 1)),
         }
     }
-    states
-        .into_iter()
-        .map(|(s, n)| Exposure(s / n as f64))
-        .collect()
+    states.into_iter().map(|(s, n)| Exposure(s / n as f64)).collect()
 }
 
 fn state_of(states: &[Exposure], e: Exposure) -> usize {
@@ -140,6 +118,8 @@ impl BracketRows {
 /// The structure of a sequence found in cam0.txt, with what was trimmed and what is wrong.
 #[derive(Debug)]
 pub struct Layout {
+    /// Rows in cam0.txt.
+    pub rows: usize,
     pub states: Vec<Exposure>,
     pub brackets: Vec<BracketRows>,
     /// Rows dropped as partial brackets at the start and at the end.
@@ -178,10 +158,8 @@ pub fn group_brackets(rows: &[Row], origin: &Path) -> Layout {
     for (bi, g) in groups[start..end].iter().enumerate() {
         if !full(g) {
             let have: Vec<usize> = g.iter().map(|(s, _)| *s).collect();
-            let missing: Vec<String> = (0..states.len())
-                .filter(|s| !have.contains(s))
-                .map(|s| format!("{:.0}", states[s].0))
-                .collect();
+            let missing: Vec<String> =
+                (0..states.len()).filter(|s| !have.contains(s)).map(|s| format!("{:.0}", states[s].0)).collect();
             problems.push(Error::Bracket {
                 path: origin.into(),
                 line: g[0].1.line,
@@ -193,32 +171,18 @@ pub fn group_brackets(rows: &[Row], origin: &Path) -> Layout {
             });
             continue;
         }
-        brackets.push(BracketRows {
-            rows: g.iter().map(|(_, r)| (*r).clone()).collect(),
-        });
+        brackets.push(BracketRows { rows: g.iter().map(|(_, r)| (*r).clone()).collect() });
     }
     if states.len() < 2 {
         problems.push(Error::Dataset {
             path: origin.into(),
-            msg: format!(
-                "{} exposure state(s): a bracketed sequence needs at least 2",
-                states.len()
-            ),
+            msg: format!("{} exposure state(s): a bracketed sequence needs at least 2", states.len()),
         });
     }
     if brackets.is_empty() && problems.is_empty() {
-        problems.push(Error::Dataset {
-            path: origin.into(),
-            msg: "no full bracket".into(),
-        });
+        problems.push(Error::Dataset { path: origin.into(), msg: "no full bracket".into() });
     }
-    Layout {
-        states,
-        brackets,
-        trimmed_start,
-        trimmed_end,
-        problems,
-    }
+    Layout { rows: rows.len(), states, brackets, trimmed_start, trimmed_end, problems }
 }
 
 /// Reads one float per non-empty line (expo_ref.txt).
@@ -275,10 +239,7 @@ impl Sequence {
         let text = std::fs::read_to_string(&cam0).map_err(|e| Error::io(&cam0, e))?;
         let rows = parse_cam0(&text, &cam0)?;
         if rows.is_empty() {
-            return Err(Error::Dataset {
-                path: cam0,
-                msg: "no rows".into(),
-            });
+            return Err(Error::Dataset { path: cam0, msg: "no rows".into() });
         }
         let mut layout = group_brackets(&rows, &cam0);
         let ref_path = dir.join("expo_ref.txt");
@@ -288,11 +249,7 @@ impl Sequence {
             if vals.len() != layout.brackets.len() {
                 layout.problems.push(Error::Dataset {
                     path: ref_path.clone(),
-                    msg: format!(
-                        "{} values for {} full brackets",
-                        vals.len(),
-                        layout.brackets.len()
-                    ),
+                    msg: format!("{} values for {} full brackets", vals.len(), layout.brackets.len()),
                 });
             }
             Some(vals.into_iter().map(Exposure).collect())
@@ -306,11 +263,7 @@ impl Sequence {
                 }
             }
         }
-        Ok(Sequence {
-            dir: dir.into(),
-            layout,
-            expo_ref,
-        })
+        Ok(Sequence { dir: dir.into(), layout, expo_ref })
     }
 
     /// Like [`Sequence::scan`], but the first problem is an error.
@@ -360,22 +313,14 @@ impl Sequence {
             });
         }
         let (w, h) = (images[0].width, images[0].height);
-        if let Some((i, _)) = images
-            .iter()
-            .enumerate()
-            .find(|(_, im)| (im.width, im.height) != (w, h))
-        {
+        if let Some((i, _)) = images.iter().enumerate().find(|(_, im)| (im.width, im.height) != (w, h)) {
             return Err(Error::ImageFormat {
                 path: self.image_path(&rows[i])?,
                 expected: format!("{w}x{h} like the rest of its bracket"),
                 got: format!("{}x{}", images[i].width, images[i].height),
             });
         }
-        Ok(Bracket {
-            exposures: self.layout.brackets[b].exposures(),
-            images,
-            timestamp: rows[0].timestamp,
-        })
+        Ok(Bracket { exposures: self.layout.brackets[b].exposures(), images, timestamp: rows[0].timestamp })
     }
 
     /// The sequence's own response file, if it ships one.
@@ -391,13 +336,7 @@ mod tests {
     fn rows(exps: &[f64]) -> Vec<Row> {
         exps.iter()
             .enumerate()
-            .map(|(i, &e)| Row {
-                line: i + 1,
-                image_id: i as u64,
-                timestamp: i as f64,
-                expo_t_us: e,
-                gain_db: 0.0,
-            })
+            .map(|(i, &e)| Row { line: i + 1, image_id: i as u64, timestamp: i as f64, expo_t_us: e, gain_db: 0.0 })
             .collect()
     }
 
@@ -414,37 +353,24 @@ mod tests {
 
     #[test]
     fn jittered_exposures_are_one_state() {
-        let l = group_brackets(
-            &rows(&[50.0, 198.0, 1008.0, 51.0, 199.0, 1007.0]),
-            Path::new("c"),
-        );
+        let l = group_brackets(&rows(&[50.0, 198.0, 1008.0, 51.0, 199.0, 1007.0]), Path::new("c"));
         assert_eq!(l.states.len(), 3);
         assert_eq!(l.brackets.len(), 2);
     }
 
     #[test]
     fn a_gap_in_the_middle_names_its_line() {
-        let l = group_brackets(
-            &rows(&[1.0, 2.0, 4.0, 1.0, 4.0, 1.0, 2.0, 4.0]),
-            Path::new("cam0.txt"),
-        );
+        let l = group_brackets(&rows(&[1.0, 2.0, 4.0, 1.0, 4.0, 1.0, 2.0, 4.0]), Path::new("cam0.txt"));
         assert_eq!(l.brackets.len(), 2);
         let msg = l.problems[0].to_string();
-        assert!(
-            msg.starts_with("cam0.txt:4:") && msg.contains("lacks exposure state(s) 2"),
-            "{msg}"
-        );
+        assert!(msg.starts_with("cam0.txt:4:") && msg.contains("lacks exposure state(s) 2"), "{msg}");
     }
 
     #[test]
     fn malformed_row_names_line_and_field() {
-        let e = parse_cam0("0 1.0 50 0\n1 1.1 abc 0\n", Path::new("cam0.txt"))
-            .unwrap_err()
-            .to_string();
+        let e = parse_cam0("0 1.0 50 0\n1 1.1 abc 0\n", Path::new("cam0.txt")).unwrap_err().to_string();
         assert_eq!(e, "cam0.txt:2: expo_t_us `abc` is not a number");
-        let e = parse_cam0("0 1.0 50\n", Path::new("cam0.txt"))
-            .unwrap_err()
-            .to_string();
+        let e = parse_cam0("0 1.0 50\n", Path::new("cam0.txt")).unwrap_err().to_string();
         assert!(e.starts_with("cam0.txt:1: expected 4 fields"), "{e}");
     }
 }

@@ -42,20 +42,14 @@ pub struct ExposureBounds {
 impl Default for ExposureBounds {
     /// The paper's bounds: 50 to 2e6 exposure units (50 µs to 2 s at 0 dB).
     fn default() -> Self {
-        ExposureBounds {
-            min: 50.0,
-            max: 2.0e6,
-        }
+        ExposureBounds { min: 50.0, max: 2.0e6 }
     }
 }
 
 impl ExposureBounds {
     pub fn new(min: f64, max: f64) -> crate::Result<Self> {
         if !(min.is_finite() && max.is_finite() && min > 0.0 && min <= max) {
-            return Err(crate::Error::invalid(
-                "exposure bounds",
-                format!("need 0 < min <= max, got [{min}, {max}]"),
-            ));
+            return Err(crate::Error::invalid("exposure bounds", format!("need 0 < min <= max, got [{min}, {max}]")));
         }
         Ok(ExposureBounds { min, max })
     }
@@ -68,11 +62,7 @@ impl ExposureBounds {
     }
     /// One control step: `e' = clamp(e * 2^(2a))` for an action `a` in [-1, 1] (EV = 2a).
     pub fn step(&self, e: Exposure, action: f64) -> Exposure {
-        let a = if action.is_nan() {
-            0.0
-        } else {
-            action.clamp(-1.0, 1.0)
-        };
+        let a = if action.is_nan() { 0.0 } else { action.clamp(-1.0, 1.0) };
         self.clamp(e.shifted(2.0 * a))
     }
 }

@@ -16,34 +16,19 @@ pub struct Image<T> {
 
 impl<T> Default for Image<T> {
     fn default() -> Self {
-        Image {
-            width: 0,
-            height: 0,
-            data: Vec::new(),
-        }
+        Image { width: 0, height: 0, data: Vec::new() }
     }
 }
 
 impl<T: Copy + Default> Image<T> {
     pub fn new(width: usize, height: usize) -> Self {
-        Image {
-            width,
-            height,
-            data: vec![T::default(); width * height],
-        }
+        Image { width, height, data: vec![T::default(); width * height] }
     }
     pub fn from_vec(width: usize, height: usize, data: Vec<T>) -> Result<Self> {
         if data.len() != width * height {
-            return Err(Error::invalid(
-                "image data",
-                format!("{} values for a {width}x{height} image", data.len()),
-            ));
+            return Err(Error::invalid("image data", format!("{} values for a {width}x{height} image", data.len())));
         }
-        Ok(Image {
-            width,
-            height,
-            data,
-        })
+        Ok(Image { width, height, data })
     }
     #[inline]
     pub fn get(&self, x: usize, y: usize) -> T {
@@ -79,11 +64,7 @@ impl Image<u16> {
         Image {
             width: self.width,
             height: self.height,
-            data: self
-                .data
-                .iter()
-                .map(|&v| ((v as u32 + 128) / 257) as u8)
-                .collect(),
+            data: self.data.iter().map(|&v| ((v as u32 + 128) / 257) as u8).collect(),
         }
     }
 }
@@ -95,10 +76,7 @@ impl Pixel for u16 {}
 impl Pixel for f32 {}
 
 /// Borrows an image as an OpenCV Mat header (no copy) and runs `f` on it.
-pub(crate) fn with_mat<T: Pixel, R>(
-    img: &Image<T>,
-    f: impl FnOnce(&BoxedRef<Mat>) -> Result<R>,
-) -> Result<R> {
+pub(crate) fn with_mat<T: Pixel, R>(img: &Image<T>, f: impl FnOnce(&BoxedRef<Mat>) -> Result<R>) -> Result<R> {
     let mat = Mat::new_rows_cols_with_data(img.height as i32, img.width as i32, &img.data)
         .map_err(Error::cv("wrapping an image"))?;
     f(&mat)
@@ -106,15 +84,8 @@ pub(crate) fn with_mat<T: Pixel, R>(
 
 /// Copies a continuous single-channel Mat of element type `T` into an Image.
 pub(crate) fn from_mat<T: Pixel>(mat: &Mat) -> Result<Image<T>> {
-    let mat = if mat.is_continuous() {
-        mat.clone()
-    } else {
-        mat.try_clone().map_err(Error::cv("copying"))?
-    };
-    let data = mat
-        .data_typed::<T>()
-        .map_err(Error::cv("reading pixels"))?
-        .to_vec();
+    let mat = if mat.is_continuous() { mat.clone() } else { mat.try_clone().map_err(Error::cv("copying"))? };
+    let data = mat.data_typed::<T>().map_err(Error::cv("reading pixels"))?.to_vec();
     Image::from_vec(mat.cols() as usize, mat.rows() as usize, data)
 }
 
@@ -128,11 +99,7 @@ pub enum Interpolation {
 }
 
 /// Resizes with OpenCV's `resize`, into `out` (reusing its buffer).
-pub fn resize_into<T: Pixel>(
-    src: &Image<T>,
-    out: &mut Image<T>,
-    interp: Interpolation,
-) -> Result<()> {
+pub fn resize_into<T: Pixel>(src: &Image<T>, out: &mut Image<T>, interp: Interpolation) -> Result<()> {
     let flag = match interp {
         Interpolation::Linear => opencv::imgproc::INTER_LINEAR,
         Interpolation::Area => opencv::imgproc::INTER_AREA,
@@ -141,28 +108,15 @@ pub fn resize_into<T: Pixel>(
         out.data.resize(out.width * out.height, T::default());
     }
     with_mat(src, |s| {
-        let mut dst =
-            Mat::new_rows_cols_with_data_mut(out.height as i32, out.width as i32, &mut out.data)
-                .map_err(Error::cv("wrapping the output"))?;
-        opencv::imgproc::resize(
-            s,
-            &mut dst,
-            Size::new(out.width as i32, out.height as i32),
-            0.0,
-            0.0,
-            flag,
-        )
-        .map_err(Error::cv("resize"))
+        let mut dst = Mat::new_rows_cols_with_data_mut(out.height as i32, out.width as i32, &mut out.data)
+            .map_err(Error::cv("wrapping the output"))?;
+        opencv::imgproc::resize(s, &mut dst, Size::new(out.width as i32, out.height as i32), 0.0, 0.0, flag)
+            .map_err(Error::cv("resize"))
     })
 }
 
 /// Resizes into a new image of `width` x `height`.
-pub fn resize<T: Pixel>(
-    src: &Image<T>,
-    width: usize,
-    height: usize,
-    interp: Interpolation,
-) -> Result<Image<T>> {
+pub fn resize<T: Pixel>(src: &Image<T>, width: usize, height: usize, interp: Interpolation) -> Result<Image<T>> {
     if src.width == width && src.height == height {
         return Ok(src.clone());
     }
@@ -175,15 +129,8 @@ pub fn resize<T: Pixel>(
 pub fn gaussian_blur5(src: &Image<f32>) -> Result<Image<f32>> {
     with_mat(src, |s| {
         let mut dst = Mat::default();
-        opencv::imgproc::gaussian_blur(
-            s,
-            &mut dst,
-            Size::new(5, 5),
-            0.0,
-            0.0,
-            opencv::core::BORDER_DEFAULT,
-        )
-        .map_err(Error::cv("GaussianBlur"))?;
+        opencv::imgproc::gaussian_blur(s, &mut dst, Size::new(5, 5), 0.0, 0.0, opencv::core::BORDER_DEFAULT)
+            .map_err(Error::cv("GaussianBlur"))?;
         from_mat(&dst)
     })
 }
@@ -208,4 +155,29 @@ mod tests {
         assert_eq!((small.width, small.height), (84, 84));
         assert!(small.data.iter().all(|&v| (v - 0.25).abs() < 1e-6));
     }
+}
+
+/// Makes OpenCV run each call on the calling thread (benchmarks, and environments that are
+/// already parallel across threads).
+pub fn opencv_single_threaded() -> Result<()> {
+    opencv::core::set_num_threads(1).map_err(Error::cv("setNumThreads"))
+}
+
+/// Lays images out in a grid with `gap` pixels of black between them: a contact sheet.
+/// Every tile is resized to `tile` (area averaging).
+pub fn contact_sheet(images: &[Image<u8>], cols: usize, tile: (usize, usize), gap: usize) -> Result<Image<u8>> {
+    let cols = cols.max(1).min(images.len().max(1));
+    let rows = images.len().div_ceil(cols).max(1);
+    let (tw, th) = tile;
+    let w = cols * tw + (cols + 1) * gap;
+    let h = rows * th + (rows + 1) * gap;
+    let mut sheet = Image::new(w, h);
+    for (i, img) in images.iter().enumerate() {
+        let t = resize(img, tw, th, Interpolation::Area)?;
+        let (x0, y0) = (gap + (i % cols) * (tw + gap), gap + (i / cols) * (th + gap));
+        for y in 0..th {
+            sheet.data[(y0 + y) * w + x0..(y0 + y) * w + x0 + tw].copy_from_slice(t.row(y));
+        }
+    }
+    Ok(sheet)
 }

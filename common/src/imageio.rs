@@ -18,14 +18,9 @@ fn describe(mat: &Mat) -> String {
 
 fn read_any(path: &Path) -> Result<Mat> {
     if !path.is_file() {
-        return Err(Error::io(
-            path,
-            std::io::Error::new(std::io::ErrorKind::NotFound, "no such image file"),
-        ));
+        return Err(Error::io(path, std::io::Error::new(std::io::ErrorKind::NotFound, "no such image file")));
     }
-    let name = path
-        .to_str()
-        .ok_or_else(|| Error::invalid("path", format!("{} is not UTF-8", path.display())))?;
+    let name = path.to_str().ok_or_else(|| Error::invalid("path", format!("{} is not UTF-8", path.display())))?;
     let mat = opencv::imgcodecs::imread(name, opencv::imgcodecs::IMREAD_UNCHANGED)
         .map_err(Error::cv(format!("reading {}", path.display())))?;
     if mat.empty() {
@@ -42,29 +37,19 @@ fn read_any(path: &Path) -> Result<Mat> {
 pub fn read_u16(path: &Path) -> Result<Image<u16>> {
     let mat = read_any(path)?;
     if mat.depth() != opencv::core::CV_16U || mat.channels() != 1 {
-        return Err(Error::ImageFormat {
-            path: path.into(),
-            expected: "16-bit 1-channel".into(),
-            got: describe(&mat),
-        });
+        return Err(Error::ImageFormat { path: path.into(), expected: "16-bit 1-channel".into(), got: describe(&mat) });
     }
     from_mat(&mat)
 }
 
 /// Writes an 8- or 16-bit grey PNG (or any format OpenCV picks from the extension).
 pub fn write<T: Pixel>(path: &Path, img: &Image<T>) -> Result<()> {
-    let name = path
-        .to_str()
-        .ok_or_else(|| Error::invalid("path", format!("{} is not UTF-8", path.display())))?;
+    let name = path.to_str().ok_or_else(|| Error::invalid("path", format!("{} is not UTF-8", path.display())))?;
     let ok = with_mat(img, |m| {
-        opencv::imgcodecs::imwrite(name, m, &Vector::new())
-            .map_err(Error::cv(format!("writing {}", path.display())))
+        opencv::imgcodecs::imwrite(name, m, &Vector::new()).map_err(Error::cv(format!("writing {}", path.display())))
     })?;
     if !ok {
-        return Err(Error::io(
-            path,
-            std::io::Error::other("OpenCV could not write the image"),
-        ));
+        return Err(Error::io(path, std::io::Error::other("OpenCV could not write the image")));
     }
     Ok(())
 }

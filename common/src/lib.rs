@@ -2,6 +2,8 @@
 //! functions on plain types; dataset readers and writers are the only file IO. This crate never
 //! opens a socket.
 
+pub mod borealhdr;
+pub mod calibrate;
 pub mod dataset;
 pub mod error;
 pub mod exposure;
@@ -11,6 +13,7 @@ pub mod response;
 pub mod synth;
 pub mod synthetic;
 pub mod trajectory;
+pub mod validate;
 
 pub use error::{Error, Result};
 pub use exposure::{Exposure, ExposureBounds};

@@ -19,6 +19,7 @@ pub const LEVELS: usize = 256;
 pub const LUT_SIZE: usize = 65536;
 /// Number of samples of the inverse (one more than the forward lookup, so both ends are hit).
 const INV_SIZE: usize = LUT_SIZE + 1;
+const INV_TOP: f32 = (INV_SIZE - 1) as f32;
 
 /// A strictly increasing inverse response: `g[z] = ln(e * E)` for 8-bit level z.
 #[derive(Clone, Debug, PartialEq)]
@@ -50,12 +51,7 @@ impl Response {
         }
         for i in 1..LEVELS {
             if g[i] <= g[i - 1] {
-                return Err(Error::NonMonotone {
-                    path: origin.into(),
-                    index: i,
-                    prev: g[i - 1],
-                    value: g[i],
-                });
+                return Err(Error::NonMonotone { path: origin.into(), index: i, prev: g[i - 1], value: g[i] });
             }
         }
         Ok(Response { g })
@@ -69,11 +65,7 @@ impl Response {
 
     pub fn parse_g_func_yaml(text: &str, origin: &Path) -> Result<Self> {
         // OpenCV FileStorage writes a `%YAML:1.0` directive serde_yaml rejects; skip it.
-        let body: String = text
-            .lines()
-            .filter(|l| !l.trim_start().starts_with("%YAML"))
-            .collect::<Vec<_>>()
-            .join("\n");
+        let body: String = text.lines().filter(|l| !l.trim_start().starts_with("%YAML")).collect::<Vec<_>>().join("\n");
         let file: GFuncFile = serde_yaml::from_str(&body).map_err(|e| Error::Field {
             path: origin.into(),
             field: "g_func".into(),
@@ -135,10 +127,7 @@ impl Response {
 
     /// The response a sequence ships: `pcalib.txt` or `crf.yaml` beside `cam0.txt`.
     pub fn find_beside(seq_dir: &Path) -> Option<PathBuf> {
-        ["pcalib.txt", "crf.yaml"]
-            .iter()
-            .map(|n| seq_dir.join(n))
-            .find(|p| p.is_file())
+        ["pcalib.txt", "crf.yaml"].iter().map(|n| seq_dir.join(n)).find(|p| p.is_file())
     }
 
     /// Linear response `G = ln(I)` (with the same black-level rule as pcalib): the naive baseline
@@ -192,10 +181,12 @@ impl Response {
 /// "inverse-table index" space: `u = (G(v) - G(0)) * scale`.
 #[derive(Clone, Debug)]
 pub struct ResponseLut {
-    /// `G(v)` in inverse-index units, for every 16-bit value v.
-    g16_index: Vec<f32>,
-    /// Inverse samples: 16-bit level (real) at `G = G(0) + k / scale`, k = 0..=65536.
-    inv: Vec<f32>,
+    /// `G(v)` in inverse-index units, for every 16-bit value v (fixed size: a u16 index needs
+    /// no bounds check).
+    g16_index: Box<[f32; LUT_SIZE]>,
+    /// Inverse samples as (16-bit level, slope to the next sample) at `G = G(0) + k / scale`,
+    /// k = 0..=65536; one load per pixel gets both.
+    inv: Box<[[f32; 2]; INV_SIZE]>,
     /// Index units per unit of log irradiance.
     scale: f64,
     g_lo: f64,
@@ -207,10 +198,11 @@ impl ResponseLut {
         let g_lo = r.g[0];
         let g_hi = r.g[LEVELS - 1];
         let scale = (INV_SIZE - 1) as f64 / (g_hi - g_lo);
-        let g16_index = (0..LUT_SIZE)
-            .map(|v| ((r.g(v as f64 / 65535.0) - g_lo) * scale) as f32)
-            .collect();
-        let mut inv = Vec::with_capacity(INV_SIZE);
+        let mut g16_index: Box<[f32; LUT_SIZE]> = vec![0.0; LUT_SIZE].into_boxed_slice().try_into().expect("size");
+        for (v, out) in g16_index.iter_mut().enumerate() {
+            *out = ((r.g(v as f64 / 65535.0) - g_lo) * scale) as f32;
+        }
+        let mut levels = Vec::with_capacity(INV_SIZE);
         let mut k = 0usize;
         for j in 0..INV_SIZE {
             let y = g_lo + j as f64 / scale;
@@ -218,15 +210,14 @@ impl ResponseLut {
                 k += 1;
             }
             let f = ((y - r.g[k]) / (r.g[k + 1] - r.g[k])).clamp(0.0, 1.0);
-            inv.push(((k as f64 + f) / 255.0 * 65535.0) as f32);
+            levels.push((k as f64 + f) / 255.0 * 65535.0);
         }
-        ResponseLut {
-            g16_index,
-            inv,
-            scale,
-            g_lo,
-            g_hi,
+        let mut inv: Box<[[f32; 2]; INV_SIZE]> = vec![[0.0; 2]; INV_SIZE].into_boxed_slice().try_into().expect("size");
+        for (j, out) in inv.iter_mut().enumerate() {
+            let next = levels[(j + 1).min(INV_SIZE - 1)];
+            *out = [levels[j] as f32, (next - levels[j]) as f32];
         }
+        ResponseLut { g16_index, inv, scale, g_lo, g_hi }
     }
 
     /// `G(v)` for a 16-bit pixel value, in log irradiance.
@@ -242,19 +233,87 @@ impl ResponseLut {
     /// `log(e1/e0)` expressed as a shift in inverse-index units.
     #[inline]
     pub(crate) fn index_shift(&self, dlog: f64) -> f32 {
-        (dlog * self.scale) as f32
+        Self::clamp_shift((dlog * self.scale) as f32)
     }
 
     /// One pixel of synthesis: the 16-bit value whose `G` is `G(v) + shift` (clipped).
     #[inline(always)]
     pub(crate) fn map(&self, v: u16, shift: f32) -> u16 {
-        const TOP: f32 = (INV_SIZE - 1) as f32;
-        let u = (self.g16_index[v as usize] + shift).clamp(0.0, TOP);
-        let i = (u as usize).min(INV_SIZE - 2);
-        let f = u - i as f32;
-        let a = self.inv[i];
-        let b = self.inv[i + 1];
-        (a + f * (b - a) + 0.5) as u16
+        debug_assert!(shift.is_finite());
+        let u = (self.g16_index[v as usize] + shift).clamp(0.0, INV_TOP);
+        // SAFETY: `u` is finite (table entries are finite and callers pass a finite shift, see
+        // `clamp_shift`) and clamped to [0, 65536], so it fits a u32.
+        let i = unsafe { u.to_int_unchecked::<u32>() } as usize;
+        let [level, slope] = self.inv[i.min(INV_SIZE - 1)];
+        let out = level + (u - i as f32) * slope + 0.5;
+        // SAFETY: levels and slopes keep `out` within [0.5, 65535.5] up to rounding.
+        (unsafe { out.max(0.0).to_int_unchecked::<u32>() }).min(65535) as u16
+    }
+
+    /// Synthesis of a whole buffer: `dst[k] = map(src[k], shift)`, eight pixels at a time with
+    /// AVX2 gathers where the CPU has them (checked at run time), one at a time otherwise. The
+    /// two paths round `level + f * slope + 0.5` with and without a fused multiply-add, so they
+    /// can differ by one 16-bit level on exact ties.
+    pub(crate) fn map_slice(&self, src: &[u16], dst: &mut [u16], shift: f32) {
+        let shift = Self::clamp_shift(shift);
+        let n = src.len().min(dst.len());
+        #[cfg(target_arch = "x86_64")]
+        if std::arch::is_x86_feature_detected!("avx2") && std::arch::is_x86_feature_detected!("fma") {
+            // SAFETY: the CPU supports AVX2 and FMA (checked just above).
+            unsafe { self.map_avx2(&src[..n], &mut dst[..n], shift) };
+            return;
+        }
+        for (o, &v) in dst[..n].iter_mut().zip(&src[..n]) {
+            *o = self.map(v, shift);
+        }
+    }
+
+    #[cfg(target_arch = "x86_64")]
+    #[target_feature(enable = "avx2,fma")]
+    unsafe fn map_avx2(&self, src: &[u16], dst: &mut [u16], shift: f32) {
+        use std::arch::x86_64::*;
+        let n8 = src.len() / 8 * 8;
+        let g16 = self.g16_index.as_ptr();
+        let inv = self.inv.as_ptr() as *const f32;
+        let vshift = _mm256_set1_ps(shift);
+        let zero = _mm256_setzero_ps();
+        let top = _mm256_set1_ps(INV_TOP);
+        let half = _mm256_set1_ps(0.5);
+        let last = _mm256_set1_epi32(INV_SIZE as i32 - 1);
+        let mut k = 0;
+        while k < n8 {
+            // SAFETY: k + 8 <= len for both slices; gather indices are u16 values (< LUT_SIZE)
+            // into g16_index and 2 * i (+1) with i <= INV_SIZE - 1 into the interleaved `inv`.
+            unsafe {
+                let v = _mm256_cvtepu16_epi32(_mm_loadu_si128(src.as_ptr().add(k) as *const __m128i));
+                let g = _mm256_i32gather_ps::<4>(g16, v);
+                let u = _mm256_min_ps(_mm256_max_ps(_mm256_add_ps(g, vshift), zero), top);
+                let i = _mm256_min_epi32(_mm256_cvttps_epi32(u), last);
+                let f = _mm256_sub_ps(u, _mm256_cvtepi32_ps(i));
+                let pair = _mm256_slli_epi32::<1>(i);
+                let level = _mm256_i32gather_ps::<4>(inv, pair);
+                let slope = _mm256_i32gather_ps::<4>(inv.add(1), pair);
+                let out = _mm256_fmadd_ps(f, slope, _mm256_add_ps(level, half));
+                let oi = _mm256_cvttps_epi32(_mm256_max_ps(out, zero));
+                // Saturating pack to u16 works per 128-bit lane; gather the two low halves.
+                let packed = _mm256_permute4x64_epi64::<0b1000>(_mm256_packus_epi32(oi, oi));
+                _mm_storeu_si128(dst.as_mut_ptr().add(k) as *mut __m128i, _mm256_castsi256_si128(packed));
+            }
+            k += 8;
+        }
+        for (o, &v) in dst[n8..].iter_mut().zip(&src[n8..]) {
+            *o = self.map(v, shift);
+        }
+    }
+
+    /// A shift that keeps every pixel finite: NaN becomes 0, huge values saturate.
+    #[inline]
+    pub(crate) fn clamp_shift(shift: f32) -> f32 {
+        if shift.is_nan() {
+            0.0
+        } else {
+            shift.clamp(-2.0 * INV_TOP, 2.0 * INV_TOP)
+        }
     }
 }
 
@@ -263,11 +322,7 @@ mod tests {
     use super::*;
 
     fn demo() -> Response {
-        Response::from_samples(
-            (0..256).map(|z| ((z as f64 + 1.0) / 256.0).ln()).collect(),
-            Path::new("t"),
-        )
-        .unwrap()
+        Response::from_samples((0..256).map(|z| ((z as f64 + 1.0) / 256.0).ln()).collect(), Path::new("t")).unwrap()
     }
 
     #[test]
@@ -284,6 +339,21 @@ mod tests {
         for v in (0..=65535u32).step_by(97) {
             let out = lut.map(v as u16, 0.0);
             assert!((out as i32 - v as i32).abs() <= 1, "{v} -> {out}");
+        }
+    }
+
+    #[test]
+    fn vector_path_matches_scalar_path() {
+        let lut = demo().lut();
+        let src: Vec<u16> = (0..=65535u16).collect();
+        let mut dst = vec![0u16; src.len()];
+        for dlog in [-6.0, -1.3, -0.01, 0.0, 0.4, 2.0, 5.5, f64::NAN] {
+            let shift = lut.index_shift(dlog);
+            lut.map_slice(&src, &mut dst, shift);
+            for (&v, &o) in src.iter().zip(&dst) {
+                let s = lut.map(v, ResponseLut::clamp_shift(shift));
+                assert!((s as i32 - o as i32).abs() <= 1, "dlog {dlog} v {v}: {s} vs {o}");
+            }
         }
     }
 

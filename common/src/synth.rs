@@ -7,20 +7,11 @@ use crate::response::ResponseLut;
 use crate::Result;
 
 /// Renders `seed` (taken at `e0`) as if taken at `e1`, into `out` (resized to match if needed).
-pub fn synthesize_into(
-    lut: &ResponseLut,
-    seed: &Image<u16>,
-    e0: Exposure,
-    e1: Exposure,
-    out: &mut Image<u16>,
-) {
+pub fn synthesize_into(lut: &ResponseLut, seed: &Image<u16>, e0: Exposure, e1: Exposure, out: &mut Image<u16>) {
     out.width = seed.width;
     out.height = seed.height;
     out.data.resize(seed.data.len(), 0);
-    let shift = lut.index_shift(e1.ln() - e0.ln());
-    for (o, &v) in out.data.iter_mut().zip(&seed.data) {
-        *o = lut.map(v, shift);
-    }
+    lut.map_slice(&seed.data, &mut out.data, lut.index_shift(e1.ln() - e0.ln()));
 }
 
 pub fn synthesize(lut: &ResponseLut, seed: &Image<u16>, e0: Exposure, e1: Exposure) -> Image<u16> {
@@ -83,9 +74,7 @@ mod tests {
 
     #[test]
     fn seed_is_largest_not_above_target() {
-        let ex: Vec<Exposure> = [50.0, 200.0, 1000.0, 5000.0, 20000.0]
-            .map(Exposure)
-            .to_vec();
+        let ex: Vec<Exposure> = [50.0, 200.0, 1000.0, 5000.0, 20000.0].map(Exposure).to_vec();
         assert_eq!(choose_seed(&ex, Exposure(10.0)), 0);
         assert_eq!(choose_seed(&ex, Exposure(50.0)), 0);
         assert_eq!(choose_seed(&ex, Exposure(999.0)), 1);

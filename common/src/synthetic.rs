@@ -46,12 +46,7 @@ pub enum SceneKind {
 }
 
 impl SceneKind {
-    pub const ALL: [SceneKind; 4] = [
-        SceneKind::Corridor,
-        SceneKind::Tunnel,
-        SceneKind::Switch,
-        SceneKind::Courtyard,
-    ];
+    pub const ALL: [SceneKind; 4] = [SceneKind::Corridor, SceneKind::Tunnel, SceneKind::Switch, SceneKind::Courtyard];
     pub fn name(self) -> &'static str {
         match self {
             SceneKind::Corridor => "corridor",
@@ -61,16 +56,10 @@ impl SceneKind {
         }
     }
     pub fn parse(name: &str) -> Result<Self> {
-        Self::ALL
-            .into_iter()
-            .find(|k| k.name() == name)
-            .ok_or_else(|| {
-                let names: Vec<_> = Self::ALL.iter().map(|k| k.name()).collect();
-                Error::invalid(
-                    "scene",
-                    format!("unknown scene `{name}`; known: {}", names.join(", ")),
-                )
-            })
+        Self::ALL.into_iter().find(|k| k.name() == name).ok_or_else(|| {
+            let names: Vec<_> = Self::ALL.iter().map(|k| k.name()).collect();
+            Error::invalid("scene", format!("unknown scene `{name}`; known: {}", names.join(", ")))
+        })
     }
     /// Fractions of the sequence during which the lamps are off (only the switch scene).
     pub fn lights_off(self) -> Option<(f64, f64)> {
@@ -113,11 +102,8 @@ impl GeneratorConfig {
 /// The generator's own camera response: `X = I^2.2 + 0.002` (a gamma curve with a black
 /// floor), so `G(I) = ln(I^2.2 + 0.002)`. Strictly increasing, finite at 0.
 pub fn default_response() -> Response {
-    let g = (0..256)
-        .map(|z| ((z as f64 / 255.0).powf(2.2) + BLACK).ln())
-        .collect();
-    Response::from_samples(g, Path::new("<synthetic response>"))
-        .expect("the built-in response is strictly increasing")
+    let g = (0..256).map(|z| ((z as f64 / 255.0).powf(2.2) + BLACK).ln()).collect();
+    Response::from_samples(g, Path::new("<synthetic response>")).expect("the built-in response is strictly increasing")
 }
 const BLACK: f64 = 0.002;
 
@@ -125,9 +111,7 @@ const BLACK: f64 = 0.002;
 // Procedural textures
 
 fn hash(a: i64, b: i64, seed: u64) -> f32 {
-    let mut x = (a as u64).wrapping_mul(0x9E37_79B9_7F4A_7C15)
-        ^ (b as u64).wrapping_mul(0xC2B2_AE3D_27D4_EB4F)
-        ^ seed;
+    let mut x = (a as u64).wrapping_mul(0x9E37_79B9_7F4A_7C15) ^ (b as u64).wrapping_mul(0xC2B2_AE3D_27D4_EB4F) ^ seed;
     x ^= x >> 30;
     x = x.wrapping_mul(0xBF58_476D_1CE4_E5B9);
     x ^= x >> 27;
@@ -176,10 +160,7 @@ impl Texture {
         let mut a = 0.55 + 0.45 * hash(iu, iv, self.seed);
         if fu < 0.05 || fv < 0.05 {
             a = 0.25;
-        } else if hash(iu, iv, self.seed ^ 7) < self.posters
-            && (0.2..0.8).contains(&fu)
-            && (0.25..0.75).contains(&fv)
-        {
+        } else if hash(iu, iv, self.seed ^ 7) < self.posters && (0.2..0.8).contains(&fu) && (0.25..0.75).contains(&fv) {
             let p = 0.08 + 0.9 * hash(iu, iv, self.seed ^ 11);
             let inner = (0.35..0.55).contains(&fu) && (0.4..0.6).contains(&fv);
             a = if inner { 1.05 - p } else { p };
@@ -268,40 +249,15 @@ struct Builder {
 
 impl Builder {
     fn new(seed: u64, ambient: f32, sky: f32) -> Self {
-        Builder {
-            scene: Scene {
-                rects: Vec::new(),
-                lamps: Vec::new(),
-                sun: None,
-                ambient,
-                sky,
-            },
-            seed,
-            n: 0,
-        }
+        Builder { scene: Scene { rects: Vec::new(), lamps: Vec::new(), sun: None, ambient, sky }, seed, n: 0 }
     }
     fn tex(&mut self, tile: f32, albedo: f32, posters: f32) -> Texture {
         self.n += 1;
-        Texture {
-            seed: self.seed.wrapping_mul(1000).wrapping_add(self.n),
-            tile,
-            albedo,
-            posters,
-        }
+        Texture { seed: self.seed.wrapping_mul(1000).wrapping_add(self.n), tile, albedo, posters }
     }
-    fn rect(
-        &mut self,
-        origin: [f32; 3],
-        u: [f32; 3],
-        v: [f32; 3],
-        tile: f32,
-        albedo: f32,
-        posters: f32,
-    ) -> &mut Rect {
+    fn rect(&mut self, origin: [f32; 3], u: [f32; 3], v: [f32; 3], tile: f32, albedo: f32, posters: f32) -> &mut Rect {
         let tex = self.tex(tile, albedo, posters);
-        self.scene
-            .rects
-            .push(Rect::new(origin.into(), u.into(), v.into(), tex));
+        self.scene.rects.push(Rect::new(origin.into(), u.into(), v.into(), tex));
         self.scene.rects.last_mut().expect("just pushed")
     }
     /// An axis-aligned box seen from inside (walls, floor, ceiling), optionally without its far
@@ -310,67 +266,19 @@ impl Builder {
         let [x0, y0, z0] = lo;
         let [x1, y1, z1] = hi;
         let (dx, dy, dz) = (x1 - x0, y1 - y0, z1 - z0);
-        self.rect(
-            [x0, y0, z0],
-            [0.0, 0.0, dz],
-            [0.0, dy, 0.0],
-            0.8,
-            albedo,
-            0.25,
-        ); // left wall
-        self.rect(
-            [x1, y0, z0],
-            [0.0, 0.0, dz],
-            [0.0, dy, 0.0],
-            0.8,
-            albedo,
-            0.25,
-        ); // right wall
-        self.rect(
-            [x0, y1, z0],
-            [dx, 0.0, 0.0],
-            [0.0, 0.0, dz],
-            0.5,
-            albedo * 0.8,
-            0.05,
-        ); // floor
-        self.rect(
-            [x0, y0, z0],
-            [dx, 0.0, 0.0],
-            [0.0, 0.0, dz],
-            0.6,
-            albedo * 1.2,
-            0.0,
-        ); // ceiling
-        self.rect(
-            [x0, y0, z0],
-            [dx, 0.0, 0.0],
-            [0.0, dy, 0.0],
-            0.8,
-            albedo,
-            0.3,
-        ); // near end
+        self.rect([x0, y0, z0], [0.0, 0.0, dz], [0.0, dy, 0.0], 0.8, albedo, 0.25); // left wall
+        self.rect([x1, y0, z0], [0.0, 0.0, dz], [0.0, dy, 0.0], 0.8, albedo, 0.25); // right wall
+        self.rect([x0, y1, z0], [dx, 0.0, 0.0], [0.0, 0.0, dz], 0.5, albedo * 0.8, 0.05); // floor
+        self.rect([x0, y0, z0], [dx, 0.0, 0.0], [0.0, 0.0, dz], 0.6, albedo * 1.2, 0.0); // ceiling
+        self.rect([x0, y0, z0], [dx, 0.0, 0.0], [0.0, dy, 0.0], 0.8, albedo, 0.3); // near end
         if !open_end {
-            self.rect(
-                [x0, y0, z1],
-                [dx, 0.0, 0.0],
-                [0.0, dy, 0.0],
-                0.8,
-                albedo,
-                0.3,
-            ); // far end
+            self.rect([x0, y0, z1], [dx, 0.0, 0.0], [0.0, dy, 0.0], 0.8, albedo, 0.3);
+            // far end
         }
     }
     /// A window: an emitting rectangle just in front of the wall at `z`.
     fn window(&mut self, x: [f32; 2], y: [f32; 2], z: f32, radiance: f32) {
-        let r = self.rect(
-            [x[0], y[0], z],
-            [x[1] - x[0], 0.0, 0.0],
-            [0.0, y[1] - y[0], 0.0],
-            0.9,
-            1.0,
-            0.4,
-        );
+        let r = self.rect([x[0], y[0], z], [x[1] - x[0], 0.0, 0.0], [0.0, y[1] - y[0], 0.0], 0.9, 1.0, 0.4);
         r.emission = radiance;
     }
     /// A closed box seen from outside (pillars, buildings), lit by the sun.
@@ -389,11 +297,7 @@ impl Builder {
         }
     }
     fn lamp(&mut self, pos: [f32; 3], intensity: f32, switchable: bool) {
-        self.scene.lamps.push(Lamp {
-            pos: pos.into(),
-            intensity,
-            switchable,
-        });
+        self.scene.lamps.push(Lamp { pos: pos.into(), intensity, switchable });
     }
 }
 
@@ -434,12 +338,9 @@ fn camera_pose(kind: SceneKind, s: f64) -> Isometry3<f64> {
             (pos, yaw, -0.12 + 0.08 * (2.0 * PI * 2.0 * s).sin())
         }
     };
-    let rot = Rotation3::from_axis_angle(&Vector3::y_axis(), yaw)
-        * Rotation3::from_axis_angle(&Vector3::x_axis(), pitch);
-    Isometry3::from_parts(
-        Translation3::from(pos),
-        UnitQuaternion::from_rotation_matrix(&rot),
-    )
+    let rot =
+        Rotation3::from_axis_angle(&Vector3::y_axis(), yaw) * Rotation3::from_axis_angle(&Vector3::x_axis(), pitch);
+    Isometry3::from_parts(Translation3::from(pos), UnitQuaternion::from_rotation_matrix(&rot))
 }
 
 fn build_scene(kind: SceneKind, seed: u64) -> Scene {
@@ -461,14 +362,7 @@ fn build_scene(kind: SceneKind, seed: u64) -> Scene {
                 b.lamp([0.0, -2.9, 4.0 + 8.0 * k as f32], 0.5, false);
             }
             // Outside: the portal's facade, a sunlit ground, and buildings in the distance.
-            let ground = b.rect(
-                [-80.0, 1.5, 60.0],
-                [160.0, 0.0, 0.0],
-                [0.0, 0.0, 140.0],
-                1.2,
-                0.4,
-                0.05,
-            );
+            let ground = b.rect([-80.0, 1.5, 60.0], [160.0, 0.0, 0.0], [0.0, 0.0, 140.0], 1.2, 0.4, 0.05);
             ground.sunlit = true;
             b.block([-40.0, -14.0, 110.0], [-8.0, 1.5, 125.0], 0.5);
             b.block([6.0, -20.0, 120.0], [45.0, 1.5, 135.0], 0.45);
@@ -489,14 +383,7 @@ fn build_scene(kind: SceneKind, seed: u64) -> Scene {
         }
         SceneKind::Courtyard => {
             let mut b = Builder::new(seed, 0.35, 4.0);
-            let ground = b.rect(
-                [-15.0, 1.6, -15.0],
-                [30.0, 0.0, 0.0],
-                [0.0, 0.0, 30.0],
-                1.0,
-                0.45,
-                0.05,
-            );
+            let ground = b.rect([-15.0, 1.6, -15.0], [30.0, 0.0, 0.0], [0.0, 0.0, 30.0], 1.0, 0.45, 0.05);
             ground.sunlit = true;
             // Four buildings around the yard, and pillars inside it.
             b.block([-16.0, -9.0, -16.0], [-15.0, 1.6, 16.0], 0.55);
@@ -526,10 +413,7 @@ impl Scene {
     }
 
     fn occluded(&self, p: &V3, dir: &V3, skip: usize) -> bool {
-        self.rects
-            .iter()
-            .enumerate()
-            .any(|(i, r)| i != skip && r.emission == 0.0 && r.hit(p, dir).is_some())
+        self.rects.iter().enumerate().any(|(i, r)| i != skip && r.emission == 0.0 && r.hit(p, dir).is_some())
     }
 
     /// Radiance along a ray; `lamps_on` scales the switchable lamps.
@@ -537,9 +421,7 @@ impl Scene {
         let Some((i, t, u, v)) = self.first_hit(o, d) else {
             // Sky: brighter toward the zenith (y is down), with soft clouds.
             let up = (-d.y).max(0.0);
-            return self.sky
-                * (0.55 + 0.45 * up)
-                * (0.8 + 0.4 * value_noise(d.x * 6.0, d.z * 6.0, 99));
+            return self.sky * (0.55 + 0.45 * up) * (0.8 + 0.4 * value_noise(d.x * 6.0, d.z * 6.0, 99));
         };
         let r = &self.rects[i];
         let albedo = r.tex.albedo(u, v);
@@ -547,11 +429,7 @@ impl Scene {
             return r.emission * (0.5 + albedo);
         }
         let p = o + d * t;
-        let n = if r.normal.dot(d) > 0.0 {
-            -r.normal
-        } else {
-            r.normal
-        };
+        let n = if r.normal.dot(d) > 0.0 { -r.normal } else { r.normal };
         let mut irr = self.ambient;
         for l in &self.lamps {
             let to = l.pos - p;
@@ -573,12 +451,7 @@ impl Scene {
 }
 
 /// Scene radiance image for one camera pose (2x2 supersampled).
-fn render_radiance(
-    scene: &Scene,
-    cfg: &GeneratorConfig,
-    pose: &Isometry3<f64>,
-    lamps_on: f32,
-) -> Image<f32> {
+fn render_radiance(scene: &Scene, cfg: &GeneratorConfig, pose: &Isometry3<f64>, lamps_on: f32) -> Image<f32> {
     let (w, h) = (cfg.width, cfg.height);
     let f = cfg.focal() as f32;
     let (cx, cy) = (w as f32 / 2.0, h as f32 / 2.0);
@@ -620,24 +493,15 @@ pub struct GeneratedBracket {
 }
 
 /// Renders bracket `k` of the sequence.
-pub fn render_bracket(
-    cfg: &GeneratorConfig,
-    scene_cache: &SceneCache,
-    k: usize,
-) -> GeneratedBracket {
-    let s = if cfg.brackets > 1 {
-        k as f64 / (cfg.brackets - 1) as f64
-    } else {
-        0.0
-    };
+pub fn render_bracket(cfg: &GeneratorConfig, scene_cache: &SceneCache, k: usize) -> GeneratedBracket {
+    let s = if cfg.brackets > 1 { k as f64 / (cfg.brackets - 1) as f64 } else { 0.0 };
     let pose = camera_pose(cfg.scene, s);
     let lamps_on = match cfg.scene.lights_off() {
         Some((a, b)) if s >= a && s < b => 0.0,
         _ => 1.0,
     };
     let radiance = render_radiance(&scene_cache.scene, cfg, &pose, lamps_on);
-    let mut rng =
-        ChaCha8Rng::seed_from_u64(cfg.seed ^ (k as u64).wrapping_mul(0x2545_F491_4F6C_DD1D));
+    let mut rng = ChaCha8Rng::seed_from_u64(cfg.seed ^ (k as u64).wrapping_mul(0x2545_F491_4F6C_DD1D));
     let images = cfg
         .bracket_us
         .iter()
@@ -654,20 +518,12 @@ pub fn render_bracket(
                     ((i * 4095.0).round() as u16) << 4
                 })
                 .collect();
-            Image {
-                width: cfg.width,
-                height: cfg.height,
-                data,
-            }
+            Image { width: cfg.width, height: cfg.height, data }
         })
         .collect();
     let expo_ref = reference_exposure(&cfg.response, &radiance, 0.5);
     let timestamp = 1000.0 + k as f64 * IMAGE_PERIOD_S * cfg.bracket_us.len() as f64;
-    GeneratedBracket {
-        images,
-        pose: StampedPose { timestamp, pose },
-        expo_ref,
-    }
+    GeneratedBracket { images, pose: StampedPose { timestamp, pose }, expo_ref }
 }
 
 /// The exposure (µs at 0 dB) whose noise-free image has mean intensity `target`, by bisection in
@@ -697,9 +553,7 @@ pub struct SceneCache {
 
 impl SceneCache {
     pub fn new(cfg: &GeneratorConfig) -> Self {
-        SceneCache {
-            scene: build_scene(cfg.scene, cfg.seed),
-        }
+        SceneCache { scene: build_scene(cfg.scene, cfg.seed) }
     }
 }
 
@@ -711,10 +565,7 @@ pub fn generate(cfg: &GeneratorConfig, out: &Path, progress: &(dyn Fn() + Sync))
         return Err(Error::invalid("brackets", "must be at least 1"));
     }
     if cfg.width < 16 || cfg.height < 16 {
-        return Err(Error::invalid(
-            "size",
-            format!("{}x{} is too small", cfg.width, cfg.height),
-        ));
+        return Err(Error::invalid("size", format!("{}x{} is too small", cfg.width, cfg.height)));
     }
     let cam_dir = out.join("cam0");
     std::fs::create_dir_all(&cam_dir).map_err(|e| Error::io(&cam_dir, e))?;
@@ -737,12 +588,7 @@ pub fn generate(cfg: &GeneratorConfig, out: &Path, progress: &(dyn Fn() + Sync))
     for (k, r) in results.into_iter().enumerate() {
         let (pose, e) = r?;
         for (j, t) in cfg.bracket_us.iter().enumerate() {
-            cam0.push_str(&format!(
-                "{} {:.6} {} 0\n",
-                k * n_exp + j,
-                pose.timestamp + j as f64 * IMAGE_PERIOD_S,
-                t
-            ));
+            cam0.push_str(&format!("{} {:.6} {} 0\n", k * n_exp + j, pose.timestamp + j as f64 * IMAGE_PERIOD_S, t));
         }
         expo_ref.push_str(&format!("{:.3}\n", e.0));
         poses.push(pose);
@@ -755,13 +601,7 @@ pub fn generate(cfg: &GeneratorConfig, out: &Path, progress: &(dyn Fn() + Sync))
         ("crf.yaml", cfg.response.to_g_func_yaml()),
         (
             "camera.txt",
-            format!(
-                "{f} {f} {} {} {} {}\n",
-                cfg.width as f64 / 2.0,
-                cfg.height as f64 / 2.0,
-                cfg.width,
-                cfg.height
-            ),
+            format!("{f} {f} {} {} {} {}\n", cfg.width as f64 / 2.0, cfg.height as f64 / 2.0, cfg.width, cfg.height),
         ),
     ];
     for (name, text) in files {

@@ -34,23 +34,13 @@ pub fn parse_tum(text: &str, origin: &Path) -> Result<Vec<StampedPose>> {
         if t.is_empty() {
             continue;
         }
-        let err = |msg: String| Error::Parse {
-            path: origin.into(),
-            line: i + 1,
-            msg,
-        };
+        let err = |msg: String| Error::Parse { path: origin.into(), line: i + 1, msg };
         let v: Vec<f64> = t
             .split_whitespace()
-            .map(|f| {
-                f.parse::<f64>()
-                    .map_err(|_| err(format!("`{f}` is not a number")))
-            })
+            .map(|f| f.parse::<f64>().map_err(|_| err(format!("`{f}` is not a number"))))
             .collect::<Result<_>>()?;
         if v.len() != 8 {
-            return Err(err(format!(
-                "expected 8 fields `timestamp tx ty tz qx qy qz qw`, got {}",
-                v.len()
-            )));
+            return Err(err(format!("expected 8 fields `timestamp tx ty tz qx qy qz qw`, got {}", v.len())));
         }
         if v.iter().any(|x| !x.is_finite()) {
             return Err(err("non-finite value".into()));
@@ -61,10 +51,7 @@ pub fn parse_tum(text: &str, origin: &Path) -> Result<Vec<StampedPose>> {
         }
         out.push(StampedPose {
             timestamp: v[0],
-            pose: Isometry3::from_parts(
-                Translation3::new(v[1], v[2], v[3]),
-                UnitQuaternion::from_quaternion(q),
-            ),
+            pose: Isometry3::from_parts(Translation3::new(v[1], v[2], v[3]), UnitQuaternion::from_quaternion(q)),
         });
     }
     Ok(out)
@@ -83,17 +70,12 @@ mod tests {
     #[test]
     fn tum_round_trip() {
         let pose = Isometry3::new(Vector3::new(1.0, -2.0, 0.5), Vector3::new(0.1, 0.2, -0.3));
-        let text = to_tum(&[StampedPose {
-            timestamp: 12.5,
-            pose,
-        }]);
+        let text = to_tum(&[StampedPose { timestamp: 12.5, pose }]);
         let back = parse_tum(&text, Path::new("gt.txt")).unwrap();
         assert_eq!(back.len(), 1);
         assert!((back[0].pose.translation.vector - pose.translation.vector).norm() < 1e-8);
         assert!(back[0].pose.rotation.angle_to(&pose.rotation) < 1e-8);
-        let e = parse_tum("1 2 3\n", Path::new("gt.txt"))
-            .unwrap_err()
-            .to_string();
+        let e = parse_tum("1 2 3\n", Path::new("gt.txt")).unwrap_err().to_string();
         assert!(e.starts_with("gt.txt:1: expected 8 fields"), "{e}");
     }
 }

@@ -1,1 +1,63 @@
+//! The `expo` command line. Each subcommand is a function from typed arguments to a result that
+//! tests call directly; `run` only dispatches and prints.
 
+pub mod bench;
+pub mod crf;
+pub mod dataset;
+pub mod sim;
+
+use clap::{Parser, Subcommand};
+
+#[derive(Parser, Debug)]
+#[command(name = "expo", version, about = "Learned camera exposure control: datasets, simulator, training, camera")]
+pub struct Cli {
+    #[command(subcommand)]
+    pub command: Command,
+}
+
+#[derive(Subcommand, Debug)]
+pub enum Command {
+    /// Bracketed datasets: generate, import, check.
+    #[command(subcommand)]
+    Dataset(dataset::DatasetCmd),
+    /// Camera response curves: calibrate from brackets, validate against them.
+    #[command(subcommand)]
+    Crf(crf::CrfCmd),
+    /// The photometric simulator.
+    #[command(subcommand)]
+    Sim(sim::SimCmd),
+    /// Benchmarks of the hot paths, as one JSON object of named figures.
+    Bench(bench::BenchArgs),
+}
+
+pub fn run(cli: Cli) -> anyhow::Result<()> {
+    match cli.command {
+        Command::Dataset(c) => dataset::run(c),
+        Command::Crf(c) => crf::run(c),
+        Command::Sim(c) => sim::run(c),
+        Command::Bench(a) => bench::run(a),
+    }
+}
+
+/// A progress bar on stderr for `n` steps of work (hidden when stderr is not a terminal).
+pub fn progress(n: usize, what: &str) -> indicatif::ProgressBar {
+    let pb = indicatif::ProgressBar::new(n as u64);
+    pb.set_style(
+        indicatif::ProgressStyle::with_template("{msg:>12} [{bar:40}] {pos}/{len} ({eta})")
+            .expect("valid template")
+            .progress_chars("=> "),
+    );
+    pb.set_message(what.to_string());
+    pb
+}
+
+/// Parses `WIDTHxHEIGHT`.
+pub fn parse_size(s: &str) -> Result<(usize, usize), String> {
+    let (w, h) = s.split_once('x').ok_or_else(|| format!("`{s}` is not WIDTHxHEIGHT"))?;
+    let w: usize = w.parse().map_err(|_| format!("width `{w}` is not a number"))?;
+    let h: usize = h.parse().map_err(|_| format!("height `{h}` is not a number"))?;
+    if w < 8 || h < 8 {
+        return Err(format!("{w}x{h} is too small"));
+    }
+    Ok((w, h))
+}
