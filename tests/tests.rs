@@ -1,1 +1,15 @@
+//! expo's one integration-test binary: a module per area, one shared fixture module.
 
+/// Temp dirs, the shared real data, small sequences written on the fly.
+mod fixture;
+
+/// Malformed input of every kind gives an error naming the file and line or field.
+mod bad_input;
+/// The `expo` commands end to end.
+mod cli;
+/// Response validation and calibration on real BorealHDR brackets.
+mod crf;
+/// The sequence loader, the synthetic generator and the BorealHDR importer.
+mod dataset;
+/// Exposure synthesis against the formula, seed choice, response files.
+mod photometric;

@@ -46,7 +46,7 @@ fn scan(src: &Path, camera: &str) -> Result<(Vec<Source>, Vec<String>)> {
             skipped.push(format!("{}: not an exposure folder (name is not a number of ms)", d.path().display()));
             continue;
         };
-        if !(ms > 0.0 && ms.is_finite()) || !d.path().is_dir() {
+        if !(ms > 0.0 && ms.is_finite() && d.path().is_dir()) {
             skipped.push(format!("{}: not an exposure folder", d.path().display()));
             continue;
         }
@@ -88,7 +88,7 @@ pub fn bin_mosaic(raw: &Image<u16>, bin: usize) -> Image<u16> {
 }
 
 pub fn import(src: &Path, out: &Path, cfg: &ImportConfig, progress: &(dyn Fn() + Sync)) -> Result<ImportSummary> {
-    if cfg.bin < 2 || cfg.bin % 2 != 0 {
+    if cfg.bin < 2 || !cfg.bin.is_multiple_of(2) {
         return Err(Error::invalid("bin", format!("{} must be even and at least 2 (whole Bayer cells)", cfg.bin)));
     }
     let (sources, skipped) = scan(src, &cfg.camera)?;

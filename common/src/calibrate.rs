@@ -5,7 +5,8 @@
 //! `sum_ij w(z_ij) [g(z_ij) - ln E_i - ln e_j]^2 + lambda sum_z w(z) [g(z-1) - 2 g(z) + g(z+1)]^2`
 //!
 //! with `g(128) = 0` fixing the free offset, `w` the hat weight, clipped levels (0 and 255)
-//! left out. The normal equations are dense (256 + samples unknowns) and solved by Cholesky.
+//! left out. The per-sample unknowns are eliminated exactly (Schur complement), leaving a dense
+//! 256x256 system solved by Cholesky.
 
 use crate::dataset::Sequence;
 use crate::image::{resize, Interpolation};
@@ -32,7 +33,7 @@ pub struct CalibrateConfig {
 
 impl Default for CalibrateConfig {
     fn default() -> Self {
-        CalibrateConfig { samples_per_bracket: 120, max_brackets: 20, lambda: 4.0, work_width: 160, seed: 1 }
+        CalibrateConfig { samples_per_bracket: 400, max_brackets: 30, lambda: 50.0, work_width: 160, seed: 1 }
     }
 }
 
@@ -93,13 +94,17 @@ pub fn calibrate(seq: &Sequence, cfg: &CalibrateConfig) -> Result<Calibration> {
             }
         }
     }
+    // Normal equations [A B; B^T D] [g; lnE] = [a; d]. Each ln E_i meets only its own few
+    // levels, so D is diagonal and the system reduces exactly to 256 unknowns through the Schur
+    // complement S = A - B D^-1 B^T (sample count only costs time linearly).
     let n = obs.len();
-    let dim = LEVELS + n;
-    let mut ata = DMatrix::<f64>::zeros(dim, dim);
-    let mut atb = DVector::<f64>::zeros(dim);
+    let mut s_mat = DMatrix::<f64>::zeros(LEVELS, LEVELS);
+    let mut rhs = DVector::<f64>::zeros(LEVELS);
     let mut rows = 0usize;
-    for (i, (zs, ln_e)) in obs.iter().enumerate() {
-        let ei = LEVELS + i;
+    for (zs, ln_e) in &obs {
+        // This sample's column of B (sparse: level -> coefficient), D_ii and d_i.
+        let mut col: Vec<(usize, f64)> = Vec::with_capacity(zs.len());
+        let (mut dii, mut di) = (0.0, 0.0);
         for (&z, &le) in zs.iter().zip(ln_e) {
             if z == 0 || z == 255 {
                 continue;
@@ -107,13 +112,23 @@ pub fn calibrate(seq: &Sequence, cfg: &CalibrateConfig) -> Result<Calibration> {
             // Row: sqrt(w) * (g[z] - lnE_i) = sqrt(w) * ln e_j
             let w = weight(z);
             let zi = z as usize;
-            ata[(zi, zi)] += w;
-            ata[(ei, ei)] += w;
-            ata[(zi, ei)] -= w;
-            ata[(ei, zi)] -= w;
-            atb[zi] += w * le;
-            atb[ei] -= w * le;
+            s_mat[(zi, zi)] += w;
+            rhs[zi] += w * le;
+            match col.iter_mut().find(|(k, _)| *k == zi) {
+                Some((_, c)) => *c -= w,
+                None => col.push((zi, -w)),
+            }
+            dii += w;
+            di -= w * le;
             rows += 1;
+        }
+        if dii > 0.0 {
+            for &(a, ca) in &col {
+                rhs[a] -= ca * di / dii;
+                for &(b, cb) in &col {
+                    s_mat[(a, b)] -= ca * cb / dii;
+                }
+            }
         }
     }
     if rows < LEVELS {
@@ -129,22 +144,16 @@ pub fn calibrate(seq: &Sequence, cfg: &CalibrateConfig) -> Result<Calibration> {
         let coef = [1.0, -2.0, 1.0];
         for a in 0..3 {
             for b in 0..3 {
-                ata[(idx[a], idx[b])] += w * coef[a] * coef[b];
+                s_mat[(idx[a], idx[b])] += w * coef[a] * coef[b];
             }
         }
     }
     // g(128) = 0, as a stiff row.
-    ata[(128, 128)] += 1e6;
-    // Samples never observed unclipped (always saturated) would leave lnE free: tie them weakly.
-    for i in 0..n {
-        if ata[(LEVELS + i, LEVELS + i)] == 0.0 {
-            ata[(LEVELS + i, LEVELS + i)] = 1.0;
-        }
-    }
-    let chol = ata
+    s_mat[(128, 128)] += 1e6;
+    let chol = s_mat
         .cholesky()
         .ok_or_else(|| Error::Dataset { path: seq.dir.clone(), msg: "calibration system is singular".into() })?;
-    let x = chol.solve(&atb);
+    let x = chol.solve(&rhs);
     let mut g: Vec<f64> = (0..LEVELS).map(|z| x[z]).collect();
     let mut fixes = 0;
     for z in 1..LEVELS {

@@ -135,28 +135,6 @@ pub fn gaussian_blur5(src: &Image<f32>) -> Result<Image<f32>> {
     })
 }
 
-#[cfg(test)]
-mod tests {
-    use super::*;
-
-    #[test]
-    fn flips_mirror() {
-        let mut img = Image::from_vec(3, 2, vec![1u16, 2, 3, 4, 5, 6]).unwrap();
-        img.flip_horizontal();
-        assert_eq!(img.data, vec![3, 2, 1, 6, 5, 4]);
-        img.flip_vertical();
-        assert_eq!(img.data, vec![6, 5, 4, 3, 2, 1]);
-    }
-
-    #[test]
-    fn resize_of_constant_is_constant() {
-        let img = Image::from_vec(256, 192, vec![0.25f32; 256 * 192]).unwrap();
-        let small = resize(&img, 84, 84, Interpolation::Linear).unwrap();
-        assert_eq!((small.width, small.height), (84, 84));
-        assert!(small.data.iter().all(|&v| (v - 0.25).abs() < 1e-6));
-    }
-}
-
 /// Makes OpenCV run each call on the calling thread (benchmarks, and environments that are
 /// already parallel across threads).
 pub fn opencv_single_threaded() -> Result<()> {
@@ -180,4 +158,26 @@ pub fn contact_sheet(images: &[Image<u8>], cols: usize, tile: (usize, usize), ga
         }
     }
     Ok(sheet)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn flips_mirror() {
+        let mut img = Image::from_vec(3, 2, vec![1u16, 2, 3, 4, 5, 6]).unwrap();
+        img.flip_horizontal();
+        assert_eq!(img.data, vec![3, 2, 1, 6, 5, 4]);
+        img.flip_vertical();
+        assert_eq!(img.data, vec![6, 5, 4, 3, 2, 1]);
+    }
+
+    #[test]
+    fn resize_of_constant_is_constant() {
+        let img = Image::from_vec(256, 192, vec![0.25f32; 256 * 192]).unwrap();
+        let small = resize(&img, 84, 84, Interpolation::Linear).unwrap();
+        assert_eq!((small.width, small.height), (84, 84));
+        assert!(small.data.iter().all(|&v| (v - 0.25).abs() < 1e-6));
+    }
 }

@@ -350,7 +350,7 @@ fn build_scene(kind: SceneKind, seed: u64) -> Scene {
             b.room([-1.5, -1.4, -1.0], [1.5, 1.2, 30.0], 0.6, false);
             b.window([-1.1, 1.1], [-1.0, 0.7], 29.98, 8.0);
             for k in 0..7 {
-                b.lamp([0.0, -1.3, 2.0 + 4.0 * k as f32], 0.35, false);
+                b.lamp([0.0, -1.3, 2.0 + 4.0 * k as f32], 1.0, false);
             }
             b.lamp([0.0, -0.15, 29.3], 40.0, false);
             b.scene
@@ -375,7 +375,7 @@ fn build_scene(kind: SceneKind, seed: u64) -> Scene {
             b.room([-3.0, -1.5, -4.0], [3.0, 1.3, 6.0], 0.6, false);
             // A dim overcast window on the far wall keeps the room visible when the lights go off.
             b.window([1.2, 2.6], [-1.0, 0.3], 5.98, 0.6);
-            b.lamp([2.0, -0.4, 5.5], 0.3, false);
+            b.lamp([2.0, -0.4, 5.5], 0.6, false);
             for (x, z) in [(-1.5, -1.0), (1.5, -1.0), (-1.5, 3.0), (1.5, 3.0)] {
                 b.lamp([x, -1.4, z], 0.9, true);
             }

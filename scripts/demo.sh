@@ -1,0 +1,26 @@
+#!/usr/bin/env bash
+# The main job: set-up, build, generate the embedded synthetic dataset (four scenes) if missing,
+# and render contact sheets a person can look at. Outputs land in out/demo/.
+set -euo pipefail
+root="$(cd "$(dirname "${BASH_SOURCE[0]}")/.." && pwd)"
+bash "$root/scripts/setup.sh"
+cd "$root"
+cargo build --release -p launch
+expo="$root/target/release/expo"
+data="${EXPO_DATA:-$root/data/synthetic}"
+out="$root/out/demo"
+brackets="${EXPO_DEMO_BRACKETS:-300}"
+mkdir -p "$out"
+for scene in corridor tunnel switch courtyard; do
+  if [ ! -f "$data/$scene/cam0.txt" ]; then
+    "$expo" dataset generate --scene "$scene" --brackets "$brackets" --seed 1 --out "$data/$scene"
+  fi
+  "$expo" dataset check "$data/$scene" >/dev/null
+  cp "$data/$scene/contact_sheet.png" "$out/$scene-brackets.png"
+  "$expo" sim render --seq "$data/$scene" --exposure-us 2000 --out "$out/$scene-2ms" >/dev/null
+  cp "$out/$scene-2ms/contact_sheet.png" "$out/$scene-rendered-2ms.png"
+done
+"$expo" crf validate --seq "$data/corridor" --json > "$out/crf-validate-corridor.json"
+"$expo" bench --json > "$out/bench.json"
+echo "demo: datasets in $data, contact sheets and figures in $out:"
+ls -1 "$out"/*.png "$out"/*.json

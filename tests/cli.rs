@@ -1,0 +1,63 @@
+use crate::fixture::{self, expo};
+use common::dataset::Sequence;
+
+#[test]
+fn generate_check_render_and_validate_from_the_command_line() {
+    let d = fixture::tempdir();
+    let seq = d.path().join("tunnel");
+    let s = seq.to_str().unwrap();
+    expo(&["dataset", "generate", "--scene", "tunnel", "--brackets", "10", "--seed", "2", "--out", s]).unwrap();
+    assert!(seq.join("contact_sheet.png").is_file());
+    expo(&["dataset", "check", s]).unwrap();
+
+    let out = d.path().join("render");
+    expo(&["sim", "render", "--seq", s, "--exposure-us", "3000", "--out", out.to_str().unwrap()]).unwrap();
+    let sheet = common::imageio::read_u16(&out.join("contact_sheet.png"));
+    assert!(sheet.is_err(), "the contact sheet is 8-bit for people to look at");
+    let frames: Vec<_> =
+        (0..10).map(|b| common::imageio::read_u16(&out.join(format!("{b:08}.png"))).unwrap()).collect();
+    assert!(frames.iter().all(|f| (f.width, f.height) == (256, 192)));
+
+    // Rendering longer exposures gives brighter frames.
+    let out2 = d.path().join("render2");
+    expo(&["sim", "render", "--seq", s, "--exposure-us", "12000", "--out", out2.to_str().unwrap()]).unwrap();
+    let bright = common::imageio::read_u16(&out2.join("00000003.png")).unwrap();
+    assert!(bright.mean_normalised() > 1.3 * frames[3].mean_normalised());
+
+    let (v, src) =
+        launch::crf::validate_cmd(&launch::crf::ValidateArgs { seq: seq.clone(), crf: None, json: true }).unwrap();
+    assert!(src.ends_with("crf.yaml"));
+    assert_eq!(v.pairs, 10 * 4);
+    let cal = d.path().join("cal.yaml");
+    expo(&["crf", "calibrate", "--seq", s, "--out", cal.to_str().unwrap()]).unwrap();
+    expo(&["crf", "validate", "--seq", s, "--crf", cal.to_str().unwrap(), "--json"]).unwrap();
+}
+
+#[test]
+fn unknown_scene_and_bad_exposure_are_clear_errors() {
+    let d = fixture::tempdir();
+    let e = expo(&["dataset", "generate", "--scene", "moon", "--out", d.path().to_str().unwrap()]).unwrap_err();
+    assert!(e.to_string().contains("unknown scene `moon`; known: corridor, tunnel, switch, courtyard"), "{e}");
+    let seq = fixture::corridor().to_str().unwrap();
+    let e =
+        expo(&["sim", "render", "--seq", seq, "--exposure-us=-5", "--out", d.path().to_str().unwrap()]).unwrap_err();
+    assert!(e.to_string().contains("must be a positive number"), "{e}");
+    let e = expo(&["dataset", "check", d.path().join("nowhere").to_str().unwrap()]).unwrap_err();
+    assert!(format!("{e:#}").contains("nowhere/cam0.txt"), "{e:#}");
+}
+
+#[test]
+fn bench_reports_the_synthesis_figure() {
+    let v = launch::bench::figures(50).unwrap();
+    let ms = v["synth_ms"].as_f64().unwrap();
+    assert!(ms.is_finite() && ms > 0.0, "{v}");
+}
+
+#[test]
+fn check_counts_the_real_sample() {
+    let r = launch::dataset::check(&fixture::boreal()).unwrap();
+    assert_eq!((r.rows, r.brackets), (60, 9));
+    assert_eq!(r.image_size, Some((480, 300)));
+    assert!(r.problems.is_empty());
+    assert!(Sequence::open(&fixture::boreal()).is_ok());
+}

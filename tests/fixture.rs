@@ -1,0 +1,58 @@
+use std::path::{Path, PathBuf};
+use std::sync::OnceLock;
+
+/// `../shared` beside the workspace (as laid out for sessions and CI), or `$EXPO_SHARED`.
+pub fn shared() -> PathBuf {
+    let p = std::env::var_os("EXPO_SHARED")
+        .map(PathBuf::from)
+        .unwrap_or_else(|| Path::new(env!("CARGO_MANIFEST_DIR")).join("../../shared"));
+    assert!(p.join("data").is_dir(), "shared data not found at {} (set EXPO_SHARED)", p.display());
+    p
+}
+
+pub fn boreal() -> PathBuf {
+    shared().join("data/borealhdr_sample")
+}
+
+pub fn paper_crf() -> PathBuf {
+    shared().join("data/crf/flir_bfs_g_func.yaml")
+}
+
+pub fn tempdir() -> tempfile::TempDir {
+    tempfile::tempdir().expect("temp dir")
+}
+
+/// A small synthetic corridor sequence (12 brackets), generated once per test run.
+pub fn corridor() -> &'static Path {
+    static DIR: OnceLock<tempfile::TempDir> = OnceLock::new();
+    DIR.get_or_init(|| {
+        let d = tempdir();
+        let cfg = common::synthetic::GeneratorConfig::new(common::synthetic::SceneKind::Corridor, 12, 3);
+        common::synthetic::generate(&cfg, d.path(), &|| {}).expect("generate corridor");
+        d
+    })
+    .path()
+}
+
+/// Copies a sequence folder (cam0.txt, cam0/, side files) so a test can break it.
+pub fn copy_seq(src: &Path, dst: &Path) {
+    std::fs::create_dir_all(dst.join("cam0")).unwrap();
+    for entry in std::fs::read_dir(src).unwrap() {
+        let p = entry.unwrap().path();
+        if p.is_file() {
+            std::fs::copy(&p, dst.join(p.file_name().unwrap())).unwrap();
+        }
+    }
+    for entry in std::fs::read_dir(src.join("cam0")).unwrap() {
+        let p = entry.unwrap().path();
+        std::fs::copy(&p, dst.join("cam0").join(p.file_name().unwrap())).unwrap();
+    }
+}
+
+/// Runs an `expo` command line in-process, as the binary would.
+pub fn expo(args: &[&str]) -> anyhow::Result<()> {
+    use clap::Parser;
+    let mut argv = vec!["expo"];
+    argv.extend_from_slice(args);
+    launch::run(launch::Cli::try_parse_from(argv)?)
+}
