@@ -5,11 +5,15 @@
 pub mod borealhdr;
 pub mod calibrate;
 pub mod dataset;
+pub mod env;
 pub mod error;
 pub mod exposure;
+pub mod features;
+pub mod geometry;
 pub mod image;
 pub mod imageio;
 pub mod response;
+pub mod reward;
 pub mod synth;
 pub mod synthetic;
 pub mod trajectory;

@@ -46,17 +46,25 @@ pub struct Renderer {
 }
 
 impl Renderer {
-    /// Synthesises `seed` from `e0` to `e1` at full size into `self.full`, then resizes it
-    /// bilinearly (as the reference's cv2.resize) to `small` and normalises to [0, 1].
+    /// Synthesises `seed` from `e0` to `e1` at full size into `self.full`, mirrors it when
+    /// `flips` (horizontal, vertical) say so, then resizes it bilinearly (as the reference's
+    /// cv2.resize) to `small` and normalises to [0, 1].
     pub fn render(
         &mut self,
         lut: &ResponseLut,
         seed: &Image<u16>,
         e0: Exposure,
         e1: Exposure,
+        flips: (bool, bool),
         small: &mut Image<f32>,
     ) -> Result<()> {
         synthesize_into(lut, seed, e0, e1, &mut self.full);
+        if flips.0 {
+            self.full.flip_horizontal();
+        }
+        if flips.1 {
+            self.full.flip_vertical();
+        }
         self.small16.width = small.width;
         self.small16.height = small.height;
         resize_into(&self.full, &mut self.small16, Interpolation::Linear)?;
@@ -66,6 +74,41 @@ impl Renderer {
         }
         Ok(())
     }
+}
+
+/// The exposure at which `bracket` renders with mean intensity `target` (bisection in log
+/// exposure over `bounds`, on every 4th pixel of the seed chosen at each trial).
+pub fn reference_exposure(
+    lut: &ResponseLut,
+    bracket: &crate::dataset::Bracket,
+    target: f64,
+    bounds: &crate::ExposureBounds,
+) -> Exposure {
+    let sub: Vec<Image<u16>> = bracket
+        .images
+        .iter()
+        .map(|im| Image {
+            width: im.data.len().div_ceil(4),
+            height: 1,
+            data: im.data.iter().step_by(4).copied().collect(),
+        })
+        .collect();
+    let mut out = Image::default();
+    let mean_at = |e: Exposure, out: &mut Image<u16>| {
+        let k = choose_seed(&bracket.exposures, e);
+        synthesize_into(lut, &sub[k], bracket.exposures[k], e, out);
+        out.mean_normalised()
+    };
+    let (mut lo, mut hi) = (bounds.min.ln(), bounds.max.ln());
+    for _ in 0..30 {
+        let mid = 0.5 * (lo + hi);
+        if mean_at(Exposure(mid.exp()), &mut out) < target {
+            lo = mid;
+        } else {
+            hi = mid;
+        }
+    }
+    Exposure((0.5 * (lo + hi)).exp())
 }
 
 #[cfg(test)]

@@ -46,7 +46,7 @@ pub fn figures(iters: usize) -> anyhow::Result<serde_json::Value> {
     let mut small = Image::<f32>::new(84, 84);
     let mut err = None;
     let (synth_ms, synth_p90, synth_mean) = time_ms(iters, || {
-        if let Err(e) = renderer.render(&lut, seed, e0, e1, &mut small) {
+        if let Err(e) = renderer.render(&lut, seed, e0, e1, (false, false), &mut small) {
             err = Some(e);
         }
     });

@@ -1,0 +1,331 @@
+//! The exposure-control environment (the paper's Sect. IV): a bracketed sequence replayed through
+//! the photometric simulator, with per-episode motion augmentation.
+//!
+//! Semantics: `reset` renders the start frame at the initial exposure and fills the stack with
+//! copies of it. Each `step(a)` sets `e' = clamp(e * 2^(2a))`, advances `speed` brackets (backward
+//! when reversed), renders that frame at `e'`, pushes it on the stack, and scores it against the
+//! previous frame. An episode ends after `episode_len` steps or when the next frame would leave
+//! the sequence. Everything random (start, flips, reversal, speed, initial exposure) comes from
+//! the environment's seeded RNG.
+
+use crate::dataset::{Bracket, Sequence};
+use crate::geometry::{mirror, relative_ground_truth, Intrinsics};
+use crate::image::Image;
+use crate::response::{Response, ResponseLut};
+use crate::reward::{Reward, RewardConfig, RewardInfo, RewardKind};
+use crate::synth::{choose_seed, reference_exposure, Renderer};
+use crate::{Error, Exposure, ExposureBounds, Result};
+use nalgebra::Isometry3;
+use rand::{Rng, SeedableRng};
+use rand_chacha::ChaCha8Rng;
+use rayon::prelude::*;
+use serde::{Deserialize, Serialize};
+use std::path::{Path, PathBuf};
+use std::sync::Arc;
+
+/// A sequence loaded for simulation: every bracket at the working size, the reference exposures,
+/// the response, and (when the sequence has them) ground-truth poses and intrinsics.
+pub struct SequenceData {
+    pub dir: PathBuf,
+    pub brackets: Vec<Bracket>,
+    /// Per bracket: from expo_ref.txt, else the exposure whose synthesised mean is 0.5.
+    pub expo_ref: Vec<Exposure>,
+    pub poses: Option<Vec<Isometry3<f64>>>,
+    /// Scaled to the working size.
+    pub intrinsics: Option<Intrinsics>,
+    pub response: Response,
+    pub lut: ResponseLut,
+    pub work_size: (usize, usize),
+}
+
+impl SequenceData {
+    /// Loads `dir`; `response` overrides the sequence's own pcalib.txt / crf.yaml.
+    pub fn load(dir: &Path, work_size: (usize, usize), response: Option<Response>) -> Result<Self> {
+        let seq = Sequence::open(dir)?;
+        let response = match response {
+            Some(r) => r,
+            None => {
+                let p = seq.response_path().ok_or_else(|| Error::Dataset {
+                    path: dir.into(),
+                    msg: "no response curve (pcalib.txt or crf.yaml); pass one explicitly".into(),
+                })?;
+                Response::from_file(&p)?
+            }
+        };
+        let lut = response.lut();
+        let brackets: Vec<Bracket> =
+            (0..seq.len()).into_par_iter().map(|b| seq.load_bracket(b, Some(work_size))).collect::<Result<_>>()?;
+        let expo_ref = match &seq.expo_ref {
+            Some(r) => r.clone(),
+            None => brackets.par_iter().map(|b| reference_exposure(&lut, b, 0.5, &ExposureBounds::default())).collect(),
+        };
+        let gt = dir.join("groundtruth.txt");
+        let poses = if gt.is_file() {
+            let p = crate::trajectory::read_tum(&gt)?;
+            if p.len() != brackets.len() {
+                return Err(Error::Dataset {
+                    path: gt,
+                    msg: format!("{} poses for {} brackets", p.len(), brackets.len()),
+                });
+            }
+            Some(p.into_iter().map(|s| s.pose).collect())
+        } else {
+            None
+        };
+        let cam = dir.join("camera.txt");
+        let intrinsics =
+            if cam.is_file() { Some(Intrinsics::read(&cam)?.scaled(work_size.0, work_size.1)) } else { None };
+        Ok(SequenceData { dir: dir.into(), brackets, expo_ref, poses, intrinsics, response, lut, work_size })
+    }
+
+    pub fn len(&self) -> usize {
+        self.brackets.len()
+    }
+    pub fn is_empty(&self) -> bool {
+        self.brackets.is_empty()
+    }
+}
+
+/// Which augmentations training draws per episode (evaluation uses none).
+#[derive(Clone, Debug, Serialize, Deserialize)]
+pub struct Augment {
+    pub hflip: bool,
+    pub vflip: bool,
+    pub reverse: bool,
+    /// Playback speeds to draw from, in brackets per step (the paper: 1, 2, 3).
+    pub speeds: Vec<usize>,
+}
+
+impl Augment {
+    pub fn paper() -> Self {
+        Augment { hflip: true, vflip: true, reverse: true, speeds: vec![1, 2, 3] }
+    }
+    pub fn none() -> Self {
+        Augment { hflip: false, vflip: false, reverse: false, speeds: vec![1] }
+    }
+}
+
+#[derive(Clone, Debug, Serialize, Deserialize)]
+pub struct EnvConfig {
+    /// Steps per episode (the paper: 500).
+    pub episode_len: usize,
+    /// Frames in the state stack (4) and their side in pixels (84).
+    pub frame_stack: usize,
+    pub state_size: usize,
+    pub bounds: ExposureBounds,
+    /// Initial exposure: the bracket's reference times 2^u, u uniform in [-spread, spread] EV
+    /// (log-uniform; the reference's uniform factor in [-1, 1) clamps half its starts to 50).
+    pub init_spread_ev: f64,
+    pub augment: Augment,
+    pub reward: RewardConfig,
+}
+
+impl Default for EnvConfig {
+    fn default() -> Self {
+        EnvConfig {
+            episode_len: 500,
+            frame_stack: 4,
+            state_size: 84,
+            bounds: ExposureBounds::default(),
+            init_spread_ev: 3.0,
+            augment: Augment::paper(),
+            reward: RewardConfig::default(),
+        }
+    }
+}
+
+/// One episode's draw.
+#[derive(Clone, Debug, PartialEq)]
+pub struct Episode {
+    pub start: usize,
+    pub hflip: bool,
+    pub vflip: bool,
+    pub reverse: bool,
+    pub speed: usize,
+    pub initial: Exposure,
+}
+
+/// Outcome of one step.
+#[derive(Clone, Copy, Debug)]
+pub struct StepResult {
+    pub reward: f64,
+    pub done: bool,
+    /// Bracket shown and the exposure it was rendered at.
+    pub frame: usize,
+    pub exposure: Exposure,
+    pub info: RewardInfo,
+}
+
+pub struct Env {
+    data: Arc<SequenceData>,
+    cfg: EnvConfig,
+    rng: ChaCha8Rng,
+    renderer: Renderer,
+    small: Image<f32>,
+    state: Vec<f32>,
+    episode: Episode,
+    frame: usize,
+    steps: usize,
+    exposure: Exposure,
+    reward: Reward,
+}
+
+impl Env {
+    pub fn new(data: Arc<SequenceData>, cfg: EnvConfig, seed: u64) -> Result<Self> {
+        if data.len() < 2 {
+            return Err(Error::Dataset {
+                path: data.dir.clone(),
+                msg: format!("{} bracket(s): an episode needs at least 2", data.len()),
+            });
+        }
+        if cfg.frame_stack == 0 || cfg.state_size < 8 || cfg.episode_len == 0 {
+            return Err(Error::invalid(
+                "env",
+                "frame_stack, state_size and episode_len must be positive (state_size >= 8)",
+            ));
+        }
+        if cfg.augment.speeds.is_empty() || cfg.augment.speeds.contains(&0) {
+            return Err(Error::invalid("augment.speeds", "need at least one speed, each >= 1"));
+        }
+        if cfg.reward.kind == RewardKind::Pose && data.poses.is_none() {
+            return Err(Error::Dataset {
+                path: data.dir.join("groundtruth.txt"),
+                msg: "the pose reward needs ground-truth poses, and this sequence has none".into(),
+            });
+        }
+        let reward = Reward::new(cfg.reward.clone(), data.intrinsics).map_err(|e| match e {
+            Error::Invalid { msg, .. } => Error::Dataset { path: data.dir.join("camera.txt"), msg },
+            e => e,
+        })?;
+        let n = cfg.state_size;
+        let episode =
+            Episode { start: 0, hflip: false, vflip: false, reverse: false, speed: 1, initial: data.expo_ref[0] };
+        Ok(Env {
+            state: vec![0.0; cfg.frame_stack * n * n],
+            small: Image::new(n, n),
+            renderer: Renderer::default(),
+            rng: ChaCha8Rng::seed_from_u64(seed),
+            exposure: episode.initial,
+            episode,
+            frame: 0,
+            steps: 0,
+            reward,
+            data,
+            cfg,
+        })
+    }
+
+    pub fn config(&self) -> &EnvConfig {
+        &self.cfg
+    }
+    pub fn data(&self) -> &Arc<SequenceData> {
+        &self.data
+    }
+
+    /// Draws an episode as training does: augmentations per the config, a start that leaves room
+    /// for a whole episode where the sequence allows, a log-uniform initial exposure.
+    pub fn sample_episode(&mut self) -> Episode {
+        let a = &self.cfg.augment;
+        let n = self.data.len();
+        let hflip = a.hflip && self.rng.gen_bool(0.5);
+        let vflip = a.vflip && self.rng.gen_bool(0.5);
+        let reverse = a.reverse && self.rng.gen_bool(0.5);
+        let speed = a.speeds[self.rng.gen_range(0..a.speeds.len())];
+        let span = self.cfg.episode_len.saturating_mul(speed).min(n - 1);
+        let start = if reverse { self.rng.gen_range(span..n) } else { self.rng.gen_range(0..n - span) };
+        let u: f64 = self.rng.gen_range(-self.cfg.init_spread_ev..=self.cfg.init_spread_ev);
+        let initial = self.cfg.bounds.clamp(self.data.expo_ref[start].shifted(u));
+        Episode { start, hflip, vflip, reverse, speed, initial }
+    }
+
+    /// Starts a drawn episode; returns the state.
+    pub fn reset(&mut self) -> Result<&[f32]> {
+        let ep = self.sample_episode();
+        self.reset_with(ep)
+    }
+
+    /// Starts a given episode (evaluation: no augmentation, chosen speed and exposure).
+    pub fn reset_with(&mut self, ep: Episode) -> Result<&[f32]> {
+        if ep.start >= self.data.len() || ep.speed == 0 {
+            return Err(Error::invalid(
+                "episode",
+                format!("start {} / speed {} outside a {}-bracket sequence", ep.start, ep.speed, self.data.len()),
+            ));
+        }
+        self.exposure = self.cfg.bounds.clamp(ep.initial);
+        self.frame = ep.start;
+        self.steps = 0;
+        self.episode = ep;
+        self.render(self.frame, self.exposure)?;
+        let frame_len = self.small.data.len();
+        for k in 0..self.cfg.frame_stack {
+            self.state[k * frame_len..(k + 1) * frame_len].copy_from_slice(&self.small.data);
+        }
+        self.reward.begin(&self.renderer.full)?;
+        Ok(&self.state)
+    }
+
+    fn render(&mut self, frame: usize, e: Exposure) -> Result<()> {
+        let br = &self.data.brackets[frame];
+        let k = choose_seed(&br.exposures, e);
+        let flips = (self.episode.hflip, self.episode.vflip);
+        self.renderer.render(&self.data.lut, &br.images[k], br.exposures[k], e, flips, &mut self.small)
+    }
+
+    /// The bracket the next step will show, if any.
+    fn next_frame(&self) -> Option<usize> {
+        let s = self.episode.speed;
+        if self.episode.reverse {
+            self.frame.checked_sub(s)
+        } else {
+            Some(self.frame + s).filter(|&f| f < self.data.len())
+        }
+    }
+
+    /// One step of the paper: action `a` in [-1, 1] is an EV change of `2a`.
+    pub fn step(&mut self, action: f64) -> Result<StepResult> {
+        let e = self.cfg.bounds.step(self.exposure, action);
+        self.step_to(e)
+    }
+
+    /// One step at a chosen exposure (classical controllers), clamped to the bounds.
+    pub fn step_to(&mut self, e: Exposure) -> Result<StepResult> {
+        let Some(next) = self.next_frame() else {
+            return Err(Error::invalid("step", "the episode is over; call reset"));
+        };
+        let prev = self.frame;
+        self.exposure = self.cfg.bounds.clamp(e);
+        self.frame = next;
+        self.steps += 1;
+        self.render(next, self.exposure)?;
+        let frame_len = self.small.data.len();
+        self.state.copy_within(frame_len.., 0);
+        let last = self.state.len() - frame_len;
+        self.state[last..].copy_from_slice(&self.small.data);
+        let gt = self.data.poses.as_ref().map(|p| {
+            let rel = relative_ground_truth(&p[prev], &p[next]);
+            mirror(&rel, self.episode.hflip, self.episode.vflip)
+        });
+        let info = self.reward.step(&self.renderer.full, gt.as_ref())?;
+        let done = self.steps >= self.cfg.episode_len || self.next_frame().is_none();
+        Ok(StepResult { reward: info.reward, done, frame: next, exposure: self.exposure, info })
+    }
+
+    /// The stacked state, oldest frame first, each `state_size^2` values in [0, 1].
+    pub fn state(&self) -> &[f32] {
+        &self.state
+    }
+    /// The newest frame at the working size (what the rewards and classical controllers see).
+    pub fn frame_image(&self) -> &Image<u16> {
+        &self.renderer.full
+    }
+    pub fn frame_index(&self) -> usize {
+        self.frame
+    }
+    pub fn exposure(&self) -> Exposure {
+        self.exposure
+    }
+    pub fn episode(&self) -> &Episode {
+        &self.episode
+    }
+}

@@ -1,0 +1,203 @@
+//! The paper's three rewards, computed on the 256x192 synthesised frame and its predecessor.
+//!
+//! - stat: `-|m1 - target|^0.5 - w_flicker |m1 - m0|^0.5`, m the mean normalised intensity;
+//! - feat: `w_detect * n_detect + w_match * n_inliers` with ORB on the current 8-bit frame,
+//!   cross-checked Hamming matches against the previous frame's features (kept from the previous
+//!   step, never recomputed) and RANSAC-homography inliers;
+//! - pose: `-w_rot * min(rot_err, rot_cap) - w_trans * trans_err` against the ground-truth
+//!   relative pose. When no pose can be recovered the reward is [`RewardConfig::pose_failure`],
+//!   the worst value the formula can take (`-(w_rot * rot_cap + 2 w_trans)`), never NaN.
+
+use crate::features::{homography_inliers, Features, Match, Matcher, Orb};
+use crate::geometry::{pose_errors, relative_pose, Intrinsics};
+use crate::image::Image;
+use crate::{Error, Result};
+use nalgebra::Isometry3;
+use serde::{Deserialize, Serialize};
+
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum RewardKind {
+    Stat,
+    Feat,
+    Pose,
+}
+
+impl RewardKind {
+    pub fn parse(s: &str) -> Result<Self> {
+        match s {
+            "stat" => Ok(RewardKind::Stat),
+            "feat" => Ok(RewardKind::Feat),
+            "pose" => Ok(RewardKind::Pose),
+            _ => Err(Error::invalid("reward", format!("unknown reward `{s}`; known: stat, feat, pose"))),
+        }
+    }
+    pub fn name(self) -> &'static str {
+        match self {
+            RewardKind::Stat => "stat",
+            RewardKind::Feat => "feat",
+            RewardKind::Pose => "pose",
+        }
+    }
+    /// Whether the reward needs ORB features of every frame.
+    pub fn needs_features(self) -> bool {
+        self != RewardKind::Stat
+    }
+}
+
+/// Reward weights; the defaults are the paper's.
+#[derive(Clone, Debug, Serialize, Deserialize)]
+pub struct RewardConfig {
+    pub kind: RewardKind,
+    /// Target mean intensity, in [0, 1].
+    pub mean_target: f64,
+    /// Weight of the flicker term (stat).
+    pub w_flicker: f64,
+    /// Reward per ORB detection and per homography inlier (feat).
+    pub w_detect: f64,
+    pub w_match: f64,
+    /// ORB features per frame.
+    pub orb_features: usize,
+    /// RANSAC reprojection threshold, pixels.
+    pub ransac_px: f64,
+    /// Weights of rotation error (radians, capped) and translation-direction error (pose).
+    pub w_rot: f64,
+    pub w_trans: f64,
+    pub rot_cap: f64,
+}
+
+impl Default for RewardConfig {
+    fn default() -> Self {
+        RewardConfig {
+            kind: RewardKind::Stat,
+            mean_target: 0.5,
+            w_flicker: 0.2,
+            w_detect: 0.005,
+            w_match: 0.005,
+            orb_features: 500,
+            ransac_px: 3.0,
+            w_rot: 10.0,
+            w_trans: 1.0,
+            rot_cap: 1.0,
+        }
+    }
+}
+
+impl RewardConfig {
+    pub fn with_kind(kind: RewardKind) -> Self {
+        RewardConfig { kind, ..Default::default() }
+    }
+    /// The pose reward when no relative pose can be recovered.
+    pub fn pose_failure(&self) -> f64 {
+        -(self.w_rot * self.rot_cap + 2.0 * self.w_trans)
+    }
+}
+
+/// What one reward evaluation measured, beside the reward itself.
+#[derive(Clone, Copy, Debug, Default, PartialEq)]
+pub struct RewardInfo {
+    pub reward: f64,
+    pub mean: f64,
+    pub n_detect: usize,
+    pub n_inliers: usize,
+    /// Rotation and translation errors (pose reward, when a pose was recovered).
+    pub rot_err: Option<f64>,
+    pub trans_err: Option<f64>,
+}
+
+/// Per-episode state of a reward: the previous frame's mean and features.
+pub struct Reward {
+    pub cfg: RewardConfig,
+    orb: Option<Orb>,
+    matcher: Matcher,
+    prev: Features,
+    cur: Features,
+    matches: Vec<Match>,
+    prev_mean: f64,
+    u8buf: Image<u8>,
+    intrinsics: Option<Intrinsics>,
+}
+
+fn mean_u16(img: &Image<u16>) -> f64 {
+    img.mean_normalised()
+}
+
+impl Reward {
+    pub fn new(cfg: RewardConfig, intrinsics: Option<Intrinsics>) -> Result<Self> {
+        if cfg.kind == RewardKind::Pose && intrinsics.is_none() {
+            return Err(Error::invalid("reward", "the pose reward needs camera intrinsics (camera.txt)"));
+        }
+        let orb = if cfg.kind.needs_features() { Some(Orb::new(cfg.orb_features)?) } else { None };
+        Ok(Reward {
+            cfg,
+            orb,
+            matcher: Matcher::default(),
+            prev: Features::default(),
+            cur: Features::default(),
+            matches: Vec::new(),
+            prev_mean: 0.0,
+            u8buf: Image::default(),
+            intrinsics,
+        })
+    }
+
+    fn features_of(&mut self, frame: &Image<u16>) -> Result<()> {
+        if let Some(orb) = self.orb.as_mut() {
+            self.u8buf.width = frame.width;
+            self.u8buf.height = frame.height;
+            self.u8buf.data.clear();
+            self.u8buf.data.extend(frame.data.iter().map(|&v| ((v as u32 + 128) / 257) as u8));
+            orb.detect(&self.u8buf, &mut self.cur)?;
+        }
+        Ok(())
+    }
+
+    /// Starts an episode at `frame` (its features become the "previous" ones).
+    pub fn begin(&mut self, frame: &Image<u16>) -> Result<()> {
+        self.prev_mean = mean_u16(frame);
+        self.features_of(frame)?;
+        std::mem::swap(&mut self.prev, &mut self.cur);
+        Ok(())
+    }
+
+    /// Reward for moving to `frame`; `gt` is the ground-truth relative motion from the previous
+    /// frame (pose reward only).
+    pub fn step(&mut self, frame: &Image<u16>, gt: Option<&Isometry3<f64>>) -> Result<RewardInfo> {
+        let mean = mean_u16(frame);
+        let mut info = RewardInfo { mean, ..Default::default() };
+        let c = self.cfg.clone();
+        match c.kind {
+            RewardKind::Stat => {
+                info.reward = -(mean - c.mean_target).abs().sqrt() - c.w_flicker * (mean - self.prev_mean).abs().sqrt();
+            }
+            RewardKind::Feat | RewardKind::Pose => {
+                self.features_of(frame)?;
+                self.matcher.match_cross_checked(&self.cur.descriptors, &self.prev.descriptors, &mut self.matches);
+                info.n_detect = self.cur.len();
+                if c.kind == RewardKind::Feat {
+                    info.n_inliers = homography_inliers(&self.cur, &self.prev, &self.matches, c.ransac_px)?;
+                    info.reward = c.w_detect * info.n_detect as f64 + c.w_match * info.n_inliers as f64;
+                } else {
+                    let k = self.intrinsics.as_ref().expect("checked in new");
+                    let gt = gt.ok_or_else(|| Error::invalid("reward", "the pose reward needs ground-truth poses"))?;
+                    info.reward = match relative_pose(&self.cur, &self.prev, &self.matches, k)? {
+                        Some(rel) => {
+                            info.n_inliers = rel.inliers;
+                            let (rot, trans) = pose_errors(&rel, gt);
+                            info.rot_err = Some(rot);
+                            info.trans_err = Some(trans);
+                            -c.w_rot * rot.min(c.rot_cap) - c.w_trans * trans
+                        }
+                        None => c.pose_failure(),
+                    };
+                }
+                std::mem::swap(&mut self.prev, &mut self.cur);
+            }
+        }
+        self.prev_mean = mean;
+        if !info.reward.is_finite() {
+            info.reward = if c.kind == RewardKind::Pose { c.pose_failure() } else { 0.0 };
+        }
+        Ok(info)
+    }
+}
