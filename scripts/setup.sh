@@ -4,6 +4,8 @@
 #     fake GigE Vision camera, pkg-config and libusb (Aravis's .pc file needs both);
 #   - PyPI's torch==2.13.0 (the libtorch that tch 0.26 checks for) in a virtualenv kept per user
 #     under ~/.cache, so a new clone finds it instead of downloading 4.7 GB again;
+#   - PyPI's evo (trajectory evaluation) in a second virtualenv there, for the test that checks
+#     our relative pose error against evo's own;
 #   - .cargo/config.toml in the checkout (git-ignored), pointing tch at that libtorch and giving
 #     every binary an rpath to it, so nobody exports LD_LIBRARY_PATH.
 # A second run checks and returns in about a second.
@@ -15,7 +17,7 @@ venv="${EXPO_VENV:-${XDG_CACHE_HOME:-$HOME/.cache}/expo/venv-torch-$torch_versio
 log() { printf '[setup] %s\n' "$*" >&2; }
 
 # --- Debian packages -------------------------------------------------------------------------
-debs=(libopencv-dev clang libclang-dev libaravis-dev aravis-tools libusb-1.0-0-dev pkg-config python3-venv)
+debs=(libopencv-dev clang libclang-dev libaravis-dev aravis-tools libusb-1.0-0-dev pkg-config python3-venv fonts-dejavu-core)
 missing=()
 for p in "${debs[@]}"; do
   dpkg-query -W -f='${Status}' "$p" 2>/dev/null | grep -q "install ok installed" || missing+=("$p")
@@ -45,6 +47,17 @@ if ! have_torch; then
 fi
 torch_dir="$(site_of)/torch"
 
+# --- evo, the trajectory evaluator a test checks our relative pose error against -------------
+evo_version="1.38.1"
+evo_venv="${EXPO_EVO_VENV:-${XDG_CACHE_HOME:-$HOME/.cache}/expo/venv-evo}"
+have_evo() { ls -d "$evo_venv"/lib/python3*/site-packages/evo-"$evo_version".dist-info >/dev/null 2>&1; }
+if ! have_evo; then
+  log "installing evo==$evo_version into $evo_venv"
+  python3 -m venv "$evo_venv"
+  "$evo_venv/bin/python" -m pip install -q --progress-bar off "evo==$evo_version"
+  have_evo || { log "evo $evo_version is not in $evo_venv after installing it"; exit 1; }
+fi
+
 # --- cargo configuration for this checkout ---------------------------------------------------
 mkdir -p "$root/.cargo"
 cfg="$root/.cargo/config.toml"
@@ -52,6 +65,7 @@ want="$(cat <<CFG
 # Written by scripts/setup.sh for this machine; not committed. Re-run the script to refresh it.
 [env]
 LIBTORCH = "$torch_dir"
+EXPO_EVO_PYTHON = "$evo_venv/bin/python"
 
 [target.x86_64-unknown-linux-gnu]
 # Binaries and tests find libtorch (and the CUDA libraries beside it) without LD_LIBRARY_PATH.

@@ -48,9 +48,13 @@ fn unknown_scene_and_bad_exposure_are_clear_errors() {
 
 #[test]
 fn bench_reports_the_synthesis_figure() {
-    let v = launch::bench::figures(50).unwrap();
-    let ms = v["synth_ms"].as_f64().unwrap();
-    assert!(ms.is_finite() && ms > 0.0, "{v}");
+    let v = launch::bench::figures(50, None).unwrap();
+    for k in
+        ["synth_ms", "env_step_stat_ms", "env_step_feat_ms", "env_step_pose_ms", "builtin_ms", "shim_ms", "zhang_ms"]
+    {
+        let ms = v[k].as_f64().unwrap_or(f64::NAN);
+        assert!(ms.is_finite() && ms > 0.0, "{k}: {v}");
+    }
 }
 
 #[test]

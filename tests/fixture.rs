@@ -56,3 +56,24 @@ pub fn expo(args: &[&str]) -> anyhow::Result<()> {
     argv.extend_from_slice(args);
     launch::run(launch::Cli::try_parse_from(argv)?)
 }
+
+/// A generated sequence of `scene` with `brackets` brackets, made once per test run and shared.
+pub fn scene(name: &'static str, brackets: usize) -> &'static Path {
+    use std::collections::HashMap;
+    use std::sync::Mutex;
+    static DIRS: OnceLock<Mutex<HashMap<(&'static str, usize), &'static tempfile::TempDir>>> = OnceLock::new();
+    let mut dirs = DIRS.get_or_init(Default::default).lock().unwrap();
+    let d = dirs.entry((name, brackets)).or_insert_with(|| {
+        let d = Box::leak(Box::new(tempdir()));
+        let kind = common::synthetic::SceneKind::parse(name).unwrap();
+        let cfg = common::synthetic::GeneratorConfig::new(kind, brackets, 1);
+        common::synthetic::generate(&cfg, d.path(), &|| {}).expect("generate scene");
+        d
+    });
+    d.path()
+}
+
+/// A loaded sequence for environments and evaluation.
+pub fn data(dir: &Path) -> std::sync::Arc<common::env::SequenceData> {
+    std::sync::Arc::new(common::env::SequenceData::load(dir, (256, 192), None).expect("load sequence"))
+}

@@ -7,9 +7,15 @@ mod fixture;
 mod bad_input;
 /// The `expo` commands end to end.
 mod cli;
+/// The classical baselines behind the controller trait.
+mod controllers;
 /// Response validation and calibration on real BorealHDR brackets.
 mod crf;
 /// The sequence loader, the synthetic generator and the BorealHDR importer.
 mod dataset;
+/// The environment: stacking, augmentation, episodes, the three rewards.
+mod env;
+/// The evaluation harness, its outputs, and our relative pose error against evo's.
+mod eval;
 /// Exposure synthesis against the formula, seed choice, response files.
 mod photometric;

@@ -328,4 +328,7 @@ impl Env {
     pub fn episode(&self) -> &Episode {
         &self.episode
     }
+    pub fn reward_state(&self) -> &Reward {
+        &self.reward
+    }
 }

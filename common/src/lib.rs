@@ -4,9 +4,11 @@
 
 pub mod borealhdr;
 pub mod calibrate;
+pub mod control;
 pub mod dataset;
 pub mod env;
 pub mod error;
+pub mod eval;
 pub mod exposure;
 pub mod features;
 pub mod geometry;

@@ -116,6 +116,7 @@ pub struct Reward {
     prev_mean: f64,
     u8buf: Image<u8>,
     intrinsics: Option<Intrinsics>,
+    described: usize,
 }
 
 fn mean_u16(img: &Image<u16>) -> f64 {
@@ -138,6 +139,7 @@ impl Reward {
             prev_mean: 0.0,
             u8buf: Image::default(),
             intrinsics,
+            described: 0,
         })
     }
 
@@ -148,8 +150,15 @@ impl Reward {
             self.u8buf.data.clear();
             self.u8buf.data.extend(frame.data.iter().map(|&v| ((v as u32 + 128) / 257) as u8));
             orb.detect(&self.u8buf, &mut self.cur)?;
+            self.described += 1;
         }
         Ok(())
+    }
+
+    /// Frames whose ORB features were computed so far (each frame once: the previous frame's
+    /// features are kept, not recomputed).
+    pub fn frames_described(&self) -> usize {
+        self.described
     }
 
     /// Starts an episode at `frame` (its features become the "previous" ones).
@@ -195,9 +204,6 @@ impl Reward {
             }
         }
         self.prev_mean = mean;
-        if !info.reward.is_finite() {
-            info.reward = if c.kind == RewardKind::Pose { c.pose_failure() } else { 0.0 };
-        }
         Ok(info)
     }
 }

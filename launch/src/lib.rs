@@ -4,6 +4,8 @@
 pub mod bench;
 pub mod crf;
 pub mod dataset;
+pub mod eval;
+pub mod plot;
 pub mod sim;
 
 use clap::{Parser, Subcommand};
@@ -26,6 +28,8 @@ pub enum Command {
     /// The photometric simulator.
     #[command(subcommand)]
     Sim(sim::SimCmd),
+    /// Run exposure controllers over a sequence and measure them.
+    Eval(eval::EvalCmd),
     /// Benchmarks of the hot paths, as one JSON object of named figures.
     Bench(bench::BenchArgs),
 }
@@ -35,6 +39,7 @@ pub fn run(cli: Cli) -> anyhow::Result<()> {
         Command::Dataset(c) => dataset::run(c),
         Command::Crf(c) => crf::run(c),
         Command::Sim(c) => sim::run(c),
+        Command::Eval(c) => eval::run(c),
         Command::Bench(a) => bench::run(a),
     }
 }

@@ -1,0 +1,365 @@
+//! Exposure controllers behind one trait: the classical baselines (Built-in auto exposure,
+//! Shim 2014, Zhang 2017, Fixed) here, the learned policy in the agent. Each sees the newest
+//! working-size frame (and the network's stacked state) and returns the next exposure; the
+//! allocation module then splits it into exposure time and gain.
+
+use crate::image::Image;
+use crate::response::Response;
+use crate::{Error, Exposure, Result};
+use nalgebra::{DMatrix, DVector};
+
+/// What a controller sees each frame.
+pub struct Observation<'a> {
+    /// The newest frame at the working size (256x192 by default), 16-bit.
+    pub frame: &'a Image<u16>,
+    /// The stacked network state (oldest first), for learned controllers.
+    pub stack: &'a [f32],
+}
+
+pub trait Controller: Send {
+    fn name(&self) -> String;
+    /// Forget per-sequence state (called at the start of a run).
+    fn reset(&mut self) {}
+    /// The exposure for the next frame, given the newest one and the exposure it was taken at.
+    fn next_exposure(&mut self, obs: &Observation, e: Exposure) -> Exposure;
+}
+
+fn mean(img: &Image<u16>) -> f64 {
+    img.mean_normalised()
+}
+
+/// A fixed exposure.
+pub struct Fixed(pub Exposure);
+
+impl Controller for Fixed {
+    fn name(&self) -> String {
+        format!("fixed:{}", self.0 .0)
+    }
+    fn next_exposure(&mut self, _: &Observation, _: Exposure) -> Exposure {
+        self.0
+    }
+}
+
+/// FLIR-like auto exposure: drive the mean intensity to `target` with a damped multiplicative
+/// update, `e' = e * (1 + damping * (target / mean - 1))`.
+pub struct BuiltIn {
+    pub target: f64,
+    pub damping: f64,
+}
+
+impl Default for BuiltIn {
+    fn default() -> Self {
+        BuiltIn { target: 0.5, damping: 0.2 }
+    }
+}
+
+impl Controller for BuiltIn {
+    fn name(&self) -> String {
+        "builtin".into()
+    }
+    fn next_exposure(&mut self, obs: &Observation, e: Exposure) -> Exposure {
+        // A black frame would ask for an infinite step: one 8-bit level is the floor.
+        let m = mean(obs.frame).max(1.0 / 255.0);
+        Exposure(e.0 * (1.0 + self.damping * (self.target / m - 1.0)))
+    }
+}
+
+/// Shim, Lee & Kweon 2014: pick the gamma that maximises a gradient-information metric, then
+/// move exposure toward it.
+pub struct Shim {
+    pub gammas: Vec<f64>,
+    pub delta: f64,
+    pub lambda: f64,
+    pub kp: f64,
+    /// Per gamma, the 8-bit lookup `(z/255)^gamma`.
+    luts: Vec<[f32; 256]>,
+    grey: Vec<f32>,
+}
+
+impl Default for Shim {
+    fn default() -> Self {
+        Self::new(vec![1.0 / 1.9, 1.0 / 1.5, 1.0 / 1.2, 1.0, 1.2, 1.5, 1.9], 0.06, 1000.0, 0.2)
+    }
+}
+
+impl Shim {
+    pub fn new(gammas: Vec<f64>, delta: f64, lambda: f64, kp: f64) -> Self {
+        let luts = gammas
+            .iter()
+            .map(|&g| {
+                let mut l = [0f32; 256];
+                for (z, v) in l.iter_mut().enumerate() {
+                    *v = (z as f64 / 255.0).powf(g) as f32;
+                }
+                l
+            })
+            .collect();
+        Shim { gammas, delta, lambda, kp, luts, grey: Vec::new() }
+    }
+
+    /// `M(gamma)` for every gamma: sum over pixels with normalised gradient magnitude `m >= delta`
+    /// of `log(lambda (m - delta) + 1) / log(lambda (1 - delta) + 1)`. Gradients are central
+    /// differences of intensities in [0, 1], normalised by their largest possible value.
+    pub fn metrics(&mut self, frame: &Image<u16>) -> Vec<f64> {
+        let (w, h) = (frame.width, frame.height);
+        let norm = ((self.lambda * (1.0 - self.delta)) + 1.0).ln();
+        let (delta, lambda) = (self.delta as f32, self.lambda as f32);
+        let max_grad = std::f32::consts::FRAC_1_SQRT_2;
+        let mut out = Vec::with_capacity(self.luts.len());
+        for lut in &self.luts {
+            self.grey.clear();
+            self.grey.extend(frame.data.iter().map(|&v| lut[((v as u32 + 128) / 257) as usize]));
+            let g = &self.grey;
+            let mut sum = 0f64;
+            for y in 1..h.saturating_sub(1) {
+                for x in 1..w - 1 {
+                    let i = y * w + x;
+                    let gx = 0.5 * (g[i + 1] - g[i - 1]);
+                    let gy = 0.5 * (g[i + w] - g[i - w]);
+                    let m = (gx * gx + gy * gy).sqrt() / max_grad;
+                    if m >= delta {
+                        sum += (lambda * (m - delta) + 1.0).ln() as f64;
+                    }
+                }
+            }
+            out.push(sum / norm);
+        }
+        out
+    }
+
+    /// The maximising gamma of a 5th-order least-squares polynomial through `M(gamma)`.
+    pub fn best_gamma(&self, metrics: &[f64]) -> f64 {
+        let n = self.gammas.len();
+        let deg = 5.min(n - 1);
+        let a = DMatrix::from_fn(n, deg + 1, |r, c| self.gammas[r].powi(c as i32));
+        let b = DVector::from_column_slice(metrics);
+        let scale = b.amax().max(1e-12);
+        let coef = match a.clone().svd(true, true).solve(&(b / scale), 1e-12) {
+            Ok(c) => c,
+            Err(_) => return 1.0,
+        };
+        let (lo, hi) = self.gammas.iter().fold((f64::MAX, f64::MIN), |(l, h), &g| (l.min(g), h.max(g)));
+        let mut best = (f64::MIN, 1.0);
+        for k in 0..=1000 {
+            let g = lo + (hi - lo) * k as f64 / 1000.0;
+            let v: f64 = (0..=deg).map(|c| coef[c] * g.powi(c as i32)).sum();
+            if v > best.0 {
+                best = (v, g);
+            }
+        }
+        best.1
+    }
+}
+
+impl Controller for Shim {
+    fn name(&self) -> String {
+        "shim".into()
+    }
+    fn next_exposure(&mut self, obs: &Observation, e: Exposure) -> Exposure {
+        let m = self.metrics(obs.frame);
+        if m.iter().all(|&v| v <= 0.0) {
+            // No gradient at any gamma (a black or white frame): fall back to brightness.
+            return BuiltIn::default().next_exposure(obs, e);
+        }
+        let g = self.best_gamma(&m);
+        let alpha = if g >= 1.0 { 0.5 } else { 1.0 };
+        Exposure(e.0 * (1.0 + alpha * self.kp * (1.0 - g)))
+    }
+}
+
+/// Zhang, Forster & Scaramuzza 2017: ascend a weighted gradient metric through the camera
+/// response. Pixels are ranked by gradient `G = Ix^2 + Iy^2` (Scharr) and weighted by a sine
+/// bump peaking at percentile `p` with steepness `k`; the metric's derivative with respect to
+/// log exposure follows from `dI/dln t = 1 / g'(I)`. Saturated pixels push exposure down; very
+/// dark or bright frames fall back to a mean-brightness step.
+pub struct Zhang {
+    pub p: f64,
+    pub k: f64,
+    /// Step gain on the relative metric derivative, per frame.
+    pub gain: f64,
+    /// Largest step, EV per frame.
+    pub max_step_ev: f64,
+    /// Weight of the saturation compensation (per saturated fraction).
+    pub w_saturation: f64,
+    /// `1 / g'(I)` per 8-bit level, with g the log-irradiance response.
+    inv_slope: [f32; 256],
+    grey: Vec<f32>,
+    deriv: Vec<f32>,
+    pairs: Vec<(f32, f32)>,
+}
+
+impl Zhang {
+    pub fn new(response: &Response) -> Self {
+        let g = response.samples();
+        let mut inv_slope = [0f32; 256];
+        for (z, v) in inv_slope.iter_mut().enumerate() {
+            let (a, b) = if z == 255 { (254, 255) } else { (z, z + 1) };
+            // g' with respect to I in [0, 1]: 255 * (g[b] - g[a]).
+            *v = (1.0 / (255.0 * (g[b] - g[a]))) as f32;
+        }
+        Zhang {
+            p: 0.7,
+            k: 5.0,
+            gain: 1.0,
+            max_step_ev: 1.0,
+            w_saturation: 2.0,
+            inv_slope,
+            grey: Vec::new(),
+            deriv: Vec::new(),
+            pairs: Vec::new(),
+        }
+    }
+
+    fn scharr(img: &[f32], w: usize, i: usize) -> (f32, f32) {
+        let gx = 3.0 * (img[i - w + 1] - img[i - w - 1])
+            + 10.0 * (img[i + 1] - img[i - 1])
+            + 3.0 * (img[i + w + 1] - img[i + w - 1]);
+        let gy = 3.0 * (img[i + w - 1] - img[i - w - 1])
+            + 10.0 * (img[i + w] - img[i - w])
+            + 3.0 * (img[i + w + 1] - img[i - w + 1]);
+        (gx / 32.0, gy / 32.0)
+    }
+
+    /// The weighted metric and its derivative with respect to ln(exposure).
+    pub fn metric(&mut self, frame: &Image<u16>) -> (f64, f64) {
+        let (w, h) = (frame.width, frame.height);
+        self.grey.clear();
+        self.deriv.clear();
+        for &v in &frame.data {
+            let z = ((v as u32 + 128) / 257) as usize;
+            self.grey.push(v as f32 / 65535.0);
+            // Clipped pixels do not change with exposure.
+            self.deriv.push(if z >= 254 || z == 0 { 0.0 } else { self.inv_slope[z] });
+        }
+        self.pairs.clear();
+        for y in 1..h.saturating_sub(1) {
+            for x in 1..w - 1 {
+                let i = y * w + x;
+                let (ix, iy) = Self::scharr(&self.grey, w, i);
+                let (dx, dy) = Self::scharr(&self.deriv, w, i);
+                self.pairs.push((ix * ix + iy * iy, 2.0 * (ix * dx + iy * dy)));
+            }
+        }
+        self.pairs.sort_unstable_by(|a, b| a.0.total_cmp(&b.0));
+        let s = self.pairs.len();
+        if s == 0 {
+            return (0.0, 0.0);
+        }
+        let peak = ((self.p * s as f64) as usize).clamp(1, s - 1);
+        let (mut m, mut dm, mut wsum) = (0.0f64, 0.0f64, 0.0f64);
+        for (i, &(g, dg)) in self.pairs.iter().enumerate() {
+            let arg = if i <= peak {
+                std::f64::consts::FRAC_PI_2 * i as f64 / peak as f64
+            } else {
+                std::f64::consts::FRAC_PI_2 - std::f64::consts::FRAC_PI_2 * (i - peak) as f64 / (s - peak) as f64
+            };
+            let wgt = arg.sin().powf(self.k);
+            m += wgt * g as f64;
+            dm += wgt * dg as f64;
+            wsum += wgt;
+        }
+        (m / wsum, dm / wsum)
+    }
+}
+
+impl Controller for Zhang {
+    fn name(&self) -> String {
+        "zhang".into()
+    }
+    fn next_exposure(&mut self, obs: &Observation, e: Exposure) -> Exposure {
+        let mean = mean(obs.frame);
+        let max_step = self.max_step_ev * std::f64::consts::LN_2;
+        if !(0.1..=0.9).contains(&mean) {
+            // Too dark or too bright for gradients to mean anything: step toward mid-grey.
+            let step = (0.5 / mean.max(1.0 / 255.0)).ln().clamp(-max_step, max_step);
+            return Exposure(e.0 * step.exp());
+        }
+        let (m, dm) = self.metric(obs.frame);
+        let saturated = obs.frame.data.iter().filter(|&&v| v >= 64_250).count() as f64 / obs.frame.data.len() as f64;
+        let step = self.gain * dm / m.max(1e-12) - self.w_saturation * saturated;
+        Exposure(e.0 * step.clamp(-max_step, max_step).exp())
+    }
+}
+
+/// Splits an exposure into exposure time and analog gain: time first, up to `max_time_us`, then
+/// gain up to `max_gain_db`.
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct Allocation {
+    pub min_time_us: f64,
+    pub max_time_us: f64,
+    pub max_gain_db: f64,
+}
+
+impl Default for Allocation {
+    fn default() -> Self {
+        Allocation { min_time_us: 1.0, max_time_us: 20_000.0, max_gain_db: 24.0 }
+    }
+}
+
+impl Allocation {
+    /// `(time_us, gain_db)` realising `e` as closely as the limits allow.
+    pub fn split(&self, e: Exposure) -> (f64, f64) {
+        let t = e.0.clamp(self.min_time_us, self.max_time_us);
+        let g = if e.0 > t { (20.0 * (e.0 / t).log10()).min(self.max_gain_db) } else { 0.0 };
+        (t, g)
+    }
+}
+
+/// A classical controller from its command-line name: `builtin`, `shim`, `zhang`, `fixed:<us>`.
+/// (Learned policies, `policy:<file>`, are built by the agent.)
+pub fn classical(spec: &str, response: &Response) -> Result<Box<dyn Controller>> {
+    match spec {
+        "builtin" => Ok(Box::new(BuiltIn::default())),
+        "shim" => Ok(Box::new(Shim::default())),
+        "zhang" => Ok(Box::new(Zhang::new(response))),
+        s if s.starts_with("fixed:") => {
+            let us: f64 = s[6..]
+                .parse()
+                .map_err(|_| Error::invalid("controller", format!("`{s}`: expected fixed:<exposure in µs>")))?;
+            if !(us.is_finite() && us > 0.0) {
+                return Err(Error::invalid("controller", format!("`{s}`: the exposure must be positive")));
+            }
+            Ok(Box::new(Fixed(Exposure(us))))
+        }
+        s => Err(Error::invalid(
+            "controller",
+            format!("unknown controller `{s}`; known: builtin, shim, zhang, fixed:<us>, policy:<file.safetensors>"),
+        )),
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn allocation_uses_time_first_then_gain() {
+        let a = Allocation::default();
+        assert_eq!(a.split(Exposure(5000.0)), (5000.0, 0.0));
+        let (t, g) = a.split(Exposure(200_000.0));
+        assert_eq!(t, 20_000.0);
+        assert!((g - 20.0).abs() < 1e-9);
+        let (t, g) = a.split(Exposure(2.0e6));
+        assert_eq!((t, g), (20_000.0, 24.0));
+    }
+
+    #[test]
+    fn builtin_moves_toward_the_target() {
+        let mut c = BuiltIn::default();
+        let dark = Image::from_vec(4, 4, vec![10_000u16; 16]).unwrap();
+        let bright = Image::from_vec(4, 4, vec![60_000u16; 16]).unwrap();
+        let e = Exposure(1000.0);
+        assert!(c.next_exposure(&Observation { frame: &dark, stack: &[] }, e).0 > 1000.0);
+        assert!(c.next_exposure(&Observation { frame: &bright, stack: &[] }, e).0 < 1000.0);
+    }
+
+    #[test]
+    fn unknown_controllers_are_named() {
+        let r = Response::linear();
+        let e = classical("magic", &r).err().unwrap().to_string();
+        assert!(e.contains("unknown controller `magic`"), "{e}");
+        assert!(classical("fixed:abc", &r).is_err());
+        assert!(classical("fixed:-3", &r).is_err());
+        assert!(classical("fixed:2500", &r).is_ok());
+    }
+}

@@ -1,0 +1,380 @@
+//! Running one controller over a whole sequence without augmentation: per-frame records, a
+//! summary, reaction times after lighting steps, and a two-frame visual odometry check with
+//! relative pose error computed as evo does.
+
+use crate::control::{Allocation, Controller, Observation};
+use crate::env::{Augment, Env, EnvConfig, Episode, SequenceData};
+use crate::features::{Features, Match, Matcher, Orb};
+use crate::geometry::{relative_ground_truth, Intrinsics};
+use crate::image::Image;
+use crate::reward::{Reward, RewardConfig, RewardKind};
+use crate::trajectory::StampedPose;
+use crate::{Error, Exposure, Result};
+use nalgebra::{Isometry3, Matrix3, Translation3, UnitQuaternion, Vector3};
+use opencv::core::Mat;
+use opencv::prelude::*;
+use serde::Serialize;
+use std::sync::Arc;
+use std::time::Instant;
+
+/// Pixels below this normalised level count as under-exposed, above `OVER` as over-exposed.
+pub const UNDER: f64 = 0.02;
+pub const OVER: f64 = 0.98;
+/// Mean intensity within this distance of the target counts as "on target".
+pub const ON_TARGET: f64 = 0.1;
+/// Consecutive reference exposures differing by more than this factor mark a lighting step.
+pub const STEP_RATIO: f64 = 2.5;
+
+#[derive(Clone, Debug)]
+pub struct EvalConfig {
+    /// Playback speed, brackets per frame.
+    pub speed: usize,
+    pub reward: RewardKind,
+    /// Initial exposure; default the first bracket's reference exposure.
+    pub initial: Option<Exposure>,
+    pub allocation: Allocation,
+    /// Run the visual odometry check (needs ground truth and intrinsics).
+    pub vo: bool,
+    /// Frames (by index in the run) to keep as 8-bit thumbnails for image strips.
+    pub keep_frames: Vec<usize>,
+}
+
+impl Default for EvalConfig {
+    fn default() -> Self {
+        EvalConfig {
+            speed: 1,
+            reward: RewardKind::Stat,
+            initial: None,
+            allocation: Allocation::default(),
+            vo: true,
+            keep_frames: Vec::new(),
+        }
+    }
+}
+
+/// One row of the per-frame CSV.
+#[derive(Clone, Debug, Serialize)]
+pub struct FrameRecord {
+    pub frame: usize,
+    pub bracket: usize,
+    pub exposure: f64,
+    pub time_us: f64,
+    pub gain_db: f64,
+    pub mean_intensity: f64,
+    pub under_fraction: f64,
+    pub over_fraction: f64,
+    pub orb_detections: usize,
+    pub inliers: usize,
+    pub reward: f64,
+}
+
+#[derive(Clone, Debug, Serialize)]
+pub struct VoSummary {
+    pub pairs: usize,
+    /// Pairs where no essential matrix could be recovered (motion taken as identity).
+    pub failures: usize,
+    pub rpe_trans_rmse: f64,
+    pub rpe_trans_max: f64,
+    pub rpe_rot_rmse_deg: f64,
+    pub rpe_rot_max_deg: f64,
+}
+
+#[derive(Clone, Debug, Serialize)]
+pub struct Summary {
+    pub controller: String,
+    pub reward_kind: String,
+    pub speed: usize,
+    pub frames: usize,
+    pub mean_intensity: f64,
+    /// Mean over frames of the fraction of pixels under 2% or over 98%.
+    pub saturated_fraction: f64,
+    pub mean_detections: f64,
+    pub mean_inliers: f64,
+    pub mean_reward: f64,
+    /// Fraction of frames within 0.1 of the 0.5 target, counted from the first such frame.
+    pub on_target_fraction: f64,
+    /// Controller time per frame (its `next_exposure`), median, ms.
+    pub ms_per_frame: f64,
+    /// Frames until mean intensity is back within 0.1 of the target after each lighting step
+    /// (`null`: never within the run).
+    pub reaction_frames: Vec<Option<usize>>,
+    pub vo: Option<VoSummary>,
+}
+
+pub struct EvalRun {
+    pub records: Vec<FrameRecord>,
+    pub summary: Summary,
+    pub thumbnails: Vec<(usize, Image<u8>)>,
+    /// Ground truth and VO trajectories over the frames shown (when the VO check ran).
+    pub trajectories: Option<(Vec<StampedPose>, Vec<StampedPose>)>,
+}
+
+fn exposure_fractions(img: &Image<u16>) -> (f64, f64) {
+    let (lo, hi) = ((UNDER * 65535.0) as u16, (OVER * 65535.0) as u16);
+    let n = img.data.len().max(1) as f64;
+    let under = img.data.iter().filter(|&&v| v < lo).count() as f64 / n;
+    let over = img.data.iter().filter(|&&v| v > hi).count() as f64 / n;
+    (under, over)
+}
+
+/// Two-frame monocular VO: essential matrix (RANSAC) and recoverPose between consecutive frames,
+/// the translation scaled to the ground truth's length.
+struct Vo {
+    kmat: Mat,
+    pose: Isometry3<f64>,
+    failures: usize,
+}
+
+impl Vo {
+    fn new(k: Intrinsics, start: Isometry3<f64>) -> Result<Self> {
+        let rows = [[k.fx, 0.0, k.cx], [0.0, k.fy, k.cy], [0.0, 0.0, 1.0]];
+        let kmat = Mat::from_slice_2d(&rows).map_err(Error::cv("camera matrix"))?;
+        Ok(Vo { kmat, pose: start, failures: 0 })
+    }
+
+    fn step(&mut self, cur: &Features, prev: &Features, matches: &[Match], gt_rel: &Isometry3<f64>) -> Result<()> {
+        let rel = self.relative(cur, prev, matches)?;
+        let rel = match rel {
+            Some((r, t)) => Isometry3::from_parts(Translation3::from(t * gt_rel.translation.vector.norm()), r),
+            None => {
+                self.failures += 1;
+                Isometry3::identity()
+            }
+        };
+        // rel maps frame-0 coordinates to frame-1 coordinates; the camera-to-world pose follows.
+        self.pose *= rel.inverse();
+        Ok(())
+    }
+
+    fn relative(
+        &self,
+        cur: &Features,
+        prev: &Features,
+        matches: &[Match],
+    ) -> Result<Option<(UnitQuaternion<f64>, Vector3<f64>)>> {
+        if matches.len() < 8 {
+            return Ok(None);
+        }
+        let (p1, p0) = crate::features::matched_points(cur, prev, matches);
+        let mut mask = Mat::default();
+        let e = opencv::calib3d::find_essential_mat(
+            &p0,
+            &p1,
+            &self.kmat,
+            opencv::calib3d::RANSAC,
+            0.999,
+            1.0,
+            1000,
+            &mut mask,
+        )
+        .map_err(Error::cv("findEssentialMat"))?;
+        if e.rows() != 3 || e.cols() != 3 {
+            return Ok(None);
+        }
+        let (mut r, mut t) = (Mat::default(), Mat::default());
+        let good = opencv::calib3d::recover_pose_estimated(&e, &p0, &p1, &self.kmat, &mut r, &mut t, &mut mask)
+            .map_err(Error::cv("recoverPose"))?;
+        if good < 8 {
+            return Ok(None);
+        }
+        let mut rm = Matrix3::zeros();
+        for i in 0..3 {
+            for j in 0..3 {
+                rm[(i, j)] = *r.at_2d::<f64>(i as i32, j as i32).map_err(Error::cv("R"))?;
+            }
+        }
+        let t = Vector3::new(
+            *t.at::<f64>(0).map_err(Error::cv("t"))?,
+            *t.at::<f64>(1).map_err(Error::cv("t"))?,
+            *t.at::<f64>(2).map_err(Error::cv("t"))?,
+        );
+        if !t.iter().chain(rm.iter()).all(|v| v.is_finite()) {
+            return Ok(None);
+        }
+        Ok(Some((UnitQuaternion::from_matrix(&rm), t.normalize())))
+    }
+}
+
+/// Relative pose error over consecutive pairs, as evo computes it with delta = 1 frame and no
+/// alignment: `E_i = (Q_i^-1 Q_{i+1})^-1 (P_i^-1 P_{i+1})`; RMSE and max of `|t(E)|` and of the
+/// rotation angle of E (degrees).
+pub fn relative_pose_error(gt: &[Isometry3<f64>], est: &[Isometry3<f64>]) -> (f64, f64, f64, f64) {
+    let n = gt.len().min(est.len());
+    let (mut t2, mut tmax, mut r2, mut rmax) = (0.0, 0.0f64, 0.0, 0.0f64);
+    for i in 0..n.saturating_sub(1) {
+        let e = (gt[i].inverse() * gt[i + 1]).inverse() * (est[i].inverse() * est[i + 1]);
+        let t = e.translation.vector.norm();
+        let r = e.rotation.angle().to_degrees();
+        t2 += t * t;
+        r2 += r * r;
+        tmax = tmax.max(t);
+        rmax = rmax.max(r);
+    }
+    let m = (n.saturating_sub(1)).max(1) as f64;
+    ((t2 / m).sqrt(), tmax, (r2 / m).sqrt(), rmax)
+}
+
+/// Runs `controller` over the whole of `data` from its first bracket.
+pub fn evaluate(data: &Arc<SequenceData>, controller: &mut dyn Controller, cfg: &EvalConfig) -> Result<EvalRun> {
+    if cfg.speed == 0 {
+        return Err(Error::invalid("speed", "must be at least 1"));
+    }
+    let env_cfg = EnvConfig {
+        episode_len: usize::MAX,
+        augment: Augment::none(),
+        reward: RewardConfig::with_kind(cfg.reward),
+        ..EnvConfig::default()
+    };
+    let mut env = Env::new(data.clone(), env_cfg, 0)?;
+    // ORB detections and homography inliers are reported for every controller; the feat reward
+    // already measures them, any other reward gets a separate measurer.
+    let mut measurer = if cfg.reward == RewardKind::Feat {
+        None
+    } else {
+        Some(Reward::new(RewardConfig::with_kind(RewardKind::Feat), None)?)
+    };
+    let vo_possible = cfg.vo && data.poses.is_some() && data.intrinsics.is_some();
+    let mut vo_orb = if vo_possible {
+        Some((Orb::new(500)?, Matcher::default(), Features::default(), Features::default(), Vec::new()))
+    } else {
+        None
+    };
+    let initial = cfg.initial.unwrap_or(data.expo_ref[0]);
+    env.reset_with(Episode { start: 0, hflip: false, vflip: false, reverse: false, speed: cfg.speed, initial })?;
+    controller.reset();
+    if let Some(m) = measurer.as_mut() {
+        m.begin(env.frame_image())?;
+    }
+    let mut records = Vec::new();
+    let mut thumbnails = Vec::new();
+    let mut times = Vec::new();
+    let mut gt_poses = Vec::new();
+    let mut vo_poses = Vec::new();
+    let mut vo = match (vo_possible, &data.poses, &data.intrinsics) {
+        (true, Some(p), Some(k)) => Some(Vo::new(*k, p[0])?),
+        _ => None,
+    };
+    let mut u8buf = Image::default();
+    let record = |env: &Env, idx: usize, reward: f64, det: usize, inl: usize, records: &mut Vec<FrameRecord>| {
+        let img = env.frame_image();
+        let (under, over) = exposure_fractions(img);
+        let (t, g) = cfg.allocation.split(env.exposure());
+        records.push(FrameRecord {
+            frame: idx,
+            bracket: env.frame_index(),
+            exposure: env.exposure().0,
+            time_us: t,
+            gain_db: g,
+            mean_intensity: img.mean_normalised(),
+            under_fraction: under,
+            over_fraction: over,
+            orb_detections: det,
+            inliers: inl,
+            reward,
+        });
+    };
+    let mut vo_track = |env: &Env, u8buf: &mut Image<u8>, vo: &mut Option<Vo>, first: bool| -> Result<()> {
+        let (Some(vo), Some((orb, matcher, cur, prev, matches))) = (vo.as_mut(), vo_orb.as_mut()) else {
+            return Ok(());
+        };
+        *u8buf = env.frame_image().to_u8();
+        orb.detect(u8buf, cur)?;
+        let poses = data.poses.as_ref().expect("vo needs poses");
+        if !first {
+            matcher.match_cross_checked(&cur.descriptors, &prev.descriptors, matches);
+            let prev_bracket = env.frame_index() - cfg.speed;
+            let gt_rel = relative_ground_truth(&poses[prev_bracket], &poses[env.frame_index()]);
+            vo.step(cur, prev, matches, &gt_rel)?;
+        }
+        std::mem::swap(cur, prev);
+        Ok(())
+    };
+    record(&env, 0, 0.0, 0, 0, &mut records);
+    vo_track(&env, &mut u8buf, &mut vo, true)?;
+    let stamp = |b: usize| data.brackets[b].timestamp;
+    if let (Some(v), Some(_)) = (&vo, &data.poses) {
+        gt_poses.push(StampedPose { timestamp: stamp(0), pose: data.poses.as_ref().expect("checked")[0] });
+        vo_poses.push(StampedPose { timestamp: stamp(0), pose: v.pose });
+    }
+    if cfg.keep_frames.contains(&0) {
+        thumbnails.push((0, env.frame_image().to_u8()));
+    }
+    let mut idx = 0;
+    loop {
+        let t0 = Instant::now();
+        let e = controller.next_exposure(&Observation { frame: env.frame_image(), stack: env.state() }, env.exposure());
+        times.push(t0.elapsed().as_secs_f64() * 1e3);
+        let e = if e.is_valid() { e } else { env.exposure() };
+        let step = env.step_to(e)?;
+        idx += 1;
+        let (det, inl) = match measurer.as_mut() {
+            Some(m) => {
+                let i = m.step(env.frame_image(), None)?;
+                (i.n_detect, i.n_inliers)
+            }
+            None => (step.info.n_detect, step.info.n_inliers),
+        };
+        record(&env, idx, step.reward, det, inl, &mut records);
+        vo_track(&env, &mut u8buf, &mut vo, false)?;
+        if let Some(v) = &vo {
+            let b = env.frame_index();
+            gt_poses.push(StampedPose { timestamp: stamp(b), pose: data.poses.as_ref().expect("checked")[b] });
+            vo_poses.push(StampedPose { timestamp: stamp(b), pose: v.pose });
+        }
+        if cfg.keep_frames.contains(&idx) {
+            thumbnails.push((idx, env.frame_image().to_u8()));
+        }
+        if step.done {
+            break;
+        }
+    }
+    let n = records.len() as f64;
+    let avg = |f: &dyn Fn(&FrameRecord) -> f64| records.iter().map(f).sum::<f64>() / n;
+    times.sort_by(f64::total_cmp);
+    let first_on = records.iter().position(|r| (r.mean_intensity - 0.5).abs() <= ON_TARGET);
+    let on_target_fraction = match first_on {
+        Some(f) => {
+            records[f..].iter().filter(|r| (r.mean_intensity - 0.5).abs() <= ON_TARGET).count() as f64
+                / (records.len() - f) as f64
+        }
+        None => 0.0,
+    };
+    let mut reaction_frames = Vec::new();
+    for w in 1..records.len() {
+        let (a, b) = (data.expo_ref[records[w - 1].bracket].0, data.expo_ref[records[w].bracket].0);
+        if a.max(b) / a.min(b) > STEP_RATIO {
+            reaction_frames.push(records[w..].iter().position(|r| (r.mean_intensity - 0.5).abs() <= ON_TARGET));
+        }
+    }
+    let vo_summary = vo.as_ref().map(|v| {
+        let g: Vec<_> = gt_poses.iter().map(|p| p.pose).collect();
+        let e: Vec<_> = vo_poses.iter().map(|p| p.pose).collect();
+        let (tr, tm, rr, rm) = relative_pose_error(&g, &e);
+        VoSummary {
+            pairs: g.len().saturating_sub(1),
+            failures: v.failures,
+            rpe_trans_rmse: tr,
+            rpe_trans_max: tm,
+            rpe_rot_rmse_deg: rr,
+            rpe_rot_max_deg: rm,
+        }
+    });
+    let summary = Summary {
+        controller: controller.name(),
+        reward_kind: cfg.reward.name().into(),
+        speed: cfg.speed,
+        frames: records.len(),
+        mean_intensity: avg(&|r| r.mean_intensity),
+        saturated_fraction: avg(&|r| r.under_fraction + r.over_fraction),
+        mean_detections: avg(&|r| r.orb_detections as f64),
+        mean_inliers: avg(&|r| r.inliers as f64),
+        // The first frame has no predecessor, hence no reward.
+        mean_reward: records[1..].iter().map(|r| r.reward).sum::<f64>() / (records.len() - 1).max(1) as f64,
+        on_target_fraction,
+        ms_per_frame: times.get(times.len() / 2).copied().unwrap_or(0.0),
+        reaction_frames,
+        vo: vo_summary,
+    };
+    let trajectories = vo.map(|_| (gt_poses, vo_poses));
+    Ok(EvalRun { records, summary, thumbnails, trajectories })
+}

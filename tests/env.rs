@@ -1,0 +1,220 @@
+use crate::fixture;
+use common::env::{Augment, Env, EnvConfig, Episode};
+use common::reward::{RewardConfig, RewardKind};
+use common::Exposure;
+
+fn env(dir: &std::path::Path, kind: RewardKind, augment: Augment, seed: u64) -> Env {
+    let cfg = EnvConfig { augment, reward: RewardConfig::with_kind(kind), ..EnvConfig::default() };
+    Env::new(fixture::data(dir), cfg, seed).unwrap()
+}
+
+#[test]
+fn reversed_and_flipped_playback_shows_mirrored_frames_in_reverse_order() {
+    let dir = fixture::corridor();
+    let mut e = env(dir, RewardKind::Stat, Augment::none(), 0);
+    let n = e.data().len();
+    let at = Exposure(3000.0);
+    let run = |e: &mut Env, ep: Episode| {
+        e.reset_with(ep).unwrap();
+        let mut frames = vec![(e.frame_index(), e.frame_image().clone(), e.state().to_vec())];
+        loop {
+            let r = e.step_to(at).unwrap();
+            frames.push((r.frame, e.frame_image().clone(), e.state().to_vec()));
+            if r.done {
+                break;
+            }
+        }
+        frames
+    };
+    let fwd = run(&mut e, Episode { start: 0, hflip: false, vflip: false, reverse: false, speed: 1, initial: at });
+    let back = run(&mut e, Episode { start: n - 1, hflip: true, vflip: true, reverse: true, speed: 1, initial: at });
+    assert_eq!(fwd.len(), n);
+    assert_eq!(back.len(), n);
+    for (k, (b, img, _)) in back.iter().enumerate() {
+        let (f, fimg, _) = &fwd[n - 1 - k];
+        assert_eq!(b, f, "bracket order is reversed");
+        let mut mirrored = fimg.clone();
+        mirrored.flip_horizontal();
+        mirrored.flip_vertical();
+        assert_eq!(img, &mirrored, "step {k}: the frame is the forward frame mirrored both ways");
+    }
+    // The network input is mirrored too (84x84, newest frame last).
+    let s = 84;
+    let newest_back = &back[3].2[3 * s * s..];
+    let newest_fwd = &fwd[n - 4].2[3 * s * s..];
+    let mut diff = 0.0f32;
+    for y in 0..s {
+        for x in 0..s {
+            diff = diff.max((newest_back[y * s + x] - newest_fwd[(s - 1 - y) * s + (s - 1 - x)]).abs());
+        }
+    }
+    assert!(diff < 2e-3, "mirrored state differs by {diff}");
+}
+
+#[test]
+fn reset_stacks_the_first_frame_and_steps_push_new_ones() {
+    let mut e = env(fixture::corridor(), RewardKind::Stat, Augment::none(), 0);
+    let init = Exposure(2000.0);
+    let s0 = e
+        .reset_with(Episode { start: 2, hflip: false, vflip: false, reverse: false, speed: 2, initial: init })
+        .unwrap()
+        .to_vec();
+    let f = 84 * 84;
+    assert_eq!(s0.len(), 4 * f);
+    assert!(s0.iter().all(|v| (0.0..=1.0).contains(v)));
+    for k in 1..4 {
+        assert_eq!(s0[..f], s0[k * f..(k + 1) * f], "reset repeats the first frame");
+    }
+    let r = e.step(1.0).unwrap();
+    assert_eq!(r.frame, 4, "speed 2 skips a bracket");
+    assert_eq!(r.exposure.0, 8000.0, "a = 1 means +2 EV");
+    let s1 = e.state();
+    assert_eq!(s1[..3 * f], s0[f..], "older frames shift toward the front");
+    assert_ne!(s1[3 * f..], s0[..f], "the newest frame is the new, brighter one");
+    let r = e.step(-1.0).unwrap();
+    assert_eq!(r.exposure.0, 2000.0);
+    e.reset_with(Episode { start: 0, hflip: false, vflip: false, reverse: false, speed: 1, initial: Exposure(100.0) })
+        .unwrap();
+    assert_eq!(e.step(-1.0).unwrap().exposure.0, 50.0, "clamped at the lower bound");
+    e.reset_with(Episode { start: 0, hflip: false, vflip: false, reverse: false, speed: 1, initial: Exposure(1.5e6) })
+        .unwrap();
+    assert_eq!(e.step(1.0).unwrap().exposure.0, 2.0e6, "clamped at the upper bound");
+}
+
+#[test]
+fn episodes_end_at_their_length_or_the_sequence_end() {
+    let dir = fixture::corridor();
+    let cfg = EnvConfig { episode_len: 5, augment: Augment::none(), ..EnvConfig::default() };
+    let mut e = Env::new(fixture::data(dir), cfg, 0).unwrap();
+    e.reset_with(Episode { start: 0, hflip: false, vflip: false, reverse: false, speed: 1, initial: Exposure(1000.0) })
+        .unwrap();
+    let dones: Vec<bool> = (0..5).map(|_| e.step(0.0).unwrap().done).collect();
+    assert_eq!(dones, vec![false, false, false, false, true]);
+    let n = e.data().len();
+    e.reset_with(Episode {
+        start: n - 3,
+        hflip: false,
+        vflip: false,
+        reverse: false,
+        speed: 1,
+        initial: Exposure(1000.0),
+    })
+    .unwrap();
+    assert!(!e.step(0.0).unwrap().done);
+    assert!(e.step(0.0).unwrap().done, "the last bracket ends the episode");
+    assert!(e.step(0.0).is_err(), "stepping past the end is an error, not a panic");
+}
+
+#[test]
+fn episodes_are_deterministic_from_the_seed_and_augmented() {
+    let dir = fixture::scene("corridor", 60);
+    let draws = |seed| {
+        let mut e = env(dir, RewardKind::Stat, Augment::paper(), seed);
+        (0..40).map(|_| e.sample_episode()).collect::<Vec<_>>()
+    };
+    let (a, b, c) = (draws(9), draws(9), draws(10));
+    assert_eq!(a, b);
+    assert_ne!(a, c);
+    assert!(a.iter().any(|ep| ep.hflip) && a.iter().any(|ep| !ep.hflip));
+    assert!(a.iter().any(|ep| ep.vflip) && a.iter().any(|ep| ep.reverse));
+    for s in [1, 2, 3] {
+        assert!(a.iter().any(|ep| ep.speed == s), "speed {s} drawn");
+    }
+    // Initial exposures spread log-uniformly around the reference, never pinned to the bound.
+    let mut e = env(dir, RewardKind::Stat, Augment::paper(), 5);
+    let refs = e.data().expo_ref.clone();
+    let ev: Vec<f64> = (0..400)
+        .map(|_| {
+            let ep = e.sample_episode();
+            (ep.initial.0 / refs[ep.start].0).log2()
+        })
+        .collect();
+    let mean = ev.iter().sum::<f64>() / ev.len() as f64;
+    assert!(mean.abs() < 0.35, "log-uniform around the reference: mean {mean} EV");
+    assert!(ev.iter().all(|v| v.abs() <= 3.0 + 1e-9));
+    assert!(ev.iter().filter(|v| **v < -1.5).count() > 50 && ev.iter().filter(|v| **v > 1.5).count() > 50);
+    // Same seed, same actions: same rewards.
+    let rollout = |seed| {
+        let mut e = env(dir, RewardKind::Stat, Augment::paper(), seed);
+        e.reset().unwrap();
+        (0..40)
+            .map(|k| {
+                let r = e.step(((k as f64) * 0.37).sin()).unwrap();
+                if r.done {
+                    e.reset().unwrap();
+                }
+                (r.reward, r.frame, e.episode().clone())
+            })
+            .collect::<Vec<_>>()
+    };
+    assert_eq!(rollout(4), rollout(4));
+}
+
+#[test]
+fn stat_reward_is_the_papers_formula() {
+    let mut e = env(fixture::corridor(), RewardKind::Stat, Augment::none(), 0);
+    e.reset_with(Episode { start: 0, hflip: false, vflip: false, reverse: false, speed: 1, initial: Exposure(1500.0) })
+        .unwrap();
+    let m0 = e.frame_image().mean_normalised();
+    let r = e.step(0.5).unwrap();
+    let m1 = e.frame_image().mean_normalised();
+    let want = -(m1 - 0.5).abs().sqrt() - 0.2 * (m1 - m0).abs().sqrt();
+    assert!((r.reward - want).abs() < 1e-12, "{} vs {want}", r.reward);
+}
+
+#[test]
+fn feat_reward_describes_each_frame_once() {
+    let mut e = env(fixture::corridor(), RewardKind::Feat, Augment::none(), 0);
+    e.reset_with(Episode { start: 0, hflip: false, vflip: false, reverse: false, speed: 1, initial: Exposure(4000.0) })
+        .unwrap();
+    let mut rewards = Vec::new();
+    for _ in 0..6 {
+        let r = e.step(0.0).unwrap();
+        assert!(r.info.n_detect > 100 && r.info.n_inliers > 30, "{:?}", r.info);
+        let want = 0.005 * r.info.n_detect as f64 + 0.005 * r.info.n_inliers as f64;
+        assert!((r.reward - want).abs() < 1e-12);
+        rewards.push(r.reward);
+    }
+    assert_eq!(e.reward_state().frames_described(), 7, "reset + 6 steps, no frame described twice");
+    // Four EV darker, much of the corridor sinks into noise: fewer features, still a number.
+    e.step(-1.0).unwrap();
+    let r = e.step(-1.0).unwrap();
+    assert!(r.reward.is_finite() && r.info.n_detect < (rewards[0] / 0.005) as usize, "{:?}", r.info);
+}
+
+#[test]
+fn pose_reward_tracks_ground_truth_and_has_a_documented_failure_value() {
+    let mut e = env(fixture::corridor(), RewardKind::Pose, Augment::none(), 0);
+    let data = e.data().clone();
+    e.reset_with(Episode { start: 0, hflip: false, vflip: false, reverse: false, speed: 1, initial: data.expo_ref[0] })
+        .unwrap();
+    let mut rot = Vec::new();
+    for k in 1..data.len() {
+        let r = e.step_to(data.expo_ref[k]).unwrap();
+        assert!(r.reward.is_finite());
+        if let Some(err) = r.info.rot_err {
+            rot.push(err);
+        }
+    }
+    rot.sort_by(f64::total_cmp);
+    assert!(rot.len() >= 8, "poses recovered on {} of {} pairs", rot.len(), data.len() - 1);
+    assert!(rot[rot.len() / 2] < 0.05, "median rotation error {} rad", rot[rot.len() / 2]);
+    // Featureless frames give no pose: the documented penalty, not a NaN.
+    let k = data.intrinsics.unwrap();
+    let mut reward = common::reward::Reward::new(RewardConfig::with_kind(RewardKind::Pose), Some(k)).unwrap();
+    let flat = common::Image::from_vec(256, 192, vec![20_000u16; 256 * 192]).unwrap();
+    reward.begin(&flat).unwrap();
+    let gt = nalgebra::Isometry3::translation(0.0, 0.0, 0.1);
+    let info = reward.step(&flat, Some(&gt)).unwrap();
+    let failure = RewardConfig::with_kind(RewardKind::Pose).pose_failure();
+    assert_eq!(failure, -12.0);
+    assert_eq!(info.reward, failure, "{info:?}");
+}
+
+#[test]
+fn the_pose_reward_needs_ground_truth() {
+    let data = fixture::data(&fixture::boreal());
+    let cfg = EnvConfig { reward: RewardConfig::with_kind(RewardKind::Pose), ..EnvConfig::default() };
+    let e = Env::new(data, cfg, 0).err().expect("no ground truth").to_string();
+    assert!(e.contains("groundtruth.txt") && e.contains("needs ground-truth poses"), "{e}");
+}
