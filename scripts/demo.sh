@@ -21,6 +21,7 @@ for scene in corridor tunnel switch courtyard; do
   cp "$out/$scene-2ms/contact_sheet.png" "$out/$scene-rendered-2ms.png"
 done
 "$expo" crf validate --seq "$data/corridor" --json > "$out/crf-validate-corridor.json"
+"$expo" eval compare --seq "$data/switch" --controllers builtin,shim,zhang,fixed:3000 --reward feat --out "$out/compare-switch"
 "$expo" bench --json > "$out/bench.json"
 echo "demo: datasets in $data, contact sheets and figures in $out:"
-ls -1 "$out"/*.png "$out"/*.json
+ls -1 "$out"/*.png "$out"/*.json "$out"/compare-switch/summary.md

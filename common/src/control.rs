@@ -200,9 +200,9 @@ impl Zhang {
         Zhang {
             p: 0.7,
             k: 5.0,
-            gain: 1.0,
+            gain: 0.5,
             max_step_ev: 1.0,
-            w_saturation: 2.0,
+            w_saturation: 6.0,
             inv_slope,
             grey: Vec::new(),
             deriv: Vec::new(),
