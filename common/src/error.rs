@@ -31,6 +31,15 @@ pub enum Error {
     Dataset { path: PathBuf, msg: String },
     #[error("invalid argument `{name}`: {msg}")]
     Invalid { name: String, msg: String },
+    /// Policy weights or a checkpoint that cannot be used; `origin` names the file or message.
+    #[error("{origin}: {msg}")]
+    Weights { origin: String, msg: String },
+    #[error("libtorch: {context}: {source}")]
+    Torch {
+        context: String,
+        #[source]
+        source: tch::TchError,
+    },
     #[error("OpenCV: {context}: {source}")]
     OpenCv {
         context: String,

@@ -2,6 +2,7 @@
 //! functions on plain types; dataset readers and writers are the only file IO. This crate never
 //! opens a socket.
 
+pub mod agent;
 pub mod borealhdr;
 pub mod calibrate;
 pub mod control;

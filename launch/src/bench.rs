@@ -122,7 +122,8 @@ pub fn figures(iters: usize, seq: Option<&std::path::Path>) -> anyhow::Result<se
     let builtin_ms = controller_ms("builtin", iters)?;
     let shim_ms = controller_ms("shim", (iters / 10).max(20))?;
     let zhang_ms = controller_ms("zhang", (iters / 10).max(20))?;
-    Ok(json!({
+    let agent = agent_figures(iters)?;
+    let mut out = json!({
         "env_step_stat_ms": env_step_stat_ms,
         "env_step_feat_ms": env_step_feat_ms,
         "env_step_pose_ms": env_step_pose_ms,
@@ -136,6 +137,85 @@ pub fn figures(iters: usize, seq: Option<&std::path::Path>) -> anyhow::Result<se
         "synth_input": format!("{}x{} u16 -> {}x{} f32, one thread", seed.width, seed.height, small.width, small.height),
         "iters": iters,
         "env_sequence": seq_dir.display().to_string(),
+    });
+    if let (Some(o), serde_json::Value::Object(a)) = (out.as_object_mut(), agent) {
+        o.extend(a);
+    }
+    Ok(out)
+}
+
+/// Replay memory, SAC update (float32 and bf16, batch 256, paper sizes, 2 threads), and the
+/// actor's one-frame forward on 1 thread.
+fn agent_figures(iters: usize) -> anyhow::Result<serde_json::Value> {
+    use common::agent::replay::{Quant, ReplayBuffer, ReplayConfig};
+    use common::agent::{Precision, Sac, SacConfig};
+    let side = 84;
+    let frame_len = side * side;
+    // A buffer filled with episodes of 500 steps; sized to 6 000 so the fill stays quick, and the
+    // per-transition figure is the same at any capacity.
+    let mut replay = ReplayBuffer::new(ReplayConfig { capacity: 6_000, ..ReplayConfig::default() })?;
+    let mut rng = ChaCha8Rng::seed_from_u64(11);
+    let mut frame = vec![0f32; frame_len];
+    let mut cursor = None;
+    for k in 0..6_000usize {
+        for v in frame.iter_mut() {
+            *v = rng.gen();
+        }
+        match cursor.as_mut() {
+            Some(c) => replay.push(c, &frame, rng.gen_range(-1.0..1.0), rng.gen(), k % 500 == 499)?,
+            None => cursor = Some(replay.start_episode(&frame)?),
+        }
+        if k % 500 == 499 {
+            cursor = None;
+        }
+    }
+    let u16_bytes = ReplayBuffer::new(ReplayConfig { capacity: 6_000, quant: Quant::U16, ..ReplayConfig::default() })?
+        .bytes_per_transition();
+    let naive_bytes = 2 * 4 * frame_len * 8;
+    let mut update_ms = |precision: Precision| -> anyhow::Result<(f64, f64)> {
+        let mut sac = Sac::new(SacConfig { precision, threads: 2, cuda: false, ..SacConfig::default() })?;
+        let reps = (iters / 400).clamp(3, 8);
+        let (mut total, mut only) = (Vec::new(), Vec::new());
+        for _ in 0..reps + 1 {
+            let t0 = Instant::now();
+            let batch = replay.sample(256, &mut rng, sac.device)?;
+            let t1 = Instant::now();
+            sac.update(&batch)?;
+            total.push(t0.elapsed().as_secs_f64() * 1e3);
+            only.push(t1.elapsed().as_secs_f64() * 1e3);
+        }
+        // The first update warms libtorch's kernels up; it is not counted.
+        let (mut total, mut only) = (total.split_off(1), only.split_off(1));
+        total.sort_by(f64::total_cmp);
+        only.sort_by(f64::total_cmp);
+        Ok((total[total.len() / 2], only[only.len() / 2]))
+    };
+    let (f32_ms, f32_only) = update_ms(Precision::F32)?;
+    let (bf16_ms, bf16_only) = update_ms(Precision::Bf16)?;
+    let sac = Sac::new(SacConfig { threads: 1, cuda: false, ..SacConfig::default() })?;
+    tch::set_num_threads(1);
+    let weights = common::agent::weights::PolicyWeights::from_params(&sac.cfg.net, &sac.actor, 1);
+    let mut policy = common::agent::policy::Policy::from_weights(&weights, "bench")?;
+    let stack: Vec<f32> = (0..4 * frame_len).map(|_| rng.gen()).collect();
+    let mut err = None;
+    let (actor_ms, _, _) = time_ms(iters.min(500), || {
+        if let Err(e) = policy.action(&stack) {
+            err = Some(e);
+        }
+    });
+    if let Some(e) = err {
+        return Err(e.into());
+    }
+    Ok(json!({
+        "replay_bytes_per_transition": replay.bytes_per_transition(),
+        "replay_bytes_per_transition_u16": u16_bytes,
+        "replay_bytes_per_transition_naive_f64": naive_bytes,
+        "sac_update_ms": f32_ms,
+        "sac_update_only_ms": f32_only,
+        "sac_update_bf16_ms": bf16_ms,
+        "sac_update_bf16_only_ms": bf16_only,
+        "sac_threads": 2,
+        "actor_forward_ms": actor_ms,
     }))
 }
 

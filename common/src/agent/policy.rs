@@ -1,0 +1,89 @@
+//! A loaded actor as an exposure controller: deterministic action `tanh(mean)` on the stacked
+//! frames, `e' = e * 2^(2a)` within the bounds.
+
+use super::nets::{actor_forward, NetConfig, Params};
+use super::weights::PolicyWeights;
+use crate::control::{Controller, Observation};
+use crate::{Error, Exposure, ExposureBounds, Result};
+use std::path::Path;
+use tch::{Device, Kind, Tensor};
+
+pub struct Policy {
+    pub net: NetConfig,
+    pub version: u64,
+    params: Params,
+    pub bounds: ExposureBounds,
+    name: String,
+    input: Tensor,
+}
+
+impl Policy {
+    pub fn from_weights(w: &PolicyWeights, name: &str) -> Result<Self> {
+        let shapes = w.net.actor_shapes()?;
+        let tensors = w.to_tensors(Device::Cpu);
+        let params = Params { names: shapes.into_iter().map(|(n, _)| n).collect(), tensors };
+        let n = w.net.input as i64;
+        Ok(Policy {
+            net: w.net.clone(),
+            version: w.version,
+            params,
+            bounds: ExposureBounds::default(),
+            name: name.to_string(),
+            input: Tensor::zeros([1, w.net.frames as i64, n, n], (Kind::Float, Device::Cpu)),
+        })
+    }
+
+    pub fn load(path: &Path) -> Result<Self> {
+        let w = PolicyWeights::read(path, None)?;
+        Self::from_weights(&w, &format!("policy:{}", path.display()))
+    }
+
+    /// The deterministic action for one stack (`frames * input^2` values, oldest frame first).
+    pub fn action(&mut self, stack: &[f32]) -> Result<f32> {
+        let per = self.net.frames * self.net.input * self.net.input;
+        if stack.len() != per {
+            return Err(Error::invalid(
+                "stack",
+                format!(
+                    "{} values; this policy takes {} frames of {}x{}",
+                    stack.len(),
+                    self.net.frames,
+                    self.net.input,
+                    self.net.input
+                ),
+            ));
+        }
+        tch::no_grad(|| {
+            self.input.copy_(&Tensor::from_slice(stack).view(self.input.size().as_slice()));
+            let (m, _) = actor_forward(&self.params, &self.input, Kind::Float);
+            Ok(m.tanh().double_value(&[0, 0]) as f32)
+        })
+    }
+
+    /// Actions for `n` stacks at once.
+    pub fn actions(&self, stacks: &[f32], n: usize) -> Result<Vec<f32>> {
+        let c = &self.net;
+        let per = c.frames * c.input * c.input;
+        if stacks.len() != n * per || n == 0 {
+            return Err(Error::invalid("stacks", format!("{} values for {n} stacks of {per}", stacks.len())));
+        }
+        let s = Tensor::from_slice(stacks).view([n as i64, c.frames as i64, c.input as i64, c.input as i64]);
+        let a = tch::no_grad(|| actor_forward(&self.params, &s, Kind::Float).0.tanh());
+        let mut out = vec![0f32; n];
+        a.copy_data(&mut out, n);
+        Ok(out)
+    }
+}
+
+impl Controller for Policy {
+    fn name(&self) -> String {
+        self.name.clone()
+    }
+    fn next_exposure(&mut self, obs: &Observation, e: Exposure) -> Exposure {
+        match self.action(obs.stack) {
+            Ok(a) => self.bounds.step(e, a as f64),
+            // A stack of the wrong size was refused when the controller was built; keep exposure.
+            Err(_) => e,
+        }
+    }
+}

@@ -1,0 +1,302 @@
+//! The replay buffer: every frame stored once, stacks rebuilt at sample time.
+//!
+//! Frames live in a ring with one link per frame to the previous frame of the same episode (an
+//! episode's first frame links to itself). A transition names the newest frame of `s'` and of
+//! `s`; a stack is the newest frame and the three before it along the links, the episode's first
+//! frame repeated where the episode is younger than the stack (exactly what the environment's
+//! state holds). Episodes from many actors may interleave freely.
+//!
+//! Frames are quantised to 8 bits (`Quant::U8`, the default) or 16 bits (`Quant::U16`); see
+//! ARCHITECTURE.md for the measured effect on learning.
+
+use super::sac::Batch;
+use crate::{Error, Result};
+use rand::Rng;
+use rand_chacha::ChaCha8Rng;
+use serde::{Deserialize, Serialize};
+use tch::{Device, Tensor};
+
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum Quant {
+    U8,
+    U16,
+}
+
+#[derive(Clone, Debug, Serialize, Deserialize)]
+pub struct ReplayConfig {
+    /// Transitions kept (the paper: 50 000).
+    pub capacity: usize,
+    /// Frame side, pixels, and frames per stack.
+    pub side: usize,
+    pub frames: usize,
+    pub quant: Quant,
+}
+
+impl Default for ReplayConfig {
+    fn default() -> Self {
+        ReplayConfig { capacity: 50_000, side: 84, frames: 4, quant: Quant::U8 }
+    }
+}
+
+#[derive(Clone, Copy, Debug, PartialEq, Serialize, Deserialize)]
+struct Transition {
+    /// Global ids of the newest frame of s and of s'.
+    s: u64,
+    s2: u64,
+    action: f32,
+    reward: f32,
+    done: bool,
+}
+
+/// Where an episode stands in the buffer: the id of its newest frame.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
+pub struct Cursor(u64);
+
+#[derive(Serialize, Deserialize)]
+pub struct ReplayBuffer {
+    cfg: ReplayConfig,
+    frame_len: usize,
+    frame_cap: usize,
+    /// Frame pixels, `frame_cap` slots of `frame_len` values (u8 or u16 in a u16 store).
+    pix8: Vec<u8>,
+    pix16: Vec<u16>,
+    /// Per slot: global id of the previous frame in the episode (itself at an episode start).
+    prev: Vec<u64>,
+    /// Global id of the next frame to be written.
+    next_id: u64,
+    trans: std::collections::VecDeque<Transition>,
+    inserted: u64,
+    /// Transitions whose frames were overwritten before they left the transition ring.
+    pub evicted_stale: u64,
+}
+
+impl ReplayBuffer {
+    pub fn new(cfg: ReplayConfig) -> Result<Self> {
+        if cfg.capacity == 0 || cfg.side == 0 || cfg.frames == 0 {
+            return Err(Error::invalid("replay", "capacity, side and frames must be positive"));
+        }
+        let frame_len = cfg.side * cfg.side;
+        // One frame per transition, plus one start frame per episode and the stack's history;
+        // 1/64 spare covers episodes down to 64 steps before transitions must go early.
+        let frame_cap = cfg.capacity + cfg.capacity / 64 + cfg.frames + 2;
+        let (pix8, pix16) = match cfg.quant {
+            Quant::U8 => (vec![0u8; frame_cap * frame_len], Vec::new()),
+            Quant::U16 => (Vec::new(), vec![0u16; frame_cap * frame_len]),
+        };
+        Ok(ReplayBuffer {
+            frame_len,
+            frame_cap,
+            pix8,
+            pix16,
+            prev: vec![0; frame_cap],
+            next_id: 0,
+            trans: std::collections::VecDeque::with_capacity(cfg.capacity),
+            inserted: 0,
+            evicted_stale: 0,
+            cfg,
+        })
+    }
+
+    pub fn config(&self) -> &ReplayConfig {
+        &self.cfg
+    }
+    pub fn len(&self) -> usize {
+        self.trans.len()
+    }
+    pub fn is_empty(&self) -> bool {
+        self.trans.is_empty()
+    }
+    /// Transitions inserted since creation.
+    pub fn inserted(&self) -> u64 {
+        self.inserted
+    }
+
+    /// Bytes held per stored transition at full capacity (pixels, links and records).
+    pub fn bytes_per_transition(&self) -> f64 {
+        let pix = self.pix8.len() + 2 * self.pix16.len();
+        let links = self.prev.len() * std::mem::size_of::<u64>();
+        let recs = self.cfg.capacity * std::mem::size_of::<Transition>();
+        (pix + links + recs) as f64 / self.cfg.capacity as f64
+    }
+
+    fn oldest_id(&self) -> u64 {
+        self.next_id.saturating_sub(self.frame_cap as u64)
+    }
+
+    fn write_frame(&mut self, frame: &[f32], prev: Option<u64>) -> Result<u64> {
+        if frame.len() != self.frame_len {
+            return Err(Error::invalid("frame", format!("{} values, expected {}", frame.len(), self.frame_len)));
+        }
+        if let Some(bad) = frame.iter().find(|v| !v.is_finite()) {
+            return Err(Error::invalid("frame", format!("non-finite value {bad}")));
+        }
+        let id = self.next_id;
+        let slot = (id % self.frame_cap as u64) as usize;
+        let r = slot * self.frame_len..(slot + 1) * self.frame_len;
+        match self.cfg.quant {
+            Quant::U8 => {
+                for (d, &v) in self.pix8[r].iter_mut().zip(frame) {
+                    *d = (v.clamp(0.0, 1.0) * 255.0 + 0.5) as u8;
+                }
+            }
+            Quant::U16 => {
+                for (d, &v) in self.pix16[r].iter_mut().zip(frame) {
+                    *d = (v.clamp(0.0, 1.0) * 65535.0 + 0.5) as u16;
+                }
+            }
+        }
+        self.prev[slot] = prev.unwrap_or(id);
+        self.next_id += 1;
+        // Transitions whose frames just left the ring go too.
+        let oldest = self.oldest_id();
+        while let Some(t) = self.trans.front() {
+            if self.stack_ids(t.s).iter().any(|&i| i < oldest) {
+                self.trans.pop_front();
+                self.evicted_stale += 1;
+            } else {
+                break;
+            }
+        }
+        Ok(id)
+    }
+
+    /// Starts an episode with its first observed frame (the environment's reset frame).
+    pub fn start_episode(&mut self, frame: &[f32]) -> Result<Cursor> {
+        Ok(Cursor(self.write_frame(frame, None)?))
+    }
+
+    /// Stores the transition from the episode's newest frame to `next_frame`.
+    pub fn push(
+        &mut self,
+        cursor: &mut Cursor,
+        next_frame: &[f32],
+        action: f32,
+        reward: f32,
+        done: bool,
+    ) -> Result<()> {
+        if !(action.is_finite() && reward.is_finite()) {
+            return Err(Error::invalid("transition", format!("non-finite action {action} or reward {reward}")));
+        }
+        if cursor.0 < self.oldest_id() || cursor.0 >= self.next_id {
+            return Err(Error::invalid("transition", "the episode's previous frame is no longer in the buffer"));
+        }
+        let id = self.write_frame(next_frame, Some(cursor.0))?;
+        if self.trans.len() == self.cfg.capacity {
+            self.trans.pop_front();
+        }
+        self.trans.push_back(Transition { s: cursor.0, s2: id, action, reward, done });
+        self.inserted += 1;
+        cursor.0 = id;
+        Ok(())
+    }
+
+    /// Ids of the stack ending at frame `newest`, oldest first.
+    fn stack_ids(&self, newest: u64) -> Vec<u64> {
+        let mut ids = vec![newest; self.cfg.frames];
+        let mut cur = newest;
+        for k in (0..self.cfg.frames - 1).rev() {
+            if cur >= self.oldest_id() && cur < self.next_id {
+                cur = self.prev[(cur % self.frame_cap as u64) as usize];
+            }
+            ids[k] = cur;
+        }
+        ids
+    }
+
+    fn decode_stack(&self, newest: u64, out: &mut [f32]) {
+        for (k, id) in self.stack_ids(newest).into_iter().enumerate() {
+            let slot = (id % self.frame_cap as u64) as usize;
+            let r = slot * self.frame_len..(slot + 1) * self.frame_len;
+            let dst = &mut out[k * self.frame_len..(k + 1) * self.frame_len];
+            match self.cfg.quant {
+                Quant::U8 => {
+                    for (d, &v) in dst.iter_mut().zip(&self.pix8[r]) {
+                        *d = v as f32 * (1.0 / 255.0);
+                    }
+                }
+                Quant::U16 => {
+                    for (d, &v) in dst.iter_mut().zip(&self.pix16[r]) {
+                        *d = v as f32 * (1.0 / 65535.0);
+                    }
+                }
+            }
+        }
+    }
+
+    /// Transition `i` (0 = oldest kept): `(s, a, r, s', done)` with stacks decoded to [0, 1].
+    pub fn get(&self, i: usize) -> (Vec<f32>, f32, f32, Vec<f32>, bool) {
+        let t = self.trans[i];
+        let n = self.cfg.frames * self.frame_len;
+        let (mut s, mut s2) = (vec![0f32; n], vec![0f32; n]);
+        self.decode_stack(t.s, &mut s);
+        self.decode_stack(t.s2, &mut s2);
+        (s, t.action, t.reward, s2, t.done)
+    }
+
+    /// A uniform minibatch of `n` transitions as tensors on `device`.
+    pub fn sample(&self, n: usize, rng: &mut ChaCha8Rng, device: Device) -> Result<Batch> {
+        if self.trans.is_empty() {
+            return Err(Error::invalid("replay", "sampling from an empty buffer"));
+        }
+        let per = self.cfg.frames * self.frame_len;
+        let (mut s, mut s2) = (vec![0f32; n * per], vec![0f32; n * per]);
+        let (mut a, mut r, mut d) = (Vec::with_capacity(n), Vec::with_capacity(n), Vec::with_capacity(n));
+        for k in 0..n {
+            let t = self.trans[rng.gen_range(0..self.trans.len())];
+            self.decode_stack(t.s, &mut s[k * per..(k + 1) * per]);
+            self.decode_stack(t.s2, &mut s2[k * per..(k + 1) * per]);
+            a.push(t.action);
+            r.push(t.reward);
+            d.push(if t.done { 1f32 } else { 0.0 });
+        }
+        let shape = [n as i64, self.cfg.frames as i64, self.cfg.side as i64, self.cfg.side as i64];
+        let col = |v: &[f32]| Tensor::from_slice(v).view([n as i64, 1]).to_device(device);
+        Ok(Batch {
+            s: Tensor::from_slice(&s).view(shape).to_device(device),
+            a: col(&a),
+            r: col(&r),
+            s2: Tensor::from_slice(&s2).view(shape).to_device(device),
+            done: col(&d),
+        })
+    }
+}
+
+/// Holds the ratio of sampled transitions to inserted ones (the paper: 256 samples per 50
+/// inserted, 5.12) whatever the speed of the producers, after a warm-up of inserted transitions.
+#[derive(Clone, Debug, Serialize, Deserialize)]
+pub struct Limiter {
+    /// Samples per inserted transition.
+    pub ratio: f64,
+    /// Transitions inserted before the first update.
+    pub warmup: u64,
+    pub batch: usize,
+    /// Samples drawn so far (updates x batch).
+    pub sampled: u64,
+}
+
+impl Limiter {
+    pub fn paper(batch: usize) -> Self {
+        Limiter { ratio: 256.0 / 50.0, warmup: 5_000, batch, sampled: 0 }
+    }
+
+    /// Whether an update may run now, given the transitions inserted so far.
+    pub fn can_update(&self, inserted: u64) -> bool {
+        // The first update comes at the end of the warm-up; then samples follow inserts.
+        inserted >= self.warmup && self.sampled as f64 <= self.ratio * (inserted - self.warmup) as f64
+    }
+
+    pub fn record_update(&mut self) {
+        self.sampled += self.batch as u64;
+    }
+
+    /// The ratio achieved so far, over transitions inserted after the warm-up.
+    pub fn achieved(&self, inserted: u64) -> f64 {
+        let after = inserted.saturating_sub(self.warmup);
+        if after == 0 {
+            0.0
+        } else {
+            self.sampled as f64 / after as f64
+        }
+    }
+}

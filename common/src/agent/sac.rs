@@ -1,0 +1,257 @@
+//! Soft actor-critic (Haarnoja et al.) as the paper trains it: twin Q with target networks,
+//! adaptive temperature, Adam everywhere, one gradient step per call.
+//!
+//! Order within an update is the reference's (critic step, then the actor against the updated
+//! critic, then alpha, then the soft target update), so the maths is the same. What is not done
+//! again: no float64 anywhere, the target is computed without a graph, and the critic's
+//! parameters are frozen while the actor loss backpropagates, so no critic gradients are formed
+//! only to be thrown away.
+
+use super::adam::Adam;
+use super::nets::{actor_forward, channels_last, critic_forward, squash, NetConfig, Params};
+use crate::{Error, Result};
+use rand::{Rng, SeedableRng};
+use rand_chacha::ChaCha8Rng;
+use serde::{Deserialize, Serialize};
+use tch::{Device, Kind, Tensor};
+
+/// Arithmetic of forward and backward passes. Master weights and optimiser state stay float32.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum Precision {
+    F32,
+    /// Weights and activations cast to bfloat16 for the convolutions and matrix products (what
+    /// PyTorch's CPU autocast does); losses in float32.
+    Bf16,
+}
+
+impl Precision {
+    pub fn kind(self) -> Kind {
+        match self {
+            Precision::F32 => Kind::Float,
+            Precision::Bf16 => Kind::BFloat16,
+        }
+    }
+    pub fn parse(s: &str) -> Result<Self> {
+        match s {
+            "f32" | "float32" => Ok(Precision::F32),
+            "bf16" | "bfloat16" => Ok(Precision::Bf16),
+            _ => Err(Error::invalid("precision", format!("`{s}`: expected f32 or bf16"))),
+        }
+    }
+}
+
+/// SAC hyper-parameters; defaults are the paper's.
+#[derive(Clone, Debug, Serialize, Deserialize)]
+pub struct SacConfig {
+    pub net: NetConfig,
+    /// Adam learning rate of actor and critics.
+    pub lr: f64,
+    /// Adam learning rate of log alpha.
+    pub alpha_lr: f64,
+    pub log_alpha_init: f64,
+    /// Target entropy of the adaptive temperature (minus the action dimension).
+    pub target_entropy: f64,
+    /// Discount per step.
+    pub gamma: f64,
+    /// Soft target update rate per update.
+    pub tau: f64,
+    /// Transitions per update.
+    pub batch: usize,
+    pub precision: Precision,
+    /// Intra-op threads for libtorch on CPU.
+    pub threads: usize,
+    /// Use CUDA when available.
+    pub cuda: bool,
+    /// Seeds initial weights and the policy noise.
+    pub seed: u64,
+}
+
+impl Default for SacConfig {
+    fn default() -> Self {
+        SacConfig {
+            net: NetConfig::default(),
+            lr: 1e-4,
+            alpha_lr: 1e-4,
+            log_alpha_init: -1.0,
+            target_entropy: -1.0,
+            gamma: 0.99,
+            tau: 0.005,
+            batch: 256,
+            precision: Precision::F32,
+            threads: 2,
+            cuda: true,
+            seed: 0,
+        }
+    }
+}
+
+/// A sampled minibatch on the agent's device: states `[B, frames, n, n]` in [0, 1], actions,
+/// rewards and done flags `[B, 1]`.
+pub struct Batch {
+    pub s: Tensor,
+    pub a: Tensor,
+    pub r: Tensor,
+    pub s2: Tensor,
+    pub done: Tensor,
+}
+
+#[derive(Clone, Copy, Debug, Default, Serialize)]
+pub struct UpdateStats {
+    pub critic_loss: f64,
+    pub actor_loss: f64,
+    pub alpha_loss: f64,
+    pub alpha: f64,
+    pub q_mean: f64,
+    pub entropy: f64,
+}
+
+pub struct Sac {
+    pub cfg: SacConfig,
+    pub device: Device,
+    pub actor: Params,
+    pub critic: Params,
+    pub target: Params,
+    pub log_alpha: Tensor,
+    pub opt_actor: Adam,
+    pub opt_critic: Adam,
+    pub opt_alpha: Adam,
+    /// Policy noise for the updates (its state is checkpointed).
+    pub rng: ChaCha8Rng,
+    pub updates: u64,
+}
+
+/// Standard normal samples from `rng` (Box-Muller), as a `[n, 1]` tensor.
+pub fn gaussian(rng: &mut ChaCha8Rng, n: usize, device: Device) -> Tensor {
+    let v: Vec<f32> = (0..n)
+        .map(|_| {
+            let u1: f64 = rng.gen::<f64>().max(1e-12);
+            let u2: f64 = rng.gen();
+            ((-2.0 * u1.ln()).sqrt() * (std::f64::consts::TAU * u2).cos()) as f32
+        })
+        .collect();
+    Tensor::from_slice(&v).view([n as i64, 1]).to_device(device)
+}
+
+impl Sac {
+    pub fn new(cfg: SacConfig) -> Result<Self> {
+        cfg.net.validate()?;
+        if cfg.batch == 0 || !(0.0..=1.0).contains(&cfg.tau) || !(0.0..=1.0).contains(&cfg.gamma) {
+            return Err(Error::invalid("sac", "batch must be positive, tau and gamma in [0, 1]"));
+        }
+        if cfg.threads > 0 {
+            tch::set_num_threads(cfg.threads as i32);
+        }
+        let device = if cfg.cuda { Device::cuda_if_available() } else { Device::Cpu };
+        let mut rng = ChaCha8Rng::seed_from_u64(cfg.seed);
+        let actor = Params::init(&cfg.net.actor_shapes()?, &mut rng, device);
+        let critic = Params::init(&cfg.net.critic_shapes()?, &mut rng, device);
+        let target = critic.copy(false);
+        let log_alpha = Tensor::from_slice(&[cfg.log_alpha_init as f32]).to_device(device).set_requires_grad(true);
+        let opt_actor = Adam::new(&actor.tensors, cfg.lr);
+        let opt_critic = Adam::new(&critic.tensors, cfg.lr);
+        let opt_alpha = Adam::new(std::slice::from_ref(&log_alpha), cfg.alpha_lr);
+        Ok(Sac { cfg, device, actor, critic, target, log_alpha, opt_actor, opt_critic, opt_alpha, rng, updates: 0 })
+    }
+
+    pub fn alpha(&self) -> f64 {
+        self.log_alpha.double_value(&[0]).exp()
+    }
+
+    /// One gradient step on `b`.
+    pub fn update(&mut self, b: &Batch) -> Result<UpdateStats> {
+        let kind = self.cfg.precision.kind();
+        let n = b.s.size()[0] as usize;
+        // Inputs converted once (layout and precision) for the five encoder passes below.
+        let prep = |t: &Tensor| {
+            let t = if t.size()[0] >= 16 { channels_last(t) } else { t.shallow_clone() };
+            if kind == Kind::Float {
+                t
+            } else {
+                t.to_kind(kind)
+            }
+        };
+        let (s, s2) = (prep(&b.s), prep(&b.s2));
+        let alpha = self.alpha();
+        let (gamma, tau) = (self.cfg.gamma, self.cfg.tau);
+
+        // Target: r + gamma (1 - done) (min Q'(s', a') - alpha log pi(a'|s')), no graph.
+        let noise_next = gaussian(&mut self.rng, n, self.device);
+        let target_q = tch::no_grad(|| {
+            let (m, ls) = actor_forward(&self.actor, &s2, kind);
+            let (a2, logp2) = squash(&m, &ls, &noise_next);
+            let (q1, q2) = critic_forward(&self.target, &s2, &a2, kind);
+            &b.r + (1.0 - &b.done) * gamma * (q1.minimum(&q2) - logp2 * alpha)
+        });
+
+        let (q1, q2) = critic_forward(&self.critic, &s, &b.a, kind);
+        let critic_loss = q1.mse_loss(&target_q, tch::Reduction::Mean) + q2.mse_loss(&target_q, tch::Reduction::Mean);
+        self.critic.zero_grad();
+        critic_loss.backward();
+        self.opt_critic.step(&mut self.critic.tensors);
+
+        // Actor against the updated critic, whose parameters take no gradient here.
+        let noise = gaussian(&mut self.rng, n, self.device);
+        self.critic.set_requires_grad(false);
+        let (m, ls) = actor_forward(&self.actor, &s, kind);
+        let (a, logp) = squash(&m, &ls, &noise);
+        let (pq1, pq2) = critic_forward(&self.critic, &s, &a, kind);
+        let q = pq1.minimum(&pq2);
+        let actor_loss = (&logp * alpha - &q).mean(Kind::Float);
+        self.actor.zero_grad();
+        actor_loss.backward();
+        self.critic.set_requires_grad(true);
+        self.opt_actor.step(&mut self.actor.tensors);
+
+        let logp_d = logp.detach();
+        let alpha_loss = -(self.log_alpha.exp() * (&logp_d + self.cfg.target_entropy)).mean(Kind::Float);
+        self.log_alpha.zero_grad();
+        alpha_loss.backward();
+        self.opt_alpha.step(std::slice::from_mut(&mut self.log_alpha));
+
+        tch::no_grad(|| {
+            for (t, p) in self.target.tensors.iter_mut().zip(&self.critic.tensors) {
+                let _ = t.g_mul_scalar_(1.0 - tau).g_add_(&(p * tau));
+            }
+        });
+        self.updates += 1;
+        let stats = UpdateStats {
+            critic_loss: critic_loss.double_value(&[]),
+            actor_loss: actor_loss.double_value(&[]),
+            alpha_loss: alpha_loss.double_value(&[]),
+            alpha: self.alpha(),
+            q_mean: q.mean(Kind::Float).double_value(&[]),
+            entropy: -logp_d.mean(Kind::Float).double_value(&[]),
+        };
+        if !(stats.critic_loss.is_finite() && stats.actor_loss.is_finite()) {
+            return Err(Error::invalid(
+                "sac update",
+                format!("non-finite loss after update {}: {stats:?}", self.updates),
+            ));
+        }
+        Ok(stats)
+    }
+
+    /// Actions for a batch of states (`n` stacks, row-major `[n, frames, side, side]`):
+    /// deterministic (`tanh(mean)`) or sampled with noise from `rng`.
+    pub fn act(&self, states: &[f32], n: usize, rng: Option<&mut ChaCha8Rng>) -> Result<Vec<f32>> {
+        let c = &self.cfg.net;
+        let per = c.frames * c.input * c.input;
+        if states.len() != n * per {
+            return Err(Error::invalid("states", format!("{} values for {n} stacks of {per}", states.len())));
+        }
+        let s = Tensor::from_slice(states)
+            .view([n as i64, c.frames as i64, c.input as i64, c.input as i64])
+            .to_device(self.device);
+        let a = tch::no_grad(|| {
+            let (m, ls) = actor_forward(&self.actor, &s, Kind::Float);
+            match rng {
+                Some(rng) => squash(&m, &ls, &gaussian(rng, n, self.device)).0,
+                None => m.tanh(),
+            }
+        });
+        let mut out = vec![0f32; n];
+        a.to_device(Device::Cpu).to_kind(Kind::Float).copy_data(&mut out, n);
+        Ok(out)
+    }
+}

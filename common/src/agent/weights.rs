@@ -1,0 +1,170 @@
+//! Policy weights as safetensors: the actor's tensors under the reference's names, float32,
+//! with metadata `format = expo-actor`, `version`, `net` (the architecture as JSON) and
+//! `checksum` (FNV-1a over the tensor bytes in name order). The same bytes travel on the wire and
+//! sit in `.safetensors` files. Loading checks every name, shape, dtype and value, and says what
+//! is wrong; a file without metadata (e.g. converted from the reference's PyTorch `state_dict`)
+//! loads with the architecture read off its shapes.
+
+use super::nets::{NetConfig, Params};
+use crate::{Error, Result};
+use safetensors::tensor::{Dtype, SafeTensors, TensorView};
+use std::collections::HashMap;
+use std::path::Path;
+use tch::{Device, Kind, Tensor};
+
+pub const FORMAT: &str = "expo-actor";
+
+/// A validated actor: architecture, version, tensors in `NetConfig::actor_shapes` order.
+pub struct PolicyWeights {
+    pub net: NetConfig,
+    pub version: u64,
+    pub checksum: u64,
+    pub tensors: Vec<(String, Vec<i64>, Vec<f32>)>,
+}
+
+fn fnv1a(h: &mut u64, bytes: &[u8]) {
+    for &b in bytes {
+        *h ^= b as u64;
+        *h = h.wrapping_mul(0x100_0000_01b3);
+    }
+}
+
+fn checksum(tensors: &[(String, Vec<i64>, Vec<f32>)]) -> u64 {
+    let mut h = 0xcbf2_9ce4_8422_2325u64;
+    for (name, _, data) in tensors {
+        fnv1a(&mut h, name.as_bytes());
+        for v in data {
+            fnv1a(&mut h, &v.to_le_bytes());
+        }
+    }
+    h
+}
+
+fn tensor_data(t: &Tensor) -> Vec<f32> {
+    let t = t.detach().to_device(Device::Cpu).to_kind(Kind::Float).contiguous();
+    let n = t.numel();
+    let mut v = vec![0f32; n];
+    t.copy_data(&mut v, n);
+    v
+}
+
+impl PolicyWeights {
+    pub fn from_params(net: &NetConfig, actor: &Params, version: u64) -> Self {
+        let tensors: Vec<_> =
+            actor.names.iter().zip(&actor.tensors).map(|(n, t)| (n.clone(), t.size(), tensor_data(t))).collect();
+        PolicyWeights { net: net.clone(), version, checksum: checksum(&tensors), tensors }
+    }
+
+    pub fn to_bytes(&self) -> Result<Vec<u8>> {
+        let raw: Vec<(String, Vec<usize>, Vec<u8>)> = self
+            .tensors
+            .iter()
+            .map(|(n, s, d)| {
+                (n.clone(), s.iter().map(|&x| x as usize).collect(), d.iter().flat_map(|v| v.to_le_bytes()).collect())
+            })
+            .collect();
+        let views: Vec<(String, TensorView)> = raw
+            .iter()
+            .map(|(n, s, b)| TensorView::new(Dtype::F32, s.clone(), b).map(|v| (n.clone(), v)))
+            .collect::<std::result::Result<_, _>>()
+            .map_err(|e| Error::Weights { origin: "<encode>".into(), msg: e.to_string() })?;
+        let mut meta = HashMap::new();
+        meta.insert("format".to_string(), FORMAT.to_string());
+        meta.insert("version".to_string(), self.version.to_string());
+        meta.insert("checksum".to_string(), format!("{:016x}", self.checksum));
+        meta.insert("net".to_string(), serde_json::to_string(&self.net).expect("NetConfig serialises"));
+        safetensors::tensor::serialize(views, &Some(meta))
+            .map_err(|e| Error::Weights { origin: "<encode>".into(), msg: e.to_string() })
+    }
+
+    /// Parses and validates `bytes`; `origin` names them in errors; `expected`, when given, is
+    /// the architecture the caller runs (a mismatch is an error, not a silent reshape).
+    pub fn from_bytes(bytes: &[u8], origin: &str, expected: Option<&NetConfig>) -> Result<Self> {
+        let err = |msg: String| Error::Weights { origin: origin.to_string(), msg };
+        let st = SafeTensors::deserialize(bytes).map_err(|e| err(format!("not a safetensors file: {e:?}")))?;
+        let (_, header) = SafeTensors::read_metadata(bytes).map_err(|e| err(format!("bad header: {e:?}")))?;
+        let meta = header.metadata().clone().unwrap_or_default();
+        if let Some(f) = meta.get("format") {
+            if f != FORMAT {
+                return Err(err(format!("format `{f}`, expected `{FORMAT}`")));
+            }
+        }
+        let version = match meta.get("version") {
+            Some(v) => v.parse::<u64>().map_err(|_| err(format!("metadata version `{v}` is not a number")))?,
+            None => 0,
+        };
+        let net = match meta.get("net") {
+            Some(j) => serde_json::from_str::<NetConfig>(j).map_err(|e| err(format!("metadata net: {e}")))?,
+            None => infer_net(&st).map_err(|m| err(m))?,
+        };
+        if let Some(exp) = expected {
+            if exp != &net {
+                return Err(err(format!("architecture {net:?} does not match the expected {exp:?}")));
+            }
+        }
+        let shapes = net.actor_shapes().map_err(|e| err(e.to_string()))?;
+        let mut tensors = Vec::with_capacity(shapes.len());
+        for (name, shape) in &shapes {
+            let view = st.tensor(name).map_err(|_| err(format!("missing tensor `{name}`")))?;
+            if view.dtype() != Dtype::F32 {
+                return Err(err(format!("`{name}` is {:?}, expected F32", view.dtype())));
+            }
+            let got: Vec<i64> = view.shape().iter().map(|&x| x as i64).collect();
+            if &got != shape {
+                return Err(err(format!("`{name}` has shape {got:?}, expected {shape:?}")));
+            }
+            let data: Vec<f32> =
+                view.data().chunks_exact(4).map(|c| f32::from_le_bytes([c[0], c[1], c[2], c[3]])).collect();
+            if let Some((i, v)) = data.iter().enumerate().find(|(_, v)| !v.is_finite()) {
+                return Err(err(format!("`{name}` holds a non-finite value ({v}) at element {i}")));
+            }
+            tensors.push((name.clone(), shape.clone(), data));
+        }
+        let known: std::collections::HashSet<&str> = shapes.iter().map(|(n, _)| n.as_str()).collect();
+        if let Some(extra) = st.names().into_iter().find(|n| !known.contains(n.as_str())) {
+            return Err(err(format!("unexpected tensor `{extra}` (not an actor parameter)")));
+        }
+        let sum = checksum(&tensors);
+        if let Some(c) = meta.get("checksum") {
+            if *c != format!("{sum:016x}") {
+                return Err(err(format!("checksum {c} does not match the tensors ({sum:016x})")));
+            }
+        }
+        Ok(PolicyWeights { net, version, checksum: sum, tensors })
+    }
+
+    pub fn read(path: &Path, expected: Option<&NetConfig>) -> Result<Self> {
+        let bytes = std::fs::read(path).map_err(|e| Error::io(path, e))?;
+        Self::from_bytes(&bytes, &path.display().to_string(), expected)
+    }
+
+    /// Writes atomically (temporary file, then rename).
+    pub fn write(&self, path: &Path) -> Result<()> {
+        crate::agent::checkpoint::write_atomic(path, &self.to_bytes()?)
+    }
+
+    /// Tensors in parameter order, on `device`.
+    pub fn to_tensors(&self, device: Device) -> Vec<Tensor> {
+        self.tensors.iter().map(|(_, s, d)| Tensor::from_slice(d).view(s.as_slice()).to_device(device)).collect()
+    }
+}
+
+/// The architecture of a metadata-less actor file, from its tensor shapes.
+fn infer_net(st: &SafeTensors) -> std::result::Result<NetConfig, String> {
+    let shape = |n: &str| st.tensor(n).map(|t| t.shape().to_vec()).map_err(|_| format!("missing tensor `{n}`"));
+    let c1 = shape("cnn.conv1.weight")?;
+    let c2 = shape("cnn.conv2.weight")?;
+    let c3 = shape("cnn.conv3.weight")?;
+    let l1 = shape("l1.weight")?;
+    if c1.len() != 4 || c2.len() != 4 || c3.len() != 4 || l1.len() != 2 {
+        return Err("convolution weights must be 4-D and l1.weight 2-D".into());
+    }
+    let per_channel = l1[1] / c3[0].max(1);
+    let side3 = (per_channel as f64).sqrt().round() as usize;
+    if side3 * side3 * c3[0] != l1[1] {
+        return Err(format!("l1.weight takes {} inputs, not conv3's {} channels times a square", l1[1], c3[0]));
+    }
+    // Invert the three valid convolutions (8/4, 4/2, 3/1) to the smallest input that fits.
+    let input = ((side3 + 2 - 1) * 2 + 4 - 1) * 4 + 8;
+    Ok(NetConfig { input, frames: c1[1], channels: [c1[0], c2[0], c3[0]], hidden: l1[0] })
+}
