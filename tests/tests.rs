@@ -3,6 +3,8 @@
 /// Temp dirs, the shared real data, small sequences written on the fly.
 mod fixture;
 
+/// The SAC agent: replay buffer, weights, checkpoints, policy tools.
+mod agent;
 /// Malformed input of every kind gives an error naming the file and line or field.
 mod bad_input;
 /// The `expo` commands end to end.
@@ -17,5 +19,7 @@ mod dataset;
 mod env;
 /// The evaluation harness, its outputs, and our relative pose error against evo's.
 mod eval;
+/// Learning, not just running: a small policy trained on CPU beats random and untrained ones.
+mod learning;
 /// Exposure synthesis against the formula, seed choice, response files.
 mod photometric;

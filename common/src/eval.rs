@@ -37,6 +37,8 @@ pub struct EvalConfig {
     pub vo: bool,
     /// Frames (by index in the run) to keep as 8-bit thumbnails for image strips.
     pub keep_frames: Vec<usize>,
+    /// Side of the stacked network input the controller sees (a policy's input size).
+    pub state_size: usize,
 }
 
 impl Default for EvalConfig {
@@ -48,6 +50,7 @@ impl Default for EvalConfig {
             allocation: Allocation::default(),
             vo: true,
             keep_frames: Vec::new(),
+            state_size: 84,
         }
     }
 }
@@ -223,6 +226,7 @@ pub fn evaluate(data: &Arc<SequenceData>, controller: &mut dyn Controller, cfg: 
         episode_len: usize::MAX,
         augment: Augment::none(),
         reward: RewardConfig::with_kind(cfg.reward),
+        state_size: cfg.state_size,
         ..EnvConfig::default()
     };
     let mut env = Env::new(data.clone(), env_cfg, 0)?;

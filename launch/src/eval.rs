@@ -109,14 +109,14 @@ fn load(seq: &Path, crf: Option<&str>) -> anyhow::Result<Arc<SequenceData>> {
     Ok(Arc::new(SequenceData::load(seq, (256, 192), resp).with_context(|| format!("loading {}", seq.display()))?))
 }
 
-/// A controller from its command-line name.
-pub fn controller(spec: &str, data: &SequenceData) -> anyhow::Result<Box<dyn Controller>> {
+/// A controller from its command-line name, with the side of the stacked input it takes.
+pub fn controller(spec: &str, data: &SequenceData) -> anyhow::Result<(Box<dyn Controller>, usize)> {
     if let Some(file) = spec.strip_prefix("policy:") {
-        anyhow::bail!(
-            "controller `policy:{file}`: learned policies need the SAC agent, which this build does not have yet"
-        );
+        let p = common::agent::policy::Policy::load(Path::new(file)).with_context(|| format!("controller `{spec}`"))?;
+        let side = p.net.input;
+        return Ok((Box::new(p), side));
     }
-    Ok(common::control::classical(spec, &data.response)?)
+    Ok((common::control::classical(spec, &data.response)?, 84))
 }
 
 fn human(s: &Summary) -> String {
@@ -196,9 +196,10 @@ pub fn eval_one(a: &EvalArgs) -> anyhow::Result<EvalRun> {
         a.controller.as_ref().context("--controller")?,
         a.out.as_ref().context("--out")?,
     );
-    let cfg = config(a.speed, &a.reward)?;
+    let mut cfg = config(a.speed, &a.reward)?;
     let data = load(seq, a.crf.as_deref())?;
-    let mut c = controller(spec, &data)?;
+    let (mut c, side) = controller(spec, &data)?;
+    cfg.state_size = side;
     let run = evaluate(&data, c.as_mut(), &cfg).with_context(|| format!("evaluating {spec} on {}", seq.display()))?;
     write_run(&run, out)?;
     Ok(run)
@@ -219,7 +220,8 @@ pub fn compare(a: &CompareArgs) -> anyhow::Result<String> {
     let mut cfg = config(a.speed, &a.reward)?;
     cfg.keep_frames = (0..k).map(|i| i * (frames - 1) / (k.max(2) - 1).max(1)).collect();
     let mut runs = Vec::new();
-    for (spec, c) in a.controllers.iter().zip(controllers.iter_mut()) {
+    for (spec, (c, side)) in a.controllers.iter().zip(controllers.iter_mut()) {
+        cfg.state_size = *side;
         let run = evaluate(&data, c.as_mut(), &cfg).with_context(|| format!("evaluating {spec}"))?;
         write_run(&run, &a.out.join(spec.replace([':', '/'], "_")))?;
         runs.push(run);

@@ -5,8 +5,11 @@ pub mod bench;
 pub mod crf;
 pub mod dataset;
 pub mod eval;
+pub mod npy;
 pub mod plot;
+pub mod policy;
 pub mod sim;
+pub mod train;
 
 use clap::{Parser, Subcommand};
 
@@ -30,6 +33,11 @@ pub enum Command {
     Sim(sim::SimCmd),
     /// Run exposure controllers over a sequence and measure them.
     Eval(eval::EvalCmd),
+    /// Train a policy (today: `--local`, environment and learner in one process).
+    Train(train::TrainArgs),
+    /// Policy files: act on recorded stacks, export from checkpoints, inspect.
+    #[command(subcommand)]
+    Policy(policy::PolicyCmd),
     /// Benchmarks of the hot paths, as one JSON object of named figures.
     Bench(bench::BenchArgs),
 }
@@ -40,6 +48,8 @@ pub fn run(cli: Cli) -> anyhow::Result<()> {
         Command::Crf(c) => crf::run(c),
         Command::Sim(c) => sim::run(c),
         Command::Eval(c) => eval::run(c),
+        Command::Train(a) => train::run(a),
+        Command::Policy(c) => policy::run(c),
         Command::Bench(a) => bench::run(a),
     }
 }

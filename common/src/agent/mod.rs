@@ -15,6 +15,7 @@ pub mod nets;
 pub mod policy;
 pub mod replay;
 pub mod sac;
+pub mod trainer;
 pub mod weights;
 
 pub use nets::NetConfig;

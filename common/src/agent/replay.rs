@@ -44,9 +44,13 @@ struct Transition {
     /// Global ids of the newest frame of s and of s'.
     s: u64,
     s2: u64,
+    /// Oldest frame id its stacks use.
+    min_ref: u64,
     action: f32,
     reward: f32,
     done: bool,
+    /// Its frames were overwritten (possible when episodes interleave unevenly); never sampled.
+    dead: bool,
 }
 
 /// Where an episode stands in the buffer: the id of its newest frame.
@@ -66,6 +70,11 @@ pub struct ReplayBuffer {
     /// Global id of the next frame to be written.
     next_id: u64,
     trans: std::collections::VecDeque<Transition>,
+    /// Sequence number of `trans[0]`.
+    front_seq: u64,
+    /// Transitions by the oldest frame they use, to retire them when that frame is overwritten.
+    by_min_ref: std::collections::BinaryHeap<std::cmp::Reverse<(u64, u64)>>,
+    alive: usize,
     inserted: u64,
     /// Transitions whose frames were overwritten before they left the transition ring.
     pub evicted_stale: u64,
@@ -92,6 +101,9 @@ impl ReplayBuffer {
             prev: vec![0; frame_cap],
             next_id: 0,
             trans: std::collections::VecDeque::with_capacity(cfg.capacity),
+            front_seq: 0,
+            by_min_ref: std::collections::BinaryHeap::new(),
+            alive: 0,
             inserted: 0,
             evicted_stale: 0,
             cfg,
@@ -101,11 +113,16 @@ impl ReplayBuffer {
     pub fn config(&self) -> &ReplayConfig {
         &self.cfg
     }
+    /// Transitions that can be sampled.
     pub fn len(&self) -> usize {
-        self.trans.len()
+        self.alive
     }
     pub fn is_empty(&self) -> bool {
-        self.trans.is_empty()
+        self.alive == 0
+    }
+    /// Slots in the transition ring, including retired ones not yet at its front.
+    pub fn slots(&self) -> usize {
+        self.trans.len()
     }
     /// Transitions inserted since creation.
     pub fn inserted(&self) -> u64 {
@@ -116,7 +133,7 @@ impl ReplayBuffer {
     pub fn bytes_per_transition(&self) -> f64 {
         let pix = self.pix8.len() + 2 * self.pix16.len();
         let links = self.prev.len() * std::mem::size_of::<u64>();
-        let recs = self.cfg.capacity * std::mem::size_of::<Transition>();
+        let recs = self.cfg.capacity * (std::mem::size_of::<Transition>() + std::mem::size_of::<(u64, u64)>());
         (pix + links + recs) as f64 / self.cfg.capacity as f64
     }
 
@@ -148,15 +165,25 @@ impl ReplayBuffer {
         }
         self.prev[slot] = prev.unwrap_or(id);
         self.next_id += 1;
-        // Transitions whose frames just left the ring go too.
+        // Transitions using the frame just overwritten are retired, wherever they are.
         let oldest = self.oldest_id();
-        while let Some(t) = self.trans.front() {
-            if self.stack_ids(t.s).iter().any(|&i| i < oldest) {
-                self.trans.pop_front();
-                self.evicted_stale += 1;
-            } else {
+        while let Some(&std::cmp::Reverse((min_ref, seq))) = self.by_min_ref.peek() {
+            if min_ref >= oldest {
                 break;
             }
+            self.by_min_ref.pop();
+            if seq >= self.front_seq {
+                let t = &mut self.trans[(seq - self.front_seq) as usize];
+                if !t.dead {
+                    t.dead = true;
+                    self.alive -= 1;
+                    self.evicted_stale += 1;
+                }
+            }
+        }
+        while self.trans.front().is_some_and(|t| t.dead) {
+            self.trans.pop_front();
+            self.front_seq += 1;
         }
         Ok(id)
     }
@@ -183,9 +210,18 @@ impl ReplayBuffer {
         }
         let id = self.write_frame(next_frame, Some(cursor.0))?;
         if self.trans.len() == self.cfg.capacity {
-            self.trans.pop_front();
+            if let Some(t) = self.trans.pop_front() {
+                self.front_seq += 1;
+                if !t.dead {
+                    self.alive -= 1;
+                }
+            }
         }
-        self.trans.push_back(Transition { s: cursor.0, s2: id, action, reward, done });
+        let min_ref = self.stack_ids(cursor.0)[0];
+        let seq = self.front_seq + self.trans.len() as u64;
+        self.trans.push_back(Transition { s: cursor.0, s2: id, min_ref, action, reward, done, dead: false });
+        self.by_min_ref.push(std::cmp::Reverse((min_ref, seq)));
+        self.alive += 1;
         self.inserted += 1;
         cursor.0 = id;
         Ok(())
@@ -224,26 +260,36 @@ impl ReplayBuffer {
         }
     }
 
-    /// Transition `i` (0 = oldest kept): `(s, a, r, s', done)` with stacks decoded to [0, 1].
-    pub fn get(&self, i: usize) -> (Vec<f32>, f32, f32, Vec<f32>, bool) {
-        let t = self.trans[i];
+    /// Slot `i` of the transition ring (0 = oldest): `(s, a, r, s', done)` with stacks decoded
+    /// to [0, 1], or `None` when that transition was retired.
+    pub fn get(&self, i: usize) -> Option<(Vec<f32>, f32, f32, Vec<f32>, bool)> {
+        let t = *self.trans.get(i)?;
+        if t.dead {
+            return None;
+        }
         let n = self.cfg.frames * self.frame_len;
         let (mut s, mut s2) = (vec![0f32; n], vec![0f32; n]);
         self.decode_stack(t.s, &mut s);
         self.decode_stack(t.s2, &mut s2);
-        (s, t.action, t.reward, s2, t.done)
+        Some((s, t.action, t.reward, s2, t.done))
     }
 
     /// A uniform minibatch of `n` transitions as tensors on `device`.
     pub fn sample(&self, n: usize, rng: &mut ChaCha8Rng, device: Device) -> Result<Batch> {
-        if self.trans.is_empty() {
+        if self.alive == 0 {
             return Err(Error::invalid("replay", "sampling from an empty buffer"));
         }
         let per = self.cfg.frames * self.frame_len;
         let (mut s, mut s2) = (vec![0f32; n * per], vec![0f32; n * per]);
         let (mut a, mut r, mut d) = (Vec::with_capacity(n), Vec::with_capacity(n), Vec::with_capacity(n));
         for k in 0..n {
-            let t = self.trans[rng.gen_range(0..self.trans.len())];
+            // Retired slots are rare (uneven interleaving); draw again on one.
+            let t = loop {
+                let t = self.trans[rng.gen_range(0..self.trans.len())];
+                if !t.dead {
+                    break t;
+                }
+            };
             self.decode_stack(t.s, &mut s[k * per..(k + 1) * per]);
             self.decode_stack(t.s2, &mut s2[k * per..(k + 1) * per]);
             a.push(t.action);

@@ -93,9 +93,12 @@ impl PolicyWeights {
             Some(v) => v.parse::<u64>().map_err(|_| err(format!("metadata version `{v}` is not a number")))?,
             None => 0,
         };
-        let net = match meta.get("net") {
-            Some(j) => serde_json::from_str::<NetConfig>(j).map_err(|e| err(format!("metadata net: {e}")))?,
-            None => infer_net(&st).map_err(|m| err(m))?,
+        let net = match (meta.get("net"), expected) {
+            (Some(j), _) => serde_json::from_str::<NetConfig>(j).map_err(|e| err(format!("metadata net: {e}")))?,
+            // Several input sizes give the same shapes; the caller's architecture decides, and
+            // the shape checks below hold it to the file.
+            (None, Some(exp)) => exp.clone(),
+            (None, None) => infer_net(&st).map_err(err)?,
         };
         if let Some(exp) = expected {
             if exp != &net {

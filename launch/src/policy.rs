@@ -1,0 +1,131 @@
+//! `expo policy act | export | inspect`.
+
+use anyhow::Context;
+use clap::{Args, Subcommand};
+use common::agent::policy::Policy;
+use common::agent::weights::PolicyWeights;
+use std::path::PathBuf;
+
+#[derive(Subcommand, Debug)]
+pub enum PolicyCmd {
+    /// Deterministic actions of a policy for recorded stacks (.npy float32, (4,H,W) or (N,4,H,W)).
+    Act(ActArgs),
+    /// Write a checkpoint's actor as a policy file.
+    Export(ExportArgs),
+    /// Names, shapes, version and parameter count of a policy file.
+    Inspect(InspectArgs),
+}
+
+#[derive(Args, Debug)]
+pub struct ActArgs {
+    #[arg(long)]
+    pub weights: PathBuf,
+    #[arg(long)]
+    pub stack: PathBuf,
+    #[arg(long)]
+    pub json: bool,
+}
+
+#[derive(Args, Debug)]
+pub struct ExportArgs {
+    /// A checkpoint folder (`ckpt-*`) or a folder of checkpoints (its newest is used).
+    #[arg(long)]
+    pub checkpoint: PathBuf,
+    #[arg(long)]
+    pub out: PathBuf,
+}
+
+#[derive(Args, Debug)]
+pub struct InspectArgs {
+    pub file: PathBuf,
+    #[arg(long)]
+    pub json: bool,
+}
+
+pub fn run(cmd: PolicyCmd) -> anyhow::Result<()> {
+    match cmd {
+        PolicyCmd::Act(a) => {
+            let actions = act(&a)?;
+            let ev: Vec<f32> = actions.iter().map(|x| 2.0 * x).collect();
+            if a.json {
+                println!("{}", serde_json::json!({ "action": actions, "ev": ev }));
+            } else {
+                for (i, (x, e)) in actions.iter().zip(&ev).enumerate() {
+                    println!("stack {i}: action {x:+.4}  EV {e:+.4}");
+                }
+            }
+            Ok(())
+        }
+        PolicyCmd::Export(a) => {
+            let w = export(&a)?;
+            println!("{}: policy version {} ({} tensors)", a.out.display(), w.version, w.tensors.len());
+            Ok(())
+        }
+        PolicyCmd::Inspect(a) => {
+            let v = inspect(&a.file)?;
+            if a.json {
+                println!("{}", serde_json::to_string_pretty(&v)?);
+            } else {
+                println!(
+                    "{}: version {}, {} parameters, net {}",
+                    a.file.display(),
+                    v["version"],
+                    v["parameters"],
+                    v["net"]
+                );
+                for t in v["tensors"].as_array().into_iter().flatten() {
+                    println!("  {:<24} {}", t["name"].as_str().unwrap_or(""), t["shape"]);
+                }
+            }
+            Ok(())
+        }
+    }
+}
+
+pub fn act(a: &ActArgs) -> anyhow::Result<Vec<f32>> {
+    tch::set_num_threads(1);
+    let mut p = Policy::load(&a.weights)?;
+    let (shape, data) = crate::npy::read_f32(&a.stack)?;
+    let (f, n) = (p.net.frames, p.net.input);
+    let stacks = match shape.as_slice() {
+        [c, h, w] if (*c, *h, *w) == (f, n, n) => 1,
+        [b, c, h, w] if (*c, *h, *w) == (f, n, n) => *b,
+        _ => anyhow::bail!(
+            "{}: shape {shape:?}; this policy takes ({f}, {n}, {n}) or (N, {f}, {n}, {n})",
+            a.stack.display()
+        ),
+    };
+    if let Some(bad) = data.iter().find(|v| !v.is_finite()) {
+        anyhow::bail!("{}: non-finite value {bad} in the stack", a.stack.display());
+    }
+    if stacks == 1 {
+        Ok(vec![p.action(&data)?])
+    } else {
+        Ok(p.actions(&data, stacks)?)
+    }
+}
+
+pub fn export(a: &ExportArgs) -> anyhow::Result<PolicyWeights> {
+    let ck = if a.checkpoint.join("state.json").is_file() {
+        common::agent::checkpoint::load(&a.checkpoint)?
+    } else {
+        common::agent::checkpoint::load_latest(&a.checkpoint)?
+            .with_context(|| format!("{}: no checkpoint (no LATEST, no state.json)", a.checkpoint.display()))?
+    };
+    let w = PolicyWeights::from_params(&ck.sac.cfg.net, &ck.sac.actor, ck.version);
+    w.write(&a.out)?;
+    Ok(w)
+}
+
+pub fn inspect(file: &std::path::Path) -> anyhow::Result<serde_json::Value> {
+    let w = PolicyWeights::read(file, None)?;
+    let params: usize = w.tensors.iter().map(|(_, _, d)| d.len()).sum();
+    let tensors: Vec<_> = w.tensors.iter().map(|(n, s, _)| serde_json::json!({ "name": n, "shape": s })).collect();
+    Ok(serde_json::json!({
+        "version": w.version,
+        "parameters": params,
+        "checksum": format!("{:016x}", w.checksum),
+        "net": w.net,
+        "tensors": tensors,
+    }))
+}

@@ -1,0 +1,220 @@
+//! `expo train --local`: environment and learner in one process, with a progress bar, CSVs of
+//! episode returns and losses, a PNG training curve, checkpoints and the final policy.
+
+use crate::plot::{line_chart, Series};
+use anyhow::Context;
+use clap::Args;
+use common::agent::replay::Quant;
+use common::agent::trainer::{TrainConfig, Trainer};
+use common::agent::Precision;
+use common::env::SequenceData;
+use common::reward::{RewardConfig, RewardKind};
+use std::fmt::Write as _;
+use std::path::{Path, PathBuf};
+use std::sync::Arc;
+
+#[derive(Args, Debug, Clone)]
+pub struct TrainArgs {
+    /// Run environment and learner in this process (the distributed trainer comes with
+    /// `--launch`).
+    #[arg(long)]
+    pub local: bool,
+    /// Training sequence(s); episodes pick one at random.
+    #[arg(long, required = true)]
+    pub seq: Vec<PathBuf>,
+    /// A TOML file of `TrainConfig` (see `expo train --print-config`); flags below override it.
+    #[arg(long)]
+    pub config: Option<PathBuf>,
+    /// Print the effective configuration as TOML and exit.
+    #[arg(long)]
+    pub print_config: bool,
+    /// stat | feat | pose
+    #[arg(long)]
+    pub reward: Option<String>,
+    /// Updates to run.
+    #[arg(long)]
+    pub updates: Option<u64>,
+    /// Random transitions before the first update.
+    #[arg(long)]
+    pub warmup: Option<u64>,
+    #[arg(long)]
+    pub batch: Option<usize>,
+    /// Network input side (pixels); the environment renders at this size.
+    #[arg(long)]
+    pub input: Option<usize>,
+    /// Hidden width of the fully connected layers.
+    #[arg(long)]
+    pub hidden: Option<usize>,
+    /// Convolution channels, e.g. 32,64,64.
+    #[arg(long, value_delimiter = ',')]
+    pub channels: Option<Vec<usize>>,
+    #[arg(long)]
+    pub lr: Option<f64>,
+    /// f32 | bf16
+    #[arg(long)]
+    pub precision: Option<String>,
+    /// libtorch threads.
+    #[arg(long)]
+    pub threads: Option<usize>,
+    #[arg(long)]
+    pub episode_len: Option<usize>,
+    #[arg(long)]
+    pub seed: Option<u64>,
+    /// u8 | u16 frames in the replay buffer.
+    #[arg(long)]
+    pub replay_quant: Option<String>,
+    #[arg(long)]
+    pub replay_capacity: Option<usize>,
+    /// Output folder: returns.csv, losses.csv, training.png, policy.safetensors, checkpoints/.
+    #[arg(long, default_value = "out/train")]
+    pub out: PathBuf,
+    /// Continue from the newest checkpoint in OUT/checkpoints when there is one.
+    #[arg(long)]
+    pub resume: bool,
+}
+
+/// The configuration after the file and the flags.
+pub fn config(a: &TrainArgs) -> anyhow::Result<TrainConfig> {
+    let mut c = match &a.config {
+        Some(p) => {
+            let text = std::fs::read_to_string(p).with_context(|| format!("reading {}", p.display()))?;
+            toml::from_str::<TrainConfig>(&text)
+                .with_context(|| format!("{}: not a valid training configuration", p.display()))?
+        }
+        None => TrainConfig::default(),
+    };
+    if let Some(r) = &a.reward {
+        c.env.reward = RewardConfig { kind: RewardKind::parse(r)?, ..c.env.reward.clone() };
+    }
+    macro_rules! set {
+        ($field:expr, $v:expr) => {
+            if let Some(v) = $v {
+                $field = v;
+            }
+        };
+    }
+    set!(c.updates, a.updates);
+    set!(c.warmup, a.warmup);
+    set!(c.sac.batch, a.batch);
+    set!(c.sac.net.hidden, a.hidden);
+    set!(c.sac.lr, a.lr);
+    set!(c.sac.threads, a.threads);
+    set!(c.env.episode_len, a.episode_len);
+    set!(c.seed, a.seed);
+    set!(c.replay.capacity, a.replay_capacity);
+    if let Some(ch) = &a.channels {
+        let ch: [usize; 3] =
+            ch.as_slice().try_into().map_err(|_| anyhow::anyhow!("--channels takes three numbers, e.g. 32,64,64"))?;
+        c.sac.net.channels = ch;
+    }
+    if let Some(n) = a.input {
+        c.sac.net.input = n;
+    }
+    if let Some(p) = &a.precision {
+        c.sac.precision = Precision::parse(p)?;
+    }
+    if let Some(q) = &a.replay_quant {
+        c.replay.quant = match q.as_str() {
+            "u8" => Quant::U8,
+            "u16" => Quant::U16,
+            _ => anyhow::bail!("--replay-quant `{q}`: expected u8 or u16"),
+        };
+    }
+    // The environment renders, and the replay stores, what the network takes.
+    c.env.state_size = c.sac.net.input;
+    c.env.frame_stack = c.sac.net.frames;
+    c.replay.side = c.sac.net.input;
+    c.replay.frames = c.sac.net.frames;
+    c.validate()?;
+    Ok(c)
+}
+
+pub fn run(a: TrainArgs) -> anyhow::Result<()> {
+    if !a.local {
+        anyhow::bail!("expo train needs --local (one process); the distributed trainer is not available yet");
+    }
+    let cfg = config(&a)?;
+    if a.print_config {
+        print!("{}", toml::to_string_pretty(&cfg)?);
+        return Ok(());
+    }
+    let summary = train(&a, cfg)?;
+    println!("{summary}");
+    Ok(())
+}
+
+/// Trains and writes all outputs; returns a one-line summary.
+pub fn train(a: &TrainArgs, cfg: TrainConfig) -> anyhow::Result<String> {
+    let data: Vec<Arc<SequenceData>> = a
+        .seq
+        .iter()
+        .map(|s| {
+            SequenceData::load(s, (256, 192), None).map(Arc::new).with_context(|| format!("loading {}", s.display()))
+        })
+        .collect::<anyhow::Result<_>>()?;
+    std::fs::create_dir_all(&a.out).with_context(|| format!("creating {}", a.out.display()))?;
+    std::fs::write(a.out.join("config.toml"), toml::to_string_pretty(&cfg)?).context("writing config.toml")?;
+    let ckpt = a.out.join("checkpoints");
+    let mut t = Trainer::new(&data, cfg.clone())?;
+    if a.resume && t.resume(&ckpt)? {
+        tracing::info!("resumed at update {} (step {})", t.sac.updates, t.steps);
+    }
+    let pb = crate::progress(cfg.updates as usize, "training");
+    pb.set_position(t.sac.updates);
+    let mut last_ret = f64::NAN;
+    t.run(Some(&ckpt), &mut |t| {
+        pb.set_position(t.sac.updates);
+        if let Some(e) = t.episode_log.last() {
+            last_ret = e.ret;
+        }
+        pb.set_message(format!("ret {last_ret:.1}"));
+    })?;
+    pb.finish_and_clear();
+    write_outputs(&t, &a.out)?;
+    let w = t.weights();
+    w.write(&a.out.join("policy.safetensors"))?;
+    Ok(format!(
+        "{} updates, {} steps, {} episodes, samples/insert {:.2}; policy {} (version {})",
+        t.sac.updates,
+        t.steps,
+        t.episodes,
+        t.limiter.achieved(t.replay.inserted()),
+        a.out.join("policy.safetensors").display(),
+        w.version
+    ))
+}
+
+fn write_outputs(t: &Trainer, out: &Path) -> anyhow::Result<()> {
+    let mut ret = String::from("episode,steps,updates,length,return,mean_intensity\n");
+    for e in &t.episode_log {
+        let _ =
+            writeln!(ret, "{},{},{},{},{:.6},{:.6}", e.episode, e.steps, e.updates, e.length, e.ret, e.mean_intensity);
+    }
+    std::fs::write(out.join("returns.csv"), ret).context("writing returns.csv")?;
+    let mut loss = String::from("update,critic_loss,actor_loss,alpha_loss,alpha,q_mean,entropy\n");
+    for (u, s) in &t.update_log {
+        let _ = writeln!(
+            loss,
+            "{u},{:.6},{:.6},{:.6},{:.6},{:.6},{:.6}",
+            s.critic_loss, s.actor_loss, s.alpha_loss, s.alpha, s.q_mean, s.entropy
+        );
+    }
+    std::fs::write(out.join("losses.csv"), loss).context("writing losses.csv")?;
+    let per_step = Series {
+        name: "return per step".into(),
+        points: t.episode_log.iter().map(|e| (e.steps as f64, e.ret / e.length.max(1) as f64)).collect(),
+    };
+    let intensity = Series {
+        name: "mean intensity".into(),
+        points: t.episode_log.iter().map(|e| (e.steps as f64, e.mean_intensity)).collect(),
+    };
+    line_chart(
+        &out.join("training.png"),
+        "training episodes",
+        "environment steps",
+        "per-step return / intensity",
+        &[per_step, intensity],
+        false,
+    )?;
+    Ok(())
+}

@@ -1,0 +1,325 @@
+use crate::fixture::{self, expo};
+use common::agent::nets::NetConfig;
+use common::agent::policy::Policy;
+use common::agent::replay::{Limiter, Quant, ReplayBuffer, ReplayConfig};
+use common::agent::weights::PolicyWeights;
+use common::agent::{checkpoint, Sac, SacConfig};
+use rand::{Rng, SeedableRng};
+use rand_chacha::ChaCha8Rng;
+
+fn small_net() -> NetConfig {
+    NetConfig { input: 42, frames: 4, channels: [8, 16, 16], hidden: 32 }
+}
+
+fn small_sac(seed: u64) -> Sac {
+    Sac::new(SacConfig { net: small_net(), batch: 16, threads: 2, cuda: false, seed, ..SacConfig::default() }).unwrap()
+}
+
+fn quantise(v: f32, q: Quant) -> f32 {
+    match q {
+        Quant::U8 => ((v.clamp(0.0, 1.0) * 255.0 + 0.5) as u8) as f32 * (1.0 / 255.0),
+        Quant::U16 => ((v.clamp(0.0, 1.0) * 65535.0 + 0.5) as u16) as f32 * (1.0 / 65535.0),
+    }
+}
+
+/// Several actors' episodes interleaved, through the compact buffer and through a naive buffer
+/// of whole stacks built the way the environment builds its state.
+#[test]
+fn sampled_stacks_equal_a_naive_whole_stack_buffer() {
+    for quant in [Quant::U8, Quant::U16] {
+        let (side, frames, cap) = (6, 4, 40);
+        let len = side * side;
+        let mut buf = ReplayBuffer::new(ReplayConfig { capacity: cap, side, frames, quant }).unwrap();
+        let mut naive: std::collections::VecDeque<(Vec<f32>, f32, f32, Vec<f32>, bool)> = Default::default();
+        let mut rng = ChaCha8Rng::seed_from_u64(7);
+        // Per actor: buffer cursor and its own stack of quantised frames.
+        let mut actors: Vec<Option<(common::agent::replay::Cursor, Vec<f32>)>> = vec![None, None, None];
+        for _ in 0..400 {
+            let k = rng.gen_range(0..actors.len());
+            let frame: Vec<f32> = (0..len).map(|_| rng.gen()).collect();
+            let q: Vec<f32> = frame.iter().map(|&v| quantise(v, quant)).collect();
+            match actors[k].as_mut() {
+                None => {
+                    let c = buf.start_episode(&frame).unwrap();
+                    actors[k] = Some((c, q.repeat(frames)));
+                }
+                Some((cursor, stack)) => {
+                    let s = stack.clone();
+                    stack.drain(..len);
+                    stack.extend_from_slice(&q);
+                    let (a, r, done) = (rng.gen_range(-1.0..1.0), rng.gen(), rng.gen_bool(0.1));
+                    buf.push(cursor, &frame, a, r, done).unwrap();
+                    if naive.len() == cap {
+                        naive.pop_front();
+                    }
+                    naive.push_back((s, a, r, stack.clone(), done));
+                    if done {
+                        actors[k] = None;
+                    }
+                }
+            }
+        }
+        assert!(buf.len() > cap / 2, "{:?}: the buffer keeps transitions ({})", quant, buf.len());
+        // The compact buffer may have dropped a few of the oldest early (their frames left its
+        // ring); what it holds is the newest `len` transitions, equal to the naive ones.
+        let off = naive.len() - buf.slots();
+        let mut checked = 0;
+        for i in 0..buf.slots() {
+            let Some((s, a, r, s2, d)) = buf.get(i) else { continue };
+            checked += 1;
+            let n = &naive[off + i];
+            assert_eq!((a, r, d), (n.1, n.2, n.4), "{quant:?} transition {i}");
+            assert!(s == n.0, "{quant:?} transition {i}: s differs");
+            assert!(s2 == n.3, "{quant:?} transition {i}: s' differs");
+        }
+        assert_eq!(checked, buf.len());
+    }
+}
+
+#[test]
+fn replay_memory_per_transition_is_small() {
+    let u8b = ReplayBuffer::new(ReplayConfig::default()).unwrap().bytes_per_transition();
+    let u16b = ReplayBuffer::new(ReplayConfig { quant: Quant::U16, ..ReplayConfig::default() })
+        .unwrap()
+        .bytes_per_transition();
+    assert!(u8b <= 15_000.0 && u16b <= 15_000.0, "{u8b} / {u16b} bytes per transition");
+    assert!(u8b < 7_300.0, "{u8b}");
+}
+
+#[test]
+fn the_limiter_holds_the_papers_ratio() {
+    let mut l = Limiter::paper(256);
+    assert!(!l.can_update(4_999), "no update during warm-up");
+    let mut inserted = 5_000;
+    for _ in 0..20_000 {
+        inserted += 1;
+        while l.can_update(inserted) {
+            l.record_update();
+        }
+    }
+    let r = l.achieved(inserted);
+    assert!((r - 5.12).abs() < 0.05, "achieved {r} samples per insert");
+}
+
+#[test]
+fn exported_weights_give_identical_actions() {
+    let sac = small_sac(3);
+    let mut rng = ChaCha8Rng::seed_from_u64(1);
+    let n = 5;
+    let per = 4 * 42 * 42;
+    let stacks: Vec<f32> = (0..n * per).map(|_| rng.gen()).collect();
+    let direct = sac.act(&stacks, n, None).unwrap();
+    let w = PolicyWeights::from_params(&sac.cfg.net, &sac.actor, 17);
+    let bytes = w.to_bytes().unwrap();
+    let back = PolicyWeights::from_bytes(&bytes, "wire", Some(&small_net())).unwrap();
+    assert_eq!(back.version, 17);
+    let mut p = Policy::from_weights(&back, "p").unwrap();
+    assert_eq!(p.actions(&stacks, n).unwrap(), direct, "same weights, same actions");
+    // One stack at a time runs other kernels: equal to rounding.
+    for (k, &a) in direct.iter().enumerate() {
+        assert!((p.action(&stacks[k * per..(k + 1) * per]).unwrap() - a).abs() < 1e-5);
+    }
+    // A file without our metadata, as converted from the reference's state_dict, loads too.
+    let d = fixture::tempdir();
+    let bare = d.path().join("bare.safetensors");
+    let raw: Vec<(String, Vec<usize>, Vec<u8>)> = w
+        .tensors
+        .iter()
+        .map(|(n, s, v)| {
+            (n.clone(), s.iter().map(|&x| x as usize).collect(), v.iter().flat_map(|x| x.to_le_bytes()).collect())
+        })
+        .collect();
+    let views: Vec<(String, safetensors::tensor::TensorView)> = raw
+        .iter()
+        .map(|(n, s, b)| {
+            (n.clone(), safetensors::tensor::TensorView::new(safetensors::Dtype::F32, s.clone(), b).unwrap())
+        })
+        .collect();
+    std::fs::write(&bare, safetensors::tensor::serialize(views, &None).unwrap()).unwrap();
+    let inferred = PolicyWeights::read(&bare, Some(&small_net())).unwrap();
+    assert_eq!(inferred.tensors, w.tensors, "a bare file loads against the caller's architecture");
+    let wrong = NetConfig { hidden: 64, ..small_net() };
+    let e = PolicyWeights::read(&bare, Some(&wrong)).err().unwrap().to_string();
+    assert!(e.contains("`l1.weight` has shape [32, 16], expected [64, 16]"), "{e}");
+    // The paper's sizes are inferred the same way.
+    let full = Sac::new(SacConfig { cuda: false, ..SacConfig::default() }).unwrap();
+    let fw = PolicyWeights::from_params(&full.cfg.net, &full.actor, 0);
+    let names: Vec<&str> = fw.tensors.iter().map(|(n, _, _)| n.as_str()).collect();
+    assert_eq!(&names[..2], &["cnn.conv1.weight", "cnn.conv1.bias"]);
+    assert!(
+        names.contains(&"l1.weight") && names.contains(&"mean_layer.bias") && names.contains(&"log_std_layer.weight")
+    );
+    assert_eq!(fw.tensors.iter().find(|t| t.0 == "l1.weight").unwrap().1, vec![512, 3136]);
+    let full_bare = d.path().join("full_bare.safetensors");
+    let raw: Vec<(String, Vec<usize>, Vec<u8>)> = fw
+        .tensors
+        .iter()
+        .map(|(n, s, v)| {
+            (n.clone(), s.iter().map(|&x| x as usize).collect(), v.iter().flat_map(|x| x.to_le_bytes()).collect())
+        })
+        .collect();
+    let views: Vec<(String, safetensors::tensor::TensorView)> = raw
+        .iter()
+        .map(|(n, s, b)| {
+            (n.clone(), safetensors::tensor::TensorView::new(safetensors::Dtype::F32, s.clone(), b).unwrap())
+        })
+        .collect();
+    std::fs::write(&full_bare, safetensors::tensor::serialize(views, &None).unwrap()).unwrap();
+    assert_eq!(
+        PolicyWeights::read(&full_bare, None).unwrap().net,
+        NetConfig::default(),
+        "the paper's actor is recognised by its shapes"
+    );
+}
+
+fn fill(buf: &mut ReplayBuffer, rng: &mut ChaCha8Rng, n: usize) {
+    let len = buf.config().side * buf.config().side;
+    let mut cursor = None;
+    for k in 0..n {
+        let frame: Vec<f32> = (0..len).map(|_| rng.gen()).collect();
+        match cursor.as_mut() {
+            None => cursor = Some(buf.start_episode(&frame).unwrap()),
+            Some(c) => buf.push(c, &frame, rng.gen_range(-1.0..1.0), rng.gen(), k % 37 == 0).unwrap(),
+        }
+        if k % 37 == 0 {
+            cursor = None;
+        }
+    }
+}
+
+/// The actor's parameters as bit patterns (exact comparison).
+fn actor_bytes(sac: &Sac) -> Vec<u32> {
+    PolicyWeights::from_params(&sac.cfg.net, &sac.actor, 0)
+        .tensors
+        .iter()
+        .flat_map(|(_, _, d)| d.iter().map(|v| v.to_bits()))
+        .collect()
+}
+
+#[test]
+fn a_resumed_checkpoint_gives_the_same_next_updates() {
+    let mut rng = ChaCha8Rng::seed_from_u64(5);
+    let mut buf = ReplayBuffer::new(ReplayConfig { capacity: 500, side: 42, ..ReplayConfig::default() }).unwrap();
+    fill(&mut buf, &mut rng, 300);
+    let mut sac = small_sac(9);
+    let mut sample_rng = ChaCha8Rng::seed_from_u64(6);
+    for _ in 0..3 {
+        let b = buf.sample(16, &mut sample_rng, sac.device).unwrap();
+        sac.update(&b).unwrap();
+    }
+    let d = fixture::tempdir();
+    let trainer = serde_json::json!({ "sample_rng": sample_rng });
+    checkpoint::save(d.path(), &sac, 3, &trainer, Some(&buf)).unwrap();
+    // Uninterrupted.
+    let mut stats_a = Vec::new();
+    for _ in 0..3 {
+        let b = buf.sample(16, &mut sample_rng, sac.device).unwrap();
+        stats_a.push(sac.update(&b).unwrap().critic_loss);
+    }
+    // Resumed in a fresh learner.
+    let ck = checkpoint::load_latest(d.path()).unwrap().expect("a checkpoint");
+    let (mut sac2, buf2) = (ck.sac, ck.replay.expect("replay saved"));
+    let mut rng2: ChaCha8Rng = serde_json::from_value(ck.trainer["sample_rng"].clone()).unwrap();
+    assert_eq!((ck.version, sac2.updates), (3, 3));
+    let mut stats_b = Vec::new();
+    for _ in 0..3 {
+        let b = buf2.sample(16, &mut rng2, sac2.device).unwrap();
+        stats_b.push(sac2.update(&b).unwrap().critic_loss);
+    }
+    assert_eq!(stats_a, stats_b, "the same losses, bit for bit");
+    assert!(actor_bytes(&sac) == actor_bytes(&sac2), "the same weights, bit for bit");
+}
+
+#[test]
+fn broken_checkpoints_and_weights_are_refused_and_the_old_state_kept() {
+    let d = fixture::tempdir();
+    let sac = small_sac(1);
+    let dir = checkpoint::save(d.path(), &sac, 1, &serde_json::json!({}), None).unwrap();
+    // Truncated model file.
+    let model = dir.join("model.safetensors");
+    let bytes = std::fs::read(&model).unwrap();
+    std::fs::write(&model, &bytes[..bytes.len() / 2]).unwrap();
+    let e = checkpoint::load_latest(d.path()).err().expect("truncated").to_string();
+    assert!(e.contains("model.safetensors") && e.contains("truncated or corrupt"), "{e}");
+    // The trainer that fails to resume keeps what it had.
+    let seq = fixture::corridor();
+    let data = fixture::data(seq);
+    let mut cfg = common::agent::trainer::TrainConfig::default();
+    cfg.sac = SacConfig { net: small_net(), batch: 16, cuda: false, ..SacConfig::default() };
+    cfg.env.state_size = 42;
+    cfg.replay = ReplayConfig { capacity: 100, side: 42, ..ReplayConfig::default() };
+    let mut t = common::agent::trainer::Trainer::new(&[data], cfg).unwrap();
+    let before = actor_bytes(&t.sac);
+    assert!(t.resume(d.path()).is_err());
+    assert!(actor_bytes(&t.sac) == before, "a failed resume changes nothing");
+
+    // Weights of the wrong architecture, a wrongly shaped tensor, NaN.
+    let w = PolicyWeights::from_params(&sac.cfg.net, &sac.actor, 4);
+    let e = PolicyWeights::from_bytes(&w.to_bytes().unwrap(), "w.safetensors", Some(&NetConfig::default()))
+        .err()
+        .unwrap()
+        .to_string();
+    assert!(e.starts_with("w.safetensors: architecture"), "{e}");
+    let mut bad = PolicyWeights { net: w.net.clone(), version: 4, checksum: 0, tensors: w.tensors.clone() };
+    bad.tensors[6].1 = vec![32, 100];
+    bad.tensors[6].2 = vec![0.1; 3200];
+    let e = PolicyWeights::from_bytes(&bad.to_bytes().unwrap(), "shape.safetensors", None).err().unwrap().to_string();
+    assert!(e.contains("`l1.weight` has shape [32, 100], expected [32, 16]"), "{e}");
+    let mut nan = PolicyWeights { net: w.net.clone(), version: 4, checksum: 0, tensors: w.tensors.clone() };
+    nan.tensors[2].2[5] = f32::NAN;
+    let e = PolicyWeights::from_bytes(&nan.to_bytes().unwrap(), "nan.safetensors", None).err().unwrap().to_string();
+    assert!(e.contains("`cnn.conv2.weight` holds a non-finite value (NaN) at element 5"), "{e}");
+    let mut tampered = w.to_bytes().unwrap();
+    let at = tampered.len() - 3;
+    tampered[at] ^= 0x40;
+    let e = PolicyWeights::from_bytes(&tampered, "tampered", None).err().unwrap().to_string();
+    assert!(e.contains("checksum"), "{e}");
+    let e = PolicyWeights::from_bytes(b"garbage", "garbage", None).err().unwrap().to_string();
+    assert!(e.contains("not a safetensors file"), "{e}");
+    // The eval harness says so too.
+    let p = d.path().join("nan.safetensors");
+    std::fs::write(&p, nan.to_bytes().unwrap()).unwrap();
+    let spec = format!("policy:{}", p.display());
+    let err = expo(&[
+        "eval",
+        "--seq",
+        seq.to_str().unwrap(),
+        "--controller",
+        &spec,
+        "--out",
+        d.path().join("o").to_str().unwrap(),
+    ])
+    .unwrap_err();
+    assert!(format!("{err:#}").contains("non-finite"), "{err:#}");
+}
+
+#[test]
+fn policy_tools_act_export_and_inspect() {
+    let d = fixture::tempdir();
+    let sac = small_sac(2);
+    checkpoint::save(&d.path().join("ck"), &sac, 12, &serde_json::json!({}), None).unwrap();
+    let pol = d.path().join("policy.safetensors");
+    expo(&["policy", "export", "--checkpoint", d.path().join("ck").to_str().unwrap(), "--out", pol.to_str().unwrap()])
+        .unwrap();
+    let info = launch::policy::inspect(&pol).unwrap();
+    assert_eq!(info["version"], 12);
+    assert_eq!(info["parameters"].as_u64().unwrap() as i64, sac.actor.count());
+    assert_eq!(info["tensors"][0]["name"], "cnn.conv1.weight");
+    let mut rng = ChaCha8Rng::seed_from_u64(4);
+    let stacks: Vec<f32> = (0..3 * 4 * 42 * 42).map(|_| rng.gen()).collect();
+    let npy = d.path().join("stacks.npy");
+    launch::npy::write_f32(&npy, &[3, 4, 42, 42], &stacks).unwrap();
+    let args = launch::policy::ActArgs { weights: pol.clone(), stack: npy.clone(), json: true };
+    let acts = launch::policy::act(&args).unwrap();
+    assert_eq!(acts, sac.act(&stacks, 3, None).unwrap());
+    let one = d.path().join("one.npy");
+    launch::npy::write_f32(&one, &[4, 42, 42], &stacks[..4 * 42 * 42]).unwrap();
+    let a1 = launch::policy::act(&launch::policy::ActArgs { weights: pol.clone(), stack: one, json: true }).unwrap();
+    assert_eq!(a1, vec![acts[0]]);
+    let wrong = d.path().join("wrong.npy");
+    launch::npy::write_f32(&wrong, &[4, 84, 84], &vec![0.5; 4 * 84 * 84]).unwrap();
+    let e = launch::policy::act(&launch::policy::ActArgs { weights: pol, stack: wrong, json: true })
+        .unwrap_err()
+        .to_string();
+    assert!(e.contains("shape [4, 84, 84]; this policy takes (4, 42, 42)"), "{e}");
+}

@@ -1,0 +1,78 @@
+use crate::fixture;
+use common::agent::nets::NetConfig;
+use common::agent::policy::Policy;
+use common::agent::replay::ReplayConfig;
+use common::agent::trainer::{TrainConfig, Trainer};
+use common::agent::{Precision, SacConfig};
+use common::control::{Controller, Observation};
+use common::eval::{evaluate, EvalConfig};
+use common::{Exposure, ExposureBounds};
+use rand::{Rng, SeedableRng};
+use rand_chacha::ChaCha8Rng;
+
+/// Uniformly random actions.
+struct RandomActions(ChaCha8Rng);
+
+impl Controller for RandomActions {
+    fn name(&self) -> String {
+        "random".into()
+    }
+    fn next_exposure(&mut self, _: &Observation, e: Exposure) -> Exposure {
+        ExposureBounds::default().step(e, self.0.gen_range(-1.0..1.0))
+    }
+}
+
+/// Fraction of all frames within 0.1 of mid-grey on the held-out sequence.
+fn on_target(c: &mut dyn Controller, data: &std::sync::Arc<common::env::SequenceData>) -> f64 {
+    let cfg = EvalConfig { vo: false, state_size: 42, ..EvalConfig::default() };
+    let run = evaluate(data, c, &cfg).unwrap();
+    run.records.iter().filter(|r| (r.mean_intensity - 0.5).abs() <= 0.1).count() as f64 / run.records.len() as f64
+}
+
+fn learns(precision: Precision) {
+    let train = [fixture::data(fixture::scene("corridor", 200)), fixture::data(fixture::scene("courtyard", 200))];
+    let held_out = fixture::data(fixture::scene("switch", 300));
+    let net = NetConfig { input: 42, frames: 4, channels: [16, 32, 32], hidden: 64 };
+    let mut cfg = TrainConfig {
+        sac: SacConfig {
+            net: net.clone(),
+            batch: 64,
+            lr: 1e-3,
+            precision,
+            threads: 2,
+            cuda: false,
+            ..SacConfig::default()
+        },
+        replay: ReplayConfig { capacity: 20_000, side: 42, ..ReplayConfig::default() },
+        warmup: 1_000,
+        updates: 1_500,
+        seed: 1,
+        ..TrainConfig::default()
+    };
+    cfg.env.state_size = 42;
+    cfg.env.episode_len = 100;
+    let mut t = Trainer::new(&train, cfg).unwrap();
+    let mut untrained = Policy::from_weights(&t.weights(), "untrained").unwrap();
+    t.run(None, &mut |_| {}).unwrap();
+    assert_eq!(t.sac.updates, 1_500);
+    let achieved = t.limiter.achieved(t.replay.inserted());
+    assert!((achieved - 5.12).abs() < 0.1, "samples per insert {achieved}");
+    let mut trained = Policy::from_weights(&t.weights(), "trained").unwrap();
+    let (p_trained, p_untrained) = (on_target(&mut trained, &held_out), on_target(&mut untrained, &held_out));
+    let p_random = on_target(&mut RandomActions(ChaCha8Rng::seed_from_u64(3)), &held_out);
+    eprintln!("{precision:?}: on target {p_trained:.3} trained, {p_random:.3} random, {p_untrained:.3} untrained");
+    assert!(
+        p_trained > p_random + 0.25 && p_trained > p_untrained + 0.25,
+        "{precision:?}: on target {p_trained:.2} trained, {p_random:.2} random, {p_untrained:.2} untrained"
+    );
+}
+
+#[test]
+fn a_small_policy_learns_to_hold_mid_grey_on_a_held_out_sequence() {
+    learns(Precision::F32);
+}
+
+#[test]
+fn bf16_mixed_precision_learns_too() {
+    learns(Precision::Bf16);
+}
