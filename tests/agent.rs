@@ -30,7 +30,7 @@ fn sampled_stacks_equal_a_naive_whole_stack_buffer() {
         let (side, frames, cap) = (6, 4, 40);
         let len = side * side;
         let mut buf = ReplayBuffer::new(ReplayConfig { capacity: cap, side, frames, quant }).unwrap();
-        let mut naive: std::collections::VecDeque<(Vec<f32>, f32, f32, Vec<f32>, bool)> = Default::default();
+        let mut naive: std::collections::VecDeque<common::agent::replay::Decoded> = Default::default();
         let mut rng = ChaCha8Rng::seed_from_u64(7);
         // Per actor: buffer cursor and its own stack of quantised frames.
         let mut actors: Vec<Option<(common::agent::replay::Cursor, Vec<f32>)>> = vec![None, None, None];

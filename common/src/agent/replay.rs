@@ -53,6 +53,9 @@ struct Transition {
     dead: bool,
 }
 
+/// A decoded transition: `(s, action, reward, s', done)`, stacks in [0, 1].
+pub type Decoded = (Vec<f32>, f32, f32, Vec<f32>, bool);
+
 /// Where an episode stands in the buffer: the id of its newest frame.
 #[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
 pub struct Cursor(u64);
@@ -262,7 +265,7 @@ impl ReplayBuffer {
 
     /// Slot `i` of the transition ring (0 = oldest): `(s, a, r, s', done)` with stacks decoded
     /// to [0, 1], or `None` when that transition was retired.
-    pub fn get(&self, i: usize) -> Option<(Vec<f32>, f32, f32, Vec<f32>, bool)> {
+    pub fn get(&self, i: usize) -> Option<Decoded> {
         let t = *self.trans.get(i)?;
         if t.dead {
             return None;

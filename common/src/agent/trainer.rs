@@ -67,7 +67,7 @@ impl TrainConfig {
         if self.replay.side != n.input || self.replay.frames != n.frames {
             return Err(Error::invalid("train", "replay frame size and stack must match the network"));
         }
-        if !(self.samples_per_insert > 0.0) {
+        if self.samples_per_insert.is_nan() || self.samples_per_insert <= 0.0 {
             return Err(Error::invalid("samples_per_insert", "must be positive"));
         }
         n.validate()
@@ -225,7 +225,7 @@ impl Trainer {
                 progress(self);
             }
             if let (Some(dir), false) = (checkpoints, stats.is_empty()) {
-                if self.cfg.checkpoint_every > 0 && self.sac.updates % self.cfg.checkpoint_every == 0 {
+                if self.cfg.checkpoint_every > 0 && self.sac.updates.is_multiple_of(self.cfg.checkpoint_every) {
                     self.checkpoint(dir)?;
                 }
             }
