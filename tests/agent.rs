@@ -244,10 +244,12 @@ fn broken_checkpoints_and_weights_are_refused_and_the_old_state_kept() {
     // The trainer that fails to resume keeps what it had.
     let seq = fixture::corridor();
     let data = fixture::data(seq);
-    let mut cfg = common::agent::trainer::TrainConfig::default();
-    cfg.sac = SacConfig { net: small_net(), batch: 16, cuda: false, ..SacConfig::default() };
+    let mut cfg = common::agent::trainer::TrainConfig {
+        sac: SacConfig { net: small_net(), batch: 16, cuda: false, ..SacConfig::default() },
+        replay: ReplayConfig { capacity: 100, side: 42, ..ReplayConfig::default() },
+        ..Default::default()
+    };
     cfg.env.state_size = 42;
-    cfg.replay = ReplayConfig { capacity: 100, side: 42, ..ReplayConfig::default() };
     let mut t = common::agent::trainer::Trainer::new(&[data], cfg).unwrap();
     let before = actor_bytes(&t.sac);
     assert!(t.resume(d.path()).is_err());
