@@ -119,6 +119,13 @@ fn exported_weights_give_identical_actions() {
     for (k, &a) in direct.iter().enumerate() {
         assert!((p.action(&stacks[k * per..(k + 1) * per]).unwrap() - a).abs() < 1e-5);
     }
+    // The fast one-stack path (int8 first layer) agrees with the exact one to rounding.
+    let exact: Vec<f32> = (0..n).map(|k| p.action(&stacks[k * per..(k + 1) * per]).unwrap()).collect();
+    let mode = p.set_inference(common::agent::policy::Inference::Fast);
+    for (k, e) in exact.iter().enumerate() {
+        let f = p.action(&stacks[k * per..(k + 1) * per]).unwrap();
+        assert!((f - e).abs() < 1e-2, "{mode:?}: {f} vs exact {e}");
+    }
     // A file without our metadata, as converted from the reference's state_dict, loads too.
     let d = fixture::tempdir();
     let bare = d.path().join("bare.safetensors");

@@ -60,6 +60,11 @@ fn learns(precision: Precision) {
     let mut trained = Policy::from_weights(&t.weights(), "trained").unwrap();
     let (p_trained, p_untrained) = (on_target(&mut trained, &held_out), on_target(&mut untrained, &held_out));
     let p_random = on_target(&mut RandomActions(ChaCha8Rng::seed_from_u64(3)), &held_out);
+    // The camera's fast inference path (int8 first layer) holds the target as well.
+    let mut fast = Policy::from_weights(&t.weights(), "trained, fast").unwrap();
+    fast.set_inference(common::agent::policy::Inference::Fast);
+    let p_fast = on_target(&mut fast, &held_out);
+    assert!((p_fast - p_trained).abs() <= 0.05, "fast path on target {p_fast:.3} vs exact {p_trained:.3}");
     eprintln!("{precision:?}: on target {p_trained:.3} trained, {p_random:.3} random, {p_untrained:.3} untrained");
     assert!(
         p_trained > p_random + 0.25 && p_trained > p_untrained + 0.25,

@@ -197,14 +197,28 @@ fn agent_figures(iters: usize) -> anyhow::Result<serde_json::Value> {
     let weights = common::agent::weights::PolicyWeights::from_params(&sac.cfg.net, &sac.actor, 1);
     let mut policy = common::agent::policy::Policy::from_weights(&weights, "bench")?;
     let stack: Vec<f32> = (0..4 * frame_len).map(|_| rng.gen()).collect();
-    let mut err = None;
-    let (actor_ms, _, _) = time_ms(iters.min(500), || {
-        if let Err(e) = policy.action(&stack) {
-            err = Some(e);
-        }
-    });
-    if let Some(e) = err {
-        return Err(e.into());
+    let forward = |policy: &mut common::agent::policy::Policy| -> anyhow::Result<f64> {
+        let mut err = None;
+        let (ms, _, _) = time_ms(iters.min(500), || {
+            if let Err(e) = policy.action(&stack) {
+                err = Some(e);
+            }
+        });
+        err.map_or(Ok(ms), |e| Err(e.into()))
+    };
+    let exact_ms = forward(&mut policy)?;
+    let exact: Vec<f32> = (0..20)
+        .map(|k| {
+            let s: Vec<f32> = stack.iter().map(|v| (v + 0.05 * k as f32).fract()).collect();
+            policy.action(&s)
+        })
+        .collect::<common::Result<_>>()?;
+    let mode = policy.set_inference(common::agent::policy::Inference::Fast);
+    let fast_ms = forward(&mut policy)?;
+    let mut deviation = 0f32;
+    for (k, e) in exact.iter().enumerate() {
+        let s: Vec<f32> = stack.iter().map(|v| (v + 0.05 * k as f32).fract()).collect();
+        deviation = deviation.max((policy.action(&s)? - e).abs());
     }
     Ok(json!({
         "replay_bytes_per_transition": replay.bytes_per_transition(),
@@ -215,7 +229,10 @@ fn agent_figures(iters: usize) -> anyhow::Result<serde_json::Value> {
         "sac_update_bf16_ms": bf16_ms,
         "sac_update_bf16_only_ms": bf16_only,
         "sac_threads": 2,
-        "actor_forward_ms": actor_ms,
+        "actor_forward_ms": fast_ms,
+        "actor_forward_mode": format!("{mode:?}"),
+        "actor_forward_exact_ms": exact_ms,
+        "actor_fast_max_action_deviation": deviation,
     }))
 }
 

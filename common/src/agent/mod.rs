@@ -7,10 +7,12 @@
 //! - `replay`: the compact replay buffer (each frame stored once) and the samples-per-insert limiter;
 //! - `weights`: policy weights as safetensors bytes with a version, validated on load;
 //! - `checkpoint`: whole-learner save and resume, atomic on disk;
-//! - `policy`: a loaded actor as a `Controller`.
+//! - `policy`: a loaded actor as a `Controller`;
+//! - `fast`: the int8 fully connected head for one-stack inference (camera, actors).
 
 pub mod adam;
 pub mod checkpoint;
+pub mod fast;
 pub mod nets;
 pub mod policy;
 pub mod replay;

@@ -1,12 +1,23 @@
 //! A loaded actor as an exposure controller: deterministic action `tanh(mean)` on the stacked
 //! frames, `e' = e * 2^(2a)` within the bounds.
 
-use super::nets::{actor_forward, NetConfig, Params};
+use super::fast::FastHead;
+use super::nets::{actor_features, actor_forward, NetConfig, Params};
 use super::weights::PolicyWeights;
 use crate::control::{Controller, Observation};
 use crate::{Error, Exposure, ExposureBounds, Result};
 use std::path::Path;
 use tch::{Device, Kind, Tensor};
+
+/// How a policy computes one action.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum Inference {
+    /// Float32 throughout, as trained.
+    Exact,
+    /// Convolutions in float32, the first fully connected layer in int8 (see `fast`), on CPUs
+    /// with AVX-512 VNNI; elsewhere the same as `Exact`.
+    Fast,
+}
 
 pub struct Policy {
     pub net: NetConfig,
@@ -15,6 +26,8 @@ pub struct Policy {
     pub bounds: ExposureBounds,
     name: String,
     input: Tensor,
+    fast: Option<FastHead>,
+    features: Vec<f32>,
 }
 
 impl Policy {
@@ -30,7 +43,23 @@ impl Policy {
             bounds: ExposureBounds::default(),
             name: name.to_string(),
             input: Tensor::zeros([1, w.net.frames as i64, n, n], (Kind::Float, Device::Cpu)),
+            fast: None,
+            features: Vec::new(),
         })
+    }
+
+    /// Chooses the one-stack inference path; returns the one in use (`Fast` falls back to
+    /// `Exact` where the CPU lacks AVX-512 VNNI).
+    pub fn set_inference(&mut self, mode: Inference) -> Inference {
+        self.fast = match mode {
+            Inference::Exact => None,
+            Inference::Fast => FastHead::new(&self.params),
+        };
+        if self.fast.is_some() {
+            Inference::Fast
+        } else {
+            Inference::Exact
+        }
     }
 
     pub fn load(path: &Path) -> Result<Self> {
@@ -55,8 +84,19 @@ impl Policy {
         }
         tch::no_grad(|| {
             self.input.copy_(&Tensor::from_slice(stack).view(self.input.size().as_slice()));
-            let (m, _) = actor_forward(&self.params, &self.input, Kind::Float);
-            Ok(m.tanh().double_value(&[0, 0]) as f32)
+            match self.fast.as_mut() {
+                Some(head) => {
+                    let f = actor_features(&self.params, &self.input);
+                    let n = f.numel();
+                    self.features.resize(n, 0.0);
+                    f.copy_data(&mut self.features, n);
+                    Ok(head.mean(&self.features).tanh())
+                }
+                None => {
+                    let (m, _) = actor_forward(&self.params, &self.input, Kind::Float);
+                    Ok(m.tanh().double_value(&[0, 0]) as f32)
+                }
+            }
         })
     }
 
