@@ -131,7 +131,7 @@ impl FastHead {
 unsafe fn quant_layer(l: &Quant, qx: &[u8], sx: f32, out: &mut [f32]) {
     use std::arch::x86_64::*;
     let chunks = l.padded / 64;
-    for r in 0..l.rows {
+    for (r, o) in out.iter_mut().enumerate().take(l.rows) {
         let row = &l.q[r * l.padded..(r + 1) * l.padded];
         // SAFETY: both slices hold `padded` = 64 * chunks bytes.
         let acc = unsafe {
@@ -143,14 +143,14 @@ unsafe fn quant_layer(l: &Quant, qx: &[u8], sx: f32, out: &mut [f32]) {
             }
             _mm512_reduce_add_epi32(acc)
         };
-        out[r] = (acc as f32 * sx * l.scale[r] + l.b[r]).max(0.0);
+        *o = (acc as f32 * sx * l.scale[r] + l.b[r]).max(0.0);
     }
 }
 
 #[cfg(target_arch = "x86_64")]
 #[target_feature(enable = "avx2,fma")]
 unsafe fn dense_layer(l: &Dense, x: &[f32], out: &mut [f32], relu: bool) {
-    for r in 0..l.rows {
+    for (r, o) in out.iter_mut().enumerate().take(l.rows) {
         let row = &l.w[r * l.cols..(r + 1) * l.cols];
         // Eight partial sums let the compiler vectorise the dot product.
         let mut acc = [0f32; 8];
@@ -162,7 +162,7 @@ unsafe fn dense_layer(l: &Dense, x: &[f32], out: &mut [f32], relu: bool) {
         let tail: f32 =
             row.chunks_exact(8).remainder().iter().zip(x.chunks_exact(8).remainder()).map(|(a, b)| a * b).sum();
         let y = acc.iter().sum::<f32>() + tail + l.b[r];
-        out[r] = if relu { y.max(0.0) } else { y };
+        *o = if relu { y.max(0.0) } else { y };
     }
 }
 
