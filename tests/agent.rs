@@ -101,6 +101,25 @@ fn the_limiter_holds_the_papers_ratio() {
     assert!((r - 5.12).abs() < 0.05, "achieved {r} samples per insert");
 }
 
+/// Writes the tensors as plain safetensors, no metadata: what converting the reference's
+/// PyTorch state_dict with the safetensors library gives.
+fn write_bare(path: &std::path::Path, w: &PolicyWeights) {
+    let raw: Vec<(String, Vec<usize>, Vec<u8>)> = w
+        .tensors
+        .iter()
+        .map(|(n, s, v)| {
+            (n.clone(), s.iter().map(|&x| x as usize).collect(), v.iter().flat_map(|x| x.to_le_bytes()).collect())
+        })
+        .collect();
+    let views: Vec<(String, safetensors::tensor::TensorView)> = raw
+        .iter()
+        .map(|(n, s, b)| {
+            (n.clone(), safetensors::tensor::TensorView::new(safetensors::Dtype::F32, s.clone(), b).unwrap())
+        })
+        .collect();
+    std::fs::write(path, safetensors::tensor::serialize(views, &None).unwrap()).unwrap();
+}
+
 #[test]
 fn exported_weights_give_identical_actions() {
     let sac = small_sac(3);
@@ -129,20 +148,7 @@ fn exported_weights_give_identical_actions() {
     // A file without our metadata, as converted from the reference's state_dict, loads too.
     let d = fixture::tempdir();
     let bare = d.path().join("bare.safetensors");
-    let raw: Vec<(String, Vec<usize>, Vec<u8>)> = w
-        .tensors
-        .iter()
-        .map(|(n, s, v)| {
-            (n.clone(), s.iter().map(|&x| x as usize).collect(), v.iter().flat_map(|x| x.to_le_bytes()).collect())
-        })
-        .collect();
-    let views: Vec<(String, safetensors::tensor::TensorView)> = raw
-        .iter()
-        .map(|(n, s, b)| {
-            (n.clone(), safetensors::tensor::TensorView::new(safetensors::Dtype::F32, s.clone(), b).unwrap())
-        })
-        .collect();
-    std::fs::write(&bare, safetensors::tensor::serialize(views, &None).unwrap()).unwrap();
+    write_bare(&bare, &w);
     let inferred = PolicyWeights::read(&bare, Some(&small_net())).unwrap();
     assert_eq!(inferred.tensors, w.tensors, "a bare file loads against the caller's architecture");
     let wrong = NetConfig { hidden: 64, ..small_net() };
@@ -158,20 +164,7 @@ fn exported_weights_give_identical_actions() {
     );
     assert_eq!(fw.tensors.iter().find(|t| t.0 == "l1.weight").unwrap().1, vec![512, 3136]);
     let full_bare = d.path().join("full_bare.safetensors");
-    let raw: Vec<(String, Vec<usize>, Vec<u8>)> = fw
-        .tensors
-        .iter()
-        .map(|(n, s, v)| {
-            (n.clone(), s.iter().map(|&x| x as usize).collect(), v.iter().flat_map(|x| x.to_le_bytes()).collect())
-        })
-        .collect();
-    let views: Vec<(String, safetensors::tensor::TensorView)> = raw
-        .iter()
-        .map(|(n, s, b)| {
-            (n.clone(), safetensors::tensor::TensorView::new(safetensors::Dtype::F32, s.clone(), b).unwrap())
-        })
-        .collect();
-    std::fs::write(&full_bare, safetensors::tensor::serialize(views, &None).unwrap()).unwrap();
+    write_bare(&full_bare, &fw);
     assert_eq!(
         PolicyWeights::read(&full_bare, None).unwrap().net,
         NetConfig::default(),

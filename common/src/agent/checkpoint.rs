@@ -11,17 +11,18 @@
 //! so a process killed mid-write leaves the previous checkpoint as the newest complete one.
 
 use super::adam::Adam;
-use super::nets::Params;
+use super::nets::{tensor_values, Params};
 use super::replay::ReplayBuffer;
 use super::sac::{Sac, SacConfig};
+use super::weights::{f32_values, serialize_f32};
 use crate::{Error, Result};
 use rand_chacha::ChaCha8Rng;
-use safetensors::tensor::{Dtype, SafeTensors, TensorView};
+use safetensors::tensor::{Dtype, SafeTensors};
 use serde::{Deserialize, Serialize};
 use std::collections::HashMap;
 use std::io::Write;
 use std::path::{Path, PathBuf};
-use tch::{Device, Kind, Tensor};
+use tch::Tensor;
 
 /// Checkpoints kept besides the newest.
 const KEEP_PREVIOUS: usize = 1;
@@ -61,14 +62,6 @@ pub struct Checkpoint {
     pub trainer: serde_json::Value,
     pub replay: Option<ReplayBuffer>,
     pub dir: PathBuf,
-}
-
-fn data_of(t: &Tensor) -> (Vec<usize>, Vec<u8>) {
-    let t = t.detach().to_device(Device::Cpu).to_kind(Kind::Float).contiguous();
-    let n = t.numel();
-    let mut v = vec![0f32; n];
-    t.copy_data(&mut v, n);
-    (t.size().iter().map(|&x| x as usize).collect(), v.iter().flat_map(|x| x.to_le_bytes()).collect())
 }
 
 fn add<'a>(out: &mut Vec<(String, &'a Tensor)>, prefix: &str, p: &'a Params) {
@@ -111,20 +104,9 @@ pub fn save(
         std::fs::remove_dir_all(&tmp).map_err(|e| Error::io(&tmp, e))?;
     }
     std::fs::create_dir_all(&tmp).map_err(|e| Error::io(&tmp, e))?;
-    let raw: Vec<(String, Vec<usize>, Vec<u8>)> = named_tensors(sac)
-        .into_iter()
-        .map(|(n, t)| {
-            let (s, b) = data_of(t);
-            (n, s, b)
-        })
-        .collect();
-    let views: Vec<(String, TensorView)> = raw
-        .iter()
-        .map(|(n, s, b)| TensorView::new(Dtype::F32, s.clone(), b).map(|v| (n.clone(), v)))
-        .collect::<std::result::Result<_, _>>()
-        .map_err(|e| Error::Weights { origin: tmp.display().to_string(), msg: e.to_string() })?;
-    let bytes = safetensors::tensor::serialize(views, &None)
-        .map_err(|e| Error::Weights { origin: tmp.display().to_string(), msg: e.to_string() })?;
+    let named: Vec<(String, Vec<i64>, Vec<f32>)> =
+        named_tensors(sac).into_iter().map(|(n, t)| (n, t.size(), tensor_values(t))).collect();
+    let bytes = serialize_f32(&named, None, &tmp.display().to_string())?;
     write_atomic(&tmp.join("model.safetensors"), &bytes)?;
     let state = State {
         sac: sac.cfg.clone(),
@@ -196,8 +178,7 @@ pub fn load(dir: &Path) -> Result<Checkpoint> {
                 msg: format!("`{name}`: {:?} {:?}, expected F32 {want:?}", view.dtype(), view.shape()),
             });
         }
-        let data: Vec<f32> =
-            view.data().chunks_exact(4).map(|c| f32::from_le_bytes([c[0], c[1], c[2], c[3]])).collect();
+        let data = f32_values(&view);
         if data.iter().any(|v| !v.is_finite()) {
             return Err(Error::Weights { origin: origin.clone(), msg: format!("`{name}` holds non-finite values") });
         }

@@ -9,16 +9,8 @@
 //! Linear layers, written out; the actions differ from the exact float32 path by rounding only
 //! (the tests bound it). CPUs without AVX-512 VNNI use the exact path.
 
-use super::nets::Params;
-use tch::{Device, Kind, Tensor};
-
-fn data(t: &Tensor) -> Vec<f32> {
-    let t = t.detach().to_device(Device::Cpu).to_kind(Kind::Float).contiguous();
-    let n = t.numel();
-    let mut v = vec![0f32; n];
-    t.copy_data(&mut v, n);
-    v
-}
+use super::nets::{tensor_values as data, Params};
+use tch::Tensor;
 
 /// A float32 layer `y = W x + b`, rows contiguous.
 struct Dense {

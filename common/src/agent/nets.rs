@@ -100,6 +100,15 @@ fn linear_shapes(v: &mut Vec<(String, Vec<i64>)>, name: &str, fan_in: i64, out: 
     v.push((format!("{name}.bias"), vec![out]));
 }
 
+/// A tensor's values as float32, on the CPU, in row-major order.
+pub fn tensor_values(t: &Tensor) -> Vec<f32> {
+    let t = t.detach().to_device(Device::Cpu).to_kind(Kind::Float).contiguous();
+    let n = t.numel();
+    let mut v = vec![0f32; n];
+    t.copy_data(&mut v, n);
+    v
+}
+
 /// A set of named parameters (leaf tensors that require grad).
 pub struct Params {
     pub names: Vec<String>,

@@ -5,12 +5,12 @@
 //! is wrong; a file without metadata (e.g. converted from the reference's PyTorch `state_dict`)
 //! loads with the architecture read off its shapes.
 
-use super::nets::{NetConfig, Params};
+use super::nets::{tensor_values, NetConfig, Params};
 use crate::{Error, Result};
 use safetensors::tensor::{Dtype, SafeTensors, TensorView};
 use std::collections::HashMap;
 use std::path::Path;
-use tch::{Device, Kind, Tensor};
+use tch::{Device, Tensor};
 
 pub const FORMAT: &str = "expo-actor";
 
@@ -40,41 +40,46 @@ fn checksum(tensors: &[(String, Vec<i64>, Vec<f32>)]) -> u64 {
     h
 }
 
-fn tensor_data(t: &Tensor) -> Vec<f32> {
-    let t = t.detach().to_device(Device::Cpu).to_kind(Kind::Float).contiguous();
-    let n = t.numel();
-    let mut v = vec![0f32; n];
-    t.copy_data(&mut v, n);
-    v
+/// Serialises named float32 tensors (and optional metadata) as safetensors bytes.
+pub(crate) fn serialize_f32(
+    tensors: &[(String, Vec<i64>, Vec<f32>)],
+    meta: Option<HashMap<String, String>>,
+    origin: &str,
+) -> Result<Vec<u8>> {
+    let err = |e: safetensors::SafeTensorError| Error::Weights { origin: origin.to_string(), msg: e.to_string() };
+    let raw: Vec<(&str, Vec<usize>, Vec<u8>)> = tensors
+        .iter()
+        .map(|(n, s, d)| {
+            (n.as_str(), s.iter().map(|&x| x as usize).collect(), d.iter().flat_map(|v| v.to_le_bytes()).collect())
+        })
+        .collect();
+    let views: Vec<(&str, TensorView)> = raw
+        .iter()
+        .map(|(n, s, b)| TensorView::new(Dtype::F32, s.clone(), b).map(|v| (*n, v)))
+        .collect::<std::result::Result<_, _>>()
+        .map_err(err)?;
+    safetensors::tensor::serialize(views, &meta).map_err(err)
+}
+
+/// The values of a float32 safetensors view.
+pub(crate) fn f32_values(view: &TensorView) -> Vec<f32> {
+    view.data().chunks_exact(4).map(|c| f32::from_le_bytes([c[0], c[1], c[2], c[3]])).collect()
 }
 
 impl PolicyWeights {
     pub fn from_params(net: &NetConfig, actor: &Params, version: u64) -> Self {
         let tensors: Vec<_> =
-            actor.names.iter().zip(&actor.tensors).map(|(n, t)| (n.clone(), t.size(), tensor_data(t))).collect();
+            actor.names.iter().zip(&actor.tensors).map(|(n, t)| (n.clone(), t.size(), tensor_values(t))).collect();
         PolicyWeights { net: net.clone(), version, checksum: checksum(&tensors), tensors }
     }
 
     pub fn to_bytes(&self) -> Result<Vec<u8>> {
-        let raw: Vec<(String, Vec<usize>, Vec<u8>)> = self
-            .tensors
-            .iter()
-            .map(|(n, s, d)| {
-                (n.clone(), s.iter().map(|&x| x as usize).collect(), d.iter().flat_map(|v| v.to_le_bytes()).collect())
-            })
-            .collect();
-        let views: Vec<(String, TensorView)> = raw
-            .iter()
-            .map(|(n, s, b)| TensorView::new(Dtype::F32, s.clone(), b).map(|v| (n.clone(), v)))
-            .collect::<std::result::Result<_, _>>()
-            .map_err(|e| Error::Weights { origin: "<encode>".into(), msg: e.to_string() })?;
         let mut meta = HashMap::new();
         meta.insert("format".to_string(), FORMAT.to_string());
         meta.insert("version".to_string(), self.version.to_string());
         meta.insert("checksum".to_string(), format!("{:016x}", self.checksum));
         meta.insert("net".to_string(), serde_json::to_string(&self.net).expect("NetConfig serialises"));
-        safetensors::tensor::serialize(views, &Some(meta))
-            .map_err(|e| Error::Weights { origin: "<encode>".into(), msg: e.to_string() })
+        serialize_f32(&self.tensors, Some(meta), "<encode>")
     }
 
     /// Parses and validates `bytes`; `origin` names them in errors; `expected`, when given, is
@@ -116,8 +121,7 @@ impl PolicyWeights {
             if &got != shape {
                 return Err(err(format!("`{name}` has shape {got:?}, expected {shape:?}")));
             }
-            let data: Vec<f32> =
-                view.data().chunks_exact(4).map(|c| f32::from_le_bytes([c[0], c[1], c[2], c[3]])).collect();
+            let data = f32_values(&view);
             if let Some((i, v)) = data.iter().enumerate().find(|(_, v)| !v.is_finite()) {
                 return Err(err(format!("`{name}` holds a non-finite value ({v}) at element {i}")));
             }
