@@ -325,3 +325,22 @@ fn policy_tools_act_export_and_inspect() {
         .to_string();
     assert!(e.contains("shape [4, 84, 84]; this policy takes (4, 42, 42)"), "{e}");
 }
+
+#[test]
+fn a_checkpoint_interrupted_mid_write_leaves_the_last_good_one() {
+    let d = fixture::tempdir();
+    let sac = small_sac(4);
+    checkpoint::save(d.path(), &sac, 7, &serde_json::json!({ "note": "good" }), None).unwrap();
+    // A writer killed half-way leaves its temporary folder, never a half-written ckpt-*.
+    let stale = d.path().join(".ckpt-0000000099.tmp-4242");
+    std::fs::create_dir_all(&stale).unwrap();
+    std::fs::write(stale.join("model.safetensors"), b"half a file").unwrap();
+    let ck = checkpoint::load_latest(d.path()).unwrap().expect("the good checkpoint");
+    assert_eq!((ck.version, ck.trainer["note"].as_str()), (7, Some("good")));
+    assert!(actor_bytes(&ck.sac) == actor_bytes(&sac));
+    // Saving again replaces the stale folder and moves LATEST on.
+    let mut sac2 = small_sac(4);
+    sac2.updates = 99;
+    checkpoint::save(d.path(), &sac2, 8, &serde_json::json!({}), None).unwrap();
+    assert_eq!(checkpoint::load_latest(d.path()).unwrap().unwrap().version, 8);
+}

@@ -65,3 +65,64 @@ fn check_counts_the_real_sample() {
     assert!(r.problems.is_empty());
     assert!(Sequence::open(&fixture::boreal()).is_ok());
 }
+
+#[test]
+fn train_locally_writes_its_outputs_and_resumes() {
+    let d = fixture::tempdir();
+    let out = d.path().join("train");
+    let seq = fixture::corridor().to_str().unwrap().to_string();
+    let args = |updates: &str| {
+        vec![
+            "train",
+            "--local",
+            "--seq",
+            &seq,
+            "--input",
+            "42",
+            "--channels",
+            "4,8,8",
+            "--hidden",
+            "16",
+            "--batch",
+            "8",
+            "--warmup",
+            "40",
+            "--episode-len",
+            "10",
+            "--replay-capacity",
+            "500",
+            "--updates",
+            updates,
+            "--out",
+            out.to_str().unwrap(),
+        ]
+        .into_iter()
+        .map(String::from)
+        .collect::<Vec<_>>()
+    };
+    let run = |a: Vec<String>| expo(&a.iter().map(String::as_str).collect::<Vec<_>>());
+    run(args("6")).unwrap();
+    for f in ["returns.csv", "losses.csv", "training.png", "policy.safetensors", "config.toml", "checkpoints/LATEST"] {
+        assert!(out.join(f).is_file(), "{f}");
+    }
+    assert_eq!(launch::policy::inspect(&out.join("policy.safetensors")).unwrap()["version"], 6);
+    let losses = std::fs::read_to_string(out.join("losses.csv")).unwrap();
+    assert_eq!(losses.lines().count(), 7, "a header and one row per update");
+    // Resuming continues the update count instead of starting over.
+    let mut again = args("9");
+    again.push("--resume".into());
+    run(again).unwrap();
+    assert_eq!(launch::policy::inspect(&out.join("policy.safetensors")).unwrap()["version"], 9);
+    // The written configuration reads back.
+    let cfg = out.join("config.toml");
+    let mut from_file = args("9");
+    from_file.extend(["--config".to_string(), cfg.to_str().unwrap().to_string(), "--print-config".to_string()]);
+    run(from_file).unwrap();
+    std::fs::write(&cfg, "updates = \"many\"\n").unwrap();
+    let mut bad = args("9");
+    bad.extend(["--config".to_string(), cfg.to_str().unwrap().to_string()]);
+    let e = run(bad).unwrap_err();
+    assert!(format!("{e:#}").contains("config.toml: not a valid training configuration"), "{e:#}");
+    let e = expo(&["train", "--seq", &seq]).unwrap_err();
+    assert!(e.to_string().contains("--local"), "{e}");
+}

@@ -218,3 +218,28 @@ fn the_pose_reward_needs_ground_truth() {
     let e = Env::new(data, cfg, 0).err().expect("no ground truth").to_string();
     assert!(e.contains("groundtruth.txt") && e.contains("needs ground-truth poses"), "{e}");
 }
+
+#[test]
+fn environments_run_side_by_side_on_threads() {
+    let data = fixture::data(fixture::scene("corridor", 60));
+    let rollout = |seed: u64| {
+        let cfg = EnvConfig { reward: RewardConfig::with_kind(RewardKind::Feat), ..EnvConfig::default() };
+        let mut e = Env::new(data.clone(), cfg, seed).unwrap();
+        e.reset().unwrap();
+        (0..30)
+            .map(|k| {
+                let r = e.step(((k as f64) * 0.7).cos()).unwrap();
+                if r.done {
+                    e.reset().unwrap();
+                }
+                r.reward
+            })
+            .collect::<Vec<f64>>()
+    };
+    let sequential: Vec<Vec<f64>> = (0..4).map(rollout).collect();
+    let parallel: Vec<Vec<f64>> = std::thread::scope(|s| {
+        let handles: Vec<_> = (0..4).map(|seed| s.spawn(move || rollout(seed))).collect();
+        handles.into_iter().map(|h| h.join().unwrap()).collect()
+    });
+    assert_eq!(sequential, parallel, "environments share the sequence read-only and nothing else");
+}
