@@ -21,7 +21,12 @@ for scene in corridor tunnel switch courtyard; do
   cp "$out/$scene-2ms/contact_sheet.png" "$out/$scene-rendered-2ms.png"
 done
 "$expo" crf validate --seq "$data/corridor" --json > "$out/crf-validate-corridor.json"
-"$expo" eval compare --seq "$data/switch" --controllers builtin,shim,zhang,fixed:3000 --reward feat --out "$out/compare-switch"
+# A small policy trained on two scenes (about 40 s), then compared on a scene it never saw.
+"$expo" train --local --seq "$data/corridor" --seq "$data/courtyard" --input 42 --channels 16,32,32 --hidden 64 \
+  --batch 64 --lr 1e-3 --warmup 1000 --updates 1500 --episode-len 100 --replay-capacity 20000 --seed 1 --out "$out/train-small"
+"$expo" eval compare --seq "$data/switch" --reward feat --out "$out/compare-switch" \
+  --controllers "builtin,shim,zhang,fixed:3000,policy:$out/train-small/policy.safetensors"
 "$expo" bench --json > "$out/bench.json"
 echo "demo: datasets in $data, contact sheets and figures in $out:"
-ls -1 "$out"/*.png "$out"/*.json "$out"/compare-switch/summary.md
+ls -1 "$out"/*.png "$out"/*.json "$out"/compare-switch/summary.md "$out"/train-small/policy.safetensors
+cat "$out"/compare-switch/summary.md
