@@ -21,6 +21,7 @@ pub mod synth;
 pub mod synthetic;
 pub mod trajectory;
 pub mod validate;
+pub mod wire;
 
 pub use error::{Error, Result};
 pub use exposure::{Exposure, ExposureBounds};

@@ -1,0 +1,365 @@
+//! The wire: every message between nodes, one `encode` and one `decode`. Call sites never name
+//! the codec (bincode 2 with serde today), so it can change here alone.
+//!
+//! A message is a 12-byte header, `b"EXPO"`, protocol version (u16 LE), kind (u8), reserved
+//! (u8), payload length (u32 LE), then the payload. `decode` checks all of it, the size limit of
+//! the kind, and that the payload is consumed exactly (trailing bytes are an error), then the
+//! contents (finite numbers, frame sizes). Nothing here panics on bad bytes.
+//!
+//! Messages by direction:
+//! - actor to learner: [`TransitionBatch`] (each new frame once, never whole stacks);
+//! - learner to everyone: [`Weights`];
+//! - any node to monitors: [`Metrics`]; camera node: [`CameraTelemetry`].
+
+use serde::{Deserialize, Serialize};
+use std::collections::BTreeMap;
+
+pub const MAGIC: [u8; 4] = *b"EXPO";
+pub const PROTOCOL_VERSION: u16 = 1;
+const HEADER: usize = 12;
+
+/// Largest payload per kind, bytes.
+pub const MAX_TRANSITIONS: usize = 8 << 20;
+pub const MAX_WEIGHTS: usize = 64 << 20;
+pub const MAX_SMALL: usize = 64 << 10;
+
+#[derive(Debug, thiserror::Error, PartialEq)]
+pub enum WireError {
+    #[error("message of {0} bytes is shorter than the 12-byte header")]
+    Short(usize),
+    #[error("bad magic {0:?} (not an expo message)")]
+    Magic([u8; 4]),
+    #[error("protocol version {got}, this build speaks {expected}")]
+    Version { got: u16, expected: u16 },
+    #[error("unknown message kind {0}")]
+    Kind(u8),
+    #[error("{kind} payload of {len} bytes exceeds the limit of {limit}")]
+    TooLarge { kind: &'static str, len: usize, limit: usize },
+    #[error("header says {declared} payload bytes, the message has {actual}")]
+    Length { declared: usize, actual: usize },
+    #[error("{kind} payload: {msg}")]
+    Payload { kind: &'static str, msg: String },
+    #[error("{kind} payload: {extra} trailing bytes")]
+    Trailing { kind: &'static str, extra: usize },
+    #[error("{kind}: field `{field}`: {msg}")]
+    Invalid { kind: &'static str, field: String, msg: String },
+}
+
+/// One step of one episode as an actor sends it. `step == 0` is the episode's first frame (its
+/// action, reward and done are unused); every later step carries the transition into `frame`.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct Step {
+    pub episode: u64,
+    pub step: u32,
+    /// The new frame, `side * side` values quantised to u8 (as the replay stores them).
+    pub frame: Vec<u8>,
+    pub action: f32,
+    pub reward: f32,
+    pub done: bool,
+    /// The policy version that chose `action` (0: random warm-up actions).
+    pub policy_version: u64,
+}
+
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct TransitionBatch {
+    pub actor: String,
+    /// Frame side in pixels.
+    pub side: u16,
+    pub steps: Vec<Step>,
+}
+
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct Weights {
+    pub version: u64,
+    /// The checksum inside the safetensors metadata, repeated so a receiver can drop a stale or
+    /// duplicate broadcast without parsing it.
+    pub checksum: u64,
+    pub safetensors: Vec<u8>,
+}
+
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct Metrics {
+    pub node: String,
+    pub role: String,
+    /// Named figures (steps/s, returns, versions, drops...).
+    pub values: BTreeMap<String, f64>,
+}
+
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct CameraTelemetry {
+    pub node: String,
+    pub frame: u64,
+    pub exposure_us: f64,
+    pub gain_db: f64,
+    pub mean_intensity: f64,
+    pub under_fraction: f64,
+    pub over_fraction: f64,
+    pub latency_ms: f64,
+    pub policy_version: u64,
+}
+
+#[derive(Clone, Debug, PartialEq)]
+pub enum Message {
+    Transitions(TransitionBatch),
+    Weights(Weights),
+    Metrics(Metrics),
+    CameraTelemetry(CameraTelemetry),
+}
+
+impl Message {
+    fn kind(&self) -> (u8, &'static str) {
+        match self {
+            Message::Transitions(_) => (1, "transitions"),
+            Message::Weights(_) => (2, "weights"),
+            Message::Metrics(_) => (3, "metrics"),
+            Message::CameraTelemetry(_) => (4, "camera telemetry"),
+        }
+    }
+}
+
+fn limit(kind: u8) -> Option<(&'static str, usize)> {
+    match kind {
+        1 => Some(("transitions", MAX_TRANSITIONS)),
+        2 => Some(("weights", MAX_WEIGHTS)),
+        3 => Some(("metrics", MAX_SMALL)),
+        4 => Some(("camera telemetry", MAX_SMALL)),
+        _ => None,
+    }
+}
+
+fn config() -> impl bincode::config::Config {
+    bincode::config::standard().with_little_endian().with_limit::<{ 64 << 20 }>()
+}
+
+/// Encodes a message; fails only when it is larger than its kind allows.
+pub fn encode(msg: &Message) -> Result<Vec<u8>, WireError> {
+    let (kind, name) = msg.kind();
+    let payload = match msg {
+        Message::Transitions(m) => bincode::serde::encode_to_vec(m, config()),
+        Message::Weights(m) => bincode::serde::encode_to_vec(m, config()),
+        Message::Metrics(m) => bincode::serde::encode_to_vec(m, config()),
+        Message::CameraTelemetry(m) => bincode::serde::encode_to_vec(m, config()),
+    }
+    .map_err(|e| WireError::Payload { kind: name, msg: e.to_string() })?;
+    let max = limit(kind).expect("every kind has a limit").1;
+    if payload.len() > max {
+        return Err(WireError::TooLarge { kind: name, len: payload.len(), limit: max });
+    }
+    let mut out = Vec::with_capacity(HEADER + payload.len());
+    out.extend_from_slice(&MAGIC);
+    out.extend_from_slice(&PROTOCOL_VERSION.to_le_bytes());
+    out.push(kind);
+    out.push(0);
+    out.extend_from_slice(&(payload.len() as u32).to_le_bytes());
+    out.extend_from_slice(&payload);
+    Ok(out)
+}
+
+fn body<T: serde::de::DeserializeOwned>(payload: &[u8], kind: &'static str) -> Result<T, WireError> {
+    let (v, used) = bincode::serde::decode_from_slice::<T, _>(payload, config())
+        .map_err(|e| WireError::Payload { kind, msg: e.to_string() })?;
+    if used != payload.len() {
+        return Err(WireError::Trailing { kind, extra: payload.len() - used });
+    }
+    Ok(v)
+}
+
+fn finite(kind: &'static str, field: &str, v: f64) -> Result<(), WireError> {
+    if v.is_finite() {
+        Ok(())
+    } else {
+        Err(WireError::Invalid { kind, field: field.into(), msg: format!("{v} is not finite") })
+    }
+}
+
+fn name_ok(kind: &'static str, field: &str, s: &str) -> Result<(), WireError> {
+    if s.is_empty() || s.len() > 64 || !s.chars().all(|c| c.is_ascii_alphanumeric() || "-_.".contains(c)) {
+        return Err(WireError::Invalid { kind, field: field.into(), msg: format!("`{s}`: 1 to 64 of [A-Za-z0-9-_.]") });
+    }
+    Ok(())
+}
+
+/// Decodes and validates one message.
+pub fn decode(bytes: &[u8]) -> Result<Message, WireError> {
+    if bytes.len() < HEADER {
+        return Err(WireError::Short(bytes.len()));
+    }
+    let magic: [u8; 4] = bytes[..4].try_into().expect("4 bytes");
+    if magic != MAGIC {
+        return Err(WireError::Magic(magic));
+    }
+    let version = u16::from_le_bytes([bytes[4], bytes[5]]);
+    if version != PROTOCOL_VERSION {
+        return Err(WireError::Version { got: version, expected: PROTOCOL_VERSION });
+    }
+    let kind = bytes[6];
+    let (name, max) = limit(kind).ok_or(WireError::Kind(kind))?;
+    let declared = u32::from_le_bytes(bytes[8..12].try_into().expect("4 bytes")) as usize;
+    if declared > max {
+        return Err(WireError::TooLarge { kind: name, len: declared, limit: max });
+    }
+    let payload = &bytes[HEADER..];
+    if payload.len() != declared {
+        return Err(WireError::Length { declared, actual: payload.len() });
+    }
+    match kind {
+        1 => {
+            let m: TransitionBatch = body(payload, name)?;
+            name_ok(name, "actor", &m.actor)?;
+            let want = m.side as usize * m.side as usize;
+            for (i, s) in m.steps.iter().enumerate() {
+                if s.frame.len() != want {
+                    return Err(WireError::Invalid {
+                        kind: name,
+                        field: format!("steps[{i}].frame"),
+                        msg: format!("{} values for a {}x{} frame", s.frame.len(), m.side, m.side),
+                    });
+                }
+                finite(name, &format!("steps[{i}].action"), s.action as f64)?;
+                finite(name, &format!("steps[{i}].reward"), s.reward as f64)?;
+                if !(-1.0..=1.0).contains(&s.action) {
+                    return Err(WireError::Invalid {
+                        kind: name,
+                        field: format!("steps[{i}].action"),
+                        msg: format!("{} outside [-1, 1]", s.action),
+                    });
+                }
+            }
+            Ok(Message::Transitions(m))
+        }
+        2 => Ok(Message::Weights(body(payload, name)?)),
+        3 => {
+            let m: Metrics = body(payload, name)?;
+            name_ok(name, "node", &m.node)?;
+            for (k, v) in &m.values {
+                finite(name, &format!("values.{k}"), *v)?;
+            }
+            Ok(Message::Metrics(m))
+        }
+        _ => {
+            let m: CameraTelemetry = body(payload, name)?;
+            name_ok(name, "node", &m.node)?;
+            for (f, v) in [
+                ("exposure_us", m.exposure_us),
+                ("gain_db", m.gain_db),
+                ("mean_intensity", m.mean_intensity),
+                ("latency_ms", m.latency_ms),
+            ] {
+                finite(name, f, v)?;
+            }
+            Ok(Message::CameraTelemetry(m))
+        }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use rand::{Rng, SeedableRng};
+
+    fn batch() -> Message {
+        Message::Transitions(TransitionBatch {
+            actor: "actor-0".into(),
+            side: 4,
+            steps: vec![
+                Step {
+                    episode: 3,
+                    step: 0,
+                    frame: vec![7; 16],
+                    action: 0.0,
+                    reward: 0.0,
+                    done: false,
+                    policy_version: 0,
+                },
+                Step {
+                    episode: 3,
+                    step: 1,
+                    frame: vec![9; 16],
+                    action: -0.5,
+                    reward: 0.25,
+                    done: true,
+                    policy_version: 12,
+                },
+            ],
+        })
+    }
+
+    #[test]
+    fn every_kind_round_trips() {
+        let msgs = [
+            batch(),
+            Message::Weights(Weights { version: 5, checksum: 77, safetensors: vec![1, 2, 3] }),
+            Message::Metrics(Metrics {
+                node: "learner".into(),
+                role: "learner".into(),
+                values: [("updates".to_string(), 10.0)].into(),
+            }),
+            Message::CameraTelemetry(CameraTelemetry {
+                node: "cam".into(),
+                frame: 1,
+                exposure_us: 5000.0,
+                gain_db: 0.0,
+                mean_intensity: 0.5,
+                under_fraction: 0.0,
+                over_fraction: 0.01,
+                latency_ms: 0.4,
+                policy_version: 3,
+            }),
+        ];
+        for m in msgs {
+            assert_eq!(decode(&encode(&m).unwrap()).unwrap(), m);
+        }
+    }
+
+    #[test]
+    fn bad_headers_and_payloads_are_named() {
+        let good = encode(&batch()).unwrap();
+        assert_eq!(decode(&good[..5]), Err(WireError::Short(5)));
+        let mut b = good.clone();
+        b[0] = b'X';
+        assert!(matches!(decode(&b), Err(WireError::Magic(_))));
+        let mut b = good.clone();
+        b[4] = 9;
+        assert_eq!(decode(&b), Err(WireError::Version { got: 9, expected: 1 }));
+        let mut b = good.clone();
+        b[6] = 42;
+        assert_eq!(decode(&b), Err(WireError::Kind(42)));
+        let mut b = good.clone();
+        b.push(0);
+        assert!(matches!(decode(&b), Err(WireError::Length { .. })));
+        // Trailing bytes inside a consistent header.
+        let mut b = good.clone();
+        b.push(0);
+        let n = (b.len() - HEADER) as u32;
+        b[8..12].copy_from_slice(&n.to_le_bytes());
+        assert_eq!(decode(&b), Err(WireError::Trailing { kind: "transitions", extra: 1 }));
+        let mut b = good.clone();
+        b[8..12].copy_from_slice(&(u32::MAX).to_le_bytes());
+        assert!(matches!(decode(&b), Err(WireError::TooLarge { .. })));
+        let Message::Transitions(mut t) = batch() else { unreachable!() };
+        t.steps[1].frame.pop();
+        let e = decode(&encode(&Message::Transitions(t.clone())).unwrap()).unwrap_err().to_string();
+        assert!(e.contains("`steps[1].frame`: 15 values for a 4x4 frame"), "{e}");
+        t.steps[1].frame.push(0);
+        t.steps[1].reward = f32::NAN;
+        let e = decode(&encode(&Message::Transitions(t)).unwrap()).unwrap_err().to_string();
+        assert!(e.contains("`steps[1].reward`: NaN is not finite"), "{e}");
+    }
+
+    #[test]
+    fn random_bytes_never_panic() {
+        let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(1);
+        let good = encode(&batch()).unwrap();
+        for _ in 0..20_000 {
+            let mut b = good.clone();
+            for _ in 0..rng.gen_range(1..6) {
+                let i = rng.gen_range(0..b.len());
+                b[i] = rng.gen();
+            }
+            let _ = decode(&b);
+            let n = rng.gen_range(0..64);
+            let junk: Vec<u8> = (0..n).map(|_| rng.gen()).collect();
+            let _ = decode(&junk);
+        }
+    }
+}
