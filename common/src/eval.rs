@@ -4,7 +4,7 @@
 
 use crate::control::{Allocation, Controller, Observation};
 use crate::env::{Augment, Env, EnvConfig, Episode, SequenceData};
-use crate::features::{Features, Match, Matcher, Orb};
+use crate::features::{homography_inliers, Features, Match};
 use crate::geometry::{relative_ground_truth, Intrinsics};
 use crate::image::Image;
 use crate::reward::{Reward, RewardConfig, RewardKind};
@@ -230,19 +230,15 @@ pub fn evaluate(data: &Arc<SequenceData>, controller: &mut dyn Controller, cfg: 
         ..EnvConfig::default()
     };
     let mut env = Env::new(data.clone(), env_cfg, 0)?;
-    // ORB detections and homography inliers are reported for every controller; the feat reward
-    // already measures them, any other reward gets a separate measurer.
-    let mut measurer = if cfg.reward == RewardKind::Feat {
-        None
-    } else {
+    // ORB detections and homography inliers are reported for every controller. Feature-based
+    // rewards compute them already; the stat reward gets a feature measurer beside it. Either
+    // way each frame is described once, and the VO check reuses those features and matches.
+    let mut measurer = if cfg.reward == RewardKind::Stat {
         Some(Reward::new(RewardConfig::with_kind(RewardKind::Feat), None)?)
+    } else {
+        None
     };
     let vo_possible = cfg.vo && data.poses.is_some() && data.intrinsics.is_some();
-    let mut vo_orb = if vo_possible {
-        Some((Orb::new(500)?, Matcher::default(), Features::default(), Features::default(), Vec::new()))
-    } else {
-        None
-    };
     let initial = cfg.initial.unwrap_or(data.expo_ref[0]);
     env.reset_with(Episode { start: 0, hflip: false, vflip: false, reverse: false, speed: cfg.speed, initial })?;
     controller.reset();
@@ -258,7 +254,6 @@ pub fn evaluate(data: &Arc<SequenceData>, controller: &mut dyn Controller, cfg: 
         (true, Some(p), Some(k)) => Some(Vo::new(*k, p[0])?),
         _ => None,
     };
-    let mut u8buf = Image::default();
     let record = |env: &Env, idx: usize, reward: f64, det: usize, inl: usize, records: &mut Vec<FrameRecord>| {
         let img = env.frame_image();
         let (under, over) = exposure_fractions(img);
@@ -277,24 +272,7 @@ pub fn evaluate(data: &Arc<SequenceData>, controller: &mut dyn Controller, cfg: 
             reward,
         });
     };
-    let mut vo_track = |env: &Env, u8buf: &mut Image<u8>, vo: &mut Option<Vo>, first: bool| -> Result<()> {
-        let (Some(vo), Some((orb, matcher, cur, prev, matches))) = (vo.as_mut(), vo_orb.as_mut()) else {
-            return Ok(());
-        };
-        *u8buf = env.frame_image().to_u8();
-        orb.detect(u8buf, cur)?;
-        let poses = data.poses.as_ref().expect("vo needs poses");
-        if !first {
-            matcher.match_cross_checked(&cur.descriptors, &prev.descriptors, matches);
-            let prev_bracket = env.frame_index() - cfg.speed;
-            let gt_rel = relative_ground_truth(&poses[prev_bracket], &poses[env.frame_index()]);
-            vo.step(cur, prev, matches, &gt_rel)?;
-        }
-        std::mem::swap(cur, prev);
-        Ok(())
-    };
     record(&env, 0, 0.0, 0, 0, &mut records);
-    vo_track(&env, &mut u8buf, &mut vo, true)?;
     let stamp = |b: usize| data.brackets[b].timestamp;
     if let (Some(v), Some(_)) = (&vo, &data.poses) {
         gt_poses.push(StampedPose { timestamp: stamp(0), pose: data.poses.as_ref().expect("checked")[0] });
@@ -311,15 +289,20 @@ pub fn evaluate(data: &Arc<SequenceData>, controller: &mut dyn Controller, cfg: 
         let e = if e.is_valid() { e } else { env.exposure() };
         let step = env.step_to(e)?;
         idx += 1;
-        let (det, inl) = match measurer.as_mut() {
-            Some(m) => {
-                let i = m.step(env.frame_image(), None)?;
-                (i.n_detect, i.n_inliers)
-            }
-            None => (step.info.n_detect, step.info.n_inliers),
+        let measured = measurer.as_mut().map(|m| m.step(env.frame_image(), None)).transpose()?;
+        let source = measurer.as_ref().unwrap_or(env.reward_state());
+        let (cur, prev, matches) = source.last();
+        let inl = match (cfg.reward, measured) {
+            (RewardKind::Stat, Some(m)) => m.n_inliers,
+            // The pose reward's own count is cheirality; the column is homography inliers.
+            (RewardKind::Pose, _) => homography_inliers(cur, prev, matches, RewardConfig::default().ransac_px)?,
+            _ => step.info.n_inliers,
         };
-        record(&env, idx, step.reward, det, inl, &mut records);
-        vo_track(&env, &mut u8buf, &mut vo, false)?;
+        record(&env, idx, step.reward, cur.len(), inl, &mut records);
+        if let (Some(v), Some(poses)) = (vo.as_mut(), data.poses.as_ref()) {
+            let gt_rel = relative_ground_truth(&poses[env.frame_index() - cfg.speed], &poses[env.frame_index()]);
+            v.step(cur, prev, matches, &gt_rel)?;
+        }
         if let Some(v) = &vo {
             let b = env.frame_index();
             gt_poses.push(StampedPose { timestamp: stamp(b), pose: data.poses.as_ref().expect("checked")[b] });

@@ -161,6 +161,13 @@ impl Reward {
         self.described
     }
 
+    /// After a step of a feature-based reward: the newest frame's features, the previous
+    /// frame's, and their cross-checked matches (query = newest).
+    pub fn last(&self) -> (&Features, &Features, &[Match]) {
+        // `step` moved the newest features into `prev`, ready for the next step.
+        (&self.prev, &self.cur, &self.matches)
+    }
+
     /// Starts an episode at `frame` (its features become the "previous" ones).
     pub fn begin(&mut self, frame: &Image<u16>) -> Result<()> {
         self.prev_mean = mean_u16(frame);
