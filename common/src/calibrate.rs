@@ -9,7 +9,7 @@
 //! 256x256 system solved by Cholesky.
 
 use crate::dataset::Sequence;
-use crate::image::{resize, Interpolation};
+use crate::image::{level8, resize, Interpolation};
 use crate::response::{Response, LEVELS};
 use crate::{Error, Result};
 use nalgebra::{DMatrix, DVector};
@@ -89,7 +89,7 @@ pub fn calibrate(seq: &Sequence, cfg: &CalibrateConfig) -> Result<Calibration> {
         for bin in &by_level {
             for _ in 0..per_bin.min(bin.len()) {
                 let p = bin[rng.gen_range(0..bin.len())];
-                let z: Vec<u8> = small.iter().map(|im| ((im.data[p] as u32 + 128) / 257) as u8).collect();
+                let z: Vec<u8> = small.iter().map(|im| level8(im.data[p])).collect();
                 obs.push((z, ln_e.clone()));
             }
         }

@@ -3,7 +3,7 @@
 //! working-size frame (and the network's stacked state) and returns the next exposure; the
 //! allocation module then splits it into exposure time and gain.
 
-use crate::image::Image;
+use crate::image::{level8, Image};
 use crate::response::Response;
 use crate::{Error, Exposure, Result};
 use nalgebra::{DMatrix, DVector};
@@ -108,7 +108,7 @@ impl Shim {
         let mut out = Vec::with_capacity(self.luts.len());
         for lut in &self.luts {
             self.grey.clear();
-            self.grey.extend(frame.data.iter().map(|&v| lut[((v as u32 + 128) / 257) as usize]));
+            self.grey.extend(frame.data.iter().map(|&v| lut[level8(v) as usize]));
             let g = &self.grey;
             let mut sum = 0f64;
             for y in 1..h.saturating_sub(1) {
@@ -226,7 +226,7 @@ impl Zhang {
         self.grey.clear();
         self.deriv.clear();
         for &v in &frame.data {
-            let z = ((v as u32 + 128) / 257) as usize;
+            let z = level8(v) as usize;
             self.grey.push(v as f32 / 65535.0);
             // Clipped pixels do not change with exposure.
             self.deriv.push(if z >= 254 || z == 0 { 0.0 } else { self.inv_slope[z] });

@@ -59,14 +59,26 @@ impl Image<u16> {
         let sum: u64 = self.data.iter().map(|&v| v as u64).sum();
         sum as f64 / (self.data.len().max(1) as f64 * 65535.0)
     }
-    /// 8-bit copy for feature detection and viewing: round(v / 257).
+    /// 8-bit copy for feature detection and viewing: `level8` of every pixel.
     pub fn to_u8(&self) -> Image<u8> {
-        Image {
-            width: self.width,
-            height: self.height,
-            data: self.data.iter().map(|&v| ((v as u32 + 128) / 257) as u8).collect(),
-        }
+        let mut out = Image::default();
+        self.to_u8_into(&mut out);
+        out
     }
+
+    /// Like `to_u8`, reusing `out`'s buffer.
+    pub fn to_u8_into(&self, out: &mut Image<u8>) {
+        out.width = self.width;
+        out.height = self.height;
+        out.data.clear();
+        out.data.extend(self.data.iter().map(|&v| level8(v)));
+    }
+}
+
+/// The 8-bit level of a 16-bit value, `round(v / 257)` (so 65535 is 255 and 128 * 257 is 128).
+#[inline]
+pub fn level8(v: u16) -> u8 {
+    ((v as u32 + 128) / 257) as u8
 }
 
 /// Element types the OpenCV bridge handles.

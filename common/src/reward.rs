@@ -145,10 +145,7 @@ impl Reward {
 
     fn features_of(&mut self, frame: &Image<u16>) -> Result<()> {
         if let Some(orb) = self.orb.as_mut() {
-            self.u8buf.width = frame.width;
-            self.u8buf.height = frame.height;
-            self.u8buf.data.clear();
-            self.u8buf.data.extend(frame.data.iter().map(|&v| ((v as u32 + 128) / 257) as u8));
+            frame.to_u8_into(&mut self.u8buf);
             orb.detect(&self.u8buf, &mut self.cur)?;
             self.described += 1;
         }
