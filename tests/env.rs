@@ -243,3 +243,19 @@ fn environments_run_side_by_side_on_threads() {
     });
     assert_eq!(sequential, parallel, "environments share the sequence read-only and nothing else");
 }
+
+#[test]
+fn broken_environment_settings_are_errors_not_panics() {
+    let data = fixture::data(fixture::corridor());
+    let bad = [
+        EnvConfig { bounds: common::ExposureBounds { min: 5000.0, max: 50.0 }, ..EnvConfig::default() },
+        EnvConfig { bounds: common::ExposureBounds { min: f64::NAN, max: 50.0 }, ..EnvConfig::default() },
+        EnvConfig { init_spread_ev: -1.0, ..EnvConfig::default() },
+        EnvConfig { episode_len: 0, ..EnvConfig::default() },
+        EnvConfig { augment: Augment { speeds: vec![], ..Augment::paper() }, ..EnvConfig::default() },
+    ];
+    for cfg in bad {
+        let e = Env::new(data.clone(), cfg, 0).err().expect("refused").to_string();
+        assert!(e.starts_with("invalid argument"), "{e}");
+    }
+}

@@ -184,6 +184,14 @@ impl Env {
                 "frame_stack, state_size and episode_len must be positive (state_size >= 8)",
             ));
         }
+        // Bounds and spread from a config file: checked here, or `clamp` and the RNG would panic.
+        ExposureBounds::new(cfg.bounds.min, cfg.bounds.max)?;
+        if !(cfg.init_spread_ev.is_finite() && cfg.init_spread_ev >= 0.0) {
+            return Err(Error::invalid(
+                "init_spread_ev",
+                format!("{} must be a finite number of EV >= 0", cfg.init_spread_ev),
+            ));
+        }
         if cfg.augment.speeds.is_empty() || cfg.augment.speeds.contains(&0) {
             return Err(Error::invalid("augment.speeds", "need at least one speed, each >= 1"));
         }

@@ -190,7 +190,6 @@ pub struct ResponseLut {
     /// Index units per unit of log irradiance.
     scale: f64,
     g_lo: f64,
-    g_hi: f64,
 }
 
 impl ResponseLut {
@@ -217,17 +216,12 @@ impl ResponseLut {
             let next = levels[(j + 1).min(INV_SIZE - 1)];
             *out = [levels[j] as f32, (next - levels[j]) as f32];
         }
-        ResponseLut { g16_index, inv, scale, g_lo, g_hi }
+        ResponseLut { g16_index, inv, scale, g_lo }
     }
 
     /// `G(v)` for a 16-bit pixel value, in log irradiance.
     pub fn g16(&self, v: u16) -> f64 {
         self.g_lo + self.g16_index[v as usize] as f64 / self.scale
-    }
-
-    /// The log-irradiance range `[G(0), G(65535)]`.
-    pub fn range(&self) -> (f64, f64) {
-        (self.g_lo, self.g_hi)
     }
 
     /// `log(e1/e0)` expressed as a shift in inverse-index units.
