@@ -24,10 +24,6 @@ pub trait Controller: Send {
     fn next_exposure(&mut self, obs: &Observation, e: Exposure) -> Exposure;
 }
 
-fn mean(img: &Image<u16>) -> f64 {
-    img.mean_normalised()
-}
-
 /// A fixed exposure.
 pub struct Fixed(pub Exposure);
 
@@ -59,7 +55,7 @@ impl Controller for BuiltIn {
     }
     fn next_exposure(&mut self, obs: &Observation, e: Exposure) -> Exposure {
         // A black frame would ask for an infinite step: one 8-bit level is the floor.
-        let m = mean(obs.frame).max(1.0 / 255.0);
+        let m = obs.frame.mean_normalised().max(1.0 / 255.0);
         Exposure(e.0 * (1.0 + self.damping * (self.target / m - 1.0)))
     }
 }
@@ -267,7 +263,7 @@ impl Controller for Zhang {
         "zhang".into()
     }
     fn next_exposure(&mut self, obs: &Observation, e: Exposure) -> Exposure {
-        let mean = mean(obs.frame);
+        let mean = obs.frame.mean_normalised();
         let max_step = self.max_step_ev * std::f64::consts::LN_2;
         if !(0.1..=0.9).contains(&mean) {
             // Too dark or too bright for gradients to mean anything: step toward mid-grey.

@@ -119,10 +119,6 @@ pub struct Reward {
     described: usize,
 }
 
-fn mean_u16(img: &Image<u16>) -> f64 {
-    img.mean_normalised()
-}
-
 impl Reward {
     pub fn new(cfg: RewardConfig, intrinsics: Option<Intrinsics>) -> Result<Self> {
         if cfg.kind == RewardKind::Pose && intrinsics.is_none() {
@@ -167,7 +163,7 @@ impl Reward {
 
     /// Starts an episode at `frame` (its features become the "previous" ones).
     pub fn begin(&mut self, frame: &Image<u16>) -> Result<()> {
-        self.prev_mean = mean_u16(frame);
+        self.prev_mean = frame.mean_normalised();
         self.features_of(frame)?;
         std::mem::swap(&mut self.prev, &mut self.cur);
         Ok(())
@@ -176,7 +172,7 @@ impl Reward {
     /// Reward for moving to `frame`; `gt` is the ground-truth relative motion from the previous
     /// frame (pose reward only).
     pub fn step(&mut self, frame: &Image<u16>, gt: Option<&Isometry3<f64>>) -> Result<RewardInfo> {
-        let mean = mean_u16(frame);
+        let mean = frame.mean_normalised();
         let mut info = RewardInfo { mean, ..Default::default() };
         let c = self.cfg.clone();
         match c.kind {
