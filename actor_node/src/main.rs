@@ -1,15 +1,16 @@
-//! actor_node: simulator actors that stream experience to the learner over Zenoh.
-//! The environment and transport arrive with later work; today it only documents itself.
-
 use clap::Parser;
 
-/// Runs simulator environments with the current policy and publishes transitions over Zenoh.
-/// (Not implemented yet: the photometric simulator it will drive is `expo sim`.)
-#[derive(Parser, Debug)]
-#[command(name = "actor_node", version)]
-struct Args {}
-
-fn main() -> anyhow::Result<()> {
-    let _ = Args::parse();
-    anyhow::bail!("actor_node is not implemented yet; see `expo --help` for what runs today")
+fn main() {
+    tracing_subscriber::fmt()
+        .with_env_filter(
+            tracing_subscriber::EnvFilter::try_from_default_env().unwrap_or_else(|_| "info,zenoh=warn".into()),
+        )
+        .with_writer(std::io::stderr)
+        .init();
+    let args = actor_node::Args::parse();
+    let res = actor_node::stop_on_signals().and_then(|stop| actor_node::run(args, stop));
+    if let Err(e) = res {
+        eprintln!("actor_node: error: {e:#}");
+        std::process::exit(1);
+    }
 }

@@ -106,6 +106,7 @@ impl Augment {
 }
 
 #[derive(Clone, Debug, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
 pub struct EnvConfig {
     /// Steps per episode (the paper: 500).
     pub episode_len: usize,

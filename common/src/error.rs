@@ -40,6 +40,9 @@ pub enum Error {
         #[source]
         source: tch::TchError,
     },
+    /// The Zenoh bus: a session that cannot open, a key or endpoint it refuses.
+    #[error("zenoh: {what}: {msg}")]
+    Bus { what: String, msg: String },
     #[error("OpenCV: {context}: {source}")]
     OpenCv {
         context: String,

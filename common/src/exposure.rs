@@ -34,6 +34,7 @@ impl Exposure {
 
 /// Inclusive bounds on the exposure the controller may choose, in exposure units.
 #[derive(Clone, Copy, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
 pub struct ExposureBounds {
     pub min: f64,
     pub max: f64,

@@ -1,10 +1,14 @@
 //! expo's pure core. Photometric maths (exposure, response, synthesis, calibration) are plain
-//! functions on plain types; dataset readers and writers are the only file IO. This crate never
-//! opens a socket.
+//! functions on plain types; dataset readers and writers are the only file IO. Only `bus` (the
+//! `bus` feature, on for the nodes and the launcher) opens sockets: it is the one place that
+//! talks Zenoh.
 
 pub mod agent;
 pub mod borealhdr;
+#[cfg(feature = "bus")]
+pub mod bus;
 pub mod calibrate;
+pub mod cluster;
 pub mod control;
 pub mod dataset;
 pub mod env;
@@ -15,6 +19,7 @@ pub mod features;
 pub mod geometry;
 pub mod image;
 pub mod imageio;
+pub mod plot;
 pub mod response;
 pub mod reward;
 pub mod synth;

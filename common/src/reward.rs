@@ -47,6 +47,7 @@ impl RewardKind {
 
 /// Reward weights; the defaults are the paper's.
 #[derive(Clone, Debug, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
 pub struct RewardConfig {
     pub kind: RewardKind,
     /// Target mean intensity, in [0, 1].

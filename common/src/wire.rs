@@ -252,6 +252,66 @@ pub fn decode(bytes: &[u8]) -> Result<Message, WireError> {
     }
 }
 
+/// Key expressions, all under one prefix (default `expo`; one prefix per training run lets
+/// several runs share a network):
+///
+/// | key | what | who puts |
+/// |---|---|---|
+/// | `<prefix>/transitions/<actor>` | `TransitionBatch` | each actor |
+/// | `<prefix>/policy/weights` | `Weights` (put, and a queryable for the latest) | the learner |
+/// | `<prefix>/metrics/<node>` | `Metrics`, about once a second | every node |
+/// | `<prefix>/telemetry/<node>` | `CameraTelemetry`, every frame | camera nodes |
+/// | `<prefix>/alive/<node>` | liveliness token | every node |
+pub mod keys {
+    pub const DEFAULT_PREFIX: &str = "expo";
+
+    /// A prefix is one or more `/`-separated chunks of `[A-Za-z0-9-_.]`, no wildcards.
+    pub fn check_prefix(prefix: &str) -> Result<(), String> {
+        let ok = !prefix.is_empty()
+            && prefix
+                .split('/')
+                .all(|c| !c.is_empty() && c.chars().all(|c| c.is_ascii_alphanumeric() || "-_.".contains(c)));
+        if ok {
+            Ok(())
+        } else {
+            Err(format!("key prefix `{prefix}`: chunks of [A-Za-z0-9-_.] separated by single `/`"))
+        }
+    }
+    pub fn transitions(prefix: &str, actor: &str) -> String {
+        format!("{prefix}/transitions/{actor}")
+    }
+    pub fn all_transitions(prefix: &str) -> String {
+        format!("{prefix}/transitions/*")
+    }
+    pub fn weights(prefix: &str) -> String {
+        format!("{prefix}/policy/weights")
+    }
+    pub fn metrics(prefix: &str, node: &str) -> String {
+        format!("{prefix}/metrics/{node}")
+    }
+    pub fn all_metrics(prefix: &str) -> String {
+        format!("{prefix}/metrics/*")
+    }
+    pub fn telemetry(prefix: &str, node: &str) -> String {
+        format!("{prefix}/telemetry/{node}")
+    }
+    pub fn alive(prefix: &str, node: &str) -> String {
+        format!("{prefix}/alive/{node}")
+    }
+    pub fn all_alive(prefix: &str) -> String {
+        format!("{prefix}/alive/*")
+    }
+    /// The last chunk of a key (the node name in `.../metrics/<node>`).
+    pub fn last(key: &str) -> &str {
+        key.rsplit('/').next().unwrap_or(key)
+    }
+}
+
+/// Whether `s` can name a node (and so be a key chunk): 1 to 64 of `[A-Za-z0-9-_.]`.
+pub fn check_name(s: &str) -> Result<(), String> {
+    name_ok("node", "name", s).map_err(|e| e.to_string())
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;

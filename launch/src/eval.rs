@@ -1,12 +1,12 @@
 //! `expo eval` (one controller over a sequence) and `expo eval compare` (several, side by side).
 
-use crate::plot::{line_chart, Series};
 use anyhow::Context;
 use clap::{Args, Subcommand};
 use common::control::Controller;
 use common::env::SequenceData;
 use common::eval::{evaluate, EvalConfig, EvalRun, Summary};
 use common::image::contact_sheet;
+use common::plot::{line_chart, Series};
 use common::reward::RewardKind;
 use std::fmt::Write as _;
 use std::path::{Path, PathBuf};

@@ -6,7 +6,6 @@ pub mod crf;
 pub mod dataset;
 pub mod eval;
 pub mod npy;
-pub mod plot;
 pub mod policy;
 pub mod sim;
 pub mod train;

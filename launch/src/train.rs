@@ -1,13 +1,13 @@
 //! `expo train --local`: environment and learner in one process, with a progress bar, CSVs of
 //! episode returns and losses, a PNG training curve, checkpoints and the final policy.
 
-use crate::plot::{line_chart, Series};
 use anyhow::Context;
 use clap::Args;
 use common::agent::replay::Quant;
 use common::agent::trainer::{TrainConfig, Trainer};
 use common::agent::Precision;
 use common::env::SequenceData;
+use common::plot::{line_chart, Series};
 use common::reward::{RewardConfig, RewardKind};
 use std::fmt::Write as _;
 use std::path::{Path, PathBuf};

@@ -1,15 +1,16 @@
-//! learner_node: the SAC learner that owns the replay buffer and broadcasts weights.
-//! The agent and transport arrive with later work; today it only documents itself.
-
 use clap::Parser;
 
-/// Trains SAC on transitions from actors and broadcasts policy weights over Zenoh.
-/// (Not implemented yet: the datasets it will learn from come from `expo dataset`.)
-#[derive(Parser, Debug)]
-#[command(name = "learner_node", version)]
-struct Args {}
-
-fn main() -> anyhow::Result<()> {
-    let _ = Args::parse();
-    anyhow::bail!("learner_node is not implemented yet; see `expo --help` for what runs today")
+fn main() {
+    tracing_subscriber::fmt()
+        .with_env_filter(
+            tracing_subscriber::EnvFilter::try_from_default_env().unwrap_or_else(|_| "info,zenoh=warn".into()),
+        )
+        .with_writer(std::io::stderr)
+        .init();
+    let args = learner_node::Args::parse();
+    let res = learner_node::stop_on_signals().and_then(|stop| learner_node::run(args, stop));
+    if let Err(e) = res {
+        eprintln!("learner_node: error: {e:#}");
+        std::process::exit(1);
+    }
 }

@@ -15,6 +15,7 @@ use tch::{Device, Kind, Tensor};
 
 /// Architecture sizes; the paper's are the defaults.
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
 pub struct NetConfig {
     /// Side of the square input frames, pixels.
     pub input: usize,

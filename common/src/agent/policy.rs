@@ -2,7 +2,8 @@
 //! frames, `e' = e * 2^(2a)` within the bounds.
 
 use super::fast::FastHead;
-use super::nets::{actor_features, actor_forward, NetConfig, Params};
+use super::nets::{actor_features, actor_forward, squash, NetConfig, Params};
+use super::sac::gaussian;
 use super::weights::PolicyWeights;
 use crate::control::{Controller, Observation};
 use crate::{Error, Exposure, ExposureBounds, Result};
@@ -109,6 +110,26 @@ impl Policy {
         }
         let s = Tensor::from_slice(stacks).view([n as i64, c.frames as i64, c.input as i64, c.input as i64]);
         let a = tch::no_grad(|| actor_forward(&self.params, &s, Kind::Float).0.tanh());
+        let mut out = vec![0f32; n];
+        a.copy_data(&mut out, n);
+        Ok(out)
+    }
+}
+
+impl Policy {
+    /// Exploration actions for `n` stacks: `tanh(mean + std * noise)`, noise from `rng` (what
+    /// the actors act with while training).
+    pub fn sample_actions(&self, stacks: &[f32], n: usize, rng: &mut rand_chacha::ChaCha8Rng) -> Result<Vec<f32>> {
+        let c = &self.net;
+        let per = c.frames * c.input * c.input;
+        if stacks.len() != n * per || n == 0 {
+            return Err(Error::invalid("stacks", format!("{} values for {n} stacks of {per}", stacks.len())));
+        }
+        let s = Tensor::from_slice(stacks).view([n as i64, c.frames as i64, c.input as i64, c.input as i64]);
+        let a = tch::no_grad(|| {
+            let (m, ls) = actor_forward(&self.params, &s, Kind::Float);
+            squash(&m, &ls, &gaussian(rng, n, Device::Cpu)).0
+        });
         let mut out = vec![0f32; n];
         a.copy_data(&mut out, n);
         Ok(out)

@@ -24,6 +24,7 @@ pub enum Quant {
 }
 
 #[derive(Clone, Debug, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
 pub struct ReplayConfig {
     /// Transitions kept (the paper: 50 000).
     pub capacity: usize,
@@ -37,6 +38,27 @@ impl Default for ReplayConfig {
     fn default() -> Self {
         ReplayConfig { capacity: 50_000, side: 84, frames: 4, quant: Quant::U8 }
     }
+}
+
+/// A frame on its way in: values in [0, 1], or 8-bit levels.
+#[derive(Clone, Copy)]
+enum Frame<'a> {
+    F32(&'a [f32]),
+    U8(&'a [u8]),
+}
+
+impl Frame<'_> {
+    fn len(&self) -> usize {
+        match self {
+            Frame::F32(f) => f.len(),
+            Frame::U8(f) => f.len(),
+        }
+    }
+}
+
+/// A value in [0, 1] as the 8-bit level the replay stores (and actors send).
+pub fn quantise_u8(v: f32) -> u8 {
+    (v.clamp(0.0, 1.0) * 255.0 + 0.5) as u8
 }
 
 #[derive(Clone, Copy, Debug, PartialEq, Serialize, Deserialize)]
@@ -144,25 +166,34 @@ impl ReplayBuffer {
         self.next_id.saturating_sub(self.frame_cap as u64)
     }
 
-    fn write_frame(&mut self, frame: &[f32], prev: Option<u64>) -> Result<u64> {
+    fn write_frame(&mut self, frame: Frame, prev: Option<u64>) -> Result<u64> {
         if frame.len() != self.frame_len {
             return Err(Error::invalid("frame", format!("{} values, expected {}", frame.len(), self.frame_len)));
         }
-        if let Some(bad) = frame.iter().find(|v| !v.is_finite()) {
-            return Err(Error::invalid("frame", format!("non-finite value {bad}")));
+        if let Frame::F32(f) = frame {
+            if let Some(bad) = f.iter().find(|v| !v.is_finite()) {
+                return Err(Error::invalid("frame", format!("non-finite value {bad}")));
+            }
         }
         let id = self.next_id;
         let slot = (id % self.frame_cap as u64) as usize;
         let r = slot * self.frame_len..(slot + 1) * self.frame_len;
-        match self.cfg.quant {
-            Quant::U8 => {
-                for (d, &v) in self.pix8[r].iter_mut().zip(frame) {
-                    *d = (v.clamp(0.0, 1.0) * 255.0 + 0.5) as u8;
+        match (self.cfg.quant, frame) {
+            (Quant::U8, Frame::F32(f)) => {
+                for (d, &v) in self.pix8[r].iter_mut().zip(f) {
+                    *d = quantise_u8(v);
                 }
             }
-            Quant::U16 => {
-                for (d, &v) in self.pix16[r].iter_mut().zip(frame) {
+            (Quant::U8, Frame::U8(f)) => self.pix8[r].copy_from_slice(f),
+            (Quant::U16, Frame::F32(f)) => {
+                for (d, &v) in self.pix16[r].iter_mut().zip(f) {
                     *d = (v.clamp(0.0, 1.0) * 65535.0 + 0.5) as u16;
+                }
+            }
+            // 8-bit levels spread over 16 bits exactly (255 * 257 = 65535).
+            (Quant::U16, Frame::U8(f)) => {
+                for (d, &v) in self.pix16[r].iter_mut().zip(f) {
+                    *d = v as u16 * 257;
                 }
             }
         }
@@ -193,7 +224,12 @@ impl ReplayBuffer {
 
     /// Starts an episode with its first observed frame (the environment's reset frame).
     pub fn start_episode(&mut self, frame: &[f32]) -> Result<Cursor> {
-        Ok(Cursor(self.write_frame(frame, None)?))
+        Ok(Cursor(self.write_frame(Frame::F32(frame), None)?))
+    }
+
+    /// `start_episode` for a frame already quantised to 8 bits (as actors send them).
+    pub fn start_episode_u8(&mut self, frame: &[u8]) -> Result<Cursor> {
+        Ok(Cursor(self.write_frame(Frame::U8(frame), None)?))
     }
 
     /// Stores the transition from the episode's newest frame to `next_frame`.
@@ -201,6 +237,40 @@ impl ReplayBuffer {
         &mut self,
         cursor: &mut Cursor,
         next_frame: &[f32],
+        action: f32,
+        reward: f32,
+        done: bool,
+    ) -> Result<()> {
+        self.push_frame(cursor, Frame::F32(next_frame), action, reward, done)
+    }
+
+    /// `push` for a frame already quantised to 8 bits (as actors send them).
+    pub fn push_u8(
+        &mut self,
+        cursor: &mut Cursor,
+        next_frame: &[u8],
+        action: f32,
+        reward: f32,
+        done: bool,
+    ) -> Result<()> {
+        self.push_frame(cursor, Frame::U8(next_frame), action, reward, done)
+    }
+
+    /// Moves the episode on to `next_frame` without storing a transition into it (a transition
+    /// the learner refuses, e.g. too stale, while later ones still need the frame in their
+    /// stacks).
+    pub fn skip_u8(&mut self, cursor: &mut Cursor, next_frame: &[u8]) -> Result<()> {
+        if cursor.0 < self.oldest_id() || cursor.0 >= self.next_id {
+            return Err(Error::invalid("transition", "the episode's previous frame is no longer in the buffer"));
+        }
+        cursor.0 = self.write_frame(Frame::U8(next_frame), Some(cursor.0))?;
+        Ok(())
+    }
+
+    fn push_frame(
+        &mut self,
+        cursor: &mut Cursor,
+        next_frame: Frame,
         action: f32,
         reward: f32,
         done: bool,
@@ -333,6 +403,14 @@ impl Limiter {
     pub fn can_update(&self, inserted: u64) -> bool {
         // The first update comes at the end of the warm-up; then samples follow inserts.
         inserted >= self.warmup && self.sampled as f64 <= self.ratio * (inserted - self.warmup) as f64
+    }
+
+    /// Whether more transitions may go in now: always during the warm-up, then while the
+    /// inserts are at most `slack` transitions ahead of what the updates so far have sampled.
+    /// A learner that stops taking inserts makes its producers wait (or drop, by their policy).
+    pub fn can_insert(&self, inserted: u64, slack: u64) -> bool {
+        inserted < self.warmup
+            || (inserted - self.warmup) as f64 * self.ratio <= self.sampled as f64 + slack as f64 * self.ratio
     }
 
     pub fn record_update(&mut self) {

@@ -43,6 +43,7 @@ impl Precision {
 
 /// SAC hyper-parameters; defaults are the paper's.
 #[derive(Clone, Debug, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
 pub struct SacConfig {
     pub net: NetConfig,
     /// Adam learning rate of actor and critics.

@@ -18,6 +18,7 @@ use std::path::Path;
 use std::sync::Arc;
 
 #[derive(Clone, Debug, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
 pub struct TrainConfig {
     pub env: EnvConfig,
     pub sac: SacConfig,

@@ -1,4 +1,5 @@
-//! PNG line charts (plotters) for training and evaluation curves.
+//! PNG line charts (plotters) for training and evaluation curves: output files, like the
+//! dataset writers.
 
 use anyhow::Context;
 use plotters::prelude::*;

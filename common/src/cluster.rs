@@ -1,0 +1,193 @@
+//! The distributed trainer's configuration: one TOML file (a "launch file") describes the bus,
+//! the training, the learner and the actors. Every node reads the same file and takes its part;
+//! `expo train --launch` reads it to know what to start. Every section and field is optional
+//! (defaults are the paper's settings); unknown fields are errors naming the field.
+
+use crate::agent::trainer::TrainConfig;
+use crate::wire::keys;
+use crate::{Error, Result};
+use serde::{Deserialize, Serialize};
+use std::path::{Path, PathBuf};
+
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct BusConfig {
+    /// Every key starts with this (see `wire::keys`).
+    pub prefix: String,
+    /// Endpoints to connect to, e.g. `tcp/10.0.0.5:7447`.
+    pub connect: Vec<String>,
+    /// Endpoints to listen on; default `tcp/127.0.0.1:0` (loopback, any free port).
+    pub listen: Vec<String>,
+    /// A Zenoh JSON5 configuration file; when set, `connect` and `listen` are added to it.
+    pub zenoh_config: Option<PathBuf>,
+}
+
+impl Default for BusConfig {
+    fn default() -> Self {
+        BusConfig {
+            prefix: keys::DEFAULT_PREFIX.into(),
+            connect: Vec::new(),
+            listen: vec!["tcp/127.0.0.1:0".into()],
+            zenoh_config: None,
+        }
+    }
+}
+
+/// What the launcher does when a node exits.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "kebab-case")]
+pub enum Restart {
+    Never,
+    /// Restart after a non-zero exit or a signal.
+    OnFailure,
+    Always,
+}
+
+/// What an actor does when its outbox is full (the learner is slow, or away).
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "kebab-case")]
+pub enum Backpressure {
+    /// Stop stepping until there is room (nothing is lost; the actor's time blocked is counted).
+    Block,
+    /// Drop the oldest batch to make room (counted as dropped transitions).
+    DropOldest,
+}
+
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct LearnerConfig {
+    /// Broadcast weights every this many updates.
+    pub publish_every: u64,
+    /// Drop transitions whose acting policy is more than this many versions behind (0: keep all).
+    pub max_lag: u64,
+    /// Transitions the learner takes ahead of its updates before it stops taking more (so the
+    /// samples-per-insert ratio holds and actors wait, by their backpressure policy).
+    pub insert_slack: u64,
+    /// Decoded batches waiting for the learner, at most.
+    pub queue: usize,
+    /// Checkpoint at least this often (seconds; also every `train.checkpoint_every` updates,
+    /// and on SIGINT/SIGTERM).
+    pub checkpoint_every_s: f64,
+    pub metrics_every_s: f64,
+    pub restart: Restart,
+}
+
+impl Default for LearnerConfig {
+    fn default() -> Self {
+        LearnerConfig {
+            publish_every: 10,
+            max_lag: 0,
+            insert_slack: 1000,
+            queue: 64,
+            checkpoint_every_s: 300.0,
+            metrics_every_s: 1.0,
+            restart: Restart::OnFailure,
+        }
+    }
+}
+
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct ActorsConfig {
+    /// Actor processes the launcher starts.
+    pub count: usize,
+    /// Environments per actor (stepped in turn, acted on in one batch).
+    pub envs: usize,
+    /// Training sequences (the paper's layout); episodes pick one at random.
+    pub seq: Vec<PathBuf>,
+    /// Transitions per message.
+    pub batch: usize,
+    /// Messages held while the learner is slow or away.
+    pub outbox: usize,
+    pub backpressure: Backpressure,
+    /// libtorch threads per actor.
+    pub threads: usize,
+    /// Seconds to wait for the learner's current weights at start.
+    pub weights_timeout_s: f64,
+    pub metrics_every_s: f64,
+    pub restart: Restart,
+}
+
+impl Default for ActorsConfig {
+    fn default() -> Self {
+        ActorsConfig {
+            count: 2,
+            envs: 2,
+            seq: Vec::new(),
+            batch: 32,
+            outbox: 32,
+            backpressure: Backpressure::Block,
+            threads: 1,
+            weights_timeout_s: 2.0,
+            metrics_every_s: 1.0,
+            restart: Restart::Always,
+        }
+    }
+}
+
+#[derive(Clone, Debug, Default, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct ClusterConfig {
+    pub bus: BusConfig,
+    pub train: TrainConfig,
+    pub learner: LearnerConfig,
+    pub actors: ActorsConfig,
+    /// Restarts per node before the launcher gives up on it.
+    pub max_restarts: u32,
+}
+
+impl ClusterConfig {
+    /// Reads and checks a launch file; errors name the file and the field.
+    pub fn read(path: &Path) -> Result<Self> {
+        let text = std::fs::read_to_string(path).map_err(|e| Error::io(path, e))?;
+        let mut c: ClusterConfig = toml::from_str(&text).map_err(|e| Error::Field {
+            path: path.to_path_buf(),
+            field: "launch file".into(),
+            msg: e.to_string().trim_end().to_string(),
+        })?;
+        // Relative sequence paths are relative to the launch file.
+        let base = path.parent().unwrap_or(Path::new("."));
+        for s in &mut c.actors.seq {
+            if s.is_relative() && !s.exists() {
+                *s = base.join(&*s);
+            }
+        }
+        c.check().map_err(|e| Error::Field { path: path.to_path_buf(), field: e.0, msg: e.1 })?;
+        Ok(c)
+    }
+
+    /// Makes the parts agree (environment renders what the network takes) and checks ranges.
+    pub fn check(&mut self) -> std::result::Result<(), (String, String)> {
+        let t = &mut self.train;
+        t.env.state_size = t.sac.net.input;
+        t.env.frame_stack = t.sac.net.frames;
+        t.replay.side = t.sac.net.input;
+        t.replay.frames = t.sac.net.frames;
+        t.validate().map_err(|e| ("train".to_string(), e.to_string()))?;
+        keys::check_prefix(&self.bus.prefix).map_err(|m| ("bus.prefix".to_string(), m))?;
+        let pos = |name: &str, v: f64| {
+            if v.is_finite() && v > 0.0 {
+                Ok(())
+            } else {
+                Err((name.to_string(), format!("{v}: must be positive")))
+            }
+        };
+        pos("learner.publish_every", self.learner.publish_every as f64)?;
+        pos("learner.queue", self.learner.queue as f64)?;
+        pos("learner.checkpoint_every_s", self.learner.checkpoint_every_s)?;
+        pos("learner.metrics_every_s", self.learner.metrics_every_s)?;
+        pos("actors.envs", self.actors.envs as f64)?;
+        pos("actors.batch", self.actors.batch as f64)?;
+        pos("actors.outbox", self.actors.outbox as f64)?;
+        pos("actors.threads", self.actors.threads as f64)?;
+        pos("actors.metrics_every_s", self.actors.metrics_every_s)?;
+        if !(self.actors.weights_timeout_s.is_finite() && self.actors.weights_timeout_s >= 0.0) {
+            return Err(("actors.weights_timeout_s".into(), "must be zero or more".into()));
+        }
+        Ok(())
+    }
+
+    pub fn to_toml(&self) -> String {
+        toml::to_string_pretty(self).expect("the configuration serialises")
+    }
+}
