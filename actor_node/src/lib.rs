@@ -170,6 +170,21 @@ pub fn run(args: Args, stop: Arc<AtomicBool>) -> anyhow::Result<Summary> {
         })
         .wait()
         .map_err(|e| anyhow::anyhow!("subscribing to {wkey}: {e}"))?;
+    // Flow control: the learner's count of our steps it took in, and its run id.
+    let credit: Arc<Mutex<Option<(f64, u64)>>> = Arc::new(Mutex::new(None));
+    let (c2, me) = (credit.clone(), args.name.clone());
+    let ckey = keys::credit(&prefix);
+    let _csub = session
+        .declare_subscriber(&ckey)
+        .callback(move |s| {
+            if let Ok(Message::Metrics(m)) = wire::decode(&s.payload().to_bytes()) {
+                if let (Some(&run), Ok(mut g)) = (m.values.get("run"), c2.lock()) {
+                    *g = Some((run, m.values.get(&me).copied().unwrap_or(0.0) as u64));
+                }
+            }
+        })
+        .wait()
+        .map_err(|e| anyhow::anyhow!("subscribing to {ckey}: {e}"))?;
     // A late joiner asks for the current weights instead of waiting for the next broadcast.
     if a.weights_timeout_s > 0.0 {
         match bus::latest_weights(&session, &prefix, Duration::from_secs_f64(a.weights_timeout_s)) {
@@ -221,14 +236,22 @@ pub fn run(args: Args, stop: Arc<AtomicBool>) -> anyhow::Result<Summary> {
         })?
     };
 
-    let mkey = keys::metrics(&prefix, &args.name);
     let mut policy: Option<Policy> = None;
     let mut summary = Summary::default();
     let mut steps_out: Vec<Step> = Vec::with_capacity(a.batch);
     let mut returns: VecDeque<f64> = VecDeque::new();
     let mut next_episode = 0u64;
     let mut blocked = Duration::ZERO;
-    let (mut last_metrics, mut last_steps) = (Instant::now(), 0u64);
+    let mut reporter = Reporter {
+        session: &session,
+        key: keys::metrics(&prefix, &args.name),
+        name: args.name.clone(),
+        every: a.metrics_every_s,
+        last: Instant::now(),
+        last_steps: 0,
+        sent: sent.clone(),
+        bad: bad.clone(),
+    };
     let max_steps = args.steps.unwrap_or(u64::MAX);
     let k = slots.len();
     let per = env_cfg.frame_stack * env_cfg.state_size * env_cfg.state_size;
@@ -253,7 +276,34 @@ pub fn run(args: Args, stop: Arc<AtomicBool>) -> anyhow::Result<Summary> {
         });
     }
     tracing::info!("actor `{}` up: {k} environments on {} sequence(s)", args.name, data.len());
+    // Steps handed to the outbox, and what of them the current learner run has acknowledged.
+    let mut produced = steps_out.len() as u64;
+    // (learner run id, offset from its count of our steps to ours): counts from an earlier
+    // actor of the same name, or steps an earlier learner run never took, cancel out.
+    let mut run: Option<(f64, i64)> = None;
     while summary.steps < max_steps && !stop.load(Ordering::Relaxed) {
+        if a.backpressure == Backpressure::Block {
+            // Wait for the learner to take in what is in flight before making more.
+            let t = Instant::now();
+            loop {
+                let c = credit.lock().ok().and_then(|g| *g);
+                let acked = match (c, run) {
+                    (Some((id, n)), Some((rid, off))) if id == rid => n as i64 + off,
+                    (Some((id, n)), _) => {
+                        // A learner run new to us: what is in flight now counts as taken.
+                        run = Some((id, produced as i64 - n as i64));
+                        produced as i64
+                    }
+                    (None, _) => 0,
+                };
+                if (produced as i64 - acked) < (a.in_flight + a.batch as u64) as i64 || stop.load(Ordering::Relaxed) {
+                    break;
+                }
+                std::thread::sleep(Duration::from_millis(1));
+                reporter.maybe(&summary, policy.as_ref().map_or(0, |p| p.version), &returns, blocked + t.elapsed(), 0);
+            }
+            blocked += t.elapsed();
+        }
         // New weights, validated here (names, shapes, finite values, checksum) before use.
         let w = pending.lock().ok().and_then(|mut g| g.take());
         if let Some(w) = w {
@@ -336,6 +386,7 @@ pub fn run(args: Args, stop: Arc<AtomicBool>) -> anyhow::Result<Summary> {
                 steps: std::mem::take(&mut steps_out),
             };
             let n = batch.steps.len();
+            produced += n as u64;
             let bytes = wire::encode(&Message::Transitions(batch))?;
             let mut q = outbox.q.lock().expect("outbox lock");
             while q.len() >= a.outbox {
@@ -352,6 +403,8 @@ pub fn run(args: Args, stop: Arc<AtomicBool>) -> anyhow::Result<Summary> {
                         let t = Instant::now();
                         q = outbox.room.wait_timeout(q, Duration::from_millis(100)).expect("outbox lock").0;
                         blocked += t.elapsed();
+                        // Still reporting while blocked: a monitor sees why the actor stands.
+                        reporter.maybe(&summary, version, &returns, blocked, q.len());
                     }
                 }
             }
@@ -359,29 +412,8 @@ pub fn run(args: Args, stop: Arc<AtomicBool>) -> anyhow::Result<Summary> {
             drop(q);
             outbox.ready.notify_one();
         }
-        let dt = last_metrics.elapsed().as_secs_f64();
-        if dt >= a.metrics_every_s {
-            let mut v = BTreeMap::new();
-            v.insert("steps".to_string(), summary.steps as f64);
-            v.insert("steps_per_s".to_string(), (summary.steps - last_steps) as f64 / dt);
-            v.insert("episodes".to_string(), summary.episodes as f64);
-            v.insert("policy_version".to_string(), version as f64);
-            v.insert("dropped".to_string(), summary.dropped as f64);
-            v.insert("blocked_s".to_string(), blocked.as_secs_f64());
-            v.insert("outbox".to_string(), outbox.q.lock().map(|q| q.len()).unwrap_or(0) as f64);
-            v.insert("sent".to_string(), sent.load(Ordering::Relaxed) as f64);
-            v.insert("weights_rejected".to_string(), summary.rejected as f64);
-            v.insert("bad_messages".to_string(), bad.load(Ordering::Relaxed) as f64);
-            if !returns.is_empty() {
-                v.insert("mean_return".to_string(), returns.iter().sum::<f64>() / returns.len() as f64);
-            }
-            v.retain(|_, x| x.is_finite());
-            let m = Message::Metrics(wire::Metrics { node: args.name.clone(), role: "actor".into(), values: v });
-            if let Err(e) = bus::put(&session, &mkey, &m) {
-                tracing::warn!("metrics: {e}");
-            }
-            (last_metrics, last_steps) = (Instant::now(), summary.steps);
-        }
+        let outbox_len = outbox.q.lock().map(|q| q.len()).unwrap_or(0);
+        reporter.maybe(&summary, version, &returns, blocked, outbox_len);
     }
     summary.policy_version = policy.as_ref().map_or(0, |p| p.version);
     // What is still in the outbox goes out if a learner is there to take it (a second at most).
@@ -400,6 +432,47 @@ pub fn run(args: Args, stop: Arc<AtomicBool>) -> anyhow::Result<Summary> {
         summary.dropped
     );
     Ok(summary)
+}
+
+/// Publishes the actor's metrics about every `every` seconds.
+struct Reporter<'a> {
+    session: &'a bus::Session,
+    key: String,
+    name: String,
+    every: f64,
+    last: Instant,
+    last_steps: u64,
+    sent: Arc<AtomicU64>,
+    bad: Arc<AtomicU64>,
+}
+
+impl Reporter<'_> {
+    fn maybe(&mut self, s: &Summary, version: u64, returns: &VecDeque<f64>, blocked: Duration, outbox: usize) {
+        let dt = self.last.elapsed().as_secs_f64();
+        if dt < self.every {
+            return;
+        }
+        let mut v = BTreeMap::new();
+        v.insert("steps".to_string(), s.steps as f64);
+        v.insert("steps_per_s".to_string(), (s.steps - self.last_steps) as f64 / dt);
+        v.insert("episodes".to_string(), s.episodes as f64);
+        v.insert("policy_version".to_string(), version as f64);
+        v.insert("dropped".to_string(), s.dropped as f64);
+        v.insert("blocked_s".to_string(), blocked.as_secs_f64());
+        v.insert("outbox".to_string(), outbox as f64);
+        v.insert("sent".to_string(), self.sent.load(Ordering::Relaxed) as f64);
+        v.insert("weights_rejected".to_string(), s.rejected as f64);
+        v.insert("bad_messages".to_string(), self.bad.load(Ordering::Relaxed) as f64);
+        if !returns.is_empty() {
+            v.insert("mean_return".to_string(), returns.iter().sum::<f64>() / returns.len() as f64);
+        }
+        v.retain(|_, x| x.is_finite());
+        let m = Message::Metrics(wire::Metrics { node: self.name.clone(), role: "actor".into(), values: v });
+        if let Err(e) = bus::put(self.session, &self.key, &m) {
+            tracing::warn!("metrics: {e}");
+        }
+        (self.last, self.last_steps) = (Instant::now(), s.steps);
+    }
 }
 
 /// SIGINT and SIGTERM set the returned flag.

@@ -14,6 +14,10 @@ use zenoh::Wait;
 
 pub use zenoh::Session;
 
+/// The default log filter of every binary: our info lines, Zenoh's warnings (less its note that a
+/// session started before any peer answered, which is normal here).
+pub const LOG_FILTER: &str = "info,zenoh=warn,zenoh::net::runtime::orchestrator=error";
+
 fn bus_err(what: impl Into<String>) -> impl FnOnce(zenoh::Error) -> Error {
     let what = what.into();
     move |e| Error::Bus { what, msg: e.to_string() }

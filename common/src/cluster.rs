@@ -77,8 +77,8 @@ impl Default for LearnerConfig {
         LearnerConfig {
             publish_every: 10,
             max_lag: 0,
-            insert_slack: 1000,
-            queue: 64,
+            insert_slack: 64,
+            queue: 16,
             checkpoint_every_s: 300.0,
             metrics_every_s: 1.0,
             restart: Restart::OnFailure,
@@ -99,6 +99,9 @@ pub struct ActorsConfig {
     pub batch: usize,
     /// Messages held while the learner is slow or away.
     pub outbox: usize,
+    /// With `block`: steps sent but not yet taken in by the learner (it says so on
+    /// `<prefix>/credit`) before the actor waits. Small keeps the policy lag small.
+    pub in_flight: u64,
     pub backpressure: Backpressure,
     /// libtorch threads per actor.
     pub threads: usize,
@@ -115,7 +118,8 @@ impl Default for ActorsConfig {
             envs: 2,
             seq: Vec::new(),
             batch: 32,
-            outbox: 32,
+            outbox: 8,
+            in_flight: 64,
             backpressure: Backpressure::Block,
             threads: 1,
             weights_timeout_s: 2.0,
@@ -125,7 +129,7 @@ impl Default for ActorsConfig {
     }
 }
 
-#[derive(Clone, Debug, Default, Serialize, Deserialize)]
+#[derive(Clone, Debug, Serialize, Deserialize)]
 #[serde(default, deny_unknown_fields)]
 pub struct ClusterConfig {
     pub bus: BusConfig,
@@ -134,6 +138,18 @@ pub struct ClusterConfig {
     pub actors: ActorsConfig,
     /// Restarts per node before the launcher gives up on it.
     pub max_restarts: u32,
+}
+
+impl Default for ClusterConfig {
+    fn default() -> Self {
+        ClusterConfig {
+            bus: BusConfig::default(),
+            train: TrainConfig::default(),
+            learner: LearnerConfig::default(),
+            actors: ActorsConfig::default(),
+            max_restarts: 5,
+        }
+    }
 }
 
 impl ClusterConfig {
@@ -179,6 +195,7 @@ impl ClusterConfig {
         pos("actors.envs", self.actors.envs as f64)?;
         pos("actors.batch", self.actors.batch as f64)?;
         pos("actors.outbox", self.actors.outbox as f64)?;
+        pos("actors.in_flight", self.actors.in_flight as f64)?;
         pos("actors.threads", self.actors.threads as f64)?;
         pos("actors.metrics_every_s", self.actors.metrics_every_s)?;
         if !(self.actors.weights_timeout_s.is_finite() && self.actors.weights_timeout_s >= 0.0) {

@@ -261,6 +261,7 @@ pub fn decode(bytes: &[u8]) -> Result<Message, WireError> {
 /// | `<prefix>/policy/weights` | `Weights` (put, and a queryable for the latest) | the learner |
 /// | `<prefix>/metrics/<node>` | `Metrics`, about once a second | every node |
 /// | `<prefix>/telemetry/<node>` | `CameraTelemetry`, every frame | camera nodes |
+/// | `<prefix>/credit` | `Metrics` of role `credit`: steps received per actor, and the learner's run id | the learner |
 /// | `<prefix>/alive/<node>` | liveliness token | every node |
 pub mod keys {
     pub const DEFAULT_PREFIX: &str = "expo";
@@ -297,6 +298,10 @@ pub mod keys {
     }
     pub fn alive(prefix: &str, node: &str) -> String {
         format!("{prefix}/alive/{node}")
+    }
+    /// Flow control: how many steps of each actor the learner has taken in.
+    pub fn credit(prefix: &str) -> String {
+        format!("{prefix}/credit")
     }
     pub fn all_alive(prefix: &str) -> String {
         format!("{prefix}/alive/*")

@@ -2,9 +2,11 @@
 //! tests call directly; `run` only dispatches and prints.
 
 pub mod bench;
+pub mod cluster;
 pub mod crf;
 pub mod dataset;
 pub mod eval;
+pub mod monitor;
 pub mod npy;
 pub mod policy;
 pub mod sim;
@@ -32,8 +34,11 @@ pub enum Command {
     Sim(sim::SimCmd),
     /// Run exposure controllers over a sequence and measure them.
     Eval(eval::EvalCmd),
-    /// Train a policy (today: `--local`, environment and learner in one process).
+    /// Train a policy: `--local` (one process) or `--launch FILE.toml` (learner and actors
+    /// over Zenoh).
     Train(train::TrainArgs),
+    /// Watch a running cluster: every node's role, rates, returns, versions, lag and drops.
+    Monitor(monitor::MonitorArgs),
     /// Policy files: act on recorded stacks, export from checkpoints, inspect.
     #[command(subcommand)]
     Policy(policy::PolicyCmd),
@@ -50,6 +55,7 @@ pub fn run(cli: Cli) -> anyhow::Result<()> {
         Command::Train(a) => train::run(a),
         Command::Policy(c) => policy::run(c),
         Command::Bench(a) => bench::run(a),
+        Command::Monitor(a) => monitor::run(a),
     }
 }
 

@@ -1,5 +1,6 @@
 //! `expo train --local`: environment and learner in one process, with a progress bar, CSVs of
 //! episode returns and losses, a PNG training curve, checkpoints and the final policy.
+//! `expo train --launch FILE.toml`: the distributed trainer (see `cluster`).
 
 use anyhow::Context;
 use clap::Args;
@@ -15,12 +16,21 @@ use std::sync::Arc;
 
 #[derive(Args, Debug, Clone)]
 pub struct TrainArgs {
-    /// Run environment and learner in this process (the distributed trainer comes with
-    /// `--launch`).
-    #[arg(long)]
+    /// Run environment and learner in this process.
+    #[arg(long, conflicts_with = "launch")]
     pub local: bool,
-    /// Training sequence(s); episodes pick one at random.
-    #[arg(long, required = true)]
+    /// Start the local cluster a launch file describes (learner and actors over Zenoh) and
+    /// supervise it; outputs go to --out.
+    #[arg(long, value_name = "FILE.toml")]
+    pub launch: Option<PathBuf>,
+    /// With --launch: stop after this many updates (default: the file's train.updates).
+    #[arg(long)]
+    pub budget_updates: Option<u64>,
+    /// With --launch: stop after this many minutes.
+    #[arg(long)]
+    pub budget_minutes: Option<f64>,
+    /// Training sequence(s) for --local; episodes pick one at random.
+    #[arg(long)]
     pub seq: Vec<PathBuf>,
     /// A TOML file of `TrainConfig` (see `expo train --print-config`); flags below override it.
     #[arg(long)]
@@ -130,9 +140,38 @@ pub fn config(a: &TrainArgs) -> anyhow::Result<TrainConfig> {
 }
 
 pub fn run(a: TrainArgs) -> anyhow::Result<()> {
-    if !a.local {
-        anyhow::bail!("expo train needs --local (one process); the distributed trainer is not available yet");
+    if let Some(file) = &a.launch {
+        if a.print_config {
+            print!("{}", common::cluster::ClusterConfig::read(file)?.to_toml());
+            return Ok(());
+        }
+        let stop = Arc::new(std::sync::atomic::AtomicBool::new(false));
+        let s = stop.clone();
+        ctrlc::set_handler(move || s.store(true, std::sync::atomic::Ordering::Relaxed))
+            .context("installing the Ctrl-C handler")?;
+        let opts = crate::cluster::LaunchOptions {
+            file: file.clone(),
+            out: a.out.clone(),
+            budget_updates: a.budget_updates,
+            budget_minutes: a.budget_minutes,
+            progress: std::io::IsTerminal::is_terminal(&std::io::stderr()),
+        };
+        let status = Arc::new(std::sync::Mutex::new(crate::cluster::LaunchStatus::default()));
+        let s = crate::cluster::launch(&opts, stop, status)?;
+        println!(
+            "{}: {} updates in {:.0} s; policy {}, curves {}",
+            s.reason,
+            s.updates,
+            s.elapsed_s,
+            s.policy.display(),
+            s.plot.display()
+        );
+        return Ok(());
     }
+    if !a.local {
+        anyhow::bail!("expo train needs --local (one process) or --launch FILE.toml (learner and actors over Zenoh)");
+    }
+    anyhow::ensure!(!a.seq.is_empty(), "--local needs at least one --seq");
     let cfg = config(&a)?;
     if a.print_config {
         print!("{}", toml::to_string_pretty(&cfg)?);

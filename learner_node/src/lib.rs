@@ -145,8 +145,11 @@ impl Ingest {
                 self.counters.dropped_lag += 1;
                 self.replay.skip_u8(&mut ep.cursor, &st.frame)
             } else {
-                a.lag_sum += lag;
-                a.lag_n += 1;
+                // Random warm-up actions (version 0) have no lag to speak of.
+                if st.policy_version > 0 {
+                    a.lag_sum += lag;
+                    a.lag_n += 1;
+                }
                 self.counters.transitions += 1;
                 ep.ret += st.reward as f64;
                 ep.len += 1;
@@ -180,8 +183,13 @@ impl Ingest {
         }
     }
 
-    /// Mean policy lag per actor since the last call.
-    fn take_lags(&mut self) -> BTreeMap<String, f64> {
+    /// Steps received per actor (flow-control credit).
+    pub fn received(&self) -> Vec<(String, u64)> {
+        self.actors.iter().map(|(n, a)| (n.clone(), a.received)).collect()
+    }
+
+    /// Per actor: mean policy lag since the last call, and steps received in all.
+    fn take_lags(&mut self) -> BTreeMap<String, (f64, u64)> {
         let mut out = BTreeMap::new();
         for (name, a) in &mut self.actors {
             if a.lag_n > 0 {
@@ -189,7 +197,7 @@ impl Ingest {
             }
             a.lag_sum = 0;
             a.lag_n = 0;
-            out.insert(name.clone(), a.last_lag);
+            out.insert(name.clone(), (a.last_lag, a.received));
         }
         out
     }
@@ -479,6 +487,12 @@ pub fn run(args: Args, stop: Arc<AtomicBool>) -> anyhow::Result<Learner> {
         publish(&mut l)?;
     }
 
+    // Flow control: steps taken in per actor, with a run id so actors notice a restart.
+    let run_id = (std::time::SystemTime::now().duration_since(std::time::UNIX_EPOCH).map(|d| d.subsec_nanos()).unwrap_or(0)
+        ^ std::process::id()) as f64;
+    let ckey = keys::credit(&prefix);
+    let mut last_credit = Instant::now();
+    let mut credit_dirty = true;
     let lcfg = cfg.learner.clone();
     let budget = cfg.train.updates;
     let mkey = keys::metrics(&prefix, &args.name);
@@ -493,6 +507,7 @@ pub fn run(args: Args, stop: Arc<AtomicBool>) -> anyhow::Result<Learner> {
             let Ok(b) = rx.try_recv() else { break };
             l.ingest.insert(&b, l.version(), l.sac.updates);
             busy = true;
+            credit_dirty = true;
         }
         if l.limiter.can_update(l.ingest.replay.inserted()) && !l.ingest.replay.is_empty() {
             last_stats = Some(l.update()?);
@@ -504,10 +519,20 @@ pub fn run(args: Args, stop: Arc<AtomicBool>) -> anyhow::Result<Learner> {
                 l.checkpoint()?;
             }
         }
-        if !busy {
-            if let Ok(b) = rx.recv_timeout(Duration::from_millis(50)) {
+        if !busy && l.limiter.can_insert(l.ingest.replay.inserted(), lcfg.insert_slack) {
+            if let Ok(b) = rx.recv_timeout(Duration::from_millis(20)) {
                 l.ingest.insert(&b, l.version(), l.sac.updates);
+                credit_dirty = true;
             }
+        }
+        if (credit_dirty && last_credit.elapsed() >= Duration::from_millis(2)) || last_credit.elapsed() >= Duration::from_millis(500) {
+            let mut v: BTreeMap<String, f64> = l.ingest.received().into_iter().map(|(a, n)| (a, n as f64)).collect();
+            v.insert("run".into(), run_id);
+            let m = Message::Metrics(wire::Metrics { node: args.name.clone(), role: "credit".into(), values: v });
+            if let Err(e) = bus::put(&session, &ckey, &m) {
+                tracing::warn!("credit: {e}");
+            }
+            (last_credit, credit_dirty) = (Instant::now(), false);
         }
         let dt = last_metrics.elapsed().as_secs_f64();
         if dt >= lcfg.metrics_every_s {
@@ -541,8 +566,9 @@ pub fn run(args: Args, stop: Arc<AtomicBool>) -> anyhow::Result<Learner> {
                 v.insert("critic_loss".into(), s.critic_loss);
                 v.insert("alpha".into(), s.alpha);
             }
-            for (actor, lag) in l.ingest.take_lags() {
+            for (actor, (lag, received)) in l.ingest.take_lags() {
                 v.insert(format!("lag.{actor}"), lag);
+                v.insert(format!("received.{actor}"), received as f64);
             }
             v.retain(|_, x| x.is_finite());
             let m = Message::Metrics(wire::Metrics { node: args.name.clone(), role: "learner".into(), values: v });

@@ -1,0 +1,352 @@
+//! `expo train --launch FILE.toml`: a local cluster (one learner, N actors) described by a
+//! launch file, supervised like a dataflow: each node has a restart policy, its stderr goes to
+//! OUT/logs/<node>.log, progress comes from the nodes' own metrics over Zenoh, and a budget of
+//! updates or minutes (or Ctrl-C) stops it all cleanly (the learner checkpoints and writes the
+//! final policy and plots).
+//!
+//! The launcher holds a Zenoh session of its own that every node connects to (the hub; Zenoh's
+//! gossip then links the nodes directly), so nothing needs a fixed port on one machine.
+
+use anyhow::Context;
+use common::bus;
+use common::cluster::{ClusterConfig, Restart};
+use common::wire::{self, keys, Message};
+use std::collections::BTreeMap;
+use std::path::{Path, PathBuf};
+use std::process::{Child, Command, Stdio};
+use std::sync::atomic::{AtomicBool, Ordering};
+use std::sync::{Arc, Mutex};
+use std::time::{Duration, Instant};
+use zenoh::Wait;
+
+#[derive(Clone, Debug)]
+pub struct LaunchOptions {
+    pub file: PathBuf,
+    pub out: PathBuf,
+    pub budget_updates: Option<u64>,
+    pub budget_minutes: Option<f64>,
+    /// Show progress bars (else a status line in the log every 10 s).
+    pub progress: bool,
+}
+
+/// What the launcher knows, shared with callers that embed it (tests).
+#[derive(Clone, Debug, Default)]
+pub struct LaunchStatus {
+    /// The hub endpoint nodes (and `expo monitor`) connect to.
+    pub endpoint: String,
+    /// Process id of each running node.
+    pub pids: BTreeMap<String, u32>,
+    pub restarts: BTreeMap<String, u32>,
+    /// The newest metrics of every node.
+    pub metrics: BTreeMap<String, wire::Metrics>,
+}
+
+#[derive(Clone, Debug)]
+pub struct LaunchSummary {
+    pub updates: u64,
+    pub restarts: BTreeMap<String, u32>,
+    pub policy: PathBuf,
+    pub plot: PathBuf,
+    pub elapsed_s: f64,
+    /// Why it stopped.
+    pub reason: String,
+}
+
+struct Node {
+    name: String,
+    role: &'static str,
+    args: Vec<String>,
+    restart: Restart,
+    child: Option<Child>,
+    restarts: u32,
+    /// When it may be started again (after a failure, with a back-off).
+    due: Option<Instant>,
+    done: bool,
+}
+
+/// Folder of the node binaries: $EXPO_BIN_DIR, else next to this executable (or one folder up,
+/// for test binaries in target/<profile>/deps).
+pub fn bin_dir() -> anyhow::Result<PathBuf> {
+    if let Ok(d) = std::env::var("EXPO_BIN_DIR") {
+        return Ok(PathBuf::from(d));
+    }
+    let exe = std::env::current_exe().context("locating this executable")?;
+    let here = exe.parent().context("executable folder")?.to_path_buf();
+    for d in [here.clone(), here.parent().map(Path::to_path_buf).unwrap_or_default()] {
+        if d.join("learner_node").is_file() && d.join("actor_node").is_file() {
+            return Ok(d);
+        }
+    }
+    anyhow::bail!(
+        "learner_node and actor_node are not next to {} (build them: cargo build --release --workspace, or set EXPO_BIN_DIR)",
+        exe.display()
+    )
+}
+
+fn signal(child: &Child, sig: i32) {
+    // SAFETY: kill(2) on a pid we spawned and have not reaped; no memory is touched.
+    unsafe {
+        libc::kill(child.id() as i32, sig);
+    }
+}
+
+impl Node {
+    fn start(&mut self, bin: &Path, logs: &Path, status: &Mutex<LaunchStatus>) -> anyhow::Result<()> {
+        let log_path = logs.join(format!("{}.log", self.name));
+        let log = std::fs::OpenOptions::new()
+            .create(true)
+            .append(true)
+            .open(&log_path)
+            .with_context(|| format!("opening {}", log_path.display()))?;
+        let exe = bin.join(format!("{}_node", self.role));
+        let child = Command::new(&exe)
+            .args(&self.args)
+            .stdin(Stdio::null())
+            .stdout(log.try_clone()?)
+            .stderr(log)
+            .spawn()
+            .with_context(|| format!("starting {} ({})", self.name, exe.display()))?;
+        if let Ok(mut s) = status.lock() {
+            s.pids.insert(self.name.clone(), child.id());
+        }
+        tracing::info!("started {} (pid {}), log {}", self.name, child.id(), log_path.display());
+        self.child = Some(child);
+        self.due = None;
+        Ok(())
+    }
+}
+
+/// Runs the cluster until the learner spends its update budget, the minutes run out, or `stop`.
+pub fn launch(opts: &LaunchOptions, stop: Arc<AtomicBool>, status: Arc<Mutex<LaunchStatus>>) -> anyhow::Result<LaunchSummary> {
+    let cfg = ClusterConfig::read(&opts.file)?;
+    anyhow::ensure!(cfg.actors.count > 0, "{}: actors.count must be at least 1", opts.file.display());
+    anyhow::ensure!(
+        !cfg.actors.seq.is_empty(),
+        "{}: actors.seq: no training sequence (generate one with `expo dataset generate`)",
+        opts.file.display()
+    );
+    let bin = bin_dir()?;
+    let logs = opts.out.join("logs");
+    std::fs::create_dir_all(&logs).with_context(|| format!("creating {}", logs.display()))?;
+    let file = std::fs::canonicalize(&opts.file).with_context(|| format!("reading {}", opts.file.display()))?;
+    let budget = opts.budget_updates.unwrap_or(cfg.train.updates);
+
+    // The hub: the launch file's listen endpoints, a port-0 loopback one made concrete.
+    let mut hub_cfg = cfg.bus.clone();
+    for l in &mut hub_cfg.listen {
+        if l == "tcp/127.0.0.1:0" {
+            *l = bus::free_loopback_endpoint()?;
+        }
+    }
+    let endpoint = hub_cfg.listen.first().cloned().context("bus.listen: the launcher needs an endpoint to listen on")?;
+    let session = bus::open(&hub_cfg)?;
+    let prefix = cfg.bus.prefix.clone();
+    std::fs::write(opts.out.join("endpoint.txt"), format!("{endpoint}\n")).context("writing endpoint.txt")?;
+    status.lock().map_err(|_| anyhow::anyhow!("status lock"))?.endpoint = endpoint.clone();
+    let connect = endpoint.replace("0.0.0.0", "127.0.0.1");
+    let status2 = status.clone();
+    let _metrics = session
+        .declare_subscriber(keys::all_metrics(&prefix))
+        .callback(move |s| {
+            if let Ok(Message::Metrics(m)) = wire::decode(&s.payload().to_bytes()) {
+                if let Ok(mut st) = status2.lock() {
+                    st.metrics.insert(m.node.clone(), m);
+                }
+            }
+        })
+        .wait()
+        .map_err(|e| anyhow::anyhow!("subscribing to metrics: {e}"))?;
+
+    let common_args = |name: &str| {
+        vec![
+            "--config".to_string(),
+            file.display().to_string(),
+            "--connect".into(),
+            connect.clone(),
+            "--listen".into(),
+            "tcp/127.0.0.1:0".into(),
+            "--name".into(),
+            name.to_string(),
+        ]
+    };
+    let mut learner_args = common_args("learner");
+    learner_args.extend(["--out".into(), opts.out.display().to_string(), "--updates".into(), budget.to_string()]);
+    let mut nodes = vec![Node {
+        name: "learner".into(),
+        role: "learner",
+        args: learner_args,
+        restart: cfg.learner.restart,
+        child: None,
+        restarts: 0,
+        due: Some(Instant::now()),
+        done: false,
+    }];
+    for i in 0..cfg.actors.count {
+        let name = format!("actor-{i}");
+        let mut args = common_args(&name);
+        args.extend(["--seed".into(), (1000 + i as u64).to_string()]);
+        nodes.push(Node {
+            name,
+            role: "actor",
+            args,
+            restart: cfg.actors.restart,
+            child: None,
+            restarts: 0,
+            due: Some(Instant::now()),
+            done: false,
+        });
+    }
+    eprintln!("expo: cluster on {endpoint} (watch it: expo monitor --connect {connect} --prefix {prefix})");
+
+    let started = Instant::now();
+    let pb = if opts.progress {
+        let pb = crate::progress(budget as usize, "updates");
+        pb.set_style(
+            indicatif::ProgressStyle::with_template("{msg:>10} [{bar:30}] {pos}/{len} updates ({eta}) {prefix}")
+                .expect("valid template")
+                .progress_chars("=> "),
+        );
+        pb.set_message("training");
+        Some(pb)
+    } else {
+        None
+    };
+    let mut last_line = Instant::now();
+    let mut updates = 0u64;
+    let reason;
+    loop {
+        if stop.load(Ordering::Relaxed) {
+            reason = "stopped (Ctrl-C)".to_string();
+            break;
+        }
+        if opts.budget_minutes.is_some_and(|m| started.elapsed().as_secs_f64() >= m * 60.0) {
+            reason = format!("time budget of {} min spent", opts.budget_minutes.unwrap_or(0.0));
+            break;
+        }
+        // Supervise.
+        let mut learner_finished = false;
+        for n in &mut nodes {
+            if let Some(c) = &mut n.child {
+                if let Ok(Some(st)) = c.try_wait() {
+                    n.child = None;
+                    if let Ok(mut s) = status.lock() {
+                        s.pids.remove(&n.name);
+                    }
+                    let again = match n.restart {
+                        Restart::Always => !(n.role == "learner" && st.success()),
+                        Restart::OnFailure => !st.success(),
+                        Restart::Never => false,
+                    };
+                    if n.role == "learner" && st.success() {
+                        learner_finished = true;
+                    }
+                    if again && n.restarts < cfg.max_restarts {
+                        n.restarts += 1;
+                        if let Ok(mut s) = status.lock() {
+                            s.restarts.insert(n.name.clone(), n.restarts);
+                        }
+                        tracing::warn!("{} exited ({st}); restart {} of {}", n.name, n.restarts, cfg.max_restarts);
+                        n.due = Some(Instant::now() + Duration::from_millis(500));
+                    } else {
+                        if !st.success() {
+                            tracing::warn!("{} exited ({st}); not restarted", n.name);
+                        }
+                        n.done = true;
+                    }
+                }
+            }
+            if n.child.is_none() && !n.done && n.due.is_some_and(|d| Instant::now() >= d) {
+                n.start(&bin, &logs, &status)?;
+            }
+        }
+        if learner_finished {
+            reason = format!("update budget of {budget} spent");
+            break;
+        }
+        if nodes[0].done {
+            reason = "the learner failed and is not restarted (see logs/learner.log)".to_string();
+            break;
+        }
+        if nodes.iter().skip(1).all(|n| n.done) {
+            reason = "every actor failed and none is restarted (see logs/)".to_string();
+            break;
+        }
+        // Progress, from the nodes' metrics.
+        let line = {
+            let s = status.lock().map_err(|_| anyhow::anyhow!("status lock"))?;
+            let l = s.metrics.get("learner").map(|m| &m.values);
+            let get = |k: &str| l.and_then(|v| v.get(k)).copied();
+            updates = get("updates").unwrap_or(0.0) as u64;
+            let actors: usize = nodes.iter().filter(|n| n.role == "actor" && n.child.is_some()).count();
+            format!(
+                "replay {:.0}% | {:.0} frames/s | {:.1} updates/s | return {} | version {} | actors {actors}/{}",
+                100.0 * get("replay_fill").unwrap_or(0.0),
+                get("frames_per_s").unwrap_or(0.0),
+                get("updates_per_s").unwrap_or(0.0),
+                get("mean_return").map_or("-".to_string(), |r| format!("{r:.2}")),
+                get("version").unwrap_or(0.0),
+                cfg.actors.count
+            )
+        };
+        match &pb {
+            Some(pb) => {
+                pb.set_position(updates);
+                pb.set_prefix(line);
+            }
+            None if last_line.elapsed() >= Duration::from_secs(10) => {
+                tracing::info!("{updates}/{budget} updates | {line}");
+                last_line = Instant::now();
+            }
+            None => {}
+        }
+        std::thread::sleep(Duration::from_millis(200));
+    }
+    // Shut down: the learner first (it checkpoints and writes the policy), then the actors.
+    tracing::info!("stopping: {reason}");
+    shutdown(&mut nodes[..1], Duration::from_secs(120));
+    shutdown(&mut nodes[1..], Duration::from_secs(10));
+    if let Some(pb) = &pb {
+        pb.finish_and_clear();
+    }
+    let summary = LaunchSummary {
+        updates: last_learner_updates(&opts.out).unwrap_or(updates),
+        restarts: nodes.iter().map(|n| (n.name.clone(), n.restarts)).collect(),
+        policy: opts.out.join("policy.safetensors"),
+        plot: opts.out.join("training.png"),
+        elapsed_s: started.elapsed().as_secs_f64(),
+        reason,
+    };
+    Ok(summary)
+}
+
+/// SIGTERM to every running node, then SIGKILL to those still up after `grace`.
+fn shutdown(nodes: &mut [Node], grace: Duration) {
+    for n in nodes.iter() {
+        if let Some(c) = &n.child {
+            signal(c, libc::SIGTERM);
+        }
+    }
+    let deadline = Instant::now() + grace;
+    for n in nodes.iter_mut() {
+        if let Some(mut c) = n.child.take() {
+            loop {
+                match c.try_wait() {
+                    Ok(Some(_)) => break,
+                    Ok(None) if Instant::now() < deadline => std::thread::sleep(Duration::from_millis(50)),
+                    _ => {
+                        tracing::warn!("{} did not stop in {:?}; killing it", n.name, grace);
+                        let _ = c.kill();
+                        let _ = c.wait();
+                        break;
+                    }
+                }
+            }
+        }
+    }
+}
+
+/// The update count of the newest checkpoint the learner wrote.
+fn last_learner_updates(out: &Path) -> Option<u64> {
+    let name = std::fs::read_to_string(out.join("checkpoints/LATEST")).ok()?;
+    name.trim().strip_prefix("ckpt-")?.parse().ok()
+}

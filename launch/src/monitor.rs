@@ -1,0 +1,160 @@
+//! `expo monitor`: every node seen through liveliness and metrics, as a live table or (with
+//! `--once --json`) one snapshot object for scripts.
+
+use clap::Args;
+use common::bus::{self, BusConfig};
+use common::wire::{self, keys, Message};
+use serde::Serialize;
+use std::collections::BTreeMap;
+use std::sync::{Arc, Mutex};
+use std::time::{Duration, Instant};
+use zenoh::Wait;
+
+#[derive(Args, Debug, Clone)]
+pub struct MonitorArgs {
+    /// Zenoh endpoint(s) of the cluster (the launcher prints its own; default the demo's).
+    #[arg(long, default_value = "tcp/127.0.0.1:7447")]
+    pub connect: Vec<String>,
+    #[arg(long, default_value = keys::DEFAULT_PREFIX)]
+    pub prefix: String,
+    /// Print one snapshot and exit.
+    #[arg(long)]
+    pub once: bool,
+    /// With --once: a JSON object instead of a table.
+    #[arg(long)]
+    pub json: bool,
+    /// Seconds to listen before a snapshot (metrics come about once a second).
+    #[arg(long, default_value_t = 2.5)]
+    pub wait: f64,
+}
+
+#[derive(Clone, Debug, Serialize)]
+pub struct NodeView {
+    pub name: String,
+    pub role: String,
+    pub alive: bool,
+    /// Seconds since its last metrics (absent: none seen).
+    pub age_s: Option<f64>,
+    pub values: BTreeMap<String, f64>,
+}
+
+#[derive(Clone, Debug, Serialize)]
+pub struct Snapshot {
+    pub prefix: String,
+    pub nodes: Vec<NodeView>,
+}
+
+type Seen = Arc<Mutex<BTreeMap<String, (Instant, wire::Metrics)>>>;
+
+/// Watches the bus; `snapshot` reads what it has seen.
+pub struct Monitor {
+    session: bus::Session,
+    prefix: String,
+    seen: Seen,
+    _sub: zenoh::pubsub::Subscriber<()>,
+}
+
+impl Monitor {
+    pub fn new(connect: &[String], prefix: &str) -> anyhow::Result<Self> {
+        let cfg = BusConfig { prefix: prefix.to_string(), connect: connect.to_vec(), listen: Vec::new(), zenoh_config: None };
+        let session = bus::open(&cfg)?;
+        let seen: Seen = Arc::new(Mutex::new(BTreeMap::new()));
+        let s2 = seen.clone();
+        let sub = session
+            .declare_subscriber(keys::all_metrics(prefix))
+            .callback(move |s| {
+                if let Ok(Message::Metrics(m)) = wire::decode(&s.payload().to_bytes()) {
+                    if let Ok(mut g) = s2.lock() {
+                        g.insert(m.node.clone(), (Instant::now(), m));
+                    }
+                }
+            })
+            .wait()
+            .map_err(|e| anyhow::anyhow!("subscribing to metrics: {e}"))?;
+        Ok(Monitor { session, prefix: prefix.to_string(), seen, _sub: sub })
+    }
+
+    pub fn snapshot(&self) -> anyhow::Result<Snapshot> {
+        let alive = bus::alive_nodes(&self.session, &self.prefix, Duration::from_millis(500))?;
+        let seen = self.seen.lock().map_err(|_| anyhow::anyhow!("monitor lock"))?;
+        let mut names: Vec<String> = alive.iter().cloned().chain(seen.keys().cloned()).collect();
+        names.sort();
+        names.dedup();
+        let nodes = names
+            .into_iter()
+            .map(|n| {
+                let m = seen.get(&n);
+                NodeView {
+                    role: m.map(|(_, m)| m.role.clone()).unwrap_or_else(|| "?".into()),
+                    alive: alive.contains(&n),
+                    age_s: m.map(|(t, _)| t.elapsed().as_secs_f64()),
+                    values: m.map(|(_, m)| m.values.clone()).unwrap_or_default(),
+                    name: n,
+                }
+            })
+            .collect();
+        Ok(Snapshot { prefix: self.prefix.clone(), nodes })
+    }
+}
+
+fn fmt(v: Option<&f64>, digits: usize) -> String {
+    v.map_or("-".into(), |x| format!("{x:.digits$}"))
+}
+
+/// The snapshot as a table.
+pub fn table(s: &Snapshot) -> String {
+    let mut out = format!(
+        "{:<12} {:<8} {:<5} {:>10} {:>9} {:>8} {:>7} {:>8} {:>8}\n",
+        "node", "role", "alive", "rate", "return", "version", "lag", "drops", "replay"
+    );
+    for n in &s.nodes {
+        let v = &n.values;
+        let (rate, version) = match n.role.as_str() {
+            "learner" => (v.get("updates_per_s").map(|x| format!("{x:.2} upd/s")), v.get("version")),
+            "actor" => (v.get("steps_per_s").map(|x| format!("{x:.0} st/s")), v.get("policy_version")),
+            _ => (v.get("fps").map(|x| format!("{x:.0} fps")), v.get("policy_version")),
+        };
+        let lag = if n.role == "learner" {
+            let lags: Vec<f64> = v.iter().filter(|(k, _)| k.starts_with("lag.")).map(|(_, x)| *x).collect();
+            (!lags.is_empty()).then(|| lags.iter().sum::<f64>() / lags.len() as f64)
+        } else {
+            None
+        };
+        let drops = v.get("dropped").or(v.get("orphans")).copied();
+        out.push_str(&format!(
+            "{:<12} {:<8} {:<5} {:>10} {:>9} {:>8} {:>7} {:>8} {:>8}\n",
+            n.name,
+            n.role,
+            if n.alive { "yes" } else { "no" },
+            rate.unwrap_or_else(|| "-".into()),
+            fmt(v.get("mean_return"), 2),
+            fmt(version, 0),
+            fmt(lag.as_ref(), 1),
+            fmt(drops.as_ref(), 0),
+            v.get("replay_fill").map_or("-".into(), |f| format!("{:.0}%", 100.0 * f)),
+        ));
+    }
+    out
+}
+
+pub fn run(a: MonitorArgs) -> anyhow::Result<()> {
+    let m = Monitor::new(&a.connect, &a.prefix)?;
+    if a.once {
+        std::thread::sleep(Duration::from_secs_f64(a.wait.max(0.0)));
+        let s = m.snapshot()?;
+        if a.json {
+            println!("{}", serde_json::to_string_pretty(&s)?);
+        } else {
+            print!("{}", table(&s));
+        }
+        return Ok(());
+    }
+    loop {
+        std::thread::sleep(Duration::from_secs(1));
+        let s = m.snapshot()?;
+        // Clear the screen and redraw.
+        print!("\x1b[2J\x1b[H{} (prefix `{}`, Ctrl-C to quit)\n\n{}", a.connect.join(","), a.prefix, table(&s));
+        use std::io::Write;
+        std::io::stdout().flush()?;
+    }
+}
