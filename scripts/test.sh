@@ -5,4 +5,7 @@ set -euo pipefail
 root="$(cd "$(dirname "${BASH_SOURCE[0]}")/.." && pwd)"
 bash "$root/scripts/setup.sh"
 cd "$root"
+# The distributed tests start the node binaries as real processes: build them first (same
+# profile, so the test build reuses everything).
+cargo build --release --workspace --bins
 cargo test --release --workspace "$@"

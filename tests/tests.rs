@@ -15,6 +15,8 @@ mod controllers;
 mod crf;
 /// The sequence loader, the synthetic generator and the BorealHDR importer.
 mod dataset;
+/// Learner and actor processes over Zenoh on loopback, the launcher, the monitor.
+mod distributed;
 /// The environment: stacking, augmentation, episodes, the three rewards.
 mod env;
 /// The evaluation harness, its outputs, and our relative pose error against evo's.

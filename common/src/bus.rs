@@ -72,11 +72,20 @@ pub fn put(session: &Session, key: &str, msg: &Message) -> Result<()> {
         .map_err(bus_err(format!("put on {key}")))
 }
 
-/// Asks the learner's queryable for the newest weights; `None` when nobody answers in time.
-/// Replies that do not decode as weights are skipped (and logged).
+/// Asks the learner's queryable for the newest weights; `None` when no learner answers within
+/// `timeout`. Waits for a queryable to be known first (a session that has only just connected
+/// has not heard of it yet). Replies that do not decode as weights are skipped (and logged).
 pub fn latest_weights(session: &Session, prefix: &str, timeout: Duration) -> Result<Option<wire::Weights>> {
     let key = keys::weights(prefix);
-    let replies = session.get(&key).timeout(timeout).wait().map_err(bus_err(format!("query {key}")))?;
+    let deadline = std::time::Instant::now() + timeout;
+    let querier = session.declare_querier(&key).timeout(timeout).wait().map_err(bus_err(format!("querier {key}")))?;
+    while !querier.matching_status().wait().map(|m| m.matching()).unwrap_or(false) {
+        if std::time::Instant::now() >= deadline {
+            return Ok(None);
+        }
+        std::thread::sleep(Duration::from_millis(10));
+    }
+    let replies = querier.get().wait().map_err(bus_err(format!("query {key}")))?;
     let mut best: Option<wire::Weights> = None;
     while let Ok(reply) = replies.recv() {
         let Ok(sample) = reply.result() else { continue };

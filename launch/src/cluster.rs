@@ -117,7 +117,11 @@ impl Node {
 }
 
 /// Runs the cluster until the learner spends its update budget, the minutes run out, or `stop`.
-pub fn launch(opts: &LaunchOptions, stop: Arc<AtomicBool>, status: Arc<Mutex<LaunchStatus>>) -> anyhow::Result<LaunchSummary> {
+pub fn launch(
+    opts: &LaunchOptions,
+    stop: Arc<AtomicBool>,
+    status: Arc<Mutex<LaunchStatus>>,
+) -> anyhow::Result<LaunchSummary> {
     let cfg = ClusterConfig::read(&opts.file)?;
     anyhow::ensure!(cfg.actors.count > 0, "{}: actors.count must be at least 1", opts.file.display());
     anyhow::ensure!(
@@ -138,7 +142,8 @@ pub fn launch(opts: &LaunchOptions, stop: Arc<AtomicBool>, status: Arc<Mutex<Lau
             *l = bus::free_loopback_endpoint()?;
         }
     }
-    let endpoint = hub_cfg.listen.first().cloned().context("bus.listen: the launcher needs an endpoint to listen on")?;
+    let endpoint =
+        hub_cfg.listen.first().cloned().context("bus.listen: the launcher needs an endpoint to listen on")?;
     let session = bus::open(&hub_cfg)?;
     let prefix = cfg.bus.prefix.clone();
     std::fs::write(opts.out.join("endpoint.txt"), format!("{endpoint}\n")).context("writing endpoint.txt")?;

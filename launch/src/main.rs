@@ -5,7 +5,9 @@ use clap::Parser;
 fn main() {
     tracing_subscriber::fmt()
         .with_writer(std::io::stderr)
-        .with_env_filter(tracing_subscriber::EnvFilter::try_from_default_env().unwrap_or_else(|_| common::bus::LOG_FILTER.into()))
+        .with_env_filter(
+            tracing_subscriber::EnvFilter::try_from_default_env().unwrap_or_else(|_| common::bus::LOG_FILTER.into()),
+        )
         .init();
     let cli = launch::Cli::parse();
     if let Err(e) = launch::run(cli) {

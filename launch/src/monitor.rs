@@ -56,7 +56,8 @@ pub struct Monitor {
 
 impl Monitor {
     pub fn new(connect: &[String], prefix: &str) -> anyhow::Result<Self> {
-        let cfg = BusConfig { prefix: prefix.to_string(), connect: connect.to_vec(), listen: Vec::new(), zenoh_config: None };
+        let cfg =
+            BusConfig { prefix: prefix.to_string(), connect: connect.to_vec(), listen: Vec::new(), zenoh_config: None };
         let session = bus::open(&cfg)?;
         let seen: Seen = Arc::new(Mutex::new(BTreeMap::new()));
         let s2 = seen.clone();

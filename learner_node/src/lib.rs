@@ -488,8 +488,9 @@ pub fn run(args: Args, stop: Arc<AtomicBool>) -> anyhow::Result<Learner> {
     }
 
     // Flow control: steps taken in per actor, with a run id so actors notice a restart.
-    let run_id = (std::time::SystemTime::now().duration_since(std::time::UNIX_EPOCH).map(|d| d.subsec_nanos()).unwrap_or(0)
-        ^ std::process::id()) as f64;
+    let run_id =
+        (std::time::SystemTime::now().duration_since(std::time::UNIX_EPOCH).map(|d| d.subsec_nanos()).unwrap_or(0)
+            ^ std::process::id()) as f64;
     let ckey = keys::credit(&prefix);
     let mut last_credit = Instant::now();
     let mut credit_dirty = true;
@@ -525,7 +526,9 @@ pub fn run(args: Args, stop: Arc<AtomicBool>) -> anyhow::Result<Learner> {
                 credit_dirty = true;
             }
         }
-        if (credit_dirty && last_credit.elapsed() >= Duration::from_millis(2)) || last_credit.elapsed() >= Duration::from_millis(500) {
+        if (credit_dirty && last_credit.elapsed() >= Duration::from_millis(2))
+            || last_credit.elapsed() >= Duration::from_millis(500)
+        {
             let mut v: BTreeMap<String, f64> = l.ingest.received().into_iter().map(|(a, n)| (a, n as f64)).collect();
             v.insert("run".into(), run_id);
             let m = Message::Metrics(wire::Metrics { node: args.name.clone(), role: "credit".into(), values: v });
@@ -559,6 +562,7 @@ pub fn run(args: Args, stop: Arc<AtomicBool>) -> anyhow::Result<Learner> {
             v.insert("budget_updates".into(), budget as f64);
             v.insert("samples_per_insert".into(), l.limiter.achieved(inserted));
             v.insert("uptime_s".into(), started.elapsed().as_secs_f64());
+            v.insert("run".into(), run_id);
             if !l.returns_window.is_empty() {
                 v.insert("mean_return".into(), l.returns_window.iter().sum::<f64>() / l.returns_window.len() as f64);
             }

@@ -1,0 +1,267 @@
+//! The distributed trainer with real processes on loopback: a Zenoh hub opened here (multicast
+//! scouting off, a free port), learner_node and actor_node binaries connecting to it, every wait
+//! under a deadline.
+
+use crate::fixture;
+use common::bus::{self, BusConfig};
+use common::wire::{self, keys, Message};
+use launch::monitor::Monitor;
+use std::path::{Path, PathBuf};
+use std::process::{Child, Command, Stdio};
+use std::sync::atomic::AtomicBool;
+use std::sync::{Arc, Mutex};
+use std::time::{Duration, Instant};
+use zenoh::Wait;
+
+/// A tiny network and short episodes, so a cluster trains within seconds on two cores.
+fn launch_file(dir: &Path, seq: &Path, prefix: &str, extra: &str) -> PathBuf {
+    let text = format!(
+        r#"
+max_restarts = 3
+[bus]
+prefix = "{prefix}"
+[train]
+warmup = 200
+updates = 1000000
+checkpoint_every = 50
+seed = 3
+[train.sac]
+batch = 32
+threads = 1
+cuda = false
+[train.sac.net]
+input = 42
+channels = [16, 32, 32]
+hidden = 64
+[train.env]
+episode_len = 60
+[train.replay]
+capacity = 4000
+[learner]
+publish_every = 5
+metrics_every_s = 0.3
+[actors]
+seq = ["{}"]
+envs = 2
+metrics_every_s = 0.3
+weights_timeout_s = 3.0
+{extra}
+"#,
+        seq.display()
+    );
+    let p = dir.join("launch.toml");
+    std::fs::write(&p, text).unwrap();
+    p
+}
+
+fn bin(name: &str) -> PathBuf {
+    launch::cluster::bin_dir().expect("node binaries built (cargo build --release --workspace)").join(name)
+}
+
+struct Proc(Child);
+impl Drop for Proc {
+    fn drop(&mut self) {
+        let _ = self.0.kill();
+        let _ = self.0.wait();
+    }
+}
+
+fn spawn(role: &str, file: &Path, hub: &str, name: &str, extra: &[&str], log: &Path) -> Proc {
+    let f = std::fs::File::create(log).unwrap();
+    let mut c = Command::new(bin(&format!("{role}_node")));
+    c.args(["--config", file.to_str().unwrap(), "--connect", hub, "--listen", "tcp/127.0.0.1:0", "--name", name])
+        .args(extra)
+        .stdin(Stdio::null())
+        .stdout(f.try_clone().unwrap())
+        .stderr(f);
+    Proc(c.spawn().expect("start node"))
+}
+
+fn term(p: &Proc) {
+    // SAFETY: kill(2) on a child we spawned and still own.
+    unsafe {
+        libc::kill(p.0.id() as i32, libc::SIGTERM);
+    }
+}
+
+/// Polls `f` until it returns Some, or fails the test after `secs` with `what` and the logs.
+fn wait_for<T>(secs: u64, what: &str, logs: &Path, mut f: impl FnMut() -> Option<T>) -> T {
+    let end = Instant::now() + Duration::from_secs(secs);
+    loop {
+        if let Some(v) = f() {
+            return v;
+        }
+        if Instant::now() > end {
+            let mut tail = String::new();
+            for e in std::fs::read_dir(logs).unwrap().flatten() {
+                let t = std::fs::read_to_string(e.path()).unwrap_or_default();
+                let last: Vec<&str> = t.lines().rev().take(8).collect();
+                tail +=
+                    &format!("--- {}\n{}\n", e.path().display(), last.into_iter().rev().collect::<Vec<_>>().join("\n"));
+            }
+            panic!("timed out after {secs} s waiting for {what}\n{tail}");
+        }
+        std::thread::sleep(Duration::from_millis(100));
+    }
+}
+
+fn value(m: &Monitor, node: &str, key: &str) -> Option<f64> {
+    let s = m.snapshot().ok()?;
+    s.nodes.iter().find(|n| n.name == node && n.alive).and_then(|n| n.values.get(key).copied())
+}
+
+fn hub(prefix: &str) -> (bus::Session, String) {
+    let ep = bus::free_loopback_endpoint().unwrap();
+    let cfg = BusConfig { prefix: prefix.into(), listen: vec![ep.clone()], ..BusConfig::default() };
+    (bus::open(&cfg).expect("hub session"), ep)
+}
+
+#[test]
+fn learner_and_actors_train_survive_garbage_late_joiners_and_a_learner_restart() {
+    let d = fixture::tempdir();
+    let logs = d.path().join("logs");
+    std::fs::create_dir_all(&logs).unwrap();
+    let prefix = "t-dist";
+    let file = launch_file(d.path(), fixture::corridor(), prefix, "");
+    let (session, ep) = hub(prefix);
+    let monitor = Monitor::new(std::slice::from_ref(&ep), prefix).unwrap();
+    let out = d.path().join("learner");
+    let out_s = out.to_str().unwrap().to_string();
+    let learner = spawn("learner", &file, &ep, "learner", &["--out", &out_s], &logs.join("learner.log"));
+    let a0 = spawn("actor", &file, &ep, "actor-0", &[], &logs.join("actor-0.log"));
+    let a1 = spawn("actor", &file, &ep, "actor-1", &[], &logs.join("actor-1.log"));
+
+    // Transitions arrive, the replay fills, updates run, actors act with broadcast weights.
+    wait_for(90, "updates and both actors on broadcast weights", &logs, || {
+        let u = value(&monitor, "learner", "updates")?;
+        let r = value(&monitor, "learner", "replay_len")?;
+        let v0 = value(&monitor, "actor-0", "policy_version")?;
+        let v1 = value(&monitor, "actor-1", "policy_version")?;
+        (u >= 20.0 && r >= 200.0 && v0 > 0.0 && v1 > 0.0).then_some(())
+    });
+    let v0 = value(&monitor, "actor-0", "policy_version").unwrap();
+    wait_for(60, "actor-0's weight version to increase", &logs, || {
+        (value(&monitor, "actor-0", "policy_version")? > v0).then_some(())
+    });
+    // The monitor sees every node with its role.
+    let snap = monitor.snapshot().unwrap();
+    for (n, role) in [("learner", "learner"), ("actor-0", "actor"), ("actor-1", "actor")] {
+        assert!(snap.nodes.iter().any(|x| x.name == n && x.role == role && x.alive), "{n} missing from the monitor");
+    }
+    assert!(launch::monitor::table(&snap).contains("actor-1"));
+
+    // A late joiner gets the current weights before its first step.
+    let learner_version = value(&monitor, "learner", "version").unwrap();
+    let args = actor_node::Args {
+        config: Some(file.clone()),
+        connect: vec![ep.clone()],
+        listen: vec!["tcp/127.0.0.1:0".into()],
+        name: "late".into(),
+        seq: vec![],
+        envs: Some(1),
+        seed: Some(9),
+        steps: Some(1),
+    };
+    let late = actor_node::run(args, Arc::new(AtomicBool::new(false))).expect("late actor");
+    assert!(
+        late.versions_applied.first().is_some_and(|&v| v as f64 >= learner_version),
+        "late joiner applied {:?} (learner at {learner_version})",
+        late.versions_applied
+    );
+    assert_eq!(late.policy_version, late.versions_applied[0], "it acted with the fetched weights");
+
+    // Garbage on the transitions keys is counted, never fatal.
+    let bad_before = value(&monitor, "learner", "bad_messages").unwrap_or(0.0);
+    let evil = keys::transitions(prefix, "evil");
+    session.put(&evil, vec![0u8, 1, 2, 3, 4, 5, 6, 7, 8, 9, 10, 11, 12]).wait().unwrap();
+    session.put(&evil, b"EXPO garbage that is long enough".to_vec()).wait().unwrap();
+    let metrics = Message::Metrics(wire::Metrics { node: "evil".into(), role: "x".into(), values: Default::default() });
+    bus::put(&session, &evil, &metrics).unwrap();
+    let u_before = value(&monitor, "learner", "updates").unwrap();
+    wait_for(30, "the learner to count 3 bad messages and keep updating", &logs, || {
+        let bad = value(&monitor, "learner", "bad_messages")?;
+        let u = value(&monitor, "learner", "updates")?;
+        (bad >= bad_before + 3.0 && u > u_before).then_some(())
+    });
+
+    // The learner stops (SIGTERM: it checkpoints), comes back, resumes; actors carry on.
+    let run = value(&monitor, "learner", "run").unwrap();
+    term(&learner);
+    let mut learner = learner;
+    let status = wait_for(60, "the learner to exit", &logs, || learner.0.try_wait().ok().flatten());
+    assert!(status.success(), "learner exit {status}");
+    let ck = std::fs::read_to_string(out.join("checkpoints/LATEST")).unwrap();
+    let at: f64 = ck.trim().trim_start_matches("ckpt-").parse().unwrap();
+    assert!(at >= u_before, "checkpoint at {at}, the learner had {u_before} updates");
+    drop(learner);
+    let _learner2 = spawn("learner", &file, &ep, "learner", &["--out", &out_s], &logs.join("learner-2.log"));
+    // Its first metrics (a new run id) already count the checkpoint's updates.
+    let first = wait_for(60, "the restarted learner's first metrics", &logs, || {
+        let s = monitor.snapshot().ok()?;
+        let v = &s.nodes.iter().find(|n| n.name == "learner")?.values;
+        (v.get("run")? != &run).then(|| v.get("updates").copied())?
+    });
+    assert!(first >= at, "the restarted learner reports {first} updates, its checkpoint had {at}");
+    wait_for(120, "actors on versions past the checkpoint after the learner's restart", &logs, || {
+        let v0 = value(&monitor, "actor-0", "policy_version")?;
+        let v1 = value(&monitor, "actor-1", "policy_version")?;
+        let u = value(&monitor, "learner", "updates")?;
+        (u > at && v0 > at && v1 > at).then_some(())
+    });
+    let mut a0 = a0;
+    let mut a1 = a1;
+    assert!(a0.0.try_wait().unwrap().is_none() && a1.0.try_wait().unwrap().is_none(), "actors were not restarted");
+}
+
+#[test]
+fn the_launcher_restarts_a_killed_actor_and_stops_on_its_budget_with_a_policy_and_plots() {
+    let d = fixture::tempdir();
+    let prefix = "t-launch";
+    let file = launch_file(d.path(), fixture::corridor(), prefix, "count = 2");
+    let out = d.path().join("run");
+    let opts = launch::cluster::LaunchOptions {
+        file,
+        out: out.clone(),
+        budget_updates: Some(400),
+        budget_minutes: Some(4.0),
+        progress: false,
+    };
+    let status = Arc::new(Mutex::new(launch::cluster::LaunchStatus::default()));
+    let stop = Arc::new(AtomicBool::new(false));
+    let (st, sp) = (status.clone(), stop.clone());
+    let h = std::thread::spawn(move || launch::cluster::launch(&opts, sp, st));
+    let logs = out.join("logs");
+    let updates = |s: &Mutex<launch::cluster::LaunchStatus>| {
+        s.lock().unwrap().metrics.get("learner").and_then(|m| m.values.get("updates").copied())
+    };
+    let pid = wait_for(90, "training with actor-0 running", &d.path().to_path_buf(), || {
+        let s = status.lock().unwrap();
+        let u = s.metrics.get("learner").and_then(|m| m.values.get("updates").copied())?;
+        (u >= 10.0).then_some(())?;
+        s.pids.get("actor-0").copied()
+    });
+    // SAFETY: kill(2) on the launcher's child, which it reaps.
+    unsafe {
+        libc::kill(pid as i32, libc::SIGKILL);
+    }
+    let u_kill = updates(&status).unwrap();
+    wait_for(60, "actor-0 restarted and training going on", &logs, || {
+        let s = status.lock().unwrap();
+        let restarted = s.restarts.get("actor-0").copied().unwrap_or(0) >= 1;
+        let new_pid = s.pids.get("actor-0").is_some_and(|&p| p != pid);
+        drop(s);
+        (restarted && new_pid && updates(&status)? > u_kill + 5.0).then_some(())
+    });
+    let summary = wait_for(240, "the launcher to stop on its budget", &logs, || h.is_finished().then_some(()));
+    let _ = summary;
+    let s = h.join().unwrap().expect("launch");
+    assert!(s.reason.contains("update budget"), "{}", s.reason);
+    assert_eq!(s.updates, 400);
+    assert_eq!(s.restarts["actor-0"], 1);
+    let w = common::agent::weights::PolicyWeights::read(&s.policy, None).expect("final policy");
+    assert_eq!(w.version, 400);
+    assert!(s.plot.is_file());
+    let returns = std::fs::read_to_string(out.join("returns.csv")).unwrap();
+    assert!(returns.lines().count() > 5, "episodes recorded: {returns}");
+    drop(stop);
+}
