@@ -5,6 +5,8 @@
 //! (`tcp/127.0.0.1:0`, a free port), connecting to the endpoints given. Machines join with
 //! `connect` endpoints (or a `zenohd` router); a Zenoh JSON5 file replaces the defaults entirely
 //! (TLS, user/password, access control live there). See README.md for examples.
+//! `EXPO_ZENOH_SET="key=json5;key=json5"` sets single Zenoh options on top, in every node (e.g.
+//! `transport/link/tx/threads=2`), for experiments without a config file.
 
 pub use crate::cluster::BusConfig;
 use crate::wire::{self, keys, Message};
@@ -40,9 +42,19 @@ pub fn zenoh_config(cfg: &BusConfig) -> Result<zenoh::Config> {
             let mut z = zenoh::Config::default();
             z.insert_json5("mode", r#""peer""#).map_err(bus_err("mode"))?;
             z.insert_json5("scouting/multicast/enabled", "false").map_err(bus_err("scouting"))?;
+            // Room for 16 batches (1 MB) per link before a put blocks: a weights broadcast then
+            // fills every subscriber's link at once instead of one link after the other
+            // (4 subscribers: 45 ms instead of 55 here).
+            z.insert_json5("transport/link/tx/queue/size/data", "16").map_err(bus_err("tx queue"))?;
             z
         }
     };
+    if let Ok(extra) = std::env::var("EXPO_ZENOH_SET") {
+        for kv in extra.split(';').filter(|s| !s.is_empty()) {
+            let (k, v) = kv.split_once('=').unwrap_or((kv, ""));
+            z.insert_json5(k, v).map_err(bus_err(format!("EXPO_ZENOH_SET {k}")))?;
+        }
+    }
     let list = |v: &[String]| serde_json::to_string(v).expect("strings serialise");
     if !cfg.listen.is_empty() || cfg.zenoh_config.is_none() {
         z.insert_json5("listen/endpoints", &list(&cfg.listen)).map_err(bus_err(format!("listen {:?}", cfg.listen)))?;

@@ -52,6 +52,7 @@ pub struct Step {
     pub episode: u64,
     pub step: u32,
     /// The new frame, `side * side` values quantised to u8 (as the replay stores them).
+    #[serde(with = "serde_bytes")]
     pub frame: Vec<u8>,
     pub action: f32,
     pub reward: f32,
@@ -74,6 +75,7 @@ pub struct Weights {
     /// The checksum inside the safetensors metadata, repeated so a receiver can drop a stale or
     /// duplicate broadcast without parsing it.
     pub checksum: u64,
+    #[serde(with = "serde_bytes")]
     pub safetensors: Vec<u8>,
 }
 
@@ -179,8 +181,8 @@ fn name_ok(kind: &'static str, field: &str, s: &str) -> Result<(), WireError> {
     Ok(())
 }
 
-/// Decodes and validates one message.
-pub fn decode(bytes: &[u8]) -> Result<Message, WireError> {
+/// Checks the header; returns the kind, its name and the payload.
+fn header(bytes: &[u8]) -> Result<(u8, &'static str, &[u8]), WireError> {
     if bytes.len() < HEADER {
         return Err(WireError::Short(bytes.len()));
     }
@@ -202,6 +204,36 @@ pub fn decode(bytes: &[u8]) -> Result<Message, WireError> {
     if payload.len() != declared {
         return Err(WireError::Length { declared, actual: payload.len() });
     }
+    Ok((kind, name, payload))
+}
+
+/// A weights message read in place: the safetensors bytes borrow from the message (a full
+/// actor is ~7.6 MB; receivers validate it straight from the network buffer).
+#[derive(Debug, PartialEq, Deserialize)]
+pub struct WeightsRef<'a> {
+    pub version: u64,
+    pub checksum: u64,
+    #[serde(borrow)]
+    pub safetensors: &'a [u8],
+}
+
+/// Decodes a weights message without copying its payload; other kinds are an error.
+pub fn decode_weights(bytes: &[u8]) -> Result<WeightsRef<'_>, WireError> {
+    let (kind, name, payload) = header(bytes)?;
+    if kind != 2 {
+        return Err(WireError::Invalid { kind: name, field: "kind".into(), msg: "expected weights".into() });
+    }
+    let (v, used): (WeightsRef, usize) = bincode::serde::borrow_decode_from_slice(payload, config())
+        .map_err(|e| WireError::Payload { kind: name, msg: e.to_string() })?;
+    if used != payload.len() {
+        return Err(WireError::Trailing { kind: name, extra: payload.len() - used });
+    }
+    Ok(v)
+}
+
+/// Decodes and validates one message.
+pub fn decode(bytes: &[u8]) -> Result<Message, WireError> {
+    let (kind, name, payload) = header(bytes)?;
     match kind {
         1 => {
             let m: TransitionBatch = body(payload, name)?;
@@ -372,7 +404,14 @@ mod tests {
             }),
         ];
         for m in msgs {
-            assert_eq!(decode(&encode(&m).unwrap()).unwrap(), m);
+            let bytes = encode(&m).unwrap();
+            assert_eq!(decode(&bytes).unwrap(), m);
+            if let Message::Weights(w) = &m {
+                let r = decode_weights(&bytes).unwrap();
+                assert_eq!((r.version, r.checksum, r.safetensors), (w.version, w.checksum, w.safetensors.as_slice()));
+            } else {
+                assert!(decode_weights(&bytes).is_err(), "only weights decode as weights");
+            }
         }
     }
 

@@ -3,7 +3,9 @@
 //!
 //! - `synth_ms`: one 256x192 frame synthesised to a new exposure and resized to 84x84;
 //! - `env_step_{stat,feat,pose}_ms`: one environment step (render, stack, reward);
-//! - `builtin_ms`, `shim_ms`, `zhang_ms`: one controller decision on a 256x192 frame.
+//! - `builtin_ms`, `shim_ms`, `zhang_ms`: one controller decision on a 256x192 frame;
+//! - the agent's figures (replay bytes, SAC update, actor forward) and the bus's
+//!   (`learner_ingest_per_s`, `weights_broadcast_ms`; see `bench_bus`).
 
 use clap::Args;
 use common::control::Observation;
@@ -20,6 +22,11 @@ use std::time::Instant;
 
 #[derive(Args, Debug)]
 pub struct BenchArgs {
+    /// `train`: only the end-to-end training figure (minutes; see bench_bus.rs).
+    pub what: Option<String>,
+    /// With `train`: seconds each of the two loops is measured.
+    #[arg(long, default_value_t = 40.0)]
+    pub seconds: f64,
     /// Print JSON only (the default output is JSON too, with a short note on stderr).
     #[arg(long)]
     pub json: bool,
@@ -141,6 +148,20 @@ pub fn figures(iters: usize, seq: Option<&std::path::Path>) -> anyhow::Result<se
     if let (Some(o), serde_json::Value::Object(a)) = (out.as_object_mut(), agent) {
         o.extend(a);
     }
+    let ingest = crate::bench_bus::ingest_per_s(40_000)?;
+    let (broadcast, bytes) = crate::bench_bus::weights_broadcast_ms(4, 10)?;
+    let (apply, apply_decode, apply_validate, apply_load) = crate::bench_bus::weights_apply_ms(10)?;
+    if let Some(o) = out.as_object_mut() {
+        o.insert("learner_ingest_per_s".into(), json!(ingest));
+        o.insert("weights_broadcast_ms".into(), json!(broadcast));
+        o.insert("weights_broadcast_bytes".into(), json!(bytes));
+        o.insert("weights_broadcast_subscribers".into(), json!(4));
+        o.insert("weights_apply_ms".into(), json!(apply));
+        o.insert(
+            "weights_apply_parts_ms".into(),
+            json!({"decode": apply_decode, "validate": apply_validate, "load": apply_load}),
+        );
+    }
     Ok(out)
 }
 
@@ -237,6 +258,24 @@ fn agent_figures(iters: usize) -> anyhow::Result<serde_json::Value> {
 }
 
 pub fn run(a: BenchArgs) -> anyhow::Result<()> {
+    match a.what.as_deref() {
+        None => {}
+        Some("train") => {
+            let dir = tempfile::tempdir()?;
+            let seq = match &a.seq {
+                Some(s) => s.clone(),
+                None => {
+                    let gen = GeneratorConfig::new(SceneKind::Corridor, 60, 7);
+                    common::synthetic::generate(&gen, &dir.path().join("corridor"), &|| {})?;
+                    dir.path().join("corridor")
+                }
+            };
+            let v = crate::bench_bus::train_figures(&seq, a.seconds, &dir.path().join("run"))?;
+            println!("{}", serde_json::to_string_pretty(&v)?);
+            return Ok(());
+        }
+        Some(other) => anyhow::bail!("expo bench {other}: the only named benchmark is `train`"),
+    }
     if !a.json {
         eprintln!("timing on one thread, median of {} repetitions (ms)", a.iters);
     }

@@ -2,6 +2,7 @@
 //! tests call directly; `run` only dispatches and prints.
 
 pub mod bench;
+pub mod bench_bus;
 pub mod cluster;
 pub mod crf;
 pub mod dataset;

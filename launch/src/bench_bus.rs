@@ -1,0 +1,273 @@
+//! Benchmarks of the distributed trainer (part of `expo bench`, and `expo bench train`):
+//!
+//! - `learner_ingest_per_s`: transitions per second through the learner's decode + validate +
+//!   replay insert (84x84 frames, batches of 32 from 4 actors), one thread, no network;
+//! - `weights_broadcast_ms`: a full actor's weights (paper sizes, ~7.6 MB) from `put` on the
+//!   learner's session to decoded, validated and loaded as a policy at all of 4 subscriber
+//!   sessions over loopback TCP; median of repeated broadcasts;
+//! - `train_frames_per_s` (`expo bench train`): environment frames per second a learner and 2
+//!   actor processes sustain at the paper's settings (batch 256, 256 samples per 50 inserted,
+//!   stat reward), beside the sequential loop (step, insert, update every 50 steps) in this
+//!   process with the same settings.
+
+use anyhow::Context;
+use common::agent::policy::Policy;
+use common::agent::replay::{ReplayBuffer, ReplayConfig};
+use common::agent::weights::PolicyWeights;
+use common::agent::{Sac, SacConfig};
+use common::bus::{self, BusConfig};
+use common::wire::{self, keys, Message, Step, TransitionBatch};
+use rand::{Rng, SeedableRng};
+use rand_chacha::ChaCha8Rng;
+use serde_json::json;
+use std::path::Path;
+use std::sync::atomic::AtomicBool;
+use std::sync::{Arc, Mutex};
+use std::time::{Duration, Instant};
+use zenoh::Wait;
+
+/// Decode + insert throughput of the learner's ingest path.
+pub fn ingest_per_s(transitions: usize) -> anyhow::Result<f64> {
+    let mut ingest = learner_node::Ingest::new(ReplayBuffer::new(ReplayConfig::default())?, 0);
+    let mut rng = ChaCha8Rng::seed_from_u64(5);
+    let frame_len = 84 * 84;
+    let actors = 4;
+    let mut step = vec![0u32; actors];
+    let mut episode = vec![0u64; actors];
+    let (mut busy, mut done) = (Duration::ZERO, 0usize);
+    let mut k = 0;
+    while done < transitions {
+        let a = k % actors;
+        k += 1;
+        let mut steps = Vec::with_capacity(32);
+        for _ in 0..32 {
+            let frame: Vec<u8> = (0..frame_len).map(|_| rng.gen()).collect();
+            let s = step[a];
+            steps.push(Step {
+                episode: episode[a],
+                step: s,
+                frame,
+                action: rng.gen_range(-1.0..1.0),
+                reward: rng.gen(),
+                done: s == 499,
+                policy_version: 1,
+            });
+            if s == 499 {
+                step[a] = 0;
+                episode[a] += 1;
+            } else {
+                step[a] += 1;
+            }
+        }
+        let bytes =
+            wire::encode(&Message::Transitions(TransitionBatch { actor: format!("actor-{a}"), side: 84, steps }))?;
+        let t = Instant::now();
+        let Message::Transitions(b) = wire::decode(&bytes)? else { anyhow::bail!("not a batch") };
+        ingest.insert(&b, 1, 0);
+        busy += t.elapsed();
+        done += b.steps.len();
+    }
+    let inserted = ingest.counters.transitions as usize;
+    // Every step but an episode's first frame becomes a transition.
+    anyhow::ensure!(inserted >= done * 99 / 100, "only {inserted} of {done} steps inserted");
+    Ok(done as f64 / busy.as_secs_f64())
+}
+
+/// Time to decode, validate and load one full actor's weights message, ms (median of `reps`),
+/// and the parts: wire decode, safetensors + validation + checksum, policy build.
+pub fn weights_apply_ms(reps: usize) -> anyhow::Result<(f64, f64, f64, f64)> {
+    let sac = Sac::new(SacConfig { threads: 1, cuda: false, ..SacConfig::default() })?;
+    let w = PolicyWeights::from_params(&sac.cfg.net, &sac.actor, 1);
+    let msg = wire::encode(&Message::Weights(wire::Weights {
+        version: 1,
+        checksum: w.checksum,
+        safetensors: w.to_bytes()?,
+    }))?;
+    let mut parts = Vec::new();
+    for _ in 0..reps.max(1) {
+        let t0 = Instant::now();
+        let m = wire::decode_weights(&msg)?;
+        let t1 = Instant::now();
+        let pw = PolicyWeights::from_bytes(m.safetensors, "bench", Some(&sac.cfg.net))?;
+        let t2 = Instant::now();
+        let p = Policy::from_weights(&pw, "bench")?;
+        let t3 = Instant::now();
+        std::hint::black_box(p);
+        let ms = |a: Instant, b: Instant| (b - a).as_secs_f64() * 1e3;
+        parts.push((ms(t0, t3), ms(t0, t1), ms(t1, t2), ms(t2, t3)));
+    }
+    parts.sort_by(|a, b| a.0.total_cmp(&b.0));
+    Ok(parts[parts.len() / 2])
+}
+
+/// Median time from publishing a full actor's weights to all `subscribers` having loaded them.
+pub fn weights_broadcast_ms(subscribers: usize, reps: usize) -> anyhow::Result<(f64, usize)> {
+    let prefix = "bench-weights";
+    let ep = bus::free_loopback_endpoint()?;
+    let learner = bus::open(&BusConfig { prefix: prefix.into(), listen: vec![ep.clone()], ..BusConfig::default() })?;
+    let key = keys::weights(prefix);
+    let sac = Sac::new(SacConfig { threads: 1, cuda: false, ..SacConfig::default() })?;
+    let net = sac.cfg.net.clone();
+    let applied: Arc<Mutex<Vec<(u64, Instant)>>> = Arc::new(Mutex::new(Vec::new()));
+    let mut sessions = Vec::new();
+    let mut subs = Vec::new();
+    for _ in 0..subscribers {
+        let s = bus::open(&BusConfig {
+            prefix: prefix.into(),
+            connect: vec![ep.clone()],
+            listen: Vec::new(),
+            zenoh_config: None,
+        })?;
+        let (applied, net) = (applied.clone(), net.clone());
+        let sub = s
+            .declare_subscriber(&key)
+            .callback(move |sample| {
+                let bytes = sample.payload().to_bytes();
+                let Ok(w) = wire::decode_weights(&bytes) else { return };
+                let Ok(pw) = PolicyWeights::from_bytes(w.safetensors, "bench", Some(&net)) else { return };
+                if pw.checksum == w.checksum && Policy::from_weights(&pw, "bench").is_ok() {
+                    applied.lock().expect("lock").push((w.version, Instant::now()));
+                }
+            })
+            .wait()
+            .map_err(|e| anyhow::anyhow!("subscribing: {e}"))?;
+        sessions.push(s);
+        subs.push(sub);
+    }
+    let publisher = learner
+        .declare_publisher(key.clone())
+        .congestion_control(zenoh::qos::CongestionControl::Block)
+        .wait()
+        .map_err(|e| anyhow::anyhow!("publisher: {e}"))?;
+    let deadline = Instant::now() + Duration::from_secs(10);
+    while !publisher.matching_status().wait().map(|m| m.matching()).unwrap_or(false) {
+        anyhow::ensure!(Instant::now() < deadline, "no subscriber matched the weights publisher in 10 s");
+        std::thread::sleep(Duration::from_millis(10));
+    }
+    std::thread::sleep(Duration::from_millis(500));
+    let mut times = Vec::new();
+    let mut bytes_len = 0;
+    for v in 1..=(reps as u64 + 1) {
+        let w = PolicyWeights::from_params(&net, &sac.actor, v);
+        let msg = wire::encode(&Message::Weights(wire::Weights {
+            version: v,
+            checksum: w.checksum,
+            safetensors: w.to_bytes()?,
+        }))?;
+        bytes_len = msg.len();
+        let t0 = Instant::now();
+        publisher.put(msg).wait().map_err(|e| anyhow::anyhow!("put: {e}"))?;
+        let end = Instant::now() + Duration::from_secs(10);
+        let last = loop {
+            {
+                let a = applied.lock().expect("lock");
+                let got: Vec<Instant> = a.iter().filter(|(ver, _)| *ver == v).map(|(_, t)| *t).collect();
+                if got.len() == subscribers {
+                    break got.into_iter().max().expect("non-empty");
+                }
+            }
+            anyhow::ensure!(
+                Instant::now() < end,
+                "weights version {v} did not reach all {subscribers} subscribers in 10 s"
+            );
+            std::thread::sleep(Duration::from_micros(200));
+        };
+        // The first broadcast opens the links' buffers; it is not counted.
+        if v > 1 {
+            times.push((last - t0).as_secs_f64() * 1e3);
+        }
+        std::thread::sleep(Duration::from_millis(100));
+    }
+    times.sort_by(f64::total_cmp);
+    Ok((times[times.len() / 2], bytes_len))
+}
+
+/// Frames per second of the sequential loop (one process) and of a learner with 2 actor
+/// processes, both at the paper's settings, each measured over `seconds` once updates run.
+pub fn train_figures(seq: &Path, seconds: f64, out: &Path) -> anyhow::Result<serde_json::Value> {
+    use common::agent::trainer::{TrainConfig, Trainer};
+    use common::env::SequenceData;
+    let warmup = 1000;
+    let mut cfg = TrainConfig { warmup, updates: u64::MAX, ..TrainConfig::default() };
+    cfg.sac.cuda = false;
+    cfg.sac.threads = 2;
+    cfg.env.reward = common::reward::RewardConfig::with_kind(common::reward::RewardKind::Stat);
+    cfg.replay.capacity = 20_000;
+    eprintln!("bench train: sequential loop for {seconds:.0} s after a warm-up of {warmup} steps");
+    let data =
+        Arc::new(SequenceData::load(seq, (256, 192), None).with_context(|| format!("loading {}", seq.display()))?);
+    let mut t = Trainer::new(&[data], cfg.clone())?;
+    tch::set_num_threads(2);
+    while t.replay.inserted() < warmup {
+        t.step()?;
+    }
+    // Steady state from the first update on.
+    while t.sac.updates == 0 {
+        t.step()?;
+    }
+    let (s0, t0) = (t.steps, Instant::now());
+    while t0.elapsed().as_secs_f64() < seconds {
+        t.step()?;
+    }
+    let sequential = (t.steps - s0) as f64 / t0.elapsed().as_secs_f64();
+    let seq_updates = t.sac.updates;
+    drop(t);
+
+    eprintln!("bench train: learner + 2 actor processes for {seconds:.0} s after their warm-up");
+    std::fs::create_dir_all(out)?;
+    let file = out.join("bench-train.toml");
+    std::fs::write(
+        &file,
+        format!(
+            "[bus]\nprefix = \"bench-train\"\n[train]\nwarmup = {warmup}\nupdates = 100000000\n\
+             [train.sac]\nthreads = 2\ncuda = false\n[train.replay]\ncapacity = 20000\n\
+             [train.env.reward]\nkind = \"stat\"\n[actors]\ncount = 2\nenvs = 1\nseq = [\"{}\"]\n",
+            seq.display()
+        ),
+    )?;
+    let stop = Arc::new(AtomicBool::new(false));
+    let status = Arc::new(Mutex::new(crate::cluster::LaunchStatus::default()));
+    let opts = crate::cluster::LaunchOptions {
+        file,
+        out: out.join("cluster"),
+        budget_updates: None,
+        budget_minutes: Some(10.0),
+        progress: false,
+    };
+    let (st, sp) = (status.clone(), stop.clone());
+    let h = std::thread::spawn(move || crate::cluster::launch(&opts, sp, st));
+    let learner = |k: &str| status.lock().ok()?.metrics.get("learner")?.values.get(k).copied();
+    let deadline = Instant::now() + Duration::from_secs(300);
+    while learner("updates").unwrap_or(0.0) < 2.0 {
+        anyhow::ensure!(Instant::now() < deadline && !h.is_finished(), "the cluster did not start updating in 300 s");
+        std::thread::sleep(Duration::from_millis(200));
+    }
+    let (i0, u0, t0) = (learner("inserted").unwrap_or(0.0), learner("updates").unwrap_or(0.0), Instant::now());
+    std::thread::sleep(Duration::from_secs_f64(seconds));
+    let (i1, u1, dt) =
+        (learner("inserted").unwrap_or(0.0), learner("updates").unwrap_or(0.0), t0.elapsed().as_secs_f64());
+    let lag: Vec<f64> = status
+        .lock()
+        .map(|s| {
+            s.metrics.get("learner").map_or(Vec::new(), |m| {
+                m.values.iter().filter(|(k, _)| k.starts_with("lag.")).map(|(_, v)| *v).collect()
+            })
+        })
+        .unwrap_or_default();
+    stop.store(true, std::sync::atomic::Ordering::Relaxed);
+    h.join().map_err(|_| anyhow::anyhow!("launcher thread panicked"))??;
+    let distributed = (i1 - i0) / dt;
+    let reference = 57.0;
+    Ok(json!({
+        "train_frames_per_s": distributed,
+        "train_updates_per_s": (u1 - u0) / dt,
+        "train_policy_lag_updates": if lag.is_empty() { serde_json::Value::Null } else { json!(lag.iter().sum::<f64>() / lag.len() as f64) },
+        "train_sequential_frames_per_s": sequential,
+        "train_sequential_updates": seq_updates,
+        "train_reference_frames_per_s": reference,
+        "train_speedup_vs_reference": distributed / reference,
+        "train_speedup_vs_sequential": distributed / sequential,
+        "train_settings": "paper net and batch 256, 256 samples per 50 inserted, stat reward, f32, learner 2 threads, 2 actors x 1 env on 1 thread each, this machine's cores shared",
+        "train_seconds": seconds,
+    }))
+}
