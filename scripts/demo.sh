@@ -1,11 +1,12 @@
 #!/usr/bin/env bash
 # The main job: set-up, build, generate the embedded synthetic dataset (four scenes) if missing,
-# and render contact sheets a person can look at. Outputs land in out/demo/.
+# render contact sheets, train a small policy with a learner and two actors over Zenoh, and
+# compare it with the baselines on a scene it never saw. Outputs land in out/demo/.
 set -euo pipefail
 root="$(cd "$(dirname "${BASH_SOURCE[0]}")/.." && pwd)"
 bash "$root/scripts/setup.sh"
 cd "$root"
-cargo build --release -p launch
+cargo build --release --workspace --bins
 expo="$root/target/release/expo"
 data="${EXPO_DATA:-$root/data/synthetic}"
 out="$root/out/demo"
@@ -21,12 +22,15 @@ for scene in corridor tunnel switch courtyard; do
   cp "$out/$scene-2ms/contact_sheet.png" "$out/$scene-rendered-2ms.png"
 done
 "$expo" crf validate --seq "$data/corridor" --json > "$out/crf-validate-corridor.json"
-# A small policy trained on two scenes (about 40 s), then compared on a scene it never saw.
-"$expo" train --local --seq "$data/corridor" --seq "$data/courtyard" --input 42 --channels 16,32,32 --hidden 64 \
-  --batch 64 --lr 1e-3 --warmup 1000 --updates 1500 --episode-len 100 --replay-capacity 20000 --seed 1 --out "$out/train-small"
+# A small policy trained on two scenes by a learner and two actor processes over Zenoh (about a
+# minute; `expo monitor` in another terminal shows the nodes), then compared on a scene it never
+# saw. A fresh run each time (the learner would otherwise resume from its last checkpoint).
+rm -rf "$out/train"
+sed "s#\.\./data/synthetic#$data#g" "$root/configs/demo.toml" > "$out/demo-launch.toml"
+"$expo" train --launch "$out/demo-launch.toml" --out "$out/train" --budget-minutes 10
 "$expo" eval compare --seq "$data/switch" --reward feat --out "$out/compare-switch" \
-  --controllers "builtin,shim,zhang,fixed:3000,policy:$out/train-small/policy.safetensors"
+  --controllers "builtin,shim,zhang,fixed:3000,policy:$out/train/policy.safetensors"
 "$expo" bench --json > "$out/bench.json"
 echo "demo: datasets in $data, contact sheets and figures in $out:"
-ls -1 "$out"/*.png "$out"/*.json "$out"/compare-switch/summary.md "$out"/train-small/policy.safetensors
+ls -1 "$out"/*.png "$out"/*.json "$out"/compare-switch/summary.md "$out"/train/policy.safetensors "$out"/train/training.png
 cat "$out"/compare-switch/summary.md

@@ -156,6 +156,7 @@ fn learner_and_actors_train_survive_garbage_late_joiners_and_a_learner_restart()
         config: Some(file.clone()),
         connect: vec![ep.clone()],
         listen: vec!["tcp/127.0.0.1:0".into()],
+        zenoh_config: None,
         name: "late".into(),
         seq: vec![],
         envs: Some(1),
@@ -234,7 +235,7 @@ fn the_launcher_restarts_a_killed_actor_and_stops_on_its_budget_with_a_policy_an
     let updates = |s: &Mutex<launch::cluster::LaunchStatus>| {
         s.lock().unwrap().metrics.get("learner").and_then(|m| m.values.get("updates").copied())
     };
-    let pid = wait_for(90, "training with actor-0 running", &d.path().to_path_buf(), || {
+    let pid = wait_for(90, "training with actor-0 running", d.path(), || {
         let s = status.lock().unwrap();
         let u = s.metrics.get("learner").and_then(|m| m.values.get("updates").copied())?;
         (u >= 10.0).then_some(())?;
@@ -252,8 +253,7 @@ fn the_launcher_restarts_a_killed_actor_and_stops_on_its_budget_with_a_policy_an
         drop(s);
         (restarted && new_pid && updates(&status)? > u_kill + 5.0).then_some(())
     });
-    let summary = wait_for(240, "the launcher to stop on its budget", &logs, || h.is_finished().then_some(()));
-    let _ = summary;
+    wait_for(240, "the launcher to stop on its budget", &logs, || h.is_finished().then_some(()));
     let s = h.join().unwrap().expect("launch");
     assert!(s.reason.contains("update budget"), "{}", s.reason);
     assert_eq!(s.updates, 400);
@@ -262,6 +262,28 @@ fn the_launcher_restarts_a_killed_actor_and_stops_on_its_budget_with_a_policy_an
     assert_eq!(w.version, 400);
     assert!(s.plot.is_file());
     let returns = std::fs::read_to_string(out.join("returns.csv")).unwrap();
-    assert!(returns.lines().count() > 5, "episodes recorded: {returns}");
+    assert!(returns.lines().count() > 5, "episodes recorded: {} lines", returns.lines().count());
     drop(stop);
+}
+
+#[test]
+fn the_example_configs_parse() {
+    let root = Path::new(env!("CARGO_MANIFEST_DIR")).join("..");
+    let demo = common::cluster::ClusterConfig::read(&root.join("configs/demo.toml")).expect("configs/demo.toml");
+    assert_eq!(demo.actors.count, 2);
+    assert_eq!(demo.bus.listen, ["tcp/127.0.0.1:7447"]);
+    for f in ["learner-gpu", "actor", "router-client", "robot-auth"] {
+        let cfg =
+            BusConfig { zenoh_config: Some(root.join(format!("configs/zenoh/{f}.json5"))), ..BusConfig::default() };
+        bus::zenoh_config(&cfg).unwrap_or_else(|e| panic!("configs/zenoh/{f}.json5: {e}"));
+    }
+    // A broken launch file names the file and the field.
+    let d = fixture::tempdir();
+    let p = d.path().join("bad.toml");
+    std::fs::write(&p, "[actors]\ncount = 2\nenvz = 3\n").unwrap();
+    let e = common::cluster::ClusterConfig::read(&p).unwrap_err().to_string();
+    assert!(e.contains("bad.toml") && e.contains("envz"), "{e}");
+    std::fs::write(&p, "[learner]\npublish_every = 0\n").unwrap();
+    let e = common::cluster::ClusterConfig::read(&p).unwrap_err().to_string();
+    assert!(e.contains("learner.publish_every"), "{e}");
 }

@@ -39,6 +39,9 @@ pub struct Args {
     /// Zenoh endpoints to listen on (repeatable); default tcp/127.0.0.1:0.
     #[arg(long)]
     pub listen: Vec<String>,
+    /// A Zenoh JSON5 configuration (see configs/zenoh/); --connect/--listen replace its endpoints.
+    #[arg(long)]
+    pub zenoh_config: Option<PathBuf>,
     /// Node name (key chunk), e.g. actor-3.
     #[arg(long, default_value = "actor-0")]
     pub name: String,
@@ -106,6 +109,9 @@ pub fn run(args: Args, stop: Arc<AtomicBool>) -> anyhow::Result<Summary> {
     }
     if !args.listen.is_empty() {
         cfg.bus.listen = args.listen.clone();
+    }
+    if let Some(z) = &args.zenoh_config {
+        cfg.bus.zenoh_config = Some(z.clone());
     }
     if !args.seq.is_empty() {
         cfg.actors.seq = args.seq.clone();

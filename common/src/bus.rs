@@ -25,6 +25,9 @@ fn bus_err(what: impl Into<String>) -> impl FnOnce(zenoh::Error) -> Error {
     move |e| Error::Bus { what, msg: e.to_string() }
 }
 
+/// Listening endpoint when none is configured: loopback, a port the system picks.
+pub const LOOPBACK_ANY: &str = "tcp/127.0.0.1:0";
+
 /// A loopback endpoint on a port free right now (the OS picks it; the port is released again
 /// before Zenoh binds it, so a process racing for the same port could take it first).
 pub fn free_loopback_endpoint() -> Result<String> {
@@ -56,8 +59,12 @@ pub fn zenoh_config(cfg: &BusConfig) -> Result<zenoh::Config> {
         }
     }
     let list = |v: &[String]| serde_json::to_string(v).expect("strings serialise");
-    if !cfg.listen.is_empty() || cfg.zenoh_config.is_none() {
-        z.insert_json5("listen/endpoints", &list(&cfg.listen)).map_err(bus_err(format!("listen {:?}", cfg.listen)))?;
+    let listen = match (&cfg.zenoh_config, cfg.listen.is_empty()) {
+        (None, true) => vec![LOOPBACK_ANY.to_string()],
+        _ => cfg.listen.clone(),
+    };
+    if !listen.is_empty() {
+        z.insert_json5("listen/endpoints", &list(&listen)).map_err(bus_err(format!("listen {listen:?}")))?;
     }
     if !cfg.connect.is_empty() {
         z.insert_json5("connect/endpoints", &list(&cfg.connect))

@@ -16,20 +16,17 @@ pub struct BusConfig {
     pub prefix: String,
     /// Endpoints to connect to, e.g. `tcp/10.0.0.5:7447`.
     pub connect: Vec<String>,
-    /// Endpoints to listen on; default `tcp/127.0.0.1:0` (loopback, any free port).
+    /// Endpoints to listen on; none given: `tcp/127.0.0.1:0` (loopback, any free port), or
+    /// what the Zenoh file says.
     pub listen: Vec<String>,
-    /// A Zenoh JSON5 configuration file; when set, `connect` and `listen` are added to it.
+    /// A Zenoh JSON5 configuration file (see configs/zenoh/); `connect` and `listen`, when
+    /// given, replace its endpoints.
     pub zenoh_config: Option<PathBuf>,
 }
 
 impl Default for BusConfig {
     fn default() -> Self {
-        BusConfig {
-            prefix: keys::DEFAULT_PREFIX.into(),
-            connect: Vec::new(),
-            listen: vec!["tcp/127.0.0.1:0".into()],
-            zenoh_config: None,
-        }
+        BusConfig { prefix: keys::DEFAULT_PREFIX.into(), connect: Vec::new(), listen: Vec::new(), zenoh_config: None }
     }
 }
 

@@ -137,8 +137,11 @@ pub fn launch(
 
     // The hub: the launch file's listen endpoints, a port-0 loopback one made concrete.
     let mut hub_cfg = cfg.bus.clone();
+    if hub_cfg.listen.is_empty() && hub_cfg.zenoh_config.is_none() {
+        hub_cfg.listen.push(bus::LOOPBACK_ANY.into());
+    }
     for l in &mut hub_cfg.listen {
-        if l == "tcp/127.0.0.1:0" {
+        if l == bus::LOOPBACK_ANY {
             *l = bus::free_loopback_endpoint()?;
         }
     }
@@ -169,7 +172,7 @@ pub fn launch(
             "--connect".into(),
             connect.clone(),
             "--listen".into(),
-            "tcp/127.0.0.1:0".into(),
+            bus::LOOPBACK_ANY.into(),
             "--name".into(),
             name.to_string(),
         ]

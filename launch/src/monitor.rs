@@ -23,6 +23,9 @@ pub struct MonitorArgs {
     /// With --once: a JSON object instead of a table.
     #[arg(long)]
     pub json: bool,
+    /// A Zenoh JSON5 configuration instead of the defaults (see configs/zenoh/).
+    #[arg(long)]
+    pub zenoh_config: Option<std::path::PathBuf>,
     /// Seconds to listen before a snapshot (metrics come about once a second).
     #[arg(long, default_value_t = 2.5)]
     pub wait: f64,
@@ -56,8 +59,12 @@ pub struct Monitor {
 
 impl Monitor {
     pub fn new(connect: &[String], prefix: &str) -> anyhow::Result<Self> {
-        let cfg =
-            BusConfig { prefix: prefix.to_string(), connect: connect.to_vec(), listen: Vec::new(), zenoh_config: None };
+        Self::with_config(BusConfig { prefix: prefix.to_string(), connect: connect.to_vec(), ..BusConfig::default() })
+    }
+
+    pub fn with_config(cfg: BusConfig) -> anyhow::Result<Self> {
+        let prefix = cfg.prefix.clone();
+        let prefix = prefix.as_str();
         let session = bus::open(&cfg)?;
         let seen: Seen = Arc::new(Mutex::new(BTreeMap::new()));
         let s2 = seen.clone();
@@ -139,7 +146,12 @@ pub fn table(s: &Snapshot) -> String {
 }
 
 pub fn run(a: MonitorArgs) -> anyhow::Result<()> {
-    let m = Monitor::new(&a.connect, &a.prefix)?;
+    let m = Monitor::with_config(BusConfig {
+        prefix: a.prefix.clone(),
+        connect: a.connect.clone(),
+        listen: Vec::new(),
+        zenoh_config: a.zenoh_config.clone(),
+    })?;
     if a.once {
         std::thread::sleep(Duration::from_secs_f64(a.wait.max(0.0)));
         let s = m.snapshot()?;

@@ -38,6 +38,9 @@ pub struct Args {
     /// Zenoh endpoints to listen on (repeatable); default tcp/127.0.0.1:0.
     #[arg(long)]
     pub listen: Vec<String>,
+    /// A Zenoh JSON5 configuration (see configs/zenoh/); --connect/--listen replace its endpoints.
+    #[arg(long)]
+    pub zenoh_config: Option<PathBuf>,
     /// Node name (key chunk).
     #[arg(long, default_value = "learner")]
     pub name: String,
@@ -409,6 +412,9 @@ pub fn run(args: Args, stop: Arc<AtomicBool>) -> anyhow::Result<Learner> {
     }
     if !args.listen.is_empty() {
         cfg.bus.listen = args.listen.clone();
+    }
+    if let Some(z) = &args.zenoh_config {
+        cfg.bus.zenoh_config = Some(z.clone());
     }
     std::fs::create_dir_all(&args.out).with_context(|| format!("creating {}", args.out.display()))?;
     std::fs::write(args.out.join("launch.toml"), cfg.to_toml()).context("writing launch.toml")?;
