@@ -287,3 +287,83 @@ fn the_example_configs_parse() {
     let e = common::cluster::ClusterConfig::read(&p).unwrap_err().to_string();
     assert!(e.contains("learner.publish_every"), "{e}");
 }
+
+fn lone_actor(file: &Path, name: &str, steps: u64) -> actor_node::Args {
+    actor_node::Args {
+        config: Some(file.to_path_buf()),
+        connect: vec![],
+        listen: vec![],
+        zenoh_config: None,
+        name: name.into(),
+        seq: vec![],
+        envs: Some(2),
+        seed: Some(1),
+        steps: Some(steps),
+    }
+}
+
+#[test]
+fn an_actor_without_a_learner_blocks_or_drops_and_counts_what_it_dropped() {
+    let d = fixture::tempdir();
+    // drop-oldest: it keeps stepping, the outbox stays at 2 batches, the rest is counted.
+    let file = launch_file(d.path(), fixture::corridor(), "t-lone", "backpressure = \"drop-oldest\"\noutbox = 2");
+    let s = actor_node::run(lone_actor(&file, "dropper", 600), Arc::new(AtomicBool::new(false))).unwrap();
+    assert_eq!(s.steps, 600);
+    // 600 steps plus the episodes' first frames, in batches of 32; at most 2 batches kept.
+    let made = 600 + s.episodes + 2;
+    assert!(s.dropped >= made - 2 * 32 - 32 && s.dropped <= made, "dropped {} of {made}", s.dropped);
+    // block: it stops after `in_flight` unacknowledged steps and waits.
+    let file = launch_file(d.path(), fixture::corridor(), "t-lone", "in_flight = 64");
+    let stop = Arc::new(AtomicBool::new(false));
+    let s2 = stop.clone();
+    let h = std::thread::spawn(move || actor_node::run(lone_actor(&file, "blocker", 100_000), s2));
+    std::thread::sleep(Duration::from_secs(4));
+    stop.store(true, std::sync::atomic::Ordering::Relaxed);
+    let s = h.join().unwrap().unwrap();
+    assert!(s.steps > 0 && s.steps <= 64 + 2 * 32, "{} steps made with nobody taking them", s.steps);
+    assert_eq!(s.dropped, 0);
+}
+
+#[test]
+fn the_learner_ingest_links_episodes_counts_orphans_and_skips_stale_steps() {
+    use common::agent::replay::{ReplayBuffer, ReplayConfig};
+    use common::wire::{Step, TransitionBatch};
+    let replay =
+        ReplayBuffer::new(ReplayConfig { capacity: 100, side: 4, frames: 4, ..ReplayConfig::default() }).unwrap();
+    let mut ing = learner_node::Ingest::new(replay, 5);
+    let step = |episode, step, version, done| Step {
+        episode,
+        step,
+        frame: vec![step as u8; 16],
+        action: 0.5,
+        reward: 1.0,
+        done,
+        policy_version: version,
+    };
+    let batch = |steps| TransitionBatch { actor: "a".into(), side: 4, steps };
+    // Episode 1: start, two steps, the second stale (version 2 at learner version 10 > 5 lag).
+    ing.insert(&batch(vec![step(1, 0, 0, false), step(1, 1, 9, false), step(1, 2, 2, false)]), 10, 0);
+    assert_eq!((ing.counters.transitions, ing.counters.dropped_lag), (1, 1));
+    // The stale step's frame still links the episode: step 3 goes in and ends it.
+    ing.insert(&batch(vec![step(1, 3, 9, true)]), 10, 0);
+    assert_eq!(ing.counters.transitions, 2);
+    assert_eq!(ing.finished.len(), 1);
+    assert_eq!((ing.finished[0].length, ing.finished[0].ret), (2, 2.0));
+    // Episode 2 never started here (begun before a restart): orphans; a gap orphans the rest.
+    ing.insert(&batch(vec![step(2, 5, 9, false), step(2, 6, 9, false)]), 10, 0);
+    ing.insert(
+        &batch(vec![step(3, 0, 0, false), step(3, 1, 9, false), step(3, 3, 9, false), step(3, 4, 9, false)]),
+        10,
+        0,
+    );
+    assert_eq!(ing.counters.orphans, 4);
+    assert_eq!(ing.counters.transitions, 3);
+    assert_eq!(ing.replay.len(), 3);
+    // The stacks the replay rebuilds follow the links: the newest transition of episode 1 has
+    // frames of steps 0, 1, 2 and 3.
+    let (s, _, _, s2, done) = ing.replay.get(1).unwrap();
+    assert!(done);
+    let firsts: Vec<f32> = s2.chunks(16).map(|f| (f[0] * 255.0).round()).collect();
+    assert_eq!(firsts, [0.0, 1.0, 2.0, 3.0]);
+    assert_eq!(s.len(), 64);
+}

@@ -507,7 +507,12 @@ pub fn run(args: Args, stop: Arc<AtomicBool>) -> anyhow::Result<Learner> {
     let (mut last_metrics, mut last_ckpt) = (Instant::now(), Instant::now());
     let (mut last_updates, mut last_inserted) = (l.sac.updates, 0u64);
     let mut last_stats: Option<UpdateStats> = None;
-    tracing::info!("learner `{}` up: prefix `{prefix}`, budget {budget} updates", args.name);
+    tracing::info!(
+        "learner `{}` up: prefix `{prefix}`, budget {budget} updates, device {:?}, version {}",
+        args.name,
+        l.sac.device,
+        l.version()
+    );
     while l.sac.updates < budget && !stop.load(Ordering::Relaxed) {
         let mut busy = false;
         while l.limiter.can_insert(l.ingest.replay.inserted(), lcfg.insert_slack) {
