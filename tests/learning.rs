@@ -29,9 +29,16 @@ fn on_target(c: &mut dyn Controller, data: &std::sync::Arc<common::env::Sequence
     run.records.iter().filter(|r| (r.mean_intensity - 0.5).abs() <= 0.1).count() as f64 / run.records.len() as f64
 }
 
-fn learns(precision: Precision) {
+/// A trained run: its policy file, its untrained start, and the samples-per-insert achieved.
+struct Trained {
+    _dir: tempfile::TempDir,
+    policy: std::path::PathBuf,
+    untrained: std::path::PathBuf,
+    achieved: f64,
+}
+
+fn train(precision: Precision) -> Trained {
     let train = [fixture::data(fixture::scene("corridor", 200)), fixture::data(fixture::scene("courtyard", 200))];
-    let held_out = fixture::data(fixture::scene("switch", 300));
     let net = NetConfig { input: 42, frames: 4, channels: [16, 32, 32], hidden: 64 };
     let mut cfg = TrainConfig {
         sac: SacConfig {
@@ -52,16 +59,45 @@ fn learns(precision: Precision) {
     cfg.env.state_size = 42;
     cfg.env.episode_len = 100;
     let mut t = Trainer::new(&train, cfg).unwrap();
-    let mut untrained = Policy::from_weights(&t.weights(), "untrained").unwrap();
+    let dir = fixture::tempdir();
+    let untrained = dir.path().join("untrained.safetensors");
+    t.weights().write(&untrained).unwrap();
     t.run(None, &mut |_| {}).unwrap();
     assert_eq!(t.sac.updates, 1_500);
-    let achieved = t.limiter.achieved(t.replay.inserted());
+    let policy = dir.path().join("policy.safetensors");
+    t.weights().write(&policy).unwrap();
+    Trained { achieved: t.limiter.achieved(t.replay.inserted()), policy, untrained, _dir: dir }
+}
+
+/// The small float32 policy, trained once per test run (the camera tests drive a camera with it).
+pub fn small_policy() -> &'static std::path::Path {
+    &trained_f32().policy
+}
+
+fn trained_f32() -> &'static Trained {
+    static T: std::sync::OnceLock<Trained> = std::sync::OnceLock::new();
+    T.get_or_init(|| train(Precision::F32))
+}
+
+fn learns(precision: Precision) {
+    let held_out = fixture::data(fixture::scene("switch", 300));
+    let bf16;
+    let run = match precision {
+        Precision::F32 => trained_f32(),
+        _ => {
+            bf16 = train(precision);
+            &bf16
+        }
+    };
+    let achieved = run.achieved;
     assert!((achieved - 5.12).abs() < 0.1, "samples per insert {achieved}");
-    let mut trained = Policy::from_weights(&t.weights(), "trained").unwrap();
+    let weights = common::agent::weights::PolicyWeights::read(&run.policy, None).unwrap();
+    let mut untrained = Policy::load(&run.untrained).unwrap();
+    let mut trained = Policy::from_weights(&weights, "trained").unwrap();
     let (p_trained, p_untrained) = (on_target(&mut trained, &held_out), on_target(&mut untrained, &held_out));
     let p_random = on_target(&mut RandomActions(ChaCha8Rng::seed_from_u64(3)), &held_out);
     // The camera's fast inference path (int8 first layer) holds the target as well.
-    let mut fast = Policy::from_weights(&t.weights(), "trained, fast").unwrap();
+    let mut fast = Policy::from_weights(&weights, "trained, fast").unwrap();
     fast.set_inference(common::agent::policy::Inference::Fast);
     let p_fast = on_target(&mut fast, &held_out);
     assert!((p_fast - p_trained).abs() <= 0.05, "fast path on target {p_fast:.3} vs exact {p_trained:.3}");

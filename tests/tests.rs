@@ -7,6 +7,8 @@ mod fixture;
 mod agent;
 /// Malformed input of every kind gives an error naming the file and line or field.
 mod bad_input;
+/// The camera node: Aravis's fake GigE Vision camera and the simulated camera, hot swaps.
+mod camera;
 /// The `expo` commands end to end.
 mod cli;
 /// The classical baselines behind the controller trait.

@@ -1,15 +1,17 @@
-//! camera_node: live exposure control of a GenICam camera, with policy hot-swap.
-//! The camera and transport arrive with later work; today it only documents itself.
-
 use clap::Parser;
 
-/// Drives a camera frame by frame with a policy received over Zenoh.
-/// (Not implemented yet: its simulated camera will replay `expo sim` sequences.)
-#[derive(Parser, Debug)]
-#[command(name = "camera_node", version)]
-struct Args {}
-
-fn main() -> anyhow::Result<()> {
-    let _ = Args::parse();
-    anyhow::bail!("camera_node is not implemented yet; see `expo --help` for what runs today")
+fn main() {
+    tracing_subscriber::fmt()
+        .with_env_filter(
+            tracing_subscriber::EnvFilter::try_from_default_env().unwrap_or_else(|_| common::bus::LOG_FILTER.into()),
+        )
+        .with_writer(std::io::stderr)
+        .with_ansi(std::io::IsTerminal::is_terminal(&std::io::stderr()))
+        .init();
+    let args = camera_node::Args::parse();
+    let res = camera_node::stop_on_signals().and_then(|stop| camera_node::run(args, stop));
+    if let Err(e) = res {
+        eprintln!("camera_node: error: {e:#}");
+        std::process::exit(1);
+    }
 }

@@ -126,6 +126,24 @@ impl Default for ActorsConfig {
     }
 }
 
+/// An optional camera node the launcher starts beside the learner (on the simulated camera, say).
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct CameraConfig {
+    /// `aravis`, `aravis:ID` or `sim:SEQ_DIR`; empty: no camera node.
+    pub camera: String,
+    /// What camera_node's --controller takes; `topic` follows the learner.
+    pub controller: String,
+    pub fps: f64,
+    pub restart: Restart,
+}
+
+impl Default for CameraConfig {
+    fn default() -> Self {
+        CameraConfig { camera: String::new(), controller: "topic".into(), fps: 30.0, restart: Restart::OnFailure }
+    }
+}
+
 #[derive(Clone, Debug, Serialize, Deserialize)]
 #[serde(default, deny_unknown_fields)]
 pub struct ClusterConfig {
@@ -133,6 +151,7 @@ pub struct ClusterConfig {
     pub train: TrainConfig,
     pub learner: LearnerConfig,
     pub actors: ActorsConfig,
+    pub camera: CameraConfig,
     /// Restarts per node before the launcher gives up on it.
     pub max_restarts: u32,
 }
@@ -144,6 +163,7 @@ impl Default for ClusterConfig {
             train: TrainConfig::default(),
             learner: LearnerConfig::default(),
             actors: ActorsConfig::default(),
+            camera: CameraConfig::default(),
             max_restarts: 5,
         }
     }
@@ -163,6 +183,12 @@ impl ClusterConfig {
         for s in &mut c.actors.seq {
             if s.is_relative() && !s.exists() {
                 *s = base.join(&*s);
+            }
+        }
+        if let Some(dir) = c.camera.camera.strip_prefix("sim:") {
+            let d = Path::new(dir);
+            if d.is_relative() && !d.exists() {
+                c.camera.camera = format!("sim:{}", base.join(d).display());
             }
         }
         c.check().map_err(|e| Error::Field { path: path.to_path_buf(), field: e.0, msg: e.1 })?;
@@ -195,6 +221,9 @@ impl ClusterConfig {
         pos("actors.in_flight", self.actors.in_flight as f64)?;
         pos("actors.threads", self.actors.threads as f64)?;
         pos("actors.metrics_every_s", self.actors.metrics_every_s)?;
+        if !self.camera.camera.is_empty() {
+            pos("camera.fps", self.camera.fps)?;
+        }
         if !(self.actors.weights_timeout_s.is_finite() && self.actors.weights_timeout_s >= 0.0) {
             return Err(("actors.weights_timeout_s".into(), "must be zero or more".into()));
         }

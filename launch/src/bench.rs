@@ -151,12 +151,19 @@ pub fn figures(iters: usize, seq: Option<&std::path::Path>) -> anyhow::Result<se
     let ingest = crate::bench_bus::ingest_per_s(40_000)?;
     let (broadcast, bytes) = crate::bench_bus::weights_broadcast_ms(4, 10)?;
     let (apply, apply_decode, apply_validate, apply_load) = crate::bench_bus::weights_apply_ms(10)?;
+    let (control_step, swap_pause) = crate::bench_bus::camera_figures(iters.min(1000))?;
     if let Some(o) = out.as_object_mut() {
         o.insert("learner_ingest_per_s".into(), json!(ingest));
         o.insert("weights_broadcast_ms".into(), json!(broadcast));
         o.insert("weights_broadcast_bytes".into(), json!(bytes));
         o.insert("weights_broadcast_subscribers".into(), json!(4));
         o.insert("weights_apply_ms".into(), json!(apply));
+        o.insert("control_step_ms".into(), json!(control_step));
+        o.insert(
+            "control_step_input".into(),
+            json!("512x384 u16 -> 84x84 stack -> policy (fast path) -> allocation, one thread"),
+        );
+        o.insert("swap_pause_ms".into(), json!(swap_pause));
         o.insert(
             "weights_apply_parts_ms".into(),
             json!({"decode": apply_decode, "validate": apply_validate, "load": apply_load}),

@@ -271,3 +271,56 @@ pub fn train_figures(seq: &Path, seconds: f64, out: &Path) -> anyhow::Result<ser
         "train_seconds": seconds,
     }))
 }
+
+/// The camera node's per-frame control step (a 512x384 frame to an exposure command, the
+/// paper-size policy on its fast path, one thread), median ms; and the time the control loop
+/// is paused by a policy swap (taking the validated policy and putting it in place), median ms.
+pub fn camera_figures(iters: usize) -> anyhow::Result<(f64, f64)> {
+    use camera_node::{ControlStep, Swap};
+    use common::agent::policy::Inference;
+    tch::set_num_threads(1);
+    let sac = Sac::new(SacConfig { threads: 1, cuda: false, ..SacConfig::default() })?;
+    let w = PolicyWeights::from_params(&sac.cfg.net, &sac.actor, 1);
+    let mut policy = Policy::from_weights(&w, "bench")?;
+    policy.set_inference(Inference::Fast);
+    let mut step = ControlStep::new(common::control::Allocation::default(), None, 84, 4);
+    let mut rng = ChaCha8Rng::seed_from_u64(2);
+    let frames: Vec<common::Image<u16>> = (0..8)
+        .map(|_| common::Image::from_vec(512, 384, (0..512 * 384).map(|_| rng.gen_range(5000..60000)).collect()))
+        .collect::<common::Result<_>>()?;
+    let mut e = common::Exposure(5000.0);
+    let mut times = Vec::with_capacity(iters);
+    for k in 0..iters + iters / 10 {
+        let t = Instant::now();
+        let out = step.step(&frames[k % frames.len()], e, Some(&mut policy))?;
+        let dt = t.elapsed().as_secs_f64() * 1e3;
+        e = common::Exposure(out.time_us * 10f64.powf(out.gain_db / 20.0));
+        if k >= iters / 10 {
+            times.push(dt);
+        }
+    }
+    times.sort_by(f64::total_cmp);
+    let step_ms = times[times.len() / 2];
+    // Swaps: a validated policy waits in the slot; the loop takes it and puts it in place.
+    let swap = Swap::default();
+    let mut pauses = Vec::new();
+    let mut current = Some(policy);
+    for v in 2..40u64 {
+        let w = PolicyWeights::from_params(&sac.cfg.net, &sac.actor, v);
+        let bytes = wire::encode(&Message::Weights(wire::Weights {
+            version: v,
+            checksum: w.checksum,
+            safetensors: w.to_bytes()?,
+        }))?;
+        let p = swap.validate(&bytes, Some(&sac.cfg.net))?;
+        swap.accepted.store(v, std::sync::atomic::Ordering::Relaxed);
+        swap.put_ready(p);
+        let t = Instant::now();
+        let new = swap.take_ready().context("a ready policy")?;
+        let old = current.replace(new);
+        pauses.push(t.elapsed().as_secs_f64() * 1e3);
+        drop(old);
+    }
+    pauses.sort_by(f64::total_cmp);
+    Ok((step_ms, pauses[pauses.len() / 2]))
+}

@@ -204,6 +204,33 @@ pub fn launch(
             done: false,
         });
     }
+    if !cfg.camera.camera.is_empty() {
+        nodes.push(Node {
+            name: "camera".into(),
+            role: "camera",
+            args: vec![
+                "--camera".into(),
+                cfg.camera.camera.clone(),
+                "--controller".into(),
+                cfg.camera.controller.clone(),
+                "--fps".into(),
+                cfg.camera.fps.to_string(),
+                "--connect".into(),
+                connect.clone(),
+                "--prefix".into(),
+                prefix.clone(),
+                "--name".into(),
+                "camera".into(),
+                "--telemetry-csv".into(),
+                opts.out.join("camera-telemetry.csv").display().to_string(),
+            ],
+            restart: cfg.camera.restart,
+            child: None,
+            restarts: 0,
+            due: Some(Instant::now()),
+            done: false,
+        });
+    }
     eprintln!("expo: cluster on {endpoint} (watch it: expo monitor --connect {connect} --prefix {prefix})");
 
     let started = Instant::now();
@@ -275,7 +302,7 @@ pub fn launch(
             reason = "the learner failed and is not restarted (see logs/learner.log)".to_string();
             break;
         }
-        if nodes.iter().skip(1).all(|n| n.done) {
+        if nodes.iter().filter(|n| n.role == "actor").all(|n| n.done) {
             reason = "every actor failed and none is restarted (see logs/)".to_string();
             break;
         }

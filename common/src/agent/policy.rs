@@ -83,20 +83,22 @@ impl Policy {
                 ),
             ));
         }
-        tch::no_grad(|| {
-            self.input.copy_(&Tensor::from_slice(stack).view(self.input.size().as_slice()));
-            match self.fast.as_mut() {
-                Some(head) => {
-                    let f = actor_features(&self.params, &self.input);
-                    let n = f.numel();
-                    self.features.resize(n, 0.0);
-                    f.copy_data(&mut self.features, n);
-                    Ok(head.mean(&self.features).tanh())
-                }
-                None => {
-                    let (m, _) = actor_forward(&self.params, &self.input, Kind::Float);
-                    Ok(m.tanh().double_value(&[0, 0]) as f32)
-                }
+        // SAFETY: `input` is a contiguous float32 CPU tensor of exactly `per` elements, owned by
+        // this policy and not shared; writing its storage in place saves an allocation per frame.
+        unsafe {
+            std::slice::from_raw_parts_mut(self.input.data_ptr() as *mut f32, per).copy_from_slice(stack);
+        }
+        tch::no_grad(|| match self.fast.as_mut() {
+            Some(head) => {
+                let f = actor_features(&self.params, &self.input);
+                let n = f.numel();
+                self.features.resize(n, 0.0);
+                f.copy_data(&mut self.features, n);
+                Ok(head.mean(&self.features).tanh())
+            }
+            None => {
+                let (m, _) = actor_forward(&self.params, &self.input, Kind::Float);
+                Ok(m.tanh().double_value(&[0, 0]) as f32)
             }
         })
     }

@@ -1,0 +1,632 @@
+//! camera_node: live exposure control of a camera, frame by frame (the paper's Fig. 2b:
+//! ModuleExpo, then ModuleAlloc, then the camera), with the policy hot-swapped from the weights
+//! topic the actors use.
+//!
+//! Per frame: grey frame -> 84x84 -> stack of 4 -> controller (the policy, deterministic, or a
+//! classical baseline; Built-in while no valid policy is loaded) -> exposure -> allocation into
+//! time and gain within the camera's limits -> camera. Frames that arrive while a step runs are
+//! skipped and counted (the camera streams on its own; the loop always takes the newest).
+//!
+//! New weights are decoded, validated (names, shapes, finite values, checksum, a version newer
+//! than the running one) and built into a policy on a swap thread; the control loop only moves
+//! the finished policy in between two frames. Invalid weights are logged and counted; the old
+//! policy keeps running.
+
+pub mod aravis_cam;
+pub mod camera;
+
+use anyhow::Context;
+use camera::{Camera, Frame, FrameError, Limits};
+use common::agent::policy::{Inference, Policy};
+use common::agent::weights::PolicyWeights;
+use common::bus::{self, BusConfig};
+use common::control::{Allocation, BuiltIn, Controller, Observation};
+use common::image::{resize_into, Interpolation};
+use common::wire::{self, keys, Message};
+use common::{Exposure, ExposureBounds, Image};
+use std::collections::BTreeMap;
+use std::io::Write as _;
+use std::path::PathBuf;
+use std::sync::atomic::{AtomicBool, AtomicU64, Ordering};
+use std::sync::{Arc, Condvar, Mutex};
+use std::time::{Duration, Instant};
+use zenoh::Wait;
+
+#[derive(clap::Parser, Debug, Clone)]
+#[command(name = "camera_node", version, about = "Live exposure control of a GenICam or simulated camera")]
+pub struct Args {
+    /// aravis (the first camera found), aravis:ID, or sim:SEQ_DIR (a bracketed sequence).
+    #[arg(long, default_value = "aravis")]
+    pub camera: String,
+    /// builtin | shim | zhang | fixed:<us> | policy:FILE.safetensors | topic (follow the weights
+    /// topic; Built-in until valid weights arrive).
+    #[arg(long, default_value = "builtin")]
+    pub controller: String,
+    /// Stop after this many frames.
+    #[arg(long)]
+    pub frames: Option<u64>,
+    /// One row per frame: frame, exposure_us, gain_db, mean_intensity, under, over, latency_ms,
+    /// policy_version, skipped.
+    #[arg(long)]
+    pub telemetry_csv: Option<PathBuf>,
+    /// Frame rate (the simulated camera's, or asked of a real one that has the feature).
+    #[arg(long)]
+    pub fps: Option<f64>,
+    /// Longest exposure time the allocation may use, µs (default 20 000, or the camera's limit).
+    #[arg(long)]
+    pub max_exposure_us: Option<f64>,
+    /// Highest gain the allocation may use, dB (default 24, or the camera's limit).
+    #[arg(long)]
+    pub max_gain_db: Option<f64>,
+    /// Record the controlled stream as a sequence (cam0.txt, cam0/%08d.png) in this folder.
+    #[arg(long)]
+    pub record: Option<PathBuf>,
+    /// Capture brackets instead of controlling: cycle the paper's 5 exposures (50 µs to 20 ms)
+    /// and write a dataset in the paper's layout to this folder (with --frames brackets x 5).
+    #[arg(long, conflicts_with = "record")]
+    pub bracket: Option<PathBuf>,
+    /// Zenoh endpoints to connect to (the learner's, for `topic`).
+    #[arg(long)]
+    pub connect: Vec<String>,
+    #[arg(long)]
+    pub listen: Vec<String>,
+    #[arg(long)]
+    pub zenoh_config: Option<PathBuf>,
+    #[arg(long, default_value = keys::DEFAULT_PREFIX)]
+    pub prefix: String,
+    /// Node name (key chunk).
+    #[arg(long, default_value = "camera")]
+    pub name: String,
+    /// Frame size of the simulated camera.
+    #[arg(long, default_value = "512x384", value_parser = parse_size)]
+    pub sim_size: (usize, usize),
+}
+
+fn parse_size(s: &str) -> Result<(usize, usize), String> {
+    let (w, h) = s.split_once('x').ok_or_else(|| format!("`{s}` is not WIDTHxHEIGHT"))?;
+    let w: usize = w.parse().map_err(|_| format!("width `{w}`"))?;
+    let h: usize = h.parse().map_err(|_| format!("height `{h}`"))?;
+    if w < 16 || h < 16 {
+        return Err(format!("{w}x{h} is too small"));
+    }
+    Ok((w, h))
+}
+
+/// The per-frame computation, camera-independent (and what `control_step_ms` times).
+pub struct ControlStep {
+    pub alloc: Allocation,
+    pub bounds: ExposureBounds,
+    small16: Image<u16>,
+    work: Image<u16>,
+    stack: Vec<f32>,
+    frames: usize,
+    side: usize,
+    started: bool,
+    fallback: BuiltIn,
+    classical: Option<Box<dyn Controller>>,
+}
+
+/// What one step saw and chose.
+#[derive(Clone, Copy, Debug, Default)]
+pub struct StepOut {
+    pub time_us: f64,
+    pub gain_db: f64,
+    pub mean: f64,
+    pub under: f64,
+    pub over: f64,
+}
+
+impl ControlStep {
+    pub fn new(alloc: Allocation, classical: Option<Box<dyn Controller>>, side: usize, frames: usize) -> Self {
+        ControlStep {
+            alloc,
+            bounds: ExposureBounds {
+                min: alloc.min_time_us,
+                max: alloc.max_time_us * 10f64.powf(alloc.max_gain_db / 20.0),
+            },
+            small16: Image::new(side, side),
+            work: Image::new(256, 192),
+            stack: vec![0.0; frames * side * side],
+            frames,
+            side,
+            started: false,
+            fallback: BuiltIn::default(),
+            classical,
+        }
+    }
+
+    /// The network's side and stack depth must match a policy before it runs here.
+    pub fn fits(&self, p: &Policy) -> bool {
+        p.net.input == self.side && p.net.frames == self.frames
+    }
+
+    /// Rebuilds the stack for a policy of another input size (it refills from the next frame).
+    pub fn refit(&mut self, side: usize, frames: usize) {
+        self.small16 = Image::new(side, side);
+        self.stack = vec![0.0; frames * side * side];
+        (self.side, self.frames, self.started) = (side, frames, false);
+    }
+
+    /// One frame in, the next exposure (time, gain) out. `policy` when one is loaded.
+    pub fn step(&mut self, frame: &Image<u16>, e: Exposure, policy: Option<&mut Policy>) -> anyhow::Result<StepOut> {
+        resize_into(frame, &mut self.small16, Interpolation::Linear)?;
+        let n = self.side * self.side;
+        let (mut sum, mut under, mut over) = (0u64, 0usize, 0usize);
+        for &v in &self.small16.data {
+            sum += v as u64;
+            under += (v < 2 * 257) as usize;
+            over += (v > 253 * 257) as usize;
+        }
+        // Shift the stack one frame older, newest last; the first frame fills it all.
+        if self.started {
+            self.stack.copy_within(n.., 0);
+        }
+        let newest = self.stack.len() - n;
+        for (d, &s) in self.stack[newest..].iter_mut().zip(&self.small16.data) {
+            *d = s as f32 * (1.0 / 65535.0);
+        }
+        if !self.started {
+            for k in 0..self.frames - 1 {
+                self.stack.copy_within(newest.., k * n);
+            }
+            self.started = true;
+        }
+        let next = match (policy, &mut self.classical) {
+            (Some(p), _) => {
+                let a = p.action(&self.stack)?;
+                self.bounds.step(e, a as f64)
+            }
+            (None, c) => {
+                resize_into(frame, &mut self.work, Interpolation::Linear)?;
+                let obs = Observation { frame: &self.work, stack: &self.stack };
+                match c {
+                    Some(c) => c.next_exposure(&obs, e),
+                    None => self.fallback.next_exposure(&obs, e),
+                }
+            }
+        };
+        let (time_us, gain_db) = self.alloc.split(next);
+        Ok(StepOut {
+            time_us,
+            gain_db,
+            mean: sum as f64 / (n as f64 * 65535.0),
+            under: under as f64 / n as f64,
+            over: over as f64 / n as f64,
+        })
+    }
+}
+
+/// New weights on their way to the control loop: the newest message waiting for validation,
+/// and the newest validated policy waiting to be swapped in.
+#[derive(Default)]
+pub struct Swap {
+    incoming: Mutex<Option<Vec<u8>>>,
+    wake: Condvar,
+    ready: Mutex<Option<Policy>>,
+    pub rejected: AtomicU64,
+    /// The newest version accepted (validated) so far.
+    pub accepted: AtomicU64,
+}
+
+impl Swap {
+    /// Queues an encoded weights message (a newer one replaces a waiting one).
+    pub fn offer(&self, bytes: Vec<u8>) {
+        if let Ok(mut g) = self.incoming.lock() {
+            *g = Some(bytes);
+            self.wake.notify_one();
+        }
+    }
+
+    /// Validates one message into a policy; errors are the reason it was rejected.
+    pub fn validate(&self, bytes: &[u8], net: Option<&common::agent::NetConfig>) -> anyhow::Result<Policy> {
+        let w = wire::decode_weights(bytes)?;
+        let current = self.accepted.load(Ordering::Relaxed);
+        anyhow::ensure!(w.version > current, "version {} is not newer than {current}", w.version);
+        let pw = PolicyWeights::from_bytes(w.safetensors, "weights topic", net)?;
+        anyhow::ensure!(
+            pw.checksum == w.checksum && pw.version == w.version,
+            "the message says version {} checksum {:016x}, the weights {} {:016x}",
+            w.version,
+            w.checksum,
+            pw.version,
+            pw.checksum
+        );
+        let mut p = Policy::from_weights(&pw, &format!("policy v{}", pw.version))?;
+        p.set_inference(Inference::Fast);
+        Ok(p)
+    }
+
+    /// The validation loop (its own thread): until `stop`.
+    pub fn serve(&self, net: Option<common::agent::NetConfig>, stop: &AtomicBool) {
+        while !stop.load(Ordering::Relaxed) {
+            let bytes = {
+                let g = self.incoming.lock().expect("swap lock");
+                let (mut g, _) =
+                    self.wake.wait_timeout_while(g, Duration::from_millis(100), |b| b.is_none()).expect("swap lock");
+                g.take()
+            };
+            let Some(bytes) = bytes else { continue };
+            match self.validate(&bytes, net.as_ref()) {
+                Ok(p) => {
+                    self.accepted.store(p.version, Ordering::Relaxed);
+                    tracing::info!("weights version {} validated; swapping in at the next frame", p.version);
+                    self.put_ready(p);
+                }
+                Err(e) => {
+                    let n = self.rejected.fetch_add(1, Ordering::Relaxed) + 1;
+                    tracing::warn!("rejected weights ({n} so far): {e:#}; the running policy stays");
+                }
+            }
+        }
+    }
+
+    /// Puts a validated policy in the slot (what `serve` does after validating).
+    pub fn put_ready(&self, p: Policy) {
+        if let Ok(mut g) = self.ready.lock() {
+            *g = Some(p);
+        }
+    }
+
+    /// A validated policy, if one is waiting (what the control loop calls between frames).
+    pub fn take_ready(&self) -> Option<Policy> {
+        self.ready.try_lock().ok().and_then(|mut g| g.take())
+    }
+}
+
+enum Source {
+    Aravis(Option<String>),
+    Sim(PathBuf),
+}
+
+fn open_camera(src: &Source, a: &Args) -> anyhow::Result<Box<dyn Camera>> {
+    Ok(match src {
+        Source::Aravis(id) => Box::new(aravis_cam::AravisCamera::open(id.as_deref(), a.fps)?),
+        Source::Sim(dir) => Box::new(camera::SimCamera::open(dir, a.sim_size, a.fps.unwrap_or(30.0))?),
+    })
+}
+
+/// The allocation the arguments ask for, within what the camera can do.
+pub fn allocation(
+    limits: &Limits,
+    max_exposure_us: Option<f64>,
+    max_gain_db: Option<f64>,
+) -> anyhow::Result<Allocation> {
+    let d = Allocation::default();
+    let t = max_exposure_us.unwrap_or(d.max_time_us.min(limits.exposure_us.1));
+    let g = max_gain_db.unwrap_or(d.max_gain_db.min(limits.gain_db.1));
+    anyhow::ensure!(
+        t >= limits.exposure_us.0 && t <= limits.exposure_us.1,
+        "--max-exposure-us {t}: the camera's exposure time is {:.0} to {:.0} µs",
+        limits.exposure_us.0,
+        limits.exposure_us.1
+    );
+    anyhow::ensure!(
+        g >= limits.gain_db.0 && g <= limits.gain_db.1,
+        "--max-gain-db {g}: the camera's gain is {:.1} to {:.1} dB",
+        limits.gain_db.0,
+        limits.gain_db.1
+    );
+    Ok(Allocation { min_time_us: limits.exposure_us.0.max(1.0), max_time_us: t, max_gain_db: g.max(limits.gain_db.0) })
+}
+
+/// Opens the camera again, every half second, until it answers or `stop`.
+fn reopen(src: &Source, a: &Args, stop: &AtomicBool) -> Option<Box<dyn Camera>> {
+    loop {
+        if stop.load(Ordering::Relaxed) {
+            return None;
+        }
+        std::thread::sleep(Duration::from_millis(500));
+        match open_camera(src, a) {
+            Ok(c) => return Some(c),
+            Err(e) => tracing::debug!("reopening: {e:#}"),
+        }
+    }
+}
+
+/// What a run did.
+#[derive(Clone, Debug, Default)]
+pub struct Summary {
+    pub frames: u64,
+    pub skipped: u64,
+    pub rejected: u64,
+    pub reconnects: u64,
+    /// Times no frame came for a second or more (reported in the log and the metrics).
+    pub outages: u64,
+    pub versions: Vec<u64>,
+    pub last_exposure: (f64, f64),
+    pub read_back: Option<(f64, f64)>,
+    pub mean_intensity: f64,
+    pub max_swap_pause_ms: f64,
+}
+
+/// The paper's bracket: 50 µs, 200 µs, 1 ms, 5 ms, 20 ms.
+pub const BRACKET_US: [f64; 5] = [50.0, 200.0, 1000.0, 5000.0, 20_000.0];
+
+pub fn run(a: Args, stop: Arc<AtomicBool>) -> anyhow::Result<Summary> {
+    wire::check_name(&a.name).map_err(|e| anyhow::anyhow!("--name: {e}"))?;
+    let src = if let Some(dir) = a.camera.strip_prefix("sim:") {
+        Source::Sim(PathBuf::from(dir))
+    } else if a.camera == "aravis" {
+        Source::Aravis(None)
+    } else if let Some(id) = a.camera.strip_prefix("aravis:") {
+        Source::Aravis(Some(id.to_string()))
+    } else {
+        anyhow::bail!("--camera `{}`: expected aravis, aravis:ID or sim:SEQ_DIR", a.camera);
+    };
+    // The controller: a pinned policy, the topic, or a classical baseline.
+    let mut policy: Option<Policy> = None;
+    let mut classical: Option<Box<dyn Controller>> = None;
+    let follow = a.controller == "topic";
+    if let Some(f) = a.controller.strip_prefix("policy:") {
+        let mut p = Policy::load(std::path::Path::new(f)).with_context(|| format!("--controller policy:{f}"))?;
+        p.set_inference(Inference::Fast);
+        policy = Some(p);
+    } else if !follow {
+        classical = Some(common::control::classical(&a.controller, &common::Response::linear())?);
+    }
+    let mut cam = open_camera(&src, &a)?;
+    let limits = cam.limits();
+    let alloc = allocation(&limits, a.max_exposure_us, a.max_gain_db)?;
+    let (side, frames) = policy.as_ref().map_or((84, 4), |p| (p.net.input, p.net.frames));
+    let mut step = ControlStep::new(alloc, classical, side, frames);
+
+    let bus_cfg = BusConfig {
+        prefix: a.prefix.clone(),
+        connect: a.connect.clone(),
+        listen: a.listen.clone(),
+        zenoh_config: a.zenoh_config.clone(),
+    };
+    let session = bus::open(&bus_cfg)?;
+    let _alive = bus::alive(&session, &a.prefix, &a.name)?;
+    let swap = Arc::new(Swap::default());
+    let mut _wsub = None;
+    let mut swap_thread = None;
+    if follow {
+        let s2 = swap.clone();
+        let wkey = keys::weights(&a.prefix);
+        _wsub = Some(
+            session
+                .declare_subscriber(&wkey)
+                .callback(move |s| s2.offer(s.payload().to_bytes().into_owned()))
+                .wait()
+                .map_err(|e| anyhow::anyhow!("subscribing to {wkey}: {e}"))?,
+        );
+        let (s3, st) = (swap.clone(), stop.clone());
+        swap_thread = Some(std::thread::Builder::new().name("swap".into()).spawn(move || s3.serve(None, &st))?);
+        match bus::latest_weights(&session, &a.prefix, Duration::from_secs(2)) {
+            Ok(Some(w)) => swap.offer(wire::encode(&Message::Weights(w))?),
+            Ok(None) => tracing::info!("no weights on {}: Built-in until they come", keys::weights(&a.prefix)),
+            Err(e) => tracing::warn!("asking for the current weights: {e}"),
+        }
+    }
+    let tkey = keys::telemetry(&a.prefix, &a.name);
+    let telemetry = session
+        .declare_publisher(tkey.clone())
+        .wait()
+        .map_err(|e| anyhow::anyhow!("declaring the publisher {tkey}: {e}"))?;
+    let mkey = keys::metrics(&a.prefix, &a.name);
+    let mut csv = match &a.telemetry_csv {
+        Some(p) => {
+            let mut f =
+                std::io::BufWriter::new(std::fs::File::create(p).with_context(|| format!("creating {}", p.display()))?);
+            writeln!(f, "frame,exposure_us,gain_db,mean_intensity,under,over,latency_ms,policy_version,skipped")?;
+            Some(f)
+        }
+        None => None,
+    };
+    let mut recorder = match (&a.record, &a.bracket) {
+        (Some(d), _) | (_, Some(d)) => Some(Recorder::new(d)?),
+        _ => None,
+    };
+
+    let mut s = Summary::default();
+    let (mut t_us, mut g_db) = match &a.bracket {
+        Some(_) => (BRACKET_US[0], 0.0),
+        None => (alloc.split(Exposure(5000.0)).0, 0.0),
+    };
+    cam.set_exposure(t_us, g_db)?;
+    let max_frames = a.frames.map(|n| if a.bracket.is_some() { n * 5 } else { n }).unwrap_or(u64::MAX);
+    let (mut last_metrics, mut last_frames) = (Instant::now(), 0u64);
+    let mut timeouts = 0u32;
+    let mut bracket_slot = 0usize;
+    let mut settle = 0u32;
+    let mut latency_ms = 0.0;
+    tracing::info!("camera node `{}`: {} with {}", a.name, cam.describe(), a.controller);
+    while s.frames < max_frames && !stop.load(Ordering::Relaxed) {
+        // Between two frames: a validated policy moves in (the old one is dropped after the
+        // frame, off the critical path).
+        let mut retired = None;
+        if let Some(p) = swap.take_ready() {
+            let t = Instant::now();
+            if !step.fits(&p) {
+                tracing::info!(
+                    "policy v{} takes {} frames of {}x{}: the stack starts over",
+                    p.version,
+                    p.net.frames,
+                    p.net.input,
+                    p.net.input
+                );
+                step.refit(p.net.input, p.net.frames);
+            }
+            s.versions.push(p.version);
+            retired = policy.replace(p);
+            s.max_swap_pause_ms = s.max_swap_pause_ms.max(t.elapsed().as_secs_f64() * 1e3);
+        }
+        let (frame, skipped): (Frame, u64) = match cam.next_frame(Duration::from_millis(1000)) {
+            Ok(f) => {
+                timeouts = 0;
+                f
+            }
+            Err(FrameError::Timeout) if timeouts < 3 => {
+                if timeouts == 0 {
+                    s.outages += 1;
+                }
+                timeouts += 1;
+                tracing::warn!("no frame from {} for {} s", cam.describe(), timeouts);
+                continue;
+            }
+            Err(e) => {
+                if timeouts == 0 {
+                    s.outages += 1;
+                }
+                let why = match e {
+                    FrameError::Lost(m) => m,
+                    FrameError::Timeout => "no frame for 4 s".into(),
+                };
+                tracing::warn!("camera {} lost: {why}; reconnecting", cam.describe());
+                drop(cam);
+                let Some(c) = reopen(&src, &a, &stop) else { return Ok(s) };
+                cam = c;
+                s.reconnects += 1;
+                tracing::info!("camera back: {}", cam.describe());
+                if let Err(e) = cam.set_exposure(t_us, g_db) {
+                    tracing::warn!("{}: {e:#}", cam.describe());
+                }
+                timeouts = 0;
+                continue;
+            }
+        };
+        let t0 = Instant::now();
+        s.skipped += skipped;
+        let out = if a.bracket.is_some() {
+            // Bracketing: each exposure held until a frame taken with it arrives (one frame of
+            // delay), that frame recorded, then the next exposure.
+            let mean = frame.image.mean_normalised();
+            if settle > 0 {
+                settle -= 1;
+                continue;
+            }
+            if let Some(r) = recorder.as_mut() {
+                r.write(&frame.image, t_us, 0.0, bracket_slot == 0)?;
+            }
+            bracket_slot = (bracket_slot + 1) % BRACKET_US.len();
+            settle = 1;
+            StepOut { time_us: BRACKET_US[bracket_slot], gain_db: 0.0, mean, under: 0.0, over: 0.0 }
+        } else {
+            let e = Exposure(frame.exposure_us * 10f64.powf(frame.gain_db / 20.0));
+            let out = step.step(&frame.image, e, policy.as_mut())?;
+            if let Some(r) = recorder.as_mut() {
+                r.write(&frame.image, frame.exposure_us, frame.gain_db, false)?;
+            }
+            out
+        };
+        (t_us, g_db) = (
+            out.time_us.clamp(limits.exposure_us.0, limits.exposure_us.1),
+            out.gain_db.clamp(limits.gain_db.0, limits.gain_db.1),
+        );
+        if let Err(e) = cam.set_exposure(t_us, g_db) {
+            // A camera that cannot take a command is gone: the next wait for a frame finds out
+            // and reconnects.
+            tracing::warn!("{}: {e:#}", cam.describe());
+        }
+        latency_ms = t0.elapsed().as_secs_f64() * 1e3;
+        drop(retired);
+        s.frames += 1;
+        s.mean_intensity = out.mean;
+        s.last_exposure = (t_us, g_db);
+        let version = policy.as_ref().map_or(0, |p| p.version);
+        let tm = wire::CameraTelemetry {
+            node: a.name.clone(),
+            frame: frame.id,
+            exposure_us: frame.exposure_us,
+            gain_db: frame.gain_db,
+            mean_intensity: out.mean,
+            under_fraction: out.under,
+            over_fraction: out.over,
+            latency_ms,
+            policy_version: version,
+        };
+        if let Some(f) = csv.as_mut() {
+            writeln!(
+                f,
+                "{},{:.3},{:.3},{:.5},{:.5},{:.5},{:.4},{},{}",
+                frame.id, frame.exposure_us, frame.gain_db, out.mean, out.under, out.over, latency_ms, version, skipped
+            )?;
+        }
+        if let Ok(bytes) = wire::encode(&Message::CameraTelemetry(tm)) {
+            if let Err(e) = telemetry.put(bytes).wait() {
+                tracing::warn!("telemetry: {e}");
+            }
+        }
+        let dt = last_metrics.elapsed().as_secs_f64();
+        if dt >= 1.0 {
+            let rb = cam.read_back().ok();
+            s.read_back = rb;
+            let mut v = BTreeMap::new();
+            v.insert("frames".to_string(), s.frames as f64);
+            v.insert("fps".to_string(), (s.frames - last_frames) as f64 / dt);
+            v.insert("skipped".to_string(), s.skipped as f64);
+            v.insert("weights_rejected".to_string(), swap.rejected.load(Ordering::Relaxed) as f64);
+            v.insert("policy_version".to_string(), version as f64);
+            v.insert("latency_ms".to_string(), latency_ms);
+            v.insert("mean_intensity".to_string(), out.mean);
+            v.insert("exposure_us".to_string(), t_us);
+            v.insert("gain_db".to_string(), g_db);
+            v.insert("reconnects".to_string(), s.reconnects as f64);
+            v.insert("outages".to_string(), s.outages as f64);
+            if let Some((t, g)) = rb {
+                v.insert("exposure_readback_us".to_string(), t);
+                v.insert("gain_readback_db".to_string(), g);
+            }
+            v.retain(|_, x| x.is_finite());
+            let m = Message::Metrics(wire::Metrics { node: a.name.clone(), role: "camera".into(), values: v });
+            if let Err(e) = bus::put(&session, &mkey, &m) {
+                tracing::warn!("metrics: {e}");
+            }
+            (last_metrics, last_frames) = (Instant::now(), s.frames);
+        }
+    }
+    if let Some(f) = csv.as_mut() {
+        f.flush()?;
+    }
+    s.read_back = cam.read_back().ok();
+    s.rejected = swap.rejected.load(Ordering::Relaxed);
+    stop.store(true, Ordering::Relaxed);
+    if let Some(t) = swap_thread {
+        let _ = t.join();
+    }
+    tracing::info!(
+        "camera node stopped: {} frames, {} skipped, {} weights rejected, {} reconnects, last latency {latency_ms:.2} ms",
+        s.frames,
+        s.skipped,
+        s.rejected,
+        s.reconnects
+    );
+    Ok(s)
+}
+
+/// Writes frames as a sequence in the paper's layout: cam0.txt rows `id timestamp t_us gain_db`,
+/// cam0/%08d.png 16-bit.
+struct Recorder {
+    dir: PathBuf,
+    index: std::io::BufWriter<std::fs::File>,
+    n: u64,
+    start: Instant,
+}
+
+impl Recorder {
+    fn new(dir: &std::path::Path) -> anyhow::Result<Self> {
+        std::fs::create_dir_all(dir.join("cam0")).with_context(|| format!("creating {}", dir.display()))?;
+        let p = dir.join("cam0.txt");
+        let index =
+            std::io::BufWriter::new(std::fs::File::create(&p).with_context(|| format!("creating {}", p.display()))?);
+        Ok(Recorder { dir: dir.to_path_buf(), index, n: 0, start: Instant::now() })
+    }
+
+    fn write(&mut self, img: &Image<u16>, t_us: f64, gain_db: f64, _bracket_start: bool) -> anyhow::Result<()> {
+        let p = self.dir.join("cam0").join(format!("{:08}.png", self.n));
+        common::imageio::write(&p, img)?;
+        writeln!(self.index, "{} {:.6} {:.3} {:.3}", self.n, self.start.elapsed().as_secs_f64(), t_us, gain_db)?;
+        self.index.flush()?;
+        self.n += 1;
+        Ok(())
+    }
+}
+
+/// SIGINT and SIGTERM set the returned flag.
+pub fn stop_on_signals() -> anyhow::Result<Arc<AtomicBool>> {
+    let stop = Arc::new(AtomicBool::new(false));
+    let s = stop.clone();
+    ctrlc::set_handler(move || s.store(true, Ordering::Relaxed)).context("installing the SIGINT/SIGTERM handler")?;
+    Ok(stop)
+}

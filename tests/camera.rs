@@ -1,0 +1,301 @@
+//! The camera node against Aravis's fake GigE Vision camera (a real protocol peer on loopback,
+//! started and stopped here; one test at a time uses it) and the simulated camera.
+
+use crate::fixture;
+use common::agent::weights::PolicyWeights;
+use common::agent::{NetConfig, Sac, SacConfig};
+use common::bus::{self, BusConfig};
+use common::wire::{self, keys, Message};
+use std::path::{Path, PathBuf};
+use std::process::{Child, Command, Stdio};
+use std::sync::atomic::AtomicBool;
+use std::sync::{Arc, Mutex, MutexGuard};
+use std::time::{Duration, Instant};
+use zenoh::Wait;
+
+/// The fake camera process; one at a time (it binds the loopback interface).
+struct Fake {
+    child: Child,
+    _lock: Option<MutexGuard<'static, ()>>,
+}
+
+static FAKE: Mutex<()> = Mutex::new(());
+
+fn fake_process() -> Child {
+    let child = Command::new("arv-fake-gv-camera-0.8")
+        .args(["-i", "127.0.0.1"])
+        .stdout(Stdio::null())
+        .stderr(Stdio::null())
+        .spawn()
+        .expect("arv-fake-gv-camera-0.8 (aravis-tools, installed by scripts/setup.sh)");
+    let end = Instant::now() + Duration::from_secs(15);
+    while camera_node::aravis_cam::list().is_empty() {
+        assert!(Instant::now() < end, "the fake camera did not appear in 15 s");
+        std::thread::sleep(Duration::from_millis(200));
+    }
+    child
+}
+
+impl Fake {
+    fn start() -> Fake {
+        let lock = FAKE.lock().unwrap_or_else(|e| e.into_inner());
+        Fake { child: fake_process(), _lock: Some(lock) }
+    }
+    fn kill(&mut self) {
+        let _ = self.child.kill();
+        let _ = self.child.wait();
+    }
+}
+
+impl Drop for Fake {
+    fn drop(&mut self) {
+        self.kill();
+    }
+}
+
+fn args(camera: &str, controller: &str, frames: u64, csv: Option<&Path>) -> camera_node::Args {
+    use clap::Parser;
+    let mut v = vec!["camera_node", "--camera", camera, "--controller", controller];
+    let n = frames.to_string();
+    v.extend(["--frames", &n]);
+    let c;
+    if let Some(p) = csv {
+        c = p.display().to_string();
+        v.extend(["--telemetry-csv", &c]);
+    }
+    camera_node::Args::try_parse_from(v).unwrap()
+}
+
+/// CSV rows as (frame, exposure_us, mean, version, skipped).
+fn rows(p: &Path) -> Vec<(u64, f64, f64, u64, u64)> {
+    std::fs::read_to_string(p)
+        .unwrap()
+        .lines()
+        .skip(1)
+        .map(|l| {
+            let c: Vec<&str> = l.split(',').collect();
+            (
+                c[0].parse().unwrap(),
+                c[1].parse().unwrap(),
+                c[3].parse().unwrap(),
+                c[7].parse().unwrap(),
+                c[8].parse().unwrap(),
+            )
+        })
+        .collect()
+}
+
+fn settled(r: &[(u64, f64, f64, u64, u64)], last: usize) -> (f64, f64) {
+    let tail = &r[r.len() - last..];
+    let mean = tail.iter().map(|x| x.2).sum::<f64>() / last as f64;
+    let spread = tail.iter().map(|x| (x.2 - mean).abs()).fold(0.0, f64::max);
+    (mean, spread)
+}
+
+#[test]
+fn builtin_and_a_policy_hold_the_fake_camera_at_mid_grey_through_genicam() {
+    let policy = crate::learning::small_policy().to_path_buf();
+    let _fake = Fake::start();
+    let d = fixture::tempdir();
+    let csv = d.path().join("builtin.csv");
+    let s = camera_node::run(args("aravis", "builtin", 80, Some(&csv)), Arc::new(AtomicBool::new(false))).unwrap();
+    assert_eq!(s.frames, 80);
+    let r = rows(&csv);
+    let (mean, spread) = settled(&r, 20);
+    assert!((mean - 0.5).abs() < 0.1 && spread < 0.05, "builtin settles at {mean:.3} (spread {spread:.3})");
+    // What the loop asked for is what the camera reports through GenICam.
+    let (t, _g) = s.read_back.expect("read back");
+    assert!((t - s.last_exposure.0).abs() <= 0.01 * t, "camera reports {t} us, the loop set {}", s.last_exposure.0);
+    // The frame counter has no gaps: no frame was missed.
+    assert!(r.windows(2).all(|w| w[1].0 == w[0].0 + 1), "frames missed");
+
+    let csv = d.path().join("policy.csv");
+    let spec = format!("policy:{}", policy.display());
+    let s = camera_node::run(args("aravis", &spec, 120, Some(&csv)), Arc::new(AtomicBool::new(false))).unwrap();
+    let r = rows(&csv);
+    let (mean, spread) = settled(&r, 30);
+    assert!((mean - 0.5).abs() < 0.15 && spread < 0.1, "the policy settles at {mean:.3} (spread {spread:.3})");
+    assert!(r.iter().all(|x| x.3 == 1_500), "the pinned policy's version in every row");
+    assert!(s.read_back.is_some());
+}
+
+fn weights_msg(net: &NetConfig, version: u64, tamper: impl FnOnce(&mut PolicyWeights)) -> Vec<u8> {
+    let sac = Sac::new(SacConfig { net: net.clone(), threads: 1, cuda: false, seed: version, ..SacConfig::default() })
+        .unwrap();
+    let mut w = PolicyWeights::from_params(net, &sac.actor, version);
+    tamper(&mut w);
+    let bytes = w.to_bytes().unwrap();
+    wire::encode(&Message::Weights(wire::Weights { version, checksum: w.checksum, safetensors: bytes })).unwrap()
+}
+
+#[test]
+fn weights_swap_in_while_streaming_and_bad_weights_leave_the_running_policy() {
+    let _fake = Fake::start();
+    let d = fixture::tempdir();
+    let prefix = "t-swap";
+    let ep = bus::free_loopback_endpoint().unwrap();
+    let hub =
+        bus::open(&BusConfig { prefix: prefix.into(), listen: vec![ep.clone()], ..BusConfig::default() }).unwrap();
+    let csv = d.path().join("swap.csv");
+    let mut a = args("aravis", "topic", 170, Some(&csv));
+    a.connect = vec![ep];
+    a.prefix = prefix.into();
+    let stop = Arc::new(AtomicBool::new(false));
+    let h = std::thread::spawn(move || camera_node::run(a, stop));
+    let key = keys::weights(prefix);
+    let publisher =
+        hub.declare_publisher(key.clone()).congestion_control(zenoh::qos::CongestionControl::Block).wait().unwrap();
+    let end = Instant::now() + Duration::from_secs(30);
+    while !publisher.matching_status().wait().unwrap().matching() {
+        assert!(Instant::now() < end, "the camera node never subscribed to {key}");
+        std::thread::sleep(Duration::from_millis(50));
+    }
+    let net = NetConfig { input: 42, frames: 4, channels: [16, 32, 32], hidden: 64 };
+    let other = NetConfig { hidden: 32, ..net.clone() };
+    // Streaming first (telemetry flowing), then the swaps.
+    let seen = Arc::new(AtomicBool::new(false));
+    let s2 = seen.clone();
+    let _tsub = hub
+        .declare_subscriber(keys::telemetry(prefix, "camera"))
+        .callback(move |_| s2.store(true, std::sync::atomic::Ordering::Relaxed))
+        .wait()
+        .unwrap();
+    while !seen.load(std::sync::atomic::Ordering::Relaxed) {
+        assert!(Instant::now() < end, "no telemetry from the camera node");
+        std::thread::sleep(Duration::from_millis(50));
+    }
+    std::thread::sleep(Duration::from_millis(800));
+    publisher.put(weights_msg(&net, 1, |_| {})).wait().unwrap();
+    std::thread::sleep(Duration::from_millis(1500));
+    publisher.put(weights_msg(&net, 2, |_| {})).wait().unwrap();
+    std::thread::sleep(Duration::from_millis(1000));
+    // A NaN, then tensors that do not match the architecture the file states.
+    publisher.put(weights_msg(&net, 3, |w| w.tensors[6].2[17] = f32::NAN)).wait().unwrap();
+    std::thread::sleep(Duration::from_millis(500));
+    publisher.put(weights_msg(&net, 4, |w| w.net = other.clone())).wait().unwrap();
+    let s = h.join().unwrap().unwrap();
+    assert_eq!(s.versions, [1, 2], "versions swapped in");
+    assert_eq!(s.rejected, 2, "the NaN and the misshapen weights are rejected");
+    assert!(s.max_swap_pause_ms < 5.0, "a swap paused the loop {:.3} ms", s.max_swap_pause_ms);
+    let r = rows(&csv);
+    let versions: Vec<u64> = r.iter().map(|x| x.3).collect();
+    let first = |v| versions.iter().position(|&x| x == v).unwrap_or_else(|| panic!("version {v} never ran"));
+    let (i1, i2) = (first(1), first(2));
+    assert!(versions[..i1].iter().all(|&v| v == 0) && versions[i2..].iter().all(|&v| v == 2), "{versions:?}");
+    // No frame missed around either swap.
+    for i in [i1, i2] {
+        let w = &r[i.saturating_sub(5)..(i + 5).min(r.len())];
+        assert!(w.windows(2).all(|p| p[1].0 == p[0].0 + 1 && p[1].4 == 0), "frames missed around the swap at row {i}");
+    }
+}
+
+#[test]
+fn a_vanished_camera_is_reported_and_reconnected() {
+    let mut fake = Fake::start();
+    let stop = Arc::new(AtomicBool::new(false));
+    let a = args("aravis", "builtin", 120, None);
+    let h = std::thread::spawn(move || camera_node::run(a, stop));
+    std::thread::sleep(Duration::from_secs(2));
+    fake.kill();
+    // Long enough for the node to give the camera up (4 s without a frame) and reopen it.
+    std::thread::sleep(Duration::from_secs(7));
+    fake.child = fake_process();
+    let s = h.join().unwrap().unwrap();
+    assert!(s.outages >= 1, "the outage was not reported");
+    assert!(s.reconnects >= 1, "no reconnect");
+    assert_eq!(s.frames, 120);
+}
+
+#[test]
+fn camera_input_errors_are_clear() {
+    let _fake = Fake::start();
+    let stop = Arc::new(AtomicBool::new(false));
+    let e = camera_node::run(args("aravis:no-such-camera", "builtin", 5, None), stop.clone()).unwrap_err().to_string();
+    assert!(e.contains("camera `no-such-camera` not found"), "{e}");
+    let mut a = args("aravis", "builtin", 5, None);
+    a.max_exposure_us = Some(1e9);
+    let e = camera_node::run(a, stop.clone()).unwrap_err().to_string();
+    assert!(e.contains("--max-exposure-us") && e.contains("exposure time is"), "{e}");
+    let e = camera_node::run(args("aravis", "magic", 5, None), stop.clone()).unwrap_err().to_string();
+    assert!(e.contains("unknown controller `magic`"), "{e}");
+    let e = camera_node::run(args("usb:3", "builtin", 5, None), stop.clone()).unwrap_err().to_string();
+    assert!(e.contains("expected aravis, aravis:ID or sim:SEQ_DIR"), "{e}");
+    let e = camera_node::run(args("sim:/no/such/seq", "builtin", 5, None), stop).unwrap_err();
+    assert!(format!("{e:#}").contains("/no/such/seq"), "{e:#}");
+}
+
+#[test]
+fn a_simulated_camera_beside_a_learner_follows_its_policy_versions() {
+    let d = fixture::tempdir();
+    let seq = fixture::corridor();
+    let text = format!(
+        r#"
+[bus]
+prefix = "t-simcam"
+[train]
+warmup = 200
+updates = 1000000
+seed = 2
+[train.sac]
+batch = 32
+threads = 1
+cuda = false
+[train.sac.net]
+input = 42
+channels = [16, 32, 32]
+hidden = 64
+[train.env]
+episode_len = 60
+[train.replay]
+capacity = 4000
+[learner]
+publish_every = 5
+metrics_every_s = 0.3
+[actors]
+count = 1
+seq = ["{0}"]
+metrics_every_s = 0.3
+[camera]
+camera = "sim:{0}"
+controller = "topic"
+fps = 20
+"#,
+        seq.display()
+    );
+    let file = d.path().join("launch.toml");
+    std::fs::write(&file, text).unwrap();
+    let out: PathBuf = d.path().join("run");
+    let opts = launch::cluster::LaunchOptions {
+        file,
+        out: out.clone(),
+        budget_updates: None,
+        budget_minutes: Some(3.0),
+        progress: false,
+    };
+    let status = Arc::new(Mutex::new(launch::cluster::LaunchStatus::default()));
+    let stop = Arc::new(AtomicBool::new(false));
+    let (st, sp) = (status.clone(), stop.clone());
+    let h = std::thread::spawn(move || launch::cluster::launch(&opts, sp, st));
+    let value = |node: &str, k: &str| status.lock().unwrap().metrics.get(node).and_then(|m| m.values.get(k).copied());
+    let end = Instant::now() + Duration::from_secs(120);
+    let mut target = None;
+    let ok = loop {
+        if Instant::now() > end || h.is_finished() {
+            break false;
+        }
+        std::thread::sleep(Duration::from_millis(200));
+        let (Some(lv), Some(cv)) = (value("learner", "version"), value("camera", "policy_version")) else { continue };
+        // Take a learner version, then see the camera reach it.
+        let t = *target.get_or_insert(lv.max(10.0));
+        if cv >= t {
+            break true;
+        }
+    };
+    stop.store(true, std::sync::atomic::Ordering::Relaxed);
+    let res = h.join().unwrap();
+    let log = std::fs::read_to_string(out.join("logs/camera.log")).unwrap_or_default();
+    assert!(ok, "the camera's policy version never reached the learner's {target:?}; camera log:\n{log}");
+    res.unwrap();
+    let csv = std::fs::read_to_string(out.join("camera-telemetry.csv")).unwrap();
+    assert!(csv.lines().count() > 10, "camera telemetry rows");
+}
