@@ -299,3 +299,30 @@ fps = 20
     let csv = std::fs::read_to_string(out.join("camera-telemetry.csv")).unwrap();
     assert!(csv.lines().count() > 10, "camera telemetry rows");
 }
+
+#[test]
+fn bracketing_capture_writes_a_dataset_ready_for_training_and_recording_keeps_the_stream() {
+    let _fake = Fake::start();
+    let d = fixture::tempdir();
+    let out = d.path().join("brackets");
+    let mut a = args("aravis", "builtin", 3, None);
+    a.bracket = Some(out.clone());
+    let s = camera_node::run(a, Arc::new(AtomicBool::new(false))).unwrap();
+    assert_eq!(s.frames, 15);
+    // The loader finds 3 full brackets of the paper's 5 exposures, brighter with exposure.
+    let seq = common::dataset::Sequence::open(&out).expect("a dataset in the paper's layout");
+    assert_eq!(seq.layout.brackets.len(), 3);
+    let b = seq.load_bracket(0, None).unwrap();
+    let us: Vec<f64> = b.exposures.iter().map(|e| e.0).collect();
+    assert_eq!(us, camera_node::BRACKET_US);
+    let means: Vec<f64> = b.images.iter().map(|im| im.mean_normalised()).collect();
+    assert!(means.windows(2).all(|w| w[1] >= w[0]), "brightness rises with exposure: {means:?}");
+    // Plain recording: every controlled frame with the exposure it was taken at.
+    let rec = d.path().join("rec");
+    let mut a = args("aravis", "builtin", 12, None);
+    a.record = Some(rec.clone());
+    camera_node::run(a, Arc::new(AtomicBool::new(false))).unwrap();
+    let rows = std::fs::read_to_string(rec.join("cam0.txt")).unwrap();
+    assert_eq!(rows.lines().count(), 12);
+    assert!(rec.join("cam0/00000011.png").is_file());
+}
