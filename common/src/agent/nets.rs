@@ -207,11 +207,6 @@ fn lin(x: &Tensor, w: &Tensor, b: &Tensor, kind: Kind) -> Tensor {
     x.linear(&k(w, kind), Some(k(b, kind)))
 }
 
-/// The actor's encoder output (flattened, after the last ReLU), float32.
-pub fn actor_features(p: &Params, s: &Tensor) -> Tensor {
-    encode(&p.tensors[0..6], s, Kind::Float)
-}
-
 /// Actor forward: `(mean, log_std)` in float32, log_std clamped to [-20, 2].
 pub fn actor_forward(p: &Params, s: &Tensor, kind: Kind) -> (Tensor, Tensor) {
     let t = &p.tensors;

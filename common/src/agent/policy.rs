@@ -2,7 +2,7 @@
 //! frames, `e' = e * 2^(2a)` within the bounds.
 
 use super::fast::FastHead;
-use super::nets::{actor_features, actor_forward, squash, NetConfig, Params};
+use super::nets::{actor_forward, squash, NetConfig, Params};
 use super::sac::gaussian;
 use super::weights::PolicyWeights;
 use crate::control::{Controller, Observation};
@@ -28,7 +28,6 @@ pub struct Policy {
     name: String,
     input: Tensor,
     fast: Option<FastHead>,
-    features: Vec<f32>,
 }
 
 impl Policy {
@@ -45,7 +44,6 @@ impl Policy {
             name: name.to_string(),
             input: Tensor::zeros([1, w.net.frames as i64, n, n], (Kind::Float, Device::Cpu)),
             fast: None,
-            features: Vec::new(),
         })
     }
 
@@ -83,23 +81,19 @@ impl Policy {
                 ),
             ));
         }
+        if let Some(head) = self.fast.as_mut() {
+            if let Some(m) = head.forward(stack, self.net.input) {
+                return Ok(m.tanh());
+            }
+        }
         // SAFETY: `input` is a contiguous float32 CPU tensor of exactly `per` elements, owned by
         // this policy and not shared; writing its storage in place saves an allocation per frame.
         unsafe {
             std::slice::from_raw_parts_mut(self.input.data_ptr() as *mut f32, per).copy_from_slice(stack);
         }
-        tch::no_grad(|| match self.fast.as_mut() {
-            Some(head) => {
-                let f = actor_features(&self.params, &self.input);
-                let n = f.numel();
-                self.features.resize(n, 0.0);
-                f.copy_data(&mut self.features, n);
-                Ok(head.mean(&self.features).tanh())
-            }
-            None => {
-                let (m, _) = actor_forward(&self.params, &self.input, Kind::Float);
-                Ok(m.tanh().double_value(&[0, 0]) as f32)
-            }
+        tch::no_grad(|| {
+            let (m, _) = actor_forward(&self.params, &self.input, Kind::Float);
+            Ok(m.tanh().double_value(&[0, 0]) as f32)
         })
     }
 
