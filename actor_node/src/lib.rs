@@ -85,6 +85,26 @@ struct Slot {
     ret: f64,
 }
 
+impl Slot {
+    /// Starts the slot's next episode on a sequence drawn at random; returns its first frame
+    /// as step 0.
+    fn begin(&mut self, rng: &mut ChaCha8Rng, next_episode: &mut u64) -> common::Result<Step> {
+        self.cur = rng.gen_range(0..self.envs.len());
+        self.envs[self.cur].reset()?;
+        (self.episode, self.step, self.ret) = (*next_episode, 0, 0.0);
+        *next_episode += 1;
+        Ok(Step {
+            episode: self.episode,
+            step: 0,
+            frame: newest_u8(&self.envs[self.cur]),
+            action: 0.0,
+            reward: 0.0,
+            done: false,
+            policy_version: 0,
+        })
+    }
+}
+
 fn fnv(s: &str) -> u64 {
     s.bytes().fold(0xcbf2_9ce4_8422_2325u64, |h, b| (h ^ b as u64).wrapping_mul(0x100_0000_01b3))
 }
@@ -95,24 +115,9 @@ fn newest_u8(env: &Env) -> Vec<u8> {
 }
 
 pub fn run(args: Args, stop: Arc<AtomicBool>) -> anyhow::Result<Summary> {
-    let mut cfg = match &args.config {
-        Some(p) => ClusterConfig::read(p)?,
-        None => {
-            let mut c = ClusterConfig::default();
-            c.check().map_err(|(f, m)| anyhow::anyhow!("{f}: {m}"))?;
-            c
-        }
-    };
     wire::check_name(&args.name).map_err(|e| anyhow::anyhow!("--name: {e}"))?;
-    if !args.connect.is_empty() {
-        cfg.bus.connect = args.connect.clone();
-    }
-    if !args.listen.is_empty() {
-        cfg.bus.listen = args.listen.clone();
-    }
-    if let Some(z) = &args.zenoh_config {
-        cfg.bus.zenoh_config = Some(z.clone());
-    }
+    let mut cfg =
+        ClusterConfig::for_node(args.config.as_deref(), &args.connect, &args.listen, args.zenoh_config.as_deref())?;
     if !args.seq.is_empty() {
         cfg.actors.seq = args.seq.clone();
     }
@@ -265,21 +270,7 @@ pub fn run(args: Args, stop: Arc<AtomicBool>) -> anyhow::Result<Summary> {
 
     // Every slot starts an episode: its first frame goes out as step 0.
     for s in &mut slots {
-        s.cur = rng.gen_range(0..s.envs.len());
-        s.envs[s.cur].reset()?;
-        s.episode = next_episode;
-        next_episode += 1;
-        s.step = 0;
-        s.ret = 0.0;
-        steps_out.push(Step {
-            episode: s.episode,
-            step: 0,
-            frame: newest_u8(&s.envs[s.cur]),
-            action: 0.0,
-            reward: 0.0,
-            done: false,
-            policy_version: 0,
-        });
+        steps_out.push(s.begin(&mut rng, &mut next_episode)?);
     }
     tracing::info!("actor `{}` up: {k} environments on {} sequence(s)", args.name, data.len());
     // Steps handed to the outbox, and what of them the current learner run has acknowledged.
@@ -368,21 +359,7 @@ pub fn run(args: Args, stop: Arc<AtomicBool>) -> anyhow::Result<Summary> {
                 if returns.len() > 20 {
                     returns.pop_front();
                 }
-                s.cur = rng.gen_range(0..s.envs.len());
-                s.envs[s.cur].reset()?;
-                s.episode = next_episode;
-                next_episode += 1;
-                s.step = 0;
-                s.ret = 0.0;
-                steps_out.push(Step {
-                    episode: s.episode,
-                    step: 0,
-                    frame: newest_u8(&s.envs[s.cur]),
-                    action: 0.0,
-                    reward: 0.0,
-                    done: false,
-                    policy_version: 0,
-                });
+                steps_out.push(s.begin(&mut rng, &mut next_episode)?);
             }
         }
         if steps_out.len() >= a.batch {
@@ -479,12 +456,4 @@ impl Reporter<'_> {
         }
         (self.last, self.last_steps) = (Instant::now(), s.steps);
     }
-}
-
-/// SIGINT and SIGTERM set the returned flag.
-pub fn stop_on_signals() -> anyhow::Result<Arc<AtomicBool>> {
-    let stop = Arc::new(AtomicBool::new(false));
-    let s = stop.clone();
-    ctrlc::set_handler(move || s.store(true, Ordering::Relaxed)).context("installing the SIGINT/SIGTERM handler")?;
-    Ok(stop)
 }

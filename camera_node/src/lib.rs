@@ -622,11 +622,3 @@ impl Recorder {
         Ok(())
     }
 }
-
-/// SIGINT and SIGTERM set the returned flag.
-pub fn stop_on_signals() -> anyhow::Result<Arc<AtomicBool>> {
-    let stop = Arc::new(AtomicBool::new(false));
-    let s = stop.clone();
-    ctrlc::set_handler(move || s.store(true, Ordering::Relaxed)).context("installing the SIGINT/SIGTERM handler")?;
-    Ok(stop)
-}

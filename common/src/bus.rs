@@ -157,3 +157,23 @@ pub fn decode_or_count(bytes: &[u8], key: &str, bad: &std::sync::atomic::AtomicU
         }
     }
 }
+
+/// What every node binary does first: logs to stderr (colours only on a terminal, filter from
+/// `RUST_LOG`, else `LOG_FILTER`), SIGINT and SIGTERM set the flag `run` gets, and an error
+/// ends the process with status 1 after one line naming it.
+pub fn node_main<T>(name: &str, run: impl FnOnce(std::sync::Arc<std::sync::atomic::AtomicBool>) -> anyhow::Result<T>) {
+    tracing_subscriber::fmt()
+        .with_env_filter(tracing_subscriber::EnvFilter::try_from_default_env().unwrap_or_else(|_| LOG_FILTER.into()))
+        .with_writer(std::io::stderr)
+        .with_ansi(std::io::IsTerminal::is_terminal(&std::io::stderr()))
+        .init();
+    let stop = std::sync::Arc::new(std::sync::atomic::AtomicBool::new(false));
+    let s = stop.clone();
+    let res = ctrlc::set_handler(move || s.store(true, std::sync::atomic::Ordering::Relaxed))
+        .map_err(|e| anyhow::anyhow!("installing the SIGINT/SIGTERM handler: {e}"))
+        .and_then(|()| run(stop));
+    if let Err(e) = res {
+        eprintln!("{name}: error: {e:#}");
+        std::process::exit(1);
+    }
+}

@@ -195,6 +195,34 @@ impl ClusterConfig {
         Ok(c)
     }
 
+    /// What a node runs with: the launch file (or the defaults), then its command-line
+    /// endpoints, which replace the file's.
+    pub fn for_node(
+        file: Option<&Path>,
+        connect: &[String],
+        listen: &[String],
+        zenoh_config: Option<&Path>,
+    ) -> Result<Self> {
+        let mut c = match file {
+            Some(p) => Self::read(p)?,
+            None => {
+                let mut c = ClusterConfig::default();
+                c.check().map_err(|(f, m)| Error::invalid(&f, m))?;
+                c
+            }
+        };
+        if !connect.is_empty() {
+            c.bus.connect = connect.to_vec();
+        }
+        if !listen.is_empty() {
+            c.bus.listen = listen.to_vec();
+        }
+        if let Some(z) = zenoh_config {
+            c.bus.zenoh_config = Some(z.to_path_buf());
+        }
+        Ok(c)
+    }
+
     /// Makes the parts agree (environment renders what the network takes) and checks ranges.
     pub fn check(&mut self) -> std::result::Result<(), (String, String)> {
         let t = &mut self.train;

@@ -395,26 +395,11 @@ pub fn plot_curves(out: &Path) -> anyhow::Result<()> {
 
 /// Runs the learner until its update budget is spent or `stop` is set; returns the learner.
 pub fn run(args: Args, stop: Arc<AtomicBool>) -> anyhow::Result<Learner> {
-    let mut cfg = match &args.config {
-        Some(p) => ClusterConfig::read(p)?,
-        None => {
-            let mut c = ClusterConfig::default();
-            c.check().map_err(|(f, m)| anyhow::anyhow!("{f}: {m}"))?;
-            c
-        }
-    };
     wire::check_name(&args.name).map_err(|e| anyhow::anyhow!("--name: {e}"))?;
+    let mut cfg =
+        ClusterConfig::for_node(args.config.as_deref(), &args.connect, &args.listen, args.zenoh_config.as_deref())?;
     if let Some(u) = args.updates {
         cfg.train.updates = u;
-    }
-    if !args.connect.is_empty() {
-        cfg.bus.connect = args.connect.clone();
-    }
-    if !args.listen.is_empty() {
-        cfg.bus.listen = args.listen.clone();
-    }
-    if let Some(z) = &args.zenoh_config {
-        cfg.bus.zenoh_config = Some(z.clone());
     }
     std::fs::create_dir_all(&args.out).with_context(|| format!("creating {}", args.out.display()))?;
     std::fs::write(args.out.join("launch.toml"), cfg.to_toml()).context("writing launch.toml")?;
@@ -613,14 +598,6 @@ pub fn run(args: Args, stop: Arc<AtomicBool>) -> anyhow::Result<Learner> {
     );
     drop(_sub);
     Ok(l)
-}
-
-/// SIGINT and SIGTERM set the returned flag (the learner then checkpoints and exits).
-pub fn stop_on_signals() -> anyhow::Result<Arc<AtomicBool>> {
-    let stop = Arc::new(AtomicBool::new(false));
-    let s = stop.clone();
-    ctrlc::set_handler(move || s.store(true, Ordering::Relaxed)).context("installing the SIGINT/SIGTERM handler")?;
-    Ok(stop)
 }
 
 /// The session, for callers that embed a learner (tests, benchmarks).
