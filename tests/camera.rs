@@ -140,6 +140,19 @@ fn weights_swap_in_while_streaming_and_bad_weights_leave_the_running_policy() {
     let mut a = args("aravis", "topic", 170, Some(&csv));
     a.connect = vec![ep];
     a.prefix = prefix.into();
+    a.preview_every = 10;
+    // Previews: the network's view, at the size of the running policy's input.
+    let sizes = Arc::new(Mutex::new(Vec::new()));
+    let sz = sizes.clone();
+    let _psub = hub
+        .declare_subscriber(keys::preview(prefix, "camera"))
+        .callback(move |s| {
+            if let Ok(Message::Preview(p)) = wire::decode(&s.payload().to_bytes()) {
+                sz.lock().unwrap().push((p.width, p.height, p.pixels.len()));
+            }
+        })
+        .wait()
+        .unwrap();
     let stop = Arc::new(AtomicBool::new(false));
     let h = std::thread::spawn(move || camera_node::run(a, stop));
     let key = keys::weights(prefix);
@@ -177,6 +190,9 @@ fn weights_swap_in_while_streaming_and_bad_weights_leave_the_running_policy() {
     assert_eq!(s.versions, [1, 2], "versions swapped in");
     assert_eq!(s.rejected, 2, "the NaN and the misshapen weights are rejected");
     assert!(s.max_swap_pause_ms < 5.0, "a swap paused the loop {:.3} ms", s.max_swap_pause_ms);
+    let sizes = sizes.lock().unwrap().clone();
+    assert!(sizes.len() >= 10, "{} previews", sizes.len());
+    assert!(sizes.contains(&(84, 84, 84 * 84)) && sizes.contains(&(42, 42, 42 * 42)), "preview sizes {sizes:?}");
     let r = rows(&csv);
     let versions: Vec<u64> = r.iter().map(|x| x.3).collect();
     let first = |v| versions.iter().position(|&x| x == v).unwrap_or_else(|| panic!("version {v} never ran"));

@@ -65,6 +65,10 @@ pub struct Args {
     /// and write a dataset in the paper's layout to this folder (with --frames brackets x 5).
     #[arg(long, conflicts_with = "record")]
     pub bracket: Option<PathBuf>,
+    /// Publish the network's view (the 84x84 frame, 8-bit) on `<prefix>/preview/<name>` every
+    /// this many frames (0: never).
+    #[arg(long, default_value_t = 0)]
+    pub preview_every: u64,
     /// Zenoh endpoints to connect to (the learner's, for `topic`).
     #[arg(long)]
     pub connect: Vec<String>,
@@ -138,6 +142,11 @@ impl ControlStep {
     /// The network's side and stack depth must match a policy before it runs here.
     pub fn fits(&self, p: &Policy) -> bool {
         p.net.input == self.side && p.net.frames == self.frames
+    }
+
+    /// The newest frame at the network's size, 8-bit (the preview).
+    pub fn preview(&self) -> (usize, Vec<u8>) {
+        (self.side, self.small16.data.iter().map(|&v| common::image::level8(v)).collect())
     }
 
     /// Rebuilds the stack for a policy of another input size (it refills from the next frame).
@@ -546,6 +555,19 @@ pub fn run(a: Args, stop: Arc<AtomicBool>) -> anyhow::Result<Summary> {
         if let Ok(bytes) = wire::encode(&Message::CameraTelemetry(tm)) {
             if let Err(e) = telemetry.put(bytes).wait() {
                 tracing::warn!("telemetry: {e}");
+            }
+        }
+        if a.preview_every > 0 && s.frames.is_multiple_of(a.preview_every) && a.bracket.is_none() {
+            let (side, pixels) = step.preview();
+            let p = wire::Preview {
+                node: a.name.clone(),
+                frame: frame.id,
+                width: side as u16,
+                height: side as u16,
+                pixels,
+            };
+            if let Err(e) = bus::put(&session, &keys::preview(&a.prefix, &a.name), &Message::Preview(p)) {
+                tracing::warn!("preview: {e}");
             }
         }
         let dt = last_metrics.elapsed().as_secs_f64();

@@ -9,7 +9,7 @@
 //! Messages by direction:
 //! - actor to learner: [`TransitionBatch`] (each new frame once, never whole stacks);
 //! - learner to everyone: [`Weights`];
-//! - any node to monitors: [`Metrics`]; camera node: [`CameraTelemetry`].
+//! - any node to monitors: [`Metrics`]; camera node: [`CameraTelemetry`] and [`Preview`].
 
 use serde::{Deserialize, Serialize};
 use std::collections::BTreeMap;
@@ -22,6 +22,7 @@ const HEADER: usize = 12;
 pub const MAX_TRANSITIONS: usize = 8 << 20;
 pub const MAX_WEIGHTS: usize = 64 << 20;
 pub const MAX_SMALL: usize = 64 << 10;
+pub const MAX_PREVIEW: usize = 1 << 20;
 
 #[derive(Debug, thiserror::Error, PartialEq)]
 pub enum WireError {
@@ -100,12 +101,25 @@ pub struct CameraTelemetry {
     pub policy_version: u64,
 }
 
+/// A downscaled 8-bit grey frame from a camera node, for people watching.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct Preview {
+    pub node: String,
+    pub frame: u64,
+    pub width: u16,
+    pub height: u16,
+    /// Row-major, `width * height` values.
+    #[serde(with = "serde_bytes")]
+    pub pixels: Vec<u8>,
+}
+
 #[derive(Clone, Debug, PartialEq)]
 pub enum Message {
     Transitions(TransitionBatch),
     Weights(Weights),
     Metrics(Metrics),
     CameraTelemetry(CameraTelemetry),
+    Preview(Preview),
 }
 
 impl Message {
@@ -115,6 +129,7 @@ impl Message {
             Message::Weights(_) => (2, "weights"),
             Message::Metrics(_) => (3, "metrics"),
             Message::CameraTelemetry(_) => (4, "camera telemetry"),
+            Message::Preview(_) => (5, "preview"),
         }
     }
 }
@@ -125,6 +140,7 @@ fn limit(kind: u8) -> Option<(&'static str, usize)> {
         2 => Some(("weights", MAX_WEIGHTS)),
         3 => Some(("metrics", MAX_SMALL)),
         4 => Some(("camera telemetry", MAX_SMALL)),
+        5 => Some(("preview", MAX_PREVIEW)),
         _ => None,
     }
 }
@@ -141,6 +157,7 @@ pub fn encode(msg: &Message) -> Result<Vec<u8>, WireError> {
         Message::Weights(m) => bincode::serde::encode_to_vec(m, config()),
         Message::Metrics(m) => bincode::serde::encode_to_vec(m, config()),
         Message::CameraTelemetry(m) => bincode::serde::encode_to_vec(m, config()),
+        Message::Preview(m) => bincode::serde::encode_to_vec(m, config()),
     }
     .map_err(|e| WireError::Payload { kind: name, msg: e.to_string() })?;
     let max = limit(kind).expect("every kind has a limit").1;
@@ -268,6 +285,18 @@ pub fn decode(bytes: &[u8]) -> Result<Message, WireError> {
             }
             Ok(Message::Metrics(m))
         }
+        5 => {
+            let m: Preview = body(payload, name)?;
+            name_ok(name, "node", &m.node)?;
+            if m.pixels.len() != m.width as usize * m.height as usize {
+                return Err(WireError::Invalid {
+                    kind: name,
+                    field: "pixels".into(),
+                    msg: format!("{} values for {}x{}", m.pixels.len(), m.width, m.height),
+                });
+            }
+            Ok(Message::Preview(m))
+        }
         _ => {
             let m: CameraTelemetry = body(payload, name)?;
             name_ok(name, "node", &m.node)?;
@@ -293,6 +322,7 @@ pub fn decode(bytes: &[u8]) -> Result<Message, WireError> {
 /// | `<prefix>/policy/weights` | `Weights` (put, and a queryable for the latest) | the learner |
 /// | `<prefix>/metrics/<node>` | `Metrics`, about once a second | every node |
 /// | `<prefix>/telemetry/<node>` | `CameraTelemetry`, every frame | camera nodes |
+/// | `<prefix>/preview/<node>` | `Preview`, every N frames (`--preview-every`) | camera nodes |
 /// | `<prefix>/credit` | `Metrics` of role `credit`: steps received per actor, and the learner's run id | the learner |
 /// | `<prefix>/alive/<node>` | liveliness token | every node |
 pub mod keys {
@@ -327,6 +357,9 @@ pub mod keys {
     }
     pub fn telemetry(prefix: &str, node: &str) -> String {
         format!("{prefix}/telemetry/{node}")
+    }
+    pub fn preview(prefix: &str, node: &str) -> String {
+        format!("{prefix}/preview/{node}")
     }
     pub fn alive(prefix: &str, node: &str) -> String {
         format!("{prefix}/alive/{node}")
@@ -401,6 +434,13 @@ mod tests {
                 over_fraction: 0.01,
                 latency_ms: 0.4,
                 policy_version: 3,
+            }),
+            Message::Preview(Preview {
+                node: "cam".into(),
+                frame: 9,
+                width: 3,
+                height: 2,
+                pixels: vec![1, 2, 3, 4, 5, 6],
             }),
         ];
         for m in msgs {
