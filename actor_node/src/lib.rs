@@ -306,18 +306,9 @@ pub fn run(args: Args, stop: Arc<AtomicBool>) -> anyhow::Result<Summary> {
         if let Some(w) = w {
             let current = policy.as_ref().map_or(0, |p| p.version);
             if w.version > current {
-                let res = PolicyWeights::from_bytes(&w.safetensors, &wkey, Some(&cfg.train.sac.net)).and_then(|pw| {
-                    if pw.checksum != w.checksum || pw.version != w.version {
-                        return Err(common::Error::Weights {
-                            origin: wkey.clone(),
-                            msg: format!(
-                                "header says version {} checksum {:x}, the weights say {} {:x}",
-                                w.version, w.checksum, pw.version, pw.checksum
-                            ),
-                        });
-                    }
-                    Policy::from_weights(&pw, &wkey)
-                });
+                let res =
+                    PolicyWeights::from_message(w.version, w.checksum, &w.safetensors, &wkey, Some(&cfg.train.sac.net))
+                        .and_then(|pw| Policy::from_weights(&pw, &wkey));
                 match res {
                     Ok(p) => {
                         summary.versions_applied.push(p.version);

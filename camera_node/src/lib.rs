@@ -82,18 +82,8 @@ pub struct Args {
     #[arg(long, default_value = "camera")]
     pub name: String,
     /// Frame size of the simulated camera.
-    #[arg(long, default_value = "512x384", value_parser = parse_size)]
+    #[arg(long, default_value = "512x384", value_parser = |s: &str| common::image::parse_size(s, 16))]
     pub sim_size: (usize, usize),
-}
-
-fn parse_size(s: &str) -> Result<(usize, usize), String> {
-    let (w, h) = s.split_once('x').ok_or_else(|| format!("`{s}` is not WIDTHxHEIGHT"))?;
-    let w: usize = w.parse().map_err(|_| format!("width `{w}`"))?;
-    let h: usize = h.parse().map_err(|_| format!("height `{h}`"))?;
-    if w < 16 || h < 16 {
-        return Err(format!("{w}x{h} is too small"));
-    }
-    Ok((w, h))
 }
 
 /// The per-frame computation, camera-independent (and what `control_step_ms` times).
@@ -231,15 +221,7 @@ impl Swap {
         let w = wire::decode_weights(bytes)?;
         let current = self.accepted.load(Ordering::Relaxed);
         anyhow::ensure!(w.version > current, "version {} is not newer than {current}", w.version);
-        let pw = PolicyWeights::from_bytes(w.safetensors, "weights topic", net)?;
-        anyhow::ensure!(
-            pw.checksum == w.checksum && pw.version == w.version,
-            "the message says version {} checksum {:016x}, the weights {} {:016x}",
-            w.version,
-            w.checksum,
-            pw.version,
-            pw.checksum
-        );
+        let pw = PolicyWeights::from_message(w.version, w.checksum, w.safetensors, "weights topic", net)?;
         let mut p = Policy::from_weights(&pw, &format!("policy v{}", pw.version))?;
         p.set_inference(Inference::Fast);
         Ok(p)
@@ -506,7 +488,7 @@ pub fn run(a: Args, stop: Arc<AtomicBool>) -> anyhow::Result<Summary> {
                 continue;
             }
             if let Some(r) = recorder.as_mut() {
-                r.write(&frame.image, t_us, 0.0, bracket_slot == 0)?;
+                r.write(&frame.image, t_us, 0.0)?;
             }
             bracket_slot = (bracket_slot + 1) % BRACKET_US.len();
             settle = 1;
@@ -515,7 +497,7 @@ pub fn run(a: Args, stop: Arc<AtomicBool>) -> anyhow::Result<Summary> {
             let e = Exposure(frame.exposure_us * 10f64.powf(frame.gain_db / 20.0));
             let out = step.step(&frame.image, e, policy.as_mut())?;
             if let Some(r) = recorder.as_mut() {
-                r.write(&frame.image, frame.exposure_us, frame.gain_db, false)?;
+                r.write(&frame.image, frame.exposure_us, frame.gain_db)?;
             }
             out
         };
@@ -635,7 +617,7 @@ impl Recorder {
         Ok(Recorder { dir: dir.to_path_buf(), index, n: 0, start: Instant::now() })
     }
 
-    fn write(&mut self, img: &Image<u16>, t_us: f64, gain_db: f64, _bracket_start: bool) -> anyhow::Result<()> {
+    fn write(&mut self, img: &Image<u16>, t_us: f64, gain_db: f64) -> anyhow::Result<()> {
         let p = self.dir.join("cam0").join(format!("{:08}.png", self.n));
         common::imageio::write(&p, img)?;
         writeln!(self.index, "{} {:.6} {:.3} {:.3}", self.n, self.start.elapsed().as_secs_f64(), t_us, gain_db)?;

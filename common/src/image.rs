@@ -101,6 +101,17 @@ pub(crate) fn from_mat<T: Pixel>(mat: &Mat) -> Result<Image<T>> {
     Image::from_vec(mat.cols() as usize, mat.rows() as usize, data)
 }
 
+/// Parses `WIDTHxHEIGHT` (a command-line size), each side at least `min`.
+pub fn parse_size(s: &str, min: usize) -> std::result::Result<(usize, usize), String> {
+    let (w, h) = s.split_once('x').ok_or_else(|| format!("`{s}` is not WIDTHxHEIGHT"))?;
+    let w: usize = w.parse().map_err(|_| format!("width `{w}` is not a number"))?;
+    let h: usize = h.parse().map_err(|_| format!("height `{h}` is not a number"))?;
+    if w < min || h < min {
+        return Err(format!("{w}x{h} is too small"));
+    }
+    Ok((w, h))
+}
+
 /// How to resample when resizing.
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
 pub enum Interpolation {

@@ -124,8 +124,11 @@ pub fn weights_broadcast_ms(subscribers: usize, reps: usize) -> anyhow::Result<(
             .callback(move |sample| {
                 let bytes = sample.payload().to_bytes();
                 let Ok(w) = wire::decode_weights(&bytes) else { return };
-                let Ok(pw) = PolicyWeights::from_bytes(w.safetensors, "bench", Some(&net)) else { return };
-                if pw.checksum == w.checksum && Policy::from_weights(&pw, "bench").is_ok() {
+                let Ok(pw) = PolicyWeights::from_message(w.version, w.checksum, w.safetensors, "bench", Some(&net))
+                else {
+                    return;
+                };
+                if Policy::from_weights(&pw, "bench").is_ok() {
                     applied.lock().expect("lock").push((w.version, Instant::now()));
                 }
             })

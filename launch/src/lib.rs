@@ -72,13 +72,7 @@ pub fn progress(n: usize, what: &str) -> indicatif::ProgressBar {
     pb
 }
 
-/// Parses `WIDTHxHEIGHT`.
+/// Parses `WIDTHxHEIGHT` (at least 8x8).
 pub fn parse_size(s: &str) -> Result<(usize, usize), String> {
-    let (w, h) = s.split_once('x').ok_or_else(|| format!("`{s}` is not WIDTHxHEIGHT"))?;
-    let w: usize = w.parse().map_err(|_| format!("width `{w}` is not a number"))?;
-    let h: usize = h.parse().map_err(|_| format!("height `{h}` is not a number"))?;
-    if w < 8 || h < 8 {
-        return Err(format!("{w}x{h} is too small"));
-    }
-    Ok((w, h))
+    common::image::parse_size(s, 8)
 }

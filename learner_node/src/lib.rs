@@ -12,7 +12,7 @@ use common::agent::checkpoint;
 use common::agent::replay::{Cursor, Limiter, ReplayBuffer};
 use common::agent::sac::{Sac, SacConfig, UpdateStats};
 use common::agent::weights::PolicyWeights;
-use common::bus::{self, Session};
+use common::bus;
 use common::cluster::ClusterConfig;
 use common::wire::{self, keys, Message, TransitionBatch};
 use rand::SeedableRng;
@@ -209,8 +209,6 @@ impl Ingest {
 /// State a checkpoint keeps besides the SAC learner.
 #[derive(Clone, Debug, Default, Serialize, Deserialize)]
 struct Saved {
-    limiter: Option<Limiter>,
-    counters: Counters,
     inserted_before: u64,
 }
 
@@ -239,7 +237,7 @@ impl Learner {
         let t = &cfg.train;
         let mut sac = Sac::new(SacConfig { seed: t.seed, ..t.sac.clone() })?;
         let replay = ReplayBuffer::new(t.replay.clone())?;
-        let mut limiter = Limiter { ratio: t.samples_per_insert, warmup: t.warmup, batch: t.sac.batch, sampled: 0 };
+        let limiter = Limiter { ratio: t.samples_per_insert, warmup: t.warmup, batch: t.sac.batch, sampled: 0 };
         let mut saved = Saved::default();
         let ckpt = out.join("checkpoints");
         if !fresh {
@@ -257,11 +255,8 @@ impl Learner {
                     .with_context(|| format!("{}: learner state", ck.dir.display()))?;
                 tracing::info!("resumed from {} at update {}", ck.dir.display(), ck.sac.updates);
                 sac = ck.sac;
-                // The replay is not in the checkpoint: it fills again from a fresh warm-up, so
-                // the limiter's sample count starts over too.
-                if let Some(l) = &saved.limiter {
-                    limiter.ratio = l.ratio;
-                }
+                // The replay is not in the checkpoint: it fills again from a fresh warm-up, and
+                // the limiter (from the configuration) counts samples from zero.
             }
         }
         let rng = ChaCha8Rng::seed_from_u64(t.seed ^ 0x1ea2 ^ sac.updates);
@@ -308,11 +303,7 @@ impl Learner {
     }
 
     pub fn checkpoint(&self) -> anyhow::Result<PathBuf> {
-        let saved = Saved {
-            limiter: Some(self.limiter.clone()),
-            counters: self.ingest.counters.clone(),
-            inserted_before: self.inserted_before + self.ingest.replay.inserted(),
-        };
+        let saved = Saved { inserted_before: self.inserted_before + self.ingest.replay.inserted() };
         let state = serde_json::json!({ "learner": saved, "config": self.cfg });
         Ok(checkpoint::save(&self.out.join("checkpoints"), &self.sac, self.sac.updates, &state, None)?)
     }
@@ -598,9 +589,4 @@ pub fn run(args: Args, stop: Arc<AtomicBool>) -> anyhow::Result<Learner> {
     );
     drop(_sub);
     Ok(l)
-}
-
-/// The session, for callers that embed a learner (tests, benchmarks).
-pub fn open_session(cfg: &ClusterConfig) -> anyhow::Result<Session> {
-    Ok(bus::open(&cfg.bus)?)
 }

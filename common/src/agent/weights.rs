@@ -173,6 +173,28 @@ impl PolicyWeights {
         Ok(PolicyWeights { net, version, checksum: sum, tensors })
     }
 
+    /// `from_bytes` for weights that came in a message whose header repeats their version and
+    /// checksum: the two must agree with the weights themselves.
+    pub fn from_message(
+        version: u64,
+        checksum: u64,
+        bytes: &[u8],
+        origin: &str,
+        expected: Option<&NetConfig>,
+    ) -> Result<Self> {
+        let w = Self::from_bytes(bytes, origin, expected)?;
+        if w.version != version || w.checksum != checksum {
+            return Err(Error::Weights {
+                origin: origin.to_string(),
+                msg: format!(
+                    "the message says version {version} checksum {checksum:016x}, the weights {} {:016x}",
+                    w.version, w.checksum
+                ),
+            });
+        }
+        Ok(w)
+    }
+
     pub fn read(path: &Path, expected: Option<&NetConfig>) -> Result<Self> {
         let bytes = std::fs::read(path).map_err(|e| Error::io(path, e))?;
         Self::from_bytes(&bytes, &path.display().to_string(), expected)
