@@ -1,9 +1,9 @@
 use crate::fixture::{self, expo};
-use common::agent::nets::NetConfig;
-use common::agent::policy::Policy;
-use common::agent::replay::{Limiter, Quant, ReplayBuffer, ReplayConfig};
-use common::agent::weights::PolicyWeights;
-use common::agent::{checkpoint, Sac, SacConfig};
+use policy::NetConfig;
+use agent::policy::Policy;
+use agent::replay::{Limiter, Quant, ReplayBuffer, ReplayConfig};
+use policy::PolicyWeights;
+use agent::{checkpoint, Sac, SacConfig};
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 
@@ -30,10 +30,10 @@ fn sampled_stacks_equal_a_naive_whole_stack_buffer() {
         let (side, frames, cap) = (6, 4, 40);
         let len = side * side;
         let mut buf = ReplayBuffer::new(ReplayConfig { capacity: cap, side, frames, quant }).unwrap();
-        let mut naive: std::collections::VecDeque<common::agent::replay::Decoded> = Default::default();
+        let mut naive: std::collections::VecDeque<agent::replay::Decoded> = Default::default();
         let mut rng = ChaCha8Rng::seed_from_u64(7);
         // Per actor: buffer cursor and its own stack of quantised frames.
-        let mut actors: Vec<Option<(common::agent::replay::Cursor, Vec<f32>)>> = vec![None, None, None];
+        let mut actors: Vec<Option<(agent::replay::Cursor, Vec<f32>)>> = vec![None, None, None];
         for _ in 0..400 {
             let k = rng.gen_range(0..actors.len());
             let frame: Vec<f32> = (0..len).map(|_| rng.gen()).collect();
@@ -128,7 +128,7 @@ fn exported_weights_give_identical_actions() {
     let per = 4 * 42 * 42;
     let stacks: Vec<f32> = (0..n * per).map(|_| rng.gen()).collect();
     let direct = sac.act(&stacks, n, None).unwrap();
-    let w = PolicyWeights::from_params(&sac.cfg.net, &sac.actor, 17);
+    let w = agent::policy_weights(&sac.cfg.net, &sac.actor, 17);
     let bytes = w.to_bytes().unwrap();
     let back = PolicyWeights::from_bytes(&bytes, "wire", Some(&small_net())).unwrap();
     assert_eq!(back.version, 17);
@@ -140,7 +140,7 @@ fn exported_weights_give_identical_actions() {
     }
     // The fast one-stack path (int8 first layer) agrees with the exact one to rounding.
     let exact: Vec<f32> = (0..n).map(|k| p.action(&stacks[k * per..(k + 1) * per]).unwrap()).collect();
-    let mode = p.set_inference(common::agent::policy::Inference::Fast);
+    let mode = p.set_inference(agent::policy::Inference::Fast);
     for (k, e) in exact.iter().enumerate() {
         let f = p.action(&stacks[k * per..(k + 1) * per]).unwrap();
         assert!((f - e).abs() < 1e-2, "{mode:?}: {f} vs exact {e}");
@@ -156,7 +156,7 @@ fn exported_weights_give_identical_actions() {
     assert!(e.contains("`l1.weight` has shape [32, 16], expected [64, 16]"), "{e}");
     // The paper's sizes are inferred the same way.
     let full = Sac::new(SacConfig { cuda: false, ..SacConfig::default() }).unwrap();
-    let fw = PolicyWeights::from_params(&full.cfg.net, &full.actor, 0);
+    let fw = agent::policy_weights(&full.cfg.net, &full.actor, 0);
     let names: Vec<&str> = fw.tensors.iter().map(|(n, _, _)| n.as_str()).collect();
     assert_eq!(&names[..2], &["cnn.conv1.weight", "cnn.conv1.bias"]);
     assert!(
@@ -189,7 +189,7 @@ fn fill(buf: &mut ReplayBuffer, rng: &mut ChaCha8Rng, n: usize) {
 
 /// The actor's parameters as bit patterns (exact comparison).
 fn actor_bytes(sac: &Sac) -> Vec<u32> {
-    PolicyWeights::from_params(&sac.cfg.net, &sac.actor, 0)
+    agent::policy_weights(&sac.cfg.net, &sac.actor, 0)
         .tensors
         .iter()
         .flat_map(|(_, _, d)| d.iter().map(|v| v.to_bits()))
@@ -244,19 +244,19 @@ fn broken_checkpoints_and_weights_are_refused_and_the_old_state_kept() {
     // The trainer that fails to resume keeps what it had.
     let seq = fixture::corridor();
     let data = fixture::data(seq);
-    let mut cfg = common::agent::trainer::TrainConfig {
+    let mut cfg = agent::trainer::TrainConfig {
         sac: SacConfig { net: small_net(), batch: 16, cuda: false, ..SacConfig::default() },
         replay: ReplayConfig { capacity: 100, side: 42, ..ReplayConfig::default() },
         ..Default::default()
     };
     cfg.env.state_size = 42;
-    let mut t = common::agent::trainer::Trainer::new(&[data], cfg).unwrap();
+    let mut t = agent::trainer::Trainer::new(&[data], cfg).unwrap();
     let before = actor_bytes(&t.sac);
     assert!(t.resume(d.path()).is_err());
     assert!(actor_bytes(&t.sac) == before, "a failed resume changes nothing");
 
     // Weights of the wrong architecture, a wrongly shaped tensor, NaN.
-    let w = PolicyWeights::from_params(&sac.cfg.net, &sac.actor, 4);
+    let w = agent::policy_weights(&sac.cfg.net, &sac.actor, 4);
     let e = PolicyWeights::from_bytes(&w.to_bytes().unwrap(), "w.safetensors", Some(&NetConfig::default()))
         .err()
         .unwrap()
@@ -343,4 +343,99 @@ fn a_checkpoint_interrupted_mid_write_leaves_the_last_good_one() {
     sac2.updates = 99;
     checkpoint::save(d.path(), &sac2, 8, &serde_json::json!({}), None).unwrap();
     assert_eq!(checkpoint::load_latest(d.path()).unwrap().unwrap().version, 8);
+}
+
+/// The paper's actor with its weights at a trained scale: a fresh initialisation's means are
+/// near zero (each layer shrinks its input), which any rounding passes; scaled by `gain`, the
+/// edge stacks' actions spread across [-1, 1] as a trained policy's do.
+fn paper_policy_at_trained_scale(gain: f32) -> PolicyWeights {
+    let sac = Sac::new(SacConfig { cuda: false, threads: 2, seed: 5, ..SacConfig::default() }).unwrap();
+    let mut w = agent::policy_weights(&sac.cfg.net, &sac.actor, 1);
+    for (name, _, d) in &mut w.tensors {
+        if name.ends_with(".weight") {
+            d.iter_mut().for_each(|v| *v *= gain);
+        }
+    }
+    w.checksum = policy::weights::checksum(&w.tensors);
+    w
+}
+
+/// Edge stacks (all black, all white), noise, and smooth ramps at several brightnesses.
+fn edge_stacks(per: usize, side: usize) -> Vec<Vec<f32>> {
+    let mut rng = ChaCha8Rng::seed_from_u64(11);
+    let mut stacks = vec![vec![0.0; per], vec![1.0; per]];
+    for _ in 0..4 {
+        stacks.push((0..per).map(|_| rng.gen()).collect());
+    }
+    for k in 0..6 {
+        let base = k as f32 * 0.15;
+        stacks.push((0..per).map(|i| (base + (i % side) as f32 / side as f32 * 0.4).min(1.0)).collect());
+    }
+    stacks
+}
+
+#[test]
+fn every_fast_kernel_matches_the_exact_path_on_the_paper_network() {
+    use policy::fast::Kernel;
+    let w = paper_policy_at_trained_scale(2.6);
+    let (side, per) = (84, 4 * 84 * 84);
+    let stacks = edge_stacks(per, side);
+    let mut exact = Policy::from_weights(&w, "exact").unwrap();
+    let want: Vec<f32> = stacks.iter().map(|s| exact.action(s).unwrap()).collect();
+    let (lo, hi) = want.iter().fold((1f32, -1f32), |(l, h), &a| (l.min(a), h.max(a)));
+    assert!(hi - lo > 0.6 && want.iter().all(|a| a.abs() < 0.995), "not a trained scale: actions {want:?}");
+    let mut ran = Vec::new();
+    for kernel in Kernel::ALL {
+        if !kernel.available() {
+            eprintln!(
+                "\n!!! NOT CHECKED: this CPU cannot run the {} kernel; its parity with the exact path is untested here\n",
+                kernel.name()
+            );
+            continue;
+        }
+        let mut fast = policy::PolicyController::fast_with(&w, "fast", kernel).unwrap();
+        let mut worst = 0f32;
+        for (s, e) in stacks.iter().zip(&want) {
+            worst = worst.max((fast.action(s).unwrap() - e).abs());
+        }
+        eprintln!("{}: max action deviation {worst:.2e} over {} stacks", fast.describe(), stacks.len());
+        assert!(worst <= 1e-3, "{}: max deviation {worst} > 1e-3", fast.describe());
+        ran.push(fast.describe());
+    }
+    assert!(ran.contains(&"scalar"), "the portable kernel runs everywhere");
+    if !ran.iter().any(|k| k.starts_with("avx")) {
+        eprintln!("\n!!! NOT CHECKED: no SIMD kernel runs on this CPU; only the portable one was compared\n");
+    }
+}
+
+#[test]
+fn our_adam_takes_the_same_steps_as_libtorchs() {
+    use tch::nn::{self, OptimizerConfig};
+    use tch::{Device, Kind, Tensor};
+    tch::manual_seed(3);
+    let vs = nn::VarStore::new(Device::Cpu);
+    let w = vs.root().randn("w", &[16, 8], 0.0, 1.0);
+    let b = vs.root().randn("b", &[8], 0.0, 1.0);
+    let mut theirs = nn::Adam::default().build(&vs, 1e-2).unwrap();
+    let mut ours = vec![w.detach().copy().set_requires_grad(true), b.detach().copy().set_requires_grad(true)];
+    let mut adam = agent::adam::Adam::new(&ours, 1e-2);
+    let x = Tensor::randn([32, 16], (Kind::Float, Device::Cpu));
+    let y = Tensor::randn([32, 8], (Kind::Float, Device::Cpu));
+    // A loss whose gradients change sign and scale over the steps (the moments matter).
+    let loss = |w: &Tensor, b: &Tensor| {
+        (x.matmul(w) + b - &y).pow_tensor_scalar(2).mean(Kind::Float) + w.abs().sum(Kind::Float) * 1e-2
+    };
+    let max_diff = |a: &Tensor, b: &Tensor| (a - b).abs().max().double_value(&[]);
+    let w0 = w.detach().copy();
+    for step in 1..=60 {
+        theirs.backward_step(&loss(&w, &b));
+        for p in ours.iter_mut() {
+            p.zero_grad();
+        }
+        loss(&ours[0], &ours[1]).backward();
+        adam.step(&mut ours);
+        let d = max_diff(&w, &ours[0]).max(max_diff(&b, &ours[1]));
+        assert!(d < 1e-5, "step {step}: parameters differ by {d}");
+    }
+    assert!(max_diff(&w, &w0) > 0.1, "the parameters moved");
 }

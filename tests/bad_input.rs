@@ -1,6 +1,6 @@
 use crate::fixture;
-use common::dataset::Sequence;
-use common::{imageio, Image, Response};
+use imaging::dataset::Sequence;
+use imaging::{imageio, Image, Response};
 use std::path::Path;
 
 fn broken_copy() -> tempfile::TempDir {

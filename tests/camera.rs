@@ -2,16 +2,15 @@
 //! started and stopped here; one test at a time uses it) and the simulated camera.
 
 use crate::fixture;
-use common::agent::weights::PolicyWeights;
-use common::agent::{NetConfig, Sac, SacConfig};
-use common::bus::{self, BusConfig};
-use common::wire::{self, keys, Message};
+use policy::PolicyWeights;
+use agent::{NetConfig, Sac, SacConfig};
+use bus::{self, Bus, BusConfig};
+use wire::{self, keys, Message};
 use std::path::{Path, PathBuf};
 use std::process::{Child, Command, Stdio};
 use std::sync::atomic::AtomicBool;
 use std::sync::{Arc, Mutex, MutexGuard};
 use std::time::{Duration, Instant};
-use zenoh::Wait;
 
 /// The fake camera process; one at a time (it binds the loopback interface).
 struct Fake {
@@ -122,7 +121,7 @@ fn builtin_and_a_policy_hold_the_fake_camera_at_mid_grey_through_genicam() {
 fn weights_msg(net: &NetConfig, version: u64, tamper: impl FnOnce(&mut PolicyWeights)) -> Vec<u8> {
     let sac = Sac::new(SacConfig { net: net.clone(), threads: 1, cuda: false, seed: version, ..SacConfig::default() })
         .unwrap();
-    let mut w = PolicyWeights::from_params(net, &sac.actor, version);
+    let mut w = agent::policy_weights(net, &sac.actor, version);
     tamper(&mut w);
     let bytes = w.to_bytes().unwrap();
     wire::encode(&Message::Weights(wire::Weights { version, checksum: w.checksum, safetensors: bytes })).unwrap()
@@ -134,32 +133,28 @@ fn weights_swap_in_while_streaming_and_bad_weights_leave_the_running_policy() {
     let d = fixture::tempdir();
     let prefix = "t-swap";
     let ep = bus::free_loopback_endpoint().unwrap();
-    let hub =
-        bus::open(&BusConfig { prefix: prefix.into(), listen: vec![ep.clone()], ..BusConfig::default() }).unwrap();
+    let hub = Bus::open(&BusConfig { prefix: prefix.into(), listen: vec![ep.clone()], ..BusConfig::default() }).unwrap();
     let csv = d.path().join("swap.csv");
     let mut a = args("aravis", "topic", 170, Some(&csv));
-    a.connect = vec![ep];
-    a.prefix = prefix.into();
+    a.bus.connect = vec![ep];
+    a.bus.prefix = Some(prefix.into());
     a.preview_every = 10;
     // Previews: the network's view, at the size of the running policy's input.
     let sizes = Arc::new(Mutex::new(Vec::new()));
     let sz = sizes.clone();
     let _psub = hub
-        .declare_subscriber(keys::preview(prefix, "camera"))
-        .callback(move |s| {
-            if let Ok(Message::Preview(p)) = wire::decode(&s.payload().to_bytes()) {
+        .subscribe(&keys::preview(prefix, "camera"), bus::counter(), move |_, m| {
+            if let Message::Preview(p) = m {
                 sz.lock().unwrap().push((p.width, p.height, p.pixels.len()));
             }
         })
-        .wait()
         .unwrap();
     let stop = Arc::new(AtomicBool::new(false));
     let h = std::thread::spawn(move || camera_node::run(a, stop));
     let key = keys::weights(prefix);
-    let publisher =
-        hub.declare_publisher(key.clone()).congestion_control(zenoh::qos::CongestionControl::Block).wait().unwrap();
+    let publisher = hub.publisher(&key).unwrap();
     let end = Instant::now() + Duration::from_secs(30);
-    while !publisher.matching_status().wait().unwrap().matching() {
+    while !publisher.has_subscribers() {
         assert!(Instant::now() < end, "the camera node never subscribed to {key}");
         std::thread::sleep(Duration::from_millis(50));
     }
@@ -168,24 +163,21 @@ fn weights_swap_in_while_streaming_and_bad_weights_leave_the_running_policy() {
     // Streaming first (telemetry flowing), then the swaps.
     let seen = Arc::new(AtomicBool::new(false));
     let s2 = seen.clone();
-    let _tsub = hub
-        .declare_subscriber(keys::telemetry(prefix, "camera"))
-        .callback(move |_| s2.store(true, std::sync::atomic::Ordering::Relaxed))
-        .wait()
-        .unwrap();
+    let _tsub =
+        hub.subscribe_bytes(&keys::telemetry(prefix, "camera"), move |_, _| s2.store(true, std::sync::atomic::Ordering::Relaxed)).unwrap();
     while !seen.load(std::sync::atomic::Ordering::Relaxed) {
         assert!(Instant::now() < end, "no telemetry from the camera node");
         std::thread::sleep(Duration::from_millis(50));
     }
     std::thread::sleep(Duration::from_millis(800));
-    publisher.put(weights_msg(&net, 1, |_| {})).wait().unwrap();
+    publisher.put_bytes(weights_msg(&net, 1, |_| {})).unwrap();
     std::thread::sleep(Duration::from_millis(1500));
-    publisher.put(weights_msg(&net, 2, |_| {})).wait().unwrap();
+    publisher.put_bytes(weights_msg(&net, 2, |_| {})).unwrap();
     std::thread::sleep(Duration::from_millis(1000));
     // A NaN, then tensors that do not match the architecture the file states.
-    publisher.put(weights_msg(&net, 3, |w| w.tensors[6].2[17] = f32::NAN)).wait().unwrap();
+    publisher.put_bytes(weights_msg(&net, 3, |w| w.tensors[6].2[17] = f32::NAN)).unwrap();
     std::thread::sleep(Duration::from_millis(500));
-    publisher.put(weights_msg(&net, 4, |w| w.net = other.clone())).wait().unwrap();
+    publisher.put_bytes(weights_msg(&net, 4, |w| w.net = other.clone())).unwrap();
     let s = h.join().unwrap().unwrap();
     assert_eq!(s.versions, [1, 2], "versions swapped in");
     assert_eq!(s.rejected, 2, "the NaN and the misshapen weights are rejected");
@@ -326,7 +318,7 @@ fn bracketing_capture_writes_a_dataset_ready_for_training_and_recording_keeps_th
     let s = camera_node::run(a, Arc::new(AtomicBool::new(false))).unwrap();
     assert_eq!(s.frames, 15);
     // The loader finds 3 full brackets of the paper's 5 exposures, brighter with exposure.
-    let seq = common::dataset::Sequence::open(&out).expect("a dataset in the paper's layout");
+    let seq = imaging::dataset::Sequence::open(&out).expect("a dataset in the paper's layout");
     assert_eq!(seq.layout.brackets.len(), 3);
     let b = seq.load_bracket(0, None).unwrap();
     let us: Vec<f64> = b.exposures.iter().map(|e| e.0).collect();

@@ -1,5 +1,5 @@
 use crate::fixture::{self, expo};
-use common::dataset::Sequence;
+use imaging::dataset::Sequence;
 
 #[test]
 fn generate_check_render_and_validate_from_the_command_line() {
@@ -12,16 +12,16 @@ fn generate_check_render_and_validate_from_the_command_line() {
 
     let out = d.path().join("render");
     expo(&["sim", "render", "--seq", s, "--exposure-us", "3000", "--out", out.to_str().unwrap()]).unwrap();
-    let sheet = common::imageio::read_u16(&out.join("contact_sheet.png"));
+    let sheet = imaging::imageio::read_u16(&out.join("contact_sheet.png"));
     assert!(sheet.is_err(), "the contact sheet is 8-bit for people to look at");
     let frames: Vec<_> =
-        (0..10).map(|b| common::imageio::read_u16(&out.join(format!("{b:08}.png"))).unwrap()).collect();
+        (0..10).map(|b| imaging::imageio::read_u16(&out.join(format!("{b:08}.png"))).unwrap()).collect();
     assert!(frames.iter().all(|f| (f.width, f.height) == (256, 192)));
 
     // Rendering longer exposures gives brighter frames.
     let out2 = d.path().join("render2");
     expo(&["sim", "render", "--seq", s, "--exposure-us", "12000", "--out", out2.to_str().unwrap()]).unwrap();
-    let bright = common::imageio::read_u16(&out2.join("00000003.png")).unwrap();
+    let bright = imaging::imageio::read_u16(&out2.join("00000003.png")).unwrap();
     assert!(bright.mean_normalised() > 1.3 * frames[3].mean_normalised());
 
     let (v, src) =

@@ -1,28 +1,49 @@
 use crate::fixture;
-use common::control::{classical, Allocation, Controller};
-use common::eval::{evaluate, EvalConfig};
+use imaging::control::{classical, Allocation, Controller};
+use imaging::eval::{evaluate, EvalConfig};
 
-fn run(scene: &'static str, spec: &str) -> common::eval::EvalRun {
+fn data_for(scene: &'static str) -> std::sync::Arc<imaging::env::SequenceData> {
     // The switch scene needs length for its lights-off stretch to outlast a reaction.
-    let data = fixture::data(fixture::scene(scene, if scene == "switch" { 300 } else { 160 }));
+    fixture::data(fixture::scene(scene, if scene == "switch" { 300 } else { 160 }))
+}
+
+/// `spec` over `scene` from an initial exposure `ev` stops off the sequence's reference.
+fn run_from(scene: &'static str, spec: &str, ev: f64) -> imaging::eval::EvalRun {
+    let data = data_for(scene);
+    let initial = imaging::Exposure(data.expo_ref[0].0 * 2f64.powf(ev));
     let mut c: Box<dyn Controller> = classical(spec, &data.response).unwrap();
-    evaluate(&data, c.as_mut(), &EvalConfig { vo: false, ..EvalConfig::default() }).unwrap()
+    evaluate(&data, c.as_mut(), &EvalConfig { vo: false, initial: Some(initial), ..EvalConfig::default() }).unwrap()
+}
+
+fn run(scene: &'static str, spec: &str) -> imaging::eval::EvalRun {
+    run_from(scene, spec, 0.0)
 }
 
 #[test]
-fn builtin_holds_the_target_on_switch_and_corridor_and_reports_reaction_time() {
+fn builtin_holds_the_target_from_a_bad_start_where_a_fixed_exposure_does_not() {
     for scene in ["switch", "corridor"] {
-        let r = run(scene, "builtin");
-        let s = &r.summary;
-        assert!(
-            s.on_target_fraction >= 0.75,
-            "{scene}: on target on {:.0}% of settled frames",
-            100.0 * s.on_target_fraction
-        );
-        if scene == "switch" {
-            // Lights off, lights on: two steps, each recovered from within the run.
-            assert_eq!(s.reaction_frames.len(), 2, "{:?}", s.reaction_frames);
-            assert!(s.reaction_frames.iter().all(|f| f.is_some_and(|f| f > 0 && f < 60)), "{:?}", s.reaction_frames);
+        let data = data_for(scene);
+        for ev in [-4.0, 4.0] {
+            let r = run_from(scene, "builtin", ev);
+            let s = &r.summary;
+            assert!(
+                s.on_target_fraction >= 0.75,
+                "{scene} from {ev:+} EV: on target on {:.0}% of settled frames",
+                100.0 * s.on_target_fraction
+            );
+            if scene == "switch" {
+                // Lights off, lights on: two steps, each recovered from within the run.
+                assert_eq!(s.reaction_frames.len(), 2, "{:?}", s.reaction_frames);
+                assert!(
+                    s.reaction_frames.iter().all(|f| f.is_some_and(|f| f > 0 && f < 60)),
+                    "{:?}",
+                    s.reaction_frames
+                );
+            }
+            // The same criterion fails an exposure held where the run started.
+            let held = format!("fixed:{}", data.expo_ref[0].0 * 2f64.powf(ev));
+            let f = run_from(scene, &held, ev).summary.on_target_fraction;
+            assert!(f < 0.75, "{scene}: a fixed exposure {ev:+} EV off passes the test ({:.0}%)", 100.0 * f);
         }
     }
 }
@@ -48,7 +69,7 @@ fn shim_and_zhang_choose_sensible_bounded_exposures() {
 fn fixed_exposure_stays_fixed_and_allocation_splits_it() {
     let r = run("corridor", "fixed:30000");
     assert!(r.records[1..].iter().all(|f| f.exposure == 30000.0));
-    let (t, g) = Allocation::default().split(common::Exposure(30000.0));
+    let (t, g) = Allocation::default().split(imaging::Exposure(30000.0));
     assert_eq!(t, 20000.0);
     assert!((g - 20.0 * 1.5f64.log10()).abs() < 1e-12);
     assert!(r.records[1..].iter().all(|f| f.time_us == 20000.0 && (f.gain_db - g).abs() < 1e-9));

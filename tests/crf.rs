@@ -1,8 +1,8 @@
 use crate::fixture;
-use common::calibrate::{calibrate, CalibrateConfig};
-use common::dataset::Sequence;
-use common::validate::{validate, ValidateConfig};
-use common::Response;
+use imaging::calibrate::{calibrate, CalibrateConfig};
+use imaging::dataset::Sequence;
+use imaging::validate::{validate, ValidateConfig};
+use imaging::Response;
 
 #[test]
 fn the_datasets_own_pcalib_predicts_real_brackets() {

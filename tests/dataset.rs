@@ -1,8 +1,8 @@
 use crate::fixture;
-use common::borealhdr::{import, ImportConfig};
-use common::dataset::Sequence;
-use common::synthetic::{generate, GeneratorConfig, SceneKind};
-use common::{imageio, Image};
+use imaging::borealhdr::{import, ImportConfig};
+use imaging::dataset::Sequence;
+use imaging::synthetic::{generate, GeneratorConfig, SceneKind};
+use imaging::{imageio, Image};
 use opencv::core::{KeyPoint, Mat, Vector};
 use opencv::prelude::*;
 
@@ -43,18 +43,18 @@ fn every_scene_generates_a_valid_textured_hdr_sequence() {
         let us: Vec<f64> = seq.layout.states.iter().map(|e| e.0).collect();
         assert_eq!(us, vec![50.0, 200.0, 1000.0, 5000.0, 20000.0]);
         assert_eq!(seq.expo_ref.as_ref().map(|r| r.len()), Some(6));
-        let gt = common::trajectory::read_tum(&dir.path().join("groundtruth.txt")).unwrap();
+        let gt = imaging::trajectory::read_tum(&dir.path().join("groundtruth.txt")).unwrap();
         assert_eq!(gt.len(), 6);
         assert!((gt[5].pose.translation.vector - gt[0].pose.translation.vector).norm() > 1.0, "the camera moves");
         let report = launch::dataset::check(dir.path()).unwrap();
         assert!(report.problems.is_empty(), "{scene:?}: {:?}", report.problems);
         // At the reference exposure, a frame is well exposed and full of ORB features.
-        let lut = common::Response::from_g_func_yaml(&dir.path().join("crf.yaml")).unwrap().lut();
+        let lut = imaging::Response::from_g_func_yaml(&dir.path().join("crf.yaml")).unwrap().lut();
         for b in [0, 5] {
             let br = seq.load_bracket(b, None).unwrap();
             let target = seq.expo_ref.as_ref().unwrap()[b];
-            let k = common::synth::choose_seed(&br.exposures, target);
-            let img = common::synth::synthesize(&lut, &br.images[k], br.exposures[k], target);
+            let k = imaging::synth::choose_seed(&br.exposures, target);
+            let img = imaging::synth::synthesize(&lut, &br.images[k], br.exposures[k], target);
             let m = img.mean_normalised();
             assert!((m - 0.5).abs() < 0.08, "{scene:?} bracket {b}: mean {m} at expo_ref");
             let n = orb_count(&img.to_u8());

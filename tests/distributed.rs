@@ -3,15 +3,14 @@
 //! under a deadline.
 
 use crate::fixture;
-use common::bus::{self, BusConfig};
-use common::wire::{self, keys, Message};
+use bus::{self, BusConfig};
+use wire::{self, keys, Message};
 use launch::monitor::Monitor;
 use std::path::{Path, PathBuf};
 use std::process::{Child, Command, Stdio};
 use std::sync::atomic::AtomicBool;
 use std::sync::{Arc, Mutex};
 use std::time::{Duration, Instant};
-use zenoh::Wait;
 
 /// A tiny network and short episodes, so a cluster trains within seconds on two cores.
 fn launch_file(dir: &Path, seq: &Path, prefix: &str, extra: &str) -> PathBuf {
@@ -110,10 +109,10 @@ fn value(m: &Monitor, node: &str, key: &str) -> Option<f64> {
     s.nodes.iter().find(|n| n.name == node && n.alive).and_then(|n| n.values.get(key).copied())
 }
 
-fn hub(prefix: &str) -> (bus::Session, String) {
+fn hub(prefix: &str) -> (bus::Bus, String) {
     let ep = bus::free_loopback_endpoint().unwrap();
     let cfg = BusConfig { prefix: prefix.into(), listen: vec![ep.clone()], ..BusConfig::default() };
-    (bus::open(&cfg).expect("hub session"), ep)
+    (bus::Bus::open(&cfg).expect("hub session"), ep)
 }
 
 #[test]
@@ -153,11 +152,13 @@ fn learner_and_actors_train_survive_garbage_late_joiners_and_a_learner_restart()
     // A late joiner gets the current weights before its first step.
     let learner_version = value(&monitor, "learner", "version").unwrap();
     let args = actor_node::Args {
-        config: Some(file.clone()),
-        connect: vec![ep.clone()],
-        listen: vec!["tcp/127.0.0.1:0".into()],
-        zenoh_config: None,
-        name: "late".into(),
+        bus: bus::BusArgs {
+            config: Some(file.clone()),
+            connect: vec![ep.clone()],
+            listen: vec!["tcp/127.0.0.1:0".into()],
+            name: Some("late".into()),
+            ..Default::default()
+        },
         seq: vec![],
         envs: Some(1),
         seed: Some(9),
@@ -174,10 +175,10 @@ fn learner_and_actors_train_survive_garbage_late_joiners_and_a_learner_restart()
     // Garbage on the transitions keys is counted, never fatal.
     let bad_before = value(&monitor, "learner", "bad_messages").unwrap_or(0.0);
     let evil = keys::transitions(prefix, "evil");
-    session.put(&evil, vec![0u8, 1, 2, 3, 4, 5, 6, 7, 8, 9, 10, 11, 12]).wait().unwrap();
-    session.put(&evil, b"EXPO garbage that is long enough".to_vec()).wait().unwrap();
+    session.put_bytes(&evil, [0u8, 1, 2, 3, 4, 5, 6, 7, 8, 9, 10, 11, 12]).unwrap();
+    session.put_bytes(&evil, b"EXPO garbage that is long enough").unwrap();
     let metrics = Message::Metrics(wire::Metrics { node: "evil".into(), role: "x".into(), values: Default::default() });
-    bus::put(&session, &evil, &metrics).unwrap();
+    session.put(&evil, &metrics).unwrap();
     let u_before = value(&monitor, "learner", "updates").unwrap();
     wait_for(30, "the learner to count 3 bad messages and keep updating", &logs, || {
         let bad = value(&monitor, "learner", "bad_messages")?;
@@ -258,7 +259,7 @@ fn the_launcher_restarts_a_killed_actor_and_stops_on_its_budget_with_a_policy_an
     assert!(s.reason.contains("update budget"), "{}", s.reason);
     assert_eq!(s.updates, 400);
     assert_eq!(s.restarts["actor-0"], 1);
-    let w = common::agent::weights::PolicyWeights::read(&s.policy, None).expect("final policy");
+    let w = policy::PolicyWeights::read(&s.policy, None).expect("final policy");
     assert_eq!(w.version, 400);
     assert!(s.plot.is_file());
     let returns = std::fs::read_to_string(out.join("returns.csv")).unwrap();
@@ -269,32 +270,28 @@ fn the_launcher_restarts_a_killed_actor_and_stops_on_its_budget_with_a_policy_an
 #[test]
 fn the_example_configs_parse() {
     let root = Path::new(env!("CARGO_MANIFEST_DIR")).join("..");
-    let demo = common::cluster::ClusterConfig::read(&root.join("configs/demo.toml")).expect("configs/demo.toml");
+    let demo = settings::cluster::ClusterConfig::read(&root.join("configs/demo.toml")).expect("configs/demo.toml");
     assert_eq!(demo.actors.count, 2);
     assert_eq!(demo.bus.listen, ["tcp/127.0.0.1:7447"]);
     for f in ["learner-gpu", "actor", "router-client", "robot-auth"] {
         let cfg =
             BusConfig { zenoh_config: Some(root.join(format!("configs/zenoh/{f}.json5"))), ..BusConfig::default() };
-        bus::zenoh_config(&cfg).unwrap_or_else(|e| panic!("configs/zenoh/{f}.json5: {e}"));
+        bus::check_config(&cfg).unwrap_or_else(|e| panic!("configs/zenoh/{f}.json5: {e}"));
     }
     // A broken launch file names the file and the field.
     let d = fixture::tempdir();
     let p = d.path().join("bad.toml");
     std::fs::write(&p, "[actors]\ncount = 2\nenvz = 3\n").unwrap();
-    let e = common::cluster::ClusterConfig::read(&p).unwrap_err().to_string();
+    let e = settings::cluster::ClusterConfig::read(&p).unwrap_err().to_string();
     assert!(e.contains("bad.toml") && e.contains("envz"), "{e}");
     std::fs::write(&p, "[learner]\npublish_every = 0\n").unwrap();
-    let e = common::cluster::ClusterConfig::read(&p).unwrap_err().to_string();
+    let e = settings::cluster::ClusterConfig::read(&p).unwrap_err().to_string();
     assert!(e.contains("learner.publish_every"), "{e}");
 }
 
 fn lone_actor(file: &Path, name: &str, steps: u64) -> actor_node::Args {
     actor_node::Args {
-        config: Some(file.to_path_buf()),
-        connect: vec![],
-        listen: vec![],
-        zenoh_config: None,
-        name: name.into(),
+        bus: bus::BusArgs { config: Some(file.to_path_buf()), name: Some(name.into()), ..Default::default() },
         seq: vec![],
         envs: Some(2),
         seed: Some(1),
@@ -326,11 +323,11 @@ fn an_actor_without_a_learner_blocks_or_drops_and_counts_what_it_dropped() {
 
 #[test]
 fn the_learner_ingest_links_episodes_counts_orphans_and_skips_stale_steps() {
-    use common::agent::replay::{ReplayBuffer, ReplayConfig};
-    use common::wire::{Step, TransitionBatch};
+    use agent::replay::{ReplayBuffer, ReplayConfig};
+    use wire::{Step, TransitionBatch};
     let replay =
         ReplayBuffer::new(ReplayConfig { capacity: 100, side: 4, frames: 4, ..ReplayConfig::default() }).unwrap();
-    let mut ing = learner_node::Ingest::new(replay, 5);
+    let mut ing = agent::ingest::Ingest::new(replay, 5);
     let step = |episode, step, version, done| Step {
         episode,
         step,
@@ -366,4 +363,39 @@ fn the_learner_ingest_links_episodes_counts_orphans_and_skips_stale_steps() {
     let firsts: Vec<f32> = s2.chunks(16).map(|f| (f[0] * 255.0).round()).collect();
     assert_eq!(firsts, [0.0, 1.0, 2.0, 3.0]);
     assert_eq!(s.len(), 64);
+}
+
+/// The learner and an actor wired through the in-memory bus (no sockets, no processes): batches
+/// flow to the learner, credit flows back, the learner updates and broadcasts weights, the actor
+/// applies them, and nothing is dropped.
+#[test]
+fn a_learner_and_an_actor_train_over_the_in_memory_bus() {
+    use clap::Parser;
+    let d = fixture::tempdir();
+    let file = launch_file(d.path(), fixture::corridor(), "t-mem", "");
+    let cfg = settings::ClusterConfig::read(&file).unwrap();
+    let hub = bus::MemoryHub::new();
+    let stop = Arc::new(AtomicBool::new(false));
+    let out = d.path().join("learner");
+    let largs =
+        learner_node::Args::try_parse_from(["learner_node", "--out", out.to_str().unwrap(), "--updates", "40"]).unwrap();
+    let (h, c, s) = (hub.clone(), cfg.clone(), stop.clone());
+    let learner = std::thread::spawn(move || learner_node::run_on(largs, c, &bus::Bus::memory(&h), s));
+    let (h, c, s) = (hub.clone(), cfg, stop.clone());
+    let actor = std::thread::spawn(move || {
+        actor_node::run_on(lone_actor(&file, "mem-actor", 1_000_000), c, &bus::Bus::memory(&h), s)
+    });
+    let l = learner.join().unwrap().expect("learner");
+    // The learner has spent its budget; the actor waits for credit that no longer comes.
+    std::thread::sleep(Duration::from_millis(300));
+    stop.store(true, std::sync::atomic::Ordering::Relaxed);
+    let a = actor.join().unwrap().expect("actor");
+    assert_eq!(l.sac.updates, 40);
+    assert!(l.ingest.counters.transitions >= 200, "{} transitions taken in", l.ingest.counters.transitions);
+    assert_eq!(l.ingest.counters.orphans, 0, "every step followed its episode's start");
+    assert!(!a.versions_applied.is_empty(), "the actor never applied broadcast weights");
+    assert!(a.versions_applied.windows(2).all(|w| w[0] < w[1]), "versions {:?}", a.versions_applied);
+    assert_eq!(a.dropped, 0);
+    assert!(hub.puts() > 10, "traffic went through the hub");
+    assert!(out.join("policy.safetensors").exists());
 }

@@ -1,7 +1,7 @@
 use crate::fixture;
-use common::env::{Augment, Env, EnvConfig, Episode};
-use common::reward::{RewardConfig, RewardKind};
-use common::Exposure;
+use imaging::env::{Augment, Env, EnvConfig, Episode};
+use imaging::reward::{RewardConfig, RewardKind};
+use imaging::Exposure;
 
 fn env(dir: &std::path::Path, kind: RewardKind, augment: Augment, seed: u64) -> Env {
     let cfg = EnvConfig { augment, reward: RewardConfig::with_kind(kind), ..EnvConfig::default() };
@@ -201,8 +201,8 @@ fn pose_reward_tracks_ground_truth_and_has_a_documented_failure_value() {
     assert!(rot[rot.len() / 2] < 0.05, "median rotation error {} rad", rot[rot.len() / 2]);
     // Featureless frames give no pose: the documented penalty, not a NaN.
     let k = data.intrinsics.unwrap();
-    let mut reward = common::reward::Reward::new(RewardConfig::with_kind(RewardKind::Pose), Some(k)).unwrap();
-    let flat = common::Image::from_vec(256, 192, vec![20_000u16; 256 * 192]).unwrap();
+    let mut reward = imaging::reward::Reward::new(RewardConfig::with_kind(RewardKind::Pose), Some(k)).unwrap();
+    let flat = imaging::Image::from_vec(256, 192, vec![20_000u16; 256 * 192]).unwrap();
     reward.begin(&flat).unwrap();
     let gt = nalgebra::Isometry3::translation(0.0, 0.0, 0.1);
     let info = reward.step(&flat, Some(&gt)).unwrap();
@@ -248,8 +248,8 @@ fn environments_run_side_by_side_on_threads() {
 fn broken_environment_settings_are_errors_not_panics() {
     let data = fixture::data(fixture::corridor());
     let bad = [
-        EnvConfig { bounds: common::ExposureBounds { min: 5000.0, max: 50.0 }, ..EnvConfig::default() },
-        EnvConfig { bounds: common::ExposureBounds { min: f64::NAN, max: 50.0 }, ..EnvConfig::default() },
+        EnvConfig { bounds: imaging::ExposureBounds { min: 5000.0, max: 50.0 }, ..EnvConfig::default() },
+        EnvConfig { bounds: imaging::ExposureBounds { min: f64::NAN, max: 50.0 }, ..EnvConfig::default() },
         EnvConfig { init_spread_ev: -1.0, ..EnvConfig::default() },
         EnvConfig { episode_len: 0, ..EnvConfig::default() },
         EnvConfig { augment: Augment { speeds: vec![], ..Augment::paper() }, ..EnvConfig::default() },

@@ -116,7 +116,7 @@ fn compare_draws_shared_charts_a_table_and_a_strip() {
     ] {
         assert!(out.join(f).is_file(), "{f}");
     }
-    let strip = common::imageio::read_u16(&out.join("strip.png")).err();
+    let strip = imaging::imageio::read_u16(&out.join("strip.png")).err();
     assert!(strip.is_some(), "the strip is 8-bit");
 }
 

@@ -27,8 +27,8 @@ pub fn corridor() -> &'static Path {
     static DIR: OnceLock<tempfile::TempDir> = OnceLock::new();
     DIR.get_or_init(|| {
         let d = tempdir();
-        let cfg = common::synthetic::GeneratorConfig::new(common::synthetic::SceneKind::Corridor, 12, 3);
-        common::synthetic::generate(&cfg, d.path(), &|| {}).expect("generate corridor");
+        let cfg = imaging::synthetic::GeneratorConfig::new(imaging::synthetic::SceneKind::Corridor, 12, 3);
+        imaging::synthetic::generate(&cfg, d.path(), &|| {}).expect("generate corridor");
         d
     })
     .path()
@@ -65,15 +65,15 @@ pub fn scene(name: &'static str, brackets: usize) -> &'static Path {
     let mut dirs = DIRS.get_or_init(Default::default).lock().unwrap();
     let d = dirs.entry((name, brackets)).or_insert_with(|| {
         let d = Box::leak(Box::new(tempdir()));
-        let kind = common::synthetic::SceneKind::parse(name).unwrap();
-        let cfg = common::synthetic::GeneratorConfig::new(kind, brackets, 1);
-        common::synthetic::generate(&cfg, d.path(), &|| {}).expect("generate scene");
+        let kind = imaging::synthetic::SceneKind::parse(name).unwrap();
+        let cfg = imaging::synthetic::GeneratorConfig::new(kind, brackets, 1);
+        imaging::synthetic::generate(&cfg, d.path(), &|| {}).expect("generate scene");
         d
     });
     d.path()
 }
 
 /// A loaded sequence for environments and evaluation.
-pub fn data(dir: &Path) -> std::sync::Arc<common::env::SequenceData> {
-    std::sync::Arc::new(common::env::SequenceData::load(dir, (256, 192), None).expect("load sequence"))
+pub fn data(dir: &Path) -> std::sync::Arc<imaging::env::SequenceData> {
+    std::sync::Arc::new(imaging::env::SequenceData::load(dir, (256, 192), None).expect("load sequence"))
 }

@@ -1,12 +1,12 @@
 use crate::fixture;
-use common::agent::nets::NetConfig;
-use common::agent::policy::Policy;
-use common::agent::replay::ReplayConfig;
-use common::agent::trainer::{TrainConfig, Trainer};
-use common::agent::{Precision, SacConfig};
-use common::control::{Controller, Observation};
-use common::eval::{evaluate, EvalConfig};
-use common::{Exposure, ExposureBounds};
+use policy::NetConfig;
+use agent::policy::Policy;
+use agent::replay::ReplayConfig;
+use agent::trainer::{TrainConfig, Trainer};
+use agent::{Precision, SacConfig};
+use imaging::control::{Controller, Observation};
+use imaging::eval::{evaluate, EvalConfig};
+use imaging::{Exposure, ExposureBounds};
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 
@@ -23,7 +23,7 @@ impl Controller for RandomActions {
 }
 
 /// Fraction of all frames within 0.1 of mid-grey on the held-out sequence.
-fn on_target(c: &mut dyn Controller, data: &std::sync::Arc<common::env::SequenceData>) -> f64 {
+fn on_target(c: &mut dyn Controller, data: &std::sync::Arc<imaging::env::SequenceData>) -> f64 {
     let cfg = EvalConfig { vo: false, state_size: 42, ..EvalConfig::default() };
     let run = evaluate(data, c, &cfg).unwrap();
     run.records.iter().filter(|r| (r.mean_intensity - 0.5).abs() <= 0.1).count() as f64 / run.records.len() as f64
@@ -91,14 +91,14 @@ fn learns(precision: Precision) {
     };
     let achieved = run.achieved;
     assert!((achieved - 5.12).abs() < 0.1, "samples per insert {achieved}");
-    let weights = common::agent::weights::PolicyWeights::read(&run.policy, None).unwrap();
+    let weights = policy::PolicyWeights::read(&run.policy, None).unwrap();
     let mut untrained = Policy::load(&run.untrained).unwrap();
     let mut trained = Policy::from_weights(&weights, "trained").unwrap();
     let (p_trained, p_untrained) = (on_target(&mut trained, &held_out), on_target(&mut untrained, &held_out));
     let p_random = on_target(&mut RandomActions(ChaCha8Rng::seed_from_u64(3)), &held_out);
     // The camera's fast inference path (int8 first layer) holds the target as well.
     let mut fast = Policy::from_weights(&weights, "trained, fast").unwrap();
-    fast.set_inference(common::agent::policy::Inference::Fast);
+    fast.set_inference(agent::policy::Inference::Fast);
     let p_fast = on_target(&mut fast, &held_out);
     assert!((p_fast - p_trained).abs() <= 0.05, "fast path on target {p_fast:.3} vs exact {p_trained:.3}");
     eprintln!("{precision:?}: on target {p_trained:.3} trained, {p_random:.3} random, {p_untrained:.3} untrained");

@@ -1,6 +1,6 @@
 use crate::fixture;
-use common::synth::{choose_seed, synthesize};
-use common::{Exposure, Image, Response};
+use imaging::synth::{choose_seed, synthesize};
+use imaging::{Exposure, Image, Response};
 
 /// The paper's formula written out independently: G from the 256 samples by linear
 /// interpolation at v/65535, `G^-1` by bisection on the continuous polyline, in f64.
@@ -84,7 +84,7 @@ fn clipping_saturates_at_both_ends() {
 
 #[test]
 fn seed_choice_on_a_real_bracket() {
-    let seq = common::dataset::Sequence::open(&fixture::boreal()).unwrap();
+    let seq = imaging::dataset::Sequence::open(&fixture::boreal()).unwrap();
     let br = seq.load_bracket(0, Some((256, 192))).unwrap();
     let us: Vec<f64> = br.exposures.iter().map(|e| e.0).collect();
     assert_eq!(us, vec![1000.0, 2000.0, 4000.0, 8000.0, 16000.0, 32000.0]);

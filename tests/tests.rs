@@ -17,12 +17,16 @@ mod controllers;
 mod crf;
 /// The sequence loader, the synthetic generator and the BorealHDR importer.
 mod dataset;
-/// Learner and actor processes over Zenoh on loopback, the launcher, the monitor.
+/// Learner and actor processes over Zenoh on loopback, the launcher, the monitor; the in-memory bus.
 mod distributed;
 /// The environment: stacking, augmentation, episodes, the three rewards.
 mod env;
 /// The evaluation harness, its outputs, and our relative pose error against evo's.
 mod eval;
+/// Our cross-checked matcher against OpenCV's BFMatcher on real descriptors.
+mod features;
+/// The crate layers Cargo enforces, read from `cargo tree`.
+mod layers;
 /// Learning, not just running: a small policy trained on CPU beats random and untrained ones.
 mod learning;
 /// Exposure synthesis against the formula, seed choice, response files.

@@ -10,41 +10,44 @@
 //! there is room (time blocked is reported), `drop-oldest` drops the oldest batch (transitions
 //! dropped are reported). Either way memory stays bounded and nothing is lost silently.
 
+pub mod flow;
+
+use agent::policy::Policy;
+use agent::replay::quantise_u8;
 use anyhow::Context;
-use common::agent::policy::Policy;
-use common::agent::replay::quantise_u8;
-use common::agent::weights::PolicyWeights;
-use common::bus;
-use common::cluster::{Backpressure, ClusterConfig};
-use common::env::{Env, SequenceData};
-use common::wire::{self, keys, Message, Step, TransitionBatch};
+use bus::{Bus, BusArgs};
+use flow::{make_room, Credit, Room};
+use imaging::env::{Env, SequenceData};
+use policy::PolicyWeights;
+use serde::Serialize;
+use settings::cluster::{Backpressure, ClusterConfig};
+use wire::{self, keys, Message, Step, TransitionBatch};
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
-use std::collections::{BTreeMap, VecDeque};
+use std::collections::VecDeque;
 use std::path::PathBuf;
 use std::sync::atomic::{AtomicBool, AtomicU64, Ordering};
 use std::sync::{Arc, Condvar, Mutex};
 use std::time::{Duration, Instant};
-use zenoh::Wait;
+
+/// How long the sender waits for a batch, or for a learner to subscribe, before looking again.
+const SENDER_POLL: Duration = Duration::from_millis(50);
+/// How long the actor waits for credit before looking again.
+const CREDIT_POLL: Duration = Duration::from_millis(1);
+/// How long a blocked actor waits for room in the outbox before looking again.
+const ROOM_POLL: Duration = Duration::from_millis(100);
+/// How long the outbox may still drain to a learner after the actor stops.
+const DRAIN: Duration = Duration::from_secs(1);
+/// Episode returns the reported mean runs over.
+const RETURN_WINDOW: usize = 20;
 
 #[derive(clap::Parser, Debug, Clone)]
 #[command(name = "actor_node", version, about = "Simulated environments that act and stream transitions over Zenoh")]
 pub struct Args {
-    /// The launch file (TOML: [bus], [train], [learner], [actors]); every section is optional.
-    #[arg(long)]
-    pub config: Option<PathBuf>,
-    /// Zenoh endpoints to connect to (repeatable).
-    #[arg(long)]
-    pub connect: Vec<String>,
-    /// Zenoh endpoints to listen on (repeatable); default tcp/127.0.0.1:0.
-    #[arg(long)]
-    pub listen: Vec<String>,
-    /// A Zenoh JSON5 configuration (see configs/zenoh/); --connect/--listen replace its endpoints.
-    #[arg(long)]
-    pub zenoh_config: Option<PathBuf>,
-    /// Node name (key chunk), e.g. actor-3.
-    #[arg(long, default_value = "actor-0")]
-    pub name: String,
+    /// The bus (the launch file's [bus] and [actors] sections apply; `--name` defaults to
+    /// `actor-0`).
+    #[command(flatten)]
+    pub bus: BusArgs,
     /// Training sequence(s), replacing actors.seq.
     #[arg(long)]
     pub seq: Vec<PathBuf>,
@@ -88,7 +91,7 @@ struct Slot {
 impl Slot {
     /// Starts the slot's next episode on a sequence drawn at random; returns its first frame
     /// as step 0.
-    fn begin(&mut self, rng: &mut ChaCha8Rng, next_episode: &mut u64) -> common::Result<Step> {
+    fn begin(&mut self, rng: &mut ChaCha8Rng, next_episode: &mut u64) -> imaging::Result<Step> {
         self.cur = rng.gen_range(0..self.envs.len());
         self.envs[self.cur].reset()?;
         (self.episode, self.step, self.ret) = (*next_episode, 0, 0.0);
@@ -114,10 +117,40 @@ fn newest_u8(env: &Env) -> Vec<u8> {
     env.state()[env.state().len() - n..].iter().map(|&v| quantise_u8(v)).collect()
 }
 
+/// The actor's metrics, about once a second on `<prefix>/metrics/<name>`.
+#[derive(Clone, Debug, Default, Serialize)]
+pub struct ActorMetrics {
+    pub steps: u64,
+    pub steps_per_s: f64,
+    pub episodes: u64,
+    pub policy_version: u64,
+    /// Transitions dropped by `drop-oldest`.
+    pub dropped: u64,
+    /// Seconds spent waiting for credit or for room in the outbox.
+    pub blocked_s: f64,
+    /// Batches waiting in the outbox.
+    pub outbox: usize,
+    /// Transitions put on the bus.
+    pub sent: u64,
+    pub weights_rejected: u64,
+    /// Messages on the weights key that did not decode.
+    pub bad_messages: u64,
+    /// Mean return of the last episodes (absent before the first ends).
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub mean_return: Option<f64>,
+}
+
+/// Opens the bus the arguments describe and runs the actor on it.
 pub fn run(args: Args, stop: Arc<AtomicBool>) -> anyhow::Result<Summary> {
-    wire::check_name(&args.name).map_err(|e| anyhow::anyhow!("--name: {e}"))?;
-    let mut cfg =
-        ClusterConfig::for_node(args.config.as_deref(), &args.connect, &args.listen, args.zenoh_config.as_deref())?;
+    let cfg = args.bus.cluster()?;
+    let bus = Bus::open(&cfg.bus)?;
+    run_on(args, cfg, &bus, stop)
+}
+
+/// Runs the actor on `bus` (Zenoh, or a `MemoryHub` in tests) with the launch file `cfg`
+/// (the arguments' overrides are applied here).
+pub fn run_on(args: Args, mut cfg: ClusterConfig, bus: &Bus, stop: Arc<AtomicBool>) -> anyhow::Result<Summary> {
+    let name = args.bus.name_or("actor-0")?;
     if !args.seq.is_empty() {
         cfg.actors.seq = args.seq.clone();
     }
@@ -131,7 +164,7 @@ pub fn run(args: Args, stop: Arc<AtomicBool>) -> anyhow::Result<Summary> {
     );
     let a = cfg.actors.clone();
     tch::set_num_threads(a.threads as i32);
-    let seed = args.seed.unwrap_or_else(|| fnv(&args.name));
+    let seed = args.seed.unwrap_or_else(|| fnv(&name));
     let data: Vec<Arc<SequenceData>> = a
         .seq
         .iter()
@@ -153,52 +186,41 @@ pub fn run(args: Args, stop: Arc<AtomicBool>) -> anyhow::Result<Summary> {
                         seed.wrapping_mul(31).wrapping_add((k * data.len() + i) as u64),
                     )
                 })
-                .collect::<common::Result<Vec<_>>>()?;
+                .collect::<imaging::Result<Vec<_>>>()?;
             Ok(Slot { envs, cur: 0, episode: 0, step: 0, ret: 0.0 })
         })
         .collect::<anyhow::Result<Vec<_>>>()?;
 
     let prefix = cfg.bus.prefix.clone();
-    let session = bus::open(&cfg.bus)?;
-    let _alive = bus::alive(&session, &prefix, &args.name)?;
+    let _alive = bus.alive(&prefix, &name)?;
 
     // Weights: the callback keeps only the newest; the actor thread applies it between steps.
     let pending: Arc<Mutex<Option<wire::Weights>>> = Arc::new(Mutex::new(None));
-    let bad = Arc::new(AtomicU64::new(0));
+    let bad = bus::counter();
     let wkey = keys::weights(&prefix);
-    let (p2, bad2) = (pending.clone(), bad.clone());
-    let _wsub = session
-        .declare_subscriber(&wkey)
-        .callback(move |s| {
-            let key = s.key_expr().as_str().to_string();
-            if let Some(Message::Weights(w)) = bus::decode_or_count(&s.payload().to_bytes(), &key, &bad2) {
-                if let Ok(mut g) = p2.lock() {
-                    if g.as_ref().is_none_or(|old| w.version > old.version) {
-                        *g = Some(w);
-                    }
+    let p2 = pending.clone();
+    let _wsub = bus.subscribe(&wkey, bad.clone(), move |_, m| {
+        if let Message::Weights(w) = m {
+            if let Ok(mut g) = p2.lock() {
+                if g.as_ref().is_none_or(|old| w.version > old.version) {
+                    *g = Some(w);
                 }
             }
-        })
-        .wait()
-        .map_err(|e| anyhow::anyhow!("subscribing to {wkey}: {e}"))?;
+        }
+    })?;
     // Flow control: the learner's count of our steps it took in, and its run id.
     let credit: Arc<Mutex<Option<(f64, u64)>>> = Arc::new(Mutex::new(None));
-    let (c2, me) = (credit.clone(), args.name.clone());
-    let ckey = keys::credit(&prefix);
-    let _csub = session
-        .declare_subscriber(&ckey)
-        .callback(move |s| {
-            if let Ok(Message::Metrics(m)) = wire::decode(&s.payload().to_bytes()) {
-                if let (Some(&run), Ok(mut g)) = (m.values.get("run"), c2.lock()) {
-                    *g = Some((run, m.values.get(&me).copied().unwrap_or(0.0) as u64));
-                }
+    let (c2, me) = (credit.clone(), name.clone());
+    let _csub = bus.subscribe(&keys::credit(&prefix), bus::counter(), move |_, m| {
+        if let Message::Metrics(m) = m {
+            if let (Some(&run), Ok(mut g)) = (m.values.get("run"), c2.lock()) {
+                *g = Some((run, m.values.get(&me).copied().unwrap_or(0.0) as u64));
             }
-        })
-        .wait()
-        .map_err(|e| anyhow::anyhow!("subscribing to {ckey}: {e}"))?;
+        }
+    })?;
     // A late joiner asks for the current weights instead of waiting for the next broadcast.
     if a.weights_timeout_s > 0.0 {
-        match bus::latest_weights(&session, &prefix, Duration::from_secs_f64(a.weights_timeout_s)) {
+        match bus.latest_weights(&prefix, Duration::from_secs_f64(a.weights_timeout_s)) {
             Ok(Some(w)) => {
                 if let Ok(mut g) = pending.lock() {
                     if g.as_ref().is_none_or(|old| w.version > old.version) {
@@ -213,32 +235,27 @@ pub fn run(args: Args, stop: Arc<AtomicBool>) -> anyhow::Result<Summary> {
 
     // The sender: holds batches while nobody subscribes, puts them (blocking when congested).
     let outbox = Arc::new(Outbox { q: Mutex::new(VecDeque::new()), room: Condvar::new(), ready: Condvar::new() });
-    let tkey = keys::transitions(&prefix, &args.name);
-    let publisher = session
-        .declare_publisher(tkey.clone())
-        .congestion_control(zenoh::qos::CongestionControl::Block)
-        .wait()
-        .map_err(|e| anyhow::anyhow!("declaring the publisher {tkey}: {e}"))?;
+    let publisher = bus.publisher(&keys::transitions(&prefix, &name))?;
     let sent = Arc::new(AtomicU64::new(0));
     let sender_done = Arc::new(AtomicBool::new(false));
     let sender = {
         let (ob, sent, done) = (outbox.clone(), sent.clone(), sender_done.clone());
         std::thread::Builder::new().name("sender".into()).spawn(move || loop {
-            let matching = publisher.matching_status().wait().map(|m| m.matching()).unwrap_or(false);
+            let matching = publisher.has_subscribers();
             let item = {
                 let mut q = ob.q.lock().expect("outbox lock");
                 if q.is_empty() || !matching {
                     if done.load(Ordering::Relaxed) && (q.is_empty() || !matching) {
                         return;
                     }
-                    let _ = ob.ready.wait_timeout(q, Duration::from_millis(if matching { 50 } else { 20 }));
+                    let _ = ob.ready.wait_timeout(q, SENDER_POLL);
                     continue;
                 }
                 q.pop_front()
             };
             ob.room.notify_all();
             if let Some((n, bytes)) = item {
-                if let Err(e) = publisher.put(bytes).wait() {
+                if let Err(e) = publisher.put_bytes(bytes) {
                     tracing::warn!("publishing transitions: {e}");
                 } else {
                     sent.fetch_add(n as u64, Ordering::Relaxed);
@@ -254,9 +271,9 @@ pub fn run(args: Args, stop: Arc<AtomicBool>) -> anyhow::Result<Summary> {
     let mut next_episode = 0u64;
     let mut blocked = Duration::ZERO;
     let mut reporter = Reporter {
-        session: &session,
-        key: keys::metrics(&prefix, &args.name),
-        name: args.name.clone(),
+        bus,
+        key: keys::metrics(&prefix, &name),
+        name: name.clone(),
         every: a.metrics_every_s,
         last: Instant::now(),
         last_steps: 0,
@@ -272,31 +289,20 @@ pub fn run(args: Args, stop: Arc<AtomicBool>) -> anyhow::Result<Summary> {
     for s in &mut slots {
         steps_out.push(s.begin(&mut rng, &mut next_episode)?);
     }
-    tracing::info!("actor `{}` up: {k} environments on {} sequence(s)", args.name, data.len());
+    tracing::info!("actor `{name}` up: {k} environments on {} sequence(s)", data.len());
     // Steps handed to the outbox, and what of them the current learner run has acknowledged.
     let mut produced = steps_out.len() as u64;
-    // (learner run id, offset from its count of our steps to ours): counts from an earlier
-    // actor of the same name, or steps an earlier learner run never took, cancel out.
-    let mut run: Option<(f64, i64)> = None;
+    let mut flow = Credit::default();
     while summary.steps < max_steps && !stop.load(Ordering::Relaxed) {
         if a.backpressure == Backpressure::Block {
             // Wait for the learner to take in what is in flight before making more.
             let t = Instant::now();
             loop {
                 let c = credit.lock().ok().and_then(|g| *g);
-                let acked = match (c, run) {
-                    (Some((id, n)), Some((rid, off))) if id == rid => n as i64 + off,
-                    (Some((id, n)), _) => {
-                        // A learner run new to us: what is in flight now counts as taken.
-                        run = Some((id, produced as i64 - n as i64));
-                        produced as i64
-                    }
-                    (None, _) => 0,
-                };
-                if (produced as i64 - acked) < (a.in_flight + a.batch as u64) as i64 || stop.load(Ordering::Relaxed) {
+                if flow.may_step(c, produced, a.in_flight, a.batch as u64) || stop.load(Ordering::Relaxed) {
                     break;
                 }
-                std::thread::sleep(Duration::from_millis(1));
+                std::thread::sleep(CREDIT_POLL);
                 reporter.maybe(&summary, policy.as_ref().map_or(0, |p| p.version), &returns, blocked + t.elapsed(), 0);
             }
             blocked += t.elapsed();
@@ -347,7 +353,7 @@ pub fn run(args: Args, stop: Arc<AtomicBool>) -> anyhow::Result<Summary> {
             if r.done {
                 summary.episodes += 1;
                 returns.push_back(s.ret);
-                if returns.len() > 20 {
+                if returns.len() > RETURN_WINDOW {
                     returns.pop_front();
                 }
                 steps_out.push(s.begin(&mut rng, &mut next_episode)?);
@@ -355,7 +361,7 @@ pub fn run(args: Args, stop: Arc<AtomicBool>) -> anyhow::Result<Summary> {
         }
         if steps_out.len() >= a.batch {
             let batch = TransitionBatch {
-                actor: args.name.clone(),
+                actor: name.clone(),
                 side: env_cfg.state_size as u16,
                 steps: std::mem::take(&mut steps_out),
             };
@@ -363,19 +369,16 @@ pub fn run(args: Args, stop: Arc<AtomicBool>) -> anyhow::Result<Summary> {
             produced += n as u64;
             let bytes = wire::encode(&Message::Transitions(batch))?;
             let mut q = outbox.q.lock().expect("outbox lock");
-            while q.len() >= a.outbox {
-                match a.backpressure {
-                    Backpressure::DropOldest => {
-                        if let Some((m, _)) = q.pop_front() {
-                            summary.dropped += m as u64;
-                        }
-                    }
-                    Backpressure::Block => {
+            loop {
+                match make_room(&mut q, a.outbox, a.backpressure) {
+                    Room::Free => break,
+                    Room::Dropped(n) => summary.dropped += n,
+                    Room::Wait => {
                         if stop.load(Ordering::Relaxed) {
                             break;
                         }
                         let t = Instant::now();
-                        q = outbox.room.wait_timeout(q, Duration::from_millis(100)).expect("outbox lock").0;
+                        q = outbox.room.wait_timeout(q, ROOM_POLL).expect("outbox lock").0;
                         blocked += t.elapsed();
                         // Still reporting while blocked: a monitor sees why the actor stands.
                         reporter.maybe(&summary, version, &returns, blocked, q.len());
@@ -393,13 +396,12 @@ pub fn run(args: Args, stop: Arc<AtomicBool>) -> anyhow::Result<Summary> {
     // What is still in the outbox goes out if a learner is there to take it (a second at most).
     sender_done.store(true, Ordering::Relaxed);
     outbox.ready.notify_all();
-    let deadline = Instant::now() + Duration::from_secs(1);
+    let deadline = Instant::now() + DRAIN;
     while !sender.is_finished() && Instant::now() < deadline {
         std::thread::sleep(Duration::from_millis(10));
     }
     tracing::info!(
-        "actor `{}` stopped: {} steps, {} episodes, policy version {}, {} dropped",
-        args.name,
+        "actor `{name}` stopped: {} steps, {} episodes, policy version {}, {} dropped",
         summary.steps,
         summary.episodes,
         summary.policy_version,
@@ -410,7 +412,7 @@ pub fn run(args: Args, stop: Arc<AtomicBool>) -> anyhow::Result<Summary> {
 
 /// Publishes the actor's metrics about every `every` seconds.
 struct Reporter<'a> {
-    session: &'a bus::Session,
+    bus: &'a Bus,
     key: String,
     name: String,
     every: f64,
@@ -426,23 +428,20 @@ impl Reporter<'_> {
         if dt < self.every {
             return;
         }
-        let mut v = BTreeMap::new();
-        v.insert("steps".to_string(), s.steps as f64);
-        v.insert("steps_per_s".to_string(), (s.steps - self.last_steps) as f64 / dt);
-        v.insert("episodes".to_string(), s.episodes as f64);
-        v.insert("policy_version".to_string(), version as f64);
-        v.insert("dropped".to_string(), s.dropped as f64);
-        v.insert("blocked_s".to_string(), blocked.as_secs_f64());
-        v.insert("outbox".to_string(), outbox as f64);
-        v.insert("sent".to_string(), self.sent.load(Ordering::Relaxed) as f64);
-        v.insert("weights_rejected".to_string(), s.rejected as f64);
-        v.insert("bad_messages".to_string(), self.bad.load(Ordering::Relaxed) as f64);
-        if !returns.is_empty() {
-            v.insert("mean_return".to_string(), returns.iter().sum::<f64>() / returns.len() as f64);
-        }
-        v.retain(|_, x| x.is_finite());
-        let m = Message::Metrics(wire::Metrics { node: self.name.clone(), role: "actor".into(), values: v });
-        if let Err(e) = bus::put(self.session, &self.key, &m) {
+        let m = ActorMetrics {
+            steps: s.steps,
+            steps_per_s: (s.steps - self.last_steps) as f64 / dt,
+            episodes: s.episodes,
+            policy_version: version,
+            dropped: s.dropped,
+            blocked_s: blocked.as_secs_f64(),
+            outbox,
+            sent: self.sent.load(Ordering::Relaxed),
+            weights_rejected: s.rejected,
+            bad_messages: self.bad.load(Ordering::Relaxed),
+            mean_return: (!returns.is_empty()).then(|| returns.iter().sum::<f64>() / returns.len() as f64),
+        };
+        if let Err(e) = self.bus.publish_metrics(&self.key, &self.name, "actor", &m) {
             tracing::warn!("metrics: {e}");
         }
         (self.last, self.last_steps) = (Instant::now(), s.steps);

@@ -174,7 +174,7 @@ impl Camera for AravisCamera {
         } else {
             data.iter().map(|&v| v as u16 * 257).collect()
         };
-        let image = common::Image::from_vec(w, h, pixels).map_err(|e| FrameError::Lost(format!("frame size: {e}")))?;
+        let image = imaging::Image::from_vec(w, h, pixels).map_err(|e| FrameError::Lost(format!("frame size: {e}")))?;
         Ok((Frame { image, id, exposure_us: self.last.0, gain_db: self.last.1 }, skipped))
     }
 }

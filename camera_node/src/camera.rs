@@ -2,9 +2,9 @@
 //! camera that replays a bracketed sequence through the photometric simulator.
 
 use anyhow::Context;
-use common::env::SequenceData;
-use common::synth::{choose_seed, synthesize_into};
-use common::{Exposure, Image};
+use imaging::env::SequenceData;
+use imaging::synth::{choose_seed, synthesize_into};
+use imaging::{Exposure, Image};
 use std::sync::atomic::{AtomicBool, Ordering};
 use std::sync::{Arc, Condvar, Mutex};
 use std::time::{Duration, Instant};

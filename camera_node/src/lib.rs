@@ -17,20 +17,30 @@ pub mod camera;
 
 use anyhow::Context;
 use camera::{Camera, Frame, FrameError, Limits};
-use common::agent::policy::{Inference, Policy};
-use common::agent::weights::PolicyWeights;
-use common::bus::{self, BusConfig};
-use common::control::{Allocation, BuiltIn, Controller, Observation};
-use common::image::{resize_into, Interpolation};
-use common::wire::{self, keys, Message};
-use common::{Exposure, ExposureBounds, Image};
-use std::collections::BTreeMap;
+use policy::{PolicyController as Policy, PolicyWeights};
+use bus::{Bus, BusArgs};
+use imaging::control::{Allocation, BuiltIn, Controller, Observation};
+use imaging::image::{resize_into, Interpolation};
+use wire::{self, keys, Message};
+use imaging::{Exposure, ExposureBounds, Image};
 use std::io::Write as _;
 use std::path::PathBuf;
 use std::sync::atomic::{AtomicBool, AtomicU64, Ordering};
 use std::sync::{Arc, Condvar, Mutex};
 use std::time::{Duration, Instant};
-use zenoh::Wait;
+
+/// How long the loop waits for a frame before counting an outage.
+const FRAME_TIMEOUT: Duration = Duration::from_millis(1000);
+/// Outages in a row (seconds without a frame) after which the camera is reopened.
+const TIMEOUTS_BEFORE_REOPEN: u32 = 3;
+/// How often a lost camera is tried again.
+const REOPEN_EVERY: Duration = Duration::from_millis(500);
+/// How long a node following the topic waits for a learner's current weights at start.
+const WEIGHTS_QUERY_TIMEOUT: Duration = Duration::from_secs(2);
+/// How often the swap thread looks at `stop` while no weights come.
+const SWAP_POLL: Duration = Duration::from_millis(100);
+/// Metrics go out this often, seconds.
+const METRICS_EVERY_S: f64 = 1.0;
 
 #[derive(clap::Parser, Debug, Clone)]
 #[command(name = "camera_node", version, about = "Live exposure control of a GenICam or simulated camera")]
@@ -69,21 +79,47 @@ pub struct Args {
     /// this many frames (0: never).
     #[arg(long, default_value_t = 0)]
     pub preview_every: u64,
-    /// Zenoh endpoints to connect to (the learner's, for `topic`).
-    #[arg(long)]
-    pub connect: Vec<String>,
-    #[arg(long)]
-    pub listen: Vec<String>,
-    #[arg(long)]
-    pub zenoh_config: Option<PathBuf>,
-    #[arg(long, default_value = keys::DEFAULT_PREFIX)]
-    pub prefix: String,
-    /// Node name (key chunk).
-    #[arg(long, default_value = "camera")]
-    pub name: String,
+    /// The bus (`--connect` the learner's endpoint for `topic`; `--name` defaults to `camera`).
+    #[command(flatten)]
+    pub bus: BusArgs,
+    /// How a policy computes its action: `fast` (the policy runtime, no libtorch; the SIMD
+    /// kernel from `EXPO_SIMD`, else the best this CPU runs) or `exact` (libtorch, float32 as
+    /// trained; needs the default `exact` feature).
+    #[arg(long, value_enum, default_value_t = InferenceMode::Fast)]
+    pub inference: InferenceMode,
     /// Frame size of the simulated camera.
-    #[arg(long, default_value = "512x384", value_parser = |s: &str| common::image::parse_size(s, 16))]
+    #[arg(long, default_value = "512x384", value_parser = |s: &str| imaging::image::parse_size(s, 16))]
     pub sim_size: (usize, usize),
+}
+
+/// How the camera node computes a policy's action.
+#[derive(clap::ValueEnum, Clone, Copy, Debug, Default, PartialEq, Eq)]
+pub enum InferenceMode {
+    /// The policy runtime's one-stack path (int8 first layer), any CPU, no libtorch.
+    #[default]
+    Fast,
+    /// libtorch, float32 throughout (builds with the `exact` feature, on by default).
+    Exact,
+}
+
+/// Whether this build links libtorch (`--inference exact`).
+pub const HAS_EXACT: bool = cfg!(feature = "exact");
+
+/// A validated policy as the camera's controller, computed the way `mode` says.
+pub fn build_policy(w: &PolicyWeights, name: &str, mode: InferenceMode) -> anyhow::Result<Policy> {
+    match mode {
+        InferenceMode::Fast => Ok(Policy::fast(w, name)?),
+        #[cfg(feature = "exact")]
+        InferenceMode::Exact => {
+            let exact = agent::policy::Policy::from_weights(w, name)?;
+            Ok(Policy::with_backend(w, name, Box::new(exact)))
+        }
+        #[cfg(not(feature = "exact"))]
+        InferenceMode::Exact => anyhow::bail!(
+            "--inference exact: this camera_node was built without libtorch (--no-default-features); \
+             use --inference fast, or build it with the default features"
+        ),
+    }
 }
 
 /// The per-frame computation, camera-independent (and what `control_step_ms` times).
@@ -136,7 +172,7 @@ impl ControlStep {
 
     /// The newest frame at the network's size, 8-bit (the preview).
     pub fn preview(&self) -> (usize, Vec<u8>) {
-        (self.side, self.small16.data.iter().map(|&v| common::image::level8(v)).collect())
+        (self.side, self.small16.data.iter().map(|&v| imaging::image::level8(v)).collect())
     }
 
     /// Rebuilds the stack for a policy of another input size (it refills from the next frame).
@@ -202,6 +238,8 @@ pub struct Swap {
     incoming: Mutex<Option<Vec<u8>>>,
     wake: Condvar,
     ready: Mutex<Option<Policy>>,
+    /// How validated policies compute their actions.
+    pub inference: InferenceMode,
     pub rejected: AtomicU64,
     /// The newest version accepted (validated) so far.
     pub accepted: AtomicU64,
@@ -217,23 +255,21 @@ impl Swap {
     }
 
     /// Validates one message into a policy; errors are the reason it was rejected.
-    pub fn validate(&self, bytes: &[u8], net: Option<&common::agent::NetConfig>) -> anyhow::Result<Policy> {
+    pub fn validate(&self, bytes: &[u8], net: Option<&policy::NetConfig>) -> anyhow::Result<Policy> {
         let w = wire::decode_weights(bytes)?;
         let current = self.accepted.load(Ordering::Relaxed);
         anyhow::ensure!(w.version > current, "version {} is not newer than {current}", w.version);
         let pw = PolicyWeights::from_message(w.version, w.checksum, w.safetensors, "weights topic", net)?;
-        let mut p = Policy::from_weights(&pw, &format!("policy v{}", pw.version))?;
-        p.set_inference(Inference::Fast);
-        Ok(p)
+        build_policy(&pw, &format!("policy v{}", pw.version), self.inference)
     }
 
     /// The validation loop (its own thread): until `stop`.
-    pub fn serve(&self, net: Option<common::agent::NetConfig>, stop: &AtomicBool) {
+    pub fn serve(&self, net: Option<policy::NetConfig>, stop: &AtomicBool) {
         while !stop.load(Ordering::Relaxed) {
             let bytes = {
                 let g = self.incoming.lock().expect("swap lock");
                 let (mut g, _) =
-                    self.wake.wait_timeout_while(g, Duration::from_millis(100), |b| b.is_none()).expect("swap lock");
+                    self.wake.wait_timeout_while(g, SWAP_POLL, |b| b.is_none()).expect("swap lock");
                 g.take()
             };
             let Some(bytes) = bytes else { continue };
@@ -306,7 +342,7 @@ fn reopen(src: &Source, a: &Args, stop: &AtomicBool) -> Option<Box<dyn Camera>> 
         if stop.load(Ordering::Relaxed) {
             return None;
         }
-        std::thread::sleep(Duration::from_millis(500));
+        std::thread::sleep(REOPEN_EVERY);
         match open_camera(src, a) {
             Ok(c) => return Some(c),
             Err(e) => tracing::debug!("reopening: {e:#}"),
@@ -333,8 +369,38 @@ pub struct Summary {
 /// The paper's bracket: 50 µs, 200 µs, 1 ms, 5 ms, 20 ms.
 pub const BRACKET_US: [f64; 5] = [50.0, 200.0, 1000.0, 5000.0, 20_000.0];
 
+/// The camera node's metrics, about once a second on `<prefix>/metrics/<name>`.
+#[derive(Clone, Debug, Default, serde::Serialize)]
+pub struct CameraMetrics {
+    pub frames: u64,
+    pub fps: f64,
+    /// Frames that came while a step ran (the loop takes the newest).
+    pub skipped: u64,
+    pub weights_rejected: u64,
+    pub policy_version: u64,
+    pub latency_ms: f64,
+    pub mean_intensity: f64,
+    pub exposure_us: f64,
+    pub gain_db: f64,
+    pub reconnects: u64,
+    pub outages: u64,
+    /// What the camera reports it runs at, when it can say.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub exposure_readback_us: Option<f64>,
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub gain_readback_db: Option<f64>,
+}
+
+/// Opens the bus the arguments describe and runs the camera node on it.
 pub fn run(a: Args, stop: Arc<AtomicBool>) -> anyhow::Result<Summary> {
-    wire::check_name(&a.name).map_err(|e| anyhow::anyhow!("--name: {e}"))?;
+    let cfg = a.bus.cluster()?;
+    let bus = Bus::open(&cfg.bus)?;
+    run_on(a, &cfg.bus.prefix, &bus, stop)
+}
+
+/// Runs the camera node on `bus` (Zenoh, or a `MemoryHub` in tests) under key prefix `prefix`.
+pub fn run_on(a: Args, prefix: &str, bus: &Bus, stop: Arc<AtomicBool>) -> anyhow::Result<Summary> {
+    let name = a.bus.name_or("camera")?;
     let src = if let Some(dir) = a.camera.strip_prefix("sim:") {
         Source::Sim(PathBuf::from(dir))
     } else if a.camera == "aravis" {
@@ -349,11 +415,12 @@ pub fn run(a: Args, stop: Arc<AtomicBool>) -> anyhow::Result<Summary> {
     let mut classical: Option<Box<dyn Controller>> = None;
     let follow = a.controller == "topic";
     if let Some(f) = a.controller.strip_prefix("policy:") {
-        let mut p = Policy::load(std::path::Path::new(f)).with_context(|| format!("--controller policy:{f}"))?;
-        p.set_inference(Inference::Fast);
+        let w = PolicyWeights::read(std::path::Path::new(f), None).with_context(|| format!("--controller policy:{f}"))?;
+        let p = build_policy(&w, &format!("policy:{f}"), a.inference).with_context(|| format!("--controller policy:{f}"))?;
+        tracing::info!("policy {f}: version {}, inference {}", p.version, p.describe());
         policy = Some(p);
     } else if !follow {
-        classical = Some(common::control::classical(&a.controller, &common::Response::linear())?);
+        classical = Some(imaging::control::classical(&a.controller, &imaging::Response::linear())?);
     }
     let mut cam = open_camera(&src, &a)?;
     let limits = cam.limits();
@@ -361,41 +428,25 @@ pub fn run(a: Args, stop: Arc<AtomicBool>) -> anyhow::Result<Summary> {
     let (side, frames) = policy.as_ref().map_or((84, 4), |p| (p.net.input, p.net.frames));
     let mut step = ControlStep::new(alloc, classical, side, frames);
 
-    let bus_cfg = BusConfig {
-        prefix: a.prefix.clone(),
-        connect: a.connect.clone(),
-        listen: a.listen.clone(),
-        zenoh_config: a.zenoh_config.clone(),
-    };
-    let session = bus::open(&bus_cfg)?;
-    let _alive = bus::alive(&session, &a.prefix, &a.name)?;
-    let swap = Arc::new(Swap::default());
+    let _alive = bus.alive(prefix, &name)?;
+    let swap = Arc::new(Swap { inference: a.inference, ..Swap::default() });
     let mut _wsub = None;
     let mut swap_thread = None;
     if follow {
         let s2 = swap.clone();
-        let wkey = keys::weights(&a.prefix);
-        _wsub = Some(
-            session
-                .declare_subscriber(&wkey)
-                .callback(move |s| s2.offer(s.payload().to_bytes().into_owned()))
-                .wait()
-                .map_err(|e| anyhow::anyhow!("subscribing to {wkey}: {e}"))?,
-        );
+        // Undecoded: the swap thread reads the message in place.
+        _wsub = Some(bus.subscribe_bytes(&keys::weights(prefix), move |_, bytes| s2.offer(bytes.to_vec()))?);
         let (s3, st) = (swap.clone(), stop.clone());
         swap_thread = Some(std::thread::Builder::new().name("swap".into()).spawn(move || s3.serve(None, &st))?);
-        match bus::latest_weights(&session, &a.prefix, Duration::from_secs(2)) {
+        match bus.latest_weights(prefix, WEIGHTS_QUERY_TIMEOUT) {
             Ok(Some(w)) => swap.offer(wire::encode(&Message::Weights(w))?),
-            Ok(None) => tracing::info!("no weights on {}: Built-in until they come", keys::weights(&a.prefix)),
+            Ok(None) => tracing::info!("no weights on {}: Built-in until they come", keys::weights(prefix)),
             Err(e) => tracing::warn!("asking for the current weights: {e}"),
         }
     }
-    let tkey = keys::telemetry(&a.prefix, &a.name);
-    let telemetry = session
-        .declare_publisher(tkey.clone())
-        .wait()
-        .map_err(|e| anyhow::anyhow!("declaring the publisher {tkey}: {e}"))?;
-    let mkey = keys::metrics(&a.prefix, &a.name);
+    let telemetry = bus.publisher(&keys::telemetry(prefix, &name))?;
+    let preview_key = keys::preview(prefix, &name);
+    let mkey = keys::metrics(prefix, &name);
     let mut csv = match &a.telemetry_csv {
         Some(p) => {
             let mut f =
@@ -422,7 +473,7 @@ pub fn run(a: Args, stop: Arc<AtomicBool>) -> anyhow::Result<Summary> {
     let mut bracket_slot = 0usize;
     let mut settle = 0u32;
     let mut latency_ms = 0.0;
-    tracing::info!("camera node `{}`: {} with {}", a.name, cam.describe(), a.controller);
+    tracing::info!("camera node `{}`: {} with {}", name, cam.describe(), a.controller);
     while s.frames < max_frames && !stop.load(Ordering::Relaxed) {
         // Between two frames: a validated policy moves in (the old one is dropped after the
         // frame, off the critical path).
@@ -443,12 +494,12 @@ pub fn run(a: Args, stop: Arc<AtomicBool>) -> anyhow::Result<Summary> {
             retired = policy.replace(p);
             s.max_swap_pause_ms = s.max_swap_pause_ms.max(t.elapsed().as_secs_f64() * 1e3);
         }
-        let (frame, skipped): (Frame, u64) = match cam.next_frame(Duration::from_millis(1000)) {
+        let (frame, skipped): (Frame, u64) = match cam.next_frame(FRAME_TIMEOUT) {
             Ok(f) => {
                 timeouts = 0;
                 f
             }
-            Err(FrameError::Timeout) if timeouts < 3 => {
+            Err(FrameError::Timeout) if timeouts < TIMEOUTS_BEFORE_REOPEN => {
                 if timeouts == 0 {
                     s.outages += 1;
                 }
@@ -517,7 +568,7 @@ pub fn run(a: Args, stop: Arc<AtomicBool>) -> anyhow::Result<Summary> {
         s.last_exposure = (t_us, g_db);
         let version = policy.as_ref().map_or(0, |p| p.version);
         let tm = wire::CameraTelemetry {
-            node: a.name.clone(),
+            node: name.clone(),
             frame: frame.id,
             exposure_us: frame.exposure_us,
             gain_db: frame.gain_db,
@@ -534,47 +585,42 @@ pub fn run(a: Args, stop: Arc<AtomicBool>) -> anyhow::Result<Summary> {
                 frame.id, frame.exposure_us, frame.gain_db, out.mean, out.under, out.over, latency_ms, version, skipped
             )?;
         }
-        if let Ok(bytes) = wire::encode(&Message::CameraTelemetry(tm)) {
-            if let Err(e) = telemetry.put(bytes).wait() {
-                tracing::warn!("telemetry: {e}");
-            }
+        if let Err(e) = telemetry.put(&Message::CameraTelemetry(tm)) {
+            tracing::warn!("telemetry: {e}");
         }
         if a.preview_every > 0 && s.frames.is_multiple_of(a.preview_every) && a.bracket.is_none() {
             let (side, pixels) = step.preview();
             let p = wire::Preview {
-                node: a.name.clone(),
+                node: name.clone(),
                 frame: frame.id,
                 width: side as u16,
                 height: side as u16,
                 pixels,
             };
-            if let Err(e) = bus::put(&session, &keys::preview(&a.prefix, &a.name), &Message::Preview(p)) {
+            if let Err(e) = bus.put(&preview_key, &Message::Preview(p)) {
                 tracing::warn!("preview: {e}");
             }
         }
         let dt = last_metrics.elapsed().as_secs_f64();
-        if dt >= 1.0 {
+        if dt >= METRICS_EVERY_S {
             let rb = cam.read_back().ok();
             s.read_back = rb;
-            let mut v = BTreeMap::new();
-            v.insert("frames".to_string(), s.frames as f64);
-            v.insert("fps".to_string(), (s.frames - last_frames) as f64 / dt);
-            v.insert("skipped".to_string(), s.skipped as f64);
-            v.insert("weights_rejected".to_string(), swap.rejected.load(Ordering::Relaxed) as f64);
-            v.insert("policy_version".to_string(), version as f64);
-            v.insert("latency_ms".to_string(), latency_ms);
-            v.insert("mean_intensity".to_string(), out.mean);
-            v.insert("exposure_us".to_string(), t_us);
-            v.insert("gain_db".to_string(), g_db);
-            v.insert("reconnects".to_string(), s.reconnects as f64);
-            v.insert("outages".to_string(), s.outages as f64);
-            if let Some((t, g)) = rb {
-                v.insert("exposure_readback_us".to_string(), t);
-                v.insert("gain_readback_db".to_string(), g);
-            }
-            v.retain(|_, x| x.is_finite());
-            let m = Message::Metrics(wire::Metrics { node: a.name.clone(), role: "camera".into(), values: v });
-            if let Err(e) = bus::put(&session, &mkey, &m) {
+            let m = CameraMetrics {
+                frames: s.frames,
+                fps: (s.frames - last_frames) as f64 / dt,
+                skipped: s.skipped,
+                weights_rejected: swap.rejected.load(Ordering::Relaxed),
+                policy_version: version,
+                latency_ms,
+                mean_intensity: out.mean,
+                exposure_us: t_us,
+                gain_db: g_db,
+                reconnects: s.reconnects,
+                outages: s.outages,
+                exposure_readback_us: rb.map(|r| r.0),
+                gain_readback_db: rb.map(|r| r.1),
+            };
+            if let Err(e) = bus.publish_metrics(&mkey, &name, "camera", &m) {
                 tracing::warn!("metrics: {e}");
             }
             (last_metrics, last_frames) = (Instant::now(), s.frames);
@@ -619,7 +665,7 @@ impl Recorder {
 
     fn write(&mut self, img: &Image<u16>, t_us: f64, gain_db: f64) -> anyhow::Result<()> {
         let p = self.dir.join("cam0").join(format!("{:08}.png", self.n));
-        common::imageio::write(&p, img)?;
+        imaging::imageio::write(&p, img)?;
         writeln!(self.index, "{} {:.6} {:.3} {:.3}", self.n, self.start.elapsed().as_secs_f64(), t_us, gain_db)?;
         self.index.flush()?;
         self.n += 1;

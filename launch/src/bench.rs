@@ -8,12 +8,12 @@
 //!   (`learner_ingest_per_s`, `weights_broadcast_ms`; see `bench_bus`).
 
 use clap::Args;
-use common::control::Observation;
-use common::env::{Augment, Env, EnvConfig, SequenceData};
-use common::reward::{RewardConfig, RewardKind};
-use common::synth::{synthesize_into, Renderer};
-use common::synthetic::{render_bracket, GeneratorConfig, SceneCache, SceneKind};
-use common::{Exposure, Image};
+use imaging::control::Observation;
+use imaging::env::{Augment, Env, EnvConfig, SequenceData};
+use imaging::reward::{RewardConfig, RewardKind};
+use imaging::synth::{synthesize_into, Renderer};
+use imaging::synthetic::{render_bracket, GeneratorConfig, SceneCache, SceneKind};
+use imaging::{Exposure, Image};
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 use serde_json::json;
@@ -38,6 +38,9 @@ pub struct BenchArgs {
     pub seq: Option<std::path::PathBuf>,
 }
 
+/// Steps of each episode the environment figures leave untimed (the controller settles).
+const ENV_WARMUP_STEPS: usize = 10;
+
 /// Median, 90th percentile and mean of per-repetition times, in ms.
 fn time_ms(iters: usize, mut f: impl FnMut()) -> (f64, f64, f64) {
     for _ in 0..iters / 10 + 1 {
@@ -56,7 +59,7 @@ fn time_ms(iters: usize, mut f: impl FnMut()) -> (f64, f64, f64) {
 }
 
 pub fn figures(iters: usize, seq: Option<&std::path::Path>) -> anyhow::Result<serde_json::Value> {
-    common::image::opencv_single_threaded()?;
+    imaging::image::opencv_single_threaded()?;
     let cfg = GeneratorConfig::new(SceneKind::Corridor, 2, 7);
     let bracket = render_bracket(&cfg, &SceneCache::new(&cfg), 0);
     let lut = cfg.response.lut();
@@ -82,24 +85,34 @@ pub fn figures(iters: usize, seq: Option<&std::path::Path>) -> anyhow::Result<se
         Some(s) => s.to_path_buf(),
         None => {
             let gen = GeneratorConfig::new(SceneKind::Corridor, 40, 7);
-            common::synthetic::generate(&gen, dir.path(), &|| {})?;
+            imaging::synthetic::generate(&gen, dir.path(), &|| {})?;
             dir.path().to_path_buf()
         }
     };
     let data = Arc::new(SequenceData::load(&seq_dir, (256, 192), None)?);
+    // Driven as a controller drives it (Built-in), and timed only after a warm-up of each
+    // episode: random actions wander into black or white frames, where ORB and matching are
+    // cheap, and would flatter the feature and pose rewards.
     let env_ms = |kind: RewardKind, iters: usize| -> anyhow::Result<f64> {
         let cfg = EnvConfig { augment: Augment::none(), reward: RewardConfig::with_kind(kind), ..EnvConfig::default() };
         let mut env = Env::new(data.clone(), cfg, 1)?;
         env.reset()?;
-        let mut rng = ChaCha8Rng::seed_from_u64(3);
+        let mut driver = imaging::control::classical("builtin", &data.response)?;
+        let mut since_reset = 0usize;
         let mut times = Vec::with_capacity(iters);
         while times.len() < iters {
-            let a: f64 = rng.gen_range(-1.0..1.0);
+            let e = driver.next_exposure(&Observation { frame: env.frame_image(), stack: env.state() }, env.exposure());
             let t = Instant::now();
-            let r = env.step(a)?;
-            times.push(t.elapsed().as_secs_f64() * 1e3);
+            let r = env.step_to(e)?;
+            let dt = t.elapsed().as_secs_f64() * 1e3;
+            since_reset += 1;
+            if since_reset > ENV_WARMUP_STEPS {
+                times.push(dt);
+            }
             if r.done {
                 env.reset()?;
+                driver.reset();
+                since_reset = 0;
             }
         }
         times.sort_by(f64::total_cmp);
@@ -118,7 +131,7 @@ pub fn figures(iters: usize, seq: Option<&std::path::Path>) -> anyhow::Result<se
     let frame = env.frame_image().clone();
     let stack = env.state().to_vec();
     let controller_ms = |spec: &str, iters: usize| -> anyhow::Result<f64> {
-        let mut c = common::control::classical(spec, &data.response)?;
+        let mut c = imaging::control::classical(spec, &data.response)?;
         let obs = Observation { frame: &frame, stack: &stack };
         let e = env.exposure();
         Ok(time_ms(iters, || {
@@ -148,10 +161,17 @@ pub fn figures(iters: usize, seq: Option<&std::path::Path>) -> anyhow::Result<se
     if let (Some(o), serde_json::Value::Object(a)) = (out.as_object_mut(), agent) {
         o.extend(a);
     }
-    let ingest = crate::bench_bus::ingest_per_s(40_000)?;
+    // Twice the replay's capacity, so eviction and retirement are timed too.
+    let ingest = crate::bench_bus::ingest_per_s(2 * agent::replay::ReplayConfig::default().capacity)?;
     let (broadcast, bytes) = crate::bench_bus::weights_broadcast_ms(4, 10)?;
     let (apply, apply_decode, apply_validate, apply_load) = crate::bench_bus::weights_apply_ms(10)?;
-    let (control_step, swap_pause) = crate::bench_bus::camera_figures(iters.min(1000))?;
+    let best = policy::fast::Kernel::from_env().map_err(|e| anyhow::anyhow!(e))?;
+    let (control_step, swap_pause) = crate::bench_bus::camera_figures(iters.min(1000), best)?;
+    let avx2 = policy::fast::Kernel::Avx2;
+    let control_avx2 = match avx2.available() {
+        true => Some(crate::bench_bus::camera_figures(iters.min(1000), avx2)?.0),
+        false => None,
+    };
     if let Some(o) = out.as_object_mut() {
         o.insert("learner_ingest_per_s".into(), json!(ingest));
         o.insert("weights_broadcast_ms".into(), json!(broadcast));
@@ -159,9 +179,15 @@ pub fn figures(iters: usize, seq: Option<&std::path::Path>) -> anyhow::Result<se
         o.insert("weights_broadcast_subscribers".into(), json!(4));
         o.insert("weights_apply_ms".into(), json!(apply));
         o.insert("control_step_ms".into(), json!(control_step));
+        o.insert("control_step_kernel".into(), json!(best.describe()));
+        o.insert("control_step_avx2_ms".into(), json!(control_avx2));
+        o.insert(
+            "control_step_avx2_kernel".into(),
+            json!(if avx2.available() { avx2.describe() } else { "unavailable on this CPU" }),
+        );
         o.insert(
             "control_step_input".into(),
-            json!("512x384 u16 -> 84x84 stack -> policy (fast path) -> allocation, one thread"),
+            json!("512x384 u16 -> 84x84 stack -> policy (fast path, the *_kernel named) -> allocation, one thread"),
         );
         o.insert("swap_pause_ms".into(), json!(swap_pause));
         o.insert(
@@ -175,8 +201,8 @@ pub fn figures(iters: usize, seq: Option<&std::path::Path>) -> anyhow::Result<se
 /// Replay memory, SAC update (float32 and bf16, batch 256, paper sizes, 2 threads), and the
 /// actor's one-frame forward on 1 thread.
 fn agent_figures(iters: usize) -> anyhow::Result<serde_json::Value> {
-    use common::agent::replay::{Quant, ReplayBuffer, ReplayConfig};
-    use common::agent::{Precision, Sac, SacConfig};
+    use agent::replay::{Quant, ReplayBuffer, ReplayConfig};
+    use agent::{Precision, Sac, SacConfig};
     let side = 84;
     let frame_len = side * side;
     // A buffer filled with episodes of 500 steps; sized to 6 000 so the fill stays quick, and the
@@ -222,32 +248,42 @@ fn agent_figures(iters: usize) -> anyhow::Result<serde_json::Value> {
     let (bf16_ms, bf16_only) = update_ms(Precision::Bf16)?;
     let sac = Sac::new(SacConfig { threads: 1, cuda: false, ..SacConfig::default() })?;
     tch::set_num_threads(1);
-    let weights = common::agent::weights::PolicyWeights::from_params(&sac.cfg.net, &sac.actor, 1);
-    let mut policy = common::agent::policy::Policy::from_weights(&weights, "bench")?;
+    let weights = agent::policy_weights(&sac.cfg.net, &sac.actor, 1);
+    let mut exact = agent::policy::Policy::from_weights(&weights, "bench")?;
     let stack: Vec<f32> = (0..4 * frame_len).map(|_| rng.gen()).collect();
-    let forward = |policy: &mut common::agent::policy::Policy| -> anyhow::Result<f64> {
+    let stacks: Vec<Vec<f32>> =
+        (0..20).map(|k| stack.iter().map(|v| (v + 0.05 * k as f32).fract()).collect()).collect();
+    let timed = |f: &mut dyn FnMut(&[f32]) -> imaging::Result<f32>| -> anyhow::Result<f64> {
         let mut err = None;
         let (ms, _, _) = time_ms(iters.min(500), || {
-            if let Err(e) = policy.action(&stack) {
+            if let Err(e) = f(&stack) {
                 err = Some(e);
             }
         });
         err.map_or(Ok(ms), |e| Err(e.into()))
     };
-    let exact_ms = forward(&mut policy)?;
-    let exact: Vec<f32> = (0..20)
-        .map(|k| {
-            let s: Vec<f32> = stack.iter().map(|v| (v + 0.05 * k as f32).fract()).collect();
-            policy.action(&s)
-        })
-        .collect::<common::Result<_>>()?;
-    let mode = policy.set_inference(common::agent::policy::Inference::Fast);
-    let fast_ms = forward(&mut policy)?;
+    let exact_ms = timed(&mut |s| exact.action(s))?;
+    let want: Vec<f32> = stacks.iter().map(|s| exact.action(s)).collect::<imaging::Result<_>>()?;
+    // Each kernel this CPU runs, against the exact path on the same stacks.
+    let mut kernels = serde_json::Map::new();
     let mut deviation = 0f32;
-    for (k, e) in exact.iter().enumerate() {
-        let s: Vec<f32> = stack.iter().map(|v| (v + 0.05 * k as f32).fract()).collect();
-        deviation = deviation.max((policy.action(&s)? - e).abs());
+    for k in policy::fast::Kernel::ALL {
+        let id = k.name().replace('-', "_");
+        if !k.available() {
+            kernels.insert(format!("actor_forward_{id}_ms"), serde_json::Value::Null);
+            kernels.insert(format!("actor_forward_{id}_kernel"), json!("unavailable on this CPU"));
+            continue;
+        }
+        let mut p = policy::PolicyController::fast_with(&weights, "bench", k)?;
+        kernels.insert(format!("actor_forward_{id}_ms"), json!(timed(&mut |s| p.action(s))?));
+        kernels.insert(format!("actor_forward_{id}_kernel"), json!(p.describe()));
+        for (s, e) in stacks.iter().zip(&want) {
+            deviation = deviation.max((p.action(s)? - e).abs());
+        }
     }
+    let best = policy::fast::Kernel::from_env().map_err(|e| anyhow::anyhow!(e))?;
+    let mut fast = policy::PolicyController::fast_with(&weights, "bench", best)?;
+    let fast_ms = timed(&mut |s| fast.action(s))?;
     Ok(json!({
         "replay_bytes_per_transition": replay.bytes_per_transition(),
         "replay_bytes_per_transition_u16": u16_bytes,
@@ -258,10 +294,17 @@ fn agent_figures(iters: usize) -> anyhow::Result<serde_json::Value> {
         "sac_update_bf16_only_ms": bf16_only,
         "sac_threads": 2,
         "actor_forward_ms": fast_ms,
-        "actor_forward_mode": format!("{mode:?}"),
+        "actor_forward_kernel": fast.describe(),
         "actor_forward_exact_ms": exact_ms,
         "actor_fast_max_action_deviation": deviation,
+        "actor_fast_deviation_over": "every kernel this CPU runs, 20 stacks, fresh paper-size actor",
     }))
+    .map(|mut v| {
+        if let Some(o) = v.as_object_mut() {
+            o.extend(kernels);
+        }
+        v
+    })
 }
 
 pub fn run(a: BenchArgs) -> anyhow::Result<()> {
@@ -273,7 +316,7 @@ pub fn run(a: BenchArgs) -> anyhow::Result<()> {
                 Some(s) => s.clone(),
                 None => {
                     let gen = GeneratorConfig::new(SceneKind::Corridor, 60, 7);
-                    common::synthetic::generate(&gen, &dir.path().join("corridor"), &|| {})?;
+                    imaging::synthetic::generate(&gen, &dir.path().join("corridor"), &|| {})?;
                     dir.path().join("corridor")
                 }
             };

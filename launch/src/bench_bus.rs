@@ -11,12 +11,12 @@
 //!   process with the same settings.
 
 use anyhow::Context;
-use common::agent::policy::Policy;
-use common::agent::replay::{ReplayBuffer, ReplayConfig};
-use common::agent::weights::PolicyWeights;
-use common::agent::{Sac, SacConfig};
-use common::bus::{self, BusConfig};
-use common::wire::{self, keys, Message, Step, TransitionBatch};
+use agent::policy::Policy;
+use agent::replay::{ReplayBuffer, ReplayConfig};
+use policy::PolicyWeights;
+use agent::{Sac, SacConfig};
+use bus::{self, Bus, BusConfig};
+use wire::{self, keys, Message, Step, TransitionBatch};
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 use serde_json::json;
@@ -24,11 +24,15 @@ use std::path::Path;
 use std::sync::atomic::AtomicBool;
 use std::sync::{Arc, Mutex};
 use std::time::{Duration, Instant};
-use zenoh::Wait;
+
+/// The reference's stat environment step on this machine, ms (shared/MISSION.md).
+const REFERENCE_ENV_STEP_STAT_MS: f64 = 1.51;
+/// The reference's SAC update (batch 256, CPU) on this machine, ms (shared/MISSION.md).
+const REFERENCE_SAC_UPDATE_MS: f64 = 803.0;
 
 /// Decode + insert throughput of the learner's ingest path.
 pub fn ingest_per_s(transitions: usize) -> anyhow::Result<f64> {
-    let mut ingest = learner_node::Ingest::new(ReplayBuffer::new(ReplayConfig::default())?, 0);
+    let mut ingest = agent::ingest::Ingest::new(ReplayBuffer::new(ReplayConfig::default())?, 0);
     let mut rng = ChaCha8Rng::seed_from_u64(5);
     let frame_len = 84 * 84;
     let actors = 4;
@@ -77,7 +81,7 @@ pub fn ingest_per_s(transitions: usize) -> anyhow::Result<f64> {
 /// and the parts: wire decode, safetensors + validation + checksum, policy build.
 pub fn weights_apply_ms(reps: usize) -> anyhow::Result<(f64, f64, f64, f64)> {
     let sac = Sac::new(SacConfig { threads: 1, cuda: false, ..SacConfig::default() })?;
-    let w = PolicyWeights::from_params(&sac.cfg.net, &sac.actor, 1);
+    let w = agent::policy_weights(&sac.cfg.net, &sac.actor, 1);
     let msg = wire::encode(&Message::Weights(wire::Weights {
         version: 1,
         checksum: w.checksum,
@@ -104,7 +108,7 @@ pub fn weights_apply_ms(reps: usize) -> anyhow::Result<(f64, f64, f64, f64)> {
 pub fn weights_broadcast_ms(subscribers: usize, reps: usize) -> anyhow::Result<(f64, usize)> {
     let prefix = "bench-weights";
     let ep = bus::free_loopback_endpoint()?;
-    let learner = bus::open(&BusConfig { prefix: prefix.into(), listen: vec![ep.clone()], ..BusConfig::default() })?;
+    let learner = Bus::open(&BusConfig { prefix: prefix.into(), listen: vec![ep.clone()], ..BusConfig::default() })?;
     let key = keys::weights(prefix);
     let sac = Sac::new(SacConfig { threads: 1, cuda: false, ..SacConfig::default() })?;
     let net = sac.cfg.net.clone();
@@ -112,38 +116,28 @@ pub fn weights_broadcast_ms(subscribers: usize, reps: usize) -> anyhow::Result<(
     let mut sessions = Vec::new();
     let mut subs = Vec::new();
     for _ in 0..subscribers {
-        let s = bus::open(&BusConfig {
+        let s = Bus::open(&BusConfig {
             prefix: prefix.into(),
             connect: vec![ep.clone()],
             listen: Vec::new(),
             zenoh_config: None,
         })?;
         let (applied, net) = (applied.clone(), net.clone());
-        let sub = s
-            .declare_subscriber(&key)
-            .callback(move |sample| {
-                let bytes = sample.payload().to_bytes();
-                let Ok(w) = wire::decode_weights(&bytes) else { return };
-                let Ok(pw) = PolicyWeights::from_message(w.version, w.checksum, w.safetensors, "bench", Some(&net))
-                else {
-                    return;
-                };
-                if Policy::from_weights(&pw, "bench").is_ok() {
-                    applied.lock().expect("lock").push((w.version, Instant::now()));
-                }
-            })
-            .wait()
-            .map_err(|e| anyhow::anyhow!("subscribing: {e}"))?;
+        let sub = s.subscribe_bytes(&key, move |_, bytes| {
+            let Ok(w) = wire::decode_weights(bytes) else { return };
+            let Ok(pw) = PolicyWeights::from_message(w.version, w.checksum, w.safetensors, "bench", Some(&net)) else {
+                return;
+            };
+            if Policy::from_weights(&pw, "bench").is_ok() {
+                applied.lock().expect("lock").push((w.version, Instant::now()));
+            }
+        })?;
         sessions.push(s);
         subs.push(sub);
     }
-    let publisher = learner
-        .declare_publisher(key.clone())
-        .congestion_control(zenoh::qos::CongestionControl::Block)
-        .wait()
-        .map_err(|e| anyhow::anyhow!("publisher: {e}"))?;
+    let publisher = learner.publisher(&key)?;
     let deadline = Instant::now() + Duration::from_secs(10);
-    while !publisher.matching_status().wait().map(|m| m.matching()).unwrap_or(false) {
+    while !publisher.has_subscribers() {
         anyhow::ensure!(Instant::now() < deadline, "no subscriber matched the weights publisher in 10 s");
         std::thread::sleep(Duration::from_millis(10));
     }
@@ -151,7 +145,7 @@ pub fn weights_broadcast_ms(subscribers: usize, reps: usize) -> anyhow::Result<(
     let mut times = Vec::new();
     let mut bytes_len = 0;
     for v in 1..=(reps as u64 + 1) {
-        let w = PolicyWeights::from_params(&net, &sac.actor, v);
+        let w = agent::policy_weights(&net, &sac.actor, v);
         let msg = wire::encode(&Message::Weights(wire::Weights {
             version: v,
             checksum: w.checksum,
@@ -159,7 +153,7 @@ pub fn weights_broadcast_ms(subscribers: usize, reps: usize) -> anyhow::Result<(
         }))?;
         bytes_len = msg.len();
         let t0 = Instant::now();
-        publisher.put(msg).wait().map_err(|e| anyhow::anyhow!("put: {e}"))?;
+        publisher.put_bytes(msg)?;
         let end = Instant::now() + Duration::from_secs(10);
         let last = loop {
             {
@@ -188,13 +182,13 @@ pub fn weights_broadcast_ms(subscribers: usize, reps: usize) -> anyhow::Result<(
 /// Frames per second of the sequential loop (one process) and of a learner with 2 actor
 /// processes, both at the paper's settings, each measured over `seconds` once updates run.
 pub fn train_figures(seq: &Path, seconds: f64, out: &Path) -> anyhow::Result<serde_json::Value> {
-    use common::agent::trainer::{TrainConfig, Trainer};
-    use common::env::SequenceData;
+    use agent::trainer::{TrainConfig, Trainer};
+    use imaging::env::SequenceData;
     let warmup = 1000;
     let mut cfg = TrainConfig { warmup, updates: u64::MAX, ..TrainConfig::default() };
     cfg.sac.cuda = false;
     cfg.sac.threads = 2;
-    cfg.env.reward = common::reward::RewardConfig::with_kind(common::reward::RewardKind::Stat);
+    cfg.env.reward = imaging::reward::RewardConfig::with_kind(imaging::reward::RewardKind::Stat);
     cfg.replay.capacity = 20_000;
     eprintln!("bench train: sequential loop for {seconds:.0} s after a warm-up of {warmup} steps");
     let data =
@@ -260,7 +254,9 @@ pub fn train_figures(seq: &Path, seconds: f64, out: &Path) -> anyhow::Result<ser
     stop.store(true, std::sync::atomic::Ordering::Relaxed);
     h.join().map_err(|_| anyhow::anyhow!("launcher thread panicked"))??;
     let distributed = (i1 - i0) / dt;
-    let reference = 57.0;
+    // The reference's loop at the same settings, from its figures measured on this machine
+    // (shared/MISSION.md): one stat env step plus a 50th of one SAC update per frame.
+    let reference = 1000.0 / (REFERENCE_ENV_STEP_STAT_MS + REFERENCE_SAC_UPDATE_MS / 50.0);
     Ok(json!({
         "train_frames_per_s": distributed,
         "train_updates_per_s": (u1 - u0) / dt,
@@ -268,6 +264,7 @@ pub fn train_figures(seq: &Path, seconds: f64, out: &Path) -> anyhow::Result<ser
         "train_sequential_frames_per_s": sequential,
         "train_sequential_updates": seq_updates,
         "train_reference_frames_per_s": reference,
+        "train_reference_source": "1000 / (reference env step 1.51 ms + SAC update 803 ms / 50), measured on this machine (shared/MISSION.md)",
         "train_speedup_vs_reference": distributed / reference,
         "train_speedup_vs_sequential": distributed / sequential,
         "train_settings": "paper net and batch 256, 256 samples per 50 inserted, stat reward, f32, learner 2 threads, 2 actors x 1 env on 1 thread each, this machine's cores shared",
@@ -278,26 +275,24 @@ pub fn train_figures(seq: &Path, seconds: f64, out: &Path) -> anyhow::Result<ser
 /// The camera node's per-frame control step (a 512x384 frame to an exposure command, the
 /// paper-size policy on its fast path, one thread), median ms; and the time the control loop
 /// is paused by a policy swap (taking the validated policy and putting it in place), median ms.
-pub fn camera_figures(iters: usize) -> anyhow::Result<(f64, f64)> {
+pub fn camera_figures(iters: usize, kernel: policy::fast::Kernel) -> anyhow::Result<(f64, f64)> {
     use camera_node::{ControlStep, Swap};
-    use common::agent::policy::Inference;
     tch::set_num_threads(1);
     let sac = Sac::new(SacConfig { threads: 1, cuda: false, ..SacConfig::default() })?;
-    let w = PolicyWeights::from_params(&sac.cfg.net, &sac.actor, 1);
-    let mut policy = Policy::from_weights(&w, "bench")?;
-    policy.set_inference(Inference::Fast);
-    let mut step = ControlStep::new(common::control::Allocation::default(), None, 84, 4);
+    let w = agent::policy_weights(&sac.cfg.net, &sac.actor, 1);
+    let mut policy = policy::PolicyController::fast_with(&w, "bench", kernel)?;
+    let mut step = ControlStep::new(imaging::control::Allocation::default(), None, 84, 4);
     let mut rng = ChaCha8Rng::seed_from_u64(2);
-    let frames: Vec<common::Image<u16>> = (0..8)
-        .map(|_| common::Image::from_vec(512, 384, (0..512 * 384).map(|_| rng.gen_range(5000..60000)).collect()))
-        .collect::<common::Result<_>>()?;
-    let mut e = common::Exposure(5000.0);
+    let frames: Vec<imaging::Image<u16>> = (0..8)
+        .map(|_| imaging::Image::from_vec(512, 384, (0..512 * 384).map(|_| rng.gen_range(5000..60000)).collect()))
+        .collect::<imaging::Result<_>>()?;
+    let mut e = imaging::Exposure(5000.0);
     let mut times = Vec::with_capacity(iters);
     for k in 0..iters + iters / 10 {
         let t = Instant::now();
         let out = step.step(&frames[k % frames.len()], e, Some(&mut policy))?;
         let dt = t.elapsed().as_secs_f64() * 1e3;
-        e = common::Exposure(out.time_us * 10f64.powf(out.gain_db / 20.0));
+        e = imaging::Exposure(out.time_us * 10f64.powf(out.gain_db / 20.0));
         if k >= iters / 10 {
             times.push(dt);
         }
@@ -309,7 +304,7 @@ pub fn camera_figures(iters: usize) -> anyhow::Result<(f64, f64)> {
     let mut pauses = Vec::new();
     let mut current = Some(policy);
     for v in 2..40u64 {
-        let w = PolicyWeights::from_params(&sac.cfg.net, &sac.actor, v);
+        let w = agent::policy_weights(&sac.cfg.net, &sac.actor, v);
         let bytes = wire::encode(&Message::Weights(wire::Weights {
             version: v,
             checksum: w.checksum,

@@ -8,16 +8,15 @@
 //! gossip then links the nodes directly), so nothing needs a fixed port on one machine.
 
 use anyhow::Context;
-use common::bus;
-use common::cluster::{ClusterConfig, Restart};
-use common::wire::{self, keys, Message};
+use bus;
+use settings::cluster::{ClusterConfig, Restart};
+use wire::{self, keys, Message};
 use std::collections::BTreeMap;
 use std::path::{Path, PathBuf};
 use std::process::{Child, Command, Stdio};
 use std::sync::atomic::{AtomicBool, Ordering};
 use std::sync::{Arc, Mutex};
 use std::time::{Duration, Instant};
-use zenoh::Wait;
 
 #[derive(Clone, Debug)]
 pub struct LaunchOptions {
@@ -147,23 +146,19 @@ pub fn launch(
     }
     let endpoint =
         hub_cfg.listen.first().cloned().context("bus.listen: the launcher needs an endpoint to listen on")?;
-    let session = bus::open(&hub_cfg)?;
+    let hub = bus::Bus::open(&hub_cfg)?;
     let prefix = cfg.bus.prefix.clone();
     std::fs::write(opts.out.join("endpoint.txt"), format!("{endpoint}\n")).context("writing endpoint.txt")?;
     status.lock().map_err(|_| anyhow::anyhow!("status lock"))?.endpoint = endpoint.clone();
     let connect = endpoint.replace("0.0.0.0", "127.0.0.1");
     let status2 = status.clone();
-    let _metrics = session
-        .declare_subscriber(keys::all_metrics(&prefix))
-        .callback(move |s| {
-            if let Ok(Message::Metrics(m)) = wire::decode(&s.payload().to_bytes()) {
-                if let Ok(mut st) = status2.lock() {
-                    st.metrics.insert(m.node.clone(), m);
-                }
+    let _metrics = hub.subscribe(&keys::all_metrics(&prefix), bus::counter(), move |_, m| {
+        if let Message::Metrics(m) = m {
+            if let Ok(mut st) = status2.lock() {
+                st.metrics.insert(m.node.clone(), m);
             }
-        })
-        .wait()
-        .map_err(|e| anyhow::anyhow!("subscribing to metrics: {e}"))?;
+        }
+    })?;
 
     let common_args = |name: &str| {
         vec![
@@ -342,6 +337,9 @@ pub fn launch(
     shutdown(&mut nodes[1..], Duration::from_secs(10));
     if let Some(pb) = &pb {
         pb.finish_and_clear();
+    }
+    if let Err(e) = crate::plot::training_curves(&opts.out) {
+        tracing::warn!("drawing {}: {e:#}", opts.out.join("training.png").display());
     }
     let summary = LaunchSummary {
         updates: last_learner_updates(&opts.out).unwrap_or(updates),

@@ -2,10 +2,10 @@
 
 use anyhow::Context;
 use clap::{Args, Subcommand};
-use common::calibrate::{calibrate, CalibrateConfig};
-use common::dataset::Sequence;
-use common::validate::{validate, ValidateConfig, Validation};
-use common::Response;
+use imaging::calibrate::{calibrate, CalibrateConfig};
+use imaging::dataset::Sequence;
+use imaging::validate::{validate, ValidateConfig, Validation};
+use imaging::Response;
 use std::path::{Path, PathBuf};
 
 #[derive(Subcommand, Debug)]
@@ -81,7 +81,7 @@ pub fn run(cmd: CrfCmd) -> anyhow::Result<()> {
     }
 }
 
-pub fn calibrate_cmd(a: &CalibrateArgs) -> anyhow::Result<common::calibrate::Calibration> {
+pub fn calibrate_cmd(a: &CalibrateArgs) -> anyhow::Result<imaging::calibrate::Calibration> {
     let seq = Sequence::open(&a.seq)?;
     let cfg = CalibrateConfig { lambda: a.lambda, samples_per_bracket: a.samples, ..Default::default() };
     let cal = calibrate(&seq, &cfg).with_context(|| format!("calibrating from {}", a.seq.display()))?;

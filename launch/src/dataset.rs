@@ -2,9 +2,9 @@
 
 use anyhow::Context;
 use clap::{Args, Subcommand};
-use common::dataset::Sequence;
-use common::image::{contact_sheet, Image};
-use common::synthetic::{self, GeneratorConfig, SceneKind};
+use imaging::dataset::Sequence;
+use imaging::image::{contact_sheet, Image};
+use imaging::synthetic::{self, GeneratorConfig, SceneKind};
 use serde::Serialize;
 use std::path::{Path, PathBuf};
 
@@ -68,8 +68,8 @@ pub fn run(cmd: DatasetCmd) -> anyhow::Result<()> {
         DatasetCmd::ImportBorealhdr(a) => {
             let pb = crate::progress(0, "importing");
             let cfg =
-                common::borealhdr::ImportConfig { camera: a.camera.clone(), bin: a.bin, pcalib: a.pcalib.clone() };
-            let s = common::borealhdr::import(&a.src, &a.out, &cfg, &|| pb.inc(1))
+                imaging::borealhdr::ImportConfig { camera: a.camera.clone(), bin: a.bin, pcalib: a.pcalib.clone() };
+            let s = imaging::borealhdr::import(&a.src, &a.out, &cfg, &|| pb.inc(1))
                 .with_context(|| format!("importing {}", a.src.display()))?;
             pb.finish_and_clear();
             for sk in &s.skipped {
@@ -107,7 +107,7 @@ pub fn generate(a: &GenerateArgs) -> anyhow::Result<PathBuf> {
     let mut cfg = GeneratorConfig::new(scene, a.brackets, a.seed);
     (cfg.width, cfg.height) = a.size;
     if let Some(p) = &a.crf {
-        cfg.response = common::Response::from_file(p).with_context(|| format!("loading response {}", p.display()))?;
+        cfg.response = imaging::Response::from_file(p).with_context(|| format!("loading response {}", p.display()))?;
     }
     let pb = crate::progress(a.brackets, scene.name());
     synthetic::generate(&cfg, &a.out, &|| pb.inc(1)).with_context(|| format!("generating into {}", a.out.display()))?;
@@ -137,7 +137,7 @@ pub fn bracket_sheet(dir: &Path, rows: usize) -> anyhow::Result<PathBuf> {
     }
     let sheet = contact_sheet(&tiles, cols, (160, 120), 4)?;
     let path = dir.join("contact_sheet.png");
-    common::imageio::write(&path, &sheet)?;
+    imaging::imageio::write(&path, &sheet)?;
     Ok(path)
 }
 
@@ -218,7 +218,7 @@ pub fn check(dir: &Path) -> anyhow::Result<CheckReport> {
     }
     let gt = dir.join("groundtruth.txt");
     if gt.is_file() {
-        match common::trajectory::read_tum(&gt) {
+        match imaging::trajectory::read_tum(&gt) {
             Ok(p) if p.len() != seq.len() => {
                 problems.push(format!("{}: {} poses for {} brackets", gt.display(), p.len(), seq.len()))
             }
@@ -228,7 +228,7 @@ pub fn check(dir: &Path) -> anyhow::Result<CheckReport> {
     }
     let response = seq.response_path();
     if let Some(p) = &response {
-        if let Err(e) = common::Response::from_file(p) {
+        if let Err(e) = imaging::Response::from_file(p) {
             problems.push(e.to_string());
         }
     }

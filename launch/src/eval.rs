@@ -2,12 +2,12 @@
 
 use anyhow::Context;
 use clap::{Args, Subcommand};
-use common::control::Controller;
-use common::env::SequenceData;
-use common::eval::{evaluate, EvalConfig, EvalRun, Summary};
-use common::image::contact_sheet;
-use common::plot::{line_chart, Series};
-use common::reward::RewardKind;
+use imaging::control::Controller;
+use imaging::env::SequenceData;
+use imaging::eval::{evaluate, EvalConfig, EvalRun, Summary};
+use imaging::image::contact_sheet;
+use crate::plot::{line_chart, Series};
+use imaging::reward::RewardKind;
 use std::fmt::Write as _;
 use std::path::{Path, PathBuf};
 use std::sync::Arc;
@@ -112,11 +112,11 @@ fn load(seq: &Path, crf: Option<&str>) -> anyhow::Result<Arc<SequenceData>> {
 /// A controller from its command-line name, with the side of the stacked input it takes.
 pub fn controller(spec: &str, data: &SequenceData) -> anyhow::Result<(Box<dyn Controller>, usize)> {
     if let Some(file) = spec.strip_prefix("policy:") {
-        let p = common::agent::policy::Policy::load(Path::new(file)).with_context(|| format!("controller `{spec}`"))?;
+        let p = agent::policy::Policy::load(Path::new(file)).with_context(|| format!("controller `{spec}`"))?;
         let side = p.net.input;
         return Ok((Box::new(p), side));
     }
-    Ok((common::control::classical(spec, &data.response)?, 84))
+    Ok((imaging::control::classical(spec, &data.response)?, 84))
 }
 
 fn human(s: &Summary) -> String {
@@ -178,9 +178,9 @@ fn write_run(run: &EvalRun, out: &Path) -> anyhow::Result<()> {
         false,
     )?;
     if let Some((gt, vo)) = &run.trajectories {
-        std::fs::write(out.join("groundtruth_tum.txt"), common::trajectory::to_tum(gt))
+        std::fs::write(out.join("groundtruth_tum.txt"), imaging::trajectory::to_tum(gt))
             .context("writing groundtruth_tum.txt")?;
-        std::fs::write(out.join("vo_tum.txt"), common::trajectory::to_tum(vo)).context("writing vo_tum.txt")?;
+        std::fs::write(out.join("vo_tum.txt"), imaging::trajectory::to_tum(vo)).context("writing vo_tum.txt")?;
     }
     Ok(())
 }
@@ -226,7 +226,7 @@ pub fn compare(a: &CompareArgs) -> anyhow::Result<String> {
         write_run(&run, &a.out.join(spec.replace([':', '/'], "_")))?;
         runs.push(run);
     }
-    let series = |f: &dyn Fn(&common::eval::FrameRecord) -> f64| -> Vec<Series> {
+    let series = |f: &dyn Fn(&imaging::eval::FrameRecord) -> f64| -> Vec<Series> {
         runs.iter()
             .map(|r| Series {
                 name: r.summary.controller.clone(),
@@ -260,7 +260,7 @@ pub fn compare(a: &CompareArgs) -> anyhow::Result<String> {
     )?;
     let tiles: Vec<_> = runs.iter().flat_map(|r| r.thumbnails.iter().map(|(_, t)| t.clone())).collect();
     let strip = contact_sheet(&tiles, runs[0].thumbnails.len().max(1), (192, 144), 4)?;
-    common::imageio::write(&a.out.join("strip.png"), &strip)?;
+    imaging::imageio::write(&a.out.join("strip.png"), &strip)?;
     let mut md = String::from("| controller | frames | mean intensity | saturated | inliers | reward | on target | ms/frame | reaction (frames) | VO RPE m | VO RPE deg |\n|---|---|---|---|---|---|---|---|---|---|---|\n");
     for r in &runs {
         let s = &r.summary;

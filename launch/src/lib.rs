@@ -9,6 +9,7 @@ pub mod dataset;
 pub mod eval;
 pub mod monitor;
 pub mod npy;
+pub mod plot;
 pub mod policy;
 pub mod sim;
 pub mod train;
@@ -74,5 +75,5 @@ pub fn progress(n: usize, what: &str) -> indicatif::ProgressBar {
 
 /// Parses `WIDTHxHEIGHT` (at least 8x8).
 pub fn parse_size(s: &str) -> Result<(usize, usize), String> {
-    common::image::parse_size(s, 8)
+    imaging::image::parse_size(s, 8)
 }

@@ -2,13 +2,15 @@
 //! `--once --json`) one snapshot object for scripts.
 
 use clap::Args;
-use common::bus::{self, BusConfig};
-use common::wire::{self, keys, Message};
+use bus::{Bus, BusConfig, Declared};
+use wire::{self, keys, Message};
 use serde::Serialize;
 use std::collections::BTreeMap;
 use std::sync::{Arc, Mutex};
 use std::time::{Duration, Instant};
-use zenoh::Wait;
+
+/// How long a snapshot waits for liveliness replies.
+const ALIVE_TIMEOUT: Duration = Duration::from_millis(500);
 
 #[derive(Args, Debug, Clone)]
 pub struct MonitorArgs {
@@ -51,10 +53,10 @@ type Seen = Arc<Mutex<BTreeMap<String, (Instant, wire::Metrics)>>>;
 
 /// Watches the bus; `snapshot` reads what it has seen.
 pub struct Monitor {
-    session: bus::Session,
+    bus: Bus,
     prefix: String,
     seen: Seen,
-    _sub: zenoh::pubsub::Subscriber<()>,
+    _sub: Declared,
 }
 
 impl Monitor {
@@ -63,27 +65,25 @@ impl Monitor {
     }
 
     pub fn with_config(cfg: BusConfig) -> anyhow::Result<Self> {
-        let prefix = cfg.prefix.clone();
-        let prefix = prefix.as_str();
-        let session = bus::open(&cfg)?;
+        Self::on(Bus::open(&cfg)?, &cfg.prefix)
+    }
+
+    /// A monitor on an open bus (Zenoh, or a `MemoryHub`).
+    pub fn on(bus: Bus, prefix: &str) -> anyhow::Result<Self> {
         let seen: Seen = Arc::new(Mutex::new(BTreeMap::new()));
         let s2 = seen.clone();
-        let sub = session
-            .declare_subscriber(keys::all_metrics(prefix))
-            .callback(move |s| {
-                if let Ok(Message::Metrics(m)) = wire::decode(&s.payload().to_bytes()) {
-                    if let Ok(mut g) = s2.lock() {
-                        g.insert(m.node.clone(), (Instant::now(), m));
-                    }
+        let sub = bus.subscribe(&keys::all_metrics(prefix), bus::counter(), move |_, m| {
+            if let Message::Metrics(m) = m {
+                if let Ok(mut g) = s2.lock() {
+                    g.insert(m.node.clone(), (Instant::now(), m));
                 }
-            })
-            .wait()
-            .map_err(|e| anyhow::anyhow!("subscribing to metrics: {e}"))?;
-        Ok(Monitor { session, prefix: prefix.to_string(), seen, _sub: sub })
+            }
+        })?;
+        Ok(Monitor { bus, prefix: prefix.to_string(), seen, _sub: sub })
     }
 
     pub fn snapshot(&self) -> anyhow::Result<Snapshot> {
-        let alive = bus::alive_nodes(&self.session, &self.prefix, Duration::from_millis(500))?;
+        let alive = self.bus.alive_nodes(&self.prefix, ALIVE_TIMEOUT)?;
         let seen = self.seen.lock().map_err(|_| anyhow::anyhow!("monitor lock"))?;
         let mut names: Vec<String> = alive.iter().cloned().chain(seen.keys().cloned()).collect();
         names.sort();

@@ -2,8 +2,8 @@
 
 use anyhow::Context;
 use clap::{Args, Subcommand};
-use common::agent::policy::Policy;
-use common::agent::weights::PolicyWeights;
+use agent::policy::Policy;
+use policy::PolicyWeights;
 use std::path::PathBuf;
 
 #[derive(Subcommand, Debug)]
@@ -107,12 +107,12 @@ pub fn act(a: &ActArgs) -> anyhow::Result<Vec<f32>> {
 
 pub fn export(a: &ExportArgs) -> anyhow::Result<PolicyWeights> {
     let ck = if a.checkpoint.join("state.json").is_file() {
-        common::agent::checkpoint::load(&a.checkpoint)?
+        agent::checkpoint::load(&a.checkpoint)?
     } else {
-        common::agent::checkpoint::load_latest(&a.checkpoint)?
+        agent::checkpoint::load_latest(&a.checkpoint)?
             .with_context(|| format!("{}: no checkpoint (no LATEST, no state.json)", a.checkpoint.display()))?
     };
-    let w = PolicyWeights::from_params(&ck.sac.cfg.net, &ck.sac.actor, ck.version);
+    let w = agent::policy_weights(&ck.sac.cfg.net, &ck.sac.actor, ck.version);
     w.write(&a.out)?;
     Ok(w)
 }

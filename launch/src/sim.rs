@@ -2,10 +2,10 @@
 
 use anyhow::Context;
 use clap::{Args, Subcommand};
-use common::dataset::Sequence;
-use common::image::contact_sheet;
-use common::synth::{choose_seed, synthesize};
-use common::Exposure;
+use imaging::dataset::Sequence;
+use imaging::image::contact_sheet;
+use imaging::synth::{choose_seed, synthesize};
+use imaging::Exposure;
 use rayon::prelude::*;
 use std::path::PathBuf;
 
@@ -53,13 +53,13 @@ pub fn render(a: &RenderArgs) -> anyhow::Result<PathBuf> {
     std::fs::create_dir_all(&a.out).with_context(|| format!("creating {}", a.out.display()))?;
     let target = Exposure(a.exposure_us);
     let pb = crate::progress(seq.len(), "rendering");
-    let frames: Vec<anyhow::Result<common::Image<u8>>> = (0..seq.len())
+    let frames: Vec<anyhow::Result<imaging::Image<u8>>> = (0..seq.len())
         .into_par_iter()
         .map(|b| {
             let br = seq.load_bracket(b, Some(a.size))?;
             let k = choose_seed(&br.exposures, target);
             let img = synthesize(&lut, &br.images[k], br.exposures[k], target);
-            common::imageio::write(&a.out.join(format!("{b:08}.png")), &img)?;
+            imaging::imageio::write(&a.out.join(format!("{b:08}.png")), &img)?;
             pb.inc(1);
             Ok(img.to_u8())
         })
@@ -70,6 +70,6 @@ pub fn render(a: &RenderArgs) -> anyhow::Result<PathBuf> {
         if frames.len() <= 48 { frames } else { (0..48).map(|i| frames[i * frames.len() / 48].clone()).collect() };
     let sheet = contact_sheet(&picks, 8, (a.size.0 / 2, a.size.1 / 2), 4)?;
     let path = a.out.join("contact_sheet.png");
-    common::imageio::write(&path, &sheet)?;
+    imaging::imageio::write(&path, &sheet)?;
     Ok(path)
 }

@@ -4,12 +4,12 @@
 
 use anyhow::Context;
 use clap::Args;
-use common::agent::replay::Quant;
-use common::agent::trainer::{TrainConfig, Trainer};
-use common::agent::Precision;
-use common::env::SequenceData;
-use common::plot::{line_chart, Series};
-use common::reward::{RewardConfig, RewardKind};
+use agent::replay::Quant;
+use agent::trainer::{TrainConfig, Trainer};
+use agent::Precision;
+use imaging::env::SequenceData;
+use crate::plot::{line_chart, Series};
+use imaging::reward::{RewardConfig, RewardKind};
 use std::fmt::Write as _;
 use std::path::{Path, PathBuf};
 use std::sync::Arc;
@@ -142,7 +142,7 @@ pub fn config(a: &TrainArgs) -> anyhow::Result<TrainConfig> {
 pub fn run(a: TrainArgs) -> anyhow::Result<()> {
     if let Some(file) = &a.launch {
         if a.print_config {
-            print!("{}", common::cluster::ClusterConfig::read(file)?.to_toml());
+            print!("{}", settings::cluster::ClusterConfig::read(file)?.to_toml());
             return Ok(());
         }
         let stop = Arc::new(std::sync::atomic::AtomicBool::new(false));

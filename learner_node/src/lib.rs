@@ -8,43 +8,43 @@
 //! it: bad messages are counted and logged.
 
 use anyhow::Context;
-use common::agent::checkpoint;
-use common::agent::replay::{Cursor, Limiter, ReplayBuffer};
-use common::agent::sac::{Sac, SacConfig, UpdateStats};
-use common::agent::weights::PolicyWeights;
-use common::bus;
-use common::cluster::ClusterConfig;
-use common::wire::{self, keys, Message, TransitionBatch};
+use agent::checkpoint;
+pub use agent::ingest::{Counters, EpisodeRecord, Ingest};
+use agent::replay::{Limiter, ReplayBuffer};
+use agent::sac::{Sac, SacConfig, UpdateStats};
+use policy::PolicyWeights;
+use bus::{Bus, BusArgs};
+use settings::cluster::ClusterConfig;
+use wire::{self, keys, Message, TransitionBatch};
 use rand::SeedableRng;
 use rand_chacha::ChaCha8Rng;
 use serde::{Deserialize, Serialize};
-use std::collections::{BTreeMap, HashMap, VecDeque};
+use std::collections::{BTreeMap, VecDeque};
 use std::fmt::Write as _;
 use std::path::{Path, PathBuf};
-use std::sync::atomic::{AtomicBool, AtomicU64, Ordering};
-use std::sync::{Arc, Mutex};
+use std::sync::atomic::{AtomicBool, Ordering};
+use std::sync::Arc;
 use std::time::{Duration, Instant};
-use zenoh::Wait;
+
+/// How long the transitions callback waits for room in the queue before looking at `stop`.
+const QUEUE_POLL: Duration = Duration::from_millis(100);
+/// How long the learner thread waits for a batch when it has nothing else to do.
+const IDLE_WAIT: Duration = Duration::from_millis(20);
+/// Credit goes out at most this often while batches come in...
+const CREDIT_MIN_INTERVAL: Duration = Duration::from_millis(2);
+/// ...and at least this often (so a restarted actor hears the run id soon).
+const CREDIT_MAX_INTERVAL: Duration = Duration::from_millis(500);
+/// Episode returns the reported mean runs over.
+const RETURN_WINDOW: usize = 20;
 
 #[derive(clap::Parser, Debug, Clone)]
 #[command(name = "learner_node", version, about = "SAC learner: replay buffer, updates, weight broadcast over Zenoh")]
 pub struct Args {
-    /// The launch file (TOML: [bus], [train], [learner], [actors]); every section is optional.
-    #[arg(long)]
-    pub config: Option<PathBuf>,
-    /// Zenoh endpoints to connect to (repeatable), e.g. tcp/10.0.0.5:7447.
-    #[arg(long)]
-    pub connect: Vec<String>,
-    /// Zenoh endpoints to listen on (repeatable); default tcp/127.0.0.1:0.
-    #[arg(long)]
-    pub listen: Vec<String>,
-    /// A Zenoh JSON5 configuration (see configs/zenoh/); --connect/--listen replace its endpoints.
-    #[arg(long)]
-    pub zenoh_config: Option<PathBuf>,
-    /// Node name (key chunk).
-    #[arg(long, default_value = "learner")]
-    pub name: String,
-    /// Output folder: checkpoints/, policy.safetensors, returns.csv, losses.csv, training.png.
+    /// The bus (the launch file's [bus], [train] and [learner] sections apply; `--name`
+    /// defaults to `learner`).
+    #[command(flatten)]
+    pub bus: BusArgs,
+    /// Output folder: checkpoints/, policy.safetensors, returns.csv, losses.csv.
     #[arg(long, default_value = "out/learner")]
     pub out: PathBuf,
     /// Stop after this many updates (overrides train.updates).
@@ -55,165 +55,44 @@ pub struct Args {
     pub fresh: bool,
 }
 
-/// One episode in flight from one actor.
-struct EpisodeState {
-    cursor: Cursor,
-    next_step: u32,
-    ret: f64,
-    len: u64,
-    seen: u64,
-}
-
-#[derive(Default)]
-struct ActorStats {
-    episodes: HashMap<u64, EpisodeState>,
-    received: u64,
-    lag_sum: u64,
-    lag_n: u64,
-    last_lag: f64,
-}
-
-/// A finished episode as the learner saw it.
-#[derive(Clone, Debug, Serialize, Deserialize)]
-pub struct EpisodeRecord {
-    pub actor: String,
-    pub episode: u64,
-    pub inserted: u64,
-    pub updates: u64,
-    pub length: u64,
-    pub ret: f64,
-}
-
-/// Counters the learner reports (and the ingest benchmark reads).
-#[derive(Clone, Debug, Default, Serialize, Deserialize)]
-pub struct Counters {
-    pub batches: u64,
-    pub transitions: u64,
-    /// Steps of episodes the learner has no start for (begun before a restart, or after a
-    /// gap the actor dropped), and steps that did not follow their predecessor.
-    pub orphans: u64,
-    /// Transitions older than `max_lag` versions (their frames still link the episode).
-    pub dropped_lag: u64,
-}
-
-/// Replay, per-actor episode cursors and counters: what happens to a decoded batch.
-pub struct Ingest {
-    pub replay: ReplayBuffer,
-    actors: HashMap<String, ActorStats>,
-    pub counters: Counters,
-    pub max_lag: u64,
-    pub finished: Vec<EpisodeRecord>,
-}
-
-impl Ingest {
-    pub fn new(replay: ReplayBuffer, max_lag: u64) -> Self {
-        Ingest { replay, actors: HashMap::new(), counters: Counters::default(), max_lag, finished: Vec::new() }
-    }
-
-    /// Inserts one batch; `version` is the learner's current policy version (for lag).
-    pub fn insert(&mut self, b: &TransitionBatch, version: u64, updates: u64) {
-        if b.side as usize != self.replay.config().side {
-            self.counters.orphans += b.steps.len() as u64;
-            tracing::warn!("{}: frames of side {} (the replay holds {})", b.actor, b.side, self.replay.config().side);
-            return;
-        }
-        self.counters.batches += 1;
-        let a = self.actors.entry(b.actor.clone()).or_default();
-        for st in &b.steps {
-            a.received += 1;
-            let stamp = self.counters.transitions + self.counters.orphans;
-            if st.step == 0 {
-                match self.replay.start_episode_u8(&st.frame) {
-                    Ok(cursor) => {
-                        a.episodes
-                            .insert(st.episode, EpisodeState { cursor, next_step: 1, ret: 0.0, len: 0, seen: stamp });
-                    }
-                    Err(e) => tracing::warn!("{}: episode {}: {e}", b.actor, st.episode),
-                }
-                continue;
-            }
-            let lag = version.saturating_sub(st.policy_version);
-            let Some(ep) = a.episodes.get_mut(&st.episode) else {
-                self.counters.orphans += 1;
-                continue;
-            };
-            if st.step != ep.next_step {
-                self.counters.orphans += 1;
-                a.episodes.remove(&st.episode);
-                continue;
-            }
-            ep.seen = stamp;
-            ep.next_step += 1;
-            let res = if self.max_lag > 0 && st.policy_version > 0 && lag > self.max_lag {
-                self.counters.dropped_lag += 1;
-                self.replay.skip_u8(&mut ep.cursor, &st.frame)
-            } else {
-                // Random warm-up actions (version 0) have no lag to speak of.
-                if st.policy_version > 0 {
-                    a.lag_sum += lag;
-                    a.lag_n += 1;
-                }
-                self.counters.transitions += 1;
-                ep.ret += st.reward as f64;
-                ep.len += 1;
-                self.replay.push_u8(&mut ep.cursor, &st.frame, st.action, st.reward, st.done)
-            };
-            if let Err(e) = res {
-                // The episode's frames left the buffer (an actor idle for a very long time).
-                tracing::warn!("{}: episode {}: {e}", b.actor, st.episode);
-                a.episodes.remove(&st.episode);
-                continue;
-            }
-            if st.done {
-                let ep = a.episodes.remove(&st.episode).expect("present above");
-                self.finished.push(EpisodeRecord {
-                    actor: b.actor.clone(),
-                    episode: st.episode,
-                    inserted: self.replay.inserted(),
-                    updates,
-                    length: ep.len,
-                    ret: ep.ret,
-                });
-            }
-        }
-        // Episodes an actor abandoned (it restarted, or dropped their end) are forgotten after
-        // a while rather than kept forever.
-        if a.episodes.len() > 256 {
-            let mut seen: Vec<u64> = a.episodes.values().map(|e| e.seen).collect();
-            seen.sort_unstable();
-            let cut = seen[seen.len() - 128];
-            a.episodes.retain(|_, e| e.seen >= cut);
-        }
-    }
-
-    /// Steps received per actor (flow-control credit).
-    pub fn received(&self) -> Vec<(String, u64)> {
-        self.actors.iter().map(|(n, a)| (n.clone(), a.received)).collect()
-    }
-
-    /// Per actor: mean policy lag since the last call, and steps received in all.
-    fn take_lags(&mut self) -> BTreeMap<String, (f64, u64)> {
-        let mut out = BTreeMap::new();
-        for (name, a) in &mut self.actors {
-            if a.lag_n > 0 {
-                a.last_lag = a.lag_sum as f64 / a.lag_n as f64;
-            }
-            a.lag_sum = 0;
-            a.lag_n = 0;
-            out.insert(name.clone(), (a.last_lag, a.received));
-        }
-        out
-    }
-}
-
 /// State a checkpoint keeps besides the SAC learner.
 #[derive(Clone, Debug, Default, Serialize, Deserialize)]
 struct Saved {
     inserted_before: u64,
 }
 
-/// The newest encoded weights message, shared with the queryable.
-type Latest = Arc<Mutex<Option<Arc<Vec<u8>>>>>;
+/// The learner's metrics, about once a second on `<prefix>/metrics/<name>`.
+#[derive(Clone, Debug, Default, Serialize)]
+pub struct LearnerMetrics {
+    pub updates: u64,
+    pub updates_per_s: f64,
+    /// Transitions inserted, earlier runs of this learner included.
+    pub inserted: u64,
+    pub frames_per_s: f64,
+    pub replay_len: usize,
+    pub replay_fill: f64,
+    /// The newest version broadcast.
+    pub version: u64,
+    /// Messages that did not decode, or came on the wrong key.
+    pub bad_messages: u64,
+    pub orphans: u64,
+    pub dropped_lag: u64,
+    /// Batches waiting in the queue.
+    pub queue: usize,
+    pub budget_updates: u64,
+    pub samples_per_insert: f64,
+    pub uptime_s: f64,
+    pub run: f64,
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub mean_return: Option<f64>,
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub critic_loss: Option<f64>,
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub alpha: Option<f64>,
+    /// `lag.<actor>` (mean policy lag, versions) and `received.<actor>` (steps) per actor.
+    #[serde(flatten)]
+    pub per_actor: BTreeMap<String, f64>,
+}
 
 pub struct Learner {
     pub cfg: ClusterConfig,
@@ -280,7 +159,7 @@ impl Learner {
     }
 
     pub fn weights(&self) -> PolicyWeights {
-        PolicyWeights::from_params(&self.sac.cfg.net, &self.sac.actor, self.sac.updates)
+        agent::policy_weights(&self.sac.cfg.net, &self.sac.actor, self.sac.updates)
     }
 
     /// The current actor as an encoded `Weights` message.
@@ -308,7 +187,7 @@ impl Learner {
         Ok(checkpoint::save(&self.out.join("checkpoints"), &self.sac, self.sac.updates, &state, None)?)
     }
 
-    /// returns.csv, losses.csv (appended across restarts) and training.png.
+    /// returns.csv and losses.csv (appended across restarts; `expo train --launch` draws them).
     fn write_curves(&mut self) -> anyhow::Result<()> {
         let rp = self.out.join("returns.csv");
         let lp = self.out.join("losses.csv");
@@ -334,7 +213,7 @@ impl Learner {
         append(&lp, &l)?;
         self.ingest.finished.clear();
         self.losses.clear();
-        plot_curves(&self.out)
+        Ok(())
     }
 }
 
@@ -348,119 +227,62 @@ fn append(path: &Path, text: &str) -> anyhow::Result<()> {
     f.write_all(text.as_bytes()).with_context(|| format!("writing {}", path.display()))
 }
 
-/// Draws training.png from returns.csv and losses.csv in `out`.
-pub fn plot_curves(out: &Path) -> anyhow::Result<()> {
-    use common::plot::{line_chart, Series};
-    let read = |name: &str| -> Vec<Vec<String>> {
-        std::fs::read_to_string(out.join(name))
-            .unwrap_or_default()
-            .lines()
-            .skip(1)
-            .map(|l| l.split(',').map(str::to_string).collect())
-            .collect()
-    };
-    let num = |s: &str| s.parse::<f64>().unwrap_or(f64::NAN);
-    let returns = read("returns.csv");
-    let per_step = Series {
-        name: "episode return per step".into(),
-        points: returns
-            .iter()
-            .filter(|r| r.len() >= 6)
-            .map(|r| (num(&r[3]), num(&r[5]) / num(&r[4]).max(1.0)))
-            .collect(),
-    };
-    let losses = read("losses.csv");
-    let entropy = Series {
-        name: "policy entropy / 10".into(),
-        points: losses.iter().filter(|r| r.len() >= 7).map(|r| (num(&r[0]), num(&r[6]) / 10.0)).collect(),
-    };
-    line_chart(
-        &out.join("training.png"),
-        "distributed training",
-        "updates",
-        "per-step return",
-        &[per_step, entropy],
-        false,
-    )
-}
-
 /// Runs the learner until its update budget is spent or `stop` is set; returns the learner.
 pub fn run(args: Args, stop: Arc<AtomicBool>) -> anyhow::Result<Learner> {
-    wire::check_name(&args.name).map_err(|e| anyhow::anyhow!("--name: {e}"))?;
-    let mut cfg =
-        ClusterConfig::for_node(args.config.as_deref(), &args.connect, &args.listen, args.zenoh_config.as_deref())?;
+    let cfg = args.bus.cluster()?;
+    let bus = Bus::open(&cfg.bus)?;
+    run_on(args, cfg, &bus, stop)
+}
+
+/// Runs the learner on `bus` (Zenoh, or a `MemoryHub` in tests) with the launch file `cfg`
+/// (the arguments' overrides are applied here).
+pub fn run_on(args: Args, mut cfg: ClusterConfig, bus: &Bus, stop: Arc<AtomicBool>) -> anyhow::Result<Learner> {
+    let name = args.bus.name_or("learner")?;
     if let Some(u) = args.updates {
         cfg.train.updates = u;
     }
     std::fs::create_dir_all(&args.out).with_context(|| format!("creating {}", args.out.display()))?;
     std::fs::write(args.out.join("launch.toml"), cfg.to_toml()).context("writing launch.toml")?;
     tch::set_num_threads(cfg.train.sac.threads as i32);
-    let mut l = Learner::new(cfg.clone(), &args.name, &args.out, args.fresh)?;
+    let mut l = Learner::new(cfg.clone(), &name, &args.out, args.fresh)?;
     let prefix = cfg.bus.prefix.clone();
-    let session = bus::open(&cfg.bus)?;
-    let _alive = bus::alive(&session, &prefix, &args.name)?;
+    let _alive = bus.alive(&prefix, &name)?;
 
-    // Transitions: decoded and validated on Zenoh's threads, queued for the learner thread.
-    let bad = Arc::new(AtomicU64::new(0));
+    // Transitions: decoded and validated on the bus's threads, queued for the learner thread.
+    let bad = bus::counter();
     let (tx, rx) = flume::bounded::<TransitionBatch>(cfg.learner.queue);
-    let tkey = keys::all_transitions(&prefix);
     let (bad2, stop2) = (bad.clone(), stop.clone());
-    let _sub = session
-        .declare_subscriber(&tkey)
-        .callback(move |sample| {
-            let key = sample.key_expr().as_str().to_string();
-            match bus::decode_or_count(&sample.payload().to_bytes(), &key, &bad2) {
-                Some(Message::Transitions(b)) => {
-                    if keys::last(&key) != b.actor {
-                        bad2.fetch_add(1, Ordering::Relaxed);
-                        tracing::warn!("{key}: batch names actor `{}`", b.actor);
-                        return;
-                    }
-                    // Blocks while the queue is full: the actor's publisher then blocks too.
-                    let mut b = Some(b);
-                    while let Some(m) = b.take() {
-                        match tx.send_timeout(m, Duration::from_millis(100)) {
-                            Ok(()) => {}
-                            Err(flume::SendTimeoutError::Timeout(m)) if !stop2.load(Ordering::Relaxed) => b = Some(m),
-                            Err(_) => {}
-                        }
-                    }
-                }
-                Some(_) => {
-                    bad2.fetch_add(1, Ordering::Relaxed);
-                    tracing::warn!("{key}: not a transition batch");
-                }
-                None => {}
+    let _sub = bus.subscribe(&keys::all_transitions(&prefix), bad.clone(), move |key, m| match m {
+        Message::Transitions(b) => {
+            if keys::last(key) != b.actor {
+                bad2.fetch_add(1, Ordering::Relaxed);
+                tracing::warn!("{key}: batch names actor `{}`", b.actor);
+                return;
             }
-        })
-        .wait()
-        .map_err(|e| anyhow::anyhow!("subscribing to {tkey}: {e}"))?;
+            // Blocks while the queue is full: the actor's publisher then blocks too.
+            let mut b = Some(b);
+            while let Some(m) = b.take() {
+                match tx.send_timeout(m, QUEUE_POLL) {
+                    Ok(()) => {}
+                    Err(flume::SendTimeoutError::Timeout(m)) if !stop2.load(Ordering::Relaxed) => b = Some(m),
+                    Err(_) => {}
+                }
+            }
+        }
+        _ => {
+            bad2.fetch_add(1, Ordering::Relaxed);
+            tracing::warn!("{key}: not a transition batch");
+        }
+    })?;
 
     // Weights: broadcast, and the newest kept for the queryable.
     let wkey = keys::weights(&prefix);
-    let latest: Latest = Arc::new(Mutex::new(None));
-    let latest2 = latest.clone();
-    let _queryable = session
-        .declare_queryable(&wkey)
-        .callback(move |q| {
-            let w = latest2.lock().map(|g| g.clone()).unwrap_or(None);
-            if let Some(bytes) = w {
-                if let Err(e) = q.reply(q.key_expr().clone(), bytes.as_slice()).wait() {
-                    tracing::warn!("answering a weights query: {e}");
-                }
-            }
-        })
-        .wait()
-        .map_err(|e| anyhow::anyhow!("declaring the queryable {wkey}: {e}"))?;
-    let publisher = session
-        .declare_publisher(wkey.clone())
-        .congestion_control(zenoh::qos::CongestionControl::Block)
-        .wait()
-        .map_err(|e| anyhow::anyhow!("declaring the publisher {wkey}: {e}"))?;
+    let latest = bus.serve_latest(&wkey)?;
+    let publisher = bus.publisher(&wkey)?;
     let publish = |l: &mut Learner| -> anyhow::Result<()> {
         let msg = Arc::new(l.weights_message()?);
-        *latest.lock().map_err(|_| anyhow::anyhow!("weights lock poisoned"))? = Some(msg.clone());
-        publisher.put(msg.as_slice()).wait().map_err(|e| anyhow::anyhow!("publishing weights: {e}"))?;
+        latest.set(msg.clone());
+        publisher.put_bytes(msg.as_slice()).context("publishing weights")?;
         l.published_version = l.version();
         Ok(())
     };
@@ -478,14 +300,13 @@ pub fn run(args: Args, stop: Arc<AtomicBool>) -> anyhow::Result<Learner> {
     let mut credit_dirty = true;
     let lcfg = cfg.learner.clone();
     let budget = cfg.train.updates;
-    let mkey = keys::metrics(&prefix, &args.name);
+    let mkey = keys::metrics(&prefix, &name);
     let started = Instant::now();
     let (mut last_metrics, mut last_ckpt) = (Instant::now(), Instant::now());
     let (mut last_updates, mut last_inserted) = (l.sac.updates, 0u64);
     let mut last_stats: Option<UpdateStats> = None;
     tracing::info!(
-        "learner `{}` up: prefix `{prefix}`, budget {budget} updates, device {:?}, version {}",
-        args.name,
+        "learner `{name}` up: prefix `{prefix}`, budget {budget} updates, device {:?}, version {}",
         l.sac.device,
         l.version()
     );
@@ -508,18 +329,17 @@ pub fn run(args: Args, stop: Arc<AtomicBool>) -> anyhow::Result<Learner> {
             }
         }
         if !busy && l.limiter.can_insert(l.ingest.replay.inserted(), lcfg.insert_slack) {
-            if let Ok(b) = rx.recv_timeout(Duration::from_millis(20)) {
+            if let Ok(b) = rx.recv_timeout(IDLE_WAIT) {
                 l.ingest.insert(&b, l.version(), l.sac.updates);
                 credit_dirty = true;
             }
         }
-        if (credit_dirty && last_credit.elapsed() >= Duration::from_millis(2))
-            || last_credit.elapsed() >= Duration::from_millis(500)
+        if (credit_dirty && last_credit.elapsed() >= CREDIT_MIN_INTERVAL) || last_credit.elapsed() >= CREDIT_MAX_INTERVAL
         {
             let mut v: BTreeMap<String, f64> = l.ingest.received().into_iter().map(|(a, n)| (a, n as f64)).collect();
             v.insert("run".into(), run_id);
-            let m = Message::Metrics(wire::Metrics { node: args.name.clone(), role: "credit".into(), values: v });
-            if let Err(e) = bus::put(&session, &ckey, &m) {
+            let m = Message::Metrics(wire::Metrics { node: name.clone(), role: "credit".into(), values: v });
+            if let Err(e) = bus.put(&ckey, &m) {
                 tracing::warn!("credit: {e}");
             }
             (last_credit, credit_dirty) = (Instant::now(), false);
@@ -529,41 +349,38 @@ pub fn run(args: Args, stop: Arc<AtomicBool>) -> anyhow::Result<Learner> {
             for e in &l.ingest.finished {
                 l.returns_window.push_back(e.ret);
             }
-            while l.returns_window.len() > 20 {
+            while l.returns_window.len() > RETURN_WINDOW {
                 l.returns_window.pop_front();
             }
             let inserted = l.ingest.replay.inserted();
-            let mut v: BTreeMap<String, f64> = BTreeMap::new();
             let c = &l.ingest.counters;
-            v.insert("updates".into(), l.sac.updates as f64);
-            v.insert("updates_per_s".into(), (l.sac.updates - last_updates) as f64 / dt);
-            v.insert("inserted".into(), (l.inserted_before + inserted) as f64);
-            v.insert("frames_per_s".into(), (inserted - last_inserted) as f64 / dt);
-            v.insert("replay_len".into(), l.ingest.replay.len() as f64);
-            v.insert("replay_fill".into(), l.ingest.replay.len() as f64 / cfg.train.replay.capacity as f64);
-            v.insert("version".into(), l.published_version as f64);
-            v.insert("bad_messages".into(), bad.load(Ordering::Relaxed) as f64);
-            v.insert("orphans".into(), c.orphans as f64);
-            v.insert("dropped_lag".into(), c.dropped_lag as f64);
-            v.insert("queue".into(), rx.len() as f64);
-            v.insert("budget_updates".into(), budget as f64);
-            v.insert("samples_per_insert".into(), l.limiter.achieved(inserted));
-            v.insert("uptime_s".into(), started.elapsed().as_secs_f64());
-            v.insert("run".into(), run_id);
-            if !l.returns_window.is_empty() {
-                v.insert("mean_return".into(), l.returns_window.iter().sum::<f64>() / l.returns_window.len() as f64);
-            }
-            if let Some(s) = &last_stats {
-                v.insert("critic_loss".into(), s.critic_loss);
-                v.insert("alpha".into(), s.alpha);
-            }
+            let mut m = LearnerMetrics {
+                updates: l.sac.updates,
+                updates_per_s: (l.sac.updates - last_updates) as f64 / dt,
+                inserted: l.inserted_before + inserted,
+                frames_per_s: (inserted - last_inserted) as f64 / dt,
+                replay_len: l.ingest.replay.len(),
+                replay_fill: l.ingest.replay.len() as f64 / cfg.train.replay.capacity as f64,
+                version: l.published_version,
+                bad_messages: bus::count(&bad),
+                orphans: c.orphans,
+                dropped_lag: c.dropped_lag,
+                queue: rx.len(),
+                budget_updates: budget,
+                samples_per_insert: l.limiter.achieved(inserted),
+                uptime_s: started.elapsed().as_secs_f64(),
+                run: run_id,
+                mean_return: (!l.returns_window.is_empty())
+                    .then(|| l.returns_window.iter().sum::<f64>() / l.returns_window.len() as f64),
+                critic_loss: last_stats.as_ref().map(|s| s.critic_loss),
+                alpha: last_stats.as_ref().map(|s| s.alpha),
+                per_actor: BTreeMap::new(),
+            };
             for (actor, (lag, received)) in l.ingest.take_lags() {
-                v.insert(format!("lag.{actor}"), lag);
-                v.insert(format!("received.{actor}"), received as f64);
+                m.per_actor.insert(format!("lag.{actor}"), lag);
+                m.per_actor.insert(format!("received.{actor}"), received as f64);
             }
-            v.retain(|_, x| x.is_finite());
-            let m = Message::Metrics(wire::Metrics { node: args.name.clone(), role: "learner".into(), values: v });
-            if let Err(e) = bus::put(&session, &mkey, &m) {
+            if let Err(e) = bus.publish_metrics(&mkey, &name, "learner", &m) {
                 tracing::warn!("metrics: {e}");
             }
             l.write_curves()?;

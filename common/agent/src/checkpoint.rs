@@ -10,39 +10,23 @@
 //! A checkpoint is written into a temporary folder and renamed into place before LATEST names it,
 //! so a process killed mid-write leaves the previous checkpoint as the newest complete one.
 
-use super::adam::Adam;
-use super::nets::{tensor_values, Params};
-use super::replay::ReplayBuffer;
-use super::sac::{Sac, SacConfig};
-use super::weights::{f32_values, serialize_f32};
-use crate::{Error, Result};
+use crate::adam::Adam;
+use crate::nets::{tensor_values, Params};
+use crate::replay::ReplayBuffer;
+use crate::sac::{Sac, SacConfig};
+pub use policy::weights::write_atomic;
+use policy::weights::{f32_values, serialize_f32};
+use imaging::{Error, Result};
 use rand_chacha::ChaCha8Rng;
 use safetensors::tensor::{Dtype, SafeTensors};
 use serde::{Deserialize, Serialize};
 use std::collections::HashMap;
-use std::io::Write;
 use std::path::{Path, PathBuf};
 use tch::Tensor;
 
 /// Checkpoints kept besides the newest.
 const KEEP_PREVIOUS: usize = 1;
 
-/// Writes `bytes` to `path` through a temporary file in the same folder and a rename.
-pub fn write_atomic(path: &Path, bytes: &[u8]) -> Result<()> {
-    let dir = path.parent().filter(|p| !p.as_os_str().is_empty()).unwrap_or(Path::new("."));
-    std::fs::create_dir_all(dir).map_err(|e| Error::io(dir, e))?;
-    let tmp = dir.join(format!(
-        ".{}.tmp-{}",
-        path.file_name().and_then(|n| n.to_str()).unwrap_or("file"),
-        std::process::id()
-    ));
-    {
-        let mut f = std::fs::File::create(&tmp).map_err(|e| Error::io(&tmp, e))?;
-        f.write_all(bytes).map_err(|e| Error::io(&tmp, e))?;
-        f.sync_all().map_err(|e| Error::io(&tmp, e))?;
-    }
-    std::fs::rename(&tmp, path).map_err(|e| Error::io(path, e))
-}
 
 #[derive(Serialize, Deserialize)]
 struct State {

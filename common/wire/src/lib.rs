@@ -24,26 +24,73 @@ pub const MAX_WEIGHTS: usize = 64 << 20;
 pub const MAX_SMALL: usize = 64 << 10;
 pub const MAX_PREVIEW: usize = 1 << 20;
 
-#[derive(Debug, thiserror::Error, PartialEq)]
+#[derive(Debug, PartialEq)]
 pub enum WireError {
-    #[error("message of {0} bytes is shorter than the 12-byte header")]
     Short(usize),
-    #[error("bad magic {0:?} (not an expo message)")]
     Magic([u8; 4]),
-    #[error("protocol version {got}, this build speaks {expected}")]
     Version { got: u16, expected: u16 },
-    #[error("unknown message kind {0}")]
     Kind(u8),
-    #[error("{kind} payload of {len} bytes exceeds the limit of {limit}")]
     TooLarge { kind: &'static str, len: usize, limit: usize },
-    #[error("header says {declared} payload bytes, the message has {actual}")]
     Length { declared: usize, actual: usize },
-    #[error("{kind} payload: {msg}")]
     Payload { kind: &'static str, msg: String },
-    #[error("{kind} payload: {extra} trailing bytes")]
     Trailing { kind: &'static str, extra: usize },
-    #[error("{kind}: field `{field}`: {msg}")]
     Invalid { kind: &'static str, field: String, msg: String },
+}
+
+// Written out (not thiserror): this crate depends on serde and bincode only.
+impl std::fmt::Display for WireError {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        match self {
+            WireError::Short(n) => write!(f, "message of {n} bytes is shorter than the 12-byte header"),
+            WireError::Magic(m) => write!(f, "bad magic {m:?} (not an expo message)"),
+            WireError::Version { got, expected } => write!(f, "protocol version {got}, this build speaks {expected}"),
+            WireError::Kind(k) => write!(f, "unknown message kind {k}"),
+            WireError::TooLarge { kind, len, limit } => {
+                write!(f, "{kind} payload of {len} bytes exceeds the limit of {limit}")
+            }
+            WireError::Length { declared, actual } => {
+                write!(f, "header says {declared} payload bytes, the message has {actual}")
+            }
+            WireError::Payload { kind, msg } => write!(f, "{kind} payload: {msg}"),
+            WireError::Trailing { kind, extra } => write!(f, "{kind} payload: {extra} trailing bytes"),
+            WireError::Invalid { kind, field, msg } => write!(f, "{kind}: field `{field}`: {msg}"),
+        }
+    }
+}
+
+impl std::error::Error for WireError {}
+
+/// Byte vectors (frames, weights) as one length and a copy, not element by element.
+mod bytes {
+    use serde::{de, Deserializer, Serializer};
+
+    pub fn serialize<S: Serializer>(v: &[u8], s: S) -> Result<S::Ok, S::Error> {
+        s.serialize_bytes(v)
+    }
+
+    pub fn deserialize<'de, D: Deserializer<'de>>(d: D) -> Result<Vec<u8>, D::Error> {
+        struct V;
+        impl<'de> de::Visitor<'de> for V {
+            type Value = Vec<u8>;
+            fn expecting(&self, f: &mut std::fmt::Formatter) -> std::fmt::Result {
+                f.write_str("bytes")
+            }
+            fn visit_bytes<E: de::Error>(self, v: &[u8]) -> Result<Vec<u8>, E> {
+                Ok(v.to_vec())
+            }
+            fn visit_byte_buf<E: de::Error>(self, v: Vec<u8>) -> Result<Vec<u8>, E> {
+                Ok(v)
+            }
+            fn visit_seq<A: de::SeqAccess<'de>>(self, mut seq: A) -> Result<Vec<u8>, A::Error> {
+                let mut out = Vec::with_capacity(seq.size_hint().unwrap_or(0).min(1 << 20));
+                while let Some(b) = seq.next_element()? {
+                    out.push(b);
+                }
+                Ok(out)
+            }
+        }
+        d.deserialize_byte_buf(V)
+    }
 }
 
 /// One step of one episode as an actor sends it. `step == 0` is the episode's first frame (its
@@ -53,7 +100,7 @@ pub struct Step {
     pub episode: u64,
     pub step: u32,
     /// The new frame, `side * side` values quantised to u8 (as the replay stores them).
-    #[serde(with = "serde_bytes")]
+    #[serde(with = "bytes")]
     pub frame: Vec<u8>,
     pub action: f32,
     pub reward: f32,
@@ -76,7 +123,7 @@ pub struct Weights {
     /// The checksum inside the safetensors metadata, repeated so a receiver can drop a stale or
     /// duplicate broadcast without parsing it.
     pub checksum: u64,
-    #[serde(with = "serde_bytes")]
+    #[serde(with = "bytes")]
     pub safetensors: Vec<u8>,
 }
 
@@ -109,7 +156,7 @@ pub struct Preview {
     pub width: u16,
     pub height: u16,
     /// Row-major, `width * height` values.
-    #[serde(with = "serde_bytes")]
+    #[serde(with = "bytes")]
     pub pixels: Vec<u8>,
 }
 
@@ -122,26 +169,55 @@ pub enum Message {
     Preview(Preview),
 }
 
-impl Message {
-    fn kind(&self) -> (u8, &'static str) {
+/// The one table of message kinds: the tag on the wire, a name for errors, the payload limit.
+/// Adding a message is a variant here, one in `Message`, and the arms the compiler then asks for
+/// (every match on kinds is exhaustive; an unknown tag is `WireError::Kind`).
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum Kind {
+    Transitions = 1,
+    Weights = 2,
+    Metrics = 3,
+    CameraTelemetry = 4,
+    Preview = 5,
+}
+
+impl Kind {
+    pub const ALL: [Kind; 5] = [Kind::Transitions, Kind::Weights, Kind::Metrics, Kind::CameraTelemetry, Kind::Preview];
+
+    pub fn from_tag(tag: u8) -> Option<Kind> {
+        Kind::ALL.into_iter().find(|k| *k as u8 == tag)
+    }
+
+    pub fn name(self) -> &'static str {
         match self {
-            Message::Transitions(_) => (1, "transitions"),
-            Message::Weights(_) => (2, "weights"),
-            Message::Metrics(_) => (3, "metrics"),
-            Message::CameraTelemetry(_) => (4, "camera telemetry"),
-            Message::Preview(_) => (5, "preview"),
+            Kind::Transitions => "transitions",
+            Kind::Weights => "weights",
+            Kind::Metrics => "metrics",
+            Kind::CameraTelemetry => "camera telemetry",
+            Kind::Preview => "preview",
+        }
+    }
+
+    /// Largest payload, bytes.
+    pub fn limit(self) -> usize {
+        match self {
+            Kind::Transitions => MAX_TRANSITIONS,
+            Kind::Weights => MAX_WEIGHTS,
+            Kind::Metrics | Kind::CameraTelemetry => MAX_SMALL,
+            Kind::Preview => MAX_PREVIEW,
         }
     }
 }
 
-fn limit(kind: u8) -> Option<(&'static str, usize)> {
-    match kind {
-        1 => Some(("transitions", MAX_TRANSITIONS)),
-        2 => Some(("weights", MAX_WEIGHTS)),
-        3 => Some(("metrics", MAX_SMALL)),
-        4 => Some(("camera telemetry", MAX_SMALL)),
-        5 => Some(("preview", MAX_PREVIEW)),
-        _ => None,
+impl Message {
+    pub fn kind(&self) -> Kind {
+        match self {
+            Message::Transitions(_) => Kind::Transitions,
+            Message::Weights(_) => Kind::Weights,
+            Message::Metrics(_) => Kind::Metrics,
+            Message::CameraTelemetry(_) => Kind::CameraTelemetry,
+            Message::Preview(_) => Kind::Preview,
+        }
     }
 }
 
@@ -151,7 +227,8 @@ fn config() -> impl bincode::config::Config {
 
 /// Encodes a message; fails only when it is larger than its kind allows.
 pub fn encode(msg: &Message) -> Result<Vec<u8>, WireError> {
-    let (kind, name) = msg.kind();
+    let kind = msg.kind();
+    let name = kind.name();
     let payload = match msg {
         Message::Transitions(m) => bincode::serde::encode_to_vec(m, config()),
         Message::Weights(m) => bincode::serde::encode_to_vec(m, config()),
@@ -160,14 +237,14 @@ pub fn encode(msg: &Message) -> Result<Vec<u8>, WireError> {
         Message::Preview(m) => bincode::serde::encode_to_vec(m, config()),
     }
     .map_err(|e| WireError::Payload { kind: name, msg: e.to_string() })?;
-    let max = limit(kind).expect("every kind has a limit").1;
+    let max = kind.limit();
     if payload.len() > max {
         return Err(WireError::TooLarge { kind: name, len: payload.len(), limit: max });
     }
     let mut out = Vec::with_capacity(HEADER + payload.len());
     out.extend_from_slice(&MAGIC);
     out.extend_from_slice(&PROTOCOL_VERSION.to_le_bytes());
-    out.push(kind);
+    out.push(kind as u8);
     out.push(0);
     out.extend_from_slice(&(payload.len() as u32).to_le_bytes());
     out.extend_from_slice(&payload);
@@ -199,7 +276,7 @@ fn name_ok(kind: &'static str, field: &str, s: &str) -> Result<(), WireError> {
 }
 
 /// Checks the header; returns the kind, its name and the payload.
-fn header(bytes: &[u8]) -> Result<(u8, &'static str, &[u8]), WireError> {
+fn header(bytes: &[u8]) -> Result<(Kind, &'static str, &[u8]), WireError> {
     if bytes.len() < HEADER {
         return Err(WireError::Short(bytes.len()));
     }
@@ -211,8 +288,8 @@ fn header(bytes: &[u8]) -> Result<(u8, &'static str, &[u8]), WireError> {
     if version != PROTOCOL_VERSION {
         return Err(WireError::Version { got: version, expected: PROTOCOL_VERSION });
     }
-    let kind = bytes[6];
-    let (name, max) = limit(kind).ok_or(WireError::Kind(kind))?;
+    let kind = Kind::from_tag(bytes[6]).ok_or(WireError::Kind(bytes[6]))?;
+    let (name, max) = (kind.name(), kind.limit());
     let declared = u32::from_le_bytes(bytes[8..12].try_into().expect("4 bytes")) as usize;
     if declared > max {
         return Err(WireError::TooLarge { kind: name, len: declared, limit: max });
@@ -237,7 +314,7 @@ pub struct WeightsRef<'a> {
 /// Decodes a weights message without copying its payload; other kinds are an error.
 pub fn decode_weights(bytes: &[u8]) -> Result<WeightsRef<'_>, WireError> {
     let (kind, name, payload) = header(bytes)?;
-    if kind != 2 {
+    if kind != Kind::Weights {
         return Err(WireError::Invalid { kind: name, field: "kind".into(), msg: "expected weights".into() });
     }
     let (v, used): (WeightsRef, usize) = bincode::serde::borrow_decode_from_slice(payload, config())
@@ -252,7 +329,7 @@ pub fn decode_weights(bytes: &[u8]) -> Result<WeightsRef<'_>, WireError> {
 pub fn decode(bytes: &[u8]) -> Result<Message, WireError> {
     let (kind, name, payload) = header(bytes)?;
     match kind {
-        1 => {
+        Kind::Transitions => {
             let m: TransitionBatch = body(payload, name)?;
             name_ok(name, "actor", &m.actor)?;
             let want = m.side as usize * m.side as usize;
@@ -276,8 +353,8 @@ pub fn decode(bytes: &[u8]) -> Result<Message, WireError> {
             }
             Ok(Message::Transitions(m))
         }
-        2 => Ok(Message::Weights(body(payload, name)?)),
-        3 => {
+        Kind::Weights => Ok(Message::Weights(body(payload, name)?)),
+        Kind::Metrics => {
             let m: Metrics = body(payload, name)?;
             name_ok(name, "node", &m.node)?;
             for (k, v) in &m.values {
@@ -285,7 +362,7 @@ pub fn decode(bytes: &[u8]) -> Result<Message, WireError> {
             }
             Ok(Message::Metrics(m))
         }
-        5 => {
+        Kind::Preview => {
             let m: Preview = body(payload, name)?;
             name_ok(name, "node", &m.node)?;
             if m.pixels.len() != m.width as usize * m.height as usize {
@@ -297,7 +374,7 @@ pub fn decode(bytes: &[u8]) -> Result<Message, WireError> {
             }
             Ok(Message::Preview(m))
         }
-        _ => {
+        Kind::CameraTelemetry => {
             let m: CameraTelemetry = body(payload, name)?;
             name_ok(name, "node", &m.node)?;
             for (f, v) in [

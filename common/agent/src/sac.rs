@@ -7,83 +7,20 @@
 //! parameters are frozen while the actor loss backpropagates, so no critic gradients are formed
 //! only to be thrown away.
 
-use super::adam::Adam;
-use super::nets::{actor_forward, channels_last, critic_forward, squash, NetConfig, Params};
-use crate::{Error, Result};
+use crate::adam::Adam;
+use crate::nets::{actor_forward, channels_last, critic_forward, squash, Params};
+use imaging::{Error, Result};
+pub use settings::train::{Precision, SacConfig};
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
-use serde::{Deserialize, Serialize};
+use serde::Serialize;
 use tch::{Device, Kind, Tensor};
 
-/// Arithmetic of forward and backward passes. Master weights and optimiser state stay float32.
-#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
-#[serde(rename_all = "lowercase")]
-pub enum Precision {
-    F32,
-    /// Weights and activations cast to bfloat16 for the convolutions and matrix products (what
-    /// PyTorch's CPU autocast does); losses in float32.
-    Bf16,
-}
-
-impl Precision {
-    pub fn kind(self) -> Kind {
-        match self {
-            Precision::F32 => Kind::Float,
-            Precision::Bf16 => Kind::BFloat16,
-        }
-    }
-    pub fn parse(s: &str) -> Result<Self> {
-        match s {
-            "f32" | "float32" => Ok(Precision::F32),
-            "bf16" | "bfloat16" => Ok(Precision::Bf16),
-            _ => Err(Error::invalid("precision", format!("`{s}`: expected f32 or bf16"))),
-        }
-    }
-}
-
-/// SAC hyper-parameters; defaults are the paper's.
-#[derive(Clone, Debug, Serialize, Deserialize)]
-#[serde(default, deny_unknown_fields)]
-pub struct SacConfig {
-    pub net: NetConfig,
-    /// Adam learning rate of actor and critics.
-    pub lr: f64,
-    /// Adam learning rate of log alpha.
-    pub alpha_lr: f64,
-    pub log_alpha_init: f64,
-    /// Target entropy of the adaptive temperature (minus the action dimension).
-    pub target_entropy: f64,
-    /// Discount per step.
-    pub gamma: f64,
-    /// Soft target update rate per update.
-    pub tau: f64,
-    /// Transitions per update.
-    pub batch: usize,
-    pub precision: Precision,
-    /// Intra-op threads for libtorch on CPU.
-    pub threads: usize,
-    /// Use CUDA when available.
-    pub cuda: bool,
-    /// Seeds initial weights and the policy noise.
-    pub seed: u64,
-}
-
-impl Default for SacConfig {
-    fn default() -> Self {
-        SacConfig {
-            net: NetConfig::default(),
-            lr: 1e-4,
-            alpha_lr: 1e-4,
-            log_alpha_init: -1.0,
-            target_entropy: -1.0,
-            gamma: 0.99,
-            tau: 0.005,
-            batch: 256,
-            precision: Precision::F32,
-            threads: 2,
-            cuda: true,
-            seed: 0,
-        }
+/// The tch kind of a compute precision.
+pub fn kind(p: Precision) -> Kind {
+    match p {
+        Precision::F32 => Kind::Float,
+        Precision::Bf16 => Kind::BFloat16,
     }
 }
 
@@ -161,7 +98,7 @@ impl Sac {
 
     /// One gradient step on `b`.
     pub fn update(&mut self, b: &Batch) -> Result<UpdateStats> {
-        let kind = self.cfg.precision.kind();
+        let kind = kind(self.cfg.precision);
         let n = b.s.size()[0] as usize;
         // Inputs converted once (layout and precision) for the five encoder passes below.
         let prep = |t: &Tensor| {

@@ -97,3 +97,39 @@ pub fn line_chart(
     root.present().with_context(|| format!("writing {}", path.display()))?;
     Ok(())
 }
+
+/// Draws training.png from a learner's returns.csv and losses.csv in `out`.
+pub fn training_curves(out: &Path) -> anyhow::Result<()> {
+    let read = |name: &str| -> Vec<Vec<String>> {
+        std::fs::read_to_string(out.join(name))
+            .unwrap_or_default()
+            .lines()
+            .skip(1)
+            .map(|l| l.split(',').map(str::to_string).collect())
+            .collect()
+    };
+    let num = |s: &str| s.parse::<f64>().unwrap_or(f64::NAN);
+    let returns = read("returns.csv");
+    let per_step = Series {
+        name: "episode return per step".into(),
+        points: returns
+            .iter()
+            .filter(|r| r.len() >= 6)
+            .map(|r| (num(&r[3]), num(&r[5]) / num(&r[4]).max(1.0)))
+            .collect(),
+    };
+    let losses = read("losses.csv");
+    let entropy = Series {
+        name: "policy entropy / 10".into(),
+        points: losses.iter().filter(|r| r.len() >= 7).map(|r| (num(&r[0]), num(&r[6]) / 10.0)).collect(),
+    };
+    line_chart(
+        &out.join("training.png"),
+        "distributed training",
+        "updates",
+        "per-step return",
+        &[per_step, entropy],
+        false,
+    )
+}
+

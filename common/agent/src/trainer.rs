@@ -5,75 +5,18 @@
 //! stochastic policy), stores the transition, and runs as many updates as the samples-per-insert
 //! limiter allows.
 
-use super::checkpoint;
-use super::replay::{Cursor, Limiter, ReplayBuffer, ReplayConfig};
-use super::sac::{Sac, SacConfig, UpdateStats};
-use super::weights::PolicyWeights;
-use crate::env::{Env, EnvConfig, SequenceData};
-use crate::{Error, Result};
+use crate::checkpoint;
+use crate::replay::{Cursor, Limiter, ReplayBuffer};
+use crate::sac::{Sac, SacConfig, UpdateStats};
+use policy::PolicyWeights;
+use imaging::env::{Env, SequenceData};
+pub use settings::train::TrainConfig;
+use imaging::{Error, Result};
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 use serde::{Deserialize, Serialize};
 use std::path::Path;
 use std::sync::Arc;
-
-#[derive(Clone, Debug, Serialize, Deserialize)]
-#[serde(default, deny_unknown_fields)]
-pub struct TrainConfig {
-    pub env: EnvConfig,
-    pub sac: SacConfig,
-    pub replay: ReplayConfig,
-    /// Samples per inserted transition (the paper: 256 per 50).
-    pub samples_per_insert: f64,
-    /// Random-action transitions before the first update (the paper: 5 000).
-    pub warmup: u64,
-    /// Stop after this many updates.
-    pub updates: u64,
-    /// Checkpoint every this many updates (0: only at the end).
-    pub checkpoint_every: u64,
-    /// Save the replay contents with checkpoints.
-    pub checkpoint_replay: bool,
-    pub seed: u64,
-}
-
-impl Default for TrainConfig {
-    fn default() -> Self {
-        TrainConfig {
-            env: EnvConfig::default(),
-            sac: SacConfig::default(),
-            replay: ReplayConfig::default(),
-            samples_per_insert: 256.0 / 50.0,
-            warmup: 5_000,
-            updates: 10_000,
-            checkpoint_every: 0,
-            checkpoint_replay: false,
-            seed: 0,
-        }
-    }
-}
-
-impl TrainConfig {
-    /// Makes the parts agree: the environment renders what the network takes.
-    pub fn validate(&self) -> Result<()> {
-        let n = &self.sac.net;
-        if self.env.state_size != n.input || self.env.frame_stack != n.frames {
-            return Err(Error::invalid(
-                "train",
-                format!(
-                    "the environment renders {} frames of {}x{}, the network takes {} of {}x{}",
-                    self.env.frame_stack, self.env.state_size, self.env.state_size, n.frames, n.input, n.input
-                ),
-            ));
-        }
-        if self.replay.side != n.input || self.replay.frames != n.frames {
-            return Err(Error::invalid("train", "replay frame size and stack must match the network"));
-        }
-        if self.samples_per_insert.is_nan() || self.samples_per_insert <= 0.0 {
-            return Err(Error::invalid("samples_per_insert", "must be positive"));
-        }
-        n.validate()
-    }
-}
 
 /// One finished episode.
 #[derive(Clone, Debug, Serialize, Deserialize)]
@@ -151,7 +94,7 @@ impl Trainer {
 
     /// The current actor as versioned weights (the version is the update count).
     pub fn weights(&self) -> PolicyWeights {
-        PolicyWeights::from_params(&self.sac.cfg.net, &self.sac.actor, self.sac.updates)
+        crate::policy_weights(&self.sac.cfg.net, &self.sac.actor, self.sac.updates)
     }
 
     fn begin_episode(&mut self) -> Result<()> {

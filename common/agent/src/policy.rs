@@ -1,12 +1,14 @@
-//! A loaded actor as an exposure controller: deterministic action `tanh(mean)` on the stacked
-//! frames, `e' = e * 2^(2a)` within the bounds.
+//! A loaded actor in libtorch: deterministic action `tanh(mean)` on the stacked frames (one, or a
+//! batch), exploration actions for the actors, and a `Controller` (`e' = e * 2^(2a)` within the
+//! bounds). `Inference::Fast` runs single stacks through `policy::fast` instead. As a
+//! `policy::OneStack` it is the exact backend of a `policy::PolicyController`.
 
-use super::fast::FastHead;
-use super::nets::{actor_forward, squash, NetConfig, Params};
-use super::sac::gaussian;
-use super::weights::PolicyWeights;
-use crate::control::{Controller, Observation};
-use crate::{Error, Exposure, ExposureBounds, Result};
+use policy::fast::FastHead;
+use crate::nets::{actor_forward, squash, NetConfig, Params};
+use crate::sac::gaussian;
+use policy::PolicyWeights;
+use imaging::control::{Controller, Observation};
+use imaging::{Error, Exposure, ExposureBounds, Result};
 use std::path::Path;
 use tch::{Device, Kind, Tensor};
 
@@ -15,8 +17,8 @@ use tch::{Device, Kind, Tensor};
 pub enum Inference {
     /// Float32 throughout, as trained.
     Exact,
-    /// Convolutions in float32, the first fully connected layer in int8 (see `fast`), on CPUs
-    /// with AVX-512 VNNI; elsewhere the same as `Exact`.
+    /// Convolutions in float32, the first fully connected layer in int8 (see `policy::fast`),
+    /// on the best kernel this CPU runs (or `EXPO_SIMD`'s).
     Fast,
 }
 
@@ -33,7 +35,7 @@ pub struct Policy {
 impl Policy {
     pub fn from_weights(w: &PolicyWeights, name: &str) -> Result<Self> {
         let shapes = w.net.actor_shapes()?;
-        let tensors = w.to_tensors(Device::Cpu);
+        let tensors = crate::nets::to_tensors(w, Device::Cpu);
         let params = Params { names: shapes.into_iter().map(|(n, _)| n).collect(), tensors };
         let n = w.net.input as i64;
         Ok(Policy {
@@ -48,11 +50,17 @@ impl Policy {
     }
 
     /// Chooses the one-stack inference path; returns the one in use (`Fast` falls back to
-    /// `Exact` where the CPU lacks AVX-512 VNNI).
+    /// `Exact`, with a warning, when `EXPO_SIMD` names a kernel this CPU cannot run).
     pub fn set_inference(&mut self, mode: Inference) -> Inference {
         self.fast = match mode {
             Inference::Exact => None,
-            Inference::Fast => FastHead::new(&self.params),
+            Inference::Fast => match FastHead::best(&crate::nets::named_values(&self.params)) {
+                Ok(h) => Some(h),
+                Err(e) => {
+                    tracing::warn!("{}: fast inference unavailable ({e}); using the exact path", self.name);
+                    None
+                }
+            },
         };
         if self.fast.is_some() {
             Inference::Fast
@@ -66,8 +74,24 @@ impl Policy {
         Self::from_weights(&w, &format!("policy:{}", path.display()))
     }
 
+    /// What computes one-stack actions, in words (`exact`, or the fast kernel).
+    pub fn describe(&self) -> &'static str {
+        self.fast.as_ref().map_or("exact", |f| f.describe())
+    }
+
     /// The deterministic action for one stack (`frames * input^2` values, oldest frame first).
     pub fn action(&mut self, stack: &[f32]) -> Result<f32> {
+        self.one(stack, true)
+    }
+
+    /// The pre-tanh mean action for one stack.
+    pub fn mean(&mut self, stack: &[f32]) -> Result<f32> {
+        self.one(stack, false)
+    }
+
+    /// One stack through the fast head or libtorch; `squash`: the tanh (in libtorch on the exact
+    /// path, so a single stack gives bit for bit the batch path's action).
+    fn one(&mut self, stack: &[f32], squash: bool) -> Result<f32> {
         let per = self.net.frames * self.net.input * self.net.input;
         if stack.len() != per {
             return Err(Error::invalid(
@@ -83,7 +107,7 @@ impl Policy {
         }
         if let Some(head) = self.fast.as_mut() {
             if let Some(m) = head.forward(stack, self.net.input) {
-                return Ok(m.tanh());
+                return Ok(if squash { m.tanh() } else { m });
             }
         }
         // SAFETY: `input` is a contiguous float32 CPU tensor of exactly `per` elements, owned by
@@ -93,7 +117,8 @@ impl Policy {
         }
         tch::no_grad(|| {
             let (m, _) = actor_forward(&self.params, &self.input, Kind::Float);
-            Ok(m.tanh().double_value(&[0, 0]) as f32)
+            let m = if squash { m.tanh() } else { m };
+            Ok(m.double_value(&[0, 0]) as f32)
         })
     }
 
@@ -142,5 +167,14 @@ impl Controller for Policy {
             // A stack of the wrong size was refused when the controller was built; keep exposure.
             Err(_) => e,
         }
+    }
+}
+
+impl policy::OneStack for Policy {
+    fn mean(&mut self, stack: &[f32]) -> Result<f32> {
+        Policy::mean(self, stack)
+    }
+    fn describe(&self) -> &'static str {
+        Policy::describe(self)
     }
 }

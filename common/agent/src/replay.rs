@@ -9,36 +9,13 @@
 //! Frames are quantised to 8 bits (`Quant::U8`, the default) or 16 bits (`Quant::U16`); see
 //! ARCHITECTURE.md for the measured effect on learning.
 
-use super::sac::Batch;
-use crate::{Error, Result};
+use crate::sac::Batch;
+use imaging::{Error, Result};
+pub use settings::train::{Quant, ReplayConfig};
 use rand::Rng;
 use rand_chacha::ChaCha8Rng;
 use serde::{Deserialize, Serialize};
 use tch::{Device, Tensor};
-
-#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
-#[serde(rename_all = "lowercase")]
-pub enum Quant {
-    U8,
-    U16,
-}
-
-#[derive(Clone, Debug, Serialize, Deserialize)]
-#[serde(default, deny_unknown_fields)]
-pub struct ReplayConfig {
-    /// Transitions kept (the paper: 50 000).
-    pub capacity: usize,
-    /// Frame side, pixels, and frames per stack.
-    pub side: usize,
-    pub frames: usize,
-    pub quant: Quant,
-}
-
-impl Default for ReplayConfig {
-    fn default() -> Self {
-        ReplayConfig { capacity: 50_000, side: 84, frames: 4, quant: Quant::U8 }
-    }
-}
 
 /// A frame on its way in: values in [0, 1], or 8-bit levels.
 #[derive(Clone, Copy)]

@@ -5,14 +5,17 @@
 //! is wrong; a file without metadata (e.g. converted from the reference's PyTorch `state_dict`)
 //! loads with the architecture read off its shapes.
 
-use super::nets::{tensor_values, NetConfig, Params};
-use crate::{Error, Result};
+use crate::NetConfig;
+use imaging::{Error, Result};
 use safetensors::tensor::{Dtype, SafeTensors, TensorView};
 use std::collections::HashMap;
+use std::io::Write;
 use std::path::Path;
-use tch::{Device, Tensor};
 
 pub const FORMAT: &str = "expo-actor";
+
+/// Named float32 tensors: name, shape, row-major values.
+pub type NamedTensors = Vec<(String, Vec<i64>, Vec<f32>)>;
 
 /// A validated actor: architecture, version, tensors in `NetConfig::actor_shapes` order.
 pub struct PolicyWeights {
@@ -60,7 +63,8 @@ fn checksum_checked(tensors: &[(String, Vec<i64>, Vec<f32>)]) -> std::result::Re
     Ok(h)
 }
 
-fn checksum(tensors: &[(String, Vec<i64>, Vec<f32>)]) -> u64 {
+/// The checksum of finite tensors (0 when a value is not finite).
+pub fn checksum(tensors: &[(String, Vec<i64>, Vec<f32>)]) -> u64 {
     checksum_checked(tensors).unwrap_or(0)
 }
 
@@ -77,7 +81,7 @@ fn checksum_bytewise(tensors: &[(String, Vec<i64>, Vec<f32>)]) -> u64 {
 }
 
 /// Serialises named float32 tensors (and optional metadata) as safetensors bytes.
-pub(crate) fn serialize_f32(
+pub fn serialize_f32(
     tensors: &[(String, Vec<i64>, Vec<f32>)],
     meta: Option<HashMap<String, String>>,
     origin: &str,
@@ -98,14 +102,13 @@ pub(crate) fn serialize_f32(
 }
 
 /// The values of a float32 safetensors view.
-pub(crate) fn f32_values(view: &TensorView) -> Vec<f32> {
+pub fn f32_values(view: &TensorView) -> Vec<f32> {
     view.data().chunks_exact(4).map(|c| f32::from_le_bytes([c[0], c[1], c[2], c[3]])).collect()
 }
 
 impl PolicyWeights {
-    pub fn from_params(net: &NetConfig, actor: &Params, version: u64) -> Self {
-        let tensors: Vec<_> =
-            actor.names.iter().zip(&actor.tensors).map(|(n, t)| (n.clone(), t.size(), tensor_values(t))).collect();
+    /// Weights from tensors already in `NetConfig::actor_shapes` order (the trainer's actor).
+    pub fn new(net: &NetConfig, tensors: NamedTensors, version: u64) -> Self {
         PolicyWeights { net: net.clone(), version, checksum: checksum(&tensors), tensors }
     }
 
@@ -146,6 +149,7 @@ impl PolicyWeights {
                 return Err(err(format!("architecture {net:?} does not match the expected {exp:?}")));
             }
         }
+        net.validate().map_err(|e| err(e.to_string()))?;
         let shapes = net.actor_shapes().map_err(|e| err(e.to_string()))?;
         let mut tensors = Vec::with_capacity(shapes.len());
         for (name, shape) in &shapes {
@@ -202,13 +206,31 @@ impl PolicyWeights {
 
     /// Writes atomically (temporary file, then rename).
     pub fn write(&self, path: &Path) -> Result<()> {
-        crate::agent::checkpoint::write_atomic(path, &self.to_bytes()?)
+        write_atomic(path, &self.to_bytes()?)
     }
 
-    /// Tensors in parameter order, on `device`.
-    pub fn to_tensors(&self, device: Device) -> Vec<Tensor> {
-        self.tensors.iter().map(|(_, s, d)| Tensor::from_slice(d).view(s.as_slice()).to_device(device)).collect()
+    /// The values of the tensor called `name`.
+    pub fn tensor(&self, name: &str) -> Option<&[f32]> {
+        self.tensors.iter().find(|(n, _, _)| n == name).map(|(_, _, d)| d.as_slice())
     }
+}
+
+/// Writes `bytes` to `path` atomically: a temporary file beside it, synced, then renamed, so a
+/// reader sees the old file or the new one, never a part.
+pub fn write_atomic(path: &Path, bytes: &[u8]) -> Result<()> {
+    let dir = path.parent().filter(|p| !p.as_os_str().is_empty()).unwrap_or(Path::new("."));
+    std::fs::create_dir_all(dir).map_err(|e| Error::io(dir, e))?;
+    let tmp = dir.join(format!(
+        ".{}.tmp-{}",
+        path.file_name().and_then(|n| n.to_str()).unwrap_or("file"),
+        std::process::id()
+    ));
+    {
+        let mut f = std::fs::File::create(&tmp).map_err(|e| Error::io(&tmp, e))?;
+        f.write_all(bytes).map_err(|e| Error::io(&tmp, e))?;
+        f.sync_all().map_err(|e| Error::io(&tmp, e))?;
+    }
+    std::fs::rename(&tmp, path).map_err(|e| Error::io(path, e))
 }
 
 /// The architecture of a metadata-less actor file, from its tensor shapes.

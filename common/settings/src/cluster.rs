@@ -3,9 +3,9 @@
 //! `expo train --launch` reads it to know what to start. Every section and field is optional
 //! (defaults are the paper's settings); unknown fields are errors naming the field.
 
-use crate::agent::trainer::TrainConfig;
-use crate::wire::keys;
-use crate::{Error, Result};
+use crate::train::TrainConfig;
+use wire::keys;
+use imaging::{Error, Result};
 use serde::{Deserialize, Serialize};
 use std::path::{Path, PathBuf};
 

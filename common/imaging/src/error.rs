@@ -2,7 +2,7 @@
 
 use std::path::PathBuf;
 
-/// Errors from `common`. Binaries wrap them with `anyhow` context; nothing here panics on input.
+/// Errors from the core crates (imaging, policy, settings, agent). Binaries wrap them with `anyhow` context; nothing here panics on input.
 #[derive(Debug, thiserror::Error)]
 pub enum Error {
     #[error("{path}: {source}")]
@@ -34,15 +34,6 @@ pub enum Error {
     /// Policy weights or a checkpoint that cannot be used; `origin` names the file or message.
     #[error("{origin}: {msg}")]
     Weights { origin: String, msg: String },
-    #[error("libtorch: {context}: {source}")]
-    Torch {
-        context: String,
-        #[source]
-        source: tch::TchError,
-    },
-    /// The Zenoh bus: a session that cannot open, a key or endpoint it refuses.
-    #[error("zenoh: {what}: {msg}")]
-    Bus { what: String, msg: String },
     #[error("OpenCV: {context}: {source}")]
     OpenCv {
         context: String,
@@ -54,13 +45,13 @@ pub enum Error {
 pub type Result<T, E = Error> = std::result::Result<T, E>;
 
 impl Error {
-    pub(crate) fn io(path: impl Into<PathBuf>, source: std::io::Error) -> Self {
+    pub fn io(path: impl Into<PathBuf>, source: std::io::Error) -> Self {
         Error::Io { path: path.into(), source }
     }
-    pub(crate) fn invalid(name: &str, msg: impl Into<String>) -> Self {
+    pub fn invalid(name: &str, msg: impl Into<String>) -> Self {
         Error::Invalid { name: name.to_string(), msg: msg.into() }
     }
-    pub(crate) fn cv(context: impl Into<String>) -> impl FnOnce(opencv::Error) -> Self {
+    pub fn cv(context: impl Into<String>) -> impl FnOnce(opencv::Error) -> Self {
         let context = context.into();
         move |source| Error::OpenCv { context, source }
     }

@@ -1,0 +1,543 @@
+//! The bus: the one crate that depends on Zenoh. `Bus` opens a session the way every node does
+//! and offers the few typed operations the nodes share (publish and subscribe `wire` messages by
+//! key, a newest-value queryable and its query, liveliness); `Bus::memory` offers the same on an
+//! in-process `MemoryHub`, so tests drive a node's loop without sockets. `BusArgs` are the flags
+//! every node takes; `node_main` the shell every node binary runs in.
+//!
+//! Default session: peer mode, multicast scouting off, listening on loopback only
+//! (`tcp/127.0.0.1:0`, a free port), connecting to the endpoints given. Machines join with
+//! `connect` endpoints (or a `zenohd` router); a Zenoh JSON5 file replaces the defaults entirely
+//! (TLS, user/password, access control live there). See README.md for examples.
+//! `EXPO_ZENOH_SET="key=json5;key=json5"` sets single Zenoh options on top, in every node (e.g.
+//! `transport/link/tx/threads=2`), for experiments without a config file.
+
+pub use settings::BusConfig;
+use std::time::Duration;
+use wire::{keys, Message};
+use zenoh::Wait;
+
+
+/// The default log filter of every binary: our info lines, Zenoh's warnings (less its note that a
+/// session started before any peer answered, which is normal here).
+pub const LOG_FILTER: &str = "info,zenoh=warn,zenoh::net::runtime::orchestrator=error";
+
+/// What the bus can fail at; each says what it was doing.
+#[derive(Debug, thiserror::Error)]
+pub enum Error {
+    /// A session that cannot open, a key or endpoint Zenoh refuses.
+    #[error("zenoh: {what}: {msg}")]
+    Bus { what: String, msg: String },
+    #[error("invalid argument `{name}`: {msg}")]
+    Invalid { name: String, msg: String },
+    #[error("{path}: {source}")]
+    Io {
+        path: String,
+        #[source]
+        source: std::io::Error,
+    },
+}
+
+pub type Result<T, E = Error> = std::result::Result<T, E>;
+
+impl Error {
+    fn invalid(name: &str, msg: impl Into<String>) -> Self {
+        Error::Invalid { name: name.to_string(), msg: msg.into() }
+    }
+    fn io(path: &str, source: std::io::Error) -> Self {
+        Error::Io { path: path.to_string(), source }
+    }
+}
+
+fn bus_err(what: impl Into<String>) -> impl FnOnce(zenoh::Error) -> Error {
+    let what = what.into();
+    move |e| Error::Bus { what, msg: e.to_string() }
+}
+
+/// Listening endpoint when none is configured: loopback, a port the system picks.
+pub const LOOPBACK_ANY: &str = "tcp/127.0.0.1:0";
+
+/// A loopback endpoint on a port free right now (the OS picks it; the port is released again
+/// before Zenoh binds it, so a process racing for the same port could take it first).
+pub fn free_loopback_endpoint() -> Result<String> {
+    let l = std::net::TcpListener::bind("127.0.0.1:0").map_err(|e| Error::io("127.0.0.1:0", e))?;
+    let port = l.local_addr().map_err(|e| Error::io("127.0.0.1:0", e))?.port();
+    Ok(format!("tcp/127.0.0.1:{port}"))
+}
+
+/// Checks that `cfg` (its Zenoh JSON5 file included) makes a valid Zenoh configuration.
+pub fn check_config(cfg: &BusConfig) -> Result<()> {
+    zenoh_config(cfg).map(|_| ())
+}
+
+/// The Zenoh configuration `cfg` describes.
+fn zenoh_config(cfg: &BusConfig) -> Result<zenoh::Config> {
+    keys::check_prefix(&cfg.prefix).map_err(|m| Error::invalid("bus.prefix", m))?;
+    let mut z = match &cfg.zenoh_config {
+        Some(p) => zenoh::Config::from_file(p).map_err(bus_err(format!("reading {}", p.display())))?,
+        None => {
+            let mut z = zenoh::Config::default();
+            z.insert_json5("mode", r#""peer""#).map_err(bus_err("mode"))?;
+            z.insert_json5("scouting/multicast/enabled", "false").map_err(bus_err("scouting"))?;
+            // Room for 16 batches (1 MB) per link before a put blocks: a weights broadcast then
+            // fills every subscriber's link at once instead of one link after the other
+            // (4 subscribers: 45 ms instead of 55 here).
+            z.insert_json5("transport/link/tx/queue/size/data", "16").map_err(bus_err("tx queue"))?;
+            z
+        }
+    };
+    if let Ok(extra) = std::env::var("EXPO_ZENOH_SET") {
+        for kv in extra.split(';').filter(|s| !s.is_empty()) {
+            let (k, v) = kv.split_once('=').unwrap_or((kv, ""));
+            z.insert_json5(k, v).map_err(bus_err(format!("EXPO_ZENOH_SET {k}")))?;
+        }
+    }
+    let list = |v: &[String]| serde_json::to_string(v).expect("strings serialise");
+    let listen = match (&cfg.zenoh_config, cfg.listen.is_empty()) {
+        (None, true) => vec![LOOPBACK_ANY.to_string()],
+        _ => cfg.listen.clone(),
+    };
+    if !listen.is_empty() {
+        z.insert_json5("listen/endpoints", &list(&listen)).map_err(bus_err(format!("listen {listen:?}")))?;
+    }
+    if !cfg.connect.is_empty() {
+        z.insert_json5("connect/endpoints", &list(&cfg.connect))
+            .map_err(bus_err(format!("connect {:?}", cfg.connect)))?;
+    }
+    Ok(z)
+}
+
+/// Opens a session. Connect endpoints that are not up yet are retried in the background.
+fn open(cfg: &BusConfig) -> Result<zenoh::Session> {
+    let z = zenoh_config(cfg)?;
+    zenoh::open(z)
+        .wait()
+        .map_err(bus_err(format!("opening a session (listen {:?}, connect {:?})", cfg.listen, cfg.connect)))
+}
+
+/// Asks the learner's queryable for the newest weights; `None` when no learner answers within
+/// `timeout`. Waits for a queryable to be known first (a session that has only just connected
+/// has not heard of it yet). Replies that do not decode as weights are skipped (and logged).
+fn latest_weights(session: &zenoh::Session, prefix: &str, timeout: Duration) -> Result<Option<wire::Weights>> {
+    let key = keys::weights(prefix);
+    let deadline = std::time::Instant::now() + timeout;
+    let querier = session.declare_querier(&key).timeout(timeout).wait().map_err(bus_err(format!("querier {key}")))?;
+    while !querier.matching_status().wait().map(|m| m.matching()).unwrap_or(false) {
+        if std::time::Instant::now() >= deadline {
+            return Ok(None);
+        }
+        std::thread::sleep(Duration::from_millis(10));
+    }
+    let replies = querier.get().wait().map_err(bus_err(format!("query {key}")))?;
+    let mut best: Option<wire::Weights> = None;
+    while let Ok(reply) = replies.recv() {
+        let Ok(sample) = reply.result() else { continue };
+        match wire::decode(&sample.payload().to_bytes()) {
+            Ok(Message::Weights(w)) => {
+                if best.as_ref().is_none_or(|b| w.version > b.version) {
+                    best = Some(w);
+                }
+            }
+            Ok(_) => tracing::warn!("{key}: a reply that is not weights"),
+            Err(e) => tracing::warn!("{key}: bad reply: {e}"),
+        }
+    }
+    Ok(best)
+}
+
+/// Names of the nodes alive now.
+fn alive_nodes(session: &zenoh::Session, prefix: &str, timeout: Duration) -> Result<Vec<String>> {
+    let key = keys::all_alive(prefix);
+    let replies =
+        session.liveliness().get(&key).timeout(timeout).wait().map_err(bus_err(format!("liveliness {key}")))?;
+    let mut out = Vec::new();
+    while let Ok(reply) = replies.recv() {
+        if let Ok(s) = reply.result() {
+            out.push(keys::last(s.key_expr().as_str()).to_string());
+        }
+    }
+    out.sort();
+    out.dedup();
+    Ok(out)
+}
+
+/// Logs and counts what a subscriber could not decode: never fatal.
+pub fn decode_or_count(bytes: &[u8], key: &str, bad: &std::sync::atomic::AtomicU64) -> Option<Message> {
+    match wire::decode(bytes) {
+        Ok(m) => Some(m),
+        Err(e) => {
+            let n = bad.fetch_add(1, std::sync::atomic::Ordering::Relaxed) + 1;
+            // The first few in full, then every thousandth, so garbage cannot flood the log.
+            if n <= 5 || n.is_multiple_of(1000) {
+                tracing::warn!("{key}: bad message #{n} ({} bytes): {e}", bytes.len());
+            }
+            None
+        }
+    }
+}
+
+/// What every node binary does first: logs to stderr (colours only on a terminal, filter from
+/// `RUST_LOG`, else `LOG_FILTER`), SIGINT and SIGTERM set the flag `run` gets, and an error
+/// ends the process with status 1 after one line naming it.
+pub fn node_main<T>(name: &str, run: impl FnOnce(std::sync::Arc<std::sync::atomic::AtomicBool>) -> anyhow::Result<T>) {
+    tracing_subscriber::fmt()
+        .with_env_filter(tracing_subscriber::EnvFilter::try_from_default_env().unwrap_or_else(|_| LOG_FILTER.into()))
+        .with_writer(std::io::stderr)
+        .with_ansi(std::io::IsTerminal::is_terminal(&std::io::stderr()))
+        .init();
+    let stop = std::sync::Arc::new(std::sync::atomic::AtomicBool::new(false));
+    let s = stop.clone();
+    let res = ctrlc::set_handler(move || s.store(true, std::sync::atomic::Ordering::Relaxed))
+        .map_err(|e| anyhow::anyhow!("installing the SIGINT/SIGTERM handler: {e}"))
+        .and_then(|()| run(stop));
+    if let Err(e) = res {
+        eprintln!("{name}: error: {e:#}");
+        std::process::exit(1);
+    }
+}
+
+pub mod memory;
+pub use memory::MemoryHub;
+
+use std::path::PathBuf;
+use std::sync::atomic::{AtomicU64, Ordering};
+use std::sync::{Arc, Mutex};
+
+/// The bus flags every node takes (flattened into each binary's arguments).
+#[derive(clap::Args, Clone, Debug, Default)]
+pub struct BusArgs {
+    /// A launch file (TOML, see configs/demo.toml): its [bus] section, and this node's own.
+    #[arg(long)]
+    pub config: Option<PathBuf>,
+    /// Zenoh endpoints to connect to, e.g. `tcp/198.18.0.1:7447` (repeatable; replaces the
+    /// launch file's `bus.connect`).
+    #[arg(long)]
+    pub connect: Vec<String>,
+    /// Endpoints to listen on (repeatable; default `tcp/127.0.0.1:0`, loopback on a free port).
+    #[arg(long)]
+    pub listen: Vec<String>,
+    /// A Zenoh JSON5 configuration (TLS, user/password, access control: see configs/zenoh/);
+    /// `--connect`/`--listen` replace its endpoints.
+    #[arg(long)]
+    pub zenoh_config: Option<PathBuf>,
+    /// Every key starts with this (default: the launch file's `bus.prefix`, else `expo`).
+    #[arg(long)]
+    pub prefix: Option<String>,
+    /// This node's name, one key chunk of [A-Za-z0-9-_.] (default: the node's kind, e.g.
+    /// `learner`, `camera`).
+    #[arg(long)]
+    pub name: Option<String>,
+}
+
+impl BusArgs {
+    /// The launch file (or the defaults) with these flags on top, checked.
+    pub fn cluster(&self) -> anyhow::Result<settings::ClusterConfig> {
+        let mut c = settings::ClusterConfig::for_node(
+            self.config.as_deref(),
+            &self.connect,
+            &self.listen,
+            self.zenoh_config.as_deref(),
+        )?;
+        if let Some(p) = &self.prefix {
+            keys::check_prefix(p).map_err(|m| anyhow::anyhow!("--prefix: {m}"))?;
+            c.bus.prefix = p.clone();
+        }
+        Ok(c)
+    }
+
+    /// `--name`, or `default`; checked as a key chunk.
+    pub fn name_or(&self, default: &str) -> Result<String> {
+        let n = self.name.clone().unwrap_or_else(|| default.to_string());
+        wire::check_name(&n).map_err(|m| Error::invalid("--name", m))?;
+        Ok(n)
+    }
+}
+
+/// A connection to the bus: Zenoh, or an in-process `MemoryHub`. Nodes reach the network only
+/// through this type; it never names the codec (messages are `wire::Message`s).
+pub struct Bus {
+    inner: Inner,
+}
+
+enum Inner {
+    Zenoh(zenoh::Session),
+    Memory(Arc<MemoryHub>),
+}
+
+/// Puts on one key (keeps the declaration, so repeated puts are cheap).
+pub struct Publisher {
+    key: String,
+    inner: PubInner,
+}
+
+enum PubInner {
+    Zenoh(zenoh::pubsub::Publisher<'static>),
+    Memory(Arc<MemoryHub>),
+}
+
+/// A declared subscriber, queryable or liveliness token; dropping it withdraws it.
+pub struct Declared {
+    _inner: DeclInner,
+}
+
+#[allow(dead_code)] // held for their drop
+enum DeclInner {
+    Subscriber(zenoh::pubsub::Subscriber<()>),
+    Queryable(zenoh::query::Queryable<()>),
+    Token(zenoh::liveliness::LivelinessToken),
+    Memory(Arc<MemoryHub>, u64),
+}
+
+impl Drop for DeclInner {
+    fn drop(&mut self) {
+        if let DeclInner::Memory(hub, id) = self {
+            hub.remove(*id);
+        }
+    }
+}
+
+/// The newest value behind a queryable: `set` replaces it, queries get it.
+pub struct Latest {
+    slot: memory::Slot,
+    _decl: Declared,
+}
+
+impl Latest {
+    pub fn set(&self, bytes: Arc<Vec<u8>>) {
+        if let Ok(mut g) = self.slot.lock() {
+            *g = Some(bytes);
+        }
+    }
+}
+
+impl Publisher {
+    pub fn key(&self) -> &str {
+        &self.key
+    }
+
+    /// Encodes and puts one message (blocking while the link is congested).
+    pub fn put(&self, msg: &Message) -> Result<()> {
+        let bytes = wire::encode(msg).map_err(|e| Error::invalid(&self.key, e.to_string()))?;
+        self.put_bytes(bytes)
+    }
+
+    /// Puts an encoded message (or, in tests, any bytes).
+    pub fn put_bytes(&self, bytes: impl AsRef<[u8]>) -> Result<()> {
+        match &self.inner {
+            PubInner::Zenoh(p) => p.put(bytes.as_ref()).wait().map_err(bus_err(format!("put on {}", self.key))),
+            PubInner::Memory(hub) => {
+                hub.put(&self.key, bytes.as_ref());
+                Ok(())
+            }
+        }
+    }
+
+    /// Whether anyone subscribes to this key now.
+    pub fn has_subscribers(&self) -> bool {
+        match &self.inner {
+            PubInner::Zenoh(p) => p.matching_status().wait().map(|m| m.matching()).unwrap_or(false),
+            PubInner::Memory(hub) => hub.has_subscribers(&self.key),
+        }
+    }
+}
+
+impl Bus {
+    /// A Zenoh session as `cfg` describes (connect endpoints not up yet are retried in the
+    /// background).
+    pub fn open(cfg: &BusConfig) -> Result<Bus> {
+        Ok(Bus { inner: Inner::Zenoh(open(cfg)?) })
+    }
+
+    /// A handle on an in-process network.
+    pub fn memory(hub: &Arc<MemoryHub>) -> Bus {
+        Bus { inner: Inner::Memory(hub.clone()) }
+    }
+
+    /// Declares a publisher on `key` (congestion control: block).
+    pub fn publisher(&self, key: &str) -> Result<Publisher> {
+        let inner = match &self.inner {
+            Inner::Zenoh(s) => PubInner::Zenoh(
+                s.declare_publisher(key.to_string())
+                    .congestion_control(zenoh::qos::CongestionControl::Block)
+                    .wait()
+                    .map_err(bus_err(format!("declaring the publisher {key}")))?,
+            ),
+            Inner::Memory(hub) => PubInner::Memory(hub.clone()),
+        };
+        Ok(Publisher { key: key.to_string(), inner })
+    }
+
+    /// Encodes and puts one message on `key`.
+    pub fn put(&self, key: &str, msg: &Message) -> Result<()> {
+        let bytes = wire::encode(msg).map_err(|e| Error::invalid(key, e.to_string()))?;
+        self.put_bytes(key, bytes)
+    }
+
+    /// Puts bytes on `key` as they are (an encoded message; tests put garbage with it).
+    pub fn put_bytes(&self, key: &str, bytes: impl AsRef<[u8]>) -> Result<()> {
+        match &self.inner {
+            Inner::Zenoh(s) => s
+                .put(key, bytes.as_ref())
+                .congestion_control(zenoh::qos::CongestionControl::Block)
+                .wait()
+                .map_err(bus_err(format!("put on {key}"))),
+            Inner::Memory(hub) => {
+                hub.put(key, bytes.as_ref());
+                Ok(())
+            }
+        }
+    }
+
+    /// Calls `f(key, payload)` for every sample on `pattern`, undecoded (for receivers that read
+    /// a message in place, e.g. weights).
+    pub fn subscribe_bytes(
+        &self,
+        pattern: &str,
+        f: impl Fn(&str, &[u8]) + Send + Sync + 'static,
+    ) -> Result<Declared> {
+        let inner = match &self.inner {
+            Inner::Zenoh(s) => DeclInner::Subscriber(
+                s.declare_subscriber(pattern.to_string())
+                    .callback(move |sample| f(sample.key_expr().as_str(), &sample.payload().to_bytes()))
+                    .wait()
+                    .map_err(bus_err(format!("subscribing to {pattern}")))?,
+            ),
+            Inner::Memory(hub) => DeclInner::Memory(hub.clone(), hub.subscribe(pattern, Arc::new(f))),
+        };
+        Ok(Declared { _inner: inner })
+    }
+
+    /// Calls `f(key, message)` for every sample on `pattern` that decodes and validates; the
+    /// others are logged (rate-limited) and counted in `bad`, never fatal.
+    pub fn subscribe(
+        &self,
+        pattern: &str,
+        bad: Arc<AtomicU64>,
+        f: impl Fn(&str, Message) + Send + Sync + 'static,
+    ) -> Result<Declared> {
+        self.subscribe_bytes(pattern, move |key, bytes| {
+            if let Some(m) = decode_or_count(bytes, key, &bad) {
+                f(key, m)
+            }
+        })
+    }
+
+    /// A queryable on `key` that answers with the newest value `Latest::set` was given.
+    pub fn serve_latest(&self, key: &str) -> Result<Latest> {
+        let slot: memory::Slot = Arc::new(Mutex::new(None));
+        let inner = match &self.inner {
+            Inner::Zenoh(s) => {
+                let slot2 = slot.clone();
+                DeclInner::Queryable(
+                    s.declare_queryable(key.to_string())
+                        .callback(move |q| {
+                            let v = slot2.lock().map(|g| g.clone()).unwrap_or(None);
+                            if let Some(bytes) = v {
+                                if let Err(e) = q.reply(q.key_expr().clone(), bytes.as_slice()).wait() {
+                                    tracing::warn!("answering a query on {}: {e}", q.key_expr());
+                                }
+                            }
+                        })
+                        .wait()
+                        .map_err(bus_err(format!("declaring the queryable {key}")))?,
+                )
+            }
+            Inner::Memory(hub) => DeclInner::Memory(hub.clone(), hub.serve(key, slot.clone())),
+        };
+        Ok(Latest { slot, _decl: Declared { _inner: inner } })
+    }
+
+    /// Asks the learner's queryable for the newest weights; `None` when none answers within
+    /// `timeout`. Waits for a queryable to be known first (a session that has only just
+    /// connected has not heard of it yet). Replies that do not decode as weights are skipped.
+    pub fn latest_weights(&self, prefix: &str, timeout: Duration) -> Result<Option<wire::Weights>> {
+        match &self.inner {
+            Inner::Zenoh(s) => latest_weights(s, prefix, timeout),
+            Inner::Memory(hub) => {
+                let key = keys::weights(prefix);
+                let deadline = std::time::Instant::now() + timeout;
+                while !hub.has_queryable(&key) {
+                    if std::time::Instant::now() >= deadline {
+                        return Ok(None);
+                    }
+                    std::thread::sleep(Duration::from_millis(10));
+                }
+                let mut best: Option<wire::Weights> = None;
+                for bytes in hub.query(&key) {
+                    match wire::decode(&bytes) {
+                        Ok(Message::Weights(w)) if best.as_ref().is_none_or(|b| w.version > b.version) => {
+                            best = Some(w)
+                        }
+                        Ok(Message::Weights(_)) => {}
+                        Ok(_) => tracing::warn!("{key}: a reply that is not weights"),
+                        Err(e) => tracing::warn!("{key}: bad reply: {e}"),
+                    }
+                }
+                Ok(best)
+            }
+        }
+    }
+
+    /// Declares this node's liveliness token (`<prefix>/alive/<node>`); dropping it withdraws it.
+    pub fn alive(&self, prefix: &str, node: &str) -> Result<Declared> {
+        let key = keys::alive(prefix, node);
+        let inner = match &self.inner {
+            Inner::Zenoh(s) => DeclInner::Token(
+                s.liveliness().declare_token(&key).wait().map_err(bus_err(format!("liveliness {key}")))?,
+            ),
+            Inner::Memory(hub) => DeclInner::Memory(hub.clone(), hub.token(&key)),
+        };
+        Ok(Declared { _inner: inner })
+    }
+
+    /// Names of the nodes alive now.
+    pub fn alive_nodes(&self, prefix: &str, timeout: Duration) -> Result<Vec<String>> {
+        match &self.inner {
+            Inner::Zenoh(s) => alive_nodes(s, prefix, timeout),
+            Inner::Memory(hub) => {
+                let mut v: Vec<String> =
+                    hub.tokens(&keys::all_alive(prefix)).iter().map(|k| keys::last(k).to_string()).collect();
+                v.sort();
+                v.dedup();
+                Ok(v)
+            }
+        }
+    }
+}
+
+/// Counts of bad messages, shared between a subscriber's callback and the node.
+pub fn counter() -> Arc<AtomicU64> {
+    Arc::new(AtomicU64::new(0))
+}
+
+/// The value of a counter.
+pub fn count(c: &AtomicU64) -> u64 {
+    c.load(Ordering::Relaxed)
+}
+
+/// A metrics message from a typed struct (`#[derive(Serialize)]`): every number field (a bool
+/// as 0 or 1) under its name; absent options and non-finite values are left out.
+pub fn metrics_message(node: &str, role: &str, m: &impl serde::Serialize) -> Result<Message> {
+    let v = serde_json::to_value(m).map_err(|e| Error::invalid("metrics", e.to_string()))?;
+    let serde_json::Value::Object(fields) = v else {
+        return Err(Error::invalid("metrics", "not a struct of named fields"));
+    };
+    let values = fields
+        .into_iter()
+        .filter_map(|(k, v)| {
+            let x = match v {
+                serde_json::Value::Number(n) => n.as_f64()?,
+                serde_json::Value::Bool(b) => b as u8 as f64,
+                _ => return None,
+            };
+            x.is_finite().then_some((k, x))
+        })
+        .collect();
+    Ok(Message::Metrics(wire::Metrics { node: node.to_string(), role: role.to_string(), values }))
+}
+
+impl Bus {
+    /// Puts `m` (a typed metrics struct) on `key` as a `Metrics` message.
+    pub fn publish_metrics(&self, key: &str, node: &str, role: &str, m: &impl serde::Serialize) -> Result<()> {
+        self.put(key, &metrics_message(node, role, m)?)
+    }
+}

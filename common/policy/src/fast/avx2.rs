@@ -1,0 +1,172 @@
+//! The AVX2 kernels (AVX2 and FMA, plus AVX-VNNI for the quantised layer where the CPU has it, as
+//! the paper's Intel i3-N305 does): 8-lane direct convolutions with the output channels in
+//! registers, the quantised layer as 16-bit pair dot products (`vpdpwssd` with AVX-VNNI, else
+//! `vpmaddwd`; both exact). Every function here requires AVX2 and FMA; `quant_layer_vnni` also
+//! AVX-VNNI. `Kernel::available` checks them.
+
+use super::{Conv, Dense, Quant, BLOCK, FLUSH_BLOCKS};
+use std::arch::x86_64::*;
+
+/// The sum of eight f32 lanes.
+#[target_feature(enable = "avx2")]
+#[inline]
+fn hsum_ps(v: __m256) -> f32 {
+    let s = _mm_add_ps(_mm256_castps256_ps128(v), _mm256_extractf128_ps(v, 1));
+    let s = _mm_add_ps(s, _mm_movehl_ps(s, s));
+    let s = _mm_add_ss(s, _mm_shuffle_ps(s, s, 0b01));
+    _mm_cvtss_f32(s)
+}
+
+/// The quantised layer: 16 pairs of 16-bit values per instruction into 8 lanes of 32 bits,
+/// `vpdpwssd` with AVX-VNNI, else `vpmaddwd` and an add (both exact), flushed to float32 every
+/// `FLUSH_BLOCKS` blocks of 32 columns (16 products per lane: no overflow, see `Q`).
+#[inline(always)]
+unsafe fn quant_rows(l: &Quant, qx: &[i16], sx: f32, out: &mut [f32], dot: impl Fn(__m256i, __m256i, __m256i) -> __m256i) {
+    let blocks = l.padded / BLOCK;
+    assert!(qx.len() >= l.padded && l.q.len() >= l.rows * l.padded && out.len() >= l.rows);
+    for (r, o) in out.iter_mut().enumerate().take(l.rows) {
+        let row = &l.q[r * l.padded..(r + 1) * l.padded];
+        // SAFETY: both slices hold `padded` = BLOCK * blocks values (asserted above); the caller
+        // has AVX2.
+        let acc = unsafe {
+            let mut total = _mm256_setzero_ps();
+            let mut c = 0;
+            while c < blocks {
+                let mut acc = _mm256_setzero_si256();
+                for k in c..(c + FLUSH_BLOCKS).min(blocks) {
+                    for half in 0..2 {
+                        let at = BLOCK * k + 16 * half;
+                        let a = _mm256_loadu_si256(qx.as_ptr().add(at) as *const __m256i);
+                        let w = _mm256_loadu_si256(row.as_ptr().add(at) as *const __m256i);
+                        acc = dot(acc, a, w);
+                    }
+                }
+                total = _mm256_add_ps(total, _mm256_cvtepi32_ps(acc));
+                c += FLUSH_BLOCKS;
+            }
+            hsum_ps(total)
+        };
+        *o = (acc * sx * l.scale[r] + l.b[r]).max(0.0);
+    }
+}
+
+/// The quantised layer with AVX-VNNI.
+#[target_feature(enable = "avx2,avxvnni")]
+pub(super) unsafe fn quant_layer_vnni(l: &Quant, qx: &[i16], sx: f32, out: &mut [f32]) {
+    // SAFETY: this function's features are the ones the closure's intrinsic needs.
+    unsafe { quant_rows(l, qx, sx, out, |acc, a, w| _mm256_dpwssd_avx_epi32(acc, a, w)) }
+}
+
+/// The quantised layer with AVX2 alone.
+#[target_feature(enable = "avx2")]
+pub(super) unsafe fn quant_layer(l: &Quant, qx: &[i16], sx: f32, out: &mut [f32]) {
+    // SAFETY: as above.
+    unsafe { quant_rows(l, qx, sx, out, |acc, a, w| _mm256_add_epi32(acc, _mm256_madd_epi16(a, w))) }
+}
+
+/// A float32 layer; eight partial sums let the compiler vectorise the dot product with FMAs.
+#[target_feature(enable = "avx2,fma")]
+pub(super) unsafe fn dense_layer(l: &Dense, x: &[f32], out: &mut [f32], relu: bool) {
+    for (r, o) in out.iter_mut().enumerate().take(l.rows) {
+        let row = &l.w[r * l.cols..(r + 1) * l.cols];
+        let mut acc = [0f32; 8];
+        for (w8, x8) in row.chunks_exact(8).zip(x.chunks_exact(8)) {
+            for k in 0..8 {
+                acc[k] = w8[k].mul_add(x8[k], acc[k]);
+            }
+        }
+        let tail: f32 =
+            row.chunks_exact(8).remainder().iter().zip(x.chunks_exact(8).remainder()).map(|(a, b)| a * b).sum();
+        let y = acc.iter().sum::<f32>() + tail + l.b[r];
+        *o = if relu { y.max(0.0) } else { y };
+    }
+}
+
+/// One convolution and ReLU, `x` of `cin x side x side` into `out` of `cout x os x os`.
+#[target_feature(enable = "avx2,fma")]
+pub(super) unsafe fn conv_relu(c: &Conv, x: &[f32], side: usize, acc: &mut [f32], out: &mut [f32]) {
+    // Output channels as a compile-time width keep the accumulators in registers (16 ymm
+    // registers: 32 channels take 4, two positions at a time; 64 take 8, one position).
+    // SAFETY (all arms): the caller's CPU has the features enabled here.
+    unsafe {
+        match c.cout {
+            8 => conv_rows::<1, 4>(c, x, side, out),
+            16 => conv_rows::<2, 4>(c, x, side, out),
+            32 => conv_rows::<4, 2>(c, x, side, out),
+            64 => conv_rows::<8, 1>(c, x, side, out),
+            _ => super::scalar::conv_relu(c, x, side, acc, out),
+        }
+    }
+}
+
+#[target_feature(enable = "avx2,fma")]
+unsafe fn conv_rows<const NV: usize, const P: usize>(c: &Conv, x: &[f32], side: usize, out: &mut [f32]) {
+    let os = c.out_side(side);
+    for oy in 0..os {
+        let mut ox = 0;
+        // SAFETY: the caller's CPU has AVX2 and FMA; `conv_block` checks its bounds.
+        unsafe {
+            while ox + P <= os {
+                conv_block::<NV, P>(c, x, side, oy, ox, out, os);
+                ox += P;
+            }
+            while ox < os {
+                conv_block::<NV, 1>(c, x, side, oy, ox, out, os);
+                ox += 1;
+            }
+        }
+    }
+}
+
+/// `P` output positions along a row, `8 * NV` output channels, accumulators in registers.
+#[target_feature(enable = "avx2,fma")]
+#[inline]
+unsafe fn conv_block<const NV: usize, const P: usize>(
+    c: &Conv,
+    x: &[f32],
+    side: usize,
+    oy: usize,
+    ox0: usize,
+    out: &mut [f32],
+    os: usize,
+) {
+    let cout = 8 * NV;
+    let last = (c.cin - 1) * side * side + (oy * c.stride + c.k - 1) * side + (ox0 + P - 1) * c.stride + c.k;
+    assert!(cout == c.cout && last <= x.len() && c.wt.len() == c.cin * c.k * c.k * cout && c.b.len() == cout);
+    assert!((cout - 1) * os * os + oy * os + ox0 + P <= out.len());
+    // SAFETY: every index below is within the bounds asserted above.
+    unsafe {
+        let mut acc = [[_mm256_setzero_ps(); NV]; P];
+        for a in acc.iter_mut() {
+            for (j, v) in a.iter_mut().enumerate() {
+                *v = _mm256_loadu_ps(c.b.as_ptr().add(8 * j));
+            }
+        }
+        let xp = x.as_ptr();
+        let wp = c.wt.as_ptr();
+        for ci in 0..c.cin {
+            for ky in 0..c.k {
+                let base = (ci * side + oy * c.stride + ky) * side + ox0 * c.stride;
+                let wrow = wp.add((ci * c.k + ky) * c.k * cout);
+                for kx in 0..c.k {
+                    let wk = wrow.add(kx * cout);
+                    for (p, a) in acc.iter_mut().enumerate() {
+                        let v = _mm256_set1_ps(*xp.add(base + p * c.stride + kx));
+                        for (j, aj) in a.iter_mut().enumerate() {
+                            *aj = _mm256_fmadd_ps(_mm256_loadu_ps(wk.add(8 * j)), v, *aj);
+                        }
+                    }
+                }
+            }
+        }
+        let mut tmp = [0f32; 8];
+        for (p, a) in acc.iter().enumerate() {
+            for (j, v) in a.iter().enumerate() {
+                _mm256_storeu_ps(tmp.as_mut_ptr(), _mm256_max_ps(*v, _mm256_setzero_ps()));
+                for (l, &t) in tmp.iter().enumerate() {
+                    *out.get_unchecked_mut((8 * j + l) * os * os + oy * os + ox0 + p) = t;
+                }
+            }
+        }
+    }
+}

@@ -1,0 +1,164 @@
+//! The AVX-512 kernels (AVX-512F/BW/VNNI, with AVX2 and FMA): 16-lane direct convolutions with
+//! the output channels in registers, the quantised layer as VNNI dot products of 16-bit pairs.
+//! Every function here requires those features; `Kernel::available` checks them.
+
+use super::{Conv, Quant, BLOCK, FLUSH_BLOCKS};
+
+#[target_feature(enable = "avx512f,avx512bw,avx512vnni")]
+pub(super) unsafe fn quant_layer(l: &Quant, qx: &[i16], sx: f32, out: &mut [f32]) {
+    use std::arch::x86_64::*;
+    let blocks = l.padded / BLOCK;
+    assert!(qx.len() >= l.padded && l.q.len() >= l.rows * l.padded && out.len() >= l.rows);
+    for (r, o) in out.iter_mut().enumerate().take(l.rows) {
+        let row = &l.q[r * l.padded..(r + 1) * l.padded];
+        // SAFETY: both slices hold `padded` = BLOCK * blocks values (asserted above).
+        let acc = unsafe {
+            let mut total = _mm512_setzero_ps();
+            let mut c = 0;
+            while c < blocks {
+                // At most FLUSH_BLOCKS blocks in 32-bit integers (no overflow, see `Q`).
+                let mut acc = _mm512_setzero_si512();
+                for k in c..(c + FLUSH_BLOCKS).min(blocks) {
+                    let a = _mm512_loadu_si512(qx.as_ptr().add(BLOCK * k) as *const __m512i);
+                    let w = _mm512_loadu_si512(row.as_ptr().add(BLOCK * k) as *const __m512i);
+                    acc = _mm512_dpwssd_epi32(acc, a, w);
+                }
+                total = _mm512_add_ps(total, _mm512_cvtepi32_ps(acc));
+                c += FLUSH_BLOCKS;
+            }
+            _mm512_reduce_add_ps(total)
+        };
+        *o = (acc * sx * l.scale[r] + l.b[r]).max(0.0);
+    }
+}
+
+/// One convolution and ReLU, `x` of `cin x side x side` into `out` of `cout x os x os`.
+#[target_feature(enable = "avx512f,avx2,fma")]
+pub(super) unsafe fn conv_relu(c: &Conv, x: &[f32], side: usize, acc: &mut [f32], out: &mut [f32]) {
+    // Output channels as a compile-time width keep the accumulators in registers; four output
+    // positions at a time reuse each weight vector four times.
+    // SAFETY (all arms): the caller's CPU has the features enabled here.
+    unsafe {
+        match c.cout {
+            16 => conv_rows::<16>(c, x, side, out),
+            32 => conv_rows::<32>(c, x, side, out),
+            64 => conv_rows::<64>(c, x, side, out),
+            // (other widths)
+            _ => conv_any(c, x, side, acc, out),
+        }
+    }
+}
+
+#[target_feature(enable = "avx512f,avx2,fma")]
+unsafe fn conv_rows<const C: usize>(c: &Conv, x: &[f32], side: usize, out: &mut [f32]) {
+    let os = c.out_side(side);
+    for oy in 0..os {
+        let mut ox = 0;
+        // SAFETY: the caller's CPU has AVX-512; the blocks stay inside `x`, `wt` and `out`.
+        unsafe {
+            while ox + 4 <= os {
+                match C {
+                    16 => conv_block::<1, 4>(c, x, side, oy, ox, out, os),
+                    32 => conv_block::<2, 4>(c, x, side, oy, ox, out, os),
+                    _ => conv_block::<4, 4>(c, x, side, oy, ox, out, os),
+                }
+                ox += 4;
+            }
+            while ox < os {
+                match C {
+                    16 => conv_block::<1, 1>(c, x, side, oy, ox, out, os),
+                    32 => conv_block::<2, 1>(c, x, side, oy, ox, out, os),
+                    _ => conv_block::<4, 1>(c, x, side, oy, ox, out, os),
+                }
+                ox += 1;
+            }
+        }
+    }
+}
+
+/// `P` output positions along a row, `16 * NV` output channels, accumulators in registers.
+#[target_feature(enable = "avx512f,avx2,fma")]
+#[inline]
+unsafe fn conv_block<const NV: usize, const P: usize>(
+    c: &Conv,
+    x: &[f32],
+    side: usize,
+    oy: usize,
+    ox0: usize,
+    out: &mut [f32],
+    os: usize,
+) {
+    use std::arch::x86_64::*;
+    let cout = 16 * NV;
+    debug_assert_eq!(cout, c.cout);
+    let last = (c.cin - 1) * side * side + (oy * c.stride + c.k - 1) * side + (ox0 + P - 1) * c.stride + c.k;
+    assert!(last <= x.len() && c.wt.len() == c.cin * c.k * c.k * cout && c.b.len() == cout);
+    assert!((NV * 16 - 1) * os * os + oy * os + ox0 + P <= out.len());
+    // SAFETY: every index below is within the bounds asserted above.
+    unsafe {
+        let mut acc = [[_mm512_setzero_ps(); NV]; P];
+        for a in acc.iter_mut() {
+            for (j, v) in a.iter_mut().enumerate() {
+                *v = _mm512_loadu_ps(c.b.as_ptr().add(16 * j));
+            }
+        }
+        let xp = x.as_ptr();
+        let wp = c.wt.as_ptr();
+        for ci in 0..c.cin {
+            for ky in 0..c.k {
+                let base = (ci * side + oy * c.stride + ky) * side + ox0 * c.stride;
+                let wrow = wp.add((ci * c.k + ky) * c.k * cout);
+                for kx in 0..c.k {
+                    let mut w = [_mm512_setzero_ps(); NV];
+                    for (j, wv) in w.iter_mut().enumerate() {
+                        *wv = _mm512_loadu_ps(wrow.add(kx * cout + 16 * j));
+                    }
+                    for (p, a) in acc.iter_mut().enumerate() {
+                        let v = _mm512_set1_ps(*xp.add(base + p * c.stride + kx));
+                        for j in 0..NV {
+                            a[j] = _mm512_fmadd_ps(w[j], v, a[j]);
+                        }
+                    }
+                }
+            }
+        }
+        let mut tmp = [0f32; 16];
+        for (p, a) in acc.iter().enumerate() {
+            for (j, v) in a.iter().enumerate() {
+                _mm512_storeu_ps(tmp.as_mut_ptr(), _mm512_max_ps(*v, _mm512_setzero_ps()));
+                for (l, &t) in tmp.iter().enumerate() {
+                    *out.get_unchecked_mut((16 * j + l) * os * os + oy * os + ox0 + p) = t;
+                }
+            }
+        }
+    }
+}
+
+/// Any channel count (slower: accumulators in memory).
+#[target_feature(enable = "avx512f,avx2,fma")]
+unsafe fn conv_any(c: &Conv, x: &[f32], side: usize, acc: &mut [f32], out: &mut [f32]) {
+    let os = c.out_side(side);
+    let acc = &mut acc[..c.cout];
+    for oy in 0..os {
+        for ox in 0..os {
+            acc.copy_from_slice(&c.b);
+            for ci in 0..c.cin {
+                for ky in 0..c.k {
+                    let start = (ci * side + oy * c.stride + ky) * side + ox * c.stride;
+                    let row = &x[start..start + c.k];
+                    let wrow = &c.wt[(ci * c.k + ky) * c.k * c.cout..][..c.k * c.cout];
+                    for (kx, &v) in row.iter().enumerate() {
+                        let w = &wrow[kx * c.cout..(kx + 1) * c.cout];
+                        for (a, &wv) in acc.iter_mut().zip(w) {
+                            *a = wv.mul_add(v, *a);
+                        }
+                    }
+                }
+            }
+            for (o, &a) in acc.iter().enumerate() {
+                out[o * os * os + oy * os + ox] = a.max(0.0);
+            }
+        }
+    }
+}
+

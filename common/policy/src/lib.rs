@@ -1,0 +1,17 @@
+//! The policy runtime: what a node needs to run a trained actor, without libtorch.
+//!
+//! - `net`: the architecture (`NetConfig`) and the actor's parameter names and shapes;
+//! - `weights`: `PolicyWeights`, safetensors bytes parsed and validated (names, shapes, dtype,
+//!   finite values, checksum) before anything uses them; atomic writes;
+//! - `fast`: one-stack inference on plain `f32` slices (`FastHead`): direct convolutions and an
+//!   int8 first fully connected layer, AVX-512, AVX2 or portable kernels chosen at run time;
+//! - `runtime`: `PolicyController`, a policy as an exposure controller on a `OneStack` backend.
+
+pub mod fast;
+pub mod net;
+pub mod runtime;
+pub mod weights;
+
+pub use net::NetConfig;
+pub use weights::PolicyWeights;
+pub use runtime::{OneStack, PolicyController};

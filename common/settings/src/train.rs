@@ -1,0 +1,157 @@
+//! Hyper-parameters of training: the SAC update, the replay memory, the single-process and
+//! distributed trainers. Plain data (no tch), so a config file is checked by every node, the
+//! camera node's lean build included. Defaults are the paper's.
+
+use imaging::env::EnvConfig;
+use imaging::{Error, Result};
+use policy::NetConfig;
+use serde::{Deserialize, Serialize};
+
+/// Arithmetic of forward and backward passes. Master weights and optimiser state stay float32.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum Precision {
+    F32,
+    /// Weights and activations cast to bfloat16 for the convolutions and matrix products (what
+    /// PyTorch's CPU autocast does); losses in float32.
+    Bf16,
+}
+
+impl Precision {
+    pub fn parse(s: &str) -> Result<Self> {
+        match s {
+            "f32" | "float32" => Ok(Precision::F32),
+            "bf16" | "bfloat16" => Ok(Precision::Bf16),
+            _ => Err(Error::invalid("precision", format!("`{s}`: expected f32 or bf16"))),
+        }
+    }
+}
+
+/// SAC hyper-parameters; defaults are the paper's.
+#[derive(Clone, Debug, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct SacConfig {
+    pub net: NetConfig,
+    /// Adam learning rate of actor and critics.
+    pub lr: f64,
+    /// Adam learning rate of log alpha.
+    pub alpha_lr: f64,
+    pub log_alpha_init: f64,
+    /// Target entropy of the adaptive temperature (minus the action dimension).
+    pub target_entropy: f64,
+    /// Discount per step.
+    pub gamma: f64,
+    /// Soft target update rate per update.
+    pub tau: f64,
+    /// Transitions per update.
+    pub batch: usize,
+    pub precision: Precision,
+    /// Intra-op threads for libtorch on CPU.
+    pub threads: usize,
+    /// Use CUDA when available.
+    pub cuda: bool,
+    /// Seeds initial weights and the policy noise.
+    pub seed: u64,
+}
+
+impl Default for SacConfig {
+    fn default() -> Self {
+        SacConfig {
+            net: NetConfig::default(),
+            lr: 1e-4,
+            alpha_lr: 1e-4,
+            log_alpha_init: -1.0,
+            target_entropy: -1.0,
+            gamma: 0.99,
+            tau: 0.005,
+            batch: 256,
+            precision: Precision::F32,
+            threads: 2,
+            cuda: true,
+            seed: 0,
+        }
+    }
+}
+
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum Quant {
+    U8,
+    U16,
+}
+
+#[derive(Clone, Debug, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct ReplayConfig {
+    /// Transitions kept (the paper: 50 000).
+    pub capacity: usize,
+    /// Frame side, pixels, and frames per stack.
+    pub side: usize,
+    pub frames: usize,
+    pub quant: Quant,
+}
+
+impl Default for ReplayConfig {
+    fn default() -> Self {
+        ReplayConfig { capacity: 50_000, side: 84, frames: 4, quant: Quant::U8 }
+    }
+}
+
+#[derive(Clone, Debug, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct TrainConfig {
+    pub env: EnvConfig,
+    pub sac: SacConfig,
+    pub replay: ReplayConfig,
+    /// Samples per inserted transition (the paper: 256 per 50).
+    pub samples_per_insert: f64,
+    /// Random-action transitions before the first update (the paper: 5 000).
+    pub warmup: u64,
+    /// Stop after this many updates.
+    pub updates: u64,
+    /// Checkpoint every this many updates (0: only at the end).
+    pub checkpoint_every: u64,
+    /// Save the replay contents with checkpoints.
+    pub checkpoint_replay: bool,
+    pub seed: u64,
+}
+
+impl Default for TrainConfig {
+    fn default() -> Self {
+        TrainConfig {
+            env: EnvConfig::default(),
+            sac: SacConfig::default(),
+            replay: ReplayConfig::default(),
+            samples_per_insert: 256.0 / 50.0,
+            warmup: 5_000,
+            updates: 10_000,
+            checkpoint_every: 0,
+            checkpoint_replay: false,
+            seed: 0,
+        }
+    }
+}
+
+impl TrainConfig {
+    /// Makes the parts agree: the environment renders what the network takes.
+    pub fn validate(&self) -> Result<()> {
+        let n = &self.sac.net;
+        if self.env.state_size != n.input || self.env.frame_stack != n.frames {
+            return Err(Error::invalid(
+                "train",
+                format!(
+                    "the environment renders {} frames of {}x{}, the network takes {} of {}x{}",
+                    self.env.frame_stack, self.env.state_size, self.env.state_size, n.frames, n.input, n.input
+                ),
+            ));
+        }
+        if self.replay.side != n.input || self.replay.frames != n.frames {
+            return Err(Error::invalid("train", "replay frame size and stack must match the network"));
+        }
+        if self.samples_per_insert.is_nan() || self.samples_per_insert <= 0.0 {
+            return Err(Error::invalid("samples_per_insert", "must be positive"));
+        }
+        n.validate()
+    }
+}
+

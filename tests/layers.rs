@@ -1,0 +1,57 @@
+//! The layers Cargo enforces (ARCHITECTURE.md, "Crates as layers"), read from `cargo tree`:
+//! one crate depends on Zenoh, the core crates have neither libtorch nor Zenoh, the wire depends
+//! on serde and bincode alone, and the robot's camera node builds without libtorch.
+
+use std::collections::BTreeSet;
+use std::process::Command;
+
+/// `cargo tree` over the workspace, normal dependencies, one crate per line.
+fn tree(args: &[&str]) -> Vec<String> {
+    let cargo = std::env::var("CARGO").unwrap_or_else(|_| "cargo".into());
+    let root = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).parent().unwrap().to_path_buf();
+    let out = Command::new(cargo)
+        .current_dir(&root)
+        .args(["tree", "--offline", "-e", "normal", "--prefix", "none"])
+        .args(args)
+        .output()
+        .expect("running cargo tree");
+    assert!(out.status.success(), "cargo tree {args:?}: {}", String::from_utf8_lossy(&out.stderr));
+    String::from_utf8_lossy(&out.stdout).lines().map(|l| l.split(' ').next().unwrap_or("").to_string()).collect()
+}
+
+const OURS: [&str; 11] = [
+    "wire", "imaging", "policy", "settings", "agent", "bus", "actor_node", "learner_node", "camera_node", "launch",
+    "tests",
+];
+
+#[test]
+fn exactly_one_workspace_crate_depends_on_zenoh() {
+    let direct: BTreeSet<String> = tree(&["-i", "zenoh", "--depth", "1"]).into_iter().skip(1).collect();
+    assert_eq!(direct, BTreeSet::from(["bus".to_string()]), "crates that name zenoh");
+}
+
+#[test]
+fn the_core_crates_have_neither_libtorch_nor_zenoh() {
+    for c in ["wire", "imaging", "policy", "settings"] {
+        let deps = tree(&["-p", c]);
+        for banned in ["tch", "torch-sys", "zenoh"] {
+            assert!(!deps.iter().any(|d| d == banned), "{c} depends on {banned}");
+        }
+    }
+    let wire: BTreeSet<String> = tree(&["-p", "wire", "--depth", "1"]).into_iter().skip(1).collect();
+    assert_eq!(wire, BTreeSet::from(["bincode".to_string(), "serde".to_string()]), "the wire's dependencies");
+    // The agent may use libtorch, never the network.
+    assert!(!tree(&["-p", "agent"]).iter().any(|d| d == "zenoh"));
+    for c in OURS {
+        assert!(!tree(&["-p", c]).iter().any(|d| d == "common"), "{c} still depends on the old `common`");
+    }
+}
+
+#[test]
+fn the_camera_node_builds_without_libtorch_when_asked() {
+    let lean = tree(&["-p", "camera_node", "--no-default-features"]);
+    assert!(!lean.iter().any(|d| d == "torch-sys" || d == "tch"), "the lean camera node pulls libtorch");
+    assert!(lean.iter().any(|d| d == "policy"), "it runs policies through the policy runtime");
+    let full = tree(&["-p", "camera_node"]);
+    assert!(full.iter().any(|d| d == "torch-sys"), "the default build keeps the exact path");
+}
