@@ -311,19 +311,43 @@ fn policy_tools_act_export_and_inspect() {
     let stacks: Vec<f32> = (0..3 * 4 * 42 * 42).map(|_| rng.gen()).collect();
     let npy = d.path().join("stacks.npy");
     launch::npy::write_f32(&npy, &[3, 4, 42, 42], &stacks).unwrap();
-    let args = launch::policy::ActArgs { weights: pol.clone(), stack: npy.clone(), json: true };
+    let args = launch::policy::ActArgs { weights: pol.clone(), stack: npy.clone(), inference: Default::default(), json: true };
     let acts = launch::policy::act(&args).unwrap();
     assert_eq!(acts, sac.act(&stacks, 3, None).unwrap());
     let one = d.path().join("one.npy");
     launch::npy::write_f32(&one, &[4, 42, 42], &stacks[..4 * 42 * 42]).unwrap();
-    let a1 = launch::policy::act(&launch::policy::ActArgs { weights: pol.clone(), stack: one, json: true }).unwrap();
+    let a1 = launch::policy::act(&launch::policy::ActArgs { weights: pol.clone(), stack: one, inference: Default::default(), json: true }).unwrap();
     assert_eq!(a1, vec![acts[0]]);
     let wrong = d.path().join("wrong.npy");
     launch::npy::write_f32(&wrong, &[4, 84, 84], &vec![0.5; 4 * 84 * 84]).unwrap();
-    let e = launch::policy::act(&launch::policy::ActArgs { weights: pol, stack: wrong, json: true })
+    let e = launch::policy::act(&launch::policy::ActArgs { weights: pol.clone(), stack: wrong, inference: Default::default(), json: true })
         .unwrap_err()
         .to_string();
     assert!(e.contains("shape [4, 84, 84]; this policy takes (4, 42, 42)"), "{e}");
+    // The fast path from the command line, each kernel chosen by EXPO_SIMD (in a child process,
+    // so the variable touches no other test).
+    let expo_bin = launch::cluster::bin_dir().unwrap().join("expo");
+    let run = |simd: &str| {
+        std::process::Command::new(&expo_bin)
+            .args(["policy", "act", "--weights", pol.to_str().unwrap(), "--stack", npy.to_str().unwrap()])
+            .args(["--inference", "fast", "--json"])
+            .env("EXPO_SIMD", simd)
+            .output()
+            .unwrap()
+    };
+    for k in policy::fast::Kernel::ALL.into_iter().filter(|k| k.available()) {
+        let out = run(k.name());
+        assert!(out.status.success(), "{}: {}", k.name(), String::from_utf8_lossy(&out.stderr));
+        let v: serde_json::Value = serde_json::from_slice(&out.stdout).unwrap();
+        assert_eq!(v["kernel"], k.describe(), "EXPO_SIMD={} ran {}", k.name(), v["kernel"]);
+        let got: Vec<f64> = v["action"].as_array().unwrap().iter().map(|x| x.as_f64().unwrap()).collect();
+        for (g, e) in got.iter().zip(&acts) {
+            assert!((g - *e as f64).abs() <= 1e-3, "{}: {g} vs exact {e}", k.name());
+        }
+    }
+    let out = run("sse9");
+    assert!(!out.status.success());
+    assert!(String::from_utf8_lossy(&out.stderr).contains("EXPO_SIMD"), "{}", String::from_utf8_lossy(&out.stderr));
 }
 
 #[test]

@@ -224,8 +224,12 @@ fn camera_input_errors_are_clear() {
     a.max_exposure_us = Some(1e9);
     let e = camera_node::run(a, stop.clone()).unwrap_err().to_string();
     assert!(e.contains("--max-exposure-us") && e.contains("exposure time is"), "{e}");
-    let e = camera_node::run(args("aravis", "magic", 5, None), stop.clone()).unwrap_err().to_string();
-    assert!(e.contains("unknown controller `magic`"), "{e}");
+    // A bad controller is refused while the arguments are read, naming the flag.
+    use clap::Parser;
+    let e = camera_node::Args::try_parse_from(["camera_node", "--controller", "magic"]).unwrap_err().to_string();
+    assert!(e.contains("--controller") && e.contains("unknown controller `magic`"), "{e}");
+    let e = camera_node::Args::try_parse_from(["camera_node", "--controller", "fixed:-3"]).unwrap_err().to_string();
+    assert!(e.contains("must be positive"), "{e}");
     let e = camera_node::run(args("usb:3", "builtin", 5, None), stop.clone()).unwrap_err().to_string();
     assert!(e.contains("expected aravis, aravis:ID or sim:SEQ_DIR"), "{e}");
     let e = camera_node::run(args("sim:/no/such/seq", "builtin", 5, None), stop).unwrap_err();

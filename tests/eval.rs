@@ -39,7 +39,7 @@ fn eval_writes_its_outputs_and_our_rpe_matches_evos() {
         seq: Some(seq.into()),
         controller: Some("builtin".into()),
         speed: 2,
-        reward: "feat".into(),
+        reward: imaging::reward::RewardKind::Feat,
         out: Some(out.clone()),
         json: true,
         crf: None,
@@ -130,7 +130,8 @@ fn bad_controllers_and_missing_ground_truth_are_clear_errors() {
     let e = expo(&["eval", "--seq", seq, "--controller", "fixed:x", "--out", o]).unwrap_err();
     assert!(format!("{e:#}").contains("fixed:<exposure in µs>"), "{e:#}");
     let e = expo(&["eval", "--seq", seq, "--controller", "builtin", "--reward", "joy", "--out", o]).unwrap_err();
-    assert!(format!("{e:#}").contains("unknown reward `joy`"), "{e:#}");
+    let e = format!("{e:#}");
+    assert!(e.contains("'joy'") && e.contains("--reward") && e.contains("stat, feat, pose"), "{e}");
     let boreal = fixture::boreal();
     let e =
         expo(&["eval", "--seq", boreal.to_str().unwrap(), "--controller", "builtin", "--reward", "pose", "--out", o])

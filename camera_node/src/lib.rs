@@ -19,7 +19,7 @@ use anyhow::Context;
 use camera::{Camera, Frame, FrameError, Limits};
 use policy::{PolicyController as Policy, PolicyWeights};
 use bus::{Bus, BusArgs};
-use imaging::control::{Allocation, BuiltIn, Controller, Observation};
+use imaging::control::{Allocation, BuiltIn, Controller, ControllerSpec, Observation};
 use imaging::image::{resize_into, Interpolation};
 use wire::{self, keys, Message};
 use imaging::{Exposure, ExposureBounds, Image};
@@ -51,7 +51,7 @@ pub struct Args {
     /// builtin | shim | zhang | fixed:<us> | policy:FILE.safetensors | topic (follow the weights
     /// topic; Built-in until valid weights arrive).
     #[arg(long, default_value = "builtin")]
-    pub controller: String,
+    pub controller: ControllerSpec,
     /// Stop after this many frames.
     #[arg(long)]
     pub frames: Option<u64>,
@@ -369,6 +369,48 @@ pub struct Summary {
 /// The paper's bracket: 50 µs, 200 µs, 1 ms, 5 ms, 20 ms.
 pub const BRACKET_US: [f64; 5] = [50.0, 200.0, 1000.0, 5000.0, 20_000.0];
 
+/// Frames let pass after each exposure write before one is recorded: a camera applies a write
+/// to a frame not yet started, and the frame in flight (or one already taken and queued) still
+/// carries the old exposure. Two cover a write that lands just after a frame started.
+pub const BRACKET_SETTLE_FRAMES: u32 = 2;
+
+/// Bracketing capture as a state machine: hold an exposure, let `settle` frames pass, record the
+/// next, move to the next exposure of the cycle. No camera, no clock: `frame` is told each
+/// frame's arrival.
+#[derive(Clone, Debug)]
+pub struct Bracketer {
+    exposures: Vec<f64>,
+    slot: usize,
+    settle: u32,
+    left: u32,
+}
+
+impl Bracketer {
+    /// Starts at the first exposure, which the caller writes before the first frame.
+    pub fn new(exposures: &[f64], settle: u32) -> Self {
+        assert!(!exposures.is_empty(), "a bracket has at least one exposure");
+        Bracketer { exposures: exposures.to_vec(), slot: 0, settle, left: settle }
+    }
+
+    /// The exposure to hold now, µs.
+    pub fn exposure(&self) -> f64 {
+        self.exposures[self.slot]
+    }
+
+    /// A frame arrived. `Some(us)`: record it as taken at `us`; the exposure to write next is
+    /// then `exposure()`. `None`: let it pass.
+    pub fn frame(&mut self) -> Option<f64> {
+        if self.left > 0 {
+            self.left -= 1;
+            return None;
+        }
+        let taken = self.exposure();
+        self.slot = (self.slot + 1) % self.exposures.len();
+        self.left = self.settle;
+        Some(taken)
+    }
+}
+
 /// The camera node's metrics, about once a second on `<prefix>/metrics/<name>`.
 #[derive(Clone, Debug, Default, serde::Serialize)]
 pub struct CameraMetrics {
@@ -413,14 +455,15 @@ pub fn run_on(a: Args, prefix: &str, bus: &Bus, stop: Arc<AtomicBool>) -> anyhow
     // The controller: a pinned policy, the topic, or a classical baseline.
     let mut policy: Option<Policy> = None;
     let mut classical: Option<Box<dyn Controller>> = None;
-    let follow = a.controller == "topic";
-    if let Some(f) = a.controller.strip_prefix("policy:") {
-        let w = PolicyWeights::read(std::path::Path::new(f), None).with_context(|| format!("--controller policy:{f}"))?;
+    let follow = a.controller == ControllerSpec::Topic;
+    if let ControllerSpec::Policy(path) = &a.controller {
+        let f = path.display();
+        let w = PolicyWeights::read(path, None).with_context(|| format!("--controller policy:{f}"))?;
         let p = build_policy(&w, &format!("policy:{f}"), a.inference).with_context(|| format!("--controller policy:{f}"))?;
         tracing::info!("policy {f}: version {}, inference {}", p.version, p.describe());
         policy = Some(p);
     } else if !follow {
-        classical = Some(imaging::control::classical(&a.controller, &imaging::Response::linear())?);
+        classical = a.controller.classical(&imaging::Response::linear());
     }
     let mut cam = open_camera(&src, &a)?;
     let limits = cam.limits();
@@ -470,8 +513,7 @@ pub fn run_on(a: Args, prefix: &str, bus: &Bus, stop: Arc<AtomicBool>) -> anyhow
     let max_frames = a.frames.map(|n| if a.bracket.is_some() { n * 5 } else { n }).unwrap_or(u64::MAX);
     let (mut last_metrics, mut last_frames) = (Instant::now(), 0u64);
     let mut timeouts = 0u32;
-    let mut bracket_slot = 0usize;
-    let mut settle = 0u32;
+    let mut bracketer = Bracketer::new(&BRACKET_US, BRACKET_SETTLE_FRAMES);
     let mut latency_ms = 0.0;
     tracing::info!("camera node `{}`: {} with {}", name, cam.describe(), a.controller);
     while s.frames < max_frames && !stop.load(Ordering::Relaxed) {
@@ -531,19 +573,14 @@ pub fn run_on(a: Args, prefix: &str, bus: &Bus, stop: Arc<AtomicBool>) -> anyhow
         let t0 = Instant::now();
         s.skipped += skipped;
         let out = if a.bracket.is_some() {
-            // Bracketing: each exposure held until a frame taken with it arrives (one frame of
-            // delay), that frame recorded, then the next exposure.
+            // Bracketing: each exposure held until a frame taken with it arrives, that frame
+            // recorded, then the next exposure.
             let mean = frame.image.mean_normalised();
-            if settle > 0 {
-                settle -= 1;
-                continue;
-            }
+            let Some(taken_us) = bracketer.frame() else { continue };
             if let Some(r) = recorder.as_mut() {
-                r.write(&frame.image, t_us, 0.0)?;
+                r.write(&frame.image, taken_us, 0.0)?;
             }
-            bracket_slot = (bracket_slot + 1) % BRACKET_US.len();
-            settle = 1;
-            StepOut { time_us: BRACKET_US[bracket_slot], gain_db: 0.0, mean, under: 0.0, over: 0.0 }
+            StepOut { time_us: bracketer.exposure(), gain_db: 0.0, mean, under: 0.0, over: 0.0 }
         } else {
             let e = Exposure(frame.exposure_us * 10f64.powf(frame.gain_db / 20.0));
             let out = step.step(&frame.image, e, policy.as_mut())?;
@@ -670,5 +707,30 @@ impl Recorder {
         self.index.flush()?;
         self.n += 1;
         Ok(())
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn bracketing_lets_frames_settle_after_each_write_and_cycles() {
+        let mut b = Bracketer::new(&[50.0, 200.0, 1000.0], 2);
+        let mut recorded = Vec::new();
+        let mut writes = vec![b.exposure()];
+        for _ in 0..9 {
+            if let Some(us) = b.frame() {
+                recorded.push(us);
+                writes.push(b.exposure());
+            }
+        }
+        // Two frames pass after each write, the third is recorded: 3 of 9.
+        assert_eq!(recorded, [50.0, 200.0, 1000.0]);
+        assert_eq!(writes, [50.0, 200.0, 1000.0, 50.0]);
+        // Without settling every frame is recorded, the cycle wraps.
+        let mut b = Bracketer::new(&[1.0, 2.0], 0);
+        let r: Vec<Option<f64>> = (0..3).map(|_| b.frame()).collect();
+        assert_eq!(r, [Some(1.0), Some(2.0), Some(1.0)]);
     }
 }

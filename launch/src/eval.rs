@@ -2,7 +2,7 @@
 
 use anyhow::Context;
 use clap::{Args, Subcommand};
-use imaging::control::Controller;
+use imaging::control::{Controller, ControllerSpec};
 use imaging::env::SequenceData;
 use imaging::eval::{evaluate, EvalConfig, EvalRun, Summary};
 use imaging::image::contact_sheet;
@@ -38,9 +38,9 @@ pub struct EvalArgs {
     /// Playback speed, brackets per frame.
     #[arg(long, default_value_t = 1)]
     pub speed: usize,
-    /// stat | feat | pose
-    #[arg(long, default_value = "stat")]
-    pub reward: String,
+    /// The reward the summary reports.
+    #[arg(long, value_enum, default_value_t = RewardKind::Stat)]
+    pub reward: RewardKind,
     #[arg(long)]
     pub out: Option<PathBuf>,
     /// Print the summary as JSON on stdout.
@@ -60,8 +60,8 @@ pub struct CompareArgs {
     pub controllers: Vec<String>,
     #[arg(long, default_value_t = 1)]
     pub speed: usize,
-    #[arg(long, default_value = "stat")]
-    pub reward: String,
+    #[arg(long, value_enum, default_value_t = RewardKind::Stat)]
+    pub reward: RewardKind,
     #[arg(long)]
     pub out: PathBuf,
     /// Frames shown side by side in the image strip.
@@ -111,12 +111,16 @@ fn load(seq: &Path, crf: Option<&str>) -> anyhow::Result<Arc<SequenceData>> {
 
 /// A controller from its command-line name, with the side of the stacked input it takes.
 pub fn controller(spec: &str, data: &SequenceData) -> anyhow::Result<(Box<dyn Controller>, usize)> {
-    if let Some(file) = spec.strip_prefix("policy:") {
-        let p = agent::policy::Policy::load(Path::new(file)).with_context(|| format!("controller `{spec}`"))?;
+    let parsed: ControllerSpec = spec.parse()?;
+    if let ControllerSpec::Policy(file) = &parsed {
+        let p = agent::policy::Policy::load(file).with_context(|| format!("controller `{spec}`"))?;
         let side = p.net.input;
         return Ok((Box::new(p), side));
     }
-    Ok((imaging::control::classical(spec, &data.response)?, 84))
+    let c = parsed
+        .classical(&data.response)
+        .with_context(|| format!("controller `{spec}`: only the camera node follows the weights topic"))?;
+    Ok((c, 84))
 }
 
 fn human(s: &Summary) -> String {
@@ -185,8 +189,9 @@ fn write_run(run: &EvalRun, out: &Path) -> anyhow::Result<()> {
     Ok(())
 }
 
-fn config(speed: usize, reward: &str) -> anyhow::Result<EvalConfig> {
-    Ok(EvalConfig { speed, reward: RewardKind::parse(reward)?, ..EvalConfig::default() })
+fn config(speed: usize, reward: RewardKind) -> anyhow::Result<EvalConfig> {
+    anyhow::ensure!(speed >= 1, "--speed must be at least 1");
+    Ok(EvalConfig { speed, reward, ..EvalConfig::default() })
 }
 
 /// `expo eval`: runs one controller and writes its outputs.
@@ -196,7 +201,7 @@ pub fn eval_one(a: &EvalArgs) -> anyhow::Result<EvalRun> {
         a.controller.as_ref().context("--controller")?,
         a.out.as_ref().context("--out")?,
     );
-    let mut cfg = config(a.speed, &a.reward)?;
+    let mut cfg = config(a.speed, a.reward)?;
     let data = load(seq, a.crf.as_deref())?;
     let (mut c, side) = controller(spec, &data)?;
     cfg.state_size = side;
@@ -217,7 +222,7 @@ pub fn compare(a: &CompareArgs) -> anyhow::Result<String> {
     }
     let frames = (data.len() - 1) / a.speed.max(1) + 1;
     let k = a.strip_frames.clamp(1, frames);
-    let mut cfg = config(a.speed, &a.reward)?;
+    let mut cfg = config(a.speed, a.reward)?;
     cfg.keep_frames = (0..k).map(|i| i * (frames - 1) / (k.max(2) - 1).max(1)).collect();
     let mut runs = Vec::new();
     for (spec, (c, side)) in a.controllers.iter().zip(controllers.iter_mut()) {

@@ -22,8 +22,21 @@ pub struct ActArgs {
     pub weights: PathBuf,
     #[arg(long)]
     pub stack: PathBuf,
+    /// `exact`: libtorch, float32 as trained (batches in one forward). `fast`: the policy
+    /// runtime one stack at a time, on the kernel `EXPO_SIMD` names (avx512, avx2, avx2-novnni,
+    /// scalar), else the best this CPU runs.
+    #[arg(long, value_enum, default_value_t = ActInference::Exact)]
+    pub inference: ActInference,
     #[arg(long)]
     pub json: bool,
+}
+
+/// How `expo policy act` computes actions.
+#[derive(clap::ValueEnum, Clone, Copy, Debug, Default, PartialEq, Eq)]
+pub enum ActInference {
+    #[default]
+    Exact,
+    Fast,
 }
 
 #[derive(Args, Debug)]
@@ -45,11 +58,12 @@ pub struct InspectArgs {
 pub fn run(cmd: PolicyCmd) -> anyhow::Result<()> {
     match cmd {
         PolicyCmd::Act(a) => {
-            let actions = act(&a)?;
+            let (actions, kernel) = act_on_kernel(&a)?;
             let ev: Vec<f32> = actions.iter().map(|x| 2.0 * x).collect();
             if a.json {
-                println!("{}", serde_json::json!({ "action": actions, "ev": ev }));
+                println!("{}", serde_json::json!({ "action": actions, "ev": ev, "kernel": kernel }));
             } else {
+                println!("inference: {kernel}");
                 for (i, (x, e)) in actions.iter().zip(&ev).enumerate() {
                     println!("stack {i}: action {x:+.4}  EV {e:+.4}");
                 }
@@ -82,7 +96,13 @@ pub fn run(cmd: PolicyCmd) -> anyhow::Result<()> {
     }
 }
 
+/// The deterministic actions for the stacks in `a.stack`.
 pub fn act(a: &ActArgs) -> anyhow::Result<Vec<f32>> {
+    Ok(act_on_kernel(a)?.0)
+}
+
+/// `act`, and what computed the actions (`exact`, or the fast kernel).
+pub fn act_on_kernel(a: &ActArgs) -> anyhow::Result<(Vec<f32>, &'static str)> {
     tch::set_num_threads(1);
     let mut p = Policy::load(&a.weights)?;
     let (shape, data) = crate::npy::read_f32(&a.stack)?;
@@ -98,10 +118,17 @@ pub fn act(a: &ActArgs) -> anyhow::Result<Vec<f32>> {
     if let Some(bad) = data.iter().find(|v| !v.is_finite()) {
         anyhow::bail!("{}: non-finite value {bad} in the stack", a.stack.display());
     }
+    if a.inference == ActInference::Fast {
+        let w = PolicyWeights::read(&a.weights, None)?;
+        let mut fast = policy::PolicyController::fast(&w, "act")?;
+        let per = data.len() / stacks;
+        let actions = data.chunks_exact(per).map(|s| fast.action(s)).collect::<imaging::Result<Vec<f32>>>()?;
+        return Ok((actions, fast.describe()));
+    }
     if stacks == 1 {
-        Ok(vec![p.action(&data)?])
+        Ok((vec![p.action(&data)?], "exact"))
     } else {
-        Ok(p.actions(&data, stacks)?)
+        Ok((p.actions(&data, stacks)?, "exact"))
     }
 }
 

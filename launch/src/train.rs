@@ -38,9 +38,9 @@ pub struct TrainArgs {
     /// Print the effective configuration as TOML and exit.
     #[arg(long)]
     pub print_config: bool,
-    /// stat | feat | pose
-    #[arg(long)]
-    pub reward: Option<String>,
+    /// The reward the policy learns from.
+    #[arg(long, value_enum)]
+    pub reward: Option<RewardKind>,
     /// Updates to run.
     #[arg(long)]
     pub updates: Option<u64>,
@@ -60,9 +60,9 @@ pub struct TrainArgs {
     pub channels: Option<Vec<usize>>,
     #[arg(long)]
     pub lr: Option<f64>,
-    /// f32 | bf16
-    #[arg(long)]
-    pub precision: Option<String>,
+    /// Compute precision of the SAC update.
+    #[arg(long, value_enum)]
+    pub precision: Option<Precision>,
     /// libtorch threads.
     #[arg(long)]
     pub threads: Option<usize>,
@@ -70,9 +70,9 @@ pub struct TrainArgs {
     pub episode_len: Option<usize>,
     #[arg(long)]
     pub seed: Option<u64>,
-    /// u8 | u16 frames in the replay buffer.
-    #[arg(long)]
-    pub replay_quant: Option<String>,
+    /// Frames in the replay buffer as 8 or 16 bits.
+    #[arg(long, value_enum)]
+    pub replay_quant: Option<Quant>,
     #[arg(long)]
     pub replay_capacity: Option<usize>,
     /// Output folder: returns.csv, losses.csv, training.png, policy.safetensors, checkpoints/.
@@ -93,8 +93,8 @@ pub fn config(a: &TrainArgs) -> anyhow::Result<TrainConfig> {
         }
         None => TrainConfig::default(),
     };
-    if let Some(r) = &a.reward {
-        c.env.reward = RewardConfig { kind: RewardKind::parse(r)?, ..c.env.reward.clone() };
+    if let Some(kind) = a.reward {
+        c.env.reward = RewardConfig { kind, ..c.env.reward.clone() };
     }
     macro_rules! set {
         ($field:expr, $v:expr) => {
@@ -120,15 +120,11 @@ pub fn config(a: &TrainArgs) -> anyhow::Result<TrainConfig> {
     if let Some(n) = a.input {
         c.sac.net.input = n;
     }
-    if let Some(p) = &a.precision {
-        c.sac.precision = Precision::parse(p)?;
+    if let Some(p) = a.precision {
+        c.sac.precision = p;
     }
-    if let Some(q) = &a.replay_quant {
-        c.replay.quant = match q.as_str() {
-            "u8" => Quant::U8,
-            "u16" => Quant::U16,
-            _ => anyhow::bail!("--replay-quant `{q}`: expected u8 or u16"),
-        };
+    if let Some(q) = a.replay_quant {
+        c.replay.quant = q;
     }
     // The environment renders, and the replay stores, what the network takes.
     c.env.state_size = c.sac.net.input;

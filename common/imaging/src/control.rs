@@ -301,27 +301,81 @@ impl Allocation {
     }
 }
 
-/// A classical controller from its command-line name: `builtin`, `shim`, `zhang`, `fixed:<us>`.
-/// (Learned policies, `policy:<file>`, are built by the agent.)
-pub fn classical(spec: &str, response: &Response) -> Result<Box<dyn Controller>> {
-    match spec {
-        "builtin" => Ok(Box::new(BuiltIn::default())),
-        "shim" => Ok(Box::new(Shim::default())),
-        "zhang" => Ok(Box::new(Zhang::new(response))),
-        s if s.starts_with("fixed:") => {
-            let us: f64 = s[6..]
-                .parse()
-                .map_err(|_| Error::invalid("controller", format!("`{s}`: expected fixed:<exposure in µs>")))?;
-            if !(us.is_finite() && us > 0.0) {
-                return Err(Error::invalid("controller", format!("`{s}`: the exposure must be positive")));
+/// A controller as a command line names it: `builtin`, `shim`, `zhang`, `fixed:<µs>`,
+/// `policy:<file.safetensors>` (a learned policy, built by the policy crates) or `topic` (the
+/// camera node following the weights topic). The one parser every command shares.
+#[derive(Clone, Debug, PartialEq)]
+pub enum ControllerSpec {
+    BuiltIn,
+    Shim,
+    Zhang,
+    Fixed(Exposure),
+    Policy(std::path::PathBuf),
+    Topic,
+}
+
+impl std::str::FromStr for ControllerSpec {
+    type Err = Error;
+
+    fn from_str(s: &str) -> Result<Self> {
+        Ok(match s {
+            "builtin" => ControllerSpec::BuiltIn,
+            "shim" => ControllerSpec::Shim,
+            "zhang" => ControllerSpec::Zhang,
+            "topic" => ControllerSpec::Topic,
+            _ if s.starts_with("fixed:") => {
+                let us: f64 = s[6..]
+                    .parse()
+                    .map_err(|_| Error::invalid("controller", format!("`{s}`: expected fixed:<exposure in µs>")))?;
+                if !(us.is_finite() && us > 0.0) {
+                    return Err(Error::invalid("controller", format!("`{s}`: the exposure must be positive")));
+                }
+                ControllerSpec::Fixed(Exposure(us))
             }
-            Ok(Box::new(Fixed(Exposure(us))))
-        }
-        s => Err(Error::invalid(
-            "controller",
-            format!("unknown controller `{s}`; known: builtin, shim, zhang, fixed:<us>, policy:<file.safetensors>"),
-        )),
+            _ if s.starts_with("policy:") && s.len() > 7 => ControllerSpec::Policy(s[7..].into()),
+            _ => {
+                return Err(Error::invalid(
+                    "controller",
+                    format!(
+                        "unknown controller `{s}`; known: builtin, shim, zhang, fixed:<us>, policy:<file.safetensors>, topic"
+                    ),
+                ))
+            }
+        })
     }
+}
+
+impl std::fmt::Display for ControllerSpec {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        match self {
+            ControllerSpec::BuiltIn => write!(f, "builtin"),
+            ControllerSpec::Shim => write!(f, "shim"),
+            ControllerSpec::Zhang => write!(f, "zhang"),
+            ControllerSpec::Fixed(e) => write!(f, "fixed:{}", e.0),
+            ControllerSpec::Policy(p) => write!(f, "policy:{}", p.display()),
+            ControllerSpec::Topic => write!(f, "topic"),
+        }
+    }
+}
+
+impl ControllerSpec {
+    /// The classical controller this names; `None` for a policy or the topic.
+    pub fn classical(&self, response: &Response) -> Option<Box<dyn Controller>> {
+        Some(match self {
+            ControllerSpec::BuiltIn => Box::new(BuiltIn::default()),
+            ControllerSpec::Shim => Box::new(Shim::default()),
+            ControllerSpec::Zhang => Box::new(Zhang::new(response)),
+            ControllerSpec::Fixed(e) => Box::new(Fixed(*e)),
+            ControllerSpec::Policy(_) | ControllerSpec::Topic => return None,
+        })
+    }
+}
+
+/// A classical controller from its command-line name: `builtin`, `shim`, `zhang`, `fixed:<us>`.
+pub fn classical(spec: &str, response: &Response) -> Result<Box<dyn Controller>> {
+    let s: ControllerSpec = spec.parse()?;
+    s.classical(response)
+        .ok_or_else(|| Error::invalid("controller", format!("`{spec}` is not a classical controller")))
 }
 
 #[cfg(test)]

@@ -15,7 +15,7 @@ use crate::{Error, Result};
 use nalgebra::Isometry3;
 use serde::{Deserialize, Serialize};
 
-#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize, clap::ValueEnum)]
 #[serde(rename_all = "lowercase")]
 pub enum RewardKind {
     Stat,
@@ -24,14 +24,6 @@ pub enum RewardKind {
 }
 
 impl RewardKind {
-    pub fn parse(s: &str) -> Result<Self> {
-        match s {
-            "stat" => Ok(RewardKind::Stat),
-            "feat" => Ok(RewardKind::Feat),
-            "pose" => Ok(RewardKind::Pose),
-            _ => Err(Error::invalid("reward", format!("unknown reward `{s}`; known: stat, feat, pose"))),
-        }
-    }
     pub fn name(self) -> &'static str {
         match self {
             RewardKind::Stat => "stat",

@@ -8,23 +8,15 @@ use policy::NetConfig;
 use serde::{Deserialize, Serialize};
 
 /// Arithmetic of forward and backward passes. Master weights and optimiser state stay float32.
-#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize, clap::ValueEnum)]
 #[serde(rename_all = "lowercase")]
 pub enum Precision {
+    #[value(alias = "float32")]
     F32,
     /// Weights and activations cast to bfloat16 for the convolutions and matrix products (what
     /// PyTorch's CPU autocast does); losses in float32.
+    #[value(alias = "bfloat16")]
     Bf16,
-}
-
-impl Precision {
-    pub fn parse(s: &str) -> Result<Self> {
-        match s {
-            "f32" | "float32" => Ok(Precision::F32),
-            "bf16" | "bfloat16" => Ok(Precision::Bf16),
-            _ => Err(Error::invalid("precision", format!("`{s}`: expected f32 or bf16"))),
-        }
-    }
 }
 
 /// SAC hyper-parameters; defaults are the paper's.
@@ -73,7 +65,8 @@ impl Default for SacConfig {
     }
 }
 
-#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
+/// How replay frames are stored.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize, clap::ValueEnum)]
 #[serde(rename_all = "lowercase")]
 pub enum Quant {
     U8,
