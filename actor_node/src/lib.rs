@@ -195,39 +195,29 @@ pub fn run_on(args: Args, mut cfg: ClusterConfig, bus: &Bus, stop: Arc<AtomicBoo
     let _alive = bus.alive(&prefix, &name)?;
 
     // Weights: the callback keeps only the newest; the actor thread applies it between steps.
-    let pending: Arc<Mutex<Option<wire::Weights>>> = Arc::new(Mutex::new(None));
+    let pending: Arc<bus::Newest<wire::Weights>> = Arc::default();
     let bad = bus::counter();
     let wkey = keys::weights(&prefix);
     let p2 = pending.clone();
     let _wsub = bus.subscribe(&wkey, bad.clone(), move |_, m| {
         if let Message::Weights(w) = m {
-            if let Ok(mut g) = p2.lock() {
-                if g.as_ref().is_none_or(|old| w.version > old.version) {
-                    *g = Some(w);
-                }
-            }
+            p2.put_if(w, |new, old| new.version > old.version);
         }
     })?;
     // Flow control: the learner's count of our steps it took in, and its run id.
-    let credit: Arc<Mutex<Option<(f64, u64)>>> = Arc::new(Mutex::new(None));
+    let credit: Arc<bus::Newest<(f64, u64)>> = Arc::default();
     let (c2, me) = (credit.clone(), name.clone());
     let _csub = bus.subscribe(&keys::credit(&prefix), bus::counter(), move |_, m| {
         if let Message::Metrics(m) = m {
-            if let (Some(&run), Ok(mut g)) = (m.values.get("run"), c2.lock()) {
-                *g = Some((run, m.values.get(&me).copied().unwrap_or(0.0) as u64));
+            if let Some(&run) = m.values.get("run") {
+                c2.put((run, m.values.get(&me).copied().unwrap_or(0.0) as u64));
             }
         }
     })?;
     // A late joiner asks for the current weights instead of waiting for the next broadcast.
     if a.weights_timeout_s > 0.0 {
         match bus.latest_weights(&prefix, Duration::from_secs_f64(a.weights_timeout_s)) {
-            Ok(Some(w)) => {
-                if let Ok(mut g) = pending.lock() {
-                    if g.as_ref().is_none_or(|old| w.version > old.version) {
-                        *g = Some(w);
-                    }
-                }
-            }
+            Ok(Some(w)) => pending.put_if(w, |new, old| new.version > old.version),
             Ok(None) => tracing::info!("no weights yet: random actions until the first broadcast"),
             Err(e) => tracing::warn!("asking for the current weights: {e}"),
         }
@@ -298,7 +288,7 @@ pub fn run_on(args: Args, mut cfg: ClusterConfig, bus: &Bus, stop: Arc<AtomicBoo
             // Wait for the learner to take in what is in flight before making more.
             let t = Instant::now();
             loop {
-                let c = credit.lock().ok().and_then(|g| *g);
+                let c = credit.get().map(|c| *c);
                 if flow.may_step(c, produced, a.in_flight, a.batch as u64) || stop.load(Ordering::Relaxed) {
                     break;
                 }
@@ -308,7 +298,7 @@ pub fn run_on(args: Args, mut cfg: ClusterConfig, bus: &Bus, stop: Arc<AtomicBoo
             blocked += t.elapsed();
         }
         // New weights, validated here (names, shapes, finite values, checksum) before use.
-        let w = pending.lock().ok().and_then(|mut g| g.take());
+        let w = pending.take();
         if let Some(w) = w {
             let current = policy.as_ref().map_or(0, |p| p.version);
             if w.version > current {

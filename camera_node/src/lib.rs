@@ -235,7 +235,9 @@ impl ControlStep {
 /// and the newest validated policy waiting to be swapped in.
 #[derive(Default)]
 pub struct Swap {
-    incoming: Mutex<Option<Vec<u8>>>,
+    incoming: bus::Newest<Vec<u8>>,
+    /// Wakes the swap thread; `offer` notifies under `waiting`, `serve` checks under it.
+    waiting: Mutex<()>,
     wake: Condvar,
     ready: Mutex<Option<Policy>>,
     /// How validated policies compute their actions.
@@ -248,10 +250,9 @@ pub struct Swap {
 impl Swap {
     /// Queues an encoded weights message (a newer one replaces a waiting one).
     pub fn offer(&self, bytes: Vec<u8>) {
-        if let Ok(mut g) = self.incoming.lock() {
-            *g = Some(bytes);
-            self.wake.notify_one();
-        }
+        self.incoming.put(bytes);
+        let _g = self.waiting.lock();
+        self.wake.notify_one();
     }
 
     /// Validates one message into a policy; errors are the reason it was rejected.
@@ -267,10 +268,11 @@ impl Swap {
     pub fn serve(&self, net: Option<policy::NetConfig>, stop: &AtomicBool) {
         while !stop.load(Ordering::Relaxed) {
             let bytes = {
-                let g = self.incoming.lock().expect("swap lock");
-                let (mut g, _) =
-                    self.wake.wait_timeout_while(g, SWAP_POLL, |b| b.is_none()).expect("swap lock");
-                g.take()
+                let g = self.waiting.lock().unwrap_or_else(|p| p.into_inner());
+                if self.incoming.is_empty() {
+                    let _ = self.wake.wait_timeout(g, SWAP_POLL);
+                }
+                self.incoming.take()
             };
             let Some(bytes) = bytes else { continue };
             match self.validate(&bytes, net.as_ref()) {

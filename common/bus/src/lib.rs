@@ -196,11 +196,13 @@ pub fn node_main<T>(name: &str, run: impl FnOnce(std::sync::Arc<std::sync::atomi
 }
 
 pub mod memory;
+pub mod newest;
 pub use memory::MemoryHub;
+pub use newest::Newest;
 
 use std::path::PathBuf;
 use std::sync::atomic::{AtomicU64, Ordering};
-use std::sync::{Arc, Mutex};
+use std::sync::Arc;
 
 /// The bus flags every node takes (flattened into each binary's arguments).
 #[derive(clap::Args, Clone, Debug, Default)]
@@ -303,9 +305,7 @@ pub struct Latest {
 
 impl Latest {
     pub fn set(&self, bytes: Arc<Vec<u8>>) {
-        if let Ok(mut g) = self.slot.lock() {
-            *g = Some(bytes);
-        }
+        self.slot.put_shared(bytes);
     }
 }
 
@@ -423,14 +423,14 @@ impl Bus {
 
     /// A queryable on `key` that answers with the newest value `Latest::set` was given.
     pub fn serve_latest(&self, key: &str) -> Result<Latest> {
-        let slot: memory::Slot = Arc::new(Mutex::new(None));
+        let slot: memory::Slot = Arc::new(Newest::default());
         let inner = match &self.inner {
             Inner::Zenoh(s) => {
                 let slot2 = slot.clone();
                 DeclInner::Queryable(
                     s.declare_queryable(key.to_string())
                         .callback(move |q| {
-                            let v = slot2.lock().map(|g| g.clone()).unwrap_or(None);
+                            let v = slot2.get();
                             if let Some(bytes) = v {
                                 if let Err(e) = q.reply(q.key_expr().clone(), bytes.as_slice()).wait() {
                                     tracing::warn!("answering a query on {}: {e}", q.key_expr());

@@ -8,7 +8,7 @@ use std::sync::{Arc, Mutex};
 /// A subscriber's callback: key, payload.
 pub(crate) type Callback = Arc<dyn Fn(&str, &[u8]) + Send + Sync>;
 /// A newest-value slot behind a queryable.
-pub(crate) type Slot = Arc<Mutex<Option<Arc<Vec<u8>>>>>;
+pub(crate) type Slot = Arc<crate::Newest<Vec<u8>>>;
 
 #[derive(Default)]
 struct State {
@@ -112,7 +112,7 @@ impl MemoryHub {
     pub(crate) fn query(&self, key: &str) -> Vec<Arc<Vec<u8>>> {
         let slots: Vec<Slot> =
             self.lock().queryables.iter().filter(|(_, p, _)| key_matches(p, key)).map(|(_, _, s)| s.clone()).collect();
-        slots.iter().filter_map(|s| s.lock().ok().and_then(|g| g.clone())).collect()
+        slots.iter().filter_map(|s| s.get()).collect()
     }
 
     /// Keys of the liveliness tokens `pattern` matches.

@@ -210,7 +210,8 @@ fn has_avx_vnni() -> bool {
     }
 }
 
-/// The actor's layers on the fast path: convolutions float32, l1 in 16-bit integers, l2 and mean float32.
+/// The actor's layers on the fast path: convolutions float32, l1 and l2 in 16-bit integers, the
+/// mean float32.
 pub struct FastHead {
     kernel: Kernel,
     vnni: bool,
@@ -219,7 +220,7 @@ pub struct FastHead {
     acts: Vec<Vec<f32>>,
     acc: Vec<f32>,
     l1: Quant,
-    l2: Dense,
+    l2: Quant,
     mean: Dense,
     qx: Vec<i16>,
     h1: Vec<f32>,
@@ -263,7 +264,7 @@ impl FastHead {
         }
         let convs = vec![Conv::new(&t[0], &t[1], 4), Conv::new(&t[2], &t[3], 2), Conv::new(&t[4], &t[5], 1)];
         let l1 = Quant::new(&t[6], &t[7]);
-        let l2 = Dense::new(&t[8], &t[9]);
+        let l2 = Quant::new(&t[8], &t[9]);
         let mean = Dense::new(&t[10], &t[11]);
         let acc = vec![0.0; convs.iter().map(|c| c.cout).max().unwrap_or(0)];
         Ok(FastHead {
@@ -272,7 +273,7 @@ impl FastHead {
             acts: vec![Vec::new(); convs.len()],
             convs,
             acc,
-            qx: vec![0; l1.padded],
+            qx: vec![0; l1.padded.max(l2.padded)],
             h1: vec![0.0; l1.rows],
             h2: vec![0.0; l2.rows],
             l1,
@@ -338,40 +339,55 @@ impl FastHead {
     /// network takes; `forward` checks that).
     pub fn mean(&mut self, features: &[f32]) -> f32 {
         assert_eq!(features.len(), self.l1.cols, "feature size fixed at construction");
-        // Features come out of a ReLU: non-negative, quantised to [0, Q] with one scale.
-        let m = features.iter().fold(0f32, |m, &v| m.max(v));
-        let sx = if m > 0.0 { m / Q as f32 } else { 1.0 };
-        for (d, &v) in self.qx.iter_mut().zip(features) {
-            *d = (v / sx).round().clamp(0.0, Q as f32) as i16;
-        }
+        let mut q = std::mem::take(&mut self.qx);
+        let mut h1 = std::mem::take(&mut self.h1);
+        let mut h2 = std::mem::take(&mut self.h2);
+        let sx = quantise(features, &mut q);
+        self.quant_layer(&self.l1, &q, sx, &mut h1);
+        // l2 takes l1's ReLU output, non-negative too: quantised the same way (half the bytes).
+        let sh = quantise(&h1, &mut q);
+        self.quant_layer(&self.l2, &q, sh, &mut h2);
         let mut out = [0f32; 1];
+        match self.kernel {
+            // SAFETY: `new` checked that this CPU has the kernel's features.
+            #[cfg(target_arch = "x86_64")]
+            Kernel::Avx512 | Kernel::Avx2 | Kernel::Avx2NoVnni => unsafe {
+                avx2::dense_layer(&self.mean, &h2, &mut out, false)
+            },
+            _ => scalar::dense_layer(&self.mean, &h2, &mut out, false),
+        }
+        (self.qx, self.h1, self.h2) = (q, h1, h2);
+        out[0]
+    }
+
+    /// One quantised layer and ReLU on this head's kernel.
+    fn quant_layer(&self, l: &Quant, q: &[i16], sx: f32, out: &mut [f32]) {
         match (self.kernel, self.vnni) {
             // SAFETY (all x86 arms): `new` checked that this CPU has the kernel's features.
             #[cfg(target_arch = "x86_64")]
-            (Kernel::Avx512, _) => unsafe {
-                avx512::quant_layer(&self.l1, &self.qx, sx, &mut self.h1);
-                avx2::dense_layer(&self.l2, &self.h1, &mut self.h2, true);
-                avx2::dense_layer(&self.mean, &self.h2, &mut out, false);
-            },
+            (Kernel::Avx512, _) => unsafe { avx512::quant_layer(l, q, sx, out) },
             #[cfg(target_arch = "x86_64")]
-            (Kernel::Avx2 | Kernel::Avx2NoVnni, vnni) => unsafe {
-                if vnni {
-                    avx2::quant_layer_vnni(&self.l1, &self.qx, sx, &mut self.h1);
-                } else {
-                    avx2::quant_layer(&self.l1, &self.qx, sx, &mut self.h1);
-                }
-                avx2::dense_layer(&self.l2, &self.h1, &mut self.h2, true);
-                avx2::dense_layer(&self.mean, &self.h2, &mut out, false);
-            },
-            _ => {
-                scalar::quant_layer(&self.l1, &self.qx, sx, &mut self.h1);
-                scalar::dense_layer(&self.l2, &self.h1, &mut self.h2, true);
-                scalar::dense_layer(&self.mean, &self.h2, &mut out, false);
-            }
+            (Kernel::Avx2 | Kernel::Avx2NoVnni, true) => unsafe { avx2::quant_layer_vnni(l, q, sx, out) },
+            #[cfg(target_arch = "x86_64")]
+            (Kernel::Avx2 | Kernel::Avx2NoVnni, false) => unsafe { avx2::quant_layer(l, q, sx, out) },
+            _ => scalar::quant_layer(l, q, sx, out),
         }
-        out[0]
     }
 }
+
+/// Quantises non-negative values (a ReLU's output) to [0, Q] with one scale into `q` (zero
+/// beyond `v`'s length, the padding); returns the scale.
+fn quantise(v: &[f32], q: &mut [i16]) -> f32 {
+    let m = v.iter().fold(0f32, |m, &x| m.max(x));
+    let s = if m > 0.0 { m / Q as f32 } else { 1.0 };
+    for (d, &x) in q.iter_mut().zip(v) {
+        *d = (x / s).round().clamp(0.0, Q as f32) as i16;
+    }
+    let n = v.len().min(q.len());
+    q[n..].fill(0);
+    s
+}
+
 
 /// Portable kernels: plain loops (the compiler vectorises what the baseline target allows).
 mod scalar {
