@@ -138,7 +138,7 @@ fn exported_weights_give_identical_actions() {
     for (k, &a) in direct.iter().enumerate() {
         assert!((p.action(&stacks[k * per..(k + 1) * per]).unwrap() - a).abs() < 1e-5);
     }
-    // The fast one-stack path (int8 first layer) agrees with the exact one to rounding.
+    // The fast one-stack path (16-bit integer hidden layers) agrees with the exact one to rounding.
     let exact: Vec<f32> = (0..n).map(|k| p.action(&stacks[k * per..(k + 1) * per]).unwrap()).collect();
     let mode = p.set_inference(agent::policy::Inference::Fast);
     for (k, e) in exact.iter().enumerate() {

@@ -96,7 +96,7 @@ fn learns(precision: Precision) {
     let mut trained = Policy::from_weights(&weights, "trained").unwrap();
     let (p_trained, p_untrained) = (on_target(&mut trained, &held_out), on_target(&mut untrained, &held_out));
     let p_random = on_target(&mut RandomActions(ChaCha8Rng::seed_from_u64(3)), &held_out);
-    // The camera's fast inference path (int8 first layer) holds the target as well.
+    // The camera's fast inference path (16-bit integer hidden layers) holds the target as well.
     let mut fast = Policy::from_weights(&weights, "trained, fast").unwrap();
     fast.set_inference(agent::policy::Inference::Fast);
     let p_fast = on_target(&mut fast, &held_out);

@@ -95,7 +95,7 @@ pub struct Args {
 /// How the camera node computes a policy's action.
 #[derive(clap::ValueEnum, Clone, Copy, Debug, Default, PartialEq, Eq)]
 pub enum InferenceMode {
-    /// The policy runtime's one-stack path (int8 first layer), any CPU, no libtorch.
+    /// The policy runtime's one-stack path (16-bit integer hidden layers), any CPU, no libtorch.
     #[default]
     Fast,
     /// libtorch, float32 throughout (builds with the `exact` feature, on by default).
@@ -413,6 +413,20 @@ impl Bracketer {
     }
 }
 
+/// One row of `--telemetry-csv`.
+#[derive(serde::Serialize)]
+struct TelemetryRow {
+    frame: u64,
+    exposure_us: f64,
+    gain_db: f64,
+    mean_intensity: f64,
+    under: f64,
+    over: f64,
+    latency_ms: f64,
+    policy_version: u64,
+    skipped: u64,
+}
+
 /// The camera node's metrics, about once a second on `<prefix>/metrics/<name>`.
 #[derive(Clone, Debug, Default, serde::Serialize)]
 pub struct CameraMetrics {
@@ -493,12 +507,7 @@ pub fn run_on(a: Args, prefix: &str, bus: &Bus, stop: Arc<AtomicBool>) -> anyhow
     let preview_key = keys::preview(prefix, &name);
     let mkey = keys::metrics(prefix, &name);
     let mut csv = match &a.telemetry_csv {
-        Some(p) => {
-            let mut f =
-                std::io::BufWriter::new(std::fs::File::create(p).with_context(|| format!("creating {}", p.display()))?);
-            writeln!(f, "frame,exposure_us,gain_db,mean_intensity,under,over,latency_ms,policy_version,skipped")?;
-            Some(f)
-        }
+        Some(p) => Some(csv::Writer::from_path(p).with_context(|| format!("creating {}", p.display()))?),
         None => None,
     };
     let mut recorder = match (&a.record, &a.bracket) {
@@ -618,11 +627,17 @@ pub fn run_on(a: Args, prefix: &str, bus: &Bus, stop: Arc<AtomicBool>) -> anyhow
             policy_version: version,
         };
         if let Some(f) = csv.as_mut() {
-            writeln!(
-                f,
-                "{},{:.3},{:.3},{:.5},{:.5},{:.5},{:.4},{},{}",
-                frame.id, frame.exposure_us, frame.gain_db, out.mean, out.under, out.over, latency_ms, version, skipped
-            )?;
+            f.serialize(TelemetryRow {
+                frame: frame.id,
+                exposure_us: frame.exposure_us,
+                gain_db: frame.gain_db,
+                mean_intensity: out.mean,
+                under: out.under,
+                over: out.over,
+                latency_ms,
+                policy_version: version,
+                skipped,
+            })?;
         }
         if let Err(e) = telemetry.put(&Message::CameraTelemetry(tm)) {
             tracing::warn!("telemetry: {e}");

@@ -147,25 +147,7 @@ fn human(s: &Summary) -> String {
 /// Writes a run's CSV, summary, plots and trajectories into `out`.
 fn write_run(run: &EvalRun, out: &Path) -> anyhow::Result<()> {
     std::fs::create_dir_all(out).with_context(|| format!("creating {}", out.display()))?;
-    let mut csv = String::from("frame,bracket,exposure,time_us,gain_db,mean_intensity,under_fraction,over_fraction,orb_detections,inliers,reward\n");
-    for r in &run.records {
-        let _ = writeln!(
-            csv,
-            "{},{},{:.3},{:.3},{:.3},{:.6},{:.6},{:.6},{},{},{:.6}",
-            r.frame,
-            r.bracket,
-            r.exposure,
-            r.time_us,
-            r.gain_db,
-            r.mean_intensity,
-            r.under_fraction,
-            r.over_fraction,
-            r.orb_detections,
-            r.inliers,
-            r.reward
-        );
-    }
-    std::fs::write(out.join("frames.csv"), csv).context("writing frames.csv")?;
+    crate::plot::write_csv(&out.join("frames.csv"), run.records.iter())?;
     std::fs::write(out.join("summary.json"), serde_json::to_string_pretty(&run.summary)?)
         .context("writing summary.json")?;
     let name = run.summary.controller.clone();

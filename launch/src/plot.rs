@@ -98,30 +98,51 @@ pub fn line_chart(
     Ok(())
 }
 
+/// Writes rows (`#[derive(Serialize)]` structs; their field names are the header) as a CSV file.
+pub fn write_csv<T: serde::Serialize>(path: &Path, rows: impl Iterator<Item = T>) -> anyhow::Result<()> {
+    let mut w = csv::Writer::from_path(path).with_context(|| format!("creating {}", path.display()))?;
+    for r in rows {
+        w.serialize(r).with_context(|| format!("writing {}", path.display()))?;
+    }
+    w.flush().with_context(|| format!("writing {}", path.display()))
+}
+
+/// The rows of a CSV file with a header, by column name; a missing file is no rows, a bad row
+/// an error naming the file and line.
+pub fn read_csv<T: serde::de::DeserializeOwned>(path: &Path) -> anyhow::Result<Vec<T>> {
+    if !path.exists() {
+        return Ok(Vec::new());
+    }
+    let mut r = csv::Reader::from_path(path).with_context(|| format!("opening {}", path.display()))?;
+    r.deserialize()
+        .map(|row| {
+            row.map_err(|e| {
+                let line = e.position().map_or(0, |p| p.line());
+                anyhow::anyhow!("{}:{line}: {e}", path.display())
+            })
+        })
+        .collect()
+}
+
 /// Draws training.png from a learner's returns.csv and losses.csv in `out`.
 pub fn training_curves(out: &Path) -> anyhow::Result<()> {
-    let read = |name: &str| -> Vec<Vec<String>> {
-        std::fs::read_to_string(out.join(name))
-            .unwrap_or_default()
-            .lines()
-            .skip(1)
-            .map(|l| l.split(',').map(str::to_string).collect())
-            .collect()
-    };
-    let num = |s: &str| s.parse::<f64>().unwrap_or(f64::NAN);
-    let returns = read("returns.csv");
+    /// The columns of the learner's returns.csv the chart uses.
+    #[derive(serde::Deserialize)]
+    struct Ret {
+        updates: f64,
+        length: f64,
+        #[serde(rename = "return")]
+        ret: f64,
+    }
+    let returns: Vec<Ret> = read_csv(&out.join("returns.csv"))?;
+    let losses: Vec<agent::sac::LossRow> = read_csv(&out.join("losses.csv"))?;
     let per_step = Series {
         name: "episode return per step".into(),
-        points: returns
-            .iter()
-            .filter(|r| r.len() >= 6)
-            .map(|r| (num(&r[3]), num(&r[5]) / num(&r[4]).max(1.0)))
-            .collect(),
+        points: returns.iter().map(|r| (r.updates, r.ret / r.length.max(1.0))).collect(),
     };
-    let losses = read("losses.csv");
     let entropy = Series {
         name: "policy entropy / 10".into(),
-        points: losses.iter().filter(|r| r.len() >= 7).map(|r| (num(&r[0]), num(&r[6]) / 10.0)).collect(),
+        points: losses.iter().map(|r| (r.update as f64, r.entropy / 10.0)).collect(),
     };
     line_chart(
         &out.join("training.png"),

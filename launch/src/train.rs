@@ -10,7 +10,6 @@ use agent::Precision;
 use imaging::env::SequenceData;
 use crate::plot::{line_chart, Series};
 use imaging::reward::{RewardConfig, RewardKind};
-use std::fmt::Write as _;
 use std::path::{Path, PathBuf};
 use std::sync::Arc;
 
@@ -220,21 +219,32 @@ pub fn train(a: &TrainArgs, cfg: TrainConfig) -> anyhow::Result<String> {
 }
 
 fn write_outputs(t: &Trainer, out: &Path) -> anyhow::Result<()> {
-    let mut ret = String::from("episode,steps,updates,length,return,mean_intensity\n");
-    for e in &t.episode_log {
-        let _ =
-            writeln!(ret, "{},{},{},{},{:.6},{:.6}", e.episode, e.steps, e.updates, e.length, e.ret, e.mean_intensity);
+    /// One row of the local trainer's returns.csv.
+    #[derive(serde::Serialize)]
+    struct ReturnRow {
+        episode: u64,
+        steps: u64,
+        updates: u64,
+        length: u64,
+        #[serde(rename = "return")]
+        ret: f64,
+        mean_intensity: f64,
     }
-    std::fs::write(out.join("returns.csv"), ret).context("writing returns.csv")?;
-    let mut loss = String::from("update,critic_loss,actor_loss,alpha_loss,alpha,q_mean,entropy\n");
-    for (u, s) in &t.update_log {
-        let _ = writeln!(
-            loss,
-            "{u},{:.6},{:.6},{:.6},{:.6},{:.6},{:.6}",
-            s.critic_loss, s.actor_loss, s.alpha_loss, s.alpha, s.q_mean, s.entropy
-        );
-    }
-    std::fs::write(out.join("losses.csv"), loss).context("writing losses.csv")?;
+    crate::plot::write_csv(
+        &out.join("returns.csv"),
+        t.episode_log.iter().map(|e| ReturnRow {
+            episode: e.episode,
+            steps: e.steps,
+            updates: e.updates,
+            length: e.length,
+            ret: e.ret,
+            mean_intensity: e.mean_intensity,
+        }),
+    )?;
+    crate::plot::write_csv(
+        &out.join("losses.csv"),
+        t.update_log.iter().map(|(u, s)| agent::sac::LossRow::new(*u, s)),
+    )?;
     let per_step = Series {
         name: "return per step".into(),
         points: t.episode_log.iter().map(|e| (e.steps as f64, e.ret / e.length.max(1) as f64)).collect(),

@@ -11,7 +11,7 @@ use anyhow::Context;
 use agent::checkpoint;
 pub use agent::ingest::{Counters, EpisodeRecord, Ingest};
 use agent::replay::{Limiter, ReplayBuffer};
-use agent::sac::{Sac, SacConfig, UpdateStats};
+use agent::sac::{LossRow, Sac, SacConfig, UpdateStats};
 use policy::PolicyWeights;
 use bus::{Bus, BusArgs};
 use settings::cluster::ClusterConfig;
@@ -20,7 +20,6 @@ use rand::SeedableRng;
 use rand_chacha::ChaCha8Rng;
 use serde::{Deserialize, Serialize};
 use std::collections::{BTreeMap, VecDeque};
-use std::fmt::Write as _;
 use std::path::{Path, PathBuf};
 use std::sync::atomic::{AtomicBool, Ordering};
 use std::sync::Arc;
@@ -189,42 +188,51 @@ impl Learner {
 
     /// returns.csv and losses.csv (appended across restarts; `expo train --launch` draws them).
     fn write_curves(&mut self) -> anyhow::Result<()> {
-        let rp = self.out.join("returns.csv");
-        let lp = self.out.join("losses.csv");
-        let mut r = String::new();
-        if !rp.exists() {
-            r.push_str("actor,episode,inserted,updates,length,return\n");
-        }
-        for e in &self.ingest.finished {
-            let _ = writeln!(r, "{},{},{},{},{},{:.6}", e.actor, e.episode, e.inserted, e.updates, e.length, e.ret);
-        }
-        let mut l = String::new();
-        if !lp.exists() {
-            l.push_str("update,critic_loss,actor_loss,alpha_loss,alpha,q_mean,entropy\n");
-        }
-        for (u, s) in &self.losses {
-            let _ = writeln!(
-                l,
-                "{u},{:.6},{:.6},{:.6},{:.6},{:.6},{:.6}",
-                s.critic_loss, s.actor_loss, s.alpha_loss, s.alpha, s.q_mean, s.entropy
-            );
-        }
-        append(&rp, &r)?;
-        append(&lp, &l)?;
+        append_rows(&self.out.join("returns.csv"), self.ingest.finished.iter().map(ReturnRow::from))?;
+        append_rows(&self.out.join("losses.csv"), self.losses.iter().map(|(u, s)| LossRow::new(*u, s)))?;
         self.ingest.finished.clear();
         self.losses.clear();
         Ok(())
     }
 }
 
-fn append(path: &Path, text: &str) -> anyhow::Result<()> {
-    use std::io::Write;
-    let mut f = std::fs::OpenOptions::new()
+/// One row of the learner's returns.csv.
+#[derive(Serialize)]
+struct ReturnRow<'a> {
+    actor: &'a str,
+    episode: u64,
+    inserted: u64,
+    updates: u64,
+    length: u64,
+    #[serde(rename = "return")]
+    ret: f64,
+}
+
+impl<'a> From<&'a EpisodeRecord> for ReturnRow<'a> {
+    fn from(e: &'a EpisodeRecord) -> Self {
+        ReturnRow { actor: &e.actor, episode: e.episode, inserted: e.inserted, updates: e.updates, length: e.length, ret: e.ret }
+    }
+}
+
+/// Appends rows to a CSV file, with the header when the file is new.
+fn append_rows<T: Serialize>(path: &Path, rows: impl Iterator<Item = T>) -> anyhow::Result<()> {
+    let mut rows = rows.peekable();
+    // The header goes with the first row (the csv writer derives it from the row type): a file
+    // is only made once there is a row to write.
+    if rows.peek().is_none() {
+        return Ok(());
+    }
+    let fresh = !path.exists();
+    let f = std::fs::OpenOptions::new()
         .create(true)
         .append(true)
         .open(path)
         .with_context(|| format!("opening {}", path.display()))?;
-    f.write_all(text.as_bytes()).with_context(|| format!("writing {}", path.display()))
+    let mut w = csv::WriterBuilder::new().has_headers(fresh).from_writer(f);
+    for r in rows {
+        w.serialize(r).with_context(|| format!("writing {}", path.display()))?;
+    }
+    w.flush().with_context(|| format!("writing {}", path.display()))
 }
 
 /// Runs the learner until its update budget is spent or `stop` is set; returns the learner.

@@ -17,7 +17,7 @@ use tch::{Device, Kind, Tensor};
 pub enum Inference {
     /// Float32 throughout, as trained.
     Exact,
-    /// Convolutions in float32, the first fully connected layer in int8 (see `policy::fast`),
+    /// Convolutions in float32, the hidden layers in 16-bit integers (see `policy::fast`),
     /// on the best kernel this CPU runs (or `EXPO_SIMD`'s).
     Fast,
 }

@@ -34,6 +34,32 @@ pub struct Batch {
     pub done: Tensor,
 }
 
+/// One row of losses.csv: the update's number and its statistics.
+#[derive(Clone, Copy, Debug, Serialize, serde::Deserialize)]
+pub struct LossRow {
+    pub update: u64,
+    pub critic_loss: f64,
+    pub actor_loss: f64,
+    pub alpha_loss: f64,
+    pub alpha: f64,
+    pub q_mean: f64,
+    pub entropy: f64,
+}
+
+impl LossRow {
+    pub fn new(update: u64, s: &UpdateStats) -> Self {
+        LossRow {
+            update,
+            critic_loss: s.critic_loss,
+            actor_loss: s.actor_loss,
+            alpha_loss: s.alpha_loss,
+            alpha: s.alpha,
+            q_mean: s.q_mean,
+            entropy: s.entropy,
+        }
+    }
+}
+
 #[derive(Clone, Copy, Debug, Default, Serialize)]
 pub struct UpdateStats {
     pub critic_loss: f64,

@@ -4,7 +4,7 @@
 //! - `weights`: `PolicyWeights`, safetensors bytes parsed and validated (names, shapes, dtype,
 //!   finite values, checksum) before anything uses them; atomic writes;
 //! - `fast`: one-stack inference on plain `f32` slices (`FastHead`): direct convolutions and an
-//!   int8 first fully connected layer, AVX-512, AVX2 or portable kernels chosen at run time;
+//!   16-bit integer hidden layers, AVX-512, AVX2 or portable kernels chosen at run time;
 //! - `runtime`: `PolicyController`, a policy as an exposure controller on a `OneStack` backend.
 
 pub mod fast;

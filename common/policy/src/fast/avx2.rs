@@ -22,31 +22,59 @@ fn hsum_ps(v: __m256) -> f32 {
 /// `FLUSH_BLOCKS` blocks of 32 columns (16 products per lane: no overflow, see `Q`).
 #[inline(always)]
 unsafe fn quant_rows(l: &Quant, qx: &[i16], sx: f32, out: &mut [f32], dot: impl Fn(__m256i, __m256i, __m256i) -> __m256i) {
-    let blocks = l.padded / BLOCK;
     assert!(qx.len() >= l.padded && l.q.len() >= l.rows * l.padded && out.len() >= l.rows);
-    for (r, o) in out.iter_mut().enumerate().take(l.rows) {
-        let row = &l.q[r * l.padded..(r + 1) * l.padded];
-        // SAFETY: both slices hold `padded` = BLOCK * blocks values (asserted above); the caller
-        // has AVX2.
-        let acc = unsafe {
-            let mut total = _mm256_setzero_ps();
-            let mut c = 0;
-            while c < blocks {
-                let mut acc = _mm256_setzero_si256();
-                for k in c..(c + FLUSH_BLOCKS).min(blocks) {
-                    for half in 0..2 {
-                        let at = BLOCK * k + 16 * half;
-                        let a = _mm256_loadu_si256(qx.as_ptr().add(at) as *const __m256i);
-                        let w = _mm256_loadu_si256(row.as_ptr().add(at) as *const __m256i);
-                        acc = dot(acc, a, w);
+    let mut r = 0;
+    // Four rows at a time: four streams from memory keep more loads in flight (the layer is
+    // bound by bandwidth), and each feature vector is loaded once for four rows.
+    let mut put = |r: usize, acc: f32| out[r] = (acc * sx * l.scale[r] + l.b[r]).max(0.0);
+    while r + 4 <= l.rows {
+        // SAFETY: rows r..r + 4 exist (checked) and hold `padded` values; the caller has AVX2.
+        let sums = unsafe { row_block::<4>(l, qx, r, &dot) };
+        for (i, acc) in sums.into_iter().enumerate() {
+            put(r + i, acc);
+        }
+        r += 4;
+    }
+    while r < l.rows {
+        // SAFETY: as above, one row.
+        let [acc] = unsafe { row_block::<1>(l, qx, r, &dot) };
+        put(r, acc);
+        r += 1;
+    }
+}
+
+/// The integer dot products of rows `r0..r0 + R` with `qx`, as float32.
+#[inline(always)]
+unsafe fn row_block<const R: usize>(
+    l: &Quant,
+    qx: &[i16],
+    r0: usize,
+    dot: &impl Fn(__m256i, __m256i, __m256i) -> __m256i,
+) -> [f32; R] {
+    let blocks = l.padded / BLOCK;
+    // SAFETY (whole body): the caller checked that rows r0..r0 + R exist with `padded` values
+    // each and that `qx` holds `padded`; it has AVX2.
+    unsafe {
+        let rows: [*const i16; R] = std::array::from_fn(|i| l.q.as_ptr().add((r0 + i) * l.padded));
+        let mut total = [_mm256_setzero_ps(); R];
+        let mut c = 0;
+        while c < blocks {
+            let mut acc = [_mm256_setzero_si256(); R];
+            for k in c..(c + FLUSH_BLOCKS).min(blocks) {
+                for half in 0..2 {
+                    let at = BLOCK * k + 16 * half;
+                    let a = _mm256_loadu_si256(qx.as_ptr().add(at) as *const __m256i);
+                    for (acc, row) in acc.iter_mut().zip(&rows) {
+                        *acc = dot(*acc, a, _mm256_loadu_si256(row.add(at) as *const __m256i));
                     }
                 }
-                total = _mm256_add_ps(total, _mm256_cvtepi32_ps(acc));
-                c += FLUSH_BLOCKS;
             }
-            hsum_ps(total)
-        };
-        *o = (acc * sx * l.scale[r] + l.b[r]).max(0.0);
+            for (t, acc) in total.iter_mut().zip(&acc) {
+                *t = _mm256_add_ps(*t, _mm256_cvtepi32_ps(*acc));
+            }
+            c += FLUSH_BLOCKS;
+        }
+        std::array::from_fn(|i| hsum_ps(total[i]))
     }
 }
 

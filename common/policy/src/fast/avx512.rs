@@ -6,29 +6,55 @@ use super::{Conv, Quant, BLOCK, FLUSH_BLOCKS};
 
 #[target_feature(enable = "avx512f,avx512bw,avx512vnni")]
 pub(super) unsafe fn quant_layer(l: &Quant, qx: &[i16], sx: f32, out: &mut [f32]) {
+    assert!(qx.len() >= l.padded && l.q.len() >= l.rows * l.padded && out.len() >= l.rows);
+    let mut r = 0;
+    // Four rows at a time (four streams from memory, each feature vector loaded once).
+    while r < l.rows {
+        let n = if r + 4 <= l.rows { 4 } else { 1 };
+        // SAFETY: rows r..r + n exist (checked) with `padded` values; this CPU has the features.
+        let sums: [f32; 4] = unsafe {
+            if n == 4 {
+                row_block::<4>(l, qx, r)
+            } else {
+                let [s] = row_block::<1>(l, qx, r);
+                [s, 0.0, 0.0, 0.0]
+            }
+        };
+        for (i, acc) in sums.into_iter().take(n).enumerate() {
+            out[r + i] = (acc * sx * l.scale[r + i] + l.b[r + i]).max(0.0);
+        }
+        r += n;
+    }
+}
+
+/// The integer dot products of rows `r0..r0 + R` with `qx`, as float32 (`vpdpwssd`, flushed to
+/// float32 every `FLUSH_BLOCKS` blocks: no overflow, see `Q`).
+#[target_feature(enable = "avx512f,avx512bw,avx512vnni")]
+#[inline]
+unsafe fn row_block<const R: usize>(l: &Quant, qx: &[i16], r0: usize) -> [f32; R] {
     use std::arch::x86_64::*;
     let blocks = l.padded / BLOCK;
-    assert!(qx.len() >= l.padded && l.q.len() >= l.rows * l.padded && out.len() >= l.rows);
-    for (r, o) in out.iter_mut().enumerate().take(l.rows) {
-        let row = &l.q[r * l.padded..(r + 1) * l.padded];
-        // SAFETY: both slices hold `padded` = BLOCK * blocks values (asserted above).
-        let acc = unsafe {
-            let mut total = _mm512_setzero_ps();
-            let mut c = 0;
-            while c < blocks {
-                // At most FLUSH_BLOCKS blocks in 32-bit integers (no overflow, see `Q`).
-                let mut acc = _mm512_setzero_si512();
-                for k in c..(c + FLUSH_BLOCKS).min(blocks) {
-                    let a = _mm512_loadu_si512(qx.as_ptr().add(BLOCK * k) as *const __m512i);
-                    let w = _mm512_loadu_si512(row.as_ptr().add(BLOCK * k) as *const __m512i);
-                    acc = _mm512_dpwssd_epi32(acc, a, w);
+    // SAFETY (whole body): the caller checked that rows r0..r0 + R exist with `padded` values
+    // each and that `qx` holds `padded`.
+    unsafe {
+        let rows: [*const i16; R] = std::array::from_fn(|i| l.q.as_ptr().add((r0 + i) * l.padded));
+        let mut total = [_mm512_setzero_ps(); R];
+        let mut c = 0;
+        while c < blocks {
+            let mut acc = [_mm512_setzero_si512(); R];
+            for k in c..(c + FLUSH_BLOCKS).min(blocks) {
+                let a = _mm512_loadu_si512(qx.as_ptr().add(BLOCK * k) as *const __m512i);
+                for (acc, row) in acc.iter_mut().zip(&rows) {
+                    let w = _mm512_loadu_si512(row.add(BLOCK * k) as *const __m512i);
+                    *acc = _mm512_dpwssd_epi32(*acc, a, w);
                 }
-                total = _mm512_add_ps(total, _mm512_cvtepi32_ps(acc));
-                c += FLUSH_BLOCKS;
             }
-            _mm512_reduce_add_ps(total)
-        };
-        *o = (acc * sx * l.scale[r] + l.b[r]).max(0.0);
+            for (t, acc) in total.iter_mut().zip(&acc) {
+                *t = _mm512_add_ps(*t, _mm512_cvtepi32_ps(*acc));
+            }
+            c += FLUSH_BLOCKS;
+        }
+        std::array::from_fn(|i| _mm512_reduce_add_ps(total[i]))
     }
 }
 

@@ -6,8 +6,8 @@
 //! `Q`), with the ReLU features quantised per stack the same way, it is integer dot products
 //! (VNNI `vpdpwssd` where the CPU has it). This is PyTorch's "dynamic quantisation" of Linear
 //! layers, written out, at 14 bits rather than 8: at 8 bits a policy at a trained weight scale
-//! moved by 5e-3; at 14 by about 1e-4 (the tests bound every kernel at 1e-3). The other layers
-//! stay float32.
+//! moved by 5e-3; at 14 by about 1e-4 (the tests bound every kernel at 1e-3). l2 is quantised
+//! the same way (half its 1 MB); the convolutions and the mean layer stay float32.
 //! The three convolutions run as direct convolutions (weights transposed so the innermost loop
 //! runs over output channels): at batch 1 libtorch spends more on dispatch than on the 8 M
 //! multiply-adds.
