@@ -114,14 +114,14 @@ pub(super) unsafe fn dense_layer(l: &Dense, x: &[f32], out: &mut [f32], relu: bo
 #[target_feature(enable = "avx2,fma")]
 pub(super) unsafe fn conv_relu(c: &Conv, x: &[f32], side: usize, acc: &mut [f32], out: &mut [f32]) {
     // Output channels as a compile-time width keep the accumulators in registers (16 ymm
-    // registers: 32 channels take 4, two positions at a time; 64 take 8, one position).
+    // registers): 32 channels at a time (4 registers) for three positions (12 accumulators and a
+    // broadcast; the weights come from L1 as memory operands), a wider layer in 32-channel passes.
     // SAFETY (all arms): the caller's CPU has the features enabled here.
     unsafe {
         match c.cout {
             8 => conv_rows::<1, 4>(c, x, side, out),
             16 => conv_rows::<2, 4>(c, x, side, out),
-            32 => conv_rows::<4, 2>(c, x, side, out),
-            64 => conv_rows::<8, 1>(c, x, side, out),
+            n if n % 32 == 0 => conv_rows::<4, 3>(c, x, side, out),
             _ => super::scalar::conv_relu(c, x, side, acc, out),
         }
     }
@@ -130,48 +130,54 @@ pub(super) unsafe fn conv_relu(c: &Conv, x: &[f32], side: usize, acc: &mut [f32]
 #[target_feature(enable = "avx2,fma")]
 unsafe fn conv_rows<const NV: usize, const P: usize>(c: &Conv, x: &[f32], side: usize, out: &mut [f32]) {
     let os = c.out_side(side);
-    for oy in 0..os {
-        let mut ox = 0;
-        // SAFETY: the caller's CPU has AVX2 and FMA; `conv_block` checks its bounds.
-        unsafe {
-            while ox + P <= os {
-                conv_block::<NV, P>(c, x, side, oy, ox, out, os);
-                ox += P;
-            }
-            while ox < os {
-                conv_block::<NV, 1>(c, x, side, oy, ox, out, os);
-                ox += 1;
+    for co in (0..c.cout).step_by(8 * NV) {
+        for oy in 0..os {
+            let mut ox = 0;
+            // SAFETY: the caller's CPU has AVX2 and FMA; `conv_block` checks its bounds.
+            unsafe {
+                while ox + P <= os {
+                    conv_block::<NV, P>(c, x, side, oy, ox, co, out, os);
+                    ox += P;
+                }
+                while ox < os {
+                    conv_block::<NV, 1>(c, x, side, oy, ox, co, out, os);
+                    ox += 1;
+                }
             }
         }
     }
 }
 
-/// `P` output positions along a row, `8 * NV` output channels, accumulators in registers.
+/// `P` output positions along a row, output channels `co..co + 8 * NV`, accumulators in
+/// registers.
 #[target_feature(enable = "avx2,fma")]
 #[inline]
+#[allow(clippy::too_many_arguments)]
 unsafe fn conv_block<const NV: usize, const P: usize>(
     c: &Conv,
     x: &[f32],
     side: usize,
     oy: usize,
     ox0: usize,
+    co: usize,
     out: &mut [f32],
     os: usize,
 ) {
-    let cout = 8 * NV;
+    let width = 8 * NV;
+    let cout = c.cout;
     let last = (c.cin - 1) * side * side + (oy * c.stride + c.k - 1) * side + (ox0 + P - 1) * c.stride + c.k;
-    assert!(cout == c.cout && last <= x.len() && c.wt.len() == c.cin * c.k * c.k * cout && c.b.len() == cout);
-    assert!((cout - 1) * os * os + oy * os + ox0 + P <= out.len());
+    assert!(co + width <= cout && last <= x.len() && c.wt.len() == c.cin * c.k * c.k * cout && c.b.len() == cout);
+    assert!((co + width - 1) * os * os + oy * os + ox0 + P <= out.len());
     // SAFETY: every index below is within the bounds asserted above.
     unsafe {
         let mut acc = [[_mm256_setzero_ps(); NV]; P];
         for a in acc.iter_mut() {
             for (j, v) in a.iter_mut().enumerate() {
-                *v = _mm256_loadu_ps(c.b.as_ptr().add(8 * j));
+                *v = _mm256_loadu_ps(c.b.as_ptr().add(co + 8 * j));
             }
         }
         let xp = x.as_ptr();
-        let wp = c.wt.as_ptr();
+        let wp = c.wt.as_ptr().add(co);
         for ci in 0..c.cin {
             for ky in 0..c.k {
                 let base = (ci * side + oy * c.stride + ky) * side + ox0 * c.stride;
@@ -192,7 +198,7 @@ unsafe fn conv_block<const NV: usize, const P: usize>(
             for (j, v) in a.iter().enumerate() {
                 _mm256_storeu_ps(tmp.as_mut_ptr(), _mm256_max_ps(*v, _mm256_setzero_ps()));
                 for (l, &t) in tmp.iter().enumerate() {
-                    *out.get_unchecked_mut((8 * j + l) * os * os + oy * os + ox0 + p) = t;
+                    *out.get_unchecked_mut((co + 8 * j + l) * os * os + oy * os + ox0 + p) = t;
                 }
             }
         }

@@ -445,3 +445,70 @@ mod scalar {
         }
     }
 }
+
+#[cfg(test)]
+mod tests {
+    use super::{FastHead, Kernel};
+    use crate::NetConfig;
+    use rand::{Rng, SeedableRng};
+
+    /// An actor of `net`'s shapes with weights uniform in +-`scale` / sqrt(fan-in).
+    fn actor(net: &NetConfig, seed: u64) -> Vec<(String, Vec<i64>, Vec<f32>)> {
+        let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(seed);
+        net.actor_shapes()
+            .unwrap()
+            .into_iter()
+            .map(|(n, s)| {
+                let fan_in: i64 = if s.len() > 1 { s[1..].iter().product() } else { 16 };
+                let b = 2.5 / (fan_in as f32).sqrt();
+                let len = s.iter().product::<i64>() as usize;
+                (n, s, (0..len).map(|_| rng.gen_range(-b..b)).collect())
+            })
+            .collect()
+    }
+
+    #[test]
+    fn every_kernel_agrees_with_the_portable_one_on_odd_sizes() {
+        // Channel counts that take every conv path (8, 16, a multiple of 32, other), hidden
+        // sizes that leave padding.
+        for (channels, hidden) in [([8, 16, 32], 20), ([24, 40, 64], 37), ([16, 32, 48], 33)] {
+            let net = NetConfig { input: 44, frames: 3, channels, hidden };
+            let t = actor(&net, 7);
+            let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(9);
+            let stacks: Vec<Vec<f32>> =
+                (0..4).map(|_| (0..3 * 44 * 44).map(|_| rng.gen::<f32>()).collect()).collect();
+            let mut scalar = FastHead::new(&t, Kernel::Scalar).unwrap();
+            let want: Vec<f32> = stacks.iter().map(|s| scalar.forward(s, 44).unwrap()).collect();
+            for k in Kernel::ALL.into_iter().filter(|k| *k != Kernel::Scalar) {
+                if !k.available() {
+                    eprintln!("!!! NOT CHECKED: this CPU cannot run the {} kernel", k.name());
+                    continue;
+                }
+                let mut h = FastHead::new(&t, k).unwrap();
+                for (s, w) in stacks.iter().zip(&want) {
+                    let got = h.forward(s, 44).unwrap();
+                    assert!((got - w).abs() <= 1e-4 * w.abs().max(1.0), "{}: {got} vs {w} ({channels:?})", k.name());
+                }
+            }
+            // A stack of the wrong size is refused, not read out of bounds.
+            assert_eq!(scalar.forward(&stacks[0][1..], 44), None);
+        }
+    }
+
+    #[test]
+    fn kernels_parse_and_refuse_what_they_cannot_run() {
+        assert_eq!(Kernel::parse("avx2"), Ok(Kernel::Avx2));
+        assert!(Kernel::parse("sse9").unwrap_err().contains("avx512, avx2, avx2-novnni, scalar"));
+        assert!(Kernel::Scalar.available());
+        let net = NetConfig { input: 44, frames: 3, channels: [8, 16, 16], hidden: 8 };
+        let t = actor(&net, 1);
+        for k in Kernel::ALL.into_iter().filter(|k| !k.available()) {
+            assert!(FastHead::new(&t, k).is_err());
+        }
+        // Tensors that do not chain into an actor are an error, not a panic.
+        let mut bad = t.clone();
+        bad[8].1 = vec![8, 9];
+        assert!(FastHead::new(&bad, Kernel::Scalar).is_err());
+        assert!(FastHead::new(&t[..5], Kernel::Scalar).is_err());
+    }
+}
