@@ -750,4 +750,27 @@ mod tests {
         let r: Vec<Option<f64>> = (0..3).map(|_| b.frame()).collect();
         assert_eq!(r, [Some(1.0), Some(2.0), Some(1.0)]);
     }
+
+    #[test]
+    fn the_recorder_writes_the_papers_layout_frame_by_frame() {
+        let d = tempfile::tempdir().unwrap();
+        let mut r = Recorder::new(d.path()).unwrap();
+        for (k, t) in [50.0, 200.0, 1000.0].into_iter().enumerate() {
+            let img = Image::from_vec(8, 6, vec![(k as u16 + 1) * 1000; 48]).unwrap();
+            r.write(&img, t, 1.5).unwrap();
+        }
+        let rows = std::fs::read_to_string(d.path().join("cam0.txt")).unwrap();
+        let rows: Vec<Vec<&str>> = rows.lines().map(|l| l.split(' ').collect()).collect();
+        assert_eq!(rows.len(), 3);
+        for (k, row) in rows.iter().enumerate() {
+            assert_eq!(row.len(), 4, "id timestamp exposure gain: {row:?}");
+            assert_eq!(row[0], k.to_string());
+            assert!(row[1].parse::<f64>().unwrap() >= 0.0);
+            assert_eq!(row[3], "1.500");
+        }
+        assert_eq!(rows[2][2], "1000.000");
+        // The images read back 16-bit, as written.
+        let back: Image<u16> = imaging::imageio::read_u16(&d.path().join("cam0/00000002.png")).unwrap();
+        assert_eq!((back.width, back.height, back.data[0]), (8, 6, 3000));
+    }
 }
