@@ -114,14 +114,16 @@ pub(super) unsafe fn dense_layer(l: &Dense, x: &[f32], out: &mut [f32], relu: bo
 #[target_feature(enable = "avx2,fma")]
 pub(super) unsafe fn conv_relu(c: &Conv, x: &[f32], side: usize, acc: &mut [f32], out: &mut [f32]) {
     // Output channels as a compile-time width keep the accumulators in registers (16 ymm
-    // registers): 32 channels at a time (4 registers) for three positions (12 accumulators and a
-    // broadcast; the weights come from L1 as memory operands), a wider layer in 32-channel passes.
+    // registers): 32 channels at a time (4 registers) for two positions, a wider layer in
+    // 32-channel passes. Measured here against the alternatives (64 channels at once for one
+    // position, 32 for three, 16 for four): convolutions 1.5x the AVX-512 kernel's time, the
+    // others 1.65x to 2.2x.
     // SAFETY (all arms): the caller's CPU has the features enabled here.
     unsafe {
         match c.cout {
             8 => conv_rows::<1, 4>(c, x, side, out),
             16 => conv_rows::<2, 4>(c, x, side, out),
-            n if n % 32 == 0 => conv_rows::<4, 3>(c, x, side, out),
+            n if n % 32 == 0 => conv_rows::<4, 2>(c, x, side, out),
             _ => super::scalar::conv_relu(c, x, side, acc, out),
         }
     }
