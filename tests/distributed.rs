@@ -287,6 +287,9 @@ fn the_example_configs_parse() {
     std::fs::write(&p, "[learner]\npublish_every = 0\n").unwrap();
     let e = settings::cluster::ClusterConfig::read(&p).unwrap_err().to_string();
     assert!(e.contains("learner.publish_every"), "{e}");
+    std::fs::write(&p, "[camera]\ncamera = \"sim:seq\"\ncontroller = \"autopilot\"\n").unwrap();
+    let e = settings::cluster::ClusterConfig::read(&p).unwrap_err().to_string();
+    assert!(e.contains("camera.controller") && e.contains("unknown controller `autopilot`"), "{e}");
 }
 
 fn lone_actor(file: &Path, name: &str, steps: u64) -> actor_node::Args {

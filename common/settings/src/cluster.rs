@@ -251,6 +251,10 @@ impl ClusterConfig {
         pos("actors.metrics_every_s", self.actors.metrics_every_s)?;
         if !self.camera.camera.is_empty() {
             pos("camera.fps", self.camera.fps)?;
+            self.camera
+                .controller
+                .parse::<imaging::control::ControllerSpec>()
+                .map_err(|e| ("camera.controller".to_string(), e.to_string()))?;
         }
         if !(self.actors.weights_timeout_s.is_finite() && self.actors.weights_timeout_s >= 0.0) {
             return Err(("actors.weights_timeout_s".into(), "must be zero or more".into()));
