@@ -11,11 +11,18 @@
 //! `EXPO_ZENOH_SET="key=json5;key=json5"` sets single Zenoh options on top, in every node (e.g.
 //! `transport/link/tx/threads=2`), for experiments without a config file.
 
+pub mod memory;
+pub mod newest;
+
+pub use memory::MemoryHub;
+pub use newest::Newest;
 pub use settings::BusConfig;
+use std::path::PathBuf;
+use std::sync::atomic::{AtomicU64, Ordering};
+use std::sync::Arc;
 use std::time::Duration;
 use wire::{keys, Message};
 use zenoh::Wait;
-
 
 /// The default log filter of every binary: our info lines, Zenoh's warnings (less its note that a
 /// session started before any peer answered, which is normal here).
@@ -195,15 +202,6 @@ pub fn node_main<T>(name: &str, run: impl FnOnce(std::sync::Arc<std::sync::atomi
     }
 }
 
-pub mod memory;
-pub mod newest;
-pub use memory::MemoryHub;
-pub use newest::Newest;
-
-use std::path::PathBuf;
-use std::sync::atomic::{AtomicU64, Ordering};
-use std::sync::Arc;
-
 /// The bus flags every node takes (flattened into each binary's arguments).
 #[derive(clap::Args, Clone, Debug, Default)]
 pub struct BusArgs {
@@ -372,6 +370,11 @@ impl Bus {
         self.put_bytes(key, bytes)
     }
 
+    /// Puts `m` (a typed metrics struct) on `key` as a `Metrics` message.
+    pub fn publish_metrics(&self, key: &str, node: &str, role: &str, m: &impl serde::Serialize) -> Result<()> {
+        self.put(key, &metrics_message(node, role, m)?)
+    }
+
     /// Puts bytes on `key` as they are (an encoded message; tests put garbage with it).
     pub fn put_bytes(&self, key: &str, bytes: impl AsRef<[u8]>) -> Result<()> {
         match &self.inner {
@@ -533,11 +536,4 @@ pub fn metrics_message(node: &str, role: &str, m: &impl serde::Serialize) -> Res
         })
         .collect();
     Ok(Message::Metrics(wire::Metrics { node: node.to_string(), role: role.to_string(), values }))
-}
-
-impl Bus {
-    /// Puts `m` (a typed metrics struct) on `key` as a `Metrics` message.
-    pub fn publish_metrics(&self, key: &str, node: &str, role: &str, m: &impl serde::Serialize) -> Result<()> {
-        self.put(key, &metrics_message(node, role, m)?)
-    }
 }

@@ -33,12 +33,14 @@ impl<T> Newest<T> {
     /// Takes what waits, leaving the slot empty.
     pub fn take(&self) -> Option<T> {
         let a = self.slot.swap(None)?;
-        // Nothing else holds the value: `get` hands out clones of the Arc, and a slot read with
-        // `get` is never taken from (the learner's queryable reads, the loops take).
+        // Usually nothing else holds the value: `get` hands out clones of the Arc, and a slot
+        // read with `get` is never taken from (the learner's queryable reads, the loops take).
         match Arc::try_unwrap(a) {
             Ok(v) => Some(v),
             Err(a) => {
-                self.slot.store(Some(a));
+                // A `put_if` was comparing against it at that moment: give it back unless a
+                // value came meanwhile (that one is newer), and let the caller try next time.
+                self.slot.rcu(|cur| cur.clone().or_else(|| Some(a.clone())));
                 None
             }
         }
