@@ -1,9 +1,9 @@
 use crate::fixture::{self, expo};
-use policy::NetConfig;
 use agent::policy::Policy;
 use agent::replay::{Limiter, Quant, ReplayBuffer, ReplayConfig};
-use policy::PolicyWeights;
 use agent::{checkpoint, Sac, SacConfig};
+use policy::NetConfig;
+use policy::PolicyWeights;
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 
@@ -311,18 +311,30 @@ fn policy_tools_act_export_and_inspect() {
     let stacks: Vec<f32> = (0..3 * 4 * 42 * 42).map(|_| rng.gen()).collect();
     let npy = d.path().join("stacks.npy");
     launch::npy::write_f32(&npy, &[3, 4, 42, 42], &stacks).unwrap();
-    let args = launch::policy::ActArgs { weights: pol.clone(), stack: npy.clone(), inference: Default::default(), json: true };
+    let args =
+        launch::policy::ActArgs { weights: pol.clone(), stack: npy.clone(), inference: Default::default(), json: true };
     let acts = launch::policy::act(&args).unwrap();
     assert_eq!(acts, sac.act(&stacks, 3, None).unwrap());
     let one = d.path().join("one.npy");
     launch::npy::write_f32(&one, &[4, 42, 42], &stacks[..4 * 42 * 42]).unwrap();
-    let a1 = launch::policy::act(&launch::policy::ActArgs { weights: pol.clone(), stack: one, inference: Default::default(), json: true }).unwrap();
+    let a1 = launch::policy::act(&launch::policy::ActArgs {
+        weights: pol.clone(),
+        stack: one,
+        inference: Default::default(),
+        json: true,
+    })
+    .unwrap();
     assert_eq!(a1, vec![acts[0]]);
     let wrong = d.path().join("wrong.npy");
     launch::npy::write_f32(&wrong, &[4, 84, 84], &vec![0.5; 4 * 84 * 84]).unwrap();
-    let e = launch::policy::act(&launch::policy::ActArgs { weights: pol.clone(), stack: wrong, inference: Default::default(), json: true })
-        .unwrap_err()
-        .to_string();
+    let e = launch::policy::act(&launch::policy::ActArgs {
+        weights: pol.clone(),
+        stack: wrong,
+        inference: Default::default(),
+        json: true,
+    })
+    .unwrap_err()
+    .to_string();
     assert!(e.contains("shape [4, 84, 84]; this policy takes (4, 42, 42)"), "{e}");
     // The fast path from the command line, each kernel chosen by EXPO_SIMD (in a child process,
     // so the variable touches no other test).

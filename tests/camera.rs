@@ -2,15 +2,15 @@
 //! started and stopped here; one test at a time uses it) and the simulated camera.
 
 use crate::fixture;
-use policy::PolicyWeights;
 use agent::{NetConfig, Sac, SacConfig};
 use bus::{self, Bus, BusConfig};
-use wire::{self, keys, Message};
+use policy::PolicyWeights;
 use std::path::{Path, PathBuf};
 use std::process::{Child, Command, Stdio};
 use std::sync::atomic::AtomicBool;
 use std::sync::{Arc, Mutex, MutexGuard};
 use std::time::{Duration, Instant};
+use wire::{self, keys, Message};
 
 /// The fake camera process; one at a time (it binds the loopback interface).
 struct Fake {
@@ -133,7 +133,8 @@ fn weights_swap_in_while_streaming_and_bad_weights_leave_the_running_policy() {
     let d = fixture::tempdir();
     let prefix = "t-swap";
     let ep = bus::free_loopback_endpoint().unwrap();
-    let hub = Bus::open(&BusConfig { prefix: prefix.into(), listen: vec![ep.clone()], ..BusConfig::default() }).unwrap();
+    let hub =
+        Bus::open(&BusConfig { prefix: prefix.into(), listen: vec![ep.clone()], ..BusConfig::default() }).unwrap();
     let csv = d.path().join("swap.csv");
     let mut a = args("aravis", "topic", 170, Some(&csv));
     a.bus.connect = vec![ep];
@@ -163,8 +164,11 @@ fn weights_swap_in_while_streaming_and_bad_weights_leave_the_running_policy() {
     // Streaming first (telemetry flowing), then the swaps.
     let seen = Arc::new(AtomicBool::new(false));
     let s2 = seen.clone();
-    let _tsub =
-        hub.subscribe_bytes(&keys::telemetry(prefix, "camera"), move |_, _| s2.store(true, std::sync::atomic::Ordering::Relaxed)).unwrap();
+    let _tsub = hub
+        .subscribe_bytes(&keys::telemetry(prefix, "camera"), move |_, _| {
+            s2.store(true, std::sync::atomic::Ordering::Relaxed)
+        })
+        .unwrap();
     while !seen.load(std::sync::atomic::Ordering::Relaxed) {
         assert!(Instant::now() < end, "no telemetry from the camera node");
         std::thread::sleep(Duration::from_millis(50));

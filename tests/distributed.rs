@@ -4,13 +4,13 @@
 
 use crate::fixture;
 use bus::{self, BusConfig};
-use wire::{self, keys, Message};
 use launch::monitor::Monitor;
 use std::path::{Path, PathBuf};
 use std::process::{Child, Command, Stdio};
 use std::sync::atomic::AtomicBool;
 use std::sync::{Arc, Mutex};
 use std::time::{Duration, Instant};
+use wire::{self, keys, Message};
 
 /// A tiny network and short episodes, so a cluster trains within seconds on two cores.
 fn launch_file(dir: &Path, seq: &Path, prefix: &str, extra: &str) -> PathBuf {
@@ -380,8 +380,8 @@ fn a_learner_and_an_actor_train_over_the_in_memory_bus() {
     let hub = bus::MemoryHub::new();
     let stop = Arc::new(AtomicBool::new(false));
     let out = d.path().join("learner");
-    let largs =
-        learner_node::Args::try_parse_from(["learner_node", "--out", out.to_str().unwrap(), "--updates", "40"]).unwrap();
+    let largs = learner_node::Args::try_parse_from(["learner_node", "--out", out.to_str().unwrap(), "--updates", "40"])
+        .unwrap();
     let (h, c, s) = (hub.clone(), cfg.clone(), stop.clone());
     let learner = std::thread::spawn(move || learner_node::run_on(largs, c, &bus::Bus::memory(&h), s));
     let (h, c, s) = (hub.clone(), cfg, stop.clone());

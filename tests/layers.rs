@@ -20,7 +20,16 @@ fn tree(args: &[&str]) -> Vec<String> {
 }
 
 const OURS: [&str; 11] = [
-    "wire", "imaging", "policy", "settings", "agent", "bus", "actor_node", "learner_node", "camera_node", "launch",
+    "wire",
+    "imaging",
+    "policy",
+    "settings",
+    "agent",
+    "bus",
+    "actor_node",
+    "learner_node",
+    "camera_node",
+    "launch",
     "tests",
 ];
 

@@ -1,5 +1,4 @@
 use crate::fixture;
-use policy::NetConfig;
 use agent::policy::Policy;
 use agent::replay::ReplayConfig;
 use agent::trainer::{TrainConfig, Trainer};
@@ -7,6 +6,7 @@ use agent::{Precision, SacConfig};
 use imaging::control::{Controller, Observation};
 use imaging::eval::{evaluate, EvalConfig};
 use imaging::{Exposure, ExposureBounds};
+use policy::NetConfig;
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 

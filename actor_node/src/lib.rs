@@ -19,16 +19,16 @@ use bus::{Bus, BusArgs};
 use flow::{make_room, Credit, Room};
 use imaging::env::{Env, SequenceData};
 use policy::PolicyWeights;
-use serde::Serialize;
-use settings::cluster::{Backpressure, ClusterConfig};
-use wire::{self, keys, Message, Step, TransitionBatch};
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
+use serde::Serialize;
+use settings::cluster::{Backpressure, ClusterConfig};
 use std::collections::VecDeque;
 use std::path::PathBuf;
 use std::sync::atomic::{AtomicBool, AtomicU64, Ordering};
 use std::sync::{Arc, Condvar, Mutex};
 use std::time::{Duration, Instant};
+use wire::{self, keys, Message, Step, TransitionBatch};
 
 /// How long the sender waits for a batch, or for a learner to subscribe, before looking again.
 const SENDER_POLL: Duration = Duration::from_millis(50);

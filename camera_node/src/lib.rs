@@ -16,18 +16,18 @@ pub mod aravis_cam;
 pub mod camera;
 
 use anyhow::Context;
-use camera::{Camera, Frame, FrameError, Limits};
-use policy::{PolicyController as Policy, PolicyWeights};
 use bus::{Bus, BusArgs};
+use camera::{Camera, Frame, FrameError, Limits};
 use imaging::control::{Allocation, BuiltIn, Controller, ControllerSpec, Observation};
 use imaging::image::{resize_into, Interpolation};
-use wire::{self, keys, Message};
 use imaging::{Exposure, ExposureBounds, Image};
+use policy::{PolicyController as Policy, PolicyWeights};
 use std::io::Write as _;
 use std::path::PathBuf;
 use std::sync::atomic::{AtomicBool, AtomicU64, Ordering};
 use std::sync::{Arc, Condvar, Mutex};
 use std::time::{Duration, Instant};
+use wire::{self, keys, Message};
 
 /// How long the loop waits for a frame before counting an outage.
 const FRAME_TIMEOUT: Duration = Duration::from_millis(1000);
@@ -475,7 +475,8 @@ pub fn run_on(a: Args, prefix: &str, bus: &Bus, stop: Arc<AtomicBool>) -> anyhow
     if let ControllerSpec::Policy(path) = &a.controller {
         let f = path.display();
         let w = PolicyWeights::read(path, None).with_context(|| format!("--controller policy:{f}"))?;
-        let p = build_policy(&w, &format!("policy:{f}"), a.inference).with_context(|| format!("--controller policy:{f}"))?;
+        let p = build_policy(&w, &format!("policy:{f}"), a.inference)
+            .with_context(|| format!("--controller policy:{f}"))?;
         tracing::info!("policy {f}: version {}, inference {}", p.version, p.describe());
         policy = Some(p);
     } else if !follow {
@@ -644,13 +645,8 @@ pub fn run_on(a: Args, prefix: &str, bus: &Bus, stop: Arc<AtomicBool>) -> anyhow
         }
         if a.preview_every > 0 && s.frames.is_multiple_of(a.preview_every) && a.bracket.is_none() {
             let (side, pixels) = step.preview();
-            let p = wire::Preview {
-                node: name.clone(),
-                frame: frame.id,
-                width: side as u16,
-                height: side as u16,
-                pixels,
-            };
+            let p =
+                wire::Preview { node: name.clone(), frame: frame.id, width: side as u16, height: side as u16, pixels };
             if let Err(e) = bus.put(&preview_key, &Message::Preview(p)) {
                 tracing::warn!("preview: {e}");
             }

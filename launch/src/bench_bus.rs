@@ -10,13 +10,12 @@
 //!   stat reward), beside the sequential loop (step, insert, update every 50 steps) in this
 //!   process with the same settings.
 
-use anyhow::Context;
 use agent::policy::Policy;
 use agent::replay::{ReplayBuffer, ReplayConfig};
-use policy::PolicyWeights;
 use agent::{Sac, SacConfig};
+use anyhow::Context;
 use bus::{self, Bus, BusConfig};
-use wire::{self, keys, Message, Step, TransitionBatch};
+use policy::PolicyWeights;
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 use serde_json::json;
@@ -24,6 +23,7 @@ use std::path::Path;
 use std::sync::atomic::AtomicBool;
 use std::sync::{Arc, Mutex};
 use std::time::{Duration, Instant};
+use wire::{self, keys, Message, Step, TransitionBatch};
 
 /// The reference's stat environment step on this machine, ms (shared/MISSION.md).
 const REFERENCE_ENV_STEP_STAT_MS: f64 = 1.51;

@@ -10,13 +10,13 @@
 use anyhow::Context;
 use bus;
 use settings::cluster::{ClusterConfig, Restart};
-use wire::{self, keys, Message};
 use std::collections::BTreeMap;
 use std::path::{Path, PathBuf};
 use std::process::{Child, Command, Stdio};
 use std::sync::atomic::{AtomicBool, Ordering};
 use std::sync::{Arc, Mutex};
 use std::time::{Duration, Instant};
+use wire::{self, keys, Message};
 
 #[derive(Clone, Debug)]
 pub struct LaunchOptions {

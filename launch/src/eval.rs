@@ -1,12 +1,12 @@
 //! `expo eval` (one controller over a sequence) and `expo eval compare` (several, side by side).
 
+use crate::plot::{line_chart, Series};
 use anyhow::Context;
 use clap::{Args, Subcommand};
 use imaging::control::{Controller, ControllerSpec};
 use imaging::env::SequenceData;
 use imaging::eval::{evaluate, EvalConfig, EvalRun, Summary};
 use imaging::image::contact_sheet;
-use crate::plot::{line_chart, Series};
 use imaging::reward::RewardKind;
 use std::fmt::Write as _;
 use std::path::{Path, PathBuf};

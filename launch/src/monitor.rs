@@ -1,13 +1,13 @@
 //! `expo monitor`: every node seen through liveliness and metrics, as a live table or (with
 //! `--once --json`) one snapshot object for scripts.
 
-use clap::Args;
 use bus::{Bus, BusConfig, Declared};
-use wire::{self, keys, Message};
+use clap::Args;
 use serde::Serialize;
 use std::collections::BTreeMap;
 use std::sync::{Arc, Mutex};
 use std::time::{Duration, Instant};
+use wire::{self, keys, Message};
 
 /// How long a snapshot waits for liveliness replies.
 const ALIVE_TIMEOUT: Duration = Duration::from_millis(500);

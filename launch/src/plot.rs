@@ -153,4 +153,3 @@ pub fn training_curves(out: &Path) -> anyhow::Result<()> {
         false,
     )
 }
-

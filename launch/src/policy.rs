@@ -1,8 +1,8 @@
 //! `expo policy act | export | inspect`.
 
+use agent::policy::Policy;
 use anyhow::Context;
 use clap::{Args, Subcommand};
-use agent::policy::Policy;
 use policy::PolicyWeights;
 use std::path::PathBuf;
 

@@ -2,13 +2,13 @@
 //! episode returns and losses, a PNG training curve, checkpoints and the final policy.
 //! `expo train --launch FILE.toml`: the distributed trainer (see `cluster`).
 
-use anyhow::Context;
-use clap::Args;
+use crate::plot::{line_chart, Series};
 use agent::replay::Quant;
 use agent::trainer::{TrainConfig, Trainer};
 use agent::Precision;
+use anyhow::Context;
+use clap::Args;
 use imaging::env::SequenceData;
-use crate::plot::{line_chart, Series};
 use imaging::reward::{RewardConfig, RewardKind};
 use std::path::{Path, PathBuf};
 use std::sync::Arc;
@@ -241,10 +241,7 @@ fn write_outputs(t: &Trainer, out: &Path) -> anyhow::Result<()> {
             mean_intensity: e.mean_intensity,
         }),
     )?;
-    crate::plot::write_csv(
-        &out.join("losses.csv"),
-        t.update_log.iter().map(|(u, s)| agent::sac::LossRow::new(*u, s)),
-    )?;
+    crate::plot::write_csv(&out.join("losses.csv"), t.update_log.iter().map(|(u, s)| agent::sac::LossRow::new(*u, s)))?;
     let per_step = Series {
         name: "return per step".into(),
         points: t.episode_log.iter().map(|e| (e.steps as f64, e.ret / e.length.max(1) as f64)).collect(),

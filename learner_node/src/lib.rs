@@ -7,23 +7,23 @@
 //! the learner thread (inserts, updates, publishes, checkpoints). Nothing an actor sends can stop
 //! it: bad messages are counted and logged.
 
-use anyhow::Context;
 use agent::checkpoint;
 pub use agent::ingest::{Counters, EpisodeRecord, Ingest};
 use agent::replay::{Limiter, ReplayBuffer};
 use agent::sac::{LossRow, Sac, SacConfig, UpdateStats};
-use policy::PolicyWeights;
+use anyhow::Context;
 use bus::{Bus, BusArgs};
-use settings::cluster::ClusterConfig;
-use wire::{self, keys, Message, TransitionBatch};
+use policy::PolicyWeights;
 use rand::SeedableRng;
 use rand_chacha::ChaCha8Rng;
 use serde::{Deserialize, Serialize};
+use settings::cluster::ClusterConfig;
 use std::collections::{BTreeMap, VecDeque};
 use std::path::{Path, PathBuf};
 use std::sync::atomic::{AtomicBool, Ordering};
 use std::sync::Arc;
 use std::time::{Duration, Instant};
+use wire::{self, keys, Message, TransitionBatch};
 
 /// How long the transitions callback waits for room in the queue before looking at `stop`.
 const QUEUE_POLL: Duration = Duration::from_millis(100);
@@ -210,7 +210,14 @@ struct ReturnRow<'a> {
 
 impl<'a> From<&'a EpisodeRecord> for ReturnRow<'a> {
     fn from(e: &'a EpisodeRecord) -> Self {
-        ReturnRow { actor: &e.actor, episode: e.episode, inserted: e.inserted, updates: e.updates, length: e.length, ret: e.ret }
+        ReturnRow {
+            actor: &e.actor,
+            episode: e.episode,
+            inserted: e.inserted,
+            updates: e.updates,
+            length: e.length,
+            ret: e.ret,
+        }
     }
 }
 
@@ -342,7 +349,8 @@ pub fn run_on(args: Args, mut cfg: ClusterConfig, bus: &Bus, stop: Arc<AtomicBoo
                 credit_dirty = true;
             }
         }
-        if (credit_dirty && last_credit.elapsed() >= CREDIT_MIN_INTERVAL) || last_credit.elapsed() >= CREDIT_MAX_INTERVAL
+        if (credit_dirty && last_credit.elapsed() >= CREDIT_MIN_INTERVAL)
+            || last_credit.elapsed() >= CREDIT_MAX_INTERVAL
         {
             let mut v: BTreeMap<String, f64> = l.ingest.received().into_iter().map(|(a, n)| (a, n as f64)).collect();
             v.insert("run".into(), run_id);

@@ -14,9 +14,9 @@ use crate::adam::Adam;
 use crate::nets::{tensor_values, Params};
 use crate::replay::ReplayBuffer;
 use crate::sac::{Sac, SacConfig};
+use imaging::{Error, Result};
 pub use policy::weights::write_atomic;
 use policy::weights::{f32_values, serialize_f32};
-use imaging::{Error, Result};
 use rand_chacha::ChaCha8Rng;
 use safetensors::tensor::{Dtype, SafeTensors};
 use serde::{Deserialize, Serialize};
@@ -26,7 +26,6 @@ use tch::Tensor;
 
 /// Checkpoints kept besides the newest.
 const KEEP_PREVIOUS: usize = 1;
-
 
 #[derive(Serialize, Deserialize)]
 struct State {

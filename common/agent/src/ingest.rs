@@ -162,4 +162,3 @@ impl Ingest {
         out
     }
 }
-

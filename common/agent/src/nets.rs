@@ -7,8 +7,8 @@
 //! critic:  cnn_1.*, l1_1 (3136+1)->512, l1_2, l1_3 512->512, l1_4 512->1 ; the same as cnn_2, l2_*
 //! ```
 
-pub use policy::NetConfig;
 use policy::weights::NamedTensors;
+pub use policy::NetConfig;
 use policy::PolicyWeights;
 use rand::Rng;
 use rand_chacha::ChaCha8Rng;

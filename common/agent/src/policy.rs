@@ -3,12 +3,12 @@
 //! bounds). `Inference::Fast` runs single stacks through `policy::fast` instead. As a
 //! `policy::OneStack` it is the exact backend of a `policy::PolicyController`.
 
-use policy::fast::FastHead;
 use crate::nets::{actor_forward, squash, NetConfig, Params};
 use crate::sac::gaussian;
-use policy::PolicyWeights;
 use imaging::control::{Controller, Observation};
 use imaging::{Error, Exposure, ExposureBounds, Result};
+use policy::fast::FastHead;
+use policy::PolicyWeights;
 use std::path::Path;
 use tch::{Device, Kind, Tensor};
 

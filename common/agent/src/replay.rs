@@ -11,10 +11,10 @@
 
 use crate::sac::Batch;
 use imaging::{Error, Result};
-pub use settings::train::{Quant, ReplayConfig};
 use rand::Rng;
 use rand_chacha::ChaCha8Rng;
 use serde::{Deserialize, Serialize};
+pub use settings::train::{Quant, ReplayConfig};
 use tch::{Device, Tensor};
 
 /// A frame on its way in: values in [0, 1], or 8-bit levels.

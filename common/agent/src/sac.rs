@@ -10,10 +10,10 @@
 use crate::adam::Adam;
 use crate::nets::{actor_forward, channels_last, critic_forward, squash, Params};
 use imaging::{Error, Result};
-pub use settings::train::{Precision, SacConfig};
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 use serde::Serialize;
+pub use settings::train::{Precision, SacConfig};
 use tch::{Device, Kind, Tensor};
 
 /// The tch kind of a compute precision.

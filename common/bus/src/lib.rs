@@ -392,11 +392,7 @@ impl Bus {
 
     /// Calls `f(key, payload)` for every sample on `pattern`, undecoded (for receivers that read
     /// a message in place, e.g. weights).
-    pub fn subscribe_bytes(
-        &self,
-        pattern: &str,
-        f: impl Fn(&str, &[u8]) + Send + Sync + 'static,
-    ) -> Result<Declared> {
+    pub fn subscribe_bytes(&self, pattern: &str, f: impl Fn(&str, &[u8]) + Send + Sync + 'static) -> Result<Declared> {
         let inner = match &self.inner {
             Inner::Zenoh(s) => DeclInner::Subscriber(
                 s.declare_subscriber(pattern.to_string())

@@ -374,8 +374,7 @@ impl ControllerSpec {
 /// A classical controller from its command-line name: `builtin`, `shim`, `zhang`, `fixed:<us>`.
 pub fn classical(spec: &str, response: &Response) -> Result<Box<dyn Controller>> {
     let s: ControllerSpec = spec.parse()?;
-    s.classical(response)
-        .ok_or_else(|| Error::invalid("controller", format!("`{spec}` is not a classical controller")))
+    s.classical(response).ok_or_else(|| Error::invalid("controller", format!("`{spec}` is not a classical controller")))
 }
 
 #[cfg(test)]

@@ -13,5 +13,5 @@ pub mod runtime;
 pub mod weights;
 
 pub use net::NetConfig;
-pub use weights::PolicyWeights;
 pub use runtime::{OneStack, PolicyController};
+pub use weights::PolicyWeights;

@@ -97,4 +97,3 @@ fn linear_shapes(v: &mut Vec<(String, Vec<i64>)>, name: &str, fan_in: i64, out: 
     v.push((format!("{name}.weight"), vec![out, fan_in]));
     v.push((format!("{name}.bias"), vec![out]));
 }
-

@@ -4,10 +4,10 @@
 //! (defaults are the paper's settings); unknown fields are errors naming the field.
 
 use crate::train::TrainConfig;
-use wire::keys;
 use imaging::{Error, Result};
 use serde::{Deserialize, Serialize};
 use std::path::{Path, PathBuf};
+use wire::keys;
 
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 #[serde(default, deny_unknown_fields)]

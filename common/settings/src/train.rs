@@ -147,4 +147,3 @@ impl TrainConfig {
         n.validate()
     }
 }
-

@@ -21,7 +21,13 @@ fn hsum_ps(v: __m256) -> f32 {
 /// `vpdpwssd` with AVX-VNNI, else `vpmaddwd` and an add (both exact), flushed to float32 every
 /// `FLUSH_BLOCKS` blocks of 32 columns (16 products per lane: no overflow, see `Q`).
 #[inline(always)]
-unsafe fn quant_rows(l: &Quant, qx: &[i16], sx: f32, out: &mut [f32], dot: impl Fn(__m256i, __m256i, __m256i) -> __m256i) {
+unsafe fn quant_rows(
+    l: &Quant,
+    qx: &[i16],
+    sx: f32,
+    out: &mut [f32],
+    dot: impl Fn(__m256i, __m256i, __m256i) -> __m256i,
+) {
     assert!(qx.len() >= l.padded && l.q.len() >= l.rows * l.padded && out.len() >= l.rows);
     let mut r = 0;
     // Four rows at a time: four streams from memory keep more loads in flight (the layer is

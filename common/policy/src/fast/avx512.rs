@@ -187,4 +187,3 @@ unsafe fn conv_any(c: &Conv, x: &[f32], side: usize, acc: &mut [f32], out: &mut 
         }
     }
 }
-

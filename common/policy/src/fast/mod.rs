@@ -388,7 +388,6 @@ fn quantise(v: &[f32], q: &mut [i16]) -> f32 {
     s
 }
 
-
 /// Portable kernels: plain loops (the compiler vectorises what the baseline target allows).
 mod scalar {
     use super::{Conv, Dense, Quant};
@@ -475,8 +474,7 @@ mod tests {
             let net = NetConfig { input: 44, frames: 3, channels, hidden };
             let t = actor(&net, 7);
             let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(9);
-            let stacks: Vec<Vec<f32>> =
-                (0..4).map(|_| (0..3 * 44 * 44).map(|_| rng.gen::<f32>()).collect()).collect();
+            let stacks: Vec<Vec<f32>> = (0..4).map(|_| (0..3 * 44 * 44).map(|_| rng.gen::<f32>()).collect()).collect();
             let mut scalar = FastHead::new(&t, Kernel::Scalar).unwrap();
             let want: Vec<f32> = stacks.iter().map(|s| scalar.forward(s, 44).unwrap()).collect();
             for k in Kernel::ALL.into_iter().filter(|k| *k != Kernel::Scalar) {
