@@ -92,19 +92,8 @@ impl Policy {
     /// One stack through the fast head or libtorch; `squash`: the tanh (in libtorch on the exact
     /// path, so a single stack gives bit for bit the batch path's action).
     fn one(&mut self, stack: &[f32], squash: bool) -> Result<f32> {
-        let per = self.net.frames * self.net.input * self.net.input;
-        if stack.len() != per {
-            return Err(Error::invalid(
-                "stack",
-                format!(
-                    "{} values; this policy takes {} frames of {}x{}",
-                    stack.len(),
-                    self.net.frames,
-                    self.net.input,
-                    self.net.input
-                ),
-            ));
-        }
+        let per = self.net.stack_len();
+        self.net.check_stack(stack.len())?;
         if let Some(head) = self.fast.as_mut() {
             if let Some(m) = head.forward(stack, self.net.input) {
                 return Ok(if squash { m.tanh() } else { m });

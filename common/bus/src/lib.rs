@@ -126,29 +126,50 @@ fn open(cfg: &BusConfig) -> Result<zenoh::Session> {
 /// has not heard of it yet). Replies that do not decode as weights are skipped (and logged).
 fn latest_weights(session: &zenoh::Session, prefix: &str, timeout: Duration) -> Result<Option<wire::Weights>> {
     let key = keys::weights(prefix);
-    let deadline = std::time::Instant::now() + timeout;
     let querier = session.declare_querier(&key).timeout(timeout).wait().map_err(bus_err(format!("querier {key}")))?;
-    while !querier.matching_status().wait().map(|m| m.matching()).unwrap_or(false) {
+    if !wait_until(timeout, || querier.matching_status().wait().map(|m| m.matching()).unwrap_or(false)) {
+        return Ok(None);
+    }
+    let replies = querier.get().wait().map_err(bus_err(format!("query {key}")))?;
+    let mut newest = NewestWeights { key: &key, best: None };
+    while let Ok(reply) = replies.recv() {
+        if let Ok(sample) = reply.result() {
+            newest.offer(&sample.payload().to_bytes());
+        }
+    }
+    Ok(newest.best)
+}
+
+/// Polls `known` every 10 ms until it holds or `timeout` has passed; whether it held.
+fn wait_until(timeout: Duration, mut known: impl FnMut() -> bool) -> bool {
+    let deadline = std::time::Instant::now() + timeout;
+    while !known() {
         if std::time::Instant::now() >= deadline {
-            return Ok(None);
+            return false;
         }
         std::thread::sleep(Duration::from_millis(10));
     }
-    let replies = querier.get().wait().map_err(bus_err(format!("query {key}")))?;
-    let mut best: Option<wire::Weights> = None;
-    while let Ok(reply) = replies.recv() {
-        let Ok(sample) = reply.result() else { continue };
-        match wire::decode(&sample.payload().to_bytes()) {
+    true
+}
+
+/// The newest weights among the replies to a weights query; the others are logged.
+struct NewestWeights<'a> {
+    key: &'a str,
+    best: Option<wire::Weights>,
+}
+
+impl NewestWeights<'_> {
+    fn offer(&mut self, bytes: &[u8]) {
+        match wire::decode(bytes) {
             Ok(Message::Weights(w)) => {
-                if best.as_ref().is_none_or(|b| w.version > b.version) {
-                    best = Some(w);
+                if self.best.as_ref().is_none_or(|b| w.version > b.version) {
+                    self.best = Some(w);
                 }
             }
-            Ok(_) => tracing::warn!("{key}: a reply that is not weights"),
-            Err(e) => tracing::warn!("{key}: bad reply: {e}"),
+            Ok(_) => tracing::warn!("{}: a reply that is not weights", self.key),
+            Err(e) => tracing::warn!("{}: bad reply: {e}", self.key),
         }
     }
-    Ok(best)
 }
 
 /// Names of the nodes alive now.
@@ -453,25 +474,14 @@ impl Bus {
             Inner::Zenoh(s) => latest_weights(s, prefix, timeout),
             Inner::Memory(hub) => {
                 let key = keys::weights(prefix);
-                let deadline = std::time::Instant::now() + timeout;
-                while !hub.has_queryable(&key) {
-                    if std::time::Instant::now() >= deadline {
-                        return Ok(None);
-                    }
-                    std::thread::sleep(Duration::from_millis(10));
+                if !wait_until(timeout, || hub.has_queryable(&key)) {
+                    return Ok(None);
                 }
-                let mut best: Option<wire::Weights> = None;
+                let mut newest = NewestWeights { key: &key, best: None };
                 for bytes in hub.query(&key) {
-                    match wire::decode(&bytes) {
-                        Ok(Message::Weights(w)) if best.as_ref().is_none_or(|b| w.version > b.version) => {
-                            best = Some(w)
-                        }
-                        Ok(Message::Weights(_)) => {}
-                        Ok(_) => tracing::warn!("{key}: a reply that is not weights"),
-                        Err(e) => tracing::warn!("{key}: bad reply: {e}"),
-                    }
+                    newest.offer(&bytes);
                 }
-                Ok(best)
+                Ok(newest.best)
             }
         }
     }

@@ -52,6 +52,22 @@ impl NetConfig {
         Ok(())
     }
 
+    /// Values in one stack of input frames (`frames * input^2`).
+    pub fn stack_len(&self) -> usize {
+        self.frames * self.input * self.input
+    }
+
+    /// Refuses a stack of `len` values unless it is one this network takes.
+    pub fn check_stack(&self, len: usize) -> Result<()> {
+        if len != self.stack_len() {
+            return Err(Error::invalid(
+                "stack",
+                format!("{len} values; this policy takes {} frames of {}x{}", self.frames, self.input, self.input),
+            ));
+        }
+        Ok(())
+    }
+
     /// Names and shapes of the actor's parameters, in a fixed order.
     pub fn actor_shapes(&self) -> Result<Vec<(String, Vec<i64>)>> {
         let mut v = encoder_shapes(self, "cnn");

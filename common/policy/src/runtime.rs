@@ -75,7 +75,7 @@ impl PolicyController {
 
     /// Values in one stack.
     pub fn stack_len(&self) -> usize {
-        self.net.frames * self.net.input * self.net.input
+        self.net.stack_len()
     }
 
     /// What computes the actions, in words.
@@ -85,18 +85,7 @@ impl PolicyController {
 
     /// The deterministic action for one stack (`frames * input^2` values, oldest frame first).
     pub fn action(&mut self, stack: &[f32]) -> Result<f32> {
-        if stack.len() != self.stack_len() {
-            return Err(Error::invalid(
-                "stack",
-                format!(
-                    "{} values; this policy takes {} frames of {}x{}",
-                    stack.len(),
-                    self.net.frames,
-                    self.net.input,
-                    self.net.input
-                ),
-            ));
-        }
+        self.net.check_stack(stack.len())?;
         Ok(self.backend.mean(stack)?.tanh())
     }
 }

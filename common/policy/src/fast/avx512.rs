@@ -70,7 +70,7 @@ pub(super) unsafe fn conv_relu(c: &Conv, x: &[f32], side: usize, acc: &mut [f32]
             32 => conv_rows::<32>(c, x, side, out),
             64 => conv_rows::<64>(c, x, side, out),
             // (other widths)
-            _ => conv_any(c, x, side, acc, out),
+            _ => super::scalar::conv_relu(c, x, side, acc, out),
         }
     }
 }
@@ -155,34 +155,6 @@ unsafe fn conv_block<const NV: usize, const P: usize>(
                 for (l, &t) in tmp.iter().enumerate() {
                     *out.get_unchecked_mut((16 * j + l) * os * os + oy * os + ox0 + p) = t;
                 }
-            }
-        }
-    }
-}
-
-/// Any channel count (slower: accumulators in memory).
-#[target_feature(enable = "avx512f,avx2,fma")]
-unsafe fn conv_any(c: &Conv, x: &[f32], side: usize, acc: &mut [f32], out: &mut [f32]) {
-    let os = c.out_side(side);
-    let acc = &mut acc[..c.cout];
-    for oy in 0..os {
-        for ox in 0..os {
-            acc.copy_from_slice(&c.b);
-            for ci in 0..c.cin {
-                for ky in 0..c.k {
-                    let start = (ci * side + oy * c.stride + ky) * side + ox * c.stride;
-                    let row = &x[start..start + c.k];
-                    let wrow = &c.wt[(ci * c.k + ky) * c.k * c.cout..][..c.k * c.cout];
-                    for (kx, &v) in row.iter().enumerate() {
-                        let w = &wrow[kx * c.cout..(kx + 1) * c.cout];
-                        for (a, &wv) in acc.iter_mut().zip(w) {
-                            *a = wv.mul_add(v, *a);
-                        }
-                    }
-                }
-            }
-            for (o, &a) in acc.iter().enumerate() {
-                out[o * os * os + oy * os + ox] = a.max(0.0);
             }
         }
     }
