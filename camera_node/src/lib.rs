@@ -33,7 +33,7 @@ use policy::step::{ControlStep, StepOut};
 use policy::swap::{Accept, Swap};
 use policy::{PolicyController as Policy, PolicyWeights};
 use std::path::PathBuf;
-use std::sync::atomic::{AtomicBool, Ordering};
+use std::sync::atomic::{AtomicBool, AtomicU64, Ordering};
 use std::sync::Arc;
 use std::time::{Duration, Instant};
 use wire::{self, keys, Message};
@@ -133,6 +133,12 @@ pub struct Args {
     /// bus then steers this camera). Without it, `--controller topic` needs `--trust`.
     #[arg(long)]
     pub insecure_accept_any_weights: bool,
+    /// Pull the learner's weights a piece at a time instead of subscribing to their broadcast:
+    /// for a robot on a slow link (Wi-Fi) behind a router, which forwards a broadcast to its
+    /// subscribers in turn, so one slow subscriber would hold it back for all (and the learner
+    /// with it). The newest version is asked for every half second.
+    #[arg(long)]
+    pub weights_pull: bool,
     /// GigE Vision stream packet size, bytes (default: the largest the link carries, negotiated
     /// with the camera; 9000 needs jumbo frames on every hop).
     #[arg(long, value_parser = clap::value_parser!(u32).range(576..=65_000))]
@@ -405,6 +411,12 @@ pub struct CameraMetrics {
     pub weights_untrusted: u64,
     pub weights_stale: u64,
     pub weights_invalid: u64,
+    /// `--weights-pull`: weights pulled whole, pulls that failed, the last one's seconds and
+    /// bytes.
+    pub weights_pulls: u64,
+    pub weights_pull_failed: u64,
+    pub weights_pull_s: f64,
+    pub weights_pull_bytes: u64,
     /// The learner run of the running weights (0: none from the topic yet).
     pub policy_run: u64,
     pub policy_version: u64,
@@ -419,6 +431,60 @@ pub struct CameraMetrics {
     pub exposure_readback_us: Option<f64>,
     #[serde(skip_serializing_if = "Option::is_none")]
     pub gain_readback_db: Option<f64>,
+}
+
+/// How often `--weights-pull` asks for the newest weights' head.
+const PULL_EVERY: Duration = Duration::from_millis(500);
+
+/// What `--weights-pull` has done, for the metrics.
+#[derive(Default)]
+pub struct PullStats {
+    pub pulls: AtomicU64,
+    pub failed: AtomicU64,
+    /// The last whole pull's duration, µs, and size.
+    pub last_us: AtomicU64,
+    pub last_bytes: AtomicU64,
+}
+
+/// `--weights-pull`: asks the learner for its newest weights' tag every `PULL_EVERY`, pulls a
+/// tag it has not had yet a piece at a time, and offers it to the swap (which checks it as it
+/// checks a broadcast). A failed pull (the link down, the version dropped meanwhile) is tried
+/// again on the next round, with the newest tag then.
+fn pull_weights(bus: &Bus, key: &str, swap: &Swap, stats: &PullStats, stop: &AtomicBool) {
+    let mut have = String::new();
+    let mut warned = false;
+    while !stop.load(Ordering::Relaxed) {
+        let round = Instant::now();
+        match bus.pull_head(key, WEIGHTS_QUERY_TIMEOUT) {
+            Ok(Some((tag, len))) if tag != have => {
+                let t = Instant::now();
+                match bus.pull(key, &tag, len, bus::Pull::default()) {
+                    Ok(bytes) => {
+                        stats.pulls.fetch_add(1, Ordering::Relaxed);
+                        stats.last_us.store(t.elapsed().as_micros() as u64, Ordering::Relaxed);
+                        stats.last_bytes.store(len as u64, Ordering::Relaxed);
+                        tracing::debug!("pulled weights {tag} ({len} bytes) in {:.2} s", t.elapsed().as_secs_f64());
+                        swap.offer(bytes);
+                        (have, warned) = (tag, false);
+                    }
+                    Err(e) => {
+                        stats.failed.fetch_add(1, Ordering::Relaxed);
+                        if !warned {
+                            tracing::warn!("pulling weights {tag}: {e} (trying again)");
+                            warned = true;
+                        }
+                    }
+                }
+            }
+            Ok(_) => {}
+            Err(e) if !warned => {
+                tracing::warn!("asking for the newest weights: {e}");
+                warned = true;
+            }
+            Err(_) => {}
+        }
+        std::thread::sleep(PULL_EVERY.saturating_sub(round.elapsed()));
+    }
 }
 
 /// Opens the bus the arguments describe and runs the camera node on it.
@@ -505,7 +571,17 @@ pub fn run_on(
     ));
     let mut _wsub = None;
     let mut swap_thread = None;
-    if follow {
+    let pulls = Arc::new(PullStats::default());
+    let mut pull_thread = None;
+    if follow && a.weights_pull {
+        let (s3, st) = (swap.clone(), stop.clone());
+        swap_thread = Some(std::thread::Builder::new().name("swap".into()).spawn(move || s3.serve(&st))?);
+        let (s2, st, pb, key) = (swap.clone(), stop.clone(), bus.clone(), keys::weights_pieces(prefix));
+        let ps = pulls.clone();
+        pull_thread = Some(std::thread::Builder::new().name("pull".into()).spawn(move || {
+            pull_weights(&pb, &key, &s2, &ps, &st);
+        })?);
+    } else if follow {
         let s2 = swap.clone();
         // Undecoded: the swap thread reads the message in place.
         _wsub = Some(bus.subscribe_bytes(&keys::weights(prefix), move |_, bytes| s2.offer(bytes.to_vec()))?);
@@ -816,6 +892,10 @@ pub fn run_on(
                 weights_untrusted: swap.rejected.untrusted.load(Ordering::Relaxed),
                 weights_stale: swap.rejected.stale.load(Ordering::Relaxed),
                 weights_invalid: swap.rejected.invalid.load(Ordering::Relaxed),
+                weights_pulls: pulls.pulls.load(Ordering::Relaxed),
+                weights_pull_failed: pulls.failed.load(Ordering::Relaxed),
+                weights_pull_s: pulls.last_us.load(Ordering::Relaxed) as f64 * 1e-6,
+                weights_pull_bytes: pulls.last_bytes.load(Ordering::Relaxed),
                 policy_run: swap.accepted().run,
                 policy_version: version,
                 latency_ms,
@@ -845,7 +925,7 @@ pub fn run_on(
     let r = &swap.rejected;
     s.rejected_by = [&r.unsigned, &r.untrusted, &r.stale, &r.invalid].map(|c| c.load(Ordering::Relaxed));
     stop.store(true, Ordering::Relaxed);
-    if let Some(t) = swap_thread {
+    for t in [swap_thread, pull_thread].into_iter().flatten() {
         let _ = t.join();
     }
     tracing::info!(

@@ -36,6 +36,9 @@ const CREDIT_MIN_INTERVAL: Duration = Duration::from_millis(2);
 const CREDIT_MAX_INTERVAL: Duration = Duration::from_millis(500);
 /// Episode returns the reported mean runs over.
 const RETURN_WINDOW: usize = 20;
+/// Weights messages kept for pulls: a pull started on one finishes on it while newer ones go
+/// out (8 broadcasts; a paper-size message is 7.8 MB, so 62 MB at most).
+const SERVED_VERSIONS: usize = 8;
 
 #[derive(clap::Parser, Debug, Clone)]
 #[command(name = "learner_node", version, about = "SAC learner: replay buffer, updates, weight broadcast over Zenoh")]
@@ -320,10 +323,14 @@ pub fn run_on(args: Args, mut cfg: ClusterConfig, bus: &Bus, stop: Arc<AtomicBoo
     // Weights: broadcast, and the newest kept for the queryable.
     let wkey = keys::weights(&prefix);
     let latest = bus.serve_latest(&wkey)?;
+    // Robots on slow links pull the weights a piece at a time instead (a push through a router
+    // waits for its slowest subscriber; bus::chunks).
+    let pieces = bus.serve_pieces(&keys::weights_pieces(&prefix), SERVED_VERSIONS)?;
     let publisher = bus.publisher(&wkey)?;
     let publish = |l: &mut Learner| -> anyhow::Result<()> {
         let msg = Arc::new(l.weights_message()?);
         latest.set(msg.clone());
+        pieces.set(&format!("{}-{}", l.run, l.version()), msg.clone());
         publisher.put_bytes(msg.as_slice()).context("publishing weights")?;
         l.published_version = l.version();
         Ok(())

@@ -11,6 +11,7 @@
 //! `EXPO_ZENOH_SET="key=json5;key=json5"` sets single Zenoh options on top, in every node (e.g.
 //! `transport/link/tx/threads=2`), for experiments without a config file.
 
+pub mod chunks;
 pub mod memory;
 pub mod newest;
 
@@ -336,12 +337,15 @@ impl BusArgs {
     }
 }
 
-/// A connection to the bus: Zenoh, or an in-process `MemoryHub`. Nodes reach the network only
-/// through this type; it never names the codec (messages are `wire::Message`s).
+/// A connection to the bus: Zenoh, or an in-process `MemoryHub` (a clone is another handle on
+/// the same session). Nodes reach the network only through this type; it never names the codec
+/// (messages are `wire::Message`s).
+#[derive(Clone)]
 pub struct Bus {
     inner: Inner,
 }
 
+#[derive(Clone)]
 enum Inner {
     Zenoh(zenoh::Session),
     Memory(Arc<MemoryHub>),
@@ -390,6 +394,40 @@ impl Latest {
         self.slot.put_shared(bytes);
     }
 }
+
+/// Values served a piece at a time (`chunks`): `set` makes one the newest.
+pub struct Served {
+    store: Arc<chunks::ChunkStore>,
+    _decl: Option<Declared>,
+}
+
+impl Served {
+    /// Serves `bytes` under `tag` (one key chunk, e.g. `RUN-VERSION`) as the newest value.
+    pub fn set(&self, tag: &str, bytes: Arc<Vec<u8>>) {
+        self.store.set(tag, bytes);
+    }
+}
+
+/// How a pull asks for its pieces.
+#[derive(Clone, Copy, Debug)]
+pub struct Pull {
+    /// Bytes per piece.
+    pub piece: usize,
+    /// Pieces asked for before the first has come (keeps a link busy across its round trip;
+    /// bounds what a router holds for this receiver).
+    pub window: usize,
+    /// Longest wait for one piece.
+    pub timeout: Duration,
+}
+
+impl Default for Pull {
+    fn default() -> Self {
+        Pull { piece: 64 * 1024, window: 4, timeout: Duration::from_secs(10) }
+    }
+}
+
+/// Largest value a pull takes (a weights message is at most `wire`'s limit for weights).
+pub const MAX_PULL: usize = 512 << 20;
 
 /// Puts raw payloads with a per-sample attachment on one key (a foreign protocol's samples:
 /// rmw_zenoh's). Zenoh only.
@@ -592,6 +630,99 @@ impl Bus {
             Inner::Memory(hub) => DeclInner::Memory(hub.clone(), hub.serve(key, slot.clone())),
         };
         Ok(Latest { slot, _decl: Declared { _inner: inner } })
+    }
+
+    /// Serves the last `keep` values set on the returned handle under `key`, for receivers that
+    /// pull them a piece at a time (`pull_head`, `pull`) instead of subscribing. Zenoh only: on
+    /// the in-memory bus nobody can pull (the handle still takes values).
+    pub fn serve_pieces(&self, key: &str, keep: usize) -> Result<Served> {
+        let store = Arc::new(chunks::ChunkStore::new(keep));
+        let decl = match &self.inner {
+            Inner::Zenoh(s) => {
+                let (st, base) = (store.clone(), format!("{key}/"));
+                let q = s
+                    .declare_queryable(format!("{key}/**"))
+                    .callback(move |q| {
+                        let k = q.key_expr().as_str();
+                        let answer = match k.strip_prefix(&base).and_then(chunks::parse_ask) {
+                            Some(chunks::Ask::Head) => st.head().map(|(t, n)| chunks::head_reply(&t, n).into_bytes()),
+                            Some(chunks::Ask::Piece { tag, offset, len }) => st.piece(tag, offset, len),
+                            None => None,
+                        };
+                        // No answer (an unknown or dropped tag, a malformed ask): the query ends
+                        // without a reply, which the puller reads as "gone".
+                        if let Some(bytes) = answer {
+                            if let Err(e) = q.reply(q.key_expr().clone(), bytes).wait() {
+                                tracing::warn!("answering {k}: {e}");
+                            }
+                        }
+                    })
+                    .wait()
+                    .map_err(bus_err(format!("declaring the queryable {key}/**")))?;
+                Some(Declared { _inner: DeclInner::Queryable(q) })
+            }
+            Inner::Memory(_) => None,
+        };
+        Ok(Served { store, _decl: decl })
+    }
+
+    /// The tag and length of the newest value served on `key` (`serve_pieces`); none when no
+    /// server answers within `timeout` or it has no value yet. Unverified: any peer may answer.
+    pub fn pull_head(&self, key: &str, timeout: Duration) -> Result<Option<(String, usize)>> {
+        let Inner::Zenoh(s) = &self.inner else {
+            return Err(Error::invalid(key, "pulling needs a Zenoh bus, not the in-memory one"));
+        };
+        let sel = format!("{key}/head");
+        let replies = s.get(&sel).timeout(timeout).wait().map_err(bus_err(format!("query {sel}")))?;
+        let mut head = None;
+        while let Ok(reply) = replies.recv() {
+            if let Ok(sample) = reply.result() {
+                let text = sample.payload().to_bytes();
+                match std::str::from_utf8(&text).ok().and_then(chunks::parse_head_reply) {
+                    Some((tag, n)) if n <= MAX_PULL => head = head.or(Some((tag, n))),
+                    _ => tracing::warn!("{sel}: a reply that is no head ({} bytes)", text.len()),
+                }
+            }
+        }
+        Ok(head)
+    }
+
+    /// Pulls the `total` bytes served under `tag` on `key`, `p.window` pieces in flight at most.
+    /// Fails, naming the piece, when one does not come whole within `p.timeout` (the value is
+    /// no longer kept, the server or the link is gone).
+    pub fn pull(&self, key: &str, tag: &str, total: usize, p: Pull) -> Result<Vec<u8>> {
+        let Inner::Zenoh(s) = &self.inner else {
+            return Err(Error::invalid(key, "pulling needs a Zenoh bus, not the in-memory one"));
+        };
+        if total > MAX_PULL {
+            return Err(Error::invalid(key, format!("{total} bytes is more than a pull takes ({MAX_PULL})")));
+        }
+        let mut out = Vec::with_capacity(total);
+        let mut plan = chunks::plan(total, p.piece);
+        let mut inflight = std::collections::VecDeque::new();
+        loop {
+            while inflight.len() < p.window.max(1) {
+                let Some((offset, len)) = plan.next() else { break };
+                let sel = format!("{key}/{tag}/{offset}/{len}");
+                let r = s.get(&sel).timeout(p.timeout).wait().map_err(bus_err(format!("query {sel}")))?;
+                inflight.push_back((offset, len, r));
+            }
+            let Some((offset, len, replies)) = inflight.pop_front() else { break };
+            let mut piece = None;
+            while let Ok(reply) = replies.recv() {
+                if let Ok(sample) = reply.result() {
+                    let b = sample.payload().to_bytes();
+                    if b.len() == len && piece.is_none() {
+                        piece = Some(b.into_owned());
+                    }
+                }
+            }
+            let piece = piece.ok_or_else(|| {
+                Error::invalid(key, format!("{tag}: bytes {offset}..{} did not come (gone, or no link)", offset + len))
+            })?;
+            out.extend_from_slice(&piece);
+        }
+        Ok(out)
     }
 
     /// Asks the weights queryables for their weights: the replies (unverified: any peer may

@@ -583,6 +583,11 @@ pub mod keys {
     pub fn weights(prefix: &str) -> String {
         format!("{prefix}/policy/weights")
     }
+    /// Where the learner serves its last weights messages to pull a piece at a time (robots
+    /// on slow links; `bus::chunks`).
+    pub fn weights_pieces(prefix: &str) -> String {
+        format!("{prefix}/policy/pieces")
+    }
     pub fn metrics(prefix: &str, node: &str) -> String {
         format!("{prefix}/metrics/{node}")
     }
