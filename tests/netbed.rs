@@ -1,141 +1,16 @@
-//! Separate hosts on one machine: Linux network namespaces joined by a bridge (in a switch
-//! namespace of its own: the machine's own network is never touched), addresses from the
-//! benchmarking range 198.18.0.0/15, nothing routed off the machine. `Bed` makes them and always
-//! removes them (on drop, also when a test fails; a bed left by a killed run is removed by the
-//! next one). Needs root, as CI and the developers' shells here are.
+//! Separate hosts on one machine (`launch::netbed::Bed`: network namespaces on a bridge,
+//! 198.18.0.0/24, always removed), joined through a Zenoh router, under faults. Needs root, as
+//! CI and the developers' shells here are.
 
 use crate::fixture;
+use launch::netbed::Bed;
+use proxy::{Faults, Proxy};
 use std::path::{Path, PathBuf};
-use std::process::{Child, Command, Stdio};
+use std::process::Command;
 use std::time::{Duration, Instant};
 
-fn ip(args: &[&str]) -> Result<(), String> {
-    let out = Command::new("ip").args(args).output().map_err(|e| format!("ip {args:?}: {e}"))?;
-    if out.status.success() {
-        Ok(())
-    } else {
-        Err(format!("ip {}: {}", args.join(" "), String::from_utf8_lossy(&out.stderr).trim()))
-    }
-}
-
-/// Namespaces of beds whose test process is gone.
-fn remove_stale_beds() {
-    let Ok(out) = Command::new("ip").args(["netns", "list"]).output() else { return };
-    for line in String::from_utf8_lossy(&out.stdout).lines() {
-        let name = line.split_whitespace().next().unwrap_or("");
-        let Some(pid) =
-            name.strip_prefix("expo-").and_then(|r| r.split('-').next()).and_then(|p| p.parse::<u32>().ok())
-        else {
-            continue;
-        };
-        if !Path::new(&format!("/proc/{pid}")).exists() {
-            let _ = ip(&["netns", "del", name]);
-        }
-    }
-}
-
-/// A bed of hosts, `hosts[i]` at 198.18.0.(i+1)/24.
-pub struct Bed {
-    prefix: String,
-    hosts: Vec<String>,
-    procs: Vec<Child>,
-}
-
-impl Bed {
-    pub fn new(tag: &str, hosts: &[&str]) -> Bed {
-        remove_stale_beds();
-        let prefix = format!("expo-{}-{tag}", std::process::id());
-        let mut bed = Bed { prefix, hosts: hosts.iter().map(|h| h.to_string()).collect(), procs: Vec::new() };
-        if let Err(e) = bed.build() {
-            panic!("building the test bed (needs root and iproute2): {e}");
-        }
-        bed
-    }
-
-    fn ns(&self, host: &str) -> String {
-        format!("{}-{host}", self.prefix)
-    }
-
-    fn build(&mut self) -> Result<(), String> {
-        let sw = self.ns("sw");
-        ip(&["netns", "add", &sw])?;
-        ip(&["-n", &sw, "link", "add", "br0", "type", "bridge"])?;
-        ip(&["-n", &sw, "link", "set", "br0", "up"])?;
-        for (i, h) in self.hosts.clone().iter().enumerate() {
-            let ns = self.ns(h);
-            let (inner, outer) = ("eth0".to_string(), format!("p{i}"));
-            ip(&["netns", "add", &ns])?;
-            ip(&["link", "add", &inner, "netns", &ns, "type", "veth", "peer", "name", &outer, "netns", &sw])?;
-            ip(&["-n", &ns, "addr", "add", &format!("{}/24", self.addr(h)), "dev", &inner])?;
-            ip(&["-n", &ns, "link", "set", &inner, "up"])?;
-            ip(&["-n", &ns, "link", "set", "lo", "up"])?;
-            ip(&["-n", &sw, "link", "set", &outer, "master", "br0"])?;
-            ip(&["-n", &sw, "link", "set", &outer, "up"])?;
-        }
-        Ok(())
-    }
-
-    /// The host's address.
-    pub fn addr(&self, host: &str) -> String {
-        let i = self.hosts.iter().position(|h| h == host).unwrap_or_else(|| panic!("no host {host}"));
-        format!("198.18.0.{}", i + 1)
-    }
-
-    /// Starts `program args` on `host`, its output to `log`; killed when the bed goes.
-    pub fn spawn(&mut self, host: &str, program: &Path, args: &[&str], log: &Path) -> usize {
-        let f = std::fs::File::create(log).unwrap();
-        let child = Command::new("ip")
-            .args(["netns", "exec", &self.ns(host)])
-            .arg(program)
-            .args(args)
-            .stdin(Stdio::null())
-            .stdout(f.try_clone().unwrap())
-            .stderr(f)
-            .spawn()
-            .expect("ip netns exec");
-        self.procs.push(child);
-        self.procs.len() - 1
-    }
-
-    /// Runs `program args` on `host` to the end, its stdout.
-    pub fn run(&self, host: &str, program: &Path, args: &[&str]) -> std::process::Output {
-        Command::new("ip")
-            .args(["netns", "exec", &self.ns(host)])
-            .arg(program)
-            .args(args)
-            .output()
-            .expect("ip netns exec")
-    }
-
-    /// Kills process `k` (a host's program crashing).
-    pub fn kill(&mut self, k: usize) {
-        let _ = self.procs[k].kill();
-        let _ = self.procs[k].wait();
-    }
-
-    /// Takes a host's link down (a partition) or up again.
-    pub fn link(&self, host: &str, up: bool) {
-        ip(&["-n", &self.ns(host), "link", "set", "eth0", if up { "up" } else { "down" }]).unwrap();
-    }
-
-    /// Whether process `k` has exited, and how.
-    pub fn exited(&mut self, k: usize) -> Option<std::process::ExitStatus> {
-        self.procs[k].try_wait().ok().flatten()
-    }
-}
-
-impl Drop for Bed {
-    fn drop(&mut self) {
-        for p in &mut self.procs {
-            let _ = p.kill();
-            let _ = p.wait();
-        }
-        // Deleting a namespace deletes its end of each veth pair, and so the pair.
-        for h in self.hosts.iter().chain(std::iter::once(&"sw".to_string())) {
-            let _ = ip(&["netns", "del", &format!("{}-{h}", self.prefix)]);
-        }
-    }
-}
+/// The fault-injecting TCP proxy (delay, loss as retransmissions, stalls, cuts).
+mod proxy;
 
 fn bin(name: &str) -> PathBuf {
     launch::cluster::bin_dir().expect("node binaries built").join(name)
@@ -151,9 +26,19 @@ fn logs_tail(dir: &Path) -> String {
     tail
 }
 
+/// A network small enough that training moves within seconds on two cores.
+const TINY_NET: &str = "input = 42\nchannels = [16, 32, 32]\nhidden = 64";
+/// The paper's network (a 7.8 MB weights message).
+const PAPER_NET: &str = "input = 84\nchannels = [32, 64, 64]\nhidden = 512";
+
 /// A launch file for client-mode nodes of `prefix` joining through `router`: a tiny network
 /// and short episodes, so training moves within seconds on two cores.
 fn launch_file(dir: &Path, prefix: &str, router: &str) -> PathBuf {
+    launch_file_with(dir, prefix, router, TINY_NET)
+}
+
+/// The same with the network `net` (`[train.sac.net]`'s lines).
+fn launch_file_with(dir: &Path, prefix: &str, router: &str, net: &str) -> PathBuf {
     let file = dir.join("launch.toml");
     std::fs::write(
         &file,
@@ -173,9 +58,7 @@ batch = 32
 threads = 1
 cuda = false
 [train.sac.net]
-input = 42
-channels = [16, 32, 32]
-hidden = 64
+{net}
 [train.env]
 episode_len = 60
 [train.replay]
@@ -197,15 +80,19 @@ metrics_every_s = 0.3
 
 /// `actor-0` and `actor-1` on hosts `actor0` and `actor1`, from launch file `f`.
 fn spawn_actors(bed: &mut Bed, f: &str, logs: &Path) {
-    for (i, host) in ["actor0", "actor1"].iter().enumerate() {
+    spawn_actors_via(bed, f, logs, [None, None]);
+}
+
+/// The same, actor `i` dialling `connect[i]` instead of the launch file's router.
+fn spawn_actors_via(bed: &mut Bed, f: &str, logs: &Path, connect: [Option<String>; 2]) {
+    for (i, (host, via)) in ["actor0", "actor1"].iter().zip(connect).enumerate() {
         let name = format!("actor-{i}");
         let seed = (1000 + i).to_string();
-        bed.spawn(
-            host,
-            &bin("actor_node"),
-            &["--config", f, "--name", &name, "--seed", &seed],
-            &logs.join(format!("{name}.log")),
-        );
+        let mut args = vec!["--config", f, "--name", &name, "--seed", &seed];
+        if let Some(c) = &via {
+            args.extend(["--connect", c]);
+        }
+        bed.spawn(host, &bin("actor_node"), &args, &logs.join(format!("{name}.log")));
     }
 }
 
@@ -214,7 +101,7 @@ fn through_a_router_hosts_that_share_no_network_stack_train_and_all_show_in_the_
     let d = fixture::tempdir();
     let logs = d.path().join("logs");
     std::fs::create_dir_all(&logs).unwrap();
-    let mut bed = Bed::new("router", &["router", "learner", "actor0", "actor1", "robot"]);
+    let mut bed = Bed::new("router", &["router", "learner", "actor0", "actor1", "robot"]).unwrap();
     let router = format!("tcp/{}:7447", bed.addr("router"));
     let prefix = "t-bed";
     let file = launch_file(d.path(), prefix, &router);
@@ -247,8 +134,10 @@ fn through_a_router_hosts_that_share_no_network_stack_train_and_all_show_in_the_
         );
         let o = bed.run(
             "robot",
-            &bin("expo"),
+            Path::new("timeout"),
             &[
+                "20",
+                bin("expo").to_str().unwrap(),
                 "monitor",
                 "--once",
                 "--json",
@@ -292,10 +181,26 @@ fn through_a_router_hosts_that_share_no_network_stack_train_and_all_show_in_the_
 
 /// Every alive node's figures, as `expo monitor` on `host` reports them through `router`.
 fn monitor(bed: &Bed, host: &str, router: &str, prefix: &str) -> std::collections::BTreeMap<String, serde_json::Value> {
+    // A client whose router is down waits for it: bounded, so a dead router fails the wait
+    // that called this, not the whole run.
     let o = bed.run(
         host,
-        &bin("expo"),
-        &["monitor", "--once", "--json", "--mode", "client", "--connect", router, "--prefix", prefix, "--wait", "1.2"],
+        Path::new("timeout"),
+        &[
+            "20",
+            bin("expo").to_str().unwrap(),
+            "monitor",
+            "--once",
+            "--json",
+            "--mode",
+            "client",
+            "--connect",
+            router,
+            "--prefix",
+            prefix,
+            "--wait",
+            "1.2",
+        ],
     );
     let v: serde_json::Value = serde_json::from_slice(&o.stdout).unwrap_or_default();
     v["nodes"]
@@ -341,7 +246,7 @@ fn a_partitioned_actor_and_a_restarted_router_heal_by_themselves() {
     let d = fixture::tempdir();
     let logs = d.path().join("logs");
     std::fs::create_dir_all(&logs).unwrap();
-    let mut bed = Bed::new("faults", &["router", "learner", "actor0", "actor1", "obs"]);
+    let mut bed = Bed::new("faults", &["router", "learner", "actor0", "actor1", "obs"]).unwrap();
     let router = format!("tcp/{}:7447", bed.addr("router"));
     let prefix = "t-faults";
     let file = launch_file(d.path(), prefix, &router);
@@ -364,7 +269,7 @@ fn a_partitioned_actor_and_a_restarted_router_heal_by_themselves() {
     let r1 = fig(&before, "learner", "received.actor-1");
 
     // actor1's host cut off for 10 s: the learner goes on with actor0.
-    bed.link("actor1", false);
+    bed.link("actor1", false).unwrap();
     let t = Instant::now();
     std::thread::sleep(Duration::from_secs(10).saturating_sub(t.elapsed()).saturating_sub(Duration::from_secs(3)));
     let during = monitor(&bed, "obs", &router, prefix);
@@ -374,7 +279,7 @@ fn a_partitioned_actor_and_a_restarted_router_heal_by_themselves() {
     while t.elapsed() < Duration::from_secs(10) {
         std::thread::sleep(Duration::from_millis(100));
     }
-    bed.link("actor1", true);
+    bed.link("actor1", true).unwrap();
     // It resumes by itself: it steps on, and the learner takes its transitions again.
     let healed = until(&bed, &router, prefix, 90, "the cut-off actor to resume by itself", &logs, |m| {
         fig(m, "actor-1", "steps") > s1 && fig(m, "learner", "received.actor-1") > r1
@@ -414,4 +319,280 @@ fn a_partitioned_actor_and_a_restarted_router_heal_by_themselves() {
     eprintln!("learner restarted: version {version} before, {} after", fig(&again, "learner", "version"));
     bed.kill(learner);
     bed.kill(r);
+}
+
+#[test]
+fn delay_loss_stalls_and_cuts_on_the_actor_side_slow_training_but_never_stop_or_corrupt_it() {
+    let d = fixture::tempdir();
+    let logs = d.path().join("logs");
+    std::fs::create_dir_all(&logs).unwrap();
+    let mut bed = Bed::new("lossy", &["router", "learner", "actor0", "actor1", "obs"]).unwrap();
+    let router = format!("tcp/{}:7447", bed.addr("router"));
+    let prefix = "t-lossy";
+    let file = launch_file(d.path(), prefix, &router);
+    let f = file.to_str().unwrap();
+    // Each actor host reaches the router through a proxy on its own host: 20 ms each way on
+    // both; on actor0 one read in 20 also waits a retransmission timeout (a lossy link), actor1's
+    // is stalled and then cut below.
+    let upstream = format!("{}:7447", bed.addr("router"));
+    let p0 = Proxy::start(&bed.ns("actor0"), "127.0.0.1:17447", &upstream, Faults::delay(20).lossy(0.05), 1);
+    let p1 = Proxy::start(&bed.ns("actor1"), "127.0.0.1:17447", &upstream, Faults::delay(20), 2);
+    bed.spawn("router", &bin("expo"), &["router", "--listen", &router], &logs.join("router.log"));
+    let out = d.path().join("run");
+    bed.spawn(
+        "learner",
+        &bin("learner_node"),
+        &["--config", f, "--name", "learner", "--out", out.to_str().unwrap()],
+        &logs.join("learner.log"),
+    );
+    spawn_actors_via(&mut bed, f, &logs, [Some(p0.endpoint()), Some(p1.endpoint())]);
+    let received = |m: &std::collections::BTreeMap<String, serde_json::Value>, a: &str| {
+        fig(m, "learner", &format!("received.{a}"))
+    };
+    let start = until(&bed, &router, prefix, 150, "training with both actors behind their proxies", &logs, |m| {
+        fig(m, "learner", "updates") > 0.0
+            && ["actor-0", "actor-1"].iter().all(|a| fig(m, a, "policy_version") > 0.0 && received(m, a) > 0.0)
+    });
+
+    // 20 s of delayed and lossy links: training goes on, both actors' transitions come in, and
+    // their policy lag (versions between the acting policy and the learner's) stays bounded.
+    let mut lags = Vec::new();
+    let t = Instant::now();
+    let mut m = start.clone();
+    while t.elapsed() < Duration::from_secs(20) {
+        m = monitor(&bed, "obs", &router, prefix);
+        lags.extend(["actor-0", "actor-1"].iter().map(|a| fig(&m, "learner", &format!("lag.{a}"))));
+    }
+    for (k, what) in [("updates", "learner updates"), ("version", "weights versions")] {
+        assert!(fig(&m, "learner", k) > fig(&start, "learner", k), "{what} stopped on delayed links: {m:?}");
+    }
+    for a in ["actor-0", "actor-1"] {
+        assert!(received(&m, a) > received(&start, a), "no transitions from {a} on a delayed link: {m:?}");
+        assert!(fig(&m, a, "policy_version") > fig(&start, a, "policy_version"), "{a} took no new weights: {m:?}");
+    }
+    let max_lag = lags.iter().cloned().fold(0.0, f64::max);
+    assert!(max_lag < MAX_LAG_VERSIONS, "policy lag {max_lag} versions on a 20 ms link (samples {lags:?})");
+    assert!(p0.stats().2 > 0, "the lossy proxy held nothing back: the loss never happened");
+
+    // actor1's link stalled 6 s (open, forwarding nothing): the learner goes on with actor0,
+    // and actor1 carries on by itself when the link moves again.
+    let before = monitor(&bed, "obs", &router, prefix);
+    p1.stall(true);
+    std::thread::sleep(Duration::from_secs(6));
+    let during = monitor(&bed, "obs", &router, prefix);
+    p1.stall(false);
+    assert!(
+        fig(&during, "learner", "updates") > fig(&before, "learner", "updates"),
+        "a stalled actor stalled the learner"
+    );
+    assert!(received(&during, "actor-0") > received(&before, "actor-0"), "actor-0 stopped while actor-1 stalled");
+    let r1 = received(&during, "actor-1");
+    let resumed = until(&bed, &router, prefix, 60, "actor-1 to resume after its stall", &logs, |m| {
+        received(m, "actor-1") > r1 && fig(m, "actor-1", "policy_version") > fig(&during, "actor-1", "policy_version")
+    });
+
+    // Its connection cut (reset): the actor's session dials again by itself and resumes.
+    let (conns, _, _) = p1.stats();
+    p1.cut();
+    let r1 = received(&resumed, "actor-1");
+    let after = until(&bed, &router, prefix, 90, "actor-1 to dial again after a cut", &logs, |m| {
+        p1.stats().0 > conns && received(m, "actor-1") > r1
+    });
+    // Nothing the faults did reads as a bad message anywhere.
+    for n in ["learner", "actor-0", "actor-1"] {
+        assert_eq!(fig(&after, n, "bad_messages"), 0.0, "{n} counted bad messages: {after:?}");
+    }
+    for a in ["actor-0", "actor-1"] {
+        assert_eq!(fig(&after, a, "weights_rejected"), 0.0, "{a} rejected weights: {after:?}");
+    }
+    eprintln!(
+        "faulty links: policy lag max {max_lag:.1} versions (samples {lags:?}); after stall and cut: lag {} / {}, \
+         stale dropped {}; proxies (connections, bytes, late reads): actor0 {:?}, actor1 {:?}",
+        fig(&after, "learner", "lag.actor-0"),
+        fig(&after, "learner", "lag.actor-1"),
+        fig(&after, "learner", "dropped_lag"),
+        p0.stats(),
+        p1.stats()
+    );
+}
+
+/// The policy lag the faults test allows: with `in_flight` = 64 steps per actor (the default)
+/// and `publish_every` = 5, the versions an actor's transitions can trail by are bounded by the
+/// credit window; a link whose queues grew without bound would pass this within seconds.
+const MAX_LAG_VERSIONS: f64 = 100.0;
+
+/// Learner updates per second over `secs`, from the monitor on `obs`; and the last view.
+fn update_rate(
+    bed: &Bed,
+    router: &str,
+    prefix: &str,
+    secs: u64,
+) -> (f64, std::collections::BTreeMap<String, serde_json::Value>) {
+    let (t0, m0) = (Instant::now(), monitor(bed, "obs", router, prefix));
+    std::thread::sleep(Duration::from_secs(secs));
+    let m1 = monitor(bed, "obs", router, prefix);
+    let du = fig(&m1, "learner", "updates") - fig(&m0, "learner", "updates");
+    (du / t0.elapsed().as_secs_f64(), m1)
+}
+
+#[test]
+fn a_robot_on_a_20_mbit_link_pulls_paper_size_weights_without_slowing_the_learner() {
+    let d = fixture::tempdir();
+    let logs = d.path().join("logs");
+    std::fs::create_dir_all(&logs).unwrap();
+    let mut bed = Bed::new("wifi", &["router", "learner", "actor0", "actor1", "robot", "obs"]).unwrap();
+    bed.shape("robot", "20mbit").unwrap();
+    let router = format!("tcp/{}:7447", bed.addr("router"));
+    let prefix = "t-wifi";
+    let file = launch_file_with(d.path(), prefix, &router, PAPER_NET);
+    let f = file.to_str().unwrap();
+    let out = d.path().join("run");
+    bed.spawn("router", &bin("expo"), &["router", "--listen", &router], &logs.join("router.log"));
+    bed.spawn(
+        "learner",
+        &bin("learner_node"),
+        &["--config", f, "--name", "learner", "--out", out.to_str().unwrap()],
+        &logs.join("learner.log"),
+    );
+    spawn_actors(&mut bed, f, &logs);
+    until(&bed, &router, prefix, 180, "training the paper's network with both actors", &logs, |m| {
+        fig(m, "learner", "updates") > 0.0 && ["actor-0", "actor-1"].iter().all(|a| fig(m, a, "policy_version") > 0.0)
+    });
+    // The learner's pace with no robot.
+    let (alone, _) = update_rate(&bed, &router, prefix, 15);
+
+    // The robot on its 20 Mbit/s link pulls the weights a piece at a time.
+    let seq = format!("sim:{}", fixture::corridor().display());
+    let camera_args = ["--config", f, "--camera", &seq, "--controller", "topic", "--insecure-accept-any-weights"];
+    let mut pulling = camera_args.to_vec();
+    pulling.extend(["--fps", "20", "--weights-pull"]);
+    bed.spawn("robot", &bin("camera_node"), &pulling, &logs.join("camera.log"));
+    let first = until(&bed, &router, prefix, 120, "the first weights pulled over 20 Mbit/s", &logs, |m| {
+        fig(m, "camera", "policy_version") > 0.0
+    });
+    let (with_robot, m) = update_rate(&bed, &router, prefix, 15);
+    let again = until(&bed, &router, prefix, 60, "a newer version pulled", &logs, |m| {
+        fig(m, "camera", "policy_version") > fig(&first, "camera", "policy_version")
+    });
+    // Telemetry kept flowing up the same link while weights came down it.
+    assert!(fig(&again, "camera", "frames") > fig(&m, "camera", "frames"), "camera telemetry stopped: {again:?}");
+    assert!(fig(&again, "camera", "fps") > 10.0, "the camera loop slowed on a slow link: {again:?}");
+    assert_eq!(fig(&again, "camera", "weights_rejected"), 0.0, "pulled weights were rejected: {again:?}");
+    let (broadcast_s, bytes) = (fig(&again, "camera", "weights_pull_s"), fig(&again, "camera", "weights_pull_bytes"));
+    eprintln!(
+        "20 Mbit/s robot: a {:.2} MB weights message pulled in {broadcast_s:.2} s ({} pulls, {} failed); \
+         learner {alone:.2} updates/s alone, {with_robot:.2} with the robot pulling",
+        bytes / 1e6,
+        fig(&again, "camera", "weights_pulls"),
+        fig(&again, "camera", "weights_pull_failed"),
+    );
+    assert!(
+        with_robot >= 0.5 * alone,
+        "the slow robot slowed the learner: {with_robot:.2} updates/s with it, {alone:.2} without"
+    );
+    assert!(bytes > 7e6, "not the paper's network: {bytes} bytes");
+    assert!(broadcast_s >= bytes * 8.0 / 20e6 * 0.9, "{broadcast_s} s is faster than the link: the cap is not on");
+}
+
+/// One of `configs/zenoh/`'s examples with its `tls/` paths in `tls` and `robot.*` as `cert.*`.
+fn example_config(dir: &Path, example: &str, tls: &Path, cert: &str) -> PathBuf {
+    let root = Path::new(env!("CARGO_MANIFEST_DIR")).join("../configs/zenoh").join(example);
+    let text = std::fs::read_to_string(&root).unwrap();
+    let text = text.replace("tls/robot.", &format!("tls/{cert}."));
+    // The files' paths, not the endpoints (`"tls/0.0.0.0:7448"`).
+    let text = ["ca.pem", "router.", &format!("{cert}.")]
+        .iter()
+        .fold(text, |t, f| t.replace(&format!("\"tls/{f}"), &format!("\"{}/{f}", tls.display())));
+    let f = dir.join(format!("{cert}-{example}"));
+    std::fs::write(&f, text).unwrap();
+    f
+}
+
+#[test]
+fn a_robot_over_mutual_tls_to_the_router_takes_signed_weights_and_a_stranger_cannot_join() {
+    let d = fixture::tempdir();
+    let logs = d.path().join("logs");
+    std::fs::create_dir_all(&logs).unwrap();
+    let mut bed = Bed::new("mtls", &["router", "learner", "actor0", "robot", "stranger", "obs"]).unwrap();
+    let (tls, other) = (d.path().join("tls"), d.path().join("other-ca"));
+    let san = vec![bed.addr("router")];
+    let names = ["router", "robot"].map(String::from).to_vec();
+    launch::tls::init(&launch::tls::TlsInitArgs { out: tls.clone(), names: names.clone(), san: san.clone() }).unwrap();
+    // A certificate of the right name, signed by another CA.
+    launch::tls::init(&launch::tls::TlsInitArgs { out: other.clone(), names, san }).unwrap();
+    let keys = d.path().join("keys");
+    let k = Command::new(bin("expo")).args(["keys", "generate", "--out", keys.to_str().unwrap()]).output().unwrap();
+    assert!(k.status.success(), "{}", String::from_utf8_lossy(&k.stderr));
+
+    let router = format!("tcp/{}:7447", bed.addr("router"));
+    let router_tls = format!("tls/{}:7448", bed.addr("router"));
+    let rcfg = example_config(d.path(), "router-mtls.json5", &tls, "router");
+    let rc = rcfg.to_str().unwrap();
+    bed.spawn(
+        "router",
+        &bin("expo"),
+        &["router", "--listen", &router, "--listen", &router_tls, "--zenoh-config", rc],
+        &logs.join("router.log"),
+    );
+    let prefix = "t-mtls";
+    let file = launch_file(d.path(), prefix, &router);
+    let f = file.to_str().unwrap();
+    let out = d.path().join("run");
+    let key = keys.join("learner.key");
+    bed.spawn(
+        "learner",
+        &bin("learner_node"),
+        &["--config", f, "--name", "learner", "--out", out.to_str().unwrap(), "--signing-key", key.to_str().unwrap()],
+        &logs.join("learner.log"),
+    );
+    bed.spawn("actor0", &bin("actor_node"), &["--config", f, "--name", "actor-0"], &logs.join("actor-0.log"));
+    // The robot: a client over mutual TLS only, trusting the learner's key, pulling.
+    let seq = format!("sim:{}", fixture::corridor().display());
+    let public = keys.join("learner.pub");
+    let camera = |name: &str, zcfg: &Path| {
+        [
+            "--config",
+            f,
+            "--name",
+            name,
+            "--camera",
+            &seq,
+            "--controller",
+            "topic",
+            "--weights-pull",
+            "--fps",
+            "20",
+            "--trust",
+            public.to_str().unwrap(),
+            "--connect",
+            &router_tls,
+            "--zenoh-config",
+            zcfg.to_str().unwrap(),
+        ]
+        .map(String::from)
+    };
+    let good = camera("camera", &example_config(d.path(), "robot-client-mtls.json5", &tls, "robot"));
+    let good: Vec<&str> = good.iter().map(String::as_str).collect();
+    bed.spawn("robot", &bin("camera_node"), &good, &logs.join("camera.log"));
+    let bad_dir = d.path().join("stranger");
+    std::fs::create_dir_all(&bad_dir).unwrap();
+    // It trusts the cluster's CA (the router's certificate checks out), but shows its own
+    // CA's certificate: the router's mutual TLS is what must turn it away.
+    let stranger_cfg = example_config(&bad_dir, "robot-client-mtls.json5", &other, "robot");
+    let text = std::fs::read_to_string(&stranger_cfg).unwrap();
+    let ca = |dir: &Path| dir.join("ca.pem").display().to_string();
+    std::fs::write(&stranger_cfg, text.replace(&ca(&other), &ca(&tls))).unwrap();
+    let bad = camera("stranger", &stranger_cfg);
+    let bad: Vec<&str> = bad.iter().map(String::as_str).collect();
+    bed.spawn("stranger", &bin("camera_node"), &bad, &logs.join("stranger.log"));
+
+    let m = until(&bed, &router, prefix, 150, "signed weights at the robot over mutual TLS", &logs, |m| {
+        fig(m, "camera", "policy_version") > 0.0 && fig(m, "learner", "version") > 0.0
+    });
+    assert_eq!(fig(&m, "camera", "policy_run"), fig(&m, "learner", "run"), "the robot runs another run's weights");
+    assert_eq!(fig(&m, "camera", "weights_rejected"), 0.0, "the learner's signed weights were refused: {m:?}");
+    std::thread::sleep(Duration::from_secs(3));
+    let m = monitor(&bed, "obs", &router, prefix);
+    assert!(m.contains_key("camera"), "{m:?}");
+    assert!(!m.contains_key("stranger"), "a certificate of another CA joined through the router: {m:?}");
 }
