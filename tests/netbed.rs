@@ -596,3 +596,20 @@ fn a_robot_over_mutual_tls_to_the_router_takes_signed_weights_and_a_stranger_can
     assert!(m.contains_key("camera"), "{m:?}");
     assert!(!m.contains_key("stranger"), "a certificate of another CA joined through the router: {m:?}");
 }
+
+#[test]
+fn bench_cluster_measures_across_hosts_and_the_router_fans_weights_out() {
+    let o = Command::new(bin("expo")).args(["bench", "cluster", "--seconds", "3", "--json"]).output().unwrap();
+    assert!(o.status.success(), "expo bench cluster: {}", String::from_utf8_lossy(&o.stderr));
+    let v: serde_json::Value = serde_json::from_slice(&o.stdout).unwrap();
+    let f = |k: &str| v[k].as_f64().unwrap_or_else(|| panic!("no {k} in {v}"));
+    assert!(f("cluster_ingest_per_s") > 0.0 && f("cluster_weights_broadcast_ms") > 0.0, "{v}");
+    // Every transition is one 84x84 frame (7056 bytes) and its fields, framed: what went on the
+    // actors' links per transition is that, not a fraction (puts never sent) or a multiple.
+    let b = f("cluster_bytes_per_transition");
+    assert!((7056.0..7056.0 * 1.1).contains(&b), "{b} bytes per transition on the wire");
+    // The learner sends each broadcast once: the router fans it out to the 4 subscribers.
+    let ratio = f("cluster_learner_bytes_4_over_1");
+    assert!(ratio < 1.5, "the learner host sent {ratio} times the bytes for 4 subscribers as for 1");
+    assert!(f("cluster_learner_bytes_per_broadcast_1_subscriber") >= f("cluster_weights_bytes"), "{v}");
+}

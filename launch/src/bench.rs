@@ -25,9 +25,12 @@ use std::time::Instant;
 
 #[derive(Args, Debug)]
 pub struct BenchArgs {
-    /// `train`: only the end-to-end training figure (minutes; see bench_bus.rs).
+    /// `train`: only the end-to-end training figure (minutes; see bench_bus.rs). `cluster`: the
+    /// transport across separate hosts through a router (network namespaces; needs root; see
+    /// bench_cluster.rs).
     pub what: Option<String>,
-    /// With `train`: seconds each of the two loops is measured.
+    /// With `train`: seconds each of the two loops is measured; with `cluster`: seconds of
+    /// ingest (at most 30).
     #[arg(long, default_value_t = 40.0)]
     pub seconds: f64,
     /// Print JSON only (the default output is JSON too, with a short note on stderr).
@@ -349,7 +352,12 @@ pub fn run(a: BenchArgs) -> anyhow::Result<()> {
             println!("{}", serde_json::to_string_pretty(&v)?);
             return Ok(());
         }
-        Some(other) => anyhow::bail!("expo bench {other}: the only named benchmark is `train`"),
+        Some("cluster") => {
+            let v = crate::bench_cluster::figures(a.seconds.min(30.0))?;
+            println!("{}", serde_json::to_string_pretty(&v)?);
+            return Ok(());
+        }
+        Some(other) => anyhow::bail!("expo bench {other}: the named benchmarks are `train` and `cluster`"),
     }
     if !a.json {
         eprintln!("timing on one thread, median of {} repetitions (ms)", a.iters);

@@ -85,7 +85,7 @@ pub fn ingest_per_s(transitions: usize) -> anyhow::Result<f64> {
 }
 
 /// A signing key for the benchmarks (fixed: nothing here is secret), and the `Trust` in it.
-fn bench_signer(prefix: &str) -> (Signer, Trust) {
+pub(crate) fn bench_signer(prefix: &str) -> (Signer, Trust) {
     let key = ed25519_dalek::SigningKey::from_bytes(&[7; 32]);
     let trust = Trust::from_keys(vec![("bench".into(), key.verifying_key())]);
     (Signer::new(key, prefix, 1), trust)

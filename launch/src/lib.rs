@@ -3,6 +3,7 @@
 
 pub mod bench;
 pub mod bench_bus;
+pub mod bench_cluster;
 pub mod cluster;
 pub mod crf;
 pub mod dataset;
@@ -10,6 +11,7 @@ pub mod eval;
 pub mod fuzz;
 pub mod keys;
 pub mod monitor;
+pub mod netbed;
 pub mod npy;
 pub mod plot;
 pub mod policy;
@@ -63,6 +65,9 @@ pub enum Command {
     Tls(TlsCmd),
     /// Benchmarks of the hot paths, as one JSON object of named figures.
     Bench(bench::BenchArgs),
+    /// One host's part of `expo bench cluster` (started by it on each host of the bed).
+    #[command(hide = true)]
+    BenchNode(bench_cluster::BenchNodeArgs),
     /// Structure-aware fuzzing of every parser of outside input (wire messages, weights, cam0,
     /// pcalib, g_func, launch files); fails when an input panics.
     Fuzz(fuzz::FuzzArgs),
@@ -97,6 +102,7 @@ pub fn run(cli: Cli) -> anyhow::Result<()> {
         Command::Keys(c) => keys::run(c),
         Command::Tls(TlsCmd::Init(a)) => tls::run(a),
         Command::Bench(a) => bench::run(a),
+        Command::BenchNode(a) => bench_cluster::node(a),
         Command::Monitor(a) => monitor::run(a),
         Command::Record(a) => record::run(a),
         Command::Router(a) => {
