@@ -475,3 +475,38 @@ fn our_adam_takes_the_same_steps_as_libtorchs() {
     }
     assert!(max_diff(&w, &w0) > 0.1, "the parameters moved");
 }
+
+#[test]
+fn q16_weights_travel_in_little_more_than_half_the_bytes_and_act_within_1e_3_of_float32() {
+    use policy::weights::WireForm;
+    let w = paper_policy_at_trained_scale(2.6);
+    let key = ed25519_dalek::SigningKey::from_bytes(&[3; 32]);
+    let signer = policy::signing::Signer::new(key.clone(), "t-q16", 1);
+    let (full, small) = (signer.message(&w).unwrap(), signer.message_as(&w, WireForm::Q16).unwrap());
+    eprintln!("weights message: {} bytes as f32, {} as q16", full.len(), small.len());
+    assert!((small.len() as f64) < 0.56 * full.len() as f64, "q16 {} bytes, f32 {}", small.len(), full.len());
+    // The receiver's path: decode, verify the signature, validate against its architecture.
+    let m = wire::decode_weights(&small).unwrap();
+    let trust = policy::signing::Trust::from_keys(vec![("t".into(), key.verifying_key())]);
+    trust.verify("t-q16", &m).expect("a q16 message verifies");
+    let got = PolicyWeights::from_message(m.version, m.checksum, m.safetensors, "q16", Some(&w.net)).unwrap();
+    // Acting: libtorch's exact path on the received weights against float32's.
+    let (side, per) = (84, 4 * 84 * 84);
+    let stacks = edge_stacks(per, side);
+    let mut exact = Policy::from_weights(&w, "f32").unwrap();
+    let mut received = Policy::from_weights(&got, "q16").unwrap();
+    let mut worst = 0f32;
+    for s in &stacks {
+        worst = worst.max((exact.action(s).unwrap() - received.action(s).unwrap()).abs());
+    }
+    eprintln!("q16 wire form: max action deviation {worst:.2e} over {} stacks", stacks.len());
+    assert!(worst > 0.0, "quantising changed no action: the comparison compares nothing");
+    assert!(worst <= 1e-3, "q16 weights act {worst} away from float32's");
+    // The fast path on the received weights stays within the same bar.
+    let mut fast = policy::PolicyController::fast(&got, "q16").unwrap();
+    let mut fworst = 0f32;
+    for s in &stacks {
+        fworst = fworst.max((exact.action(s).unwrap() - fast.action(s).unwrap()).abs());
+    }
+    assert!(fworst <= 1e-3, "the fast path on q16 weights acts {fworst} away from float32's");
+}

@@ -536,6 +536,9 @@ fn a_robot_over_mutual_tls_to_the_router_takes_signed_weights_and_a_stranger_can
     );
     let prefix = "t-mtls";
     let file = launch_file(d.path(), prefix, &router);
+    // The weights in the smaller wire form (int16 rows), signed: what is signed is what loads.
+    let text = std::fs::read_to_string(&file).unwrap().replace("[learner]\n", "[learner]\nweights_wire = \"q16\"\n");
+    std::fs::write(&file, text).unwrap();
     let f = file.to_str().unwrap();
     let out = d.path().join("run");
     let key = keys.join("learner.key");
@@ -591,6 +594,10 @@ fn a_robot_over_mutual_tls_to_the_router_takes_signed_weights_and_a_stranger_can
     });
     assert_eq!(fig(&m, "camera", "policy_run"), fig(&m, "learner", "run"), "the robot runs another run's weights");
     assert_eq!(fig(&m, "camera", "weights_rejected"), 0.0, "the learner's signed weights were refused: {m:?}");
+    let m = until(&bed, &router, prefix, 60, "q16 weights at the actor", &logs, |m| {
+        fig(m, "actor-0", "policy_version") > 0.0
+    });
+    assert_eq!(fig(&m, "actor-0", "weights_rejected"), 0.0, "the actor refused q16 weights: {m:?}");
     std::thread::sleep(Duration::from_secs(3));
     let m = monitor(&bed, "obs", &router, prefix);
     assert!(m.contains_key("camera"), "{m:?}");

@@ -291,6 +291,15 @@ fn agent_figures(iters: usize) -> anyhow::Result<serde_json::Value> {
     trained.checksum = policy::weights::checksum(&trained.tensors);
     let mut exact_trained = agent::policy::Policy::from_weights(&trained, "bench")?;
     let want: Vec<f32> = stacks.iter().map(|s| exact_trained.action(s)).collect::<imaging::Result<_>>()?;
+    // The q16 wire form (`learner.weights_wire = "q16"`): the exact path on what a receiver
+    // loads against the exact path on float32's, same stacks, trained scale.
+    let (q16, q16_bytes) = trained.encode_as(policy::weights::WireForm::Q16)?;
+    let mut exact_q16 = agent::policy::Policy::from_weights(&q16, "bench")?;
+    let mut q16_deviation = 0f32;
+    for (s, e) in stacks.iter().zip(&want) {
+        q16_deviation = q16_deviation.max((exact_q16.action(s)? - e).abs());
+    }
+    let f32_bytes = trained.to_bytes()?.len();
     // Each kernel this CPU runs, against the exact path on the same stacks.
     let mut kernels = serde_json::Map::new();
     let mut deviation = 0f32;
@@ -326,6 +335,9 @@ fn agent_figures(iters: usize) -> anyhow::Result<serde_json::Value> {
         "actor_forward_exact_ms": exact_ms,
         "actor_fast_max_action_deviation": deviation,
         "actor_fast_deviation_over": "every kernel this CPU runs, 20 stacks, paper-size actor at a trained weight scale (x2.6)",
+        "weights_q16_max_action_deviation": q16_deviation,
+        "weights_q16_bytes": q16_bytes.len(),
+        "weights_f32_bytes": f32_bytes,
     }))
     .map(|mut v| {
         if let Some(o) = v.as_object_mut() {

@@ -439,8 +439,18 @@ fn mutate_message(m: &mut Mutator, msg: &mut Message) {
 }
 
 /// Safetensors bytes with one structural change: the architecture metadata, the version or
-/// checksum metadata, a tensor's shape or values, a tensor missing or extra; else bytes.
+/// checksum metadata, a tensor's shape or values, a tensor missing or extra; else bytes. One in
+/// five starts from the q16 wire form instead.
 fn mutate_weights(m: &mut Mutator, base: &PolicyWeights) -> Vec<u8> {
+    if m.rng.gen_bool(0.2) {
+        // The q16 wire form (int16 rows and their scales), mutated byte-wise: past the header
+        // most changes land in the integers or the scales.
+        let mut b = base.encode_as(policy::weights::WireForm::Q16).map(|(_, b)| b).unwrap_or_default();
+        for _ in 0..m.rng.gen_range(0..4) {
+            m.bytes(&mut b);
+        }
+        return b;
+    }
     let mut tensors = base.tensors.clone();
     let mut net = serde_json::to_value(&base.net).expect("serialises");
     let mut meta: BTreeMap<String, String> = BTreeMap::new();

@@ -193,9 +193,10 @@ impl Learner {
     /// has a key.
     pub fn weights_message(&self) -> anyhow::Result<Vec<u8>> {
         let w = self.weights();
+        let form = self.cfg.learner.weights_wire;
         Ok(match &self.signer {
-            Some(s) => s.message(&w)?,
-            None => signing::unsigned_message(&w, self.run)?,
+            Some(s) => s.message_as(&w, form)?,
+            None => signing::unsigned_message_as(&w, self.run, form)?,
         })
     }
 

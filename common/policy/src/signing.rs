@@ -12,6 +12,7 @@
 //! Keys are PEM files: the secret key PKCS#8 (`expo keys generate` writes it owner-only), the
 //! public key SubjectPublicKeyInfo, as OpenSSL writes and reads them.
 
+use crate::weights::WireForm;
 use crate::{NetConfig, PolicyWeights};
 use ed25519_dalek::pkcs8::{DecodePrivateKey, DecodePublicKey, EncodePrivateKey, EncodePublicKey};
 use ed25519_dalek::{Signature, Signer as _, SigningKey, VerifyingKey};
@@ -129,7 +130,24 @@ impl Signer {
 
     /// `w` as an encoded, signed weights message.
     pub fn message(&self, w: &PolicyWeights) -> Result<Vec<u8>> {
-        let safetensors = w.to_bytes()?;
+        self.message_as(w, WireForm::F32)
+    }
+
+    /// `w` as an encoded, signed weights message with its tensors in wire form `form` (what is
+    /// signed is what the receiver loads).
+    pub fn message_as(&self, w: &PolicyWeights, form: WireForm) -> Result<Vec<u8>> {
+        let (received, safetensors);
+        let w = match form {
+            // As they are: no copy of the tensors on the broadcast path.
+            WireForm::F32 => {
+                safetensors = w.to_bytes()?;
+                w
+            }
+            WireForm::Q16 => {
+                (received, safetensors) = w.encode_as(form)?;
+                &received
+            }
+        };
         let signature = self.sign(w.version, &w.net, w.checksum, &safetensors);
         let m = wire::Weights { run: self.run, version: w.version, checksum: w.checksum, safetensors, signature };
         wire::encode(&Message::Weights(m)).map_err(|e| Error::invalid("weights message", e.to_string()))
@@ -138,8 +156,13 @@ impl Signer {
 
 /// An unsigned weights message (what a receiver that trusts keys refuses).
 pub fn unsigned_message(w: &PolicyWeights, run: u64) -> Result<Vec<u8>> {
-    let m =
-        wire::Weights { run, version: w.version, checksum: w.checksum, safetensors: w.to_bytes()?, signature: vec![] };
+    unsigned_message_as(w, run, WireForm::F32)
+}
+
+/// An unsigned weights message with its tensors in wire form `form`.
+pub fn unsigned_message_as(w: &PolicyWeights, run: u64, form: WireForm) -> Result<Vec<u8>> {
+    let (w, safetensors) = w.encode_as(form)?;
+    let m = wire::Weights { run, version: w.version, checksum: w.checksum, safetensors, signature: vec![] };
     wire::encode(&Message::Weights(m)).map_err(|e| Error::invalid("weights message", e.to_string()))
 }
 

@@ -1,4 +1,5 @@
-//! Policy weights as safetensors: the actor's tensors under the reference's names, float32,
+//! Policy weights as safetensors: the actor's tensors under the reference's names, float32 (or
+//! on the wire in `WireForm::Q16`: the matrices as int16 rows and scales, widened on loading),
 //! with metadata `format = expo-actor`, `version`, `net` (the architecture as JSON) and
 //! `checksum` (FNV-1a lanes over the tensor values in name order, see `checksum_checked`). The same bytes travel on the wire and
 //! sit in `.safetensors` files. Loading checks every name, shape, dtype and value, and says what
@@ -106,6 +107,52 @@ pub fn f32_values(view: &TensorView) -> Vec<f32> {
     view.data().chunks_exact(4).map(|c| f32::from_le_bytes([c[0], c[1], c[2], c[3]])).collect()
 }
 
+/// The values of an int16 safetensors view.
+fn i16_values(view: &TensorView) -> Vec<i16> {
+    view.data().chunks_exact(2).map(|c| i16::from_le_bytes([c[0], c[1]])).collect()
+}
+
+/// How the tensors of weights travel: float32 as trained, or `q16`: each fully connected layer's
+/// weight matrix as 16-bit integers with one float32 scale per output row (`<name>.q16_scale`),
+/// the rest float32: 4.3 MB for the paper's actor instead of 7.8 (the matrices are 94% of it).
+/// Receivers widen it back (`q * scale`) and run exactly what the sender signed. bfloat16 was
+/// tried and refused: at a trained scale it moved actions by 4.5e-3, past the 1e-3 bar;
+/// 16-bit rows move them by about 1e-5 (`weights_q16_max_action_deviation` in `expo bench`).
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, serde::Serialize, serde::Deserialize)]
+#[serde(rename_all = "kebab-case")]
+pub enum WireForm {
+    #[default]
+    F32,
+    Q16,
+}
+
+/// Largest magnitude of a quantised weight.
+const Q16_MAX: f32 = 32767.0;
+/// The suffix of a quantised matrix's per-row scales.
+pub const Q16_SCALE: &str = ".q16_scale";
+
+/// One matrix quantised per row: the integers, the scales, and the values they stand for.
+fn quantise_rows(values: &[f32], rows: usize) -> (Vec<i16>, Vec<f32>, Vec<f32>) {
+    let cols = values.len() / rows.max(1);
+    let (mut q, mut scales, mut back) = (Vec::with_capacity(values.len()), Vec::with_capacity(rows), Vec::new());
+    for row in values.chunks(cols.max(1)) {
+        let m = row.iter().fold(0f32, |m, v| m.max(v.abs()));
+        let sc = if m > 0.0 { m / Q16_MAX } else { 0.0 };
+        scales.push(sc);
+        for &v in row {
+            let k = if sc > 0.0 { (v / sc).round().clamp(-Q16_MAX, Q16_MAX) as i16 } else { 0 };
+            q.push(k);
+            back.push(k as f32 * sc);
+        }
+    }
+    (q, scales, back)
+}
+
+/// Whether the wire form quantises tensor `name` of `shape` (the fully connected matrices).
+fn q16_quantises(name: &str, shape: &[i64]) -> bool {
+    name.ends_with(".weight") && shape.len() == 2 && shape[0] > 0
+}
+
 impl PolicyWeights {
     /// Weights from tensors already in `NetConfig::actor_shapes` order (the trainer's actor).
     pub fn new(net: &NetConfig, tensors: NamedTensors, version: u64) -> Self {
@@ -113,12 +160,55 @@ impl PolicyWeights {
     }
 
     pub fn to_bytes(&self) -> Result<Vec<u8>> {
+        serialize_f32(&self.tensors, Some(self.metadata()), "<encode>")
+    }
+
+    fn metadata(&self) -> HashMap<String, String> {
         let mut meta = HashMap::new();
         meta.insert("format".to_string(), FORMAT.to_string());
         meta.insert("version".to_string(), self.version.to_string());
         meta.insert("checksum".to_string(), format!("{:016x}", self.checksum));
         meta.insert("net".to_string(), serde_json::to_string(&self.net).expect("NetConfig serialises"));
-        serialize_f32(&self.tensors, Some(meta), "<encode>")
+        meta
+    }
+
+    /// These weights in wire form `form`: what a receiver loads (the values the wire form
+    /// stands for, with their checksum) and the safetensors bytes that carry them.
+    pub fn encode_as(&self, form: WireForm) -> Result<(PolicyWeights, Vec<u8>)> {
+        if form == WireForm::F32 {
+            let same = PolicyWeights {
+                net: self.net.clone(),
+                version: self.version,
+                checksum: self.checksum,
+                tensors: self.tensors.clone(),
+            };
+            return Ok((same, self.to_bytes()?));
+        }
+        let err = |e: safetensors::SafeTensorError| Error::Weights { origin: "<encode>".into(), msg: e.to_string() };
+        let mut received: NamedTensors = Vec::with_capacity(self.tensors.len());
+        // (name, dtype, shape, bytes)
+        let mut raw: Vec<(String, Dtype, Vec<usize>, Vec<u8>)> = Vec::new();
+        for (n, shape, d) in &self.tensors {
+            let dims: Vec<usize> = shape.iter().map(|&x| x as usize).collect();
+            if q16_quantises(n, shape) {
+                let (q, scales, back) = quantise_rows(d, dims[0]);
+                raw.push((n.clone(), Dtype::I16, dims.clone(), q.iter().flat_map(|k| k.to_le_bytes()).collect()));
+                let sb = scales.iter().flat_map(|v| v.to_le_bytes()).collect();
+                raw.push((format!("{n}{Q16_SCALE}"), Dtype::F32, vec![dims[0]], sb));
+                received.push((n.clone(), shape.clone(), back));
+            } else {
+                raw.push((n.clone(), Dtype::F32, dims, d.iter().flat_map(|v| v.to_le_bytes()).collect()));
+                received.push((n.clone(), shape.clone(), d.clone()));
+            }
+        }
+        let received = PolicyWeights::new(&self.net, received, self.version);
+        let views: Vec<(&str, TensorView)> = raw
+            .iter()
+            .map(|(n, t, s, b)| TensorView::new(*t, s.clone(), b).map(|v| (n.as_str(), v)))
+            .collect::<std::result::Result<_, _>>()
+            .map_err(err)?;
+        let bytes = safetensors::tensor::serialize(views, &Some(received.metadata())).map_err(err)?;
+        Ok((received, bytes))
     }
 
     /// Parses and validates `bytes`; `origin` names them in errors; `expected`, when given, is
@@ -152,18 +242,38 @@ impl PolicyWeights {
         net.validate().map_err(|e| err(e.to_string()))?;
         let shapes = net.actor_shapes().map_err(|e| err(e.to_string()))?;
         let mut tensors = Vec::with_capacity(shapes.len());
+        let mut scale_names = Vec::new();
         for (name, shape) in &shapes {
             let view = st.tensor(name).map_err(|_| err(format!("missing tensor `{name}`")))?;
-            if view.dtype() != Dtype::F32 {
-                return Err(err(format!("`{name}` is {:?}, expected F32", view.dtype())));
-            }
             let got: Vec<i64> = view.shape().iter().map(|&x| x as i64).collect();
             if &got != shape {
                 return Err(err(format!("`{name}` has shape {got:?}, expected {shape:?}")));
             }
-            tensors.push((name.clone(), shape.clone(), f32_values(&view)));
+            let values = match view.dtype() {
+                Dtype::F32 => f32_values(&view),
+                // The smaller wire form (WireForm::Q16): integers and a scale per row.
+                Dtype::I16 if q16_quantises(name, shape) => {
+                    let sname = format!("{name}{Q16_SCALE}");
+                    let sv = st.tensor(&sname).map_err(|_| err(format!("`{name}` is I16 without `{sname}`")))?;
+                    if sv.dtype() != Dtype::F32 || sv.shape() != [shape[0] as usize] {
+                        return Err(err(format!("`{sname}` must be F32 of shape [{}]", shape[0])));
+                    }
+                    let scales = f32_values(&sv);
+                    if let Some(bad) = scales.iter().find(|v| !v.is_finite() || **v < 0.0) {
+                        return Err(err(format!("`{sname}` holds {bad}, not a finite scale >= 0")));
+                    }
+                    let cols = view.data().len() / 2 / scales.len();
+                    i16_values(&view).iter().enumerate().map(|(i, &k)| k as f32 * scales[i / cols]).collect()
+                }
+                d => return Err(err(format!("`{name}` is {d:?}, expected F32 (or I16 for a matrix)"))),
+            };
+            tensors.push((name.clone(), shape.clone(), values));
+            if view.dtype() == Dtype::I16 {
+                scale_names.push(format!("{name}{Q16_SCALE}"));
+            }
         }
-        let known: std::collections::HashSet<&str> = shapes.iter().map(|(n, _)| n.as_str()).collect();
+        let known: std::collections::HashSet<&str> =
+            shapes.iter().map(|(n, _)| n.as_str()).chain(scale_names.iter().map(String::as_str)).collect();
         if let Some(extra) = st.names().into_iter().find(|n| !known.contains(n.as_str())) {
             return Err(err(format!("unexpected tensor `{extra}` (not an actor parameter)")));
         }
@@ -265,4 +375,77 @@ fn infer_net(st: &SafeTensors) -> std::result::Result<NetConfig, String> {
     // Invert the three valid convolutions (8/4, 4/2, 3/1) to the smallest input that fits.
     let input = ((side3 + 2 - 1) * 2 + 4 - 1) * 4 + 8;
     Ok(NetConfig { input, frames: c1[1], channels: [c1[0], c2[0], c3[0]], hidden: l1[0] })
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn small() -> PolicyWeights {
+        let net = NetConfig { input: 42, frames: 4, channels: [16, 32, 32], hidden: 64 };
+        let tensors: NamedTensors = net
+            .actor_shapes()
+            .unwrap()
+            .iter()
+            .enumerate()
+            .map(|(k, (n, s))| {
+                let len = s.iter().product::<i64>() as usize;
+                (n.clone(), s.clone(), (0..len).map(|i| ((i * 7 + k) % 101) as f32 * 0.0123 - 0.6).collect())
+            })
+            .collect();
+        PolicyWeights::new(&net, tensors, 5)
+    }
+
+    #[test]
+    fn the_q16_form_round_trips_to_what_the_sender_signed() {
+        let w = small();
+        let (sent, bytes) = w.encode_as(WireForm::Q16).unwrap();
+        let back = PolicyWeights::from_bytes(&bytes, "t", Some(&w.net)).unwrap();
+        assert_eq!(back.checksum, sent.checksum, "the receiver's checksum is the sender's");
+        assert_eq!(back.tensors, sent.tensors);
+        assert_ne!(back.checksum, w.checksum, "quantising changed something");
+        for ((n, s, a), (_, _, b)) in w.tensors.iter().zip(&back.tensors) {
+            let m = a.iter().fold(0f32, |m, v| m.max(v.abs()));
+            let worst = a.iter().zip(b).map(|(x, y)| (x - y).abs()).fold(0f32, f32::max);
+            if q16_quantises(n, s) {
+                assert!(worst <= m / Q16_MAX, "`{n}`: off by {worst}, more than half a step of its largest row");
+            } else {
+                assert_eq!(worst, 0.0, "`{n}` is not quantised");
+            }
+        }
+        let (_, f32_bytes) = w.encode_as(WireForm::F32).unwrap();
+        assert_eq!(PolicyWeights::from_bytes(&f32_bytes, "t", None).unwrap().checksum, w.checksum);
+    }
+
+    #[test]
+    fn a_q16_message_with_a_bad_or_missing_scale_is_refused() {
+        let w = small();
+        let (_, bytes) = w.encode_as(WireForm::Q16).unwrap();
+        let st = SafeTensors::deserialize(&bytes).unwrap();
+        // Each tensor's bytes through `f` (none: the tensor left out).
+        type Edit<'a> = &'a dyn Fn(&str, Vec<u8>) -> Option<Vec<u8>>;
+        let rebuild = |f: Edit| {
+            let mut raw = Vec::new();
+            for (n, v) in st.tensors() {
+                if let Some(b) = f(&n, v.data().to_vec()) {
+                    raw.push((n, v.dtype(), v.shape().to_vec(), b));
+                }
+            }
+            let views: Vec<(&str, TensorView)> =
+                raw.iter().map(|(n, t, s, b)| (n.as_str(), TensorView::new(*t, s.clone(), b).unwrap())).collect();
+            safetensors::tensor::serialize(views, &None).unwrap()
+        };
+        let missing = rebuild(&|n, b| (!n.ends_with(Q16_SCALE)).then_some(b));
+        let e = PolicyWeights::from_bytes(&missing, "t", Some(&w.net)).err().expect("refused").to_string();
+        assert!(e.contains("without"), "{e}");
+        let nan = rebuild(&|n, b| {
+            Some(if n.ends_with(Q16_SCALE) {
+                f32::NAN.to_le_bytes().iter().cycle().take(b.len()).copied().collect()
+            } else {
+                b
+            })
+        });
+        let e = PolicyWeights::from_bytes(&nan, "t", Some(&w.net)).err().expect("refused").to_string();
+        assert!(e.contains("not a finite scale"), "{e}");
+    }
 }

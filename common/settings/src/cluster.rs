@@ -126,6 +126,11 @@ pub struct LearnerConfig {
     /// The ed25519 secret key (PKCS#8 PEM, `expo keys generate`) the learner signs its weights
     /// with; none: unsigned weights (which only receivers trusting no key take).
     pub signing_key: Option<PathBuf>,
+    /// How weights travel: `f32` as trained, or `q16` (the fully connected matrices as 16-bit
+    /// rows with a scale each: 4.3 MB instead of 7.8 for the paper's actor; the actions then
+    /// differ from float32's by `weights_q16_max_action_deviation` of `expo bench`, about
+    /// 1e-5). Receivers take either.
+    pub weights_wire: policy::weights::WireForm,
 }
 
 impl Default for LearnerConfig {
@@ -139,6 +144,7 @@ impl Default for LearnerConfig {
             metrics_every_s: 1.0,
             restart: Restart::OnFailure,
             signing_key: None,
+            weights_wire: policy::weights::WireForm::F32,
         }
     }
 }
