@@ -114,7 +114,7 @@ fn i16_values(view: &TensorView) -> Vec<i16> {
 
 /// How the tensors of weights travel: float32 as trained, or `q16`: each fully connected layer's
 /// weight matrix as 16-bit integers with one float32 scale per output row (`<name>.q16_scale`),
-/// the rest float32: 4.3 MB for the paper's actor instead of 7.8 (the matrices are 94% of it).
+/// the rest float32: 4.1 MB for the paper's actor instead of 7.8 (the matrices are 94% of it).
 /// Receivers widen it back (`q * scale`) and run exactly what the sender signed. bfloat16 was
 /// tried and refused: at a trained scale it moved actions by 4.5e-3, past the 1e-3 bar;
 /// 16-bit rows move them by about 1e-5 (`weights_q16_max_action_deviation` in `expo bench`).

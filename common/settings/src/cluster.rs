@@ -127,7 +127,7 @@ pub struct LearnerConfig {
     /// with; none: unsigned weights (which only receivers trusting no key take).
     pub signing_key: Option<PathBuf>,
     /// How weights travel: `f32` as trained, or `q16` (the fully connected matrices as 16-bit
-    /// rows with a scale each: 4.3 MB instead of 7.8 for the paper's actor; the actions then
+    /// rows with a scale each: 4.1 MB instead of 7.8 for the paper's actor; the actions then
     /// differ from float32's by `weights_q16_max_action_deviation` of `expo bench`, about
     /// 1e-5). Receivers take either.
     pub weights_wire: policy::weights::WireForm,
