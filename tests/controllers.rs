@@ -74,3 +74,31 @@ fn fixed_exposure_stays_fixed_and_allocation_splits_it() {
     assert!((g - 20.0 * 1.5f64.log10()).abs() < 1e-12);
     assert!(r.records[1..].iter().all(|f| f.time_us == 20000.0 && (f.gain_db - g).abs() < 1e-9));
 }
+
+#[test]
+fn zhang24_jumps_to_a_good_exposure_from_its_bracket_and_reacts_to_each_light_step_first() {
+    for ev in [-4.0, 4.0] {
+        let r = run_from("switch", "zhang24", ev);
+        let s = &r.summary;
+        // From a bad start, one bracket decision: a sensibly exposed frame straight away.
+        let second = r.records[1].mean_intensity;
+        assert!((0.2..=0.8).contains(&second), "from {ev:+} EV the first decision gave mean {second:.2}");
+        assert!(s.on_target_fraction >= 0.75, "from {ev:+} EV: on target on {:.0}%", 100.0 * s.on_target_fraction);
+        assert_eq!(s.reaction_frames.len(), 2, "{:?}", s.reaction_frames);
+        let b = run_from("switch", "builtin", ev).summary.reaction_frames;
+        for (z, b) in s.reaction_frames.iter().zip(&b) {
+            let (z, b) = (z.expect("zhang24 recovered"), b.expect("builtin recovered"));
+            assert!(z <= 3, "zhang24 took {z} frames to react to a light step");
+            assert!(z < b, "zhang24 ({z} frames) not faster than Built-in ({b})");
+        }
+    }
+    // Without a bracket (a camera that cannot capture one) it still holds mid-grey.
+    let data = data_for("corridor");
+    let mut c = imaging::control::Zhang24::new(&data.response);
+    let frame = &data.brackets[0].images[2];
+    let obs = imaging::control::Observation { frame, stack: &[], bracket: None };
+    let e = imaging::Exposure(1000.0);
+    let m = frame.mean_normalised();
+    let next = Controller::next_exposure(&mut c, &obs, e).0;
+    assert!((m < 0.5) == (next > 1000.0), "mean {m:.2}: moved to {next} the wrong way");
+}

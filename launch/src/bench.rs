@@ -4,6 +4,7 @@
 //! - `synth_ms`: one 256x192 frame synthesised to a new exposure and resized to 84x84;
 //! - `env_step_{stat,feat,pose}_ms`: one environment step (render, stack, reward);
 //! - `builtin_ms`, `shim_ms`, `zhang_ms`: one controller decision on a 256x192 frame;
+//!   `zhang24_ms` one bracket decision of Zhang 2024 (40 candidates from a 5-image bracket);
 //! - the agent's figures (replay bytes, SAC update, actor forward) and the bus's
 //!   (`learner_ingest_per_s`, `weights_broadcast_ms`; see `bench_bus`).
 
@@ -107,7 +108,10 @@ pub fn figures(iters: usize, seq: Option<&std::path::Path>) -> anyhow::Result<se
         let mut since_reset = 0usize;
         let mut times = Vec::with_capacity(iters);
         while times.len() < iters {
-            let e = driver.next_exposure(&Observation { frame: env.frame_image(), stack: env.state() }, env.exposure());
+            let e = driver.next_exposure(
+                &Observation { frame: env.frame_image(), stack: env.state(), bracket: None },
+                env.exposure(),
+            );
             let t = Instant::now();
             let r = env.step_to(e)?;
             let dt = t.elapsed().as_secs_f64() * 1e3;
@@ -136,9 +140,10 @@ pub fn figures(iters: usize, seq: Option<&std::path::Path>) -> anyhow::Result<se
     env.step(0.0)?;
     let frame = env.frame_image().clone();
     let stack = env.state().to_vec();
+    let bracket = env.bracket().clone();
     let controller_ms = |spec: &str, iters: usize| -> anyhow::Result<f64> {
         let mut c = imaging::control::classical(spec, &data.response)?;
-        let obs = Observation { frame: &frame, stack: &stack };
+        let obs = Observation { frame: &frame, stack: &stack, bracket: Some(&bracket) };
         let e = env.exposure();
         Ok(time_ms(iters, || {
             std::hint::black_box(c.next_exposure(&obs, e));
@@ -148,6 +153,18 @@ pub fn figures(iters: usize, seq: Option<&std::path::Path>) -> anyhow::Result<se
     let builtin_ms = controller_ms("builtin", iters)?;
     let shim_ms = controller_ms("shim", (iters / 10).max(20))?;
     let zhang_ms = controller_ms("zhang", (iters / 10).max(20))?;
+    // Every decision a bracket decision (the worst case; between brackets it is Built-in's cost).
+    let zhang24_ms = {
+        use imaging::control::Controller as _;
+        let mut c = imaging::control::Zhang24::new(&data.response);
+        c.period = 1;
+        let obs = Observation { frame: &frame, stack: &stack, bracket: Some(&bracket) };
+        let e = env.exposure();
+        time_ms((iters / 20).max(20), || {
+            std::hint::black_box(c.next_exposure(&obs, e));
+        })
+        .0
+    };
     let agent = agent_figures(iters)?;
     let mut out = json!({
         "env_step_stat_ms": env_step_stat_ms,
@@ -155,6 +172,7 @@ pub fn figures(iters: usize, seq: Option<&std::path::Path>) -> anyhow::Result<se
         "env_step_pose_ms": env_step_pose_ms,
         "builtin_ms": builtin_ms,
         "shim_ms": shim_ms,
+        "zhang24_ms": zhang24_ms,
         "zhang_ms": zhang_ms,
         "synth_ms": synth_ms,
         "synth_ms_p90": synth_p90,

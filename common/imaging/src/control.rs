@@ -1,10 +1,12 @@
 //! Exposure controllers behind one trait: the classical baselines (Built-in auto exposure,
-//! Shim 2014, Zhang 2017, Fixed) here, the learned policy in the agent. Each sees the newest
+//! Shim 2014, Zhang 2017, Zhang 2024, Fixed) here, the learned policy in the agent. Each sees the newest
 //! working-size frame (and the network's stacked state) and returns the next exposure; the
 //! allocation module then splits it into exposure time and gain.
 
-use crate::image::{level8, Image};
-use crate::response::Response;
+use crate::dataset::Bracket;
+use crate::image::{level8, Image, Interpolation};
+use crate::response::{Response, ResponseLut};
+use crate::synth::{choose_seed, synthesize};
 use crate::{Error, Exposure, Result};
 use nalgebra::{DMatrix, DVector};
 
@@ -14,6 +16,9 @@ pub struct Observation<'a> {
     pub frame: &'a Image<u16>,
     /// The stacked network state (oldest first), for learned controllers.
     pub stack: &'a [f32],
+    /// The bracket of this moment at the working size (the sequence's own in simulation), for
+    /// controllers that use one (Zhang 2024); `None` where no bracket can be had.
+    pub bracket: Option<&'a Bracket>,
 }
 
 pub trait Controller: Send {
@@ -277,6 +282,110 @@ impl Controller for Zhang {
     }
 }
 
+/// Zhang et al. 2024 (ICRA, "An image acquisition scheme for visual odometry based on image
+/// bracketing and online attribute control"): every `period` frames, and at once when the
+/// brightness leaves what the last choice predicted by more than `trigger` (a light step), it
+/// takes the bracket of the moment, synthesises the frame at each of `candidates` exposures
+/// (log-spaced over `range`) from the bracket's nearest seed through the response, scores each
+/// with Zhang 2017's weighted gradient metric less a saturation penalty (and a prior toward
+/// mid-grey, `grey_width`), and jumps to the best in one step: the paper's fastest reaction. In between, online control holds the brightness that
+/// choice predicted (a damped multiplicative step, as Built-in does toward its target). Without
+/// a bracket it is that online control alone, around mid-grey. Candidates are scored at a
+/// quarter of the working size (64x48 for 256x192).
+pub struct Zhang24 {
+    pub period: usize,
+    pub trigger: f64,
+    pub candidates: usize,
+    /// Exposures searched, the product of time (µs) and gain.
+    pub range: (f64, f64),
+    pub damping: f64,
+    /// Score = metric x (1 - w_saturation x clipped fraction) x exp(-((mean - 0.5) / grey_width)^2).
+    pub w_saturation: f64,
+    /// Width of the prior toward mid-grey (our addition: without it the metric's optimum sits at
+    /// a mean of 0.62-0.70 on our scenes, brighter than every other method's target).
+    pub grey_width: f64,
+    metric: Zhang,
+    lut: ResponseLut,
+    since: usize,
+    predicted: Option<f64>,
+    seeds: Vec<Image<u16>>,
+}
+
+impl Zhang24 {
+    pub fn new(response: &Response) -> Self {
+        Zhang24 {
+            period: 15,
+            trigger: 0.15,
+            candidates: 40,
+            range: (20.0, 320_000.0),
+            damping: 0.3,
+            w_saturation: 2.0,
+            grey_width: 0.15,
+            metric: Zhang::new(response),
+            lut: ResponseLut::new(response),
+            since: 0,
+            predicted: None,
+            seeds: Vec::new(),
+        }
+    }
+
+    /// The best exposure for `b` and the mean brightness its synthesised frame has; none for an
+    /// empty or malformed bracket.
+    pub fn choose(&mut self, b: &Bracket) -> Option<(Exposure, f64)> {
+        if b.images.is_empty() || b.images.len() != b.exposures.len() {
+            return None;
+        }
+        self.seeds.clear();
+        for img in &b.images {
+            let (w, h) = ((img.width / 4).max(3), (img.height / 4).max(3));
+            self.seeds.push(crate::image::resize(img, w, h, Interpolation::Area).ok()?);
+        }
+        let (lo, hi) = self.range;
+        let n = self.candidates.max(2);
+        let mut best: Option<(f64, Exposure, f64)> = None;
+        for k in 0..n {
+            let t = Exposure(lo * (hi / lo).powf(k as f64 / (n - 1) as f64));
+            let s = choose_seed(&b.exposures, t);
+            let img = synthesize(&self.lut, &self.seeds[s], b.exposures[s], t);
+            let (m, _) = self.metric.metric(&img);
+            let clipped =
+                img.data.iter().filter(|&&v| !(256..64_250).contains(&v)).count() as f64 / img.data.len() as f64;
+            let mean = img.mean_normalised();
+            let prior = (-((mean - 0.5) / self.grey_width).powi(2)).exp();
+            let score = m * (1.0 - self.w_saturation * clipped) * prior;
+            if best.is_none_or(|(bs, _, _)| score > bs) {
+                best = Some((score, t, mean));
+            }
+        }
+        best.map(|(_, t, mean)| (t, mean))
+    }
+}
+
+impl Controller for Zhang24 {
+    fn name(&self) -> String {
+        "zhang24".into()
+    }
+    fn reset(&mut self) {
+        (self.since, self.predicted) = (0, None);
+    }
+    fn next_exposure(&mut self, obs: &Observation, e: Exposure) -> Exposure {
+        self.since += 1;
+        let mean = obs.frame.mean_normalised();
+        let due = match self.predicted {
+            None => true,
+            Some(p) => self.since >= self.period || (mean - p).abs() > self.trigger,
+        };
+        if due {
+            if let Some((t, m)) = obs.bracket.and_then(|b| self.choose(b)) {
+                (self.since, self.predicted) = (0, Some(m));
+                return t;
+            }
+        }
+        let target = self.predicted.unwrap_or(0.5);
+        Exposure(e.0 * (1.0 + self.damping * (target / mean.max(1.0 / 255.0) - 1.0)))
+    }
+}
+
 /// Splits an exposure into exposure time and analog gain: time first, up to `max_time_us`, then
 /// gain up to `max_gain_db`.
 #[derive(Clone, Copy, Debug, PartialEq)]
@@ -301,7 +410,7 @@ impl Allocation {
     }
 }
 
-/// A controller as a command line names it: `builtin`, `shim`, `zhang`, `fixed:<µs>`,
+/// A controller as a command line names it: `builtin`, `shim`, `zhang`, `zhang24`, `fixed:<µs>`,
 /// `policy:<file.safetensors>` (a learned policy, built by the policy crates) or `topic` (the
 /// camera node following the weights topic). The one parser every command shares.
 #[derive(Clone, Debug, PartialEq)]
@@ -309,6 +418,7 @@ pub enum ControllerSpec {
     BuiltIn,
     Shim,
     Zhang,
+    Zhang24,
     Fixed(Exposure),
     Policy(std::path::PathBuf),
     Topic,
@@ -322,6 +432,7 @@ impl std::str::FromStr for ControllerSpec {
             "builtin" => ControllerSpec::BuiltIn,
             "shim" => ControllerSpec::Shim,
             "zhang" => ControllerSpec::Zhang,
+            "zhang24" => ControllerSpec::Zhang24,
             "topic" => ControllerSpec::Topic,
             _ if s.starts_with("fixed:") => {
                 let us: f64 = s[6..]
@@ -337,7 +448,7 @@ impl std::str::FromStr for ControllerSpec {
                 return Err(Error::invalid(
                     "controller",
                     format!(
-                        "unknown controller `{s}`; known: builtin, shim, zhang, fixed:<us>, policy:<file.safetensors>, topic"
+                        "unknown controller `{s}`; known: builtin, shim, zhang, zhang24, fixed:<us>, policy:<file.safetensors>, topic"
                     ),
                 ))
             }
@@ -351,6 +462,7 @@ impl std::fmt::Display for ControllerSpec {
             ControllerSpec::BuiltIn => write!(f, "builtin"),
             ControllerSpec::Shim => write!(f, "shim"),
             ControllerSpec::Zhang => write!(f, "zhang"),
+            ControllerSpec::Zhang24 => write!(f, "zhang24"),
             ControllerSpec::Fixed(e) => write!(f, "fixed:{}", e.0),
             ControllerSpec::Policy(p) => write!(f, "policy:{}", p.display()),
             ControllerSpec::Topic => write!(f, "topic"),
@@ -365,6 +477,7 @@ impl ControllerSpec {
             ControllerSpec::BuiltIn => Box::new(BuiltIn::default()),
             ControllerSpec::Shim => Box::new(Shim::default()),
             ControllerSpec::Zhang => Box::new(Zhang::new(response)),
+            ControllerSpec::Zhang24 => Box::new(Zhang24::new(response)),
             ControllerSpec::Fixed(e) => Box::new(Fixed(*e)),
             ControllerSpec::Policy(_) | ControllerSpec::Topic => return None,
         })
@@ -398,8 +511,8 @@ mod tests {
         let dark = Image::from_vec(4, 4, vec![10_000u16; 16]).unwrap();
         let bright = Image::from_vec(4, 4, vec![60_000u16; 16]).unwrap();
         let e = Exposure(1000.0);
-        assert!(c.next_exposure(&Observation { frame: &dark, stack: &[] }, e).0 > 1000.0);
-        assert!(c.next_exposure(&Observation { frame: &bright, stack: &[] }, e).0 < 1000.0);
+        assert!(c.next_exposure(&Observation { frame: &dark, stack: &[], bracket: None }, e).0 > 1000.0);
+        assert!(c.next_exposure(&Observation { frame: &bright, stack: &[], bracket: None }, e).0 < 1000.0);
     }
 
     #[test]

@@ -331,6 +331,10 @@ impl Env {
     pub fn frame_index(&self) -> usize {
         self.frame
     }
+    /// The sequence's bracket at the current frame (working size).
+    pub fn bracket(&self) -> &crate::dataset::Bracket {
+        &self.data.brackets[self.frame]
+    }
     pub fn exposure(&self) -> Exposure {
         self.exposure
     }

@@ -284,7 +284,8 @@ pub fn evaluate(data: &Arc<SequenceData>, controller: &mut dyn Controller, cfg: 
     let mut idx = 0;
     loop {
         let t0 = Instant::now();
-        let e = controller.next_exposure(&Observation { frame: env.frame_image(), stack: env.state() }, env.exposure());
+        let obs = Observation { frame: env.frame_image(), stack: env.state(), bracket: Some(env.bracket()) };
+        let e = controller.next_exposure(&obs, env.exposure());
         times.push(t0.elapsed().as_secs_f64() * 1e3);
         let e = if e.is_valid() { e } else { env.exposure() };
         let step = env.step_to(e)?;

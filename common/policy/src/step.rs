@@ -107,7 +107,7 @@ impl ControlStep {
             }
             (None, c) => {
                 resize_into(frame, &mut self.work, Interpolation::Linear)?;
-                let obs = Observation { frame: &self.work, stack: &self.stack };
+                let obs = Observation { frame: &self.work, stack: &self.stack, bracket: None };
                 match c {
                     Some(c) => c.next_exposure(&obs, e),
                     None => self.fallback.next_exposure(&obs, e),
