@@ -102,7 +102,7 @@ pub fn node(a: BenchNodeArgs) -> anyhow::Result<()> {
             // Until the learner host has gone (so every transition counted went on the wire:
             // a put nobody subscribes to is not sent), or `--seconds`.
             let mut puts = 0u64;
-            while t.elapsed() < secs && (!puts.is_multiple_of(16) || p.has_subscribers()) {
+            while t.elapsed() < secs && (!puts.is_multiple_of(4) || p.has_subscribers()) {
                 puts += 1;
                 let steps = frames
                     .iter()
