@@ -102,3 +102,25 @@ fn zhang24_jumps_to_a_good_exposure_from_its_bracket_and_reacts_to_each_light_st
     let next = Controller::next_exposure(&mut c, &obs, e).0;
     assert!((m < 0.5) == (next > 1000.0), "mean {m:.2}: moved to {next} the wrong way");
 }
+
+#[test]
+fn kim_reaches_the_target_range_and_reacts_to_each_light_step() {
+    for ev in [-4.0, 4.0] {
+        let r = run_from("switch", "kim", ev);
+        let s = &r.summary;
+        let settled = r.records[30..].iter().filter(|f| (0.25..=0.75).contains(&f.mean_intensity)).count();
+        assert!(
+            settled as f64 >= 0.8 * (r.records.len() - 30) as f64,
+            "kim from {ev:+} EV: {settled} of {} settled frames in range",
+            r.records.len() - 30
+        );
+        assert_eq!(s.reaction_frames.len(), 2, "{:?}", s.reaction_frames);
+        assert!(s.reaction_frames.iter().all(|f| f.is_some_and(|f| f < 60)), "{:?}", s.reaction_frames);
+        // A held exposure fails the same range test.
+        let data = data_for("switch");
+        let held = format!("fixed:{}", data.expo_ref[0].0 * 2f64.powf(ev));
+        let h = run_from("switch", &held, ev);
+        let ok = h.records[30..].iter().filter(|f| (0.25..=0.75).contains(&f.mean_intensity)).count();
+        assert!((ok as f64) < 0.8 * (h.records.len() - 30) as f64, "a fixed exposure passes the range test");
+    }
+}

@@ -5,6 +5,7 @@
 //! - `env_step_{stat,feat,pose}_ms`: one environment step (render, stack, reward);
 //! - `builtin_ms`, `shim_ms`, `zhang_ms`: one controller decision on a 256x192 frame;
 //!   `zhang24_ms` one bracket decision of Zhang 2024 (40 candidates from a 5-image bracket);
+//!   `kim_ms` one decision of Kim 2020 (10 synthesised images, a GP fitted to each new one);
 //! - the agent's figures (replay bytes, SAC update, actor forward) and the bus's
 //!   (`learner_ingest_per_s`, `weights_broadcast_ms`; see `bench_bus`).
 
@@ -153,6 +154,7 @@ pub fn figures(iters: usize, seq: Option<&std::path::Path>) -> anyhow::Result<se
     let builtin_ms = controller_ms("builtin", iters)?;
     let shim_ms = controller_ms("shim", (iters / 10).max(20))?;
     let zhang_ms = controller_ms("zhang", (iters / 10).max(20))?;
+    let kim_ms = controller_ms("kim", (iters / 50).max(20))?;
     // Every decision a bracket decision (the worst case; between brackets it is Built-in's cost).
     let zhang24_ms = {
         use imaging::control::Controller as _;
@@ -173,6 +175,7 @@ pub fn figures(iters: usize, seq: Option<&std::path::Path>) -> anyhow::Result<se
         "builtin_ms": builtin_ms,
         "shim_ms": shim_ms,
         "zhang24_ms": zhang24_ms,
+        "kim_ms": kim_ms,
         "zhang_ms": zhang_ms,
         "synth_ms": synth_ms,
         "synth_ms_p90": synth_p90,

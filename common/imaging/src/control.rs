@@ -1,5 +1,5 @@
 //! Exposure controllers behind one trait: the classical baselines (Built-in auto exposure,
-//! Shim 2014, Zhang 2017, Zhang 2024, Fixed) here, the learned policy in the agent. Each sees the newest
+//! Shim 2014, Zhang 2017, Zhang 2024, Fixed) here, Kim 2020 in `kim.rs`, the learned policy in the agent. Each sees the newest
 //! working-size frame (and the network's stacked state) and returns the next exposure; the
 //! allocation module then splits it into exposure time and gain.
 
@@ -410,7 +410,7 @@ impl Allocation {
     }
 }
 
-/// A controller as a command line names it: `builtin`, `shim`, `zhang`, `zhang24`, `fixed:<µs>`,
+/// A controller as a command line names it: `builtin`, `shim`, `zhang`, `zhang24`, `kim`, `fixed:<µs>`,
 /// `policy:<file.safetensors>` (a learned policy, built by the policy crates) or `topic` (the
 /// camera node following the weights topic). The one parser every command shares.
 #[derive(Clone, Debug, PartialEq)]
@@ -419,6 +419,7 @@ pub enum ControllerSpec {
     Shim,
     Zhang,
     Zhang24,
+    Kim,
     Fixed(Exposure),
     Policy(std::path::PathBuf),
     Topic,
@@ -433,6 +434,7 @@ impl std::str::FromStr for ControllerSpec {
             "shim" => ControllerSpec::Shim,
             "zhang" => ControllerSpec::Zhang,
             "zhang24" => ControllerSpec::Zhang24,
+            "kim" => ControllerSpec::Kim,
             "topic" => ControllerSpec::Topic,
             _ if s.starts_with("fixed:") => {
                 let us: f64 = s[6..]
@@ -448,7 +450,7 @@ impl std::str::FromStr for ControllerSpec {
                 return Err(Error::invalid(
                     "controller",
                     format!(
-                        "unknown controller `{s}`; known: builtin, shim, zhang, zhang24, fixed:<us>, policy:<file.safetensors>, topic"
+                        "unknown controller `{s}`; known: builtin, shim, zhang, zhang24, kim, fixed:<us>, policy:<file.safetensors>, topic"
                     ),
                 ))
             }
@@ -463,6 +465,7 @@ impl std::fmt::Display for ControllerSpec {
             ControllerSpec::Shim => write!(f, "shim"),
             ControllerSpec::Zhang => write!(f, "zhang"),
             ControllerSpec::Zhang24 => write!(f, "zhang24"),
+            ControllerSpec::Kim => write!(f, "kim"),
             ControllerSpec::Fixed(e) => write!(f, "fixed:{}", e.0),
             ControllerSpec::Policy(p) => write!(f, "policy:{}", p.display()),
             ControllerSpec::Topic => write!(f, "topic"),
@@ -478,6 +481,7 @@ impl ControllerSpec {
             ControllerSpec::Shim => Box::new(Shim::default()),
             ControllerSpec::Zhang => Box::new(Zhang::new(response)),
             ControllerSpec::Zhang24 => Box::new(Zhang24::new(response)),
+            ControllerSpec::Kim => Box::new(crate::kim::Kim::new(response)),
             ControllerSpec::Fixed(e) => Box::new(Fixed(*e)),
             ControllerSpec::Policy(_) | ControllerSpec::Topic => return None,
         })

@@ -15,6 +15,7 @@ pub mod features;
 pub mod geometry;
 pub mod image;
 pub mod imageio;
+pub mod kim;
 pub mod response;
 pub mod reward;
 pub mod synth;
