@@ -140,3 +140,50 @@ fn bad_controllers_and_missing_ground_truth_are_clear_errors() {
     let e = expo(&["eval", "--controller", "builtin"]).unwrap_err();
     assert!(format!("{e:#}").contains("--seq, --out"), "{e:#}");
 }
+
+#[test]
+fn the_table_has_every_cell_for_every_method_and_marks_the_best_and_the_failures() {
+    let d = fixture::tempdir();
+    let out = d.path().join("table");
+    let (a, b) = (fixture::scene("switch", 160), fixture::scene("corridor", 100));
+    let methods = ["builtin", "zhang24", "kim", "fixed:30"];
+    let args = launch::eval::TableArgs {
+        seq: vec![a.to_path_buf(), b.to_path_buf()],
+        speeds: vec![1, 2],
+        controllers: methods.iter().map(|s| s.to_string()).collect(),
+        out: out.clone(),
+        json: true,
+    };
+    let (md, cells) = launch::eval::table(&args).unwrap();
+    assert_eq!(cells.len(), 2 * 2 * methods.len(), "{cells:?}");
+    let json: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(out.join("table.json")).unwrap()).unwrap();
+    let rows = json.as_array().unwrap();
+    for seq in [a, b] {
+        let name = seq.file_name().unwrap().to_string_lossy().into_owned();
+        for speed in [1, 2] {
+            for m in methods {
+                let c = rows
+                    .iter()
+                    .find(|c| c["seq"] == name.as_str() && c["speed"] == speed && c["controller"] == m)
+                    .unwrap_or_else(|| panic!("no cell for {m} on {name} x{speed}"));
+                for k in ["rpe_trans_max", "rpe_trans_rmse", "vo_failures", "failed", "reaction_frames", "ms_per_frame"]
+                {
+                    assert!(!c[k].is_null() || k.starts_with("rpe") && c["failed"] == true, "{k} missing: {c}");
+                }
+            }
+        }
+    }
+    // 30 µs, held, is black on these scenes: its VO cannot track, and the table says so.
+    let dark: Vec<&launch::eval::Cell> = cells.iter().filter(|c| c.controller == "fixed:30").collect();
+    assert!(dark.iter().all(|c| c.failed || c.vo_failures.unwrap_or(0) > 0), "{dark:?}");
+    // One bold cell per row that has a cell that did not fail.
+    for line in md.lines().filter(|l| l.contains(" | x")) {
+        let cells_ok = line.split('|').filter(|c| c.contains(" / ")).count();
+        assert!(cells_ok == 0 || line.matches("**").count() == 2, "{line}");
+    }
+    assert!(out.join("table.md").is_file() && out.join("reaction.png").is_file());
+    // The switch scene's light steps give each method its reaction times.
+    let sw = a.file_name().unwrap().to_string_lossy().into_owned();
+    assert!(cells.iter().filter(|c| c.seq == sw && c.speed == 1).all(|c| !c.reaction_frames.is_empty()));
+}

@@ -25,6 +25,50 @@ pub struct EvalCmd {
 pub enum EvalSub {
     /// Several controllers on one sequence: shared charts, a markdown table, an image strip.
     Compare(CompareArgs),
+    /// The paper's comparison table: every controller on every sequence at every speed, VO
+    /// relative pose error MAX / RMSE, failures, reaction times; markdown and JSON.
+    Table(TableArgs),
+}
+
+#[derive(Args, Debug)]
+pub struct TableArgs {
+    /// Sequences (repeatable).
+    #[arg(long, required = true)]
+    pub seq: Vec<PathBuf>,
+    /// Playback speeds, brackets per frame, comma-separated.
+    #[arg(long, value_delimiter = ',', default_value = "1,2")]
+    pub speeds: Vec<usize>,
+    /// Comma-separated controllers, e.g. builtin,shim,zhang,kim,zhang24,policy:models/drl-feat.safetensors
+    #[arg(long, value_delimiter = ',', required = true)]
+    pub controllers: Vec<String>,
+    #[arg(long)]
+    pub out: PathBuf,
+    /// Print the table's JSON on stdout (else the markdown).
+    #[arg(long)]
+    pub json: bool,
+}
+
+/// A run whose translation RPE RMSE exceeds this (m, at ground-truth scale) is a failure, as the
+/// paper marks "-".
+pub const FAILURE_RMSE: f64 = 1.0;
+
+/// One cell of the table: a controller on a sequence at a speed.
+#[derive(Clone, Debug, serde::Serialize)]
+pub struct Cell {
+    pub seq: String,
+    pub speed: usize,
+    pub controller: String,
+    pub rpe_trans_max: Option<f64>,
+    pub rpe_trans_rmse: Option<f64>,
+    pub rpe_rot_rmse_deg: Option<f64>,
+    /// Frame pairs the VO could not track (each a re-initialisation).
+    pub vo_failures: Option<usize>,
+    /// RMSE over `FAILURE_RMSE`, or no VO possible.
+    pub failed: bool,
+    pub mean_inliers: f64,
+    pub on_target_fraction: f64,
+    pub reaction_frames: Vec<Option<usize>>,
+    pub ms_per_frame: f64,
 }
 
 #[derive(Args, Debug, Clone)]
@@ -73,6 +117,15 @@ pub struct CompareArgs {
 
 pub fn run(cmd: EvalCmd) -> anyhow::Result<()> {
     match cmd.sub {
+        Some(EvalSub::Table(a)) => {
+            let (md, cells) = table(&a)?;
+            if a.json {
+                println!("{}", serde_json::to_string_pretty(&cells)?);
+            } else {
+                print!("{md}");
+            }
+            Ok(())
+        }
         Some(EvalSub::Compare(a)) => {
             let table = compare(&a)?;
             print!("{table}");
@@ -278,4 +331,118 @@ pub fn compare(a: &CompareArgs) -> anyhow::Result<String> {
     let all: Vec<&Summary> = runs.iter().map(|r| &r.summary).collect();
     std::fs::write(a.out.join("summary.json"), serde_json::to_string_pretty(&all)?).context("writing summary.json")?;
     Ok(md)
+}
+
+/// `expo eval table`: every (sequence, speed, controller) evaluated in parallel (rayon), with a
+/// progress bar; writes `table.md` (per sequence and speed a row, per controller "MAX / RMSE"
+/// translation RPE and VO failures, the lowest RMSE of a row in bold, "-" for a failure),
+/// `table.json` (every cell), and `reaction.png` (frames to return on target after each step of
+/// light, per controller, on the sequences that have steps). Returns the markdown and the cells.
+pub fn table(a: &TableArgs) -> anyhow::Result<(String, Vec<Cell>)> {
+    use rayon::prelude::*;
+    anyhow::ensure!(!a.speeds.is_empty() && a.speeds.iter().all(|&s| s >= 1), "--speeds: each at least 1");
+    let names: std::collections::BTreeSet<_> = a.seq.iter().map(|s| s.file_name()).collect();
+    anyhow::ensure!(names.len() == a.seq.len(), "--seq: two sequences share a folder name (rows are named by it)");
+    let data: Vec<Arc<SequenceData>> = a.seq.iter().map(|s| load(s, None)).collect::<anyhow::Result<_>>()?;
+    // Every controller builds on every sequence before anything runs: a bad name fails at once.
+    for d in &data {
+        for spec in &a.controllers {
+            controller(spec, d)?;
+        }
+    }
+    let jobs: Vec<(usize, usize, &String)> = (0..data.len())
+        .flat_map(|i| a.speeds.iter().flat_map(move |&sp| a.controllers.iter().map(move |c| (i, sp, c))))
+        .collect();
+    let pb = crate::progress(jobs.len(), "table");
+    let cells: Vec<Cell> = jobs
+        .par_iter()
+        .map(|&(i, speed, spec)| -> anyhow::Result<Cell> {
+            let d = &data[i];
+            let (mut c, side) = controller(spec, d)?;
+            let cfg = EvalConfig { speed, state_size: side, ..config(speed, RewardKind::Stat)? };
+            let run = evaluate(d, c.as_mut(), &cfg)
+                .with_context(|| format!("evaluating {spec} on {} at x{speed}", a.seq[i].display()))?;
+            pb.inc(1);
+            let s = run.summary;
+            let vo = s.vo.as_ref();
+            Ok(Cell {
+                seq: a.seq[i].file_name().map(|n| n.to_string_lossy().into_owned()).unwrap_or_default(),
+                speed,
+                controller: spec.clone(),
+                rpe_trans_max: vo.map(|v| v.rpe_trans_max),
+                rpe_trans_rmse: vo.map(|v| v.rpe_trans_rmse),
+                rpe_rot_rmse_deg: vo.map(|v| v.rpe_rot_rmse_deg),
+                vo_failures: vo.map(|v| v.failures),
+                // A NaN RMSE fails too.
+                failed: vo.is_none_or(|v| v.rpe_trans_rmse.is_nan() || v.rpe_trans_rmse > FAILURE_RMSE),
+                mean_inliers: s.mean_inliers,
+                on_target_fraction: s.on_target_fraction,
+                reaction_frames: s.reaction_frames,
+                ms_per_frame: s.ms_per_frame,
+            })
+        })
+        .collect::<anyhow::Result<_>>()?;
+    pb.finish_and_clear();
+    std::fs::create_dir_all(&a.out).with_context(|| format!("creating {}", a.out.display()))?;
+    let mut md = format!("| sequence | speed | {} |\n|---|---|", a.controllers.join(" | "));
+    md += &"---|".repeat(a.controllers.len());
+    md.push('\n');
+    for seq in &a.seq {
+        let name = seq.file_name().map(|n| n.to_string_lossy().into_owned()).unwrap_or_default();
+        for &speed in &a.speeds {
+            let row: Vec<&Cell> = cells.iter().filter(|c| c.seq == name && c.speed == speed).collect();
+            let best = row.iter().filter(|c| !c.failed).filter_map(|c| c.rpe_trans_rmse).fold(f64::INFINITY, f64::min);
+            let _ = write!(md, "| {name} | x{speed} |");
+            for c in &row {
+                let text = match (c.failed, c.rpe_trans_max, c.rpe_trans_rmse) {
+                    (false, Some(mx), Some(rm)) => {
+                        let t = format!("{mx:.3} / {rm:.3} ({} lost)", c.vo_failures.unwrap_or(0));
+                        if rm == best {
+                            format!("**{t}**")
+                        } else {
+                            t
+                        }
+                    }
+                    _ => "-".into(),
+                };
+                let _ = write!(md, " {text} |");
+            }
+            md.push('\n');
+        }
+    }
+    let _ = writeln!(
+        md,
+        "\nTranslation RPE MAX / RMSE (m, scale from ground truth), frame pairs the VO lost; \"-\": RMSE over {FAILURE_RMSE} or no VO."
+    );
+    std::fs::write(a.out.join("table.md"), &md).context("writing table.md")?;
+    std::fs::write(a.out.join("table.json"), serde_json::to_string_pretty(&cells)?).context("writing table.json")?;
+    // Reaction: per controller, frames to recover after each light step (x1 runs).
+    let stepped: Vec<&Cell> =
+        cells.iter().filter(|c| c.speed == a.speeds[0] && !c.reaction_frames.is_empty()).collect();
+    if !stepped.is_empty() {
+        let series: Vec<Series> = a
+            .controllers
+            .iter()
+            .map(|spec| Series {
+                name: spec.clone(),
+                points: stepped
+                    .iter()
+                    .filter(|c| &c.controller == spec)
+                    .flat_map(|c| c.reaction_frames.iter().map(|f| f.map_or(f64::NAN, |v| v as f64)))
+                    .enumerate()
+                    .filter(|(_, v)| v.is_finite())
+                    .map(|(k, v)| ((k + 1) as f64, v))
+                    .collect(),
+            })
+            .collect();
+        line_chart(
+            &a.out.join("reaction.png"),
+            "reaction to steps of light",
+            "light step",
+            "frames back on target",
+            &series,
+            false,
+        )?;
+    }
+    Ok((md, cells))
 }
