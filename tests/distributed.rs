@@ -440,3 +440,17 @@ fn the_monitor_serves_every_nodes_figures_as_openmetrics() {
     stop.store(true, std::sync::atomic::Ordering::Relaxed);
     h.join().unwrap();
 }
+
+#[test]
+fn a_one_shot_monitor_whose_router_is_down_says_so_instead_of_waiting_for_ever() {
+    let dead = bus::free_loopback_endpoint().unwrap();
+    let t = Instant::now();
+    let out = std::process::Command::new(launch::cluster::bin_dir().unwrap().join("expo"))
+        .args(["monitor", "--once", "--json", "--mode", "client", "--connect", &dead])
+        .output()
+        .unwrap();
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert!(!out.status.success(), "a monitor with no router succeeded: {err}");
+    assert!(err.contains("no router answered"), "{err}");
+    assert!(t.elapsed() < Duration::from_secs(60), "it took {:?}", t.elapsed());
+}

@@ -60,6 +60,10 @@ pub struct Snapshot {
 
 type Seen = Arc<Mutex<BTreeMap<String, (Instant, wire::Metrics)>>>;
 
+/// How long `expo monitor --once` in client mode waits for its router before it says so and
+/// stops (a live monitor keeps trying, as nodes do, and so follows a router that restarts).
+pub const ROUTER_WAIT: Duration = Duration::from_secs(10);
+
 /// Watches the bus; `snapshot` reads what it has seen.
 pub struct Monitor {
     bus: Bus,
@@ -253,13 +257,17 @@ pub fn serve(listener: std::net::TcpListener, m: Arc<Monitor>, stop: Arc<std::sy
 }
 
 pub fn run(a: MonitorArgs) -> anyhow::Result<()> {
-    let m = Monitor::with_config(BusConfig {
+    let cfg = BusConfig {
         prefix: a.prefix.clone(),
         mode: a.mode,
         connect: a.connect.clone(),
         zenoh_config: a.zenoh_config.clone(),
         ..BusConfig::default()
-    })?;
+    };
+    let m = match a.once {
+        true => Monitor::on(Bus::open_within(&cfg, ROUTER_WAIT)?, &cfg.prefix)?,
+        false => Monitor::with_config(cfg)?,
+    };
     let m = Arc::new(m);
     if let Some(addr) = a.serve {
         let l = std::net::TcpListener::bind(addr).with_context(|| format!("--serve {addr}"))?;

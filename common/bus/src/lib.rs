@@ -493,6 +493,22 @@ impl Bus {
         Ok(Bus { inner: Inner::Zenoh(open(cfg)?) })
     }
 
+    /// `open`, except that a client-mode session whose router does not answer within `within`
+    /// fails (for tools a person waits on, such as `expo monitor`, instead of retrying for ever
+    /// as nodes do). A JSON5 file's own connect settings are left as they are.
+    pub fn open_within(cfg: &BusConfig, within: Duration) -> Result<Bus> {
+        let mut z = zenoh_config(cfg)?;
+        if cfg.mode == settings::BusMode::Client && cfg.zenoh_config.is_none() {
+            z.insert_json5("connect/exit_on_failure", "true").map_err(bus_err("connect"))?;
+            z.insert_json5("connect/timeout_ms", &within.as_millis().to_string()).map_err(bus_err("connect"))?;
+        }
+        let session = zenoh::open(z).wait().map_err(|e| Error::Bus {
+            what: format!("reaching the router at {:?}", cfg.connect),
+            msg: format!("{e} (no router answered within {:.0} s)", within.as_secs_f64()),
+        })?;
+        Ok(Bus { inner: Inner::Zenoh(session) })
+    }
+
     /// A handle on an in-process network.
     pub fn memory(hub: &Arc<MemoryHub>) -> Bus {
         Bus { inner: Inner::Memory(hub.clone()) }
