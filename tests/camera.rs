@@ -454,15 +454,9 @@ fn bracketing_capture_writes_a_dataset_ready_for_training_and_recording_keeps_th
 /// One of the shipped Zenoh configurations (configs/zenoh/) with this test's certificate
 /// folder, key prefix and listen endpoint, and `cert` in place of its own certificate name.
 fn zenoh_file(dir: &Path, example: &str, cert: &str, prefix: &str, listen: &str) -> PathBuf {
-    let repo = Path::new(env!("CARGO_MANIFEST_DIR")).join("..");
-    let text = std::fs::read_to_string(repo.join("configs/zenoh").join(example)).unwrap();
-    let own = example.split('-').next().unwrap();
-    let text = text
-        .replace("\"tls/0.0.0.0:7447\"", "\"LISTEN\"")
-        .replace("\"tls/0.0.0.0:7448\"", "\"LISTEN\"")
-        .replace(&format!("tls/{own}."), &format!("tls/{cert}."))
-        .replace("\"tls/", &format!("\"{}/", dir.display()))
-        .replace("\"LISTEN\"", &format!("\"{listen}\""))
+    let text = fixture::zenoh_example(example, dir, cert)
+        .replace("\"tls/0.0.0.0:7447\"", &format!("\"{listen}\""))
+        .replace("\"tls/0.0.0.0:7448\"", &format!("\"{listen}\""))
         .replace("expo/", &format!("{prefix}/"));
     let f = dir.join(format!("{cert}-{example}"));
     std::fs::write(&f, text).unwrap();

@@ -77,3 +77,16 @@ pub fn scene(name: &'static str, brackets: usize) -> &'static Path {
 pub fn data(dir: &Path) -> std::sync::Arc<imaging::env::SequenceData> {
     std::sync::Arc::new(imaging::env::SequenceData::load(dir, (256, 192), None).expect("load sequence"))
 }
+
+/// The text of `configs/zenoh/EXAMPLE` with its certificate files taken from `tls` and its own
+/// certificate (the name its file name starts with: `robot` for robot-mtls.json5) swapped for
+/// `cert`'s. Only the file paths move; endpoints such as `"tls/0.0.0.0:7448"` stay.
+pub fn zenoh_example(example: &str, tls: &Path, cert: &str) -> String {
+    let repo = Path::new(env!("CARGO_MANIFEST_DIR")).join("..");
+    let text = std::fs::read_to_string(repo.join("configs/zenoh").join(example)).unwrap();
+    let own = example.split('-').next().unwrap();
+    let text = text.replace(&format!("tls/{own}."), &format!("tls/{cert}."));
+    ["ca.pem".to_string(), format!("{cert}.")]
+        .iter()
+        .fold(text, |t, f| t.replace(&format!("\"tls/{f}"), &format!("\"{}/{f}", tls.display())))
+}

@@ -125,44 +125,18 @@ fn through_a_router_hosts_that_share_no_network_stack_train_and_all_show_in_the_
     // `expo monitor` on the robot host, through the router: every node, with the learner's
     // weights at the actors and at the camera.
     let end = Instant::now() + Duration::from_secs(150);
-    let mut last = String::new();
     let seen = loop {
+        let m = monitor(&bed, "robot", &router, prefix);
+        if ["actor-0", "actor-1", "camera"].iter().all(|n| fig(&m, n, "policy_version") > 0.0)
+            && m.get("learner").is_some_and(|v| v["version"].as_f64().is_some())
+        {
+            break m.into_keys().collect::<Vec<_>>();
+        }
         assert!(
             Instant::now() < end,
-            "the monitor never saw every node with weights; last:\n{last}\n{}",
+            "the monitor never saw every node with weights; last:\n{m:?}\n{}",
             logs_tail(&logs)
         );
-        let o = bed.run(
-            "robot",
-            Path::new("timeout"),
-            &[
-                "20",
-                bin("expo").to_str().unwrap(),
-                "monitor",
-                "--once",
-                "--json",
-                "--mode",
-                "client",
-                "--connect",
-                &router,
-                "--prefix",
-                prefix,
-                "--wait",
-                "1.5",
-            ],
-        );
-        last = String::from_utf8_lossy(&o.stdout).into_owned();
-        let Ok(v) = serde_json::from_str::<serde_json::Value>(&last) else { continue };
-        let nodes = v["nodes"].as_array().cloned().unwrap_or_default();
-        let version = |n: &str, k: &str| {
-            nodes.iter().find(|x| x["name"] == n && x["alive"] == true).and_then(|x| x["values"][k].as_f64())
-        };
-        let names: Vec<&str> = nodes.iter().filter_map(|x| x["name"].as_str()).collect();
-        if ["actor-0", "actor-1", "camera"].iter().all(|n| version(n, "policy_version").is_some_and(|v| v > 0.0))
-            && version("learner", "version").is_some()
-        {
-            break names.iter().map(|s| s.to_string()).collect::<Vec<_>>();
-        }
     };
     assert!(["learner", "actor-0", "actor-1", "camera"].iter().all(|n| seen.contains(&n.to_string())), "{seen:?}");
     // The learner reaches its update budget through the router, and stops by itself.
@@ -494,17 +468,11 @@ fn a_robot_on_a_20_mbit_link_pulls_paper_size_weights_without_slowing_the_learne
     assert!(broadcast_s >= bytes * 8.0 / 20e6 * 0.9, "{broadcast_s} s is faster than the link: the cap is not on");
 }
 
-/// One of `configs/zenoh/`'s examples with its `tls/` paths in `tls` and `robot.*` as `cert.*`.
+/// One of `configs/zenoh/`'s examples with its certificates from `tls` and its own as `cert`'s,
+/// written into `dir`.
 fn example_config(dir: &Path, example: &str, tls: &Path, cert: &str) -> PathBuf {
-    let root = Path::new(env!("CARGO_MANIFEST_DIR")).join("../configs/zenoh").join(example);
-    let text = std::fs::read_to_string(&root).unwrap();
-    let text = text.replace("tls/robot.", &format!("tls/{cert}."));
-    // The files' paths, not the endpoints (`"tls/0.0.0.0:7448"`).
-    let text = ["ca.pem", "router.", &format!("{cert}.")]
-        .iter()
-        .fold(text, |t, f| t.replace(&format!("\"tls/{f}"), &format!("\"{}/{f}", tls.display())));
     let f = dir.join(format!("{cert}-{example}"));
-    std::fs::write(&f, text).unwrap();
+    std::fs::write(&f, fixture::zenoh_example(example, tls, cert)).unwrap();
     f
 }
 

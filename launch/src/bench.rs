@@ -314,7 +314,7 @@ fn agent_figures(iters: usize) -> anyhow::Result<serde_json::Value> {
     let want: Vec<f32> = stacks.iter().map(|s| exact_trained.action(s)).collect::<imaging::Result<_>>()?;
     // The q16 wire form (`learner.weights_wire = "q16"`): the exact path on what a receiver
     // loads against the exact path on float32's, same stacks, trained scale.
-    let (q16, q16_bytes) = trained.encode_as(policy::weights::WireForm::Q16)?;
+    let (q16, q16_bytes) = trained.encode_q16()?;
     let mut exact_q16 = agent::policy::Policy::from_weights(&q16, "bench")?;
     let mut q16_deviation = 0f32;
     for (s, e) in stacks.iter().zip(&want) {

@@ -445,7 +445,7 @@ fn mutate_weights(m: &mut Mutator, base: &PolicyWeights) -> Vec<u8> {
     if m.rng.gen_bool(0.2) {
         // The q16 wire form (int16 rows and their scales), mutated byte-wise: past the header
         // most changes land in the integers or the scales.
-        let mut b = base.encode_as(policy::weights::WireForm::Q16).map(|(_, b)| b).unwrap_or_default();
+        let mut b = base.encode_q16().map(|(_, b)| b).unwrap_or_default();
         for _ in 0..m.rng.gen_range(0..4) {
             m.bytes(&mut b);
         }

@@ -136,18 +136,8 @@ impl Signer {
     /// `w` as an encoded, signed weights message with its tensors in wire form `form` (what is
     /// signed is what the receiver loads).
     pub fn message_as(&self, w: &PolicyWeights, form: WireForm) -> Result<Vec<u8>> {
-        let (received, safetensors);
-        let w = match form {
-            // As they are: no copy of the tensors on the broadcast path.
-            WireForm::F32 => {
-                safetensors = w.to_bytes()?;
-                w
-            }
-            WireForm::Q16 => {
-                (received, safetensors) = w.encode_as(form)?;
-                &received
-            }
-        };
+        let (received, safetensors) = w.encode_as(form)?;
+        let w = received.as_ref().unwrap_or(w);
         let signature = self.sign(w.version, &w.net, w.checksum, &safetensors);
         let m = wire::Weights { run: self.run, version: w.version, checksum: w.checksum, safetensors, signature };
         wire::encode(&Message::Weights(m)).map_err(|e| Error::invalid("weights message", e.to_string()))
@@ -161,7 +151,8 @@ pub fn unsigned_message(w: &PolicyWeights, run: u64) -> Result<Vec<u8>> {
 
 /// An unsigned weights message with its tensors in wire form `form`.
 pub fn unsigned_message_as(w: &PolicyWeights, run: u64, form: WireForm) -> Result<Vec<u8>> {
-    let (w, safetensors) = w.encode_as(form)?;
+    let (received, safetensors) = w.encode_as(form)?;
+    let w = received.as_ref().unwrap_or(w);
     let m = wire::Weights { run, version: w.version, checksum: w.checksum, safetensors, signature: vec![] };
     wire::encode(&Message::Weights(m)).map_err(|e| Error::invalid("weights message", e.to_string()))
 }

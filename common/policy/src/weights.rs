@@ -172,18 +172,18 @@ impl PolicyWeights {
         meta
     }
 
-    /// These weights in wire form `form`: what a receiver loads (the values the wire form
-    /// stands for, with their checksum) and the safetensors bytes that carry them.
-    pub fn encode_as(&self, form: WireForm) -> Result<(PolicyWeights, Vec<u8>)> {
-        if form == WireForm::F32 {
-            let same = PolicyWeights {
-                net: self.net.clone(),
-                version: self.version,
-                checksum: self.checksum,
-                tensors: self.tensors.clone(),
-            };
-            return Ok((same, self.to_bytes()?));
+    /// The safetensors bytes in wire form `form`, and what a receiver then loads when that is
+    /// not these weights themselves (`Q16`: the values the integers stand for, with their
+    /// checksum); `F32` copies nothing.
+    pub fn encode_as(&self, form: WireForm) -> Result<(Option<PolicyWeights>, Vec<u8>)> {
+        match form {
+            WireForm::F32 => Ok((None, self.to_bytes()?)),
+            WireForm::Q16 => self.encode_q16().map(|(w, b)| (Some(w), b)),
         }
+    }
+
+    /// The `Q16` wire form: what a receiver loads, and the bytes.
+    pub fn encode_q16(&self) -> Result<(PolicyWeights, Vec<u8>)> {
         let err = |e: safetensors::SafeTensorError| Error::Weights { origin: "<encode>".into(), msg: e.to_string() };
         let mut received: NamedTensors = Vec::with_capacity(self.tensors.len());
         // (name, dtype, shape, bytes)
@@ -399,7 +399,7 @@ mod tests {
     #[test]
     fn the_q16_form_round_trips_to_what_the_sender_signed() {
         let w = small();
-        let (sent, bytes) = w.encode_as(WireForm::Q16).unwrap();
+        let (sent, bytes) = w.encode_q16().unwrap();
         let back = PolicyWeights::from_bytes(&bytes, "t", Some(&w.net)).unwrap();
         assert_eq!(back.checksum, sent.checksum, "the receiver's checksum is the sender's");
         assert_eq!(back.tensors, sent.tensors);
@@ -413,14 +413,15 @@ mod tests {
                 assert_eq!(worst, 0.0, "`{n}` is not quantised");
             }
         }
-        let (_, f32_bytes) = w.encode_as(WireForm::F32).unwrap();
+        let (same, f32_bytes) = w.encode_as(WireForm::F32).unwrap();
+        assert!(same.is_none(), "float32 is the weights as they are");
         assert_eq!(PolicyWeights::from_bytes(&f32_bytes, "t", None).unwrap().checksum, w.checksum);
     }
 
     #[test]
     fn a_q16_message_with_a_bad_or_missing_scale_is_refused() {
         let w = small();
-        let (_, bytes) = w.encode_as(WireForm::Q16).unwrap();
+        let (_, bytes) = w.encode_q16().unwrap();
         let st = SafeTensors::deserialize(&bytes).unwrap();
         // Each tensor's bytes through `f` (none: the tensor left out).
         type Edit<'a> = &'a dyn Fn(&str, Vec<u8>) -> Option<Vec<u8>>;
