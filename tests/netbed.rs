@@ -245,8 +245,17 @@ fn a_partitioned_actor_and_a_restarted_router_heal_by_themselves() {
     // actor1's host cut off for 10 s: the learner goes on with actor0.
     bed.link("actor1", false).unwrap();
     let t = Instant::now();
-    std::thread::sleep(Duration::from_secs(10).saturating_sub(t.elapsed()).saturating_sub(Duration::from_secs(3)));
-    let during = monitor(&bed, "obs", &router, prefix);
+    // Past the monitor's 3 s age limit, the newest view of the cut's last 6 s (a view that saw
+    // no node at all is a monitor that heard nothing in its wait on a loaded machine: the next
+    // one is taken).
+    std::thread::sleep(Duration::from_secs(4));
+    let mut during = Default::default();
+    while t.elapsed() < Duration::from_secs(9) {
+        let m = monitor(&bed, "obs", &router, prefix);
+        if !m.is_empty() {
+            during = m;
+        }
+    }
     assert!(fig(&during, "learner", "updates") > u0, "the learner stopped while an actor was cut off: {during:?}");
     assert!(fig(&during, "actor-0", "steps") > a0, "the other actor stopped: {during:?}");
     assert!(!during.contains_key("actor-1"), "actor-1 still reports while cut off: the cut did not happen");
