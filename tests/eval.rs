@@ -80,7 +80,8 @@ fn eval_writes_its_outputs_and_our_rpe_matches_evos() {
         assert!(std::fs::metadata(out.join(png)).unwrap().len() > 5000, "{png} drawn");
     }
     let ours = run.summary.vo.as_ref().expect("the synthetic sequence has ground truth");
-    assert!(ours.failures < 5, "VO failed on {} pairs", ours.failures);
+    // 60 brackets for the whole path, shown at x2: fast motion, and the VO tracks part of it.
+    assert!(ours.pairs == 29 && ours.lost_pairs < ours.pairs, "VO lost {} of {} pairs", ours.lost_pairs, ours.pairs);
     let theirs = evo_rpe(&out.join("groundtruth_tum.txt"), &out.join("vo_tum.txt"));
     let mine = [ours.rpe_trans_rmse, ours.rpe_trans_max, ours.rpe_rot_rmse_deg, ours.rpe_rot_max_deg];
     for (name, (a, b)) in ["trans rmse", "trans max", "rot rmse", "rot max"].iter().zip(mine.iter().zip(&theirs)) {
@@ -167,8 +168,15 @@ fn the_table_has_every_cell_for_every_method_and_marks_the_best_and_the_failures
                     .iter()
                     .find(|c| c["seq"] == name.as_str() && c["speed"] == speed && c["controller"] == m)
                     .unwrap_or_else(|| panic!("no cell for {m} on {name} x{speed}"));
-                for k in ["rpe_trans_max", "rpe_trans_rmse", "vo_failures", "failed", "reaction_frames", "ms_per_frame"]
-                {
+                for k in [
+                    "rpe_trans_max",
+                    "rpe_trans_rmse",
+                    "relocalisations",
+                    "lost_pairs",
+                    "failed",
+                    "reaction_frames",
+                    "ms_per_frame",
+                ] {
                     assert!(!c[k].is_null() || k.starts_with("rpe") && c["failed"] == true, "{k} missing: {c}");
                 }
             }
@@ -176,14 +184,69 @@ fn the_table_has_every_cell_for_every_method_and_marks_the_best_and_the_failures
     }
     // 30 µs, held, is black on these scenes: its VO cannot track, and the table says so.
     let dark: Vec<&launch::eval::Cell> = cells.iter().filter(|c| c.controller == "fixed:30").collect();
-    assert!(dark.iter().all(|c| c.failed || c.vo_failures.unwrap_or(0) > 0), "{dark:?}");
+    assert!(dark.iter().all(|c| c.failed), "{dark:?}");
     // One bold cell per row that has a cell that did not fail.
     for line in md.lines().filter(|l| l.contains(" | x")) {
-        let cells_ok = line.split('|').filter(|c| c.contains(" / ")).count();
+        // The last column is the no-motion reference, never bold.
+        let cols: Vec<&str> = line.split('|').collect();
+        assert!(cols[cols.len() - 2].contains(" / ") && !cols[cols.len() - 2].contains("**"), "{line}");
+        let cells_ok = cols[..cols.len() - 2].iter().filter(|c| c.contains(" / ")).count();
         assert!(cells_ok == 0 || line.matches("**").count() == 2, "{line}");
     }
     assert!(out.join("table.md").is_file() && out.join("reaction.png").is_file());
     // The switch scene's light steps give each method its reaction times.
     let sw = a.file_name().unwrap().to_string_lossy().into_owned();
     assert!(cells.iter().filter(|c| c.seq == sw && c.speed == 1).all(|c| !c.reaction_frames.is_empty()));
+}
+
+/// Built-in auto exposure except for frames `dark`, where it holds 30 µs (black on these scenes).
+struct Blackout {
+    inner: imaging::control::BuiltIn,
+    dark: std::ops::Range<usize>,
+    frame: usize,
+}
+
+impl imaging::control::Controller for Blackout {
+    fn name(&self) -> String {
+        "blackout".into()
+    }
+    fn reset(&mut self) {
+        self.frame = 0;
+    }
+    fn next_exposure(&mut self, obs: &imaging::control::Observation, e: imaging::Exposure) -> imaging::Exposure {
+        self.frame += 1;
+        let next = self.inner.next_exposure(obs, e);
+        if self.dark.contains(&self.frame) {
+            imaging::Exposure(30.0)
+        } else if self.dark.contains(&(self.frame - 1)) {
+            // Back to where auto exposure was before the dark frames.
+            imaging::Exposure(2000.0)
+        } else {
+            next
+        }
+    }
+}
+
+#[test]
+fn the_vo_loses_track_on_black_frames_counts_it_and_tracks_again() {
+    let seq = fixture::scene("corridor", 120);
+    let data = std::sync::Arc::new(imaging::env::SequenceData::load(seq, (256, 192), None).unwrap());
+    let cfg = imaging::eval::EvalConfig { reward: imaging::reward::RewardKind::Stat, ..Default::default() };
+    let mut bright = imaging::control::BuiltIn::default();
+    let clean = imaging::eval::evaluate(&data, &mut bright, &cfg).unwrap().summary.vo.unwrap();
+    assert!(!clean.stays_lost && clean.lost_pairs < 30, "auto exposure over the corridor keeps track: {clean:?}");
+    let mut dark = Blackout { inner: imaging::control::BuiltIn::default(), dark: 50..65, frame: 0 };
+    let run = imaging::eval::evaluate(&data, &mut dark, &cfg).unwrap();
+    let means: Vec<f64> = run.records[50..65].iter().map(|r| r.mean_intensity).collect();
+    assert!(means.iter().all(|&m| m < 0.02), "the dark frames are black: {means:?}");
+    let vo = run.summary.vo.unwrap();
+    assert!(vo.losses >= 1 && vo.relocalisations >= 1, "lost and made a new map: {vo:?}");
+    // Every pair into, within and out of the black stretch is lost (15 frames: 16 pairs) on top
+    // of what the clean run lost, and the VO initialises again once the light is back.
+    assert!(vo.lost_pairs >= 16 && vo.lost_pairs >= clean.lost_pairs + 10, "{vo:?} vs {clean:?}");
+    assert!(!vo.stays_lost, "{vo:?}");
+    // Held black throughout, it never starts: a failure.
+    let mut black = imaging::control::Fixed(imaging::Exposure(30.0));
+    let vo = imaging::eval::evaluate(&data, &mut black, &cfg).unwrap().summary.vo.unwrap();
+    assert!(vo.stays_lost && vo.lost_pairs * 10 >= vo.pairs * 9, "{vo:?}");
 }

@@ -6,6 +6,8 @@
 //! - `builtin_ms`, `shim_ms`, `zhang_ms`: one controller decision on a 256x192 frame;
 //!   `zhang24_ms` one bracket decision of Zhang 2024 (40 candidates from a 5-image bracket);
 //!   `kim_ms` one decision of Kim 2020 (10 synthesised images, a GP fitted to each new one);
+//! - `vo_eval_ms_per_frame_512x384`: one frame of `expo eval` with the keyframe VO at 512x384
+//!   (render, measures, ORB, tracking), and `vo_eval_600_frames_512x384_s` for a 600-frame run;
 //! - the agent's figures (replay bytes, SAC update, actor forward) and the bus's
 //!   (`learner_ingest_per_s`, `weights_broadcast_ms`; see `bench_bus`).
 
@@ -167,8 +169,21 @@ pub fn figures(iters: usize, seq: Option<&std::path::Path>) -> anyhow::Result<se
         })
         .0
     };
+    // The table's judge: a whole evaluation (render, the stat reward's feature measure, the VO's
+    // own ORB and tracking) at 512x384, the paper's working size; the same frames upsampled.
+    let vo_ms = {
+        let big = Arc::new(SequenceData::load(&seq_dir, (512, 384), None)?);
+        let mut c = imaging::control::classical("builtin", &big.response)?;
+        let cfg = imaging::eval::EvalConfig { reward: RewardKind::Stat, ..Default::default() };
+        imaging::eval::evaluate(&big, c.as_mut(), &cfg)?;
+        let t = Instant::now();
+        let run = imaging::eval::evaluate(&big, c.as_mut(), &cfg)?;
+        t.elapsed().as_secs_f64() * 1e3 / run.records.len().max(1) as f64
+    };
     let agent = agent_figures(iters)?;
     let mut out = json!({
+        "vo_eval_ms_per_frame_512x384": vo_ms,
+        "vo_eval_600_frames_512x384_s": vo_ms * 600.0 / 1e3,
         "env_step_stat_ms": env_step_stat_ms,
         "env_step_feat_ms": env_step_feat_ms,
         "env_step_pose_ms": env_step_pose_ms,

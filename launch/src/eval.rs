@@ -61,9 +61,11 @@ pub struct Cell {
     pub rpe_trans_max: Option<f64>,
     pub rpe_trans_rmse: Option<f64>,
     pub rpe_rot_rmse_deg: Option<f64>,
-    /// Frame pairs the VO could not track (each a re-initialisation).
-    pub vo_failures: Option<usize>,
-    /// RMSE over `FAILURE_RMSE`, or no VO possible.
+    /// Times the VO lost track and made a new map.
+    pub relocalisations: Option<usize>,
+    /// Frame pairs the VO did not track.
+    pub lost_pairs: Option<usize>,
+    /// RMSE over `FAILURE_RMSE`, lost over more than half the run, or no VO possible.
     pub failed: bool,
     pub mean_inliers: f64,
     pub on_target_fraction: f64,
@@ -372,9 +374,10 @@ pub fn table(a: &TableArgs) -> anyhow::Result<(String, Vec<Cell>)> {
                 rpe_trans_max: vo.map(|v| v.rpe_trans_max),
                 rpe_trans_rmse: vo.map(|v| v.rpe_trans_rmse),
                 rpe_rot_rmse_deg: vo.map(|v| v.rpe_rot_rmse_deg),
-                vo_failures: vo.map(|v| v.failures),
+                relocalisations: vo.map(|v| v.relocalisations),
+                lost_pairs: vo.map(|v| v.lost_pairs),
                 // A NaN RMSE fails too.
-                failed: vo.is_none_or(|v| v.rpe_trans_rmse.is_nan() || v.rpe_trans_rmse > FAILURE_RMSE),
+                failed: vo.is_none_or(|v| v.stays_lost || v.rpe_trans_rmse.is_nan() || v.rpe_trans_rmse > FAILURE_RMSE),
                 mean_inliers: s.mean_inliers,
                 on_target_fraction: s.on_target_fraction,
                 reaction_frames: s.reaction_frames,
@@ -384,10 +387,10 @@ pub fn table(a: &TableArgs) -> anyhow::Result<(String, Vec<Cell>)> {
         .collect::<anyhow::Result<_>>()?;
     pb.finish_and_clear();
     std::fs::create_dir_all(&a.out).with_context(|| format!("creating {}", a.out.display()))?;
-    let mut md = format!("| sequence | speed | {} |\n|---|---|", a.controllers.join(" | "));
-    md += &"---|".repeat(a.controllers.len());
+    let mut md = format!("| sequence | speed | {} | no motion |\n|---|---|", a.controllers.join(" | "));
+    md += &"---|".repeat(a.controllers.len() + 1);
     md.push('\n');
-    for seq in &a.seq {
+    for (seq, d) in a.seq.iter().zip(&data) {
         let name = seq.file_name().map(|n| n.to_string_lossy().into_owned()).unwrap_or_default();
         for &speed in &a.speeds {
             let row: Vec<&Cell> = cells.iter().filter(|c| c.seq == name && c.speed == speed).collect();
@@ -396,7 +399,7 @@ pub fn table(a: &TableArgs) -> anyhow::Result<(String, Vec<Cell>)> {
             for c in &row {
                 let text = match (c.failed, c.rpe_trans_max, c.rpe_trans_rmse) {
                     (false, Some(mx), Some(rm)) => {
-                        let t = format!("{mx:.3} / {rm:.3} ({} lost)", c.vo_failures.unwrap_or(0));
+                        let t = format!("{mx:.3} / {rm:.3} ({} reloc)", c.relocalisations.unwrap_or(0));
                         if rm == best {
                             format!("**{t}**")
                         } else {
@@ -407,12 +410,19 @@ pub fn table(a: &TableArgs) -> anyhow::Result<(String, Vec<Cell>)> {
                 };
                 let _ = write!(md, " {text} |");
             }
-            md.push('\n');
+            // The RPE of a trajectory that never moves: what a VO whose RMSE comes close to it
+            // has told about the motion.
+            let still = d.poses.as_ref().map(|p| {
+                let shown: Vec<_> = p.iter().step_by(speed).copied().collect();
+                let (rm, mx, _, _) = imaging::eval::relative_pose_error(&shown, &vec![shown[0]; shown.len()]);
+                format!("{mx:.3} / {rm:.3}")
+            });
+            let _ = writeln!(md, " {} |", still.unwrap_or_else(|| "-".into()));
         }
     }
     let _ = writeln!(
         md,
-        "\nTranslation RPE MAX / RMSE (m, scale from ground truth), frame pairs the VO lost; \"-\": RMSE over {FAILURE_RMSE} or no VO."
+        "\nTranslation RPE MAX / RMSE (m, each map segment's scale fitted to ground truth), relocalisations (maps made again after losing track); \"-\": a failure (RMSE over {FAILURE_RMSE}, lost over half the run, or no VO). \"no motion\": the RPE of a camera estimated never to move, for scale."
     );
     std::fs::write(a.out.join("table.md"), &md).context("writing table.md")?;
     std::fs::write(a.out.join("table.json"), serde_json::to_string_pretty(&cells)?).context("writing table.json")?;

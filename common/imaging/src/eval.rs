@@ -1,18 +1,16 @@
 //! Running one controller over a whole sequence without augmentation: per-frame records, a
-//! summary, reaction times after lighting steps, and a two-frame visual odometry check with
-//! relative pose error computed as evo does.
+//! summary, reaction times after lighting steps, and the keyframe visual odometry of [`crate::vo`]
+//! with relative pose error computed as evo does.
 
 use crate::control::{Allocation, Controller, Observation};
 use crate::env::{Augment, Env, EnvConfig, Episode, SequenceData};
-use crate::features::{homography_inliers, Features, Match};
-use crate::geometry::{relative_ground_truth, Intrinsics};
+use crate::features::{homography_inliers, Features, Orb};
 use crate::image::Image;
 use crate::reward::{Reward, RewardConfig, RewardKind};
 use crate::trajectory::StampedPose;
+use crate::vo::{Vo, STAYS_LOST_FRACTION};
 use crate::{Error, Exposure, Result};
-use nalgebra::{Isometry3, Matrix3, Translation3, UnitQuaternion, Vector3};
-use opencv::core::Mat;
-use opencv::prelude::*;
+use nalgebra::Isometry3;
 use serde::Serialize;
 use std::sync::Arc;
 use std::time::Instant;
@@ -20,6 +18,10 @@ use std::time::Instant;
 /// Pixels below this normalised level count as under-exposed, above `OVER` as over-exposed.
 pub const UNDER: f64 = 0.02;
 pub const OVER: f64 = 0.98;
+/// The VO's own ORB detector (ORB-SLAM's monocular setting is 1000 to 2000 features; fewer
+/// pyramid levels than the rewards' 8 keep keypoint positions fine on small frames).
+pub const VO_FEATURES: usize = 1000;
+pub const VO_LEVELS: usize = 4;
 /// Mean intensity within this distance of the target counts as "on target".
 pub const ON_TARGET: f64 = 0.1;
 /// Consecutive reference exposures differing by more than this factor mark a lighting step.
@@ -74,8 +76,15 @@ pub struct FrameRecord {
 #[derive(Clone, Debug, Serialize)]
 pub struct VoSummary {
     pub pairs: usize,
-    /// Pairs where no essential matrix could be recovered (motion taken as identity).
-    pub failures: usize,
+    /// Frame pairs not tracked within one map segment (their motion taken as identity).
+    pub lost_pairs: usize,
+    /// Times tracking was lost.
+    pub losses: usize,
+    /// Maps made again after a loss.
+    pub relocalisations: usize,
+    pub keyframes: usize,
+    /// Lost over more than `vo::STAYS_LOST_FRACTION` of the pairs: the paper's failure.
+    pub stays_lost: bool,
     pub rpe_trans_rmse: f64,
     pub rpe_trans_max: f64,
     pub rpe_rot_rmse_deg: f64,
@@ -118,84 +127,6 @@ fn exposure_fractions(img: &Image<u16>) -> (f64, f64) {
     let under = img.data.iter().filter(|&&v| v < lo).count() as f64 / n;
     let over = img.data.iter().filter(|&&v| v > hi).count() as f64 / n;
     (under, over)
-}
-
-/// Two-frame monocular VO: essential matrix (RANSAC) and recoverPose between consecutive frames,
-/// the translation scaled to the ground truth's length.
-struct Vo {
-    kmat: Mat,
-    pose: Isometry3<f64>,
-    failures: usize,
-}
-
-impl Vo {
-    fn new(k: Intrinsics, start: Isometry3<f64>) -> Result<Self> {
-        let rows = [[k.fx, 0.0, k.cx], [0.0, k.fy, k.cy], [0.0, 0.0, 1.0]];
-        let kmat = Mat::from_slice_2d(&rows).map_err(Error::cv("camera matrix"))?;
-        Ok(Vo { kmat, pose: start, failures: 0 })
-    }
-
-    fn step(&mut self, cur: &Features, prev: &Features, matches: &[Match], gt_rel: &Isometry3<f64>) -> Result<()> {
-        let rel = self.relative(cur, prev, matches)?;
-        let rel = match rel {
-            Some((r, t)) => Isometry3::from_parts(Translation3::from(t * gt_rel.translation.vector.norm()), r),
-            None => {
-                self.failures += 1;
-                Isometry3::identity()
-            }
-        };
-        // rel maps frame-0 coordinates to frame-1 coordinates; the camera-to-world pose follows.
-        self.pose *= rel.inverse();
-        Ok(())
-    }
-
-    fn relative(
-        &self,
-        cur: &Features,
-        prev: &Features,
-        matches: &[Match],
-    ) -> Result<Option<(UnitQuaternion<f64>, Vector3<f64>)>> {
-        if matches.len() < 8 {
-            return Ok(None);
-        }
-        let (p1, p0) = crate::features::matched_points(cur, prev, matches);
-        let mut mask = Mat::default();
-        let e = opencv::calib3d::find_essential_mat(
-            &p0,
-            &p1,
-            &self.kmat,
-            opencv::calib3d::RANSAC,
-            0.999,
-            1.0,
-            1000,
-            &mut mask,
-        )
-        .map_err(Error::cv("findEssentialMat"))?;
-        if e.rows() != 3 || e.cols() != 3 {
-            return Ok(None);
-        }
-        let (mut r, mut t) = (Mat::default(), Mat::default());
-        let good = opencv::calib3d::recover_pose_estimated(&e, &p0, &p1, &self.kmat, &mut r, &mut t, &mut mask)
-            .map_err(Error::cv("recoverPose"))?;
-        if good < 8 {
-            return Ok(None);
-        }
-        let mut rm = Matrix3::zeros();
-        for i in 0..3 {
-            for j in 0..3 {
-                rm[(i, j)] = *r.at_2d::<f64>(i as i32, j as i32).map_err(Error::cv("R"))?;
-            }
-        }
-        let t = Vector3::new(
-            *t.at::<f64>(0).map_err(Error::cv("t"))?,
-            *t.at::<f64>(1).map_err(Error::cv("t"))?,
-            *t.at::<f64>(2).map_err(Error::cv("t"))?,
-        );
-        if !t.iter().chain(rm.iter()).all(|v| v.is_finite()) {
-            return Ok(None);
-        }
-        Ok(Some((UnitQuaternion::from_matrix(&rm), t.normalize())))
-    }
 }
 
 /// Relative pose error over consecutive pairs, as evo computes it with delta = 1 frame and no
@@ -249,10 +180,19 @@ pub fn evaluate(data: &Arc<SequenceData>, controller: &mut dyn Controller, cfg: 
     let mut thumbnails = Vec::new();
     let mut times = Vec::new();
     let mut gt_poses = Vec::new();
-    let mut vo_poses = Vec::new();
-    let mut vo = match (vo_possible, &data.poses, &data.intrinsics) {
-        (true, Some(p), Some(k)) => Some(Vo::new(*k, p[0])?),
+    let mut vo = match (vo_possible, &data.intrinsics) {
+        (true, Some(k)) => {
+            Some((Vo::new(*k)?, Orb::with_levels(VO_FEATURES, VO_LEVELS)?, Features::default(), Image::default()))
+        }
         _ => None,
+    };
+    let vo_track = |vo: &mut Option<(Vo, Orb, Features, Image<u8>)>, frame: &Image<u16>| -> Result<()> {
+        if let Some((v, orb, feats, u8buf)) = vo.as_mut() {
+            frame.to_u8_into(u8buf);
+            orb.detect(u8buf, feats)?;
+            v.track(feats)?;
+        }
+        Ok(())
     };
     let record = |env: &Env, idx: usize, reward: f64, det: usize, inl: usize, records: &mut Vec<FrameRecord>| {
         let img = env.frame_image();
@@ -274,9 +214,9 @@ pub fn evaluate(data: &Arc<SequenceData>, controller: &mut dyn Controller, cfg: 
     };
     record(&env, 0, 0.0, 0, 0, &mut records);
     let stamp = |b: usize| data.brackets[b].timestamp;
-    if let (Some(v), Some(_)) = (&vo, &data.poses) {
-        gt_poses.push(StampedPose { timestamp: stamp(0), pose: data.poses.as_ref().expect("checked")[0] });
-        vo_poses.push(StampedPose { timestamp: stamp(0), pose: v.pose });
+    if let (Some(_), Some(poses)) = (&vo, &data.poses) {
+        gt_poses.push(StampedPose { timestamp: stamp(0), pose: poses[0] });
+        vo_track(&mut vo, env.frame_image())?;
     }
     if cfg.keep_frames.contains(&0) {
         thumbnails.push((0, env.frame_image().to_u8()));
@@ -300,14 +240,10 @@ pub fn evaluate(data: &Arc<SequenceData>, controller: &mut dyn Controller, cfg: 
             _ => step.info.n_inliers,
         };
         record(&env, idx, step.reward, cur.len(), inl, &mut records);
-        if let (Some(v), Some(poses)) = (vo.as_mut(), data.poses.as_ref()) {
-            let gt_rel = relative_ground_truth(&poses[env.frame_index() - cfg.speed], &poses[env.frame_index()]);
-            v.step(cur, prev, matches, &gt_rel)?;
-        }
-        if let Some(v) = &vo {
+        if let (Some(_), Some(poses)) = (&vo, data.poses.as_ref()) {
+            vo_track(&mut vo, env.frame_image())?;
             let b = env.frame_index();
-            gt_poses.push(StampedPose { timestamp: stamp(b), pose: data.poses.as_ref().expect("checked")[b] });
-            vo_poses.push(StampedPose { timestamp: stamp(b), pose: v.pose });
+            gt_poses.push(StampedPose { timestamp: stamp(b), pose: poses[b] });
         }
         if cfg.keep_frames.contains(&idx) {
             thumbnails.push((idx, env.frame_image().to_u8()));
@@ -334,13 +270,29 @@ pub fn evaluate(data: &Arc<SequenceData>, controller: &mut dyn Controller, cfg: 
             reaction_frames.push(records[w..].iter().position(|r| (r.mean_intensity - 0.5).abs() <= ON_TARGET));
         }
     }
+    let g: Vec<Isometry3<f64>> = gt_poses.iter().map(|p| p.pose).collect();
+    let vo = vo.map(|v| v.0);
+    let vo_poses: Vec<StampedPose> = match &vo {
+        Some(v) => gt_poses
+            .iter()
+            .zip(v.trajectory(&g))
+            .map(|(s, pose)| StampedPose { timestamp: s.timestamp, pose })
+            .collect(),
+        None => Vec::new(),
+    };
     let vo_summary = vo.as_ref().map(|v| {
-        let g: Vec<_> = gt_poses.iter().map(|p| p.pose).collect();
         let e: Vec<_> = vo_poses.iter().map(|p| p.pose).collect();
         let (tr, tm, rr, rm) = relative_pose_error(&g, &e);
+        let stats = v.stats();
+        let pairs = g.len().saturating_sub(1);
+        let lost_pairs = pairs - v.tracked_pairs().min(pairs);
         VoSummary {
-            pairs: g.len().saturating_sub(1),
-            failures: v.failures,
+            pairs,
+            lost_pairs,
+            losses: stats.losses,
+            relocalisations: stats.relocalisations,
+            keyframes: stats.keyframes,
+            stays_lost: lost_pairs as f64 > STAYS_LOST_FRACTION * pairs as f64,
             rpe_trans_rmse: tr,
             rpe_trans_max: tm,
             rpe_rot_rmse_deg: rr,

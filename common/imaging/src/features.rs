@@ -39,10 +39,15 @@ pub struct Orb {
 
 impl Orb {
     pub fn new(n_features: usize) -> Result<Self> {
+        Self::with_levels(n_features, 8)
+    }
+
+    /// The same detector over `levels` pyramid levels (fewer: finer keypoint positions).
+    pub fn with_levels(n_features: usize, levels: usize) -> Result<Self> {
         let orb = opencv::features2d::ORB::create(
             n_features as i32,
             1.2,
-            8,
+            levels as i32,
             31,
             0,
             2,

@@ -22,6 +22,7 @@ pub mod synth;
 pub mod synthetic;
 pub mod trajectory;
 pub mod validate;
+pub mod vo;
 
 pub use error::{Error, Result};
 pub use exposure::{Exposure, ExposureBounds};

@@ -1,0 +1,28 @@
+#!/usr/bin/env bash
+# Trains the three shipped agents (DRL-stat, DRL-feat, DRL-pose) one after another with the
+# distributed trainer (a learner and two actors over Zenoh each), from configs/train/*.toml:
+# 15 000 updates or 25 minutes each, whichever comes first, on this 2-core machine. The policies
+# and their curves land in models/ (models/<agent>.safetensors, models/<agent>-training.png,
+# models/<agent>-returns.csv); the model cards (models/<agent>.md) are written from these.
+# Usage: scripts/train_agents.sh [stat|feat|pose ...]   (default: all three)
+set -euo pipefail
+root="$(cd "$(dirname "${BASH_SOURCE[0]}")/.." && pwd)"
+cd "$root"
+expo="${EXPO_BIN:-$root/target/release/expo}"
+[ -x "$expo" ] || { echo "train_agents: $expo not built (cargo build --release --workspace --bins)" >&2; exit 1; }
+for scene in corridor tunnel courtyard; do
+  [ -f "data/synthetic/$scene/cam0.txt" ] || "$expo" dataset generate --scene "$scene" --brackets 300 --seed 1 --out "data/synthetic/$scene"
+done
+[ -f ../shared/data/borealhdr_sample/cam0.txt ] || { echo "train_agents: ../shared/data/borealhdr_sample missing" >&2; exit 1; }
+mkdir -p models out/agents
+for reward in "${@:-stat feat pose}"; do
+  for r in $reward; do
+    out="out/agents/drl-$r"
+    rm -rf "$out"
+    "$expo" train --launch "configs/train/drl-$r.toml" --out "$out" --budget-minutes 25
+    cp "$out/policy.safetensors" "models/drl-$r.safetensors"
+    cp "$out/training.png" "models/drl-$r-training.png"
+    cp "$out/returns.csv" "models/drl-$r-returns.csv"
+    "$expo" policy inspect "models/drl-$r.safetensors"
+  done
+done
