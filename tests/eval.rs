@@ -250,3 +250,37 @@ fn the_vo_loses_track_on_black_frames_counts_it_and_tracks_again() {
     let vo = imaging::eval::evaluate(&data, &mut black, &cfg).unwrap().summary.vo.unwrap();
     assert!(vo.stays_lost && vo.lost_pairs * 10 >= vo.pairs * 9, "{vo:?}");
 }
+
+#[test]
+fn the_shipped_agents_load_and_beat_a_fixed_exposure_on_inliers_on_the_held_out_switch_scene() {
+    let models = Path::new(env!("CARGO_MANIFEST_DIR")).join("../models");
+    let seq = fixture::scene("switch", 160);
+    let data = std::sync::Arc::new(imaging::env::SequenceData::load(seq, (256, 192), None).unwrap());
+    let run = |spec: &str| {
+        let (mut c, side) = launch::eval::controller(spec, &data).unwrap();
+        let cfg = imaging::eval::EvalConfig {
+            reward: imaging::reward::RewardKind::Feat,
+            state_size: side,
+            vo: false,
+            ..Default::default()
+        };
+        imaging::eval::evaluate(&data, c.as_mut(), &cfg).unwrap().summary
+    };
+    // The demo's fixed exposure: right for the lit office, far too dark when the lights go off.
+    let fixed = run("fixed:3000");
+    for agent in ["drl-stat", "drl-feat", "drl-pose"] {
+        let file = models.join(format!("{agent}.safetensors"));
+        assert!(file.is_file(), "{} is shipped", file.display());
+        assert!(models.join(format!("{agent}.md")).is_file(), "{agent} has a model card");
+        let s = run(&format!("policy:{}", file.display()));
+        assert!(
+            s.mean_inliers > 1.2 * fixed.mean_inliers,
+            "{agent}: {:.1} inliers a frame, fixed:3000 {:.1}",
+            s.mean_inliers,
+            fixed.mean_inliers
+        );
+        // It reacts to the lights going off and on (a held exposure never does).
+        assert!(s.reaction_frames.iter().all(|r| r.is_some()), "{agent}: {:?}", s.reaction_frames);
+    }
+    assert!(fixed.reaction_frames.iter().any(|r| r.is_none()), "{:?}", fixed.reaction_frames);
+}

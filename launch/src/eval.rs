@@ -387,7 +387,13 @@ pub fn table(a: &TableArgs) -> anyhow::Result<(String, Vec<Cell>)> {
         .collect::<anyhow::Result<_>>()?;
     pb.finish_and_clear();
     std::fs::create_dir_all(&a.out).with_context(|| format!("creating {}", a.out.display()))?;
-    let mut md = format!("| sequence | speed | {} | no motion |\n|---|---|", a.controllers.join(" | "));
+    // A policy's column is named by its file (models/drl-feat.safetensors: drl-feat).
+    let label = |spec: &str| match spec.strip_prefix("policy:") {
+        Some(p) => Path::new(p).file_stem().map_or(spec.to_string(), |s| s.to_string_lossy().into_owned()),
+        None => spec.to_string(),
+    };
+    let labels: Vec<String> = a.controllers.iter().map(|c| label(c)).collect();
+    let mut md = format!("| sequence | speed | {} | no motion |\n|---|---|", labels.join(" | "));
     md += &"---|".repeat(a.controllers.len() + 1);
     md.push('\n');
     for (seq, d) in a.seq.iter().zip(&data) {
