@@ -418,7 +418,7 @@ pub fn table(a: &TableArgs) -> anyhow::Result<(String, Vec<Cell>)> {
             }
             // The RPE of a trajectory that never moves: what a VO whose RMSE comes close to it
             // has told about the motion.
-            let still = d.poses.as_ref().map(|p| {
+            let still = d.poses.as_ref().filter(|p| !p.is_empty()).map(|p| {
                 let shown: Vec<_> = p.iter().step_by(speed).copied().collect();
                 let (rm, mx, _, _) = imaging::eval::relative_pose_error(&shown, &vec![shown[0]; shown.len()]);
                 format!("{mx:.3} / {rm:.3}")

@@ -666,3 +666,116 @@ fn from_rt(rvec: &Mat, tvec: &Mat) -> Result<Option<Isometry3<f64>>> {
     }
     Ok(Some(Isometry3::from_parts(Translation3::from(t), UnitQuaternion::from_scaled_axis(r))))
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::eval::relative_pose_error;
+    use rand::{Rng, SeedableRng};
+
+    fn camera() -> Intrinsics {
+        Intrinsics { fx: 200.0, fy: 200.0, cx: 128.0, cy: 96.0, width: 256, height: 192 }
+    }
+
+    /// A camera walking forward with a sway through a field of points, each with its own
+    /// descriptor: the features a perfect detector would give, with `noise_px` of jitter.
+    fn walk(frames: usize, noise_px: f64, seed: u64) -> (Vec<Features>, Vec<Isometry3<f64>>) {
+        let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(seed);
+        let points: Vec<(Vector3<f64>, Descriptor)> = (0..3000)
+            .map(|_| {
+                let p = Vector3::new(rng.gen_range(-6.0..6.0), rng.gen_range(-3.0..3.0), rng.gen_range(2.0..30.0));
+                (p, [rng.gen(), rng.gen(), rng.gen(), rng.gen()])
+            })
+            .collect();
+        let k = camera();
+        let (mut feats, mut gt) = (Vec::new(), Vec::new());
+        for i in 0..frames {
+            let s = i as f64;
+            // Camera-to-world: forward 0.1 a frame, swaying sideways, yawing a little.
+            let pose = Isometry3::from_parts(
+                Translation3::new(0.3 * (s / 10.0).sin(), 0.0, 0.1 * s),
+                UnitQuaternion::from_euler_angles(0.0, 0.05 * (s / 10.0).cos(), 0.0),
+            );
+            let mut f = Features::default();
+            for (p, d) in &points {
+                let c = pose.inverse() * nalgebra::Point3::from(*p);
+                if c.z < 0.5 {
+                    continue;
+                }
+                let u = k.fx * c.x / c.z + k.cx + rng.gen_range(-noise_px..=noise_px);
+                let v = k.fy * c.y / c.z + k.cy + rng.gen_range(-noise_px..=noise_px);
+                if u >= 0.0 && v >= 0.0 && u < k.width as f64 && v < k.height as f64 && f.len() < 1000 {
+                    f.points.push((u as f32, v as f32));
+                    f.descriptors.push(*d);
+                }
+            }
+            feats.push(f);
+            gt.push(pose);
+        }
+        (feats, gt)
+    }
+
+    /// RMSE of the translation RPE over the pairs after the map was made, the VO's counts, the
+    /// pairs it tracked, and the no-motion RMSE over the same pairs.
+    fn rpe_of(feats: &[Features], gt: &[Isometry3<f64>]) -> (f64, VoStats, usize, f64) {
+        let mut vo = Vo::new(camera()).unwrap();
+        for f in feats {
+            vo.track(f).unwrap();
+        }
+        let est = vo.trajectory(gt);
+        // The reference frame of the first map has a pose too; the pairs start at the frame
+        // that made the map.
+        let start = vo.poses.windows(2).position(|w| w[0].is_some() && w[1].is_some()).expect("a map was made");
+        let still = relative_pose_error(&gt[start..], &vec![gt[start]; gt.len() - start]).0;
+        (relative_pose_error(&gt[start..], &est[start..]).0, vo.stats(), vo.tracked_pairs(), still)
+    }
+
+    #[test]
+    fn tracks_a_walk_to_a_small_fraction_of_its_step() {
+        let (feats, gt) = walk(80, 0.0, 1);
+        let (rmse, stats, tracked, still) = rpe_of(&feats, &gt);
+        // Initialisation waits for parallax (about 15 frames here); after that every pair is
+        // tracked, and exactly detected points give all but exact motion.
+        assert_eq!(stats.losses, 0, "{stats:?}");
+        assert!(tracked >= 60, "{tracked} pairs tracked, {stats:?}");
+        assert!(rmse < 1e-3 * still, "RMSE {rmse} against {still} for no motion");
+        // Half a pixel of jitter: still tracked throughout, the error a few % of the step (5.7%
+        // measured).
+        let (feats, gt) = walk(80, 0.5, 2);
+        let (rmse, stats, tracked, still) = rpe_of(&feats, &gt);
+        assert!(stats.losses == 0 && tracked >= 55, "{tracked} tracked, {stats:?}");
+        assert!(rmse < 0.15 * still, "RMSE {rmse} against {still} for no motion");
+    }
+
+    #[test]
+    fn features_that_vanish_lose_track_and_a_new_map_is_made() {
+        let (mut feats, gt) = walk(80, 0.0, 3);
+        let (_, _, clean, _) = rpe_of(&feats, &gt);
+        for f in &mut feats[40..46] {
+            *f = Features::default();
+        }
+        let (_, stats, tracked, _) = rpe_of(&feats, &gt);
+        assert_eq!((stats.losses, stats.relocalisations), (1, 1), "{stats:?}");
+        // The 7 pairs into and through the gap, then a new initialisation's wait.
+        assert!(tracked + 7 <= clean && tracked > 30, "{tracked} tracked, {clean} without the gap");
+    }
+
+    #[test]
+    fn the_trajectory_takes_each_segments_scale_and_no_motion_where_lost() {
+        let (_, gt) = walk(30, 0.0, 4);
+        let mut vo = Vo::new(camera()).unwrap();
+        // Segment 1 at half scale, frame 12 lost, segment 2 at three times the scale.
+        for (i, g) in gt.iter().enumerate() {
+            let s = if i < 12 { 0.5 } else { 3.0 };
+            let scaled = Isometry3::from_parts(Translation3::from(g.translation.vector * s), g.rotation);
+            vo.poses.push((i != 12).then(|| (if i < 12 { 1 } else { 2 }, scaled.inverse())));
+        }
+        vo.segment = 2;
+        let est = vo.trajectory(&gt);
+        for i in 0..gt.len() - 1 {
+            let e = (gt[i].inverse() * gt[i + 1]).inverse() * (est[i].inverse() * est[i + 1]);
+            let want = if i == 11 || i == 12 { (gt[i].inverse() * gt[i + 1]).translation.vector.norm() } else { 0.0 };
+            assert!((e.translation.vector.norm() - want).abs() < 1e-9, "pair {i}: {e:?}");
+        }
+    }
+}
