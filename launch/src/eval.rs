@@ -428,7 +428,7 @@ pub fn table(a: &TableArgs) -> anyhow::Result<(String, Vec<Cell>)> {
     }
     let _ = writeln!(
         md,
-        "\nTranslation RPE MAX / RMSE (m, each map segment's scale fitted to ground truth), relocalisations (maps made again after losing track); \"-\": a failure (RMSE over {FAILURE_RMSE}, lost over half the run, or no VO). \"no motion\": the RPE of a camera estimated never to move, for scale."
+        "\nTranslation RPE MAX / RMSE (m, the VO's scale fitted to ground truth per 10 frames of each map segment), relocalisations (maps made again after losing track); \"-\": a failure (RMSE over {FAILURE_RMSE}, lost over half the run, or no VO). \"no motion\": the RPE of a camera estimated never to move, for scale."
     );
     std::fs::write(a.out.join("table.md"), &md).context("writing table.md")?;
     std::fs::write(a.out.join("table.json"), serde_json::to_string_pretty(&cells)?).context("writing table.json")?;
