@@ -3,22 +3,26 @@
 //! the camera through its frames, and this one can lose track.
 //!
 //! - **Initialisation**: a reference frame is kept until a later one matches it well enough with
-//!   enough parallax; the two-view pose (essential matrix, five-point RANSAC) seeds a map of triangulated landmarks, with the baseline as the unit of
-//!   length (monocular: scale unknown).
+//!   enough parallax; the two-view pose (essential matrix, five-point RANSAC) seeds a map of
+//!   triangulated landmarks, with the baseline as the unit of length (monocular: scale unknown).
 //! - **Tracking**: landmarks of the local map (those of the last [`LOCAL_KEYFRAMES`] keyframes)
 //!   are projected with a constant-velocity prediction, matched to the frame's ORB features in a
 //!   window, and the pose is found by PnP with RANSAC (OpenCV), then refined (Levenberg-Marquardt)
 //!   on the inliers of a second, tighter search.
 //! - **Keyframes**: when the tracked landmarks drop under [`KEYFRAME_TRACKED_RATIO`] of the last
-//!   keyframe's, or after [`KEYFRAME_MAX_GAP`] frames, the frame becomes a keyframe and new
-//!   landmarks are triangulated against the previous keyframe from unmatched features.
+//!   keyframe's, or after [`KEYFRAME_MAX_GAP`] frames, the frame becomes a keyframe: new
+//!   landmarks are triangulated against the previous keyframe from unmatched features, and every
+//!   landmark it tracked is triangulated again from all its keyframe views (poses held; there is
+//!   no bundle adjustment).
 //! - **Lost**: too few matches or PnP inliers. The map is dropped and the VO initialises again
 //!   from scratch; each success after a loss counts as a relocalisation and opens a new segment.
 //!
-//! [`Vo::trajectory`] aligns each segment's scale to the ground truth (least squares over its
-//! frame-to-frame translations, as evo's scale correction) and chains the frame-to-frame motions
-//! into a trajectory for the relative pose error; a pair of frames not tracked within one
-//! segment contributes no motion (identity), so being lost costs RPE as well as the count.
+//! [`Vo::trajectory`] fits the scale to the ground truth per [`SCALE_WINDOW`] frames of each
+//! segment (least squares over the frame-to-frame translations, as evo's scale correction does
+//! for a whole run; without bundle adjustment the monocular scale drifts too fast for one factor
+//! a segment) and chains the frame-to-frame motions into a trajectory for the relative pose
+//! error; a pair of frames not tracked within one segment contributes no motion (identity), so
+//! being lost costs RPE as well as the count.
 
 use crate::features::{matched_points, Descriptor, Features, Match, Matcher};
 use crate::geometry::Intrinsics;
@@ -206,6 +210,12 @@ impl Vo {
 
     /// Takes the next frame's features.
     pub fn track(&mut self, f: &Features) -> Result<Tracking> {
+        if f.points.len() != f.descriptors.len() {
+            return Err(Error::invalid(
+                "VO features",
+                format!("{} points but {} descriptors", f.points.len(), f.descriptors.len()),
+            ));
+        }
         let idx = self.poses.len();
         let (state, pose) = if self.keyframes.is_empty() {
             match self.initialise(idx, f)? {
