@@ -776,3 +776,27 @@ fn a_lossy_link_loses_frames_not_the_stream_nor_control() {
         s.outages
     );
 }
+
+#[test]
+fn zhang24_captures_its_brackets_from_the_live_camera_and_holds_mid_grey_between_them() {
+    let _fake = Fake::start();
+    let d = fixture::tempdir();
+    let csv = d.path().join("zhang24.csv");
+    let s = camera_node::run(args("aravis", "zhang24", 150, Some(&csv)), Arc::new(AtomicBool::new(false))).unwrap();
+    let r = rows(&csv);
+    accounted(&r).unwrap();
+    // Each bracket: five consecutive frames shown at the paper's exposures, in order (the
+    // telemetry's exposure is what the frame was taken with, not what was asked).
+    let is = |x: f64, us: f64| (x - us).abs() <= camera_node::BRACKET_TOLERANCE * us;
+    let shown = r.windows(5).filter(|w| w.iter().zip(camera_node::BRACKET_US).all(|(x, us)| is(x.1, us))).count();
+    assert!(s.brackets >= 4 && shown as u64 == s.brackets, "{} brackets, {shown} seen in the telemetry", s.brackets);
+    // Between brackets the choice holds the camera near mid-grey (the node's starting 5 ms,
+    // held, shows the fake's pattern at 0.35; 50 µs is black, 20 ms 0.61).
+    let between: Vec<f64> = r[r.len() - 40..]
+        .iter()
+        .filter(|x| !camera_node::BRACKET_US.iter().any(|&us| is(x.1, us)))
+        .map(|x| x.2)
+        .collect();
+    let mean = between.iter().sum::<f64>() / between.len() as f64;
+    assert!(between.len() >= 20 && (mean - 0.5).abs() < 0.08, "{} frames between brackets at {mean:.3}", between.len());
+}

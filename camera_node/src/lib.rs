@@ -263,6 +263,8 @@ pub struct Summary {
     pub read_back: Option<(f64, f64)>,
     pub mean_intensity: f64,
     pub max_swap_pause_ms: f64,
+    /// Brackets captured for the controller (Zhang 2024).
+    pub brackets: u64,
 }
 
 /// The paper's bracket: 50 µs, 200 µs, 1 ms, 5 ms, 20 ms.
@@ -303,6 +305,72 @@ impl Bracketer {
         }
         self.slot = (self.slot + 1) % self.exposures.len();
         Some(shown_us)
+    }
+}
+
+/// Frames a live bracket may take before it is given up (a camera that cannot show one of the
+/// exposures within the tolerance).
+pub const BRACKET_MAX_FRAMES: usize = 4 * BRACKET_US.len();
+
+/// A bracket captured live for a controller that asks for one (Zhang 2024): the paper's five
+/// exposures at 0 dB, each held until a frame shows it, that frame kept. No camera, no clock.
+pub struct LiveBracket {
+    bracketer: Bracketer,
+    bracket: imaging::dataset::Bracket,
+    frames: usize,
+}
+
+/// What a frame did to a live bracket.
+pub enum BracketStep {
+    /// Hold this exposure (µs, 0 dB) for the next frame.
+    Hold(f64),
+    Done(imaging::dataset::Bracket),
+    /// `BRACKET_MAX_FRAMES` passed without every exposure shown.
+    GaveUp,
+}
+
+impl Default for LiveBracket {
+    fn default() -> Self {
+        Self::new()
+    }
+}
+
+impl LiveBracket {
+    pub fn new() -> Self {
+        LiveBracket {
+            bracketer: Bracketer::new(&BRACKET_US),
+            bracket: imaging::dataset::Bracket { exposures: Vec::new(), images: Vec::new(), timestamp: 0.0 },
+            frames: 0,
+        }
+    }
+
+    /// The first exposure to write, µs.
+    pub fn first(&self) -> f64 {
+        self.bracketer.exposure()
+    }
+
+    /// A frame shown at (`shown_us`, `shown_db`) arrived; `image` makes the copy to keep when it
+    /// is the one asked for.
+    pub fn frame(
+        &mut self,
+        shown_us: f64,
+        shown_db: f64,
+        image: impl FnOnce() -> imaging::Result<imaging::Image<u16>>,
+    ) -> imaging::Result<BracketStep> {
+        self.frames += 1;
+        if shown_db.abs() < 0.1 {
+            if let Some(us) = self.bracketer.frame(shown_us) {
+                self.bracket.images.push(image()?);
+                self.bracket.exposures.push(Exposure(us));
+                if self.bracket.images.len() == BRACKET_US.len() {
+                    return Ok(BracketStep::Done(std::mem::replace(&mut self.bracket, Self::new().bracket)));
+                }
+            }
+        }
+        if self.frames >= BRACKET_MAX_FRAMES {
+            return Ok(BracketStep::GaveUp);
+        }
+        Ok(BracketStep::Hold(self.bracketer.exposure()))
     }
 }
 
@@ -684,6 +752,8 @@ pub fn run_on(
     let (mut last_metrics, mut last_frames) = (Instant::now(), 0u64);
     let mut timeouts = 0u32;
     let mut bracketer = Bracketer::new(&BRACKET_US);
+    // A bracket being captured for the controller (Zhang 2024 asks for one every 15 frames).
+    let mut live: Option<LiveBracket> = None;
     let mut latency_ms = 0.0;
     let mut incomplete_logged = Instant::now() - Duration::from_secs(10);
     // Incomplete frames since the last controlled one (reported in its telemetry row).
@@ -785,7 +855,35 @@ pub fn run_on(
             StepOut { time_us: bracketer.exposure(), gain_db: 0.0, mean, under: 0.0, over: 0.0 }
         } else {
             let e = Exposure(shown.0 * 10f64.powf(shown.1 / 20.0));
-            let out = step.step(&frame.image, e, policy.as_mut())?;
+            let held = |us: f64| StepOut {
+                time_us: us,
+                gain_db: 0.0,
+                mean: frame.image.mean_normalised(),
+                ..StepOut::default()
+            };
+            let out = match live.as_mut() {
+                // A controller's bracket (Zhang 2024) is being captured; its frames still go out.
+                Some(b) => match b.frame(shown.0, shown.1, || step.bracket_frame(&frame.image))? {
+                    BracketStep::Hold(us) => held(us),
+                    BracketStep::Done(bracket) => {
+                        live = None;
+                        s.brackets += 1;
+                        step.step_with(&frame.image, e, policy.as_mut(), Some(&bracket))?
+                    }
+                    BracketStep::GaveUp => {
+                        live = None;
+                        tracing::warn!("{}: a bracket took over {BRACKET_MAX_FRAMES} frames; given up", cam.describe());
+                        step.step(&frame.image, e, policy.as_mut())?
+                    }
+                },
+                None if step.wants_bracket(&frame.image, policy.is_some())? => {
+                    let b = LiveBracket::new();
+                    let first = b.first();
+                    live = Some(b);
+                    held(first)
+                }
+                None => step.step(&frame.image, e, policy.as_mut())?,
+            };
             if let Some(r) = recorder.as_mut() {
                 r.write(&frame.image, shown.0, shown.1)?;
             }

@@ -27,6 +27,11 @@ pub trait Controller: Send {
     fn reset(&mut self) {}
     /// The exposure for the next frame, given the newest one and the exposure it was taken at.
     fn next_exposure(&mut self, obs: &Observation, e: Exposure) -> Exposure;
+    /// Whether the next decision wants a bracket of the moment (a live camera then captures one
+    /// and passes it in `Observation::bracket`); `frame` is the newest frame. Default: never.
+    fn wants_bracket(&self, _frame: &Image<u16>) -> bool {
+        false
+    }
 }
 
 /// A fixed exposure.
@@ -361,6 +366,16 @@ impl Zhang24 {
     }
 }
 
+impl Zhang24 {
+    /// A bracket decision is due `since` frames after the last one at brightness `mean`.
+    fn due(&self, since: usize, mean: f64) -> bool {
+        match self.predicted {
+            None => true,
+            Some(p) => since >= self.period || (mean - p).abs() > self.trigger,
+        }
+    }
+}
+
 impl Controller for Zhang24 {
     fn name(&self) -> String {
         "zhang24".into()
@@ -368,14 +383,13 @@ impl Controller for Zhang24 {
     fn reset(&mut self) {
         (self.since, self.predicted) = (0, None);
     }
+    fn wants_bracket(&self, frame: &Image<u16>) -> bool {
+        self.due(self.since + 1, frame.mean_normalised())
+    }
     fn next_exposure(&mut self, obs: &Observation, e: Exposure) -> Exposure {
         self.since += 1;
         let mean = obs.frame.mean_normalised();
-        let due = match self.predicted {
-            None => true,
-            Some(p) => self.since >= self.period || (mean - p).abs() > self.trigger,
-        };
-        if due {
+        if self.due(self.since, mean) {
             if let Some((t, m)) = obs.bracket.and_then(|b| self.choose(b)) {
                 (self.since, self.predicted) = (0, Some(m));
                 return t;

@@ -3,6 +3,7 @@
 
 use crate::PolicyController as Policy;
 use imaging::control::{Allocation, BuiltIn, Controller, Observation};
+use imaging::dataset::Bracket;
 use imaging::image::{resize_into, Interpolation};
 use imaging::{Exposure, ExposureBounds, Image, Result};
 
@@ -76,8 +77,40 @@ impl ControlStep {
         (self.side, self.frames, self.started) = (side, frames, false);
     }
 
+    /// Whether the classical controller wants a bracket before its next decision (Zhang 2024);
+    /// never with a policy loaded.
+    pub fn wants_bracket(&mut self, frame: &Image<u16>, policy: bool) -> Result<bool> {
+        match (&self.classical, policy) {
+            (Some(c), false) => {
+                resize_into(frame, &mut self.work, Interpolation::Linear)?;
+                Ok(c.wants_bracket(&self.work))
+            }
+            _ => Ok(false),
+        }
+    }
+
+    /// Takes a bracket's frame at the classical controllers' working size (as `bracket` for
+    /// [`ControlStep::step_with`] wants it).
+    pub fn bracket_frame(&self, frame: &Image<u16>) -> Result<Image<u16>> {
+        let mut out = Image::new(WORK_SIZE.0, WORK_SIZE.1);
+        resize_into(frame, &mut out, Interpolation::Linear)?;
+        Ok(out)
+    }
+
     /// One frame in, the next exposure (time, gain) out. `policy` when one is loaded.
     pub fn step(&mut self, frame: &Image<u16>, e: Exposure, policy: Option<&mut Policy>) -> Result<StepOut> {
+        self.step_with(frame, e, policy, None)
+    }
+
+    /// [`ControlStep::step`] with the bracket just captured (frames at the working size), for a
+    /// classical controller that asked for one.
+    pub fn step_with(
+        &mut self,
+        frame: &Image<u16>,
+        e: Exposure,
+        policy: Option<&mut Policy>,
+        bracket: Option<&Bracket>,
+    ) -> Result<StepOut> {
         resize_into(frame, &mut self.small16, Interpolation::Linear)?;
         let n = self.side * self.side;
         let (mut sum, mut under, mut over) = (0u64, 0usize, 0usize);
@@ -107,7 +140,7 @@ impl ControlStep {
             }
             (None, c) => {
                 resize_into(frame, &mut self.work, Interpolation::Linear)?;
-                let obs = Observation { frame: &self.work, stack: &self.stack, bracket: None };
+                let obs = Observation { frame: &self.work, stack: &self.stack, bracket };
                 match c {
                     Some(c) => c.next_exposure(&obs, e),
                     None => self.fallback.next_exposure(&obs, e),
