@@ -27,6 +27,11 @@ pub trait Controller: Send {
     fn reset(&mut self) {}
     /// The exposure for the next frame, given the newest one and the exposure it was taken at.
     fn next_exposure(&mut self, obs: &Observation, e: Exposure) -> Exposure;
+    /// Whether this controller ever uses a bracket (a live camera asks `wants_bracket` only
+    /// then, sparing the others its work). Default: no.
+    fn takes_brackets(&self) -> bool {
+        false
+    }
     /// Whether the next decision wants a bracket of the moment (a live camera then captures one
     /// and passes it in `Observation::bracket`); `frame` is the newest frame. Default: never.
     fn wants_bracket(&self, _frame: &Image<u16>) -> bool {
@@ -382,6 +387,9 @@ impl Controller for Zhang24 {
     }
     fn reset(&mut self) {
         (self.since, self.predicted) = (0, None);
+    }
+    fn takes_brackets(&self) -> bool {
+        true
     }
     fn wants_bracket(&self, frame: &Image<u16>) -> bool {
         self.due(self.since + 1, frame.mean_normalised())

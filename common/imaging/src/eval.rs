@@ -163,7 +163,9 @@ pub fn evaluate(data: &Arc<SequenceData>, controller: &mut dyn Controller, cfg: 
     let mut env = Env::new(data.clone(), env_cfg, 0)?;
     // ORB detections and homography inliers are reported for every controller. Feature-based
     // rewards compute them already; the stat reward gets a feature measurer beside it. Either
-    // way each frame is described once, and the VO check reuses those features and matches.
+    // way each frame is described once for them. The VO describes it again with its own
+    // detector (`VO_FEATURES`, `VO_LEVELS`): the rewards' 500 features over 8 levels are the
+    // paper's reward, too coarse in position for tracking.
     let mut measurer = if cfg.reward == RewardKind::Stat {
         Some(Reward::new(RewardConfig::with_kind(RewardKind::Feat), None)?)
     } else {

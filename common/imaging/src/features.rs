@@ -102,7 +102,7 @@ pub struct Matcher {
 }
 
 #[inline(always)]
-fn hamming(a: &Descriptor, b: &Descriptor) -> u32 {
+pub(crate) fn hamming(a: &Descriptor, b: &Descriptor) -> u32 {
     (a[0] ^ b[0]).count_ones() + (a[1] ^ b[1]).count_ones() + (a[2] ^ b[2]).count_ones() + (a[3] ^ b[3]).count_ones()
 }
 

@@ -24,7 +24,7 @@
 //! error; a pair of frames not tracked within one segment contributes no motion (identity), so
 //! being lost costs RPE as well as the count.
 
-use crate::features::{matched_points, Descriptor, Features, Match, Matcher};
+use crate::features::{hamming, matched_points, Descriptor, Features, Match, Matcher};
 use crate::geometry::Intrinsics;
 use crate::{Error, Result};
 use nalgebra::{Isometry3, Matrix3x4, Matrix4, Translation3, UnitQuaternion, Vector3};
@@ -153,11 +153,6 @@ impl Grid {
             }
         }
     }
-}
-
-#[inline]
-fn hamming(a: &Descriptor, b: &Descriptor) -> u32 {
-    a.iter().zip(b).map(|(x, y)| (x ^ y).count_ones()).sum()
 }
 
 /// The monocular VO; feed it every frame's features in order with [`Vo::track`].
@@ -359,15 +354,8 @@ impl Vo {
         if !x.iter().all(|v| v.is_finite()) {
             return None;
         }
-        for (t, p) in views {
-            let c = t * nalgebra::Point3::from(x);
-            if c.z <= 1e-6 {
-                return None;
-            }
-            let (u, v) = (k.fx * c.x / c.z + k.cx, k.fy * c.y / c.z + k.cy);
-            if (u - p.0 as f64).powi(2) + (v - p.1 as f64).powi(2) > REPROJ_PX * REPROJ_PX {
-                return None;
-            }
+        if !views.iter().all(|(t, p)| self.reprojects(t, &x, *p)) {
+            return None;
         }
         let (first, last) = (views.first()?, views.last()?);
         let (ca, cb) = (first.0.inverse().translation.vector, last.0.inverse().translation.vector);
@@ -388,11 +376,8 @@ impl Vo {
         let k = &self.k;
         let mut best_for: Vec<Option<(u32, usize)>> = vec![None; f.len()];
         for &l in ids {
-            let c = pose * nalgebra::Point3::from(self.landmarks[l].pos);
-            if c.z <= 1e-6 {
-                continue;
-            }
-            let (u, v) = ((k.fx * c.x / c.z + k.cx) as f32, (k.fy * c.y / c.z + k.cy) as f32);
+            let Some((u, v)) = self.project(pose, &self.landmarks[l].pos) else { continue };
+            let (u, v) = (u as f32, v as f32);
             if !(u >= 0.0 && v >= 0.0 && u < k.width as f32 && v < k.height as f32) {
                 continue;
             }
@@ -435,20 +420,22 @@ impl Vo {
         ids
     }
 
-    fn pnp(
-        &self,
-        pairs: &[(usize, usize)],
-        f: &Features,
-        guess: &Isometry3<f64>,
-    ) -> Result<Option<(Isometry3<f64>, Vec<usize>)>> {
-        let obj: Vector<Point3f> = pairs
+    /// (landmark, feature) pairs as OpenCV's object and image points.
+    fn correspondences(&self, pairs: &[(usize, usize)], f: &Features) -> (Vector<Point3f>, Vector<Point2f>) {
+        let obj = pairs
             .iter()
             .map(|&(l, _)| {
                 let p = self.landmarks[l].pos;
                 Point3f::new(p.x as f32, p.y as f32, p.z as f32)
             })
             .collect();
-        let img: Vector<Point2f> = pairs.iter().map(|&(_, j)| Point2f::new(f.points[j].0, f.points[j].1)).collect();
+        let img = pairs.iter().map(|&(_, j)| Point2f::new(f.points[j].0, f.points[j].1)).collect();
+        (obj, img)
+    }
+
+    /// The pose from PnP with RANSAC started at `guess`; none under `MIN_TRACK_INLIERS` inliers.
+    fn pnp(&self, pairs: &[(usize, usize)], f: &Features, guess: &Isometry3<f64>) -> Result<Option<Isometry3<f64>>> {
+        let (obj, img) = self.correspondences(pairs, f);
         let (mut rvec, mut tvec) = to_rt(guess)?;
         let mut inliers = Vector::<i32>::new();
         let ok = opencv::calib3d::solve_pnp_ransac(
@@ -469,19 +456,11 @@ impl Vo {
         if !ok || inliers.len() < MIN_TRACK_INLIERS {
             return Ok(None);
         }
-        let pose = from_rt(&rvec, &tvec)?;
-        Ok(pose.map(|p| (p, inliers.iter().map(|i| i as usize).collect())))
+        from_rt(&rvec, &tvec)
     }
 
     fn refine(&self, pairs: &[(usize, usize)], f: &Features, pose: &Isometry3<f64>) -> Result<Option<Isometry3<f64>>> {
-        let obj: Vector<Point3f> = pairs
-            .iter()
-            .map(|&(l, _)| {
-                let p = self.landmarks[l].pos;
-                Point3f::new(p.x as f32, p.y as f32, p.z as f32)
-            })
-            .collect();
-        let img: Vector<Point2f> = pairs.iter().map(|&(_, j)| Point2f::new(f.points[j].0, f.points[j].1)).collect();
+        let (obj, img) = self.correspondences(pairs, f);
         let (mut rvec, mut tvec) = to_rt(pose)?;
         let criteria = TermCriteria::new(TermCriteria_Type::COUNT as i32 + TermCriteria_Type::EPS as i32, 20, 1e-9)
             .map_err(Error::cv("TermCriteria"))?;
@@ -498,12 +477,16 @@ impl Vo {
         from_rt(&rvec, &tvec)
     }
 
-    fn reprojects(&self, l: usize, pose: &Isometry3<f64>, p: (f32, f32)) -> bool {
-        let k = &self.k;
-        let c = pose * nalgebra::Point3::from(self.landmarks[l].pos);
-        c.z > 1e-6
-            && (k.fx * c.x / c.z + k.cx - p.0 as f64).powi(2) + (k.fy * c.y / c.z + k.cy - p.1 as f64).powi(2)
-                <= REPROJ_PX * REPROJ_PX
+    /// The pixel a world point falls on from `pose`; none behind the camera.
+    fn project(&self, pose: &Isometry3<f64>, x: &Vector3<f64>) -> Option<(f64, f64)> {
+        let (k, c) = (&self.k, pose * nalgebra::Point3::from(*x));
+        (c.z > 1e-6).then(|| (k.fx * c.x / c.z + k.cx, k.fy * c.y / c.z + k.cy))
+    }
+
+    /// Whether `x` seen from `pose` lands within `REPROJ_PX` of pixel `p`.
+    fn reprojects(&self, pose: &Isometry3<f64>, x: &Vector3<f64>, p: (f32, f32)) -> bool {
+        self.project(pose, x)
+            .is_some_and(|(u, v)| (u - p.0 as f64).powi(2) + (v - p.1 as f64).powi(2) <= REPROJ_PX * REPROJ_PX)
     }
 
     fn track_map(&mut self, f: &Features) -> Result<Option<Isometry3<f64>>> {
@@ -523,20 +506,20 @@ impl Vo {
         if pairs.len() < MIN_TRACK_INLIERS {
             return Ok(None);
         }
-        let Some((pose, _)) = self.pnp(&pairs, f, &guess)? else { return Ok(None) };
+        let Some(pose) = self.pnp(&pairs, f, &guess)? else { return Ok(None) };
         // A tighter search with the found pose gathers the map points it missed; refine on those
         // that re-project within the threshold.
         let pairs: Vec<(usize, usize)> = self
             .search(&ids, &pose, f, &grid, SEARCH_REFINE_PX)
             .into_iter()
-            .filter(|&(l, j)| self.reprojects(l, &pose, f.points[j]))
+            .filter(|&(l, j)| self.reprojects(&pose, &self.landmarks[l].pos, f.points[j]))
             .collect();
         if pairs.len() < MIN_TRACK_INLIERS {
             return Ok(None);
         }
         let Some(pose) = self.refine(&pairs, f, &pose)? else { return Ok(None) };
         let pairs: Vec<(usize, usize)> =
-            pairs.into_iter().filter(|&(l, j)| self.reprojects(l, &pose, f.points[j])).collect();
+            pairs.into_iter().filter(|&(l, j)| self.reprojects(&pose, &self.landmarks[l].pos, f.points[j])).collect();
         if pairs.len() < MIN_TRACK_INLIERS {
             return Ok(None);
         }

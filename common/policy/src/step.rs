@@ -78,10 +78,11 @@ impl ControlStep {
     }
 
     /// Whether the classical controller wants a bracket before its next decision (Zhang 2024);
-    /// never with a policy loaded.
+    /// never with a policy loaded. Only a controller that takes brackets pays for the frame at
+    /// the working size here (`step` makes it again).
     pub fn wants_bracket(&mut self, frame: &Image<u16>, policy: bool) -> Result<bool> {
         match (&self.classical, policy) {
-            (Some(c), false) => {
+            (Some(c), false) if c.takes_brackets() => {
                 resize_into(frame, &mut self.work, Interpolation::Linear)?;
                 Ok(c.wants_bracket(&self.work))
             }
