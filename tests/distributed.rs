@@ -170,7 +170,14 @@ fn learner_and_actors_train_survive_garbage_late_joiners_and_a_learner_restart()
         "late joiner applied {:?} (learner at {learner_version})",
         late.versions_applied
     );
-    assert_eq!(late.policy_version, late.versions_applied[0], "it acted with the fetched weights");
+    // It acted with weights it applied, never random actions: the fetched version or, when a
+    // broadcast landed between the fetch and the step, that newer one.
+    assert_eq!(
+        Some(&late.policy_version),
+        late.versions_applied.last(),
+        "it acted with the weights it applied ({:?})",
+        late.versions_applied
+    );
 
     // Garbage on the transitions keys is counted, never fatal.
     let bad_before = value(&monitor, "learner", "bad_messages").unwrap_or(0.0);
