@@ -351,7 +351,7 @@ fn policy_tools_act_export_and_inspect() {
         let out = run(k.name());
         assert!(out.status.success(), "{}: {}", k.name(), String::from_utf8_lossy(&out.stderr));
         let v: serde_json::Value = serde_json::from_slice(&out.stdout).unwrap();
-        assert_eq!(v["kernel"], k.describe(), "EXPO_SIMD={} ran {}", k.name(), v["kernel"]);
+        assert_eq!(v["kernel"], k.name(), "EXPO_SIMD={} ran {}", k.name(), v["kernel"]);
         let got: Vec<f64> = v["action"].as_array().unwrap().iter().map(|x| x.as_f64().unwrap()).collect();
         for (g, e) in got.iter().zip(&acts) {
             assert!((g - *e as f64).abs() <= 1e-3, "{}: {g} vs exact {e}", k.name());

@@ -224,11 +224,11 @@ pub fn figures(iters: usize, seq: Option<&std::path::Path>) -> anyhow::Result<se
         o.insert("weights_verify_ms".into(), json!(apply.verify));
         o.insert("weights_verify_bytes".into(), json!(apply.bytes));
         o.insert("control_step_ms".into(), json!(control_step));
-        o.insert("control_step_kernel".into(), json!(best.describe()));
+        o.insert("control_step_kernel".into(), json!(best.name()));
         o.insert("control_step_avx2_ms".into(), json!(control_avx2));
         o.insert(
             "control_step_avx2_kernel".into(),
-            json!(if avx2.available() { avx2.describe() } else { "unavailable on this CPU" }),
+            json!(if avx2.available() { avx2.name() } else { "unavailable on this CPU" }),
         );
         o.insert(
             "control_step_input".into(),
@@ -357,6 +357,13 @@ fn agent_figures(iters: usize) -> anyhow::Result<serde_json::Value> {
     let best = policy::fast::Kernel::from_env().map_err(|e| anyhow::anyhow!(e))?;
     let mut fast = policy::PolicyController::fast_with(&weights, "bench", best)?;
     let fast_ms = timed(&mut |s| fast.action(s))?;
+    // The first fully connected layer reads the weights of its non-zero inputs only: what share
+    // that was on the timed stack (the figures above depend on it; all inputs non-zero would
+    // read the whole 3.2 MB).
+    let mut head = policy::fast::FastHead::new(&weights.tensors, best).map_err(|e| anyhow::anyhow!(e))?;
+    head.forward(&stack, sac.cfg.net.input)
+        .ok_or_else(|| anyhow::anyhow!("the bench stack does not fit its network"))?;
+    let (nz, cols) = head.l1_nonzero();
     Ok(json!({
         "replay_bytes_per_transition": replay.bytes_per_transition(),
         "replay_bytes_per_transition_u16": u16_bytes,
@@ -369,6 +376,7 @@ fn agent_figures(iters: usize) -> anyhow::Result<serde_json::Value> {
         "actor_forward_ms": fast_ms,
         "actor_forward_kernel": fast.describe(),
         "actor_forward_exact_ms": exact_ms,
+        "actor_l1_nonzero_fraction": nz as f64 / cols as f64,
         "actor_fast_max_action_deviation": deviation,
         "actor_fast_deviation_over": "every kernel this CPU runs, 20 stacks, paper-size actor at a trained weight scale (x2.6)",
         "weights_q16_max_action_deviation": q16_deviation,

@@ -47,7 +47,7 @@ pub struct ActArgs {
     #[arg(long)]
     pub stack: PathBuf,
     /// `exact`: libtorch, float32 as trained (batches in one forward). `fast`: the policy
-    /// runtime one stack at a time, on the kernel `EXPO_SIMD` names (avx512, avx2, avx2-novnni,
+    /// runtime one stack at a time, on the kernel `EXPO_SIMD` names (avx512, avx2,
     /// scalar), else the best this CPU runs.
     #[arg(long, value_enum, default_value_t = ActInference::Exact)]
     pub inference: ActInference,

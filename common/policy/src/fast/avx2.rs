@@ -1,101 +1,68 @@
-//! The AVX2 kernels (AVX2 and FMA, plus AVX-VNNI for the quantised layer where the CPU has it, as
-//! the paper's Intel i3-N305 does): 8-lane direct convolutions with the output channels in
-//! registers, the quantised layer as 16-bit pair dot products (`vpdpwssd` with AVX-VNNI, else
-//! `vpmaddwd`; both exact). Every function here requires AVX2 and FMA; `quant_layer_vnni` also
-//! AVX-VNNI. `Kernel::available` checks them.
+//! The AVX2 kernels (AVX2 and FMA: what the paper's Intel i3-N305 runs): 8-lane direct
+//! convolutions with the output channels in registers, and the quantised layers' column sums
+//! (16-bit weights widened to float32, fused multiply-adds). Every function here requires AVX2
+//! and FMA; `Kernel::available` checks them.
 
-use super::{Conv, Dense, Quant, BLOCK, FLUSH_BLOCKS};
+use super::{Conv, Dense, Quant};
 use std::arch::x86_64::*;
 
-/// The sum of eight f32 lanes.
-#[target_feature(enable = "avx2")]
-#[inline]
-fn hsum_ps(v: __m256) -> f32 {
-    let s = _mm_add_ps(_mm256_castps256_ps128(v), _mm256_extractf128_ps(v, 1));
-    let s = _mm_add_ps(s, _mm_movehl_ps(s, s));
-    let s = _mm_add_ss(s, _mm_shuffle_ps(s, s, 0b01));
-    _mm_cvtss_f32(s)
-}
+/// Columns summed per pass over the outputs: each pass reads the next stretch of these columns
+/// (measured here: 4 columns 0.084 ms for the paper's l1 at half its inputs zero, 8 0.096, 16
+/// 0.10; 2 and 3 slower again).
+const GROUP: usize = 4;
 
-/// The quantised layer: 16 pairs of 16-bit values per instruction into 8 lanes of 32 bits,
-/// `vpdpwssd` with AVX-VNNI, else `vpmaddwd` and an add (both exact), flushed to float32 every
-/// `FLUSH_BLOCKS` blocks of 32 columns (16 products per lane: no overflow, see `Q`).
-#[inline(always)]
-unsafe fn quant_rows(
-    l: &Quant,
-    qx: &[i16],
-    sx: f32,
-    out: &mut [f32],
-    dot: impl Fn(__m256i, __m256i, __m256i) -> __m256i,
-) {
-    assert!(qx.len() >= l.padded && l.q.len() >= l.rows * l.padded && out.len() >= l.rows);
-    let mut r = 0;
-    // Four rows at a time: four streams from memory keep more loads in flight (the layer is
-    // bound by bandwidth), and each feature vector is loaded once for four rows.
-    let mut put = |r: usize, acc: f32| out[r] = (acc * sx * l.scale[r] + l.b[r]).max(0.0);
-    while r + 4 <= l.rows {
-        // SAFETY: rows r..r + 4 exist (checked) and hold `padded` values; the caller has AVX2.
-        let sums = unsafe { row_block::<4>(l, qx, r, &dot) };
-        for (i, acc) in sums.into_iter().enumerate() {
-            put(r + i, acc);
-        }
-        r += 4;
-    }
-    while r < l.rows {
-        // SAFETY: as above, one row.
-        let [acc] = unsafe { row_block::<1>(l, qx, r, &dot) };
-        put(r, acc);
-        r += 1;
-    }
-}
-
-/// The integer dot products of rows `r0..r0 + R` with `qx`, as float32.
-#[inline(always)]
-unsafe fn row_block<const R: usize>(
-    l: &Quant,
-    qx: &[i16],
-    r0: usize,
-    dot: &impl Fn(__m256i, __m256i, __m256i) -> __m256i,
-) -> [f32; R] {
-    let blocks = l.padded / BLOCK;
-    // SAFETY (whole body): the caller checked that rows r0..r0 + R exist with `padded` values
-    // each and that `qx` holds `padded`; it has AVX2.
-    unsafe {
-        let rows: [*const i16; R] = std::array::from_fn(|i| l.q.as_ptr().add((r0 + i) * l.padded));
-        let mut total = [_mm256_setzero_ps(); R];
-        let mut c = 0;
-        while c < blocks {
-            let mut acc = [_mm256_setzero_si256(); R];
-            for k in c..(c + FLUSH_BLOCKS).min(blocks) {
-                for half in 0..2 {
-                    let at = BLOCK * k + 16 * half;
-                    let a = _mm256_loadu_si256(qx.as_ptr().add(at) as *const __m256i);
-                    for (acc, row) in acc.iter_mut().zip(&rows) {
-                        *acc = dot(*acc, a, _mm256_loadu_si256(row.add(at) as *const __m256i));
+/// `sums[r] += val[k] * q[idx[k]][r]` over the listed columns (the quantised layer's non-zero
+/// inputs), in their order: eight 16-bit weights widened to float32 and one fused multiply-add
+/// per eight outputs, 64 outputs in registers at a time.
+#[target_feature(enable = "avx2,fma")]
+pub(super) unsafe fn quant_sums(l: &Quant, idx: &[u32], val: &[f32], sums: &mut [f32]) {
+    assert!(idx.len() == val.len() && sums.len() >= l.prow && l.prow.is_multiple_of(8));
+    assert!(l.q.len() >= l.cols * l.prow && idx.iter().all(|&c| (c as usize) < l.cols));
+    for (g, (cols, vals)) in idx.chunks(GROUP).zip(val.chunks(GROUP)).enumerate() {
+        // The next group's columns, fetched while this one is summed (measured: 20% faster
+        // than leaving it to the hardware prefetcher, which sees a new short stream per column).
+        let next = idx.get((g + 1) * GROUP..).map_or(&[][..], |r| &r[..r.len().min(GROUP)]);
+        let mut o = 0;
+        // SAFETY: every listed column exists and holds `prow` values, `sums` holds `prow` and
+        // `o + 8 * NV <= prow` below; the caller has the features.
+        unsafe {
+            while o + 64 <= l.prow {
+                for &c in next {
+                    let p = l.q.as_ptr().add(c as usize * l.prow + o) as *const i8;
+                    for line in 0..2 {
+                        _mm_prefetch::<_MM_HINT_T0>(p.add(64 * line));
                     }
                 }
+                sum_block::<8>(l, cols, vals, sums.as_mut_ptr().add(o), o);
+                o += 64;
             }
-            for (t, acc) in total.iter_mut().zip(&acc) {
-                *t = _mm256_add_ps(*t, _mm256_cvtepi32_ps(*acc));
+            while o < l.prow {
+                sum_block::<1>(l, cols, vals, sums.as_mut_ptr().add(o), o);
+                o += 8;
             }
-            c += FLUSH_BLOCKS;
         }
-        std::array::from_fn(|i| hsum_ps(total[i]))
     }
 }
 
-/// The quantised layer with AVX-VNNI.
-#[target_feature(enable = "avx2,avxvnni")]
-pub(super) unsafe fn quant_layer_vnni(l: &Quant, qx: &[i16], sx: f32, out: &mut [f32]) {
-    // SAFETY: this function's features are the ones the closure's intrinsic needs.
-    unsafe { quant_rows(l, qx, sx, out, |acc, a, w| _mm256_dpwssd_avx_epi32(acc, a, w)) }
-}
-
-/// The quantised layer with AVX2 alone.
-#[target_feature(enable = "avx2")]
-pub(super) unsafe fn quant_layer(l: &Quant, qx: &[i16], sx: f32, out: &mut [f32]) {
-    // SAFETY: as above.
-    unsafe { quant_rows(l, qx, sx, out, |acc, a, w| _mm256_add_epi32(acc, _mm256_madd_epi16(a, w))) }
+/// Outputs `o..o + 8 * NV` of `quant_sums` for a group of columns.
+#[target_feature(enable = "avx2,fma")]
+#[inline]
+unsafe fn sum_block<const NV: usize>(l: &Quant, cols: &[u32], vals: &[f32], sums: *mut f32, o: usize) {
+    // SAFETY: the caller checked the bounds.
+    unsafe {
+        let mut acc: [__m256; NV] = std::array::from_fn(|j| _mm256_loadu_ps(sums.add(8 * j)));
+        for (&c, &v) in cols.iter().zip(vals) {
+            let vb = _mm256_set1_ps(v);
+            let p = l.q.as_ptr().add(c as usize * l.prow + o);
+            for (j, a) in acc.iter_mut().enumerate() {
+                let w = _mm256_cvtepi32_ps(_mm256_cvtepi16_epi32(_mm_loadu_si128(p.add(8 * j) as *const __m128i)));
+                *a = _mm256_fmadd_ps(w, vb, *a);
+            }
+        }
+        for (j, a) in acc.iter().enumerate() {
+            _mm256_storeu_ps(sums.add(8 * j), *a);
+        }
+    }
 }
 
 /// A float32 layer; eight partial sums let the compiler vectorise the dot product with FMAs.
@@ -120,18 +87,20 @@ pub(super) unsafe fn dense_layer(l: &Dense, x: &[f32], out: &mut [f32], relu: bo
 #[target_feature(enable = "avx2,fma")]
 pub(super) unsafe fn conv_relu(c: &Conv, x: &[f32], side: usize, acc: &mut [f32], out: &mut [f32]) {
     // Output channels as a compile-time width keep the accumulators in registers (16 ymm
-    // registers): 32 channels at a time (4 registers) for two positions, a wider layer in
-    // 32-channel passes. Measured here against the alternatives (64 channels at once for one
-    // position, 32 for three, 16 for four): convolutions 1.5x the AVX-512 kernel's time, the
-    // others 1.65x to 2.2x. The paper's kernel sizes and strides are compile-time too (the
-    // kernel-column loop unrolled): 25-30% faster here. (Input channels in passes whose weights
-    // stay in L1, partial sums kept between them, measured no faster.)
+    // registers): 16 channels (2 registers) for five positions along a row, 10 accumulators, a
+    // wider layer in 16-channel passes. Measured here on the paper's actor (forward, one stack):
+    // 16 x 5 0.29-0.30 ms, 16 x 6 0.31, 32 x 2 0.33 (the previous choice), 32 x 3 0.38, 8 x 12
+    // 0.64; 5 positions for every layer beat 3 or 6 for the 9- and 7-wide ones. A row's last
+    // positions go two and one at a time, with the kernel size still compile-time. Positions
+    // spanning rows (one start per position) measured 20% slower. The paper's kernel sizes and
+    // strides are compile-time (the kernel-column loop unrolled): 25-30% faster here. (Input
+    // channels in passes whose weights stay in L1, partial sums kept between them, measured no
+    // faster.)
     // SAFETY (all arms): the caller's CPU has the features enabled here.
     unsafe {
         match c.cout {
             8 => conv_rows::<1, 4>(c, x, side, out),
-            16 => conv_rows::<2, 4>(c, x, side, out),
-            n if n % 32 == 0 => conv_rows::<4, 2>(c, x, side, out),
+            n if n % 16 == 0 => conv_rows::<2, 5>(c, x, side, out),
             _ => super::scalar::conv_relu(c, x, side, acc, out),
         }
     }
@@ -146,19 +115,43 @@ unsafe fn conv_rows<const NV: usize, const P: usize>(c: &Conv, x: &[f32], side: 
             // SAFETY: the caller's CPU has AVX2 and FMA; `conv_block` checks its bounds.
             unsafe {
                 while ox + P <= os {
-                    match (c.k, c.stride) {
-                        (8, 4) => conv_block::<NV, P, 8, 4>(c, x, side, oy, ox, co, out, os),
-                        (4, 2) => conv_block::<NV, P, 4, 2>(c, x, side, oy, ox, co, out, os),
-                        (3, 1) => conv_block::<NV, P, 3, 1>(c, x, side, oy, ox, co, out, os),
-                        _ => conv_block::<NV, P, 0, 0>(c, x, side, oy, ox, co, out, os),
-                    }
+                    conv_at::<NV, P>(c, x, side, oy, ox, co, out, os);
                     ox += P;
                 }
-                while ox < os {
-                    conv_block::<NV, 1, 0, 0>(c, x, side, oy, ox, co, out, os);
-                    ox += 1;
+                // The rest of the row two and one positions at a time.
+                while ox + 2 <= os {
+                    conv_at::<NV, 2>(c, x, side, oy, ox, co, out, os);
+                    ox += 2;
+                }
+                if ox < os {
+                    conv_at::<NV, 1>(c, x, side, oy, ox, co, out, os);
                 }
             }
+        }
+    }
+}
+
+/// `conv_block` with the paper's kernel sizes and strides at compile time.
+#[target_feature(enable = "avx2,fma")]
+#[inline]
+#[allow(clippy::too_many_arguments)]
+unsafe fn conv_at<const NV: usize, const P: usize>(
+    c: &Conv,
+    x: &[f32],
+    side: usize,
+    oy: usize,
+    ox: usize,
+    co: usize,
+    out: &mut [f32],
+    os: usize,
+) {
+    // SAFETY: as the caller's; `conv_block` checks its bounds.
+    unsafe {
+        match (c.k, c.stride) {
+            (8, 4) => conv_block::<NV, P, 8, 4>(c, x, side, oy, ox, co, out, os),
+            (4, 2) => conv_block::<NV, P, 4, 2>(c, x, side, oy, ox, co, out, os),
+            (3, 1) => conv_block::<NV, P, 3, 1>(c, x, side, oy, ox, co, out, os),
+            _ => conv_block::<NV, P, 0, 0>(c, x, side, oy, ox, co, out, os),
         }
     }
 }

@@ -1,60 +1,65 @@
-//! The AVX-512 kernels (AVX-512F/BW/VNNI, with AVX2 and FMA): 16-lane direct convolutions with
-//! the output channels in registers, the quantised layer as VNNI dot products of 16-bit pairs.
-//! Every function here requires those features; `Kernel::available` checks them.
+//! The AVX-512 kernels (AVX-512F, with AVX2 and FMA): 16-lane direct convolutions with the
+//! output channels in registers, and the quantised layers' column sums 16 outputs per
+//! instruction. Every function here requires those features; `Kernel::available` checks them.
 
-use super::{Conv, Quant, BLOCK, FLUSH_BLOCKS};
+use super::{Conv, Quant};
 
-#[target_feature(enable = "avx512f,avx512bw,avx512vnni")]
-pub(super) unsafe fn quant_layer(l: &Quant, qx: &[i16], sx: f32, out: &mut [f32]) {
-    assert!(qx.len() >= l.padded && l.q.len() >= l.rows * l.padded && out.len() >= l.rows);
-    let mut r = 0;
-    // Four rows at a time (four streams from memory, each feature vector loaded once).
-    while r < l.rows {
-        let n = if r + 4 <= l.rows { 4 } else { 1 };
-        // SAFETY: rows r..r + n exist (checked) with `padded` values; this CPU has the features.
-        let sums: [f32; 4] = unsafe {
-            if n == 4 {
-                row_block::<4>(l, qx, r)
-            } else {
-                let [s] = row_block::<1>(l, qx, r);
-                [s, 0.0, 0.0, 0.0]
+/// Columns summed per pass over the outputs (see the AVX2 kernel's `GROUP`).
+const GROUP: usize = 4;
+
+/// `sums[r] += val[k] * q[idx[k]][r]` over the listed columns, in their order: sixteen 16-bit
+/// weights widened to float32 and one fused multiply-add per sixteen outputs, 128 outputs in
+/// registers at a time.
+#[target_feature(enable = "avx512f")]
+pub(super) unsafe fn quant_sums(l: &Quant, idx: &[u32], val: &[f32], sums: &mut [f32]) {
+    use std::arch::x86_64::{_mm_prefetch, _MM_HINT_T0};
+    assert!(idx.len() == val.len() && sums.len() >= l.prow && l.prow.is_multiple_of(16));
+    assert!(l.q.len() >= l.cols * l.prow && idx.iter().all(|&c| (c as usize) < l.cols));
+    for (g, (cols, vals)) in idx.chunks(GROUP).zip(val.chunks(GROUP)).enumerate() {
+        // The next group's columns, fetched while this one is summed (measured: 20% faster
+        // than leaving it to the hardware prefetcher, which sees a new short stream per column).
+        let next = idx.get((g + 1) * GROUP..).map_or(&[][..], |r| &r[..r.len().min(GROUP)]);
+        let mut o = 0;
+        // SAFETY: every listed column exists and holds `prow` values, `sums` holds `prow` and
+        // `o + 16 * NV <= prow` below; the caller has the features.
+        unsafe {
+            while o + 128 <= l.prow {
+                for &c in next {
+                    let p = l.q.as_ptr().add(c as usize * l.prow + o) as *const i8;
+                    for line in 0..4 {
+                        _mm_prefetch::<_MM_HINT_T0>(p.add(64 * line));
+                    }
+                }
+                sum_block::<8>(l, cols, vals, sums.as_mut_ptr().add(o), o);
+                o += 128;
             }
-        };
-        for (i, acc) in sums.into_iter().take(n).enumerate() {
-            out[r + i] = (acc * sx * l.scale[r + i] + l.b[r + i]).max(0.0);
+            while o < l.prow {
+                sum_block::<1>(l, cols, vals, sums.as_mut_ptr().add(o), o);
+                o += 16;
+            }
         }
-        r += n;
     }
 }
 
-/// The integer dot products of rows `r0..r0 + R` with `qx`, as float32 (`vpdpwssd`, flushed to
-/// float32 every `FLUSH_BLOCKS` blocks: no overflow, see `Q`).
-#[target_feature(enable = "avx512f,avx512bw,avx512vnni")]
+/// Outputs `o..o + 16 * NV` of `quant_sums` for a group of columns.
+#[target_feature(enable = "avx512f")]
 #[inline]
-unsafe fn row_block<const R: usize>(l: &Quant, qx: &[i16], r0: usize) -> [f32; R] {
+unsafe fn sum_block<const NV: usize>(l: &Quant, cols: &[u32], vals: &[f32], sums: *mut f32, o: usize) {
     use std::arch::x86_64::*;
-    let blocks = l.padded / BLOCK;
-    // SAFETY (whole body): the caller checked that rows r0..r0 + R exist with `padded` values
-    // each and that `qx` holds `padded`.
+    // SAFETY: the caller checked the bounds.
     unsafe {
-        let rows: [*const i16; R] = std::array::from_fn(|i| l.q.as_ptr().add((r0 + i) * l.padded));
-        let mut total = [_mm512_setzero_ps(); R];
-        let mut c = 0;
-        while c < blocks {
-            let mut acc = [_mm512_setzero_si512(); R];
-            for k in c..(c + FLUSH_BLOCKS).min(blocks) {
-                let a = _mm512_loadu_si512(qx.as_ptr().add(BLOCK * k) as *const __m512i);
-                for (acc, row) in acc.iter_mut().zip(&rows) {
-                    let w = _mm512_loadu_si512(row.add(BLOCK * k) as *const __m512i);
-                    *acc = _mm512_dpwssd_epi32(*acc, a, w);
-                }
+        let mut acc: [__m512; NV] = std::array::from_fn(|j| _mm512_loadu_ps(sums.add(16 * j)));
+        for (&c, &v) in cols.iter().zip(vals) {
+            let vb = _mm512_set1_ps(v);
+            let p = l.q.as_ptr().add(c as usize * l.prow + o);
+            for (j, a) in acc.iter_mut().enumerate() {
+                let w = _mm512_cvtepi32_ps(_mm512_cvtepi16_epi32(_mm256_loadu_si256(p.add(16 * j) as *const __m256i)));
+                *a = _mm512_fmadd_ps(w, vb, *a);
             }
-            for (t, acc) in total.iter_mut().zip(&acc) {
-                *t = _mm512_add_ps(*t, _mm512_cvtepi32_ps(*acc));
-            }
-            c += FLUSH_BLOCKS;
         }
-        std::array::from_fn(|i| _mm512_reduce_add_ps(total[i]))
+        for (j, a) in acc.iter().enumerate() {
+            _mm512_storeu_ps(sums.add(16 * j), *a);
+        }
     }
 }
 

@@ -2,20 +2,26 @@
 //! for one action: no libtorch, run-time SIMD dispatch.
 //!
 //! At batch 1 the first fully connected layer (3136 x 512 float32 weights, 6.4 MB) is bound by
-//! memory bandwidth. Quantised to 16-bit integers per output row (3.2 MB, half the bytes; see
-//! `Q`), with the ReLU features quantised per stack the same way, it is integer dot products
-//! (VNNI `vpdpwssd` where the CPU has it). This is PyTorch's "dynamic quantisation" of Linear
-//! layers, written out, at 14 bits rather than 8: at 8 bits a policy at a trained weight scale
-//! moved by 5e-3; at 14 by about 1e-4 (the tests bound every kernel at 1e-3). l2 is quantised
-//! the same way (half its 1 MB); the convolutions and the mean layer stay float32.
-//! The three convolutions run as direct convolutions (weights transposed so the innermost loop
-//! runs over output channels): at batch 1 libtorch spends more on dispatch than on the 8 M
-//! multiply-adds.
+//! the bytes it reads. Two things cut them:
+//! - its weights are 16-bit integers with one scale per output row (`Q`: 15 bits; 3.2 MB). At 8
+//!   bits a policy at a trained weight scale moved by 5e-3; at 15 by about 3e-5 (the tests bound
+//!   every kernel at 1e-3 against libtorch);
+//! - it is stored by column and only the columns of non-zero inputs are read: the features are a
+//!   ReLU's output, and about half of them are zero (`Quant`). The inputs stay float32, each
+//!   column's weights are widened to float32 and summed with fused multiply-adds, so nothing is
+//!   rounded but the weights. With all inputs non-zero it reads what a dense layer reads.
+//!
+//! Integer dot products over every column (an earlier form, with 14-bit features and VNNI
+//! `vpdpwssd`) read twice the bytes at half sparsity: 0.14 ms against 0.085 on this machine's
+//! AVX2 kernel, so no kernel needs VNNI now. l2 (512 x 512) is quantised the same way; the
+//! convolutions and the mean layer stay float32. The three convolutions run as direct
+//! convolutions (weights transposed so the innermost loop runs over output channels): at batch 1
+//! libtorch spends more on dispatch than on the 8 M multiply-adds.
 //!
 //! Kernels (`Kernel`), chosen at run time, best first, or forced with `EXPO_SIMD`:
-//! - `avx512`: AVX-512F/BW/VNNI, 16-lane convolutions, 32-pair VNNI dot products (`avx512.rs`);
-//! - `avx2`: AVX2 + FMA, 8-lane convolutions; the quantised layer with AVX-VNNI where present (the
-//!   paper's i3-N305 has it), else widened 16-bit multiply-adds (`avx2.rs`);
+//! - `avx512`: AVX-512F, 16-lane convolutions and column sums (`avx512.rs`);
+//! - `avx2`: AVX2 + FMA, 8-lane (`avx2.rs`): what the paper's robot CPU (Intel i3-N305, no
+//!   AVX-512) runs;
 //! - `scalar`: portable Rust, any CPU (below).
 
 #[cfg(target_arch = "x86_64")]
@@ -40,22 +46,22 @@ impl Dense {
     }
 }
 
-/// Largest magnitude of a quantised weight or feature. Products of two are at most `Q^2`, and
-/// the SIMD kernels add 16 of them per 32-bit lane before moving the sum to float32:
-/// `16 * 11585^2 = 2 147 395 600 < 2^31`, so no sum can overflow whatever the input.
-pub(crate) const Q: i32 = 11585;
-/// Column blocks (of 32 values) a kernel accumulates in 32-bit integers before a flush.
-pub(crate) const FLUSH_BLOCKS: usize = 8;
-/// Columns per block (one 512-bit vector of 16-bit values).
-pub(crate) const BLOCK: usize = 32;
+/// Largest magnitude of a quantised weight: 15 bits (the weights are the layer's bytes; at 8
+/// bits a policy at a trained weight scale moved by 5e-3).
+pub(crate) const Q: i32 = 32767;
+/// Outputs are padded to a multiple of this (one 512-bit vector of float32).
+pub(crate) const LANES: usize = 16;
 
-/// A quantised layer: `y_r = s_x * s_r * sum_c q_x[c] q_w[r, c] + b_r` with 16-bit integers in
-/// [-Q, Q] (about 14 bits each; at a trained scale the action moves by about 1e-4, where 8-bit
-/// weights and features moved it by 5e-3), columns padded to `BLOCK`.
+/// A quantised layer stored by column: `y_r = relu(s_r * sum_c x_c q[c][r] + b_r)` with `q`
+/// 16-bit integers in [-Q, Q] and one scale per output row. Features stay float32; only the
+/// columns of non-zero features (a ReLU's output is mostly zeros) are read, so the bytes read
+/// per stack are the non-zero features' columns, not the whole matrix.
 pub(crate) struct Quant {
     pub(crate) rows: usize,
     pub(crate) cols: usize,
-    pub(crate) padded: usize,
+    /// `rows` rounded up to `LANES`: the length of one stored column.
+    pub(crate) prow: usize,
+    /// Column-major: column `c` is `q[c * prow..(c + 1) * prow]` (padding rows zero).
     pub(crate) q: Vec<i16>,
     pub(crate) scale: Vec<f32>,
     pub(crate) b: Vec<f32>,
@@ -64,20 +70,27 @@ pub(crate) struct Quant {
 impl Quant {
     fn new(w: &Named, b: &Named) -> Self {
         let (rows, cols) = (w.1[0] as usize, w.1[1] as usize);
-        let padded = cols.div_ceil(BLOCK) * BLOCK;
+        let prow = rows.div_ceil(LANES) * LANES;
         let wf = &w.2;
-        let mut q = vec![0i16; rows * padded];
+        let mut q = vec![0i16; cols * prow];
         let mut scale = vec![0f32; rows];
         for r in 0..rows {
             let row = &wf[r * cols..(r + 1) * cols];
             let m = row.iter().fold(0f32, |m, v| m.max(v.abs()));
             let sc = if m > 0.0 { m / Q as f32 } else { 1.0 };
             scale[r] = sc;
-            for (d, &v) in q[r * padded..r * padded + cols].iter_mut().zip(row) {
-                *d = (v / sc).round().clamp(-Q as f32, Q as f32) as i16;
+            for (c, &v) in row.iter().enumerate() {
+                q[c * prow + r] = (v / sc).round().clamp(-Q as f32, Q as f32) as i16;
             }
         }
-        Quant { rows, cols, padded, q, scale, b: b.2.clone() }
+        Quant { rows, cols, prow, q, scale, b: b.2.clone() }
+    }
+
+    /// `out = relu(scale * acc + b)` for the accumulated sums.
+    fn finish(&self, acc: &[f32], out: &mut [f32]) {
+        for (r, o) in out.iter_mut().enumerate().take(self.rows) {
+            *o = (acc[r] * self.scale[r] + self.b[r]).max(0.0);
+        }
     }
 }
 
@@ -116,39 +129,27 @@ impl Conv {
 /// Which SIMD code runs the one-stack inference.
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
 pub enum Kernel {
-    /// AVX-512F, AVX-512BW, AVX-512 VNNI (with AVX2 and FMA).
+    /// AVX-512F (with AVX2 and FMA).
     Avx512,
-    /// AVX2 and FMA; AVX-VNNI for the quantised layer where the CPU has it.
+    /// AVX2 and FMA.
     Avx2,
-    /// The AVX2 kernel without AVX-VNNI even where the CPU has it (what an AVX2 CPU without
-    /// VNNI runs; there so that path is tested and timed on any AVX2 machine).
-    Avx2NoVnni,
     /// Portable code for any CPU.
     Scalar,
 }
 
-/// The environment variable that forces a kernel: `avx512`, `avx2`, `avx2-novnni` or `scalar`.
+/// The environment variable that forces a kernel: `avx512`, `avx2` or `scalar`.
 pub const SIMD_ENV: &str = "EXPO_SIMD";
 
 impl Kernel {
     /// Best first.
-    pub const ALL: [Kernel; 4] = [Kernel::Avx512, Kernel::Avx2, Kernel::Avx2NoVnni, Kernel::Scalar];
+    pub const ALL: [Kernel; 3] = [Kernel::Avx512, Kernel::Avx2, Kernel::Scalar];
 
     /// The name `EXPO_SIMD` takes.
     pub fn name(self) -> &'static str {
         match self {
             Kernel::Avx512 => "avx512",
             Kernel::Avx2 => "avx2",
-            Kernel::Avx2NoVnni => "avx2-novnni",
             Kernel::Scalar => "scalar",
-        }
-    }
-
-    /// What runs, in words: the name, plus `+avx-vnni` when the AVX2 kernel's quantised layer uses it.
-    pub fn describe(self) -> &'static str {
-        match self {
-            Kernel::Avx2 if has_avx_vnni() => "avx2+avx-vnni",
-            k => k.name(),
         }
     }
 
@@ -156,7 +157,7 @@ impl Kernel {
         Kernel::ALL
             .into_iter()
             .find(|k| k.name() == s.trim())
-            .ok_or_else(|| format!("`{s}`: expected one of avx512, avx2, avx2-novnni, scalar"))
+            .ok_or_else(|| format!("`{s}`: expected one of avx512, avx2, scalar"))
     }
 
     /// Whether this CPU can run the kernel.
@@ -165,10 +166,8 @@ impl Kernel {
         {
             use std::arch::is_x86_feature_detected as has;
             match self {
-                Kernel::Avx512 => {
-                    has!("avx512f") && has!("avx512bw") && has!("avx512vnni") && has!("avx2") && has!("fma")
-                }
-                Kernel::Avx2 | Kernel::Avx2NoVnni => has!("avx2") && has!("fma"),
+                Kernel::Avx512 => has!("avx512f") && has!("avx2") && has!("fma"),
+                Kernel::Avx2 => has!("avx2") && has!("fma"),
                 Kernel::Scalar => true,
             }
         }
@@ -199,22 +198,10 @@ impl Kernel {
     }
 }
 
-fn has_avx_vnni() -> bool {
-    #[cfg(target_arch = "x86_64")]
-    {
-        std::arch::is_x86_feature_detected!("avxvnni") && std::arch::is_x86_feature_detected!("avx2")
-    }
-    #[cfg(not(target_arch = "x86_64"))]
-    {
-        false
-    }
-}
-
-/// The actor's layers on the fast path: convolutions float32, l1 and l2 in 16-bit integers, the
-/// mean float32.
+/// The actor's layers on the fast path: convolutions float32, l1 and l2 with 16-bit integer
+/// weights over their non-zero float32 inputs, the mean float32.
 pub struct FastHead {
     kernel: Kernel,
-    vnni: bool,
     convs: Vec<Conv>,
     /// Activations after each convolution (channels, rows, columns).
     acts: Vec<Vec<f32>>,
@@ -222,7 +209,11 @@ pub struct FastHead {
     l1: Quant,
     l2: Quant,
     mean: Dense,
-    qx: Vec<i16>,
+    /// The non-zero inputs of a quantised layer (indices, values) and its sums.
+    nz_idx: Vec<u32>,
+    nz_val: Vec<f32>,
+    sums: Vec<f32>,
+    l1_nz: usize,
     h1: Vec<f32>,
     h2: Vec<f32>,
 }
@@ -269,11 +260,13 @@ impl FastHead {
         let acc = vec![0.0; convs.iter().map(|c| c.cout).max().unwrap_or(0)];
         Ok(FastHead {
             kernel,
-            vnni: kernel == Kernel::Avx2 && has_avx_vnni(),
             acts: vec![Vec::new(); convs.len()],
             convs,
             acc,
-            qx: vec![0; l1.padded.max(l2.padded)],
+            nz_idx: Vec::with_capacity(l1.cols.max(l2.cols)),
+            nz_val: Vec::with_capacity(l1.cols.max(l2.cols)),
+            sums: vec![0.0; l1.prow.max(l2.prow)],
+            l1_nz: 0,
             h1: vec![0.0; l1.rows],
             h2: vec![0.0; l2.rows],
             l1,
@@ -291,12 +284,15 @@ impl FastHead {
         self.kernel
     }
 
-    /// What runs, in words (`avx512`, `avx2+avx-vnni`, `avx2`, `scalar`).
+    /// How many of the first fully connected layer's inputs were non-zero in the last
+    /// `forward` or `mean`, and how many it has: the share of its weights that were read.
+    pub fn l1_nonzero(&self) -> (usize, usize) {
+        (self.l1_nz, self.l1.cols)
+    }
+
+    /// What runs, in words (the kernel's name).
     pub fn describe(&self) -> &'static str {
-        match (self.kernel, self.vnni) {
-            (Kernel::Avx2, true) => "avx2+avx-vnni",
-            (k, _) => k.name(),
-        }
+        self.kernel.name()
     }
 
     /// The action's pre-tanh mean for one stack (`frames x side x side`, oldest frame first);
@@ -321,9 +317,7 @@ impl FastHead {
                 Kernel::Avx512 => unsafe { avx512::conv_relu(c, input, side, &mut self.acc, &mut out) },
                 // SAFETY: as above.
                 #[cfg(target_arch = "x86_64")]
-                Kernel::Avx2 | Kernel::Avx2NoVnni => unsafe {
-                    avx2::conv_relu(c, input, side, &mut self.acc, &mut out)
-                },
+                Kernel::Avx2 => unsafe { avx2::conv_relu(c, input, side, &mut self.acc, &mut out) },
                 _ => scalar::conv_relu(c, input, side, &mut self.acc, &mut out),
             }
             self.acts[i] = out;
@@ -339,64 +333,61 @@ impl FastHead {
     /// network takes; `forward` checks that).
     pub fn mean(&mut self, features: &[f32]) -> f32 {
         assert_eq!(features.len(), self.l1.cols, "feature size fixed at construction");
-        let mut q = std::mem::take(&mut self.qx);
         let mut h1 = std::mem::take(&mut self.h1);
         let mut h2 = std::mem::take(&mut self.h2);
-        let sx = quantise(features, &mut q);
-        self.quant_layer(&self.l1, &q, sx, &mut h1);
-        // l2 takes l1's ReLU output, non-negative too: quantised the same way (half the bytes).
-        let sh = quantise(&h1, &mut q);
-        self.quant_layer(&self.l2, &q, sh, &mut h2);
+        self.quant_layer(true, features, &mut h1);
+        self.quant_layer(false, &h1, &mut h2);
         let mut out = [0f32; 1];
         match self.kernel {
             // SAFETY: `new` checked that this CPU has the kernel's features.
             #[cfg(target_arch = "x86_64")]
-            Kernel::Avx512 | Kernel::Avx2 | Kernel::Avx2NoVnni => unsafe {
-                avx2::dense_layer(&self.mean, &h2, &mut out, false)
-            },
+            Kernel::Avx512 | Kernel::Avx2 => unsafe { avx2::dense_layer(&self.mean, &h2, &mut out, false) },
             _ => scalar::dense_layer(&self.mean, &h2, &mut out, false),
         }
-        (self.qx, self.h1, self.h2) = (q, h1, h2);
+        (self.h1, self.h2) = (h1, h2);
         out[0]
     }
 
-    /// One quantised layer and ReLU on this head's kernel.
-    fn quant_layer(&self, l: &Quant, q: &[i16], sx: f32, out: &mut [f32]) {
-        match (self.kernel, self.vnni) {
-            // SAFETY (all x86 arms): `new` checked that this CPU has the kernel's features.
-            #[cfg(target_arch = "x86_64")]
-            (Kernel::Avx512, _) => unsafe { avx512::quant_layer(l, q, sx, out) },
-            #[cfg(target_arch = "x86_64")]
-            (Kernel::Avx2 | Kernel::Avx2NoVnni, true) => unsafe { avx2::quant_layer_vnni(l, q, sx, out) },
-            #[cfg(target_arch = "x86_64")]
-            (Kernel::Avx2 | Kernel::Avx2NoVnni, false) => unsafe { avx2::quant_layer(l, q, sx, out) },
-            _ => scalar::quant_layer(l, q, sx, out),
+    /// One quantised layer (`l1` when `first`, else `l2`) and ReLU on this head's kernel: the
+    /// non-zero inputs listed, their columns summed, the scales and biases applied.
+    fn quant_layer(&mut self, first: bool, x: &[f32], out: &mut [f32]) {
+        let l = if first { &self.l1 } else { &self.l2 };
+        let (idx, val, sums) = (&mut self.nz_idx, &mut self.nz_val, &mut self.sums[..l.prow]);
+        idx.clear();
+        val.clear();
+        for (c, &v) in x.iter().enumerate().take(l.cols) {
+            if v != 0.0 {
+                idx.push(c as u32);
+                val.push(v);
+            }
         }
+        if first {
+            self.l1_nz = idx.len();
+        }
+        sums.fill(0.0);
+        match self.kernel {
+            // SAFETY (x86 arms): `new` checked that this CPU has the kernel's features.
+            #[cfg(target_arch = "x86_64")]
+            Kernel::Avx512 => unsafe { avx512::quant_sums(l, idx, val, sums) },
+            #[cfg(target_arch = "x86_64")]
+            Kernel::Avx2 => unsafe { avx2::quant_sums(l, idx, val, sums) },
+            _ => scalar::quant_sums(l, idx, val, sums),
+        }
+        l.finish(sums, out);
     }
-}
-
-/// Quantises non-negative values (a ReLU's output) to [0, Q] with one scale into `q` (zero
-/// beyond `v`'s length, the padding); returns the scale.
-fn quantise(v: &[f32], q: &mut [i16]) -> f32 {
-    let m = v.iter().fold(0f32, |m, &x| m.max(x));
-    let s = if m > 0.0 { m / Q as f32 } else { 1.0 };
-    for (d, &x) in q.iter_mut().zip(v) {
-        *d = (x / s).round().clamp(0.0, Q as f32) as i16;
-    }
-    let n = v.len().min(q.len());
-    q[n..].fill(0);
-    s
 }
 
 /// Portable kernels: plain loops (the compiler vectorises what the baseline target allows).
 mod scalar {
     use super::{Conv, Dense, Quant};
 
-    pub(super) fn quant_layer(l: &Quant, qx: &[i16], sx: f32, out: &mut [f32]) {
-        for (r, o) in out.iter_mut().enumerate().take(l.rows) {
-            let row = &l.q[r * l.padded..(r + 1) * l.padded];
-            let acc: i64 = row.iter().zip(qx).map(|(&w, &x)| w as i64 * x as i64).sum();
-            *o = (acc as f32 * sx * l.scale[r] + l.b[r]).max(0.0);
+    /// `sums[r] += val[k] * q[idx[k]][r]` over the listed columns, in their order.
+    pub(super) fn quant_sums(l: &Quant, idx: &[u32], val: &[f32], sums: &mut [f32]) {
+        for (&c, &v) in idx.iter().zip(val) {
+            let col = &l.q[c as usize * l.prow..][..l.prow];
+            for (s, &q) in sums.iter_mut().zip(col) {
+                *s += v * q as f32;
+            }
         }
     }
 
@@ -493,10 +484,66 @@ mod tests {
         }
     }
 
+    /// The fully connected part in float64 from the unquantised tensors: relu(l1), relu(l2), mean.
+    fn dense_reference(t: &[(String, Vec<i64>, Vec<f32>)], x: &[f32]) -> f64 {
+        let layer = |w: &(String, Vec<i64>, Vec<f32>), b: &(String, Vec<i64>, Vec<f32>), x: &[f64], relu: bool| {
+            let (rows, cols) = (w.1[0] as usize, w.1[1] as usize);
+            (0..rows)
+                .map(|r| {
+                    let y = b.2[r] as f64 + (0..cols).map(|c| w.2[r * cols + c] as f64 * x[c]).sum::<f64>();
+                    if relu {
+                        y.max(0.0)
+                    } else {
+                        y
+                    }
+                })
+                .collect::<Vec<f64>>()
+        };
+        let x: Vec<f64> = x.iter().map(|&v| v as f64).collect();
+        let h1 = layer(&t[6], &t[7], &x, true);
+        let h2 = layer(&t[8], &t[9], &h1, true);
+        layer(&t[10], &t[11], &h2, false)[0]
+    }
+
+    #[test]
+    fn the_column_sums_read_only_non_zero_inputs_and_match_a_dense_float64_layer() {
+        // Features as a ReLU leaves them: none, some (half, and one) or all non-zero. Sizes
+        // that leave padding rows (hidden 37).
+        let net = NetConfig { input: 44, frames: 3, channels: [8, 16, 32], hidden: 37 };
+        let t = actor(&net, 3);
+        let cols = t[6].1[1] as usize;
+        let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(4);
+        let mut one = vec![0f32; cols];
+        one[cols / 3] = 2.0;
+        let cases = [
+            ("all zero", vec![0f32; cols], 0),
+            ("one", one, 1),
+            (
+                "half",
+                (0..cols).map(|c| if c % 2 == 0 { rng.gen_range(0.1..2.0) } else { 0.0 }).collect(),
+                cols.div_ceil(2),
+            ),
+            ("all", (0..cols).map(|_| rng.gen_range(0.1..2.0)).collect(), cols),
+        ];
+        for k in Kernel::ALL {
+            if !k.available() {
+                eprintln!("!!! NOT CHECKED: this CPU cannot run the {} kernel", k.name());
+                continue;
+            }
+            let mut h = FastHead::new(&t, k).unwrap();
+            for (what, x, nz) in &cases {
+                let got = h.mean(x) as f64;
+                let want = dense_reference(&t, x);
+                assert!((got - want).abs() <= 1e-4 * want.abs().max(1.0), "{} {what}: {got} vs {want}", k.name());
+                assert_eq!(h.l1_nonzero(), (*nz, cols), "{} {what}", k.name());
+            }
+        }
+    }
+
     #[test]
     fn kernels_parse_and_refuse_what_they_cannot_run() {
         assert_eq!(Kernel::parse("avx2"), Ok(Kernel::Avx2));
-        assert!(Kernel::parse("sse9").unwrap_err().contains("avx512, avx2, avx2-novnni, scalar"));
+        assert!(Kernel::parse("sse9").unwrap_err().contains("avx512, avx2, scalar"));
         assert!(Kernel::Scalar.available());
         let net = NetConfig { input: 44, frames: 3, channels: [8, 16, 16], hidden: 8 };
         let t = actor(&net, 1);
