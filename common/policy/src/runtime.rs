@@ -13,7 +13,7 @@ pub trait OneStack: Send {
     /// The mean for `stack` (`frames * input^2` values, oldest frame first; the caller checked
     /// the size).
     fn mean(&mut self, stack: &[f32]) -> Result<f32>;
-    /// What computes it, in words (`exact`, `avx512`, `avx2+avx-vnni`, `scalar`...).
+    /// What computes it, in words (`exact`, `avx512`, `avx2`, `scalar`).
     fn describe(&self) -> &'static str;
 }
 
