@@ -555,11 +555,13 @@ fn text_seeds(target: Target, extra: &[PathBuf]) -> anyhow::Result<Vec<(String, 
     Ok(v)
 }
 
-/// The first words of an error, numbers blanked: which check refused the input.
+/// The first words of an error, values blanked (numbers, and words the mutations made: odd
+/// characters or long runs), so the report groups inputs by the check that refused them.
 fn reason(e: &str) -> String {
+    let plain = |c: char| c.is_ascii_alphabetic() || "_.:`,;()[]/-='\"".contains(c);
     let words: Vec<String> = e
         .split_whitespace()
-        .map(|w| if w.chars().any(|c| c.is_ascii_digit()) { "#".to_string() } else { w.to_string() })
+        .map(|w| if w.len() <= 32 && w.chars().all(plain) { w.to_string() } else { "#".to_string() })
         .take(5)
         .collect();
     words.join(" ")
