@@ -605,6 +605,59 @@ fn expo_policy_publish_deploys_a_signed_policy_to_a_running_camera_node() {
     assert_eq!(s.rejected_by[1], 1, "the untrusted key's message is refused: {:?}", s.rejected_by);
 }
 
+#[test]
+fn a_robot_that_pulls_its_weights_takes_a_policy_expo_policy_publish_serves() {
+    // `--weights-pull` (slow links) subscribes to nothing: without the pieces served by
+    // `expo policy publish` it would never see the deployed policy.
+    let d = fixture::tempdir();
+    let prefix = "t-publish-pull";
+    let net = NetConfig { input: 42, frames: 4, channels: [16, 32, 32], hidden: 64 };
+    let (secret, public) = policy::signing::generate(&d.path().join("keys"), "deploy").unwrap();
+    let ep = bus::free_loopback_endpoint().unwrap();
+    let mut a = args(&format!("sim:{}", fixture::corridor().display()), "topic", 1_000_000, None);
+    a.bus.config = Some(camera_launch_file(d.path(), prefix, &net));
+    a.bus.listen = vec![ep.clone()];
+    a.bus.trust = vec![public];
+    a.weights_pull = true;
+    let stop = Arc::new(AtomicBool::new(false));
+    let st = stop.clone();
+    let h = std::thread::spawn(move || camera_node::run(a, st));
+    let sac =
+        Sac::new(SacConfig { net: net.clone(), threads: 1, cuda: false, seed: 5, ..SacConfig::default() }).unwrap();
+    let file = d.path().join("chosen.safetensors");
+    agent::policy_weights(&net, &sac.actor, 41).write(&file).unwrap();
+    // The node is up once its telemetry flows (it opens its camera before the bus).
+    let probe =
+        Bus::open(&BusConfig { prefix: prefix.into(), connect: vec![ep.clone()], ..BusConfig::default() }).unwrap();
+    let seen = Arc::new(AtomicBool::new(false));
+    let s2 = seen.clone();
+    let _tsub = probe
+        .subscribe_bytes(&keys::telemetry(prefix, "camera"), move |_, _| {
+            s2.store(true, std::sync::atomic::Ordering::Relaxed)
+        })
+        .unwrap();
+    let end = Instant::now() + Duration::from_secs(60);
+    while !seen.load(std::sync::atomic::Ordering::Relaxed) {
+        assert!(Instant::now() < end, "no telemetry from the camera node");
+        std::thread::sleep(Duration::from_millis(50));
+    }
+    // Serves for 4 s: the robot asks for the newest head every half second.
+    let p = launch::policy::publish(&launch::policy::PublishArgs {
+        weights: file.clone(),
+        key: secret.clone(),
+        connect: vec![ep.clone()],
+        prefix: prefix.into(),
+        zenoh_config: None,
+        wait_s: 4.0,
+    })
+    .unwrap();
+    assert!(!p.matched, "a pulling robot has no weights subscriber");
+    stop.store(true, std::sync::atomic::Ordering::Relaxed);
+    let s = h.join().unwrap().unwrap();
+    assert_eq!(s.versions, [41], "the published policy, pulled, runs");
+    assert_eq!(s.rejected, 0);
+}
+
 /// The fake camera's exposure, read from a Mono16 frame's own pixels: it draws
 /// `(256 * (x + y + frame)) % 65535 * scale` with `scale = 1 + gain + log10(exposure / 10 ms)`
 /// (aravis src/arvfakecamera.c), so neighbours along a row differ by `256 * scale`. `None`

@@ -707,7 +707,11 @@ pub fn run_on(
         },
     };
     s.command_latency = latency;
-    cam.set_exposure(t_us, g_db)?;
+    // A camera lost while starting (during the latency measurement, say) is not the end: the
+    // loop below finds no frames and reconnects, as it does for a camera lost later.
+    if let Err(e) = cam.set_exposure(t_us, g_db) {
+        tracing::warn!("{}: {e:#}", cam.describe());
+    }
     // A bracket frame without chunk data is kept one frame later than the latency says, so a
     // command that lands while a frame starts cannot mislabel it.
     let mut commands = Commands::new(latency + a.bracket.is_some() as u64, t_us, g_db);

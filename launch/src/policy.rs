@@ -35,7 +35,7 @@ pub struct PublishArgs {
     #[arg(long)]
     pub zenoh_config: Option<PathBuf>,
     /// Seconds to wait for a subscriber, then to keep answering queries for the weights (late
-    /// joiners).
+    /// joiners, and robots that pull them in pieces: `camera_node --weights-pull`).
     #[arg(long, default_value_t = 5.0)]
     pub wait_s: f64,
 }
@@ -220,6 +220,10 @@ pub fn publish(a: &PublishArgs) -> anyhow::Result<Published> {
     let key = wire::keys::weights(&a.prefix);
     let latest = bus.serve_latest(&key)?;
     latest.set(msg.clone());
+    // Robots on slow links (`camera_node --weights-pull`) fetch it in pieces meanwhile, as they
+    // would from a learner.
+    let pieces = bus.serve_pieces(&wire::keys::weights_pieces(&a.prefix), 1)?;
+    pieces.set(&format!("{run}-{}", w.version), msg.clone());
     let publisher = bus.publisher(&key)?;
     let wait = std::time::Duration::from_secs_f64(a.wait_s);
     let matched = bus::wait_until(wait, || publisher.has_subscribers());
