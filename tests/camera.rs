@@ -220,17 +220,7 @@ fn weights_swap_in_while_streaming_and_only_trusted_newer_weights_of_its_network
         std::thread::sleep(Duration::from_millis(50));
     }
     // Streaming first (telemetry flowing), then the swaps.
-    let seen = Arc::new(AtomicBool::new(false));
-    let s2 = seen.clone();
-    let _tsub = hub
-        .subscribe_bytes(&keys::telemetry(prefix, "camera"), move |_, _| {
-            s2.store(true, std::sync::atomic::Ordering::Relaxed)
-        })
-        .unwrap();
-    while !seen.load(std::sync::atomic::Ordering::Relaxed) {
-        assert!(Instant::now() < end, "no telemetry from the camera node");
-        std::thread::sleep(Duration::from_millis(50));
-    }
+    wait_for_telemetry(&hub, prefix, end);
     let learner = Signer::read(&secret, prefix, 1_000).unwrap();
     let intruder = Signer::new(ed25519_dalek::SigningKey::from_bytes(&[9; 32]), prefix, 1_000);
     let put = |m: Vec<u8>, ms: u64| {
@@ -554,53 +544,88 @@ fn over_mutual_tls_only_the_learners_certificate_delivers_weights_to_the_camera(
     assert!(s.frames > 60, "the camera kept streaming ({} frames)", s.frames);
 }
 
-#[test]
-fn expo_policy_publish_deploys_a_signed_policy_to_a_running_camera_node() {
-    let d = fixture::tempdir();
-    let prefix = "t-publish";
-    let net = NetConfig { input: 42, frames: 4, channels: [16, 32, 32], hidden: 64 };
-    let (secret, public) = policy::signing::generate(&d.path().join("keys"), "deploy").unwrap();
-    let ep = bus::free_loopback_endpoint().unwrap();
-    let mut a = args(&format!("sim:{}", fixture::corridor().display()), "topic", 1_000_000, None);
-    a.bus.config = Some(camera_launch_file(d.path(), prefix, &net));
-    a.bus.listen = vec![ep.clone()];
-    a.bus.trust = vec![public];
-    let stop = Arc::new(AtomicBool::new(false));
-    let st = stop.clone();
-    let h = std::thread::spawn(move || camera_node::run(a, st));
-    // A policy file, as `expo policy export` writes them.
-    let sac =
-        Sac::new(SacConfig { net: net.clone(), threads: 1, cuda: false, seed: 4, ..SacConfig::default() }).unwrap();
-    let file = d.path().join("chosen.safetensors");
-    agent::policy_weights(&net, &sac.actor, 77).write(&file).unwrap();
-    let publish = |key: &Path| {
-        launch::policy::publish(&launch::policy::PublishArgs {
-            weights: file.clone(),
-            key: key.to_path_buf(),
-            connect: vec![ep.clone()],
-            prefix: prefix.into(),
-            zenoh_config: None,
-            wait_s: 5.0,
+/// Waits (until `end`) for the camera node `camera` to send telemetry.
+fn wait_for_telemetry(bus: &Bus, prefix: &str, end: Instant) {
+    let seen = Arc::new(AtomicBool::new(false));
+    let s2 = seen.clone();
+    let _tsub = bus
+        .subscribe_bytes(&keys::telemetry(prefix, "camera"), move |_, _| {
+            s2.store(true, std::sync::atomic::Ordering::Relaxed)
         })
-    };
-    // The camera node opens its camera before the bus: wait until it follows the topic.
-    let probe =
-        Bus::open(&BusConfig { prefix: prefix.into(), connect: vec![ep.clone()], ..BusConfig::default() }).unwrap();
-    let watch = probe.publisher(&keys::weights(prefix)).unwrap();
-    let end = Instant::now() + Duration::from_secs(60);
-    while !watch.has_subscribers() {
-        assert!(Instant::now() < end, "the camera node never subscribed to the weights");
+        .unwrap();
+    while !seen.load(std::sync::atomic::Ordering::Relaxed) {
+        assert!(Instant::now() < end, "no telemetry from the camera node");
         std::thread::sleep(Duration::from_millis(50));
     }
-    drop((watch, probe));
-    let p = publish(&secret).unwrap();
+}
+
+/// A simulated camera node that follows the weights (trusting one key, pulling them when `pull`)
+/// on a fresh loopback endpoint, and a policy file of `version` for `expo policy publish`.
+struct Deployment {
+    d: tempfile::TempDir,
+    prefix: &'static str,
+    ep: String,
+    secret: PathBuf,
+    file: PathBuf,
+    stop: Arc<AtomicBool>,
+    node: std::thread::JoinHandle<anyhow::Result<camera_node::Summary>>,
+}
+
+impl Deployment {
+    fn start(prefix: &'static str, pull: bool, version: u64) -> Self {
+        let d = fixture::tempdir();
+        let net = NetConfig { input: 42, frames: 4, channels: [16, 32, 32], hidden: 64 };
+        let (secret, public) = policy::signing::generate(&d.path().join("keys"), "deploy").unwrap();
+        let ep = bus::free_loopback_endpoint().unwrap();
+        let mut a = args(&format!("sim:{}", fixture::corridor().display()), "topic", 1_000_000, None);
+        a.bus.config = Some(camera_launch_file(d.path(), prefix, &net));
+        a.bus.listen = vec![ep.clone()];
+        a.bus.trust = vec![public];
+        a.weights_pull = pull;
+        let stop = Arc::new(AtomicBool::new(false));
+        let st = stop.clone();
+        let node = std::thread::spawn(move || camera_node::run(a, st));
+        // A policy file, as `expo policy export` writes them.
+        let sac =
+            Sac::new(SacConfig { net: net.clone(), threads: 1, cuda: false, seed: 4, ..SacConfig::default() }).unwrap();
+        let file = d.path().join("chosen.safetensors");
+        agent::policy_weights(&net, &sac.actor, version).write(&file).unwrap();
+        // The node opens its camera before the bus: it is up once its telemetry flows.
+        let probe =
+            Bus::open(&BusConfig { prefix: prefix.into(), connect: vec![ep.clone()], ..BusConfig::default() }).unwrap();
+        wait_for_telemetry(&probe, prefix, Instant::now() + Duration::from_secs(60));
+        Deployment { d, prefix, ep, secret, file, stop, node }
+    }
+
+    fn publish(&self, key: &Path, wait_s: f64) -> launch::policy::Published {
+        launch::policy::publish(&launch::policy::PublishArgs {
+            weights: self.file.clone(),
+            key: key.to_path_buf(),
+            connect: vec![self.ep.clone()],
+            prefix: self.prefix.into(),
+            zenoh_config: None,
+            wait_s,
+        })
+        .unwrap()
+    }
+
+    fn stop(self) -> camera_node::Summary {
+        self.stop.store(true, std::sync::atomic::Ordering::Relaxed);
+        self.node.join().unwrap().unwrap()
+    }
+}
+
+#[test]
+fn expo_policy_publish_deploys_a_signed_policy_to_a_running_camera_node() {
+    let dep = Deployment::start("t-publish", false, 77);
+    // Its weights subscriber is declared with the telemetry; `publish` waits for it too.
+    let p = dep.publish(&dep.secret, 5.0);
     assert!(p.matched, "the camera node's weights subscriber was not found");
     // Signed with a key the camera does not trust: refused.
-    let (other, _) = policy::signing::generate(&d.path().join("keys"), "other").unwrap();
-    publish(&other).unwrap();
+    let (other, _) = policy::signing::generate(&dep.d.path().join("keys"), "other").unwrap();
+    dep.publish(&other, 5.0);
     std::thread::sleep(Duration::from_millis(500));
-    stop.store(true, std::sync::atomic::Ordering::Relaxed);
-    let s = h.join().unwrap().unwrap();
+    let s = dep.stop();
     assert_eq!(s.versions, [77], "the published policy runs");
     assert_eq!(s.rejected_by[1], 1, "the untrusted key's message is refused: {:?}", s.rejected_by);
 }
@@ -609,51 +634,11 @@ fn expo_policy_publish_deploys_a_signed_policy_to_a_running_camera_node() {
 fn a_robot_that_pulls_its_weights_takes_a_policy_expo_policy_publish_serves() {
     // `--weights-pull` (slow links) subscribes to nothing: without the pieces served by
     // `expo policy publish` it would never see the deployed policy.
-    let d = fixture::tempdir();
-    let prefix = "t-publish-pull";
-    let net = NetConfig { input: 42, frames: 4, channels: [16, 32, 32], hidden: 64 };
-    let (secret, public) = policy::signing::generate(&d.path().join("keys"), "deploy").unwrap();
-    let ep = bus::free_loopback_endpoint().unwrap();
-    let mut a = args(&format!("sim:{}", fixture::corridor().display()), "topic", 1_000_000, None);
-    a.bus.config = Some(camera_launch_file(d.path(), prefix, &net));
-    a.bus.listen = vec![ep.clone()];
-    a.bus.trust = vec![public];
-    a.weights_pull = true;
-    let stop = Arc::new(AtomicBool::new(false));
-    let st = stop.clone();
-    let h = std::thread::spawn(move || camera_node::run(a, st));
-    let sac =
-        Sac::new(SacConfig { net: net.clone(), threads: 1, cuda: false, seed: 5, ..SacConfig::default() }).unwrap();
-    let file = d.path().join("chosen.safetensors");
-    agent::policy_weights(&net, &sac.actor, 41).write(&file).unwrap();
-    // The node is up once its telemetry flows (it opens its camera before the bus).
-    let probe =
-        Bus::open(&BusConfig { prefix: prefix.into(), connect: vec![ep.clone()], ..BusConfig::default() }).unwrap();
-    let seen = Arc::new(AtomicBool::new(false));
-    let s2 = seen.clone();
-    let _tsub = probe
-        .subscribe_bytes(&keys::telemetry(prefix, "camera"), move |_, _| {
-            s2.store(true, std::sync::atomic::Ordering::Relaxed)
-        })
-        .unwrap();
-    let end = Instant::now() + Duration::from_secs(60);
-    while !seen.load(std::sync::atomic::Ordering::Relaxed) {
-        assert!(Instant::now() < end, "no telemetry from the camera node");
-        std::thread::sleep(Duration::from_millis(50));
-    }
-    // Serves for 4 s: the robot asks for the newest head every half second.
-    let p = launch::policy::publish(&launch::policy::PublishArgs {
-        weights: file.clone(),
-        key: secret.clone(),
-        connect: vec![ep.clone()],
-        prefix: prefix.into(),
-        zenoh_config: None,
-        wait_s: 4.0,
-    })
-    .unwrap();
+    let dep = Deployment::start("t-publish-pull", true, 41);
+    // Serves for 4 s after its 4 s wait: the robot asks for the newest head every half second.
+    let p = dep.publish(&dep.secret, 4.0);
     assert!(!p.matched, "a pulling robot has no weights subscriber");
-    stop.store(true, std::sync::atomic::Ordering::Relaxed);
-    let s = h.join().unwrap().unwrap();
+    let s = dep.stop();
     assert_eq!(s.versions, [41], "the published policy, pulled, runs");
     assert_eq!(s.rejected, 0);
 }

@@ -6,43 +6,7 @@
 use super::{Conv, Dense, Quant};
 use std::arch::x86_64::*;
 
-/// Columns summed per pass over the outputs: each pass reads the next stretch of these columns
-/// (measured here: 4 columns 0.084 ms for the paper's l1 at half its inputs zero, 8 0.096, 16
-/// 0.10; 2 and 3 slower again).
-const GROUP: usize = 4;
-
-/// `sums[r] += val[k] * q[idx[k]][r]` over the listed columns (the quantised layer's non-zero
-/// inputs), in their order: eight 16-bit weights widened to float32 and one fused multiply-add
-/// per eight outputs, 64 outputs in registers at a time.
-#[target_feature(enable = "avx2,fma")]
-pub(super) unsafe fn quant_sums(l: &Quant, idx: &[u32], val: &[f32], sums: &mut [f32]) {
-    assert!(idx.len() == val.len() && sums.len() >= l.prow && l.prow.is_multiple_of(8));
-    assert!(l.q.len() >= l.cols * l.prow && idx.iter().all(|&c| (c as usize) < l.cols));
-    for (g, (cols, vals)) in idx.chunks(GROUP).zip(val.chunks(GROUP)).enumerate() {
-        // The next group's columns, fetched while this one is summed (measured: 20% faster
-        // than leaving it to the hardware prefetcher, which sees a new short stream per column).
-        let next = idx.get((g + 1) * GROUP..).map_or(&[][..], |r| &r[..r.len().min(GROUP)]);
-        let mut o = 0;
-        // SAFETY: every listed column exists and holds `prow` values, `sums` holds `prow` and
-        // `o + 8 * NV <= prow` below; the caller has the features.
-        unsafe {
-            while o + 64 <= l.prow {
-                for &c in next {
-                    let p = l.q.as_ptr().add(c as usize * l.prow + o) as *const i8;
-                    for line in 0..2 {
-                        _mm_prefetch::<_MM_HINT_T0>(p.add(64 * line));
-                    }
-                }
-                sum_block::<8>(l, cols, vals, sums.as_mut_ptr().add(o), o);
-                o += 64;
-            }
-            while o < l.prow {
-                sum_block::<1>(l, cols, vals, sums.as_mut_ptr().add(o), o);
-                o += 8;
-            }
-        }
-    }
-}
+column_sums!("avx2,fma", 8);
 
 /// Outputs `o..o + 8 * NV` of `quant_sums` for a group of columns.
 #[target_feature(enable = "avx2,fma")]

@@ -4,42 +4,7 @@
 
 use super::{Conv, Quant};
 
-/// Columns summed per pass over the outputs (see the AVX2 kernel's `GROUP`).
-const GROUP: usize = 4;
-
-/// `sums[r] += val[k] * q[idx[k]][r]` over the listed columns, in their order: sixteen 16-bit
-/// weights widened to float32 and one fused multiply-add per sixteen outputs, 128 outputs in
-/// registers at a time.
-#[target_feature(enable = "avx512f")]
-pub(super) unsafe fn quant_sums(l: &Quant, idx: &[u32], val: &[f32], sums: &mut [f32]) {
-    use std::arch::x86_64::{_mm_prefetch, _MM_HINT_T0};
-    assert!(idx.len() == val.len() && sums.len() >= l.prow && l.prow.is_multiple_of(16));
-    assert!(l.q.len() >= l.cols * l.prow && idx.iter().all(|&c| (c as usize) < l.cols));
-    for (g, (cols, vals)) in idx.chunks(GROUP).zip(val.chunks(GROUP)).enumerate() {
-        // The next group's columns, fetched while this one is summed (measured: 20% faster
-        // than leaving it to the hardware prefetcher, which sees a new short stream per column).
-        let next = idx.get((g + 1) * GROUP..).map_or(&[][..], |r| &r[..r.len().min(GROUP)]);
-        let mut o = 0;
-        // SAFETY: every listed column exists and holds `prow` values, `sums` holds `prow` and
-        // `o + 16 * NV <= prow` below; the caller has the features.
-        unsafe {
-            while o + 128 <= l.prow {
-                for &c in next {
-                    let p = l.q.as_ptr().add(c as usize * l.prow + o) as *const i8;
-                    for line in 0..4 {
-                        _mm_prefetch::<_MM_HINT_T0>(p.add(64 * line));
-                    }
-                }
-                sum_block::<8>(l, cols, vals, sums.as_mut_ptr().add(o), o);
-                o += 128;
-            }
-            while o < l.prow {
-                sum_block::<1>(l, cols, vals, sums.as_mut_ptr().add(o), o);
-                o += 16;
-            }
-        }
-    }
-}
+column_sums!("avx512f", 16);
 
 /// Outputs `o..o + 16 * NV` of `quant_sums` for a group of columns.
 #[target_feature(enable = "avx512f")]

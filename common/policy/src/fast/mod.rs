@@ -24,6 +24,54 @@
 //!   AVX-512) runs;
 //! - `scalar`: portable Rust, any CPU (below).
 
+/// The quantised layers' column sums for a SIMD kernel of `$lanes` float32 lanes whose module
+/// defines `sum_block::<NV>` (outputs `o..o + NV * $lanes` for a group of columns):
+/// `sums[r] += val[k] * q[idx[k]][r]` over the listed columns, in their order, `GROUP` columns
+/// per pass over the outputs, 8 vectors of outputs in registers at a time.
+#[cfg(target_arch = "x86_64")]
+macro_rules! column_sums {
+    ($feature:literal, $lanes:literal) => {
+        #[target_feature(enable = $feature)]
+        pub(super) unsafe fn quant_sums(l: &Quant, idx: &[u32], val: &[f32], sums: &mut [f32]) {
+            use std::arch::x86_64::{_mm_prefetch, _MM_HINT_T0};
+            const CHUNK: usize = 8 * $lanes;
+            assert!(idx.len() == val.len() && sums.len() >= l.prow && l.prow.is_multiple_of($lanes));
+            assert!(l.q.len() >= l.cols * l.prow && idx.iter().all(|&c| (c as usize) < l.cols));
+            for (g, (cols, vals)) in idx.chunks(super::GROUP).zip(val.chunks(super::GROUP)).enumerate() {
+                // The next group's columns, fetched while this one is summed (measured: 20%
+                // faster than leaving it to the hardware prefetcher, which sees a new short
+                // stream per column).
+                let next = idx.get((g + 1) * super::GROUP..).map_or(&[][..], |r| &r[..r.len().min(super::GROUP)]);
+                let mut o = 0;
+                // SAFETY: every listed column exists and holds `prow` values, `sums` holds
+                // `prow` and `o + NV * lanes <= prow` below; the caller has the features.
+                unsafe {
+                    while o + CHUNK <= l.prow {
+                        for &c in next {
+                            let p = l.q.as_ptr().add(c as usize * l.prow + o) as *const i8;
+                            for line in 0..CHUNK * 2 / 64 {
+                                _mm_prefetch::<_MM_HINT_T0>(p.add(64 * line));
+                            }
+                        }
+                        sum_block::<8>(l, cols, vals, sums.as_mut_ptr().add(o), o);
+                        o += CHUNK;
+                    }
+                    while o < l.prow {
+                        sum_block::<1>(l, cols, vals, sums.as_mut_ptr().add(o), o);
+                        o += $lanes;
+                    }
+                }
+            }
+        }
+    };
+}
+
+/// Columns summed per pass over the outputs: each pass reads the next stretch of these columns
+/// (measured here: 4 columns 0.084 ms for the paper's l1 at half its inputs zero, 8 0.096, 16
+/// 0.10; 2 and 3 slower again).
+#[cfg(target_arch = "x86_64")]
+const GROUP: usize = 4;
+
 #[cfg(target_arch = "x86_64")]
 mod avx2;
 #[cfg(target_arch = "x86_64")]
