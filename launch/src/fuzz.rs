@@ -567,6 +567,9 @@ fn reason(e: &str) -> String {
     words.join(" ")
 }
 
+/// Runs at least this many inputs per target log their progress every tenth.
+const PROGRESS_FROM: u64 = 100_000;
+
 /// Runs one target for `iterations` inputs.
 pub fn run_target(
     target: Target,
@@ -604,7 +607,17 @@ pub fn run_target(
     // Panics are findings, not crashes of the fuzzer: keep the default hook quiet meanwhile.
     let hook = std::panic::take_hook();
     std::panic::set_hook(Box::new(|_| {}));
-    for _ in 0..iterations {
+    // Long runs (the 1 000 000-input one takes minutes per target) say how far they are.
+    let tenth = if iterations >= PROGRESS_FROM { iterations / 10 } else { u64::MAX };
+    for i in 0..iterations {
+        if i > 0 && i % tenth == 0 {
+            tracing::info!(
+                "{}: {i}/{iterations} inputs, {} panics so far, {:.0} s",
+                serde_json::to_string(&target)?.trim_matches('"'),
+                report.panics,
+                t0.elapsed().as_secs_f64()
+            );
+        }
         let input: Vec<u8> = match target {
             Target::Wire => {
                 let mut msg = wire_msgs[m.rng.gen_range(0..wire_msgs.len())].clone();
@@ -728,21 +741,20 @@ pub fn run(a: FuzzArgs) -> anyhow::Result<()> {
     let mut reports = Vec::new();
     for t in targets {
         let r = run_target(t, a.iterations, a.seed, &a.seeds, &a.findings)?;
-        if !a.json {
-            let refused: u64 = r.refused.values().sum();
-            eprintln!(
-                "{:<16} {} inputs in {:.1} s: {} panics, {} accepted, {} refused by {} distinct checks",
-                serde_json::to_string(&t)?.trim_matches('"'),
-                r.iterations,
-                r.seconds,
-                r.panics,
-                r.accepted,
-                refused,
-                r.refused.len()
-            );
-            for f in &r.findings {
-                eprintln!("  panic input: {}", f.display());
-            }
+        // The summary goes to stderr also with --json (stdout then holds only the JSON).
+        let refused: u64 = r.refused.values().sum();
+        eprintln!(
+            "{:<16} {} inputs in {:.1} s: {} panics, {} accepted, {} refused by {} distinct checks",
+            serde_json::to_string(&t)?.trim_matches('"'),
+            r.iterations,
+            r.seconds,
+            r.panics,
+            r.accepted,
+            refused,
+            r.refused.len()
+        );
+        for f in &r.findings {
+            eprintln!("  panic input: {}", f.display());
         }
         reports.push(r);
     }

@@ -144,6 +144,42 @@ pub struct Recorded {
     pub telemetry: Option<FrameTelemetry>,
 }
 
+/// The messages of an MCAP file in memory, in file order, linked to their channels.
+///
+/// `mcap::MessageStream` (0.26) bounds no record length, so a record claiming nearly 2^64 bytes
+/// wraps its `9 + len` and panics on a slice (found by `expo fuzz --target ros`); the sans-io
+/// reader under it takes a limit, and no record can be longer than the file.
+struct Messages<'a> {
+    rest: &'a [u8],
+    reader: mcap::sans_io::MessageReader,
+}
+
+impl<'a> Messages<'a> {
+    fn new(bytes: &'a [u8]) -> Self {
+        let options = mcap::sans_io::LinearReaderOptions::default().with_record_length_limit(bytes.len());
+        Self { rest: bytes, reader: mcap::sans_io::MessageReader::new_with_options(options) }
+    }
+}
+
+impl Iterator for Messages<'_> {
+    type Item = Result<mcap::Message<'static>, mcap::McapError>;
+
+    fn next(&mut self) -> Option<Self::Item> {
+        loop {
+            match self.reader.next_event()? {
+                Ok(mcap::sans_io::MessageReadEvent::ReadRequest(want)) => {
+                    let n = want.min(self.rest.len());
+                    self.reader.insert(n).copy_from_slice(&self.rest[..n]);
+                    self.reader.notify_read(n);
+                    self.rest = &self.rest[n..];
+                }
+                Ok(mcap::sans_io::MessageReadEvent::Message(m)) => return Some(Ok(m)),
+                Err(e) => return Some(Err(e)),
+            }
+        }
+    }
+}
+
 /// Every `sensor_msgs/msg/Image` in an MCAP file, in log-time order, with the
 /// `expo_msgs/msg/FrameTelemetry` of the same stamp where there is one. Errors name the file
 /// and the message.
@@ -156,8 +192,7 @@ pub fn read(path: &Path) -> Result<Vec<Recorded>, String> {
 pub fn read_bytes(bytes: &[u8], path: &Path) -> Result<Vec<Recorded>, String> {
     let mut images = Vec::new();
     let mut telemetry = BTreeMap::new();
-    let stream = mcap::MessageStream::new(bytes).map_err(|e| format!("{}: not an MCAP file: {e}", path.display()))?;
-    for (i, m) in stream.enumerate() {
+    for (i, m) in Messages::new(bytes).enumerate() {
         let m = m.map_err(|e| format!("{}: message {i}: {e}", path.display()))?;
         let ty = m.channel.schema.as_ref().map(|s| s.name.as_str()).unwrap_or("");
         let at = |e: crate::cdr::CdrError| format!("{}: message {i} on {}: {e}", path.display(), m.channel.topic);
@@ -221,5 +256,40 @@ mod tests {
         std::fs::write(d.path().join("junk.mcap"), b"not mcap at all").unwrap();
         assert!(read(&d.path().join("junk.mcap")).unwrap_err().contains("junk.mcap"));
         assert!(Recorder::create(&p, "camera", "c", None).is_err(), "a topic base must be absolute");
+    }
+
+    #[test]
+    fn a_record_claiming_nearly_two_to_the_64_bytes_is_an_error_not_a_panic() {
+        // A real recording's magic and header record, then a schema record whose length field
+        // wraps `9 + len` (the input `expo fuzz --target ros` found); also inside a chunk.
+        let d = tempfile::tempdir().unwrap();
+        let p = d.path().join("rec.mcap");
+        Recorder::create(&p, "/camera", "camera", None).unwrap().finish().unwrap();
+        let good = std::fs::read(&p).unwrap();
+        let header_len = u64::from_le_bytes(good[9..17].try_into().unwrap()) as usize;
+        let start = &good[..8 + 9 + header_len];
+        for len in [u64::MAX - 1, u64::MAX, u64::MAX - 8] {
+            let mut top = start.to_vec();
+            top.push(0x03);
+            top.extend_from_slice(&len.to_le_bytes());
+            top.extend_from_slice(&[0; 16]);
+            let e = read_bytes(&top, Path::new("huge.mcap")).unwrap_err();
+            assert!(e.contains("huge.mcap"), "{e}");
+            // A chunk (opcode 6) holding the same record, uncompressed.
+            let inner: Vec<u8> = [&[0x03u8][..], &len.to_le_bytes(), &[0; 16]].concat();
+            let mut chunk = Vec::new();
+            chunk.extend_from_slice(&[0; 16]); // start and end time
+            chunk.extend_from_slice(&(inner.len() as u64).to_le_bytes()); // uncompressed size
+            chunk.extend_from_slice(&0u32.to_le_bytes()); // no CRC
+            chunk.extend_from_slice(&0u32.to_le_bytes()); // compression "" (none)
+            chunk.extend_from_slice(&(inner.len() as u64).to_le_bytes());
+            chunk.extend_from_slice(&inner);
+            let mut chunked = start.to_vec();
+            chunked.push(0x06);
+            chunked.extend_from_slice(&(chunk.len() as u64).to_le_bytes());
+            chunked.extend_from_slice(&chunk);
+            let e = read_bytes(&chunked, Path::new("huge.mcap")).unwrap_err();
+            assert!(e.contains("huge.mcap"), "{e}");
+        }
     }
 }
