@@ -325,6 +325,40 @@ fn ros_seeds() -> anyhow::Result<Vec<Vec<u8>>> {
     Ok(vec![ros::msg::image_cdr(&f, "camera", f.host_stamp_ns), t.to_cdr(), std::fs::read(&p)?])
 }
 
+/// Where `ros_seeds` keeps the MCAP recording (after an image and a telemetry CDR message).
+const ROS_MCAP_SEED: usize = 2;
+
+/// Offsets of the 8-byte length fields of an MCAP file's records (opcode, then length), and
+/// inside each uncompressed chunk its uncompressed size, its records' length and theirs.
+fn mcap_length_fields(b: &[u8]) -> Vec<usize> {
+    fn walk(b: &[u8], mut i: usize, end: usize, out: &mut Vec<usize>) {
+        let u64_at = |at: usize| b.get(at..at + 8).map(|x| u64::from_le_bytes(x.try_into().expect("8 bytes")));
+        while i + 9 <= end {
+            let (op, Some(len)) = (b[i], u64_at(i + 1)) else { return };
+            out.push(i + 1);
+            let body = i + 9;
+            let Some(next) = usize::try_from(len).ok().and_then(|n| body.checked_add(n)).filter(|&n| n <= end) else {
+                return;
+            };
+            // Chunk: start, end (u64 each), uncompressed size (u64), CRC (u32), compression
+            // (u32 length + name), records' length (u64), records.
+            if op == 0x06 && body + 32 <= next {
+                out.push(body + 16);
+                let name = u32::from_le_bytes(b[body + 28..body + 32].try_into().expect("4 bytes")) as usize;
+                let records = body + 32 + name;
+                if name == 0 && records + 8 <= next {
+                    out.push(records);
+                    walk(b, records + 8, next, out);
+                }
+            }
+            i = next;
+        }
+    }
+    let mut out = Vec::new();
+    walk(b, 8, b.len(), &mut out);
+    out
+}
+
 fn wire_seeds() -> Vec<Message> {
     let step = |k: u32| Step {
         episode: 1,
@@ -658,8 +692,20 @@ pub fn run_target(
                 // A tag byte says which parser the rest goes to.
                 let k = m.rng.gen_range(0..ros.len());
                 let mut b = ros[k].clone();
-                match m.rng.gen_range(0..3) {
+                let lengths = if k == ROS_MCAP_SEED { mcap_length_fields(&b) } else { Vec::new() };
+                match m.rng.gen_range(0..4) {
                     0 => m.resize(&mut b),
+                    // A record's (or a chunk's) length field, where MCAP readers trust the file.
+                    3 if !lengths.is_empty() => {
+                        let at = lengths[m.rng.gen_range(0..lengths.len())];
+                        let was = u64::from_le_bytes(b[at..at + 8].try_into().expect("8 bytes"));
+                        let v = match m.rng.gen_range(0..3) {
+                            0 => m.int(),
+                            1 => was.wrapping_add(m.rng.gen_range(1..=16)),
+                            _ => was.wrapping_sub(m.rng.gen_range(1..=16)),
+                        };
+                        b[at..at + 8].copy_from_slice(&v.to_le_bytes());
+                    }
                     _ => m.bytes(&mut b),
                 }
                 b.insert(0, k as u8);
@@ -764,4 +810,30 @@ pub fn run(a: FuzzArgs) -> anyhow::Result<()> {
     let panics: u64 = reports.iter().map(|r| r.panics).sum();
     anyhow::ensure!(panics == 0, "{panics} inputs panicked (kept in {})", a.findings.display());
     Ok(())
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn the_mcap_seed_exposes_the_length_fields_of_its_records_and_of_those_in_its_chunk() {
+        let ros = ros_seeds().unwrap();
+        let b = &ros[ROS_MCAP_SEED];
+        assert_eq!(&b[..8], b"\x89MCAP0\r\n");
+        let at = mcap_length_fields(b);
+        // Each offset holds a length the file can contain (the walk read it as one).
+        assert!(at.iter().all(|&i| u64::from_le_bytes(b[i..i + 8].try_into().unwrap()) <= b.len() as u64));
+        // Header, chunk, and past the chunk the summary records; inside the chunk schemas,
+        // channels and the three messages (so more offsets than top-level records alone).
+        let top = {
+            let (mut i, mut n) = (8, 0);
+            while i + 9 <= b.len() {
+                n += 1;
+                i += 9 + u64::from_le_bytes(b[i + 1..i + 9].try_into().unwrap()) as usize;
+            }
+            n
+        };
+        assert!(at.len() >= top + 2 + 3, "{} offsets for {top} top-level records", at.len());
+    }
 }
