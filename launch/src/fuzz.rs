@@ -43,10 +43,12 @@ pub enum Target {
     /// ROS 2 CDR messages (`sensor_msgs/msg/Image`, expo's frame telemetry) and MCAP
     /// recordings through `ros::record::read_bytes` (what `expo dataset import-mcap` reads).
     Ros,
+    /// Frame stacks through the `.npy` reader (what `expo policy act --stack` reads).
+    Npy,
 }
 
 impl Target {
-    pub const ALL: [Target; 8] = [
+    pub const ALL: [Target; 9] = [
         Target::Wire,
         Target::WeightsMessage,
         Target::Weights,
@@ -55,6 +57,7 @@ impl Target {
         Target::Gfunc,
         Target::Launch,
         Target::Ros,
+        Target::Npy,
     ];
 }
 
@@ -638,6 +641,8 @@ pub fn run_target(
     );
     let texts = text_seeds(target, extra)?;
     let ros = ros_seeds()?;
+    // A stack as `expo policy act` takes it (stacks x frames x side x side), small.
+    let npy_seed = crate::npy::to_bytes(&[2, 3, 4, 4], &(0..96).map(|x| x as f32 / 96.0).collect::<Vec<_>>());
     // Panics are findings, not crashes of the fuzzer: keep the default hook quiet meanwhile.
     let hook = std::panic::take_hook();
     std::panic::set_hook(Box::new(|_| {}));
@@ -711,6 +716,25 @@ pub fn run_target(
                 b.insert(0, k as u8);
                 b
             }
+            Target::Npy => {
+                // The header is text (a Python dict literal), the rest float32 data.
+                let mut b = npy_seed.clone();
+                let start = 10;
+                let end = start + u16::from_le_bytes([b[8], b[9]]) as usize;
+                match m.rng.gen_range(0..4) {
+                    0 => {
+                        let header = m.text(&String::from_utf8_lossy(&b[start..end]));
+                        let mut out = b[..8].to_vec();
+                        out.extend_from_slice(&(header.len().min(u16::MAX as usize) as u16).to_le_bytes());
+                        out.extend_from_slice(header.as_bytes());
+                        out.extend_from_slice(&b[end..]);
+                        b = out;
+                    }
+                    1 => m.resize(&mut b),
+                    _ => m.bytes(&mut b),
+                }
+                b
+            }
             _ => {
                 let (t, _) = &texts[m.rng.gen_range(0..texts.len())];
                 let mut t = m.text(t);
@@ -749,6 +773,10 @@ pub fn run_target(
                         .map(|_| ())
                         .map_err(|e| e.to_string())
                 }
+                Target::Npy => crate::npy::parse_f32(&input, Path::new("stack.npy"))
+                    .map(|(shape, data)| std::hint::black_box((shape, data.len())))
+                    .map(|_| ())
+                    .map_err(|e| e.to_string()),
                 Target::Ros => {
                     let (tag, b) = input.split_first().ok_or("empty")?;
                     match tag {

@@ -7,6 +7,11 @@ use std::path::Path;
 /// Shape and values of a little-endian float32 C-order array.
 pub fn read_f32(path: &Path) -> anyhow::Result<(Vec<usize>, Vec<f32>)> {
     let bytes = std::fs::read(path).with_context(|| format!("reading {}", path.display()))?;
+    parse_f32(&bytes, path)
+}
+
+/// `read_f32` on a file in memory (`path` names it in errors).
+pub fn parse_f32(bytes: &[u8], path: &Path) -> anyhow::Result<(Vec<usize>, Vec<f32>)> {
     let what = |m: &str| format!("{}: {m}", path.display());
     if bytes.len() < 10 || &bytes[..6] != b"\x93NUMPY" {
         bail!(what("not a .npy file (bad magic)"));
@@ -52,6 +57,11 @@ pub fn read_f32(path: &Path) -> anyhow::Result<(Vec<usize>, Vec<f32>)> {
 
 /// Writes a float32 array (tests and tools that record stacks).
 pub fn write_f32(path: &Path, shape: &[usize], data: &[f32]) -> anyhow::Result<()> {
+    std::fs::write(path, to_bytes(shape, data)).with_context(|| format!("writing {}", path.display()))
+}
+
+/// A float32 array in `.npy` format 1.0 (the header padded to 64 bytes, as NumPy writes it).
+pub fn to_bytes(shape: &[usize], data: &[f32]) -> Vec<u8> {
     let dims: Vec<String> = shape.iter().map(|d| d.to_string()).collect();
     let tuple = if dims.len() == 1 { format!("({},)", dims[0]) } else { format!("({})", dims.join(", ")) };
     let mut header = format!("{{'descr': '<f4', 'fortran_order': False, 'shape': {tuple}, }}");
@@ -65,7 +75,7 @@ pub fn write_f32(path: &Path, shape: &[usize], data: &[f32]) -> anyhow::Result<(
     for v in data {
         out.extend_from_slice(&v.to_le_bytes());
     }
-    std::fs::write(path, out).with_context(|| format!("writing {}", path.display()))
+    out
 }
 
 #[cfg(test)]
