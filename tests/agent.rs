@@ -423,10 +423,10 @@ fn every_fast_kernel_matches_the_exact_path_on_the_paper_network() {
     let mut ran = Vec::new();
     for kernel in Kernel::ALL {
         if !kernel.available() {
-            eprintln!(
-                "\n!!! NOT CHECKED: this CPU cannot run the {} kernel; its parity with the exact path is untested here\n",
+            fixture::shout(&format!(
+                "this CPU cannot run the {} kernel; its parity with the exact path is untested here",
                 kernel.name()
-            );
+            ));
             continue;
         }
         let mut fast = policy::PolicyController::fast_with(&w, "fast", kernel).unwrap();
@@ -440,7 +440,7 @@ fn every_fast_kernel_matches_the_exact_path_on_the_paper_network() {
     }
     assert!(ran.contains(&"scalar"), "the portable kernel runs everywhere");
     if !ran.iter().any(|k| k.starts_with("avx")) {
-        eprintln!("\n!!! NOT CHECKED: no SIMD kernel runs on this CPU; only the portable one was compared\n");
+        fixture::shout("no SIMD kernel runs on this CPU; only the portable one was compared");
     }
 }
 

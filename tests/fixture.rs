@@ -90,3 +90,10 @@ pub fn zenoh_example(example: &str, tls: &Path, cert: &str) -> String {
         .iter()
         .fold(text, |t, f| t.replace(&format!("\"tls/{f}"), &format!("\"{}/{f}", tls.display())))
 }
+
+/// Says that a check did not run, where the log of a passing test run shows it: straight to
+/// the process's stderr (`eprintln!` in a passing test is captured and never shown).
+pub fn shout(what: &str) {
+    use std::io::Write;
+    let _ = writeln!(std::io::stderr(), "\n!!! NOT CHECKED: {what}\n");
+}

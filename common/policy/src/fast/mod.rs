@@ -489,6 +489,13 @@ mod tests {
     use super::{FastHead, Kernel};
     use crate::NetConfig;
     use rand::{Rng, SeedableRng};
+    use std::io::Write;
+
+    /// Straight to the process's stderr: `eprintln!` in a passing test is captured and never
+    /// shown, so a kernel this CPU cannot check would pass silently.
+    fn not_checked(k: Kernel) {
+        let _ = writeln!(std::io::stderr(), "!!! NOT CHECKED: this CPU cannot run the {} kernel", k.name());
+    }
 
     /// An actor of `net`'s shapes with weights uniform in +-`scale` / sqrt(fan-in).
     fn actor(net: &NetConfig, seed: u64) -> Vec<(String, Vec<i64>, Vec<f32>)> {
@@ -518,7 +525,7 @@ mod tests {
             let want: Vec<f32> = stacks.iter().map(|s| scalar.forward(s, 44).unwrap()).collect();
             for k in Kernel::ALL.into_iter().filter(|k| *k != Kernel::Scalar) {
                 if !k.available() {
-                    eprintln!("!!! NOT CHECKED: this CPU cannot run the {} kernel", k.name());
+                    not_checked(k);
                     continue;
                 }
                 let mut h = FastHead::new(&t, k).unwrap();
@@ -575,7 +582,7 @@ mod tests {
         ];
         for k in Kernel::ALL {
             if !k.available() {
-                eprintln!("!!! NOT CHECKED: this CPU cannot run the {} kernel", k.name());
+                not_checked(k);
                 continue;
             }
             let mut h = FastHead::new(&t, k).unwrap();
