@@ -48,6 +48,11 @@ pub enum Target {
 }
 
 impl Target {
+    /// Its name on the command line (`--target`), in the report and in findings' file names.
+    pub fn name(self) -> String {
+        self.to_possible_value().map(|v| v.get_name().to_string()).unwrap_or_default()
+    }
+
     pub const ALL: [Target; 9] = [
         Target::Wire,
         Target::WeightsMessage,
@@ -641,6 +646,7 @@ pub fn run_target(
     );
     let texts = text_seeds(target, extra)?;
     let ros = ros_seeds()?;
+    let mcap_lengths = mcap_length_fields(&ros[ROS_MCAP_SEED]);
     // A stack as `expo policy act` takes it (stacks x frames x side x side), small.
     let npy_seed = crate::npy::to_bytes(&[2, 3, 4, 4], &(0..96).map(|x| x as f32 / 96.0).collect::<Vec<_>>());
     // Panics are findings, not crashes of the fuzzer: keep the default hook quiet meanwhile.
@@ -652,7 +658,7 @@ pub fn run_target(
         if i > 0 && i % tenth == 0 {
             tracing::info!(
                 "{}: {i}/{iterations} inputs, {} panics so far, {:.0} s",
-                serde_json::to_string(&target)?.trim_matches('"'),
+                target.name(),
                 report.panics,
                 t0.elapsed().as_secs_f64()
             );
@@ -697,12 +703,11 @@ pub fn run_target(
                 // A tag byte says which parser the rest goes to.
                 let k = m.rng.gen_range(0..ros.len());
                 let mut b = ros[k].clone();
-                let lengths = if k == ROS_MCAP_SEED { mcap_length_fields(&b) } else { Vec::new() };
                 match m.rng.gen_range(0..4) {
                     0 => m.resize(&mut b),
                     // A record's (or a chunk's) length field, where MCAP readers trust the file.
-                    3 if !lengths.is_empty() => {
-                        let at = lengths[m.rng.gen_range(0..lengths.len())];
+                    3 if k == ROS_MCAP_SEED && !mcap_lengths.is_empty() => {
+                        let at = mcap_lengths[m.rng.gen_range(0..mcap_lengths.len())];
                         let was = u64::from_le_bytes(b[at..at + 8].try_into().expect("8 bytes"));
                         let v = match m.rng.gen_range(0..3) {
                             0 => m.int(),
@@ -794,11 +799,7 @@ pub fn run_target(
                 report.panics += 1;
                 if report.findings.len() < 10 {
                     std::fs::create_dir_all(findings).with_context(|| format!("creating {}", findings.display()))?;
-                    let f = findings.join(format!(
-                        "{}-{}.bin",
-                        serde_json::to_string(&target)?.trim_matches('"'),
-                        report.panics
-                    ));
+                    let f = findings.join(format!("{}-{}.bin", target.name(), report.panics));
                     std::fs::write(&f, &input).with_context(|| format!("writing {}", f.display()))?;
                     report.findings.push(f);
                 }
@@ -819,7 +820,7 @@ pub fn run(a: FuzzArgs) -> anyhow::Result<()> {
         let refused: u64 = r.refused.values().sum();
         eprintln!(
             "{:<16} {} inputs in {:.1} s: {} panics, {} accepted, {} refused by {} distinct checks",
-            serde_json::to_string(&t)?.trim_matches('"'),
+            t.name(),
             r.iterations,
             r.seconds,
             r.panics,
