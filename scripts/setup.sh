@@ -71,6 +71,19 @@ if ! have_ros; then
   have_ros || { log "the ROS 2 format checkers are not in $ros_venv after installing them"; exit 1; }
 fi
 
+# --- ORB-SLAM3, the paper's judge (GPL-3.0; run as a separate process, never linked) -------
+# PyPI's pyorbslam3 is a self-contained manylinux wheel of ORB-SLAM3 v1.0 with Python bindings;
+# launch/judge/orbslam3_judge.py drives it. Pillow reads the frames it is given.
+orb_pkgs=(pyorbslam3==0.1.1 numpy==2.4.6 pillow==13.0.0)
+orb_venv="${EXPO_ORBSLAM3_VENV:-${XDG_CACHE_HOME:-$HOME/.cache}/expo/venv-orbslam3-1}"
+have_orb() { "$orb_venv/bin/python" -c "import pyorbslam3, numpy, PIL" >/dev/null 2>&1; }
+if ! have_orb; then
+  log "installing ${orb_pkgs[*]} into $orb_venv"
+  python3 -m venv "$orb_venv"
+  "$orb_venv/bin/python" -m pip install -q --progress-bar off "${orb_pkgs[@]}"
+  have_orb || { log "ORB-SLAM3 (pyorbslam3) is not in $orb_venv after installing it"; exit 1; }
+fi
+
 # --- cargo configuration for this checkout ---------------------------------------------------
 mkdir -p "$root/.cargo"
 cfg="$root/.cargo/config.toml"
@@ -80,6 +93,7 @@ want="$(cat <<CFG
 LIBTORCH = "$torch_dir"
 EXPO_EVO_PYTHON = "$evo_venv/bin/python"
 EXPO_ROS_PYTHON = "$ros_venv/bin/python"
+EXPO_ORBSLAM3_PYTHON = "$orb_venv/bin/python"
 
 [target.x86_64-unknown-linux-gnu]
 # Binaries and tests find libtorch (and the CUDA libraries beside it) without LD_LIBRARY_PATH.

@@ -43,6 +43,7 @@ fn eval_writes_its_outputs_and_our_rpe_matches_evos() {
         out: Some(out.clone()),
         json: true,
         crf: None,
+        judge: Default::default(),
     };
     let run = launch::eval::eval_one(&args).unwrap();
     assert_eq!(run.summary.frames, 30, "speed 2 shows every other bracket");
@@ -154,12 +155,14 @@ fn the_table_has_every_cell_for_every_method_and_marks_the_best_and_the_failures
         controllers: methods.iter().map(|s| s.to_string()).collect(),
         out: out.clone(),
         json: true,
+        judge: launch::eval::JudgeArgs { judge: Some(launch::judge::JudgeKind::Expo), ..Default::default() },
     };
     let (md, cells) = launch::eval::table(&args).unwrap();
     assert_eq!(cells.len(), 2 * 2 * methods.len(), "{cells:?}");
     let json: serde_json::Value =
         serde_json::from_str(&std::fs::read_to_string(out.join("table.json")).unwrap()).unwrap();
-    let rows = json.as_array().unwrap();
+    assert_eq!(json["judge"], "expo");
+    let rows = json["cells"].as_array().unwrap();
     for seq in [a, b] {
         let name = seq.file_name().unwrap().to_string_lossy().into_owned();
         for speed in [1, 2] {

@@ -59,14 +59,22 @@ pub fn expo(args: &[&str]) -> anyhow::Result<()> {
 
 /// A generated sequence of `scene` with `brackets` brackets, made once per test run and shared.
 pub fn scene(name: &'static str, brackets: usize) -> &'static Path {
+    scene_part(name, brackets, brackets)
+}
+
+/// The first `brackets` brackets of `scene` paced as a sequence of `path` brackets (a short
+/// sequence that moves per frame as the demo's long ones do), made once per test run.
+pub fn scene_part(name: &'static str, brackets: usize, path: usize) -> &'static Path {
     use std::collections::HashMap;
     use std::sync::Mutex;
-    static DIRS: OnceLock<Mutex<HashMap<(&'static str, usize), &'static tempfile::TempDir>>> = OnceLock::new();
+    type Key = (&'static str, usize, usize);
+    static DIRS: OnceLock<Mutex<HashMap<Key, &'static tempfile::TempDir>>> = OnceLock::new();
     let mut dirs = DIRS.get_or_init(Default::default).lock().unwrap();
-    let d = dirs.entry((name, brackets)).or_insert_with(|| {
+    let d = dirs.entry((name, brackets, path)).or_insert_with(|| {
         let d = Box::leak(Box::new(tempdir()));
         let kind = imaging::synthetic::SceneKind::parse(name).unwrap();
-        let cfg = imaging::synthetic::GeneratorConfig::new(kind, brackets, 1);
+        let mut cfg = imaging::synthetic::GeneratorConfig::new(kind, brackets, 1);
+        cfg.path_brackets = Some(path);
         imaging::synthetic::generate(&cfg, d.path(), &|| {}).expect("generate scene");
         d
     });

@@ -27,6 +27,8 @@ mod eval;
 mod features;
 /// Structure-aware fuzzing of every parser of outside input, on a short budget.
 mod fuzz;
+/// The table's judges: ORB-SLAM3 with our vocabulary, saved frames, exposure sensitivity.
+mod judge;
 /// The crate layers Cargo enforces, read from `cargo tree`.
 mod layers;
 /// Learning, not just running: a small policy trained on CPU beats random and untrained ones.

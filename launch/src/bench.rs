@@ -8,6 +8,8 @@
 //!   `kim_ms` one decision of Kim 2020 (10 synthesised images, a GP fitted to each new one);
 //! - `vo_eval_ms_per_frame_512x384`: one frame of `expo eval` with the keyframe VO at 512x384
 //!   (render, measures, ORB, tracking), and `vo_eval_600_frames_512x384_s` for a 600-frame run;
+//! - `orbslam3_cell_s`: one 300-frame cell of the ORB-SLAM3 table (render, save, one judge run at
+//!   the default pace), with what it tracked in `orbslam3_cell`;
 //! - the agent's figures (replay bytes, SAC update, actor forward) and the bus's
 //!   (`learner_ingest_per_s`, `weights_broadcast_ms`; see `bench_bus`).
 
@@ -180,8 +182,11 @@ pub fn figures(iters: usize, seq: Option<&std::path::Path>) -> anyhow::Result<se
         let run = imaging::eval::evaluate(&big, c.as_mut(), &cfg)?;
         t.elapsed().as_secs_f64() * 1e3 / run.records.len().max(1) as f64
     };
+    let orbslam3 = orbslam3_cell()?;
     let agent = agent_figures(iters)?;
     let mut out = json!({
+        "orbslam3_cell_s": orbslam3.as_ref().map(|o| o.0),
+        "orbslam3_cell": orbslam3.as_ref().map(|o| o.1.clone()),
         "vo_eval_ms_per_frame_512x384": vo_ms,
         "vo_eval_600_frames_512x384_s": vo_ms * 600.0 / 1e3,
         "env_step_stat_ms": env_step_stat_ms,
@@ -389,6 +394,33 @@ fn agent_figures(iters: usize) -> anyhow::Result<serde_json::Value> {
         }
         v
     })
+}
+
+/// One cell of the ORB-SLAM3 table: a 300-frame corridor run of Built-in saved and tracked once
+/// at the default pace, with the shipped vocabulary. Seconds, and what it tracked. `None` (with
+/// a warning) when ORB-SLAM3 or the vocabulary is missing.
+fn orbslam3_cell() -> anyhow::Result<Option<(f64, serde_json::Value)>> {
+    let vocab = crate::eval::default_vocabulary();
+    let judge = match crate::judge::Orbslam3::new(&vocab, crate::judge::DEFAULT_PERIOD_MS) {
+        Ok(j) => j,
+        Err(e) => {
+            tracing::warn!("orbslam3_cell_s not measured: {e:#}");
+            return Ok(None);
+        }
+    };
+    let dir = tempfile::tempdir()?;
+    let gen = GeneratorConfig::new(SceneKind::Corridor, 300, 2);
+    imaging::synthetic::generate(&gen, &dir.path().join("seq"), &|| {})?;
+    let data = Arc::new(SequenceData::load(&dir.path().join("seq"), (256, 192), None)?);
+    let t = Instant::now();
+    let mut c = imaging::control::classical("builtin", &data.response)?;
+    let cfg = imaging::eval::EvalConfig { vo: false, keep_all_frames: true, ..Default::default() };
+    let run = imaging::eval::evaluate(&data, c.as_mut(), &cfg)?;
+    let frames = dir.path().join("frames");
+    crate::judge::save_frames(&frames, &run, data.intrinsics.as_ref())?;
+    let gt: Vec<_> = run.frames.iter().filter_map(|f| f.pose).collect();
+    let score = crate::judge::judge_saved(&judge, &frames, &gt, 1).remove(0);
+    Ok(Some((t.elapsed().as_secs_f64(), serde_json::to_value(&score)?)))
 }
 
 pub fn run(a: BenchArgs) -> anyhow::Result<()> {

@@ -1,5 +1,6 @@
 //! `expo eval` (one controller over a sequence) and `expo eval compare` (several, side by side).
 
+use crate::judge::{self, JudgeKind, Score};
 use crate::plot::{line_chart, Series};
 use anyhow::Context;
 use clap::{Args, Subcommand};
@@ -46,22 +47,96 @@ pub struct TableArgs {
     /// Print the table's JSON on stdout (else the markdown).
     #[arg(long)]
     pub json: bool,
+    #[command(flatten)]
+    pub judge: JudgeArgs,
 }
 
-/// A run whose translation RPE RMSE exceeds this (m, at ground-truth scale) is a failure, as the
-/// paper marks "-".
-pub const FAILURE_RMSE: f64 = 1.0;
+/// Which judge scores the runs, and how.
+#[derive(Args, Debug, Clone, Default)]
+pub struct JudgeArgs {
+    /// The judge: orbslam3 (the paper's; the default when scripts/setup.sh installed it and a
+    /// vocabulary exists) or expo (its own VO).
+    #[arg(long, value_enum)]
+    pub judge: Option<JudgeKind>,
+    /// Runs of the judge per cell (ORB-SLAM3 is multi-threaded and not deterministic); the
+    /// median is shown, the spread kept. Default 3 for orbslam3, 1 for expo.
+    #[arg(long)]
+    pub repeats: Option<usize>,
+    /// ORB-SLAM3's vocabulary (DBoW2 text, `expo vo vocabulary`); default models/orbvoc-expo.txt.
+    #[arg(long)]
+    pub vocab: Option<PathBuf>,
+    /// Wall-clock milliseconds between frames handed to ORB-SLAM3 (0: as fast as it tracks).
+    #[arg(long, default_value_t = judge::DEFAULT_PERIOD_MS)]
+    pub judge_period_ms: f64,
+    /// Keep the frames as the judge saw them (one folder per run: rgb.txt, frames/,
+    /// exposure.txt, groundtruth.txt, camera.txt, orbslam3.yaml).
+    #[arg(long)]
+    pub save_frames: Option<PathBuf>,
+}
 
-/// One cell of the table: a controller on a sequence at a speed.
+/// The vocabulary shipped in models/ (made by `expo vo vocabulary` from the training scenes; its
+/// card says how).
+pub fn default_vocabulary() -> PathBuf {
+    Path::new(env!("CARGO_MANIFEST_DIR")).join("../models/orbvoc-expo.txt")
+}
+
+/// A judge resolved from its arguments.
+pub enum Judge {
+    Expo,
+    Orbslam3(judge::Orbslam3),
+}
+
+impl JudgeArgs {
+    pub fn resolve(&self) -> anyhow::Result<(Judge, usize)> {
+        let vocab = self.vocab.clone().unwrap_or_else(default_vocabulary);
+        let kind = self.judge.unwrap_or(if judge::orbslam3_python().is_some() && vocab.is_file() {
+            JudgeKind::Orbslam3
+        } else {
+            tracing::warn!(
+                "ORB-SLAM3 or its vocabulary is missing (scripts/setup.sh, expo vo vocabulary): judging with expo's VO"
+            );
+            JudgeKind::Expo
+        });
+        let repeats = self.repeats.unwrap_or(if kind == JudgeKind::Orbslam3 { 3 } else { 1 });
+        anyhow::ensure!(repeats >= 1, "--repeats must be at least 1");
+        Ok(match kind {
+            JudgeKind::Expo => (Judge::Expo, repeats),
+            JudgeKind::Orbslam3 => (Judge::Orbslam3(judge::Orbslam3::new(&vocab, self.judge_period_ms)?), repeats),
+        })
+    }
+}
+
+pub use crate::judge::FAILURE_RMSE;
+
+/// One cell of the table: a controller on a sequence at a speed. With ORB-SLAM3 the figures
+/// are those of the median repeat (`repeats` holds every one).
 #[derive(Clone, Debug, serde::Serialize)]
 pub struct Cell {
     pub seq: String,
     pub speed: usize,
     pub controller: String,
+    pub judge: JudgeKind,
+    pub frames: usize,
+    /// Frames the judge tracked.
+    pub tracked_frames: Option<usize>,
+    /// ORB-SLAM3: maps begun after the first (resets and new maps after LOST).
+    pub new_maps: Option<usize>,
+    /// ORB-SLAM3: times tracking was lost.
+    pub losses: Option<usize>,
+    /// Translation RPE over every consecutive pair, one not tracked counted as no motion (m):
+    /// the row's ranking, comparable with the no-motion column. expo's VO figures are of this
+    /// kind already.
+    pub rpe_trans_rmse_all: Option<f64>,
+    pub rpe_trans_max_all: Option<f64>,
+    /// Lowest and highest all-pairs RMSE over the repeats that did not fail.
+    pub rmse_spread: Option<(f64, f64)>,
+    /// ORB-SLAM3's runs of this cell, one per repeat.
+    pub repeats: Vec<Score>,
     pub rpe_trans_max: Option<f64>,
     pub rpe_trans_rmse: Option<f64>,
     pub rpe_rot_rmse_deg: Option<f64>,
-    /// Times the VO lost track and made a new map.
+    /// expo: times the VO lost track and made a new map; ORB-SLAM3: returns to tracking in the
+    /// same map.
     pub relocalisations: Option<usize>,
     /// Frame pairs the VO did not track.
     pub lost_pairs: Option<usize>,
@@ -95,6 +170,10 @@ pub struct EvalArgs {
     /// Response file; default: the sequence's own.
     #[arg(long)]
     pub crf: Option<String>,
+    /// `--judge orbslam3` also runs ORB-SLAM3 over the frames (OUT/orbslam3.json); `--save-frames
+    /// DIR` keeps them as it saw them.
+    #[command(flatten)]
+    pub judge: JudgeArgs,
 }
 
 #[derive(Args, Debug)]
@@ -242,8 +321,40 @@ pub fn eval_one(a: &EvalArgs) -> anyhow::Result<EvalRun> {
     let data = load(seq, a.crf.as_deref())?;
     let (mut c, side) = controller(spec, &data)?;
     cfg.state_size = side;
+    let orbslam3 = a.judge.judge == Some(JudgeKind::Orbslam3);
+    cfg.keep_all_frames = orbslam3 || a.judge.save_frames.is_some();
     let run = evaluate(&data, c.as_mut(), &cfg).with_context(|| format!("evaluating {spec} on {}", seq.display()))?;
     write_run(&run, out)?;
+    if cfg.keep_all_frames {
+        let dir = a.judge.save_frames.clone().unwrap_or_else(|| out.join("frames"));
+        judge::save_frames(&dir, &run, data.intrinsics.as_ref())?;
+        if orbslam3 {
+            let (j, repeats) = a.judge.resolve()?;
+            let Judge::Orbslam3(j) = j else { unreachable!("asked for orbslam3") };
+            let gt: Option<Vec<_>> = run.frames.iter().map(|f| f.pose).collect();
+            let gt = gt.with_context(|| {
+                format!("{}: ORB-SLAM3 is judged against ground truth, and there is none", seq.display())
+            })?;
+            let scores = judge::judge_saved(&j, &dir, &gt, repeats);
+            let median = judge::median(&scores);
+            std::fs::write(
+                out.join("orbslam3.json"),
+                serde_json::to_string_pretty(&serde_json::json!({ "median": median, "repeats": scores }))?,
+            )
+            .context("writing orbslam3.json")?;
+            if let Some(m) = median {
+                eprintln!(
+                    "ORB-SLAM3 (median of {repeats}): tracked {}/{} frames, {} relocalisations, {} maps, RPE RMSE {}{}",
+                    m.tracked,
+                    m.frames,
+                    m.relocalisations,
+                    1 + m.new_maps,
+                    m.rpe_trans_rmse.map_or("-".into(), |r| format!("{r:.4} m")),
+                    if m.failed { " (a failure)" } else { "" }
+                );
+            }
+        }
+    }
     Ok(run)
 }
 
@@ -335,6 +446,91 @@ pub fn compare(a: &CompareArgs) -> anyhow::Result<String> {
     Ok(md)
 }
 
+/// The RPE of a camera estimated never to move, per sequence and speed: the table's scale.
+#[derive(Clone, Debug, serde::Serialize)]
+pub struct NoMotion {
+    pub seq: String,
+    pub speed: usize,
+    pub rpe_trans_max: f64,
+    pub rpe_trans_rmse: f64,
+}
+
+/// `table.json`.
+#[derive(Debug, serde::Serialize)]
+pub struct TableJson {
+    pub judge: JudgeKind,
+    pub repeats: usize,
+    pub judge_period_ms: Option<f64>,
+    pub vocabulary: Option<String>,
+    /// The frames' size as the judge saw them.
+    pub frame_size: Option<(usize, usize)>,
+    pub cells: Vec<Cell>,
+    pub no_motion: Vec<NoMotion>,
+}
+
+/// A policy's column is named by its file (models/drl-feat.safetensors: drl-feat).
+fn label(spec: &str) -> String {
+    match spec.strip_prefix("policy:") {
+        Some(p) => Path::new(p).file_stem().map_or(spec.to_string(), |s| s.to_string_lossy().into_owned()),
+        None => spec.to_string(),
+    }
+}
+
+/// A cell from an evaluation (expo's VO figures when it ran).
+fn cell_of(seq: &str, speed: usize, spec: &str, run: &EvalRun) -> Cell {
+    let s = &run.summary;
+    let vo = s.vo.as_ref();
+    Cell {
+        seq: seq.to_string(),
+        speed,
+        controller: spec.to_string(),
+        judge: JudgeKind::Expo,
+        frames: s.frames,
+        tracked_frames: vo.map(|v| s.frames - v.lost_pairs.min(s.frames)),
+        new_maps: None,
+        losses: None,
+        rpe_trans_rmse_all: vo.map(|v| v.rpe_trans_rmse),
+        rpe_trans_max_all: vo.map(|v| v.rpe_trans_max),
+        rmse_spread: None,
+        repeats: Vec::new(),
+        rpe_trans_max: vo.map(|v| v.rpe_trans_max),
+        rpe_trans_rmse: vo.map(|v| v.rpe_trans_rmse),
+        rpe_rot_rmse_deg: vo.map(|v| v.rpe_rot_rmse_deg),
+        relocalisations: vo.map(|v| v.relocalisations),
+        lost_pairs: vo.map(|v| v.lost_pairs),
+        // A NaN RMSE fails too.
+        failed: vo.is_none_or(|v| v.stays_lost || v.rpe_trans_rmse.is_nan() || v.rpe_trans_rmse > FAILURE_RMSE),
+        mean_inliers: s.mean_inliers,
+        on_target_fraction: s.on_target_fraction,
+        reaction_frames: s.reaction_frames.clone(),
+        ms_per_frame: s.ms_per_frame,
+    }
+}
+
+/// ORB-SLAM3's repeats into a cell: the median repeat's figures, the spread, every repeat.
+fn apply_scores(cell: &mut Cell, scores: Vec<Score>) {
+    let m = judge::median(&scores).cloned();
+    let ok: Vec<f64> = scores.iter().filter(|s| !s.failed).map(|s| s.rpe_trans_rmse_all).collect();
+    cell.judge = JudgeKind::Orbslam3;
+    cell.rmse_spread = (!ok.is_empty())
+        .then(|| (ok.iter().copied().fold(f64::INFINITY, f64::min), ok.iter().copied().fold(0.0, f64::max)));
+    if let Some(m) = m {
+        cell.frames = m.frames;
+        cell.tracked_frames = Some(m.tracked);
+        cell.new_maps = Some(m.new_maps);
+        cell.losses = Some(m.losses);
+        cell.rpe_trans_rmse_all = Some(m.rpe_trans_rmse_all).filter(|v| v.is_finite());
+        cell.rpe_trans_max_all = Some(m.rpe_trans_max_all).filter(|v| v.is_finite());
+        cell.relocalisations = Some(m.relocalisations);
+        cell.lost_pairs = None;
+        cell.rpe_trans_max = m.rpe_trans_max;
+        cell.rpe_trans_rmse = m.rpe_trans_rmse;
+        cell.rpe_rot_rmse_deg = m.rpe_rot_rmse_deg;
+        cell.failed = m.failed;
+    }
+    cell.repeats = scores;
+}
+
 /// `expo eval table`: every (sequence, speed, controller) evaluated in parallel (rayon), with a
 /// progress bar; writes `table.md` (per sequence and speed a row, per controller "MAX / RMSE"
 /// translation RPE and VO failures, the lowest RMSE of a row in bold, "-" for a failure),
@@ -345,6 +541,7 @@ pub fn table(a: &TableArgs) -> anyhow::Result<(String, Vec<Cell>)> {
     anyhow::ensure!(!a.speeds.is_empty() && a.speeds.iter().all(|&s| s >= 1), "--speeds: each at least 1");
     let names: std::collections::BTreeSet<_> = a.seq.iter().map(|s| s.file_name()).collect();
     anyhow::ensure!(names.len() == a.seq.len(), "--seq: two sequences share a folder name (rows are named by it)");
+    let (judge, repeats) = a.judge.resolve()?;
     let data: Vec<Arc<SequenceData>> = a.seq.iter().map(|s| load(s, None)).collect::<anyhow::Result<_>>()?;
     // Every controller builds on every sequence before anything runs: a bad name fails at once.
     for d in &data {
@@ -355,62 +552,92 @@ pub fn table(a: &TableArgs) -> anyhow::Result<(String, Vec<Cell>)> {
     let jobs: Vec<(usize, usize, &String)> = (0..data.len())
         .flat_map(|i| a.speeds.iter().flat_map(move |&sp| a.controllers.iter().map(move |c| (i, sp, c))))
         .collect();
+    // Frames for ORB-SLAM3 go where the user asked, else into a folder that goes when we do.
+    let scratch = tempfile::tempdir().context("a temporary folder for the judge's frames")?;
+    let frames_root = a.judge.save_frames.clone().unwrap_or_else(|| scratch.path().to_path_buf());
     let pb = crate::progress(jobs.len(), "table");
     let cells: Vec<Cell> = jobs
         .par_iter()
         .map(|&(i, speed, spec)| -> anyhow::Result<Cell> {
             let d = &data[i];
+            let seq = a.seq[i].file_name().map(|n| n.to_string_lossy().into_owned()).unwrap_or_default();
             let (mut c, side) = controller(spec, d)?;
-            let cfg = EvalConfig { speed, state_size: side, ..config(speed, RewardKind::Stat)? };
+            let cfg = EvalConfig {
+                speed,
+                state_size: side,
+                vo: matches!(judge, Judge::Expo),
+                keep_all_frames: matches!(judge, Judge::Orbslam3(_)) || a.judge.save_frames.is_some(),
+                ..config(speed, RewardKind::Stat)?
+            };
             let run = evaluate(d, c.as_mut(), &cfg)
                 .with_context(|| format!("evaluating {spec} on {} at x{speed}", a.seq[i].display()))?;
+            let dir = frames_root.join(format!("{seq}-x{speed}")).join(label(spec).replace([':', '/'], "_"));
+            if cfg.keep_all_frames {
+                judge::save_frames(&dir, &run, d.intrinsics.as_ref())?;
+            }
+            let mut cell = cell_of(&seq, speed, spec, &run);
+            if let Judge::Orbslam3(j) = &judge {
+                let gt: Option<Vec<_>> = run.frames.iter().map(|f| f.pose).collect();
+                let gt = gt.with_context(|| {
+                    format!("{}: ORB-SLAM3 is judged against ground truth, and there is none", a.seq[i].display())
+                })?;
+                anyhow::ensure!(d.intrinsics.is_some(), "{}: no camera.txt for ORB-SLAM3", a.seq[i].display());
+                let scores = judge::judge_saved(j, &dir, &gt, repeats);
+                apply_scores(&mut cell, scores);
+            }
             pb.inc(1);
-            let s = run.summary;
-            let vo = s.vo.as_ref();
-            Ok(Cell {
-                seq: a.seq[i].file_name().map(|n| n.to_string_lossy().into_owned()).unwrap_or_default(),
-                speed,
-                controller: spec.clone(),
-                rpe_trans_max: vo.map(|v| v.rpe_trans_max),
-                rpe_trans_rmse: vo.map(|v| v.rpe_trans_rmse),
-                rpe_rot_rmse_deg: vo.map(|v| v.rpe_rot_rmse_deg),
-                relocalisations: vo.map(|v| v.relocalisations),
-                lost_pairs: vo.map(|v| v.lost_pairs),
-                // A NaN RMSE fails too.
-                failed: vo.is_none_or(|v| v.stays_lost || v.rpe_trans_rmse.is_nan() || v.rpe_trans_rmse > FAILURE_RMSE),
-                mean_inliers: s.mean_inliers,
-                on_target_fraction: s.on_target_fraction,
-                reaction_frames: s.reaction_frames,
-                ms_per_frame: s.ms_per_frame,
-            })
+            Ok(cell)
         })
         .collect::<anyhow::Result<_>>()?;
     pb.finish_and_clear();
     std::fs::create_dir_all(&a.out).with_context(|| format!("creating {}", a.out.display()))?;
-    // A policy's column is named by its file (models/drl-feat.safetensors: drl-feat).
-    let label = |spec: &str| match spec.strip_prefix("policy:") {
-        Some(p) => Path::new(p).file_stem().map_or(spec.to_string(), |s| s.to_string_lossy().into_owned()),
-        None => spec.to_string(),
-    };
     let labels: Vec<String> = a.controllers.iter().map(|c| label(c)).collect();
     let mut md = format!("| sequence | speed | {} | no motion |\n|---|---|", labels.join(" | "));
     md += &"---|".repeat(a.controllers.len() + 1);
     md.push('\n');
+    let mut no_motion = Vec::new();
     for (seq, d) in a.seq.iter().zip(&data) {
         let name = seq.file_name().map(|n| n.to_string_lossy().into_owned()).unwrap_or_default();
         for &speed in &a.speeds {
             let row: Vec<&Cell> = cells.iter().filter(|c| c.seq == name && c.speed == speed).collect();
-            let best = row.iter().filter(|c| !c.failed).filter_map(|c| c.rpe_trans_rmse).fold(f64::INFINITY, f64::min);
+            let key = |c: &Cell| c.rpe_trans_rmse_all.unwrap_or(f64::INFINITY);
+            let best_cell = row
+                .iter()
+                .filter(|c| !c.failed && c.rpe_trans_rmse_all.is_some())
+                .min_by(|x, y| key(x).total_cmp(&key(y)));
+            let best = best_cell.map_or(f64::INFINITY, |c| key(c));
+            // A repeat of another cell below the best's median could have taken the row: those
+            // cells show their spread.
+            let best_high = best_cell.and_then(|c| c.rmse_spread).map_or(best, |s| s.1);
             let _ = write!(md, "| {name} | x{speed} |");
             for c in &row {
-                let text = match (c.failed, c.rpe_trans_max, c.rpe_trans_rmse) {
+                let text = match (c.failed, c.rpe_trans_max_all, c.rpe_trans_rmse_all) {
                     (false, Some(mx), Some(rm)) => {
-                        let t = format!("{mx:.3} / {rm:.3} ({} reloc)", c.relocalisations.unwrap_or(0));
+                        let t = match c.judge {
+                            JudgeKind::Expo => format!("{mx:.3} / {rm:.3} ({} reloc)", c.relocalisations.unwrap_or(0)),
+                            JudgeKind::Orbslam3 => format!(
+                                "{mx:.3} / {rm:.3} ({}/{} tracked, {} lost, {} maps; tracked pairs {:.3})",
+                                c.tracked_frames.unwrap_or(0),
+                                c.frames,
+                                c.losses.unwrap_or(0),
+                                1 + c.new_maps.unwrap_or(0),
+                                c.rpe_trans_rmse.unwrap_or(f64::NAN)
+                            ),
+                        };
+                        let t = match c.rmse_spread {
+                            Some((lo, hi)) if c.repeats.len() > 1 && (lo < best_high || rm == best) => {
+                                format!("{t} [{lo:.3}-{hi:.3}]")
+                            }
+                            _ => t,
+                        };
                         if rm == best {
                             format!("**{t}**")
                         } else {
                             t
                         }
+                    }
+                    _ if c.judge == JudgeKind::Orbslam3 => {
+                        format!("- ({}/{} tracked)", c.tracked_frames.unwrap_or(0), c.frames)
                     }
                     _ => "-".into(),
                 };
@@ -421,17 +648,44 @@ pub fn table(a: &TableArgs) -> anyhow::Result<(String, Vec<Cell>)> {
             let still = d.poses.as_ref().filter(|p| !p.is_empty()).map(|p| {
                 let shown: Vec<_> = p.iter().step_by(speed).copied().collect();
                 let (rm, mx, _, _) = imaging::eval::relative_pose_error(&shown, &vec![shown[0]; shown.len()]);
+                no_motion.push(NoMotion { seq: name.clone(), speed, rpe_trans_max: mx, rpe_trans_rmse: rm });
                 format!("{mx:.3} / {rm:.3}")
             });
             let _ = writeln!(md, " {} |", still.unwrap_or_else(|| "-".into()));
         }
     }
-    let _ = writeln!(
-        md,
-        "\nTranslation RPE MAX / RMSE (m, the VO's scale fitted to ground truth per 10 frames of each map segment), relocalisations (maps made again after losing track); \"-\": a failure (RMSE over {FAILURE_RMSE}, lost over half the run, or no VO). \"no motion\": the RPE of a camera estimated never to move, for scale."
-    );
+    let (judge_kind, period_ms, vocabulary) = match &judge {
+        Judge::Expo => (JudgeKind::Expo, None, None),
+        Judge::Orbslam3(j) => (JudgeKind::Orbslam3, Some(j.period_ms), Some(j.vocabulary.display().to_string())),
+    };
+    match judge_kind {
+        JudgeKind::Expo => {
+            let _ = writeln!(
+                md,
+                "\nJudge: expo's VO. Translation RPE MAX / RMSE (m, the VO's scale fitted to ground truth per 10 frames of each map segment), relocalisations (maps made again after losing track); \"-\": a failure (RMSE over {FAILURE_RMSE}, lost over half the run, or no VO). \"no motion\": the RPE of a camera estimated never to move, for scale."
+            );
+        }
+        JudgeKind::Orbslam3 => {
+            let _ = writeln!(
+                md,
+                "\nJudge: ORB-SLAM3 v1.0 monocular, the median of {repeats} runs a cell (frames {}x{}, one handed over per {} ms). Translation RPE MAX / RMSE (m) over every consecutive pair, a pair not tracked within one map counted as no motion (the row's ranking; the no-motion column is this figure for a VO that never tracks), each map's scale fitted once to ground truth; frames tracked, times lost, maps, and the RMSE over the tracked pairs alone; [lowest-highest RMSE over the runs] where a run could change the row's best. \"-\": a failure (a crash, RMSE over {FAILURE_RMSE}, or tracked on no more than half the frames). \"no motion\": the RPE of a camera estimated never to move, for scale.",
+                data.first().map_or(0, |d| d.work_size.0),
+                data.first().map_or(0, |d| d.work_size.1),
+                period_ms.unwrap_or(0.0)
+            );
+        }
+    }
     std::fs::write(a.out.join("table.md"), &md).context("writing table.md")?;
-    std::fs::write(a.out.join("table.json"), serde_json::to_string_pretty(&cells)?).context("writing table.json")?;
+    let doc = TableJson {
+        judge: judge_kind,
+        repeats,
+        judge_period_ms: period_ms,
+        vocabulary,
+        frame_size: data.first().map(|d| d.work_size),
+        cells: cells.clone(),
+        no_motion,
+    };
+    std::fs::write(a.out.join("table.json"), serde_json::to_string_pretty(&doc)?).context("writing table.json")?;
     // Reaction: per controller, frames to recover after each light step (x1 runs).
     let stepped: Vec<&Cell> =
         cells.iter().filter(|c| c.speed == a.speeds[0] && !c.reaction_frames.is_empty()).collect();

@@ -9,6 +9,7 @@ pub mod crf;
 pub mod dataset;
 pub mod eval;
 pub mod fuzz;
+pub mod judge;
 pub mod keys;
 pub mod monitor;
 pub mod netbed;
@@ -19,6 +20,7 @@ pub mod record;
 pub mod sim;
 pub mod tls;
 pub mod train;
+pub mod vo;
 
 use clap::{Parser, Subcommand};
 
@@ -42,6 +44,9 @@ pub enum Command {
     Sim(sim::SimCmd),
     /// Run exposure controllers over a sequence and measure them.
     Eval(eval::EvalCmd),
+    /// Visual odometry's parts: `vocabulary` (ORB-SLAM3's bag of words, from training scenes).
+    #[command(subcommand)]
+    Vo(vo::VoCmd),
     /// Train a policy: `--local` (one process) or `--launch FILE.toml` (learner and actors
     /// over Zenoh).
     Train(train::TrainArgs),
@@ -97,6 +102,7 @@ pub fn run(cli: Cli) -> anyhow::Result<()> {
         Command::Crf(c) => crf::run(c),
         Command::Sim(c) => sim::run(c),
         Command::Eval(c) => eval::run(c),
+        Command::Vo(c) => vo::run(c),
         Command::Train(a) => train::run(a),
         Command::Policy(c) => policy::run(c),
         Command::Keys(c) => keys::run(c),

@@ -24,6 +24,8 @@ pub const VO_FEATURES: usize = 1000;
 pub const VO_LEVELS: usize = 4;
 /// Mean intensity within this distance of the target counts as "on target".
 pub const ON_TARGET: f64 = 0.1;
+/// The seed of OpenCV's per-thread RNG at the start of every evaluation.
+pub const OPENCV_SEED: i32 = 0x5eed;
 /// Consecutive reference exposures differing by more than this factor mark a lighting step.
 pub const STEP_RATIO: f64 = 2.5;
 
@@ -41,6 +43,9 @@ pub struct EvalConfig {
     pub keep_frames: Vec<usize>,
     /// Side of the stacked network input the controller sees (a policy's input size).
     pub state_size: usize,
+    /// Keep every frame as 8-bit, with its timestamp and ground truth, for an outside judge
+    /// (`EvalRun::frames`).
+    pub keep_all_frames: bool,
 }
 
 impl Default for EvalConfig {
@@ -53,6 +58,7 @@ impl Default for EvalConfig {
             vo: true,
             keep_frames: Vec::new(),
             state_size: 84,
+            keep_all_frames: false,
         }
     }
 }
@@ -113,8 +119,19 @@ pub struct Summary {
     pub vo: Option<VoSummary>,
 }
 
+/// A frame as a judge sees it: the rendered image at the working size in 8 bits (`Image::to_u8`:
+/// the top byte of the 16-bit value), its bracket's timestamp and ground-truth pose.
+#[derive(Clone, Debug)]
+pub struct JudgedFrame {
+    pub image: Image<u8>,
+    pub timestamp: f64,
+    pub pose: Option<Isometry3<f64>>,
+}
+
 pub struct EvalRun {
     pub records: Vec<FrameRecord>,
+    /// Every frame when `EvalConfig::keep_all_frames`, else empty.
+    pub frames: Vec<JudgedFrame>,
     pub summary: Summary,
     pub thumbnails: Vec<(usize, Image<u8>)>,
     /// Ground truth and VO trajectories over the frames shown (when the VO check ran).
@@ -153,6 +170,9 @@ pub fn evaluate(data: &Arc<SequenceData>, controller: &mut dyn Controller, cfg: 
     if cfg.speed == 0 {
         return Err(Error::invalid("speed", "must be at least 1"));
     }
+    // OpenCV's random draws (theRNG, one per thread) start from the same state in every run,
+    // whichever run went before on this thread: the same input gives the same figures.
+    opencv::core::set_rng_seed(OPENCV_SEED).map_err(Error::cv("setRNGSeed"))?;
     let env_cfg = EnvConfig {
         episode_len: usize::MAX,
         augment: Augment::none(),
@@ -180,6 +200,17 @@ pub fn evaluate(data: &Arc<SequenceData>, controller: &mut dyn Controller, cfg: 
     }
     let mut records = Vec::new();
     let mut thumbnails = Vec::new();
+    let mut frames = Vec::new();
+    let keep = |env: &Env, frames: &mut Vec<JudgedFrame>| {
+        if cfg.keep_all_frames {
+            let b = env.frame_index();
+            frames.push(JudgedFrame {
+                image: env.frame_image().to_u8(),
+                timestamp: data.brackets[b].timestamp,
+                pose: data.poses.as_ref().map(|p| p[b]),
+            });
+        }
+    };
     let mut times = Vec::new();
     let mut gt_poses = Vec::new();
     let mut vo = match (vo_possible, &data.intrinsics) {
@@ -215,6 +246,7 @@ pub fn evaluate(data: &Arc<SequenceData>, controller: &mut dyn Controller, cfg: 
         });
     };
     record(&env, 0, 0.0, 0, 0, &mut records);
+    keep(&env, &mut frames);
     let stamp = |b: usize| data.brackets[b].timestamp;
     if let (Some(_), Some(poses)) = (&vo, &data.poses) {
         gt_poses.push(StampedPose { timestamp: stamp(0), pose: poses[0] });
@@ -242,6 +274,7 @@ pub fn evaluate(data: &Arc<SequenceData>, controller: &mut dyn Controller, cfg: 
             _ => step.info.n_inliers,
         };
         record(&env, idx, step.reward, cur.len(), inl, &mut records);
+        keep(&env, &mut frames);
         if let (Some(_), Some(poses)) = (&vo, data.poses.as_ref()) {
             vo_track(&mut vo, env.frame_image())?;
             let b = env.frame_index();
@@ -318,5 +351,5 @@ pub fn evaluate(data: &Arc<SequenceData>, controller: &mut dyn Controller, cfg: 
         vo: vo_summary,
     };
     let trajectories = vo.map(|_| (gt_poses, vo_poses));
-    Ok(EvalRun { records, summary, thumbnails, trajectories })
+    Ok(EvalRun { records, frames, summary, thumbnails, trajectories })
 }

@@ -42,6 +42,15 @@ pub fn read_u16(path: &Path) -> Result<Image<u16>> {
     from_mat(&mat)
 }
 
+/// Reads an 8-bit single-channel image (saved frames, what a judge saw).
+pub fn read_u8(path: &Path) -> Result<Image<u8>> {
+    let mat = read_any(path)?;
+    if mat.depth() != opencv::core::CV_8U || mat.channels() != 1 {
+        return Err(Error::ImageFormat { path: path.into(), expected: "8-bit 1-channel".into(), got: describe(&mat) });
+    }
+    from_mat(&mat)
+}
+
 /// Writes an 8- or 16-bit grey PNG (or any format OpenCV picks from the extension).
 pub fn write<T: Pixel>(path: &Path, img: &Image<T>) -> Result<()> {
     let name = path.to_str().ok_or_else(|| Error::invalid("path", format!("{} is not UTF-8", path.display())))?;

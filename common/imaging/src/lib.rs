@@ -23,6 +23,7 @@ pub mod synthetic;
 pub mod trajectory;
 pub mod validate;
 pub mod vo;
+pub mod vocabulary;
 
 pub use error::{Error, Result};
 pub use exposure::{Exposure, ExposureBounds};

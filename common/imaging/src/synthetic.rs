@@ -79,6 +79,9 @@ pub struct GeneratorConfig {
     pub bracket_us: Vec<f64>,
     /// Response the images are rendered through (written to `crf.yaml`).
     pub response: Response,
+    /// Brackets the whole camera path would take (default `brackets`): with more, the sequence
+    /// is the path's first `brackets` at that pace (a short sequence that moves as a long one).
+    pub path_brackets: Option<usize>,
 }
 
 impl GeneratorConfig {
@@ -91,6 +94,7 @@ impl GeneratorConfig {
             height: 192,
             bracket_us: PAPER_BRACKET_US.to_vec(),
             response: default_response(),
+            path_brackets: None,
         }
     }
     /// Focal length in pixels (about 64 degrees horizontal field of view).
@@ -494,7 +498,8 @@ pub struct GeneratedBracket {
 
 /// Renders bracket `k` of the sequence.
 pub fn render_bracket(cfg: &GeneratorConfig, scene_cache: &SceneCache, k: usize) -> GeneratedBracket {
-    let s = if cfg.brackets > 1 { k as f64 / (cfg.brackets - 1) as f64 } else { 0.0 };
+    let path = cfg.path_brackets.unwrap_or(cfg.brackets).max(cfg.brackets);
+    let s = if path > 1 { k as f64 / (path - 1) as f64 } else { 0.0 };
     let pose = camera_pose(cfg.scene, s);
     let lamps_on = match cfg.scene.lights_off() {
         Some((a, b)) if s >= a && s < b => 0.0,

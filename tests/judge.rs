@@ -1,0 +1,228 @@
+//! The table's judges: ORB-SLAM3 (the paper's) on our vocabulary and saved frames, expo's own
+//! VO, and whether each can see exposure at all.
+
+use crate::fixture::{self, expo};
+use std::path::{Path, PathBuf};
+
+/// A vocabulary from the short courtyard training scene, made once for the tests.
+fn vocabulary() -> &'static Path {
+    use std::sync::OnceLock;
+    static VOC: OnceLock<PathBuf> = OnceLock::new();
+    VOC.get_or_init(|| {
+        let d = Box::leak(Box::new(fixture::tempdir()));
+        let out = d.path().join("voc.txt");
+        // Training scenes only (seed 1; the sequences judged below are other parts or scenes).
+        let a = launch::vo::VocabularyArgs {
+            seq: vec![
+                fixture::scene_part("courtyard", 100, 300).to_path_buf(),
+                fixture::scene("corridor", 200).to_path_buf(),
+            ],
+            out: out.clone(),
+            k: 10,
+            levels: 5,
+            every: 2,
+            max_descriptors: 100_000,
+            seed: 1,
+        };
+        let r = launch::vo::vocabulary(&a).expect("vocabulary");
+        assert!(r.words > 1000 && r.descriptors > 10_000, "{r:?}");
+        out
+    })
+}
+
+fn orbslam3(seq: &Path, controller: &str, speed: usize, repeats: usize, out: &Path) -> serde_json::Value {
+    let (voc, sp, rp) = (vocabulary().to_str().unwrap(), speed.to_string(), repeats.to_string());
+    let s = seq.to_str().unwrap();
+    expo(&[
+        "eval",
+        "--seq",
+        s,
+        "--controller",
+        controller,
+        "--speed",
+        &sp,
+        "--judge",
+        "orbslam3",
+        "--vocab",
+        voc,
+        "--repeats",
+        &rp,
+        "--out",
+        out.to_str().unwrap(),
+    ])
+    .unwrap();
+    serde_json::from_str(&std::fs::read_to_string(out.join("orbslam3.json")).unwrap()).unwrap()
+}
+
+#[test]
+fn the_vocabulary_loads_in_orbslam3_and_tracks_a_training_scene() {
+    let text = std::fs::read_to_string(vocabulary()).unwrap();
+    assert!(text.starts_with("10 5 0 0\n") && !text.ends_with('\n'));
+    let d = fixture::tempdir();
+    // (On the courtyard ORB-SLAM3 finds no initial map for its first 56 frames; on the corridor
+    // at once.)
+    let j = orbslam3(fixture::scene("corridor", 200), "builtin", 1, 1, d.path());
+    let m = &j["median"];
+    assert_eq!(m["crashed"], serde_json::Value::Null, "{j}");
+    let (tracked, frames) = (m["tracked"].as_u64().unwrap(), m["frames"].as_u64().unwrap());
+    assert_eq!(frames, 200);
+    // ORB-SLAM3 initialises within the first frames and holds on the scene it learned words from.
+    assert!(tracked >= 160, "ORB-SLAM3 tracked {tracked} of {frames}: {j}");
+    assert!(m["rpe_trans_rmse"].as_f64().unwrap() < 0.2, "{j}");
+    assert_eq!(m["failed"], false);
+    // What ORB-SLAM3 said is kept beside the frames it saw.
+    assert!(
+        d.path().join("frames/orbslam3-run0.json").is_file() && d.path().join("frames/orbslam3-run0.log").is_file()
+    );
+}
+
+#[test]
+fn saved_frames_read_back_as_the_run_made_them() {
+    let d = fixture::tempdir();
+    let (out, frames) = (d.path().join("eval"), d.path().join("saved"));
+    let seq = fixture::scene("switch", 40);
+    expo(&[
+        "eval",
+        "--seq",
+        seq.to_str().unwrap(),
+        "--controller",
+        "zhang",
+        "--speed",
+        "2",
+        "--save-frames",
+        frames.to_str().unwrap(),
+        "--out",
+        out.to_str().unwrap(),
+    ])
+    .unwrap();
+    let (saved, gt) = launch::judge::read_frames(&frames).unwrap();
+    let csv = std::fs::read_to_string(out.join("frames.csv")).unwrap();
+    let rows: Vec<Vec<String>> = csv.lines().skip(1).map(|l| l.split(',').map(String::from).collect()).collect();
+    assert_eq!(saved.len(), rows.len());
+    assert_eq!(saved.len(), 20, "40 brackets at x2");
+    let gt = gt.expect("ground truth beside the frames");
+    assert_eq!(gt.len(), saved.len());
+    for (f, r) in saved.iter().zip(&rows) {
+        // frames.csv: frame, bracket, exposure, time_us, gain_db, mean_intensity, ...
+        let exposure: f64 = r[2].parse().unwrap();
+        assert!((f.exposure_us - exposure).abs() <= 1e-9 * exposure, "{f:?} against {r:?}");
+        let img = imaging::imageio::read_u8(&f.path).unwrap();
+        assert_eq!((img.width, img.height), (256, 192));
+        let mean = img.data.iter().map(|&v| f64::from(v)).sum::<f64>() / img.data.len() as f64 / 255.0;
+        let csv_mean: f64 = r[5].parse().unwrap();
+        assert!((mean - csv_mean).abs() < 0.01, "the saved frame is the one measured: {mean} against {csv_mean}");
+    }
+    let cam = std::fs::read_to_string(frames.join("camera.txt")).unwrap();
+    assert_eq!(cam.split_whitespace().count(), 6);
+    let yaml = std::fs::read_to_string(frames.join("orbslam3.yaml")).unwrap();
+    assert!(yaml.contains("ORBextractor.nFeatures: 1000") && yaml.contains("Camera.fps: 2.000"), "{yaml}");
+    // A listing that names a missing frame is an error naming the line.
+    let listing = std::fs::read_to_string(frames.join("rgb.txt")).unwrap();
+    std::fs::write(frames.join("rgb.txt"), listing.replace("frames/000003.png", "frames/gone.png")).unwrap();
+    let e = format!("{:#}", launch::judge::read_frames(&frames).unwrap_err());
+    assert!(e.contains("rgb.txt:6") && e.contains("gone.png"), "{e}");
+}
+
+/// table.json without what the clock decides (the controllers' ms per frame, the judge's wall time).
+fn without_timings(mut v: serde_json::Value) -> serde_json::Value {
+    match &mut v {
+        serde_json::Value::Object(m) => {
+            m.remove("ms_per_frame");
+            m.remove("wall_s");
+            for (_, x) in m.iter_mut() {
+                *x = without_timings(x.take());
+            }
+        }
+        serde_json::Value::Array(a) => {
+            for x in a.iter_mut() {
+                *x = without_timings(x.take());
+            }
+        }
+        _ => {}
+    }
+    v
+}
+
+#[test]
+fn the_expo_judge_gives_the_same_table_twice() {
+    let repo = Path::new(env!("CARGO_MANIFEST_DIR")).join("..");
+    let policy = format!("policy:{}", repo.join("models/drl-stat.safetensors").display());
+    let seqs = vec![fixture::scene("switch", 60).to_path_buf(), fixture::scene("corridor", 80).to_path_buf()];
+    let d = fixture::tempdir();
+    let run = |name: &str| {
+        let out = d.path().join(name);
+        let args = launch::eval::TableArgs {
+            seq: seqs.clone(),
+            speeds: vec![1, 2],
+            controllers: ["builtin", "shim", "zhang", "kim", "zhang24", policy.as_str()]
+                .iter()
+                .map(|s| s.to_string())
+                .collect(),
+            out: out.clone(),
+            json: true,
+            judge: launch::eval::JudgeArgs { judge: Some(launch::judge::JudgeKind::Expo), ..Default::default() },
+        };
+        launch::eval::table(&args).unwrap();
+        let text = std::fs::read_to_string(out.join("table.json")).unwrap();
+        without_timings(serde_json::from_str(&text).unwrap())
+    };
+    let (a, b) = (run("a"), run("b"));
+    assert_eq!(a["cells"].as_array().unwrap().len(), 2 * 2 * 6);
+    if a != b {
+        let (ca, cb) = (a["cells"].as_array().unwrap(), b["cells"].as_array().unwrap());
+        let differ: Vec<String> =
+            ca.iter().zip(cb).filter(|(x, y)| x != y).map(|(x, y)| format!("{x}\n  against\n{y}")).collect();
+        panic!("two runs of one table differ in {} cells:\n{}", differ.len(), differ.join("\n\n"));
+    }
+}
+
+/// Built-in against an exposure held 3 EV under and 3 EV over the scene's first reference
+/// exposure, on the corridor at x2 (lamps, then a window 30 times brighter): each judge must
+/// find both held exposures worse (a failure, more losses or relocalisations, or an RMSE larger
+/// by more than the repeats' spread). A judge that ties them is blind to what the table is for.
+fn held_exposures_are_judged_worse(judge: &str, repeats: usize) {
+    let seq = fixture::scene("corridor", 300);
+    let data = fixture::data(seq);
+    let e0 = data.expo_ref[0].0;
+    let (dark, bright) = (format!("fixed:{:.0}", e0 / 8.0), format!("fixed:{:.0}", e0 * 8.0));
+    let d = fixture::tempdir();
+    let mut args = launch::eval::TableArgs {
+        seq: vec![seq.to_path_buf()],
+        speeds: vec![2],
+        controllers: vec!["builtin".into(), dark.clone(), bright.clone()],
+        out: d.path().join("table"),
+        json: true,
+        judge: launch::eval::JudgeArgs {
+            judge: None,
+            repeats: Some(repeats),
+            vocab: Some(vocabulary().to_path_buf()),
+            ..Default::default()
+        },
+    };
+    args.judge.judge = Some(<launch::judge::JudgeKind as clap::ValueEnum>::from_str(judge, true).unwrap());
+    let (md, cells) = launch::eval::table(&args).unwrap();
+    let cell = |c: &str| cells.iter().find(|x| x.controller == c).unwrap();
+    let b = cell("builtin");
+    assert!(!b.failed, "Built-in keeps the corridor tracked: {md}");
+    let (b_lo, b_hi) = b.rmse_spread.unwrap_or((b.rpe_trans_rmse_all.unwrap(), b.rpe_trans_rmse_all.unwrap()));
+    for held in [&dark, &bright] {
+        let h = cell(held);
+        let losses = |c: &launch::eval::Cell| c.losses.unwrap_or(0) + c.relocalisations.unwrap_or(0);
+        let worse_rmse = h.rmse_spread.map_or(h.rpe_trans_rmse_all.unwrap_or(f64::INFINITY), |s| s.0) > b_hi;
+        assert!(
+            h.failed || losses(h) > losses(b) || worse_rmse,
+            "{judge}: {held} is not judged worse than Built-in (RMSE {:?} against {b_lo}-{b_hi}):\n{md}",
+            h.rpe_trans_rmse_all
+        );
+    }
+}
+
+#[test]
+fn orbslam3_judges_a_held_exposure_worse_than_auto_exposure() {
+    held_exposures_are_judged_worse("orbslam3", 2);
+}
+
+#[test]
+fn expos_vo_judges_a_held_exposure_worse_than_auto_exposure() {
+    held_exposures_are_judged_worse("expo", 1);
+}
