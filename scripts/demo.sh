@@ -31,24 +31,36 @@ sed "s#\.\./data/synthetic#$data#g" "$root/configs/demo.toml" > "$out/demo-launc
 "$expo" eval compare --seq "$data/switch" --reward feat --out "$out/compare-switch" \
   --controllers "builtin,shim,zhang,fixed:3000,policy:$out/train/policy.safetensors"
 "$expo" bench --json > "$out/bench.json"
+# ORB-SLAM3's vocabulary (the paper's judge; its ORBvoc.txt cannot be downloaded here), made from
+# the agents' training scenes only: corridor, tunnel and courtyard at seed 1 and the BorealHDR
+# sample (about 5 s).
+vocab="$root/data/vocabulary/orbvoc-expo.txt"
+if [ ! -f "$vocab" ]; then
+  "$expo" vo vocabulary --seq "$data/corridor" --seq "$data/tunnel" --seq "$data/courtyard" \
+    --seq "$root/../shared/data/borealhdr_sample" --out "$vocab"
+fi
 # The paper's table with the agents shipped in models/ (trained by scripts/train_agents.sh) and
-# every baseline: the held-out switch scene at x1, and corridor and tunnel at x2 in versions
-# the agents never saw (seed 2; they trained on seed 1).
+# every baseline, judged by ORB-SLAM3 (3 runs a cell, the median shown): the held-out switch
+# scene at x1, and courtyard, corridor and parking at x1 and x2 in versions the agents never saw
+# (seed 2; they trained on seed 1 of the first two and never saw a car park). Two cells run at a
+# time; both tables take about 13 minutes on 2 cores.
 heldout="${EXPO_HELDOUT:-$root/data/heldout}"
-for scene in corridor tunnel; do
+for scene in corridor courtyard parking; do
   if [ ! -f "$heldout/$scene/cam0.txt" ]; then
     "$expo" dataset generate --scene "$scene" --brackets "$brackets" --seed 2 --out "$heldout/$scene"
   fi
 done
 methods="builtin,shim,zhang,kim,zhang24"
 for agent in drl-stat drl-feat drl-pose; do methods="$methods,policy:$root/models/$agent.safetensors"; done
-"$expo" eval table --seq "$data/switch" --speeds 1 --controllers "$methods" --out "$out/table-switch-x1" >/dev/null
-"$expo" eval table --seq "$heldout/corridor" --seq "$heldout/tunnel" --speeds 2 --controllers "$methods" \
-  --out "$out/table-x2" >/dev/null
+"$expo" eval table --seq "$data/switch" --speeds 1 --controllers "$methods" --judge orbslam3 --vocab "$vocab" \
+  --out "$out/table-switch-x1" >/dev/null
+"$expo" eval table --seq "$heldout/courtyard" --seq "$heldout/corridor" --seq "$heldout/parking" --speeds 1,2 \
+  --controllers "$methods" \
+  --judge orbslam3 --vocab "$vocab" --out "$out/table-heldout" >/dev/null
 echo "demo: datasets in $data and $heldout, contact sheets and figures in $out:"
 ls -1 "$out"/*.png "$out"/*.json "$out"/compare-switch/summary.md "$out"/train/policy.safetensors "$out"/train/training.png
 cat "$out"/compare-switch/summary.md
 echo
 echo "The paper's table (models/*.md say how each agent was trained; reaction times in table.json and reaction.png):"
 cat "$out"/table-switch-x1/table.md
-cat "$out"/table-x2/table.md
+cat "$out"/table-heldout/table.md

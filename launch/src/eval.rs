@@ -62,7 +62,8 @@ pub struct JudgeArgs {
     /// median is shown, the spread kept. Default 3 for orbslam3, 1 for expo.
     #[arg(long)]
     pub repeats: Option<usize>,
-    /// ORB-SLAM3's vocabulary (DBoW2 text, `expo vo vocabulary`); default models/orbvoc-expo.txt.
+    /// ORB-SLAM3's vocabulary (DBoW2 text, `expo vo vocabulary`); default
+    /// data/vocabulary/orbvoc-expo.txt, which scripts/demo.sh makes from the training scenes.
     #[arg(long)]
     pub vocab: Option<PathBuf>,
     /// Wall-clock milliseconds between frames handed to ORB-SLAM3 (0: as fast as it tracks).
@@ -74,10 +75,10 @@ pub struct JudgeArgs {
     pub save_frames: Option<PathBuf>,
 }
 
-/// The vocabulary shipped in models/ (made by `expo vo vocabulary` from the training scenes; its
-/// card says how).
+/// The vocabulary scripts/demo.sh makes (`expo vo vocabulary` over the agents' training scenes,
+/// seed 1, and the BorealHDR sample; 12 MB of text, so made, not committed).
 pub fn default_vocabulary() -> PathBuf {
-    Path::new(env!("CARGO_MANIFEST_DIR")).join("../models/orbvoc-expo.txt")
+    Path::new(env!("CARGO_MANIFEST_DIR")).join("../data/vocabulary/orbvoc-expo.txt")
 }
 
 /// A judge resolved from its arguments.
@@ -132,6 +133,9 @@ pub struct Cell {
     pub rmse_spread: Option<(f64, f64)>,
     /// ORB-SLAM3's runs of this cell, one per repeat.
     pub repeats: Vec<Score>,
+    /// expo's own VO on the same frames (RPE RMSE, m; an untracked pair as no motion), beside
+    /// ORB-SLAM3's for the judges' agreement; `None` when it failed or could not run.
+    pub expo_rpe_trans_rmse: Option<f64>,
     pub rpe_trans_max: Option<f64>,
     pub rpe_trans_rmse: Option<f64>,
     pub rpe_rot_rmse_deg: Option<f64>,
@@ -466,6 +470,47 @@ pub struct TableJson {
     pub frame_size: Option<(usize, usize)>,
     pub cells: Vec<Cell>,
     pub no_motion: Vec<NoMotion>,
+    /// With ORB-SLAM3: how expo's own VO ranks the controllers against it, per row.
+    pub agreement: Vec<Agreement>,
+}
+
+/// The judges' agreement on one row.
+#[derive(Clone, Debug, serde::Serialize)]
+pub struct Agreement {
+    pub seq: String,
+    pub speed: usize,
+    /// Spearman's rank correlation of the controllers' RMSE by the two judges (failures rank
+    /// last, ties share their mean rank); `None` when either judge ranks all alike.
+    pub spearman: Option<f64>,
+}
+
+/// Ranks from 1, ties given their mean rank (infinities tie with each other, last).
+fn ranks(v: &[f64]) -> Vec<f64> {
+    let mut order: Vec<usize> = (0..v.len()).collect();
+    order.sort_by(|&a, &b| v[a].total_cmp(&v[b]));
+    let mut r = vec![0.0; v.len()];
+    let mut i = 0;
+    while i < order.len() {
+        let mut j = i;
+        while j + 1 < order.len() && v[order[j + 1]] == v[order[i]] {
+            j += 1;
+        }
+        for &k in &order[i..=j] {
+            r[k] = (i + j) as f64 / 2.0 + 1.0;
+        }
+        i = j + 1;
+    }
+    r
+}
+
+/// Spearman's rank correlation: Pearson's on the ranks.
+pub fn spearman(a: &[f64], b: &[f64]) -> Option<f64> {
+    let (ra, rb) = (ranks(a), ranks(b));
+    let n = ra.len() as f64;
+    let (ma, mb) = (ra.iter().sum::<f64>() / n, rb.iter().sum::<f64>() / n);
+    let cov: f64 = ra.iter().zip(&rb).map(|(x, y)| (x - ma) * (y - mb)).sum();
+    let (va, vb): (f64, f64) = (ra.iter().map(|x| (x - ma).powi(2)).sum(), rb.iter().map(|y| (y - mb).powi(2)).sum());
+    (va > 0.0 && vb > 0.0).then(|| cov / (va * vb).sqrt())
 }
 
 /// A policy's column is named by its file (models/drl-feat.safetensors: drl-feat).
@@ -493,6 +538,7 @@ fn cell_of(seq: &str, speed: usize, spec: &str, run: &EvalRun) -> Cell {
         rpe_trans_max_all: vo.map(|v| v.rpe_trans_max),
         rmse_spread: None,
         repeats: Vec::new(),
+        expo_rpe_trans_rmse: vo.filter(|v| !v.stays_lost && v.rpe_trans_rmse <= FAILURE_RMSE).map(|v| v.rpe_trans_rmse),
         rpe_trans_max: vo.map(|v| v.rpe_trans_max),
         rpe_trans_rmse: vo.map(|v| v.rpe_trans_rmse),
         rpe_rot_rmse_deg: vo.map(|v| v.rpe_rot_rmse_deg),
@@ -565,7 +611,8 @@ pub fn table(a: &TableArgs) -> anyhow::Result<(String, Vec<Cell>)> {
             let cfg = EvalConfig {
                 speed,
                 state_size: side,
-                vo: matches!(judge, Judge::Expo),
+                // expo's VO runs beside ORB-SLAM3 too: the judges' agreement.
+                vo: true,
                 keep_all_frames: matches!(judge, Judge::Orbslam3(_)) || a.judge.save_frames.is_some(),
                 ..config(speed, RewardKind::Stat)?
             };
@@ -654,6 +701,36 @@ pub fn table(a: &TableArgs) -> anyhow::Result<(String, Vec<Cell>)> {
             let _ = writeln!(md, " {} |", still.unwrap_or_else(|| "-".into()));
         }
     }
+    let agreement: Vec<Agreement> = match judge {
+        Judge::Expo => Vec::new(),
+        Judge::Orbslam3(_) => {
+            let mut out = Vec::new();
+            for seq in &a.seq {
+                let name = seq.file_name().map(|n| n.to_string_lossy().into_owned()).unwrap_or_default();
+                for &speed in &a.speeds {
+                    let row: Vec<&Cell> = cells.iter().filter(|c| c.seq == name && c.speed == speed).collect();
+                    let orb: Vec<f64> = row
+                        .iter()
+                        .map(|c| if c.failed { f64::INFINITY } else { c.rpe_trans_rmse_all.unwrap_or(f64::INFINITY) })
+                        .collect();
+                    let own: Vec<f64> = row.iter().map(|c| c.expo_rpe_trans_rmse.unwrap_or(f64::INFINITY)).collect();
+                    out.push(Agreement { seq: name.clone(), speed, spearman: spearman(&orb, &own) });
+                }
+            }
+            out
+        }
+    };
+    if !agreement.is_empty() {
+        let list: Vec<String> = agreement
+            .iter()
+            .map(|g| format!("{} x{} {}", g.seq, g.speed, g.spearman.map_or("-".into(), |r| format!("{r:.2}"))))
+            .collect();
+        let _ = writeln!(
+            md,
+            "\nAgreement of expo's own VO with ORB-SLAM3 (Spearman rank correlation of the controllers' RMSE, failures last): {}.",
+            list.join(", ")
+        );
+    }
     let (judge_kind, period_ms, vocabulary) = match &judge {
         Judge::Expo => (JudgeKind::Expo, None, None),
         Judge::Orbslam3(j) => (JudgeKind::Orbslam3, Some(j.period_ms), Some(j.vocabulary.display().to_string())),
@@ -684,6 +761,7 @@ pub fn table(a: &TableArgs) -> anyhow::Result<(String, Vec<Cell>)> {
         frame_size: data.first().map(|d| d.work_size),
         cells: cells.clone(),
         no_motion,
+        agreement,
     };
     std::fs::write(a.out.join("table.json"), serde_json::to_string_pretty(&doc)?).context("writing table.json")?;
     // Reaction: per controller, frames to recover after each light step (x1 runs).
@@ -715,4 +793,19 @@ pub fn table(a: &TableArgs) -> anyhow::Result<(String, Vec<Cell>)> {
         )?;
     }
     Ok((md, cells))
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn spearman_on_ranks_with_ties_and_failures() {
+        assert_eq!(spearman(&[0.1, 0.2, 0.3], &[1.0, 2.0, 3.0]), Some(1.0));
+        assert_eq!(spearman(&[0.1, 0.2, 0.3], &[3.0, 2.0, 1.0]), Some(-1.0));
+        // Failures (infinite) tie last: [1, 2, 3.5, 3.5] against [1, 2, 3, 4].
+        let r = spearman(&[0.1, 0.2, f64::INFINITY, f64::INFINITY], &[0.1, 0.2, 0.3, 0.4]).unwrap();
+        assert!((r - 0.9486832980505138).abs() < 1e-12, "{r}");
+        assert_eq!(spearman(&[1.0, 1.0], &[1.0, 2.0]), None);
+    }
 }

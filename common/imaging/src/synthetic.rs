@@ -43,16 +43,21 @@ pub enum SceneKind {
     Switch,
     /// An outdoor courtyard with sunlit walls, hard shadows and sky.
     Courtyard,
+    /// An underground car park: dim lamps between rows of pillars, a turn toward a daylight
+    /// opening in the side wall and back, then up the aisle toward the bright exit ramp.
+    Parking,
 }
 
 impl SceneKind {
-    pub const ALL: [SceneKind; 4] = [SceneKind::Corridor, SceneKind::Tunnel, SceneKind::Switch, SceneKind::Courtyard];
+    pub const ALL: [SceneKind; 5] =
+        [SceneKind::Corridor, SceneKind::Tunnel, SceneKind::Switch, SceneKind::Courtyard, SceneKind::Parking];
     pub fn name(self) -> &'static str {
         match self {
             SceneKind::Corridor => "corridor",
             SceneKind::Tunnel => "tunnel",
             SceneKind::Switch => "switch",
             SceneKind::Courtyard => "courtyard",
+            SceneKind::Parking => "parking",
         }
     }
     pub fn parse(name: &str) -> Result<Self> {
@@ -341,6 +346,16 @@ fn camera_pose(kind: SceneKind, s: f64) -> Isometry3<f64> {
             let yaw = heading.0.atan2(heading.1) + 0.5 * (2.0 * PI * 3.0 * s).sin();
             (pos, yaw, -0.12 + 0.08 * (2.0 * PI * 2.0 * s).sin())
         }
+        SceneKind::Parking => {
+            // Down the aisle; a right turn of about 70 degrees toward the side opening and back
+            // around s = 0.4, a shorter glance left around s = 0.75.
+            let bump = |c: f64, w: f64| (-((s - c) / w).powi(2)).exp();
+            let yaw = 1.2 * bump(0.4, 0.09) - 0.5 * bump(0.75, 0.05) + 0.05 * (2.0 * PI * 3.0 * s).sin();
+            let z = 1.0 + 32.0 * s;
+            // Toward the right wall while looking at its opening: daylight fills most of the view.
+            let x = 4.5 * bump(0.42, 0.1) + 0.3 * (2.0 * PI * s).sin();
+            (Vector3::new(x, 0.05 * (2.0 * PI * 5.0 * s).sin(), z), yaw, 0.04 * (2.0 * PI * 2.0 * s).sin())
+        }
     };
     let rot =
         Rotation3::from_axis_angle(&Vector3::y_axis(), yaw) * Rotation3::from_axis_angle(&Vector3::x_axis(), pitch);
@@ -398,6 +413,27 @@ fn build_scene(kind: SceneKind, seed: u64) -> Scene {
                 b.block([x - 0.6, -2.5, z - 0.6], [x + 0.6, 1.6, z + 0.6], 0.6);
             }
             b.scene.sun = Some((V3::new(0.55, -0.6, 0.58).normalize(), 5.0));
+            b.scene
+        }
+        SceneKind::Parking => {
+            // Concrete, dim: a low hall, sparse lamps over the aisle, pillar rows either side.
+            let mut b = Builder::new(seed, 0.02, 0.0);
+            b.room([-11.0, -1.6, -1.0], [11.0, 1.3, 44.0], 0.45, false);
+            for k in 0..6 {
+                b.lamp([0.0, -1.5, 3.0 + 8.0 * k as f32], 5.0, false);
+            }
+            for z in [5.0, 11.0, 17.0, 23.0, 29.0, 35.0] {
+                for x in [-3.8, 3.8] {
+                    b.block([x - 0.3, -1.6, z - 0.3], [x + 0.3, 1.3, z + 0.3], 0.5);
+                }
+            }
+            // Daylight through an opening in the right wall (where the turn looks), a smaller one
+            // on the left, and the exit ramp's glare at the far end.
+            let side = b.rect([10.98, -1.5, 9.0], [0.0, 0.0, 14.0], [0.0, 2.7, 0.0], 0.9, 1.0, 0.4);
+            side.emission = 60.0;
+            let left = b.rect([-10.98, -1.0, 26.0], [0.0, 0.0, 4.0], [0.0, 1.8, 0.0], 0.9, 1.0, 0.4);
+            left.emission = 35.0;
+            b.window([-4.0, 4.0], [-1.4, 1.2], 43.98, 90.0);
             b.scene
         }
     }
