@@ -30,7 +30,6 @@ sed "s#\.\./data/synthetic#$data#g" "$root/configs/demo.toml" > "$out/demo-launc
 "$expo" train --launch "$out/demo-launch.toml" --out "$out/train" --budget-minutes 10
 "$expo" eval compare --seq "$data/switch" --reward feat --out "$out/compare-switch" \
   --controllers "builtin,shim,zhang,fixed:3000,policy:$out/train/policy.safetensors"
-"$expo" bench --json > "$out/bench.json"
 # ORB-SLAM3's vocabulary (the paper's judge; its ORBvoc.txt cannot be downloaded here), made from
 # the agents' training scenes only: corridor, tunnel and courtyard at seed 1 and the BorealHDR
 # sample (about 5 s).
@@ -39,6 +38,7 @@ if [ ! -f "$vocab" ]; then
   "$expo" vo vocabulary --seq "$data/corridor" --seq "$data/tunnel" --seq "$data/courtyard" \
     --seq "$root/../shared/data/borealhdr_sample" --out "$vocab"
 fi
+"$expo" bench --json > "$out/bench.json"
 # The paper's table with the agents shipped in models/ (trained by scripts/train_agents.sh) and
 # every baseline, judged by ORB-SLAM3 (3 runs a cell, the median shown): the held-out switch
 # scene at x1, and courtyard, corridor and parking at x1 and x2 in versions the agents never saw
