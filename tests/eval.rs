@@ -155,6 +155,7 @@ fn the_table_has_every_cell_for_every_method_and_marks_the_best_and_the_failures
         controllers: methods.iter().map(|s| s.to_string()).collect(),
         out: out.clone(),
         json: true,
+        size: (256, 192),
         judge: launch::eval::JudgeArgs { judge: Some(launch::judge::JudgeKind::Expo), ..Default::default() },
     };
     let (md, cells) = launch::eval::table(&args).unwrap();

@@ -160,6 +160,7 @@ fn the_expo_judge_gives_the_same_table_twice() {
                 .collect(),
             out: out.clone(),
             json: true,
+            size: (256, 192),
             judge: launch::eval::JudgeArgs { judge: Some(launch::judge::JudgeKind::Expo), ..Default::default() },
         };
         launch::eval::table(&args).unwrap();
@@ -192,6 +193,7 @@ fn held_exposures_are_judged_worse(judge: &str, repeats: usize) {
         controllers: vec!["builtin".into(), dark.clone(), bright.clone()],
         out: d.path().join("table"),
         json: true,
+        size: (256, 192),
         judge: launch::eval::JudgeArgs {
             judge: None,
             repeats: Some(repeats),

@@ -47,6 +47,11 @@ pub struct TableArgs {
     /// Print the table's JSON on stdout (else the markdown).
     #[arg(long)]
     pub json: bool,
+    /// The size frames are rendered, controlled and judged at, WIDTHxHEIGHT (a sequence made
+    /// at 512x384, the paper's camera after binning, is judged at that size with `--size
+    /// 512x384`; a smaller one would be upsampled).
+    #[arg(long, default_value = "256x192", value_parser = crate::parse_size)]
+    pub size: (usize, usize),
     #[command(flatten)]
     pub judge: JudgeArgs,
 }
@@ -239,12 +244,19 @@ pub fn run(cmd: EvalCmd) -> anyhow::Result<()> {
     }
 }
 
+/// The working size frames are rendered, controlled and judged at unless `--size` says otherwise.
+pub const WORK_SIZE: (usize, usize) = (256, 192);
+
 fn load(seq: &Path, crf: Option<&str>) -> anyhow::Result<Arc<SequenceData>> {
+    load_at(seq, crf, WORK_SIZE)
+}
+
+fn load_at(seq: &Path, crf: Option<&str>, size: (usize, usize)) -> anyhow::Result<Arc<SequenceData>> {
     let resp = match crf {
         Some(_) => Some(crate::crf::resolve_response(seq, crf)?.0),
         None => None,
     };
-    Ok(Arc::new(SequenceData::load(seq, (256, 192), resp).with_context(|| format!("loading {}", seq.display()))?))
+    Ok(Arc::new(SequenceData::load(seq, size, resp).with_context(|| format!("loading {}", seq.display()))?))
 }
 
 /// A controller from its command-line name, with the side of the stacked input it takes.
@@ -588,7 +600,7 @@ pub fn table(a: &TableArgs) -> anyhow::Result<(String, Vec<Cell>)> {
     let names: std::collections::BTreeSet<_> = a.seq.iter().map(|s| s.file_name()).collect();
     anyhow::ensure!(names.len() == a.seq.len(), "--seq: two sequences share a folder name (rows are named by it)");
     let (judge, repeats) = a.judge.resolve()?;
-    let data: Vec<Arc<SequenceData>> = a.seq.iter().map(|s| load(s, None)).collect::<anyhow::Result<_>>()?;
+    let data: Vec<Arc<SequenceData>> = a.seq.iter().map(|s| load_at(s, None, a.size)).collect::<anyhow::Result<_>>()?;
     // Every controller builds on every sequence before anything runs: a bad name fails at once.
     for d in &data {
         for spec in &a.controllers {
