@@ -40,23 +40,24 @@ if [ ! -f "$vocab" ]; then
 fi
 "$expo" bench --json > "$out/bench.json"
 # The paper's table with the agents shipped in models/ (trained by scripts/train_agents.sh) and
-# every baseline, judged by ORB-SLAM3 (3 runs a cell, the median shown): the held-out switch
-# scene at x1, and courtyard, corridor and parking at x1 and x2 in versions the agents never saw
-# (seed 2; they trained on seed 1 of the first two and never saw a car park). Two cells run at a
-# time; both tables take about 13 minutes on 2 cores.
-heldout="${EXPO_HELDOUT:-$root/data/heldout}"
-for scene in corridor courtyard parking; do
+# every baseline, judged by ORB-SLAM3 (3 runs a cell, the median shown) at the paper's size,
+# 512x384: the held-out switch scene at x1, and courtyard, corridor and parking at x1 and x2 in
+# versions the agents never saw (seed 2; they trained on seed 1 of the first two, at 256x192, and
+# never saw a car park). Two cells run at a time; both tables take about 15 minutes on 2 cores.
+heldout="${EXPO_HELDOUT:-$root/data/heldout-512x384}"
+for scene in switch corridor courtyard parking; do
   if [ ! -f "$heldout/$scene/cam0.txt" ]; then
-    "$expo" dataset generate --scene "$scene" --brackets "$brackets" --seed 2 --out "$heldout/$scene"
+    seed=2
+    [ "$scene" = switch ] && seed=1 # switch is held out whole: its seed-1 version
+    "$expo" dataset generate --scene "$scene" --brackets "$brackets" --seed "$seed" --size 512x384 --out "$heldout/$scene"
   fi
 done
 methods="builtin,shim,zhang,kim,zhang24"
 for agent in drl-stat drl-feat drl-pose; do methods="$methods,policy:$root/models/$agent.safetensors"; done
-"$expo" eval table --seq "$data/switch" --speeds 1 --controllers "$methods" --judge orbslam3 --vocab "$vocab" \
-  --out "$out/table-switch-x1" >/dev/null
+"$expo" eval table --seq "$heldout/switch" --speeds 1 --size 512x384 --controllers "$methods" \
+  --judge orbslam3 --vocab "$vocab" --out "$out/table-switch-x1" >/dev/null
 "$expo" eval table --seq "$heldout/courtyard" --seq "$heldout/corridor" --seq "$heldout/parking" --speeds 1,2 \
-  --controllers "$methods" \
-  --judge orbslam3 --vocab "$vocab" --out "$out/table-heldout" >/dev/null
+  --size 512x384 --controllers "$methods" --judge orbslam3 --vocab "$vocab" --out "$out/table-heldout" >/dev/null
 echo "demo: datasets in $data and $heldout, contact sheets and figures in $out:"
 ls -1 "$out"/*.png "$out"/*.json "$out"/compare-switch/summary.md "$out"/train/policy.safetensors "$out"/train/training.png
 cat "$out"/compare-switch/summary.md
