@@ -443,13 +443,15 @@ impl Score {
 /// the ground truth's, fitted once over the whole map; RPE then as evo computes it (delta one
 /// frame) over those pairs.
 pub fn score(gt: &[Isometry3<f64>], run: &TrackRun, wall_s: f64) -> Score {
-    let n = gt.len().min(run.states.len());
+    // Every ground-truth frame counts; one the judge said nothing of is not tracked.
+    let n = gt.len();
     let mut map = 0usize;
     let (mut relocalisations, mut new_maps) = (0, 0);
     let mut map_of: Vec<Option<usize>> = vec![None; n];
     let (mut since_ok_lost, mut since_ok_recent, mut any_ok) = (false, false, false);
-    for i in 0..n {
-        match (run.states[i], run.poses[i]) {
+    for (i, slot) in map_of.iter_mut().enumerate() {
+        let state = run.states.get(i).copied().unwrap_or(State::NotInitialized);
+        match (state, run.poses.get(i).copied().flatten()) {
             (State::Ok, Some(_)) => {
                 if any_ok && since_ok_lost {
                     map += 1;
@@ -460,16 +462,16 @@ pub fn score(gt: &[Isometry3<f64>], run: &TrackRun, wall_s: f64) -> Score {
                 any_ok = true;
                 since_ok_lost = false;
                 since_ok_recent = false;
-                map_of[i] = Some(map);
+                *slot = Some(map);
             }
-            (State::RecentlyLost, _) => since_ok_recent = true,
-            (State::Ok, None) => since_ok_recent = true,
+            (State::RecentlyLost, _) | (State::Ok, None) => since_ok_recent = true,
             _ => since_ok_lost = true,
         }
     }
     let tracked = map_of.iter().filter(|m| m.is_some()).count();
     let losses = (0..n.saturating_sub(1)).filter(|&i| map_of[i].is_some() && map_of[i + 1].is_none()).count();
-    let pose = |i: usize| run.poses[i].expect("tracked");
+    // Only frames with a pose are tracked (map_of), so this never falls back.
+    let pose = |i: usize| run.poses[i].unwrap_or_else(Isometry3::identity);
     // Each map's one scale, from its consecutive tracked pairs.
     let same_map = |i: usize| map_of[i].is_some() && map_of[i] == map_of[i + 1];
     let mut scale = vec![1.0; map + 1];
@@ -515,7 +517,8 @@ pub fn score(gt: &[Isometry3<f64>], run: &TrackRun, wall_s: f64) -> Score {
     let on_tracked = stats(&|e| e.0);
     let all = stats(&|_| true).unwrap_or((f64::INFINITY, f64::INFINITY, f64::INFINITY));
     let (rmse, max, rot) = (on_tracked.map(|s| s.0), on_tracked.map(|s| s.1), on_tracked.map(|s| s.2));
-    let failed = tracked as f64 <= FAILURE_TRACKED_FRACTION * n as f64 || rmse.is_none_or(|r| !(r <= FAILURE_RMSE));
+    let failed =
+        tracked as f64 <= FAILURE_TRACKED_FRACTION * n as f64 || rmse.is_none_or(|r| r.is_nan() || r > FAILURE_RMSE);
     Score {
         frames: n,
         tracked,
@@ -591,6 +594,12 @@ mod tests {
             half.poses[i] = None;
         }
         assert!(score(&gt, &half, 0.0).failed);
+        // A judge that said nothing of the last frames did not track them.
+        let mut short = run.clone();
+        short.states.truncate(6);
+        short.poses.truncate(6);
+        let s = score(&gt, &short, 0.0);
+        assert_eq!((s.frames, s.tracked), (10, 5));
     }
 
     #[test]
