@@ -141,6 +141,11 @@ fn bad_controllers_and_missing_ground_truth_are_clear_errors() {
     assert!(format!("{e:#}").contains("groundtruth.txt"), "{e:#}");
     let e = expo(&["eval", "--controller", "builtin"]).unwrap_err();
     assert!(format!("{e:#}").contains("--seq, --out"), "{e:#}");
+    // Two columns of one name would also share the folder of their frames.
+    let e =
+        expo(&["eval", "table", "--seq", seq, "--judge", "expo", "--controllers", "builtin,zhang,builtin", "--out", o])
+            .unwrap_err();
+    assert!(format!("{e:#}").contains("two share the column name `builtin`"), "{e:#}");
 }
 
 #[test]

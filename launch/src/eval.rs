@@ -607,6 +607,11 @@ pub fn table(a: &TableArgs) -> anyhow::Result<(String, Vec<Cell>)> {
             controller(spec, d)?;
         }
     }
+    // A column (and the folder of its frames) is named by its label: no two alike.
+    let mut seen = std::collections::BTreeSet::new();
+    for spec in &a.controllers {
+        anyhow::ensure!(seen.insert(label(spec)), "--controllers: two share the column name `{}`", label(spec));
+    }
     let jobs: Vec<(usize, usize, &String)> = (0..data.len())
         .flat_map(|i| a.speeds.iter().flat_map(move |&sp| a.controllers.iter().map(move |c| (i, sp, c))))
         .collect();
@@ -643,6 +648,10 @@ pub fn table(a: &TableArgs) -> anyhow::Result<(String, Vec<Cell>)> {
                 anyhow::ensure!(d.intrinsics.is_some(), "{}: no camera.txt for ORB-SLAM3", a.seq[i].display());
                 let scores = judge::judge_saved(j, &dir, &gt, repeats);
                 apply_scores(&mut cell, scores);
+                if a.judge.save_frames.is_none() {
+                    // Judged: the frames need not wait for the whole table (GBs at 512x384).
+                    let _ = std::fs::remove_dir_all(&dir);
+                }
             }
             pb.inc(1);
             Ok(cell)
