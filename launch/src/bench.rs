@@ -418,8 +418,7 @@ fn orbslam3_cell() -> anyhow::Result<Option<(f64, serde_json::Value)>> {
     let run = imaging::eval::evaluate(&data, c.as_mut(), &cfg)?;
     let frames = dir.path().join("frames");
     crate::judge::save_frames(&frames, &run, data.intrinsics.as_ref())?;
-    let gt: Vec<_> = run.frames.iter().filter_map(|f| f.pose).collect();
-    let score = crate::judge::judge_saved(&judge, &frames, &gt, 1).remove(0);
+    let score = crate::judge::judge_run(&judge, &frames, &run, &dir.path().join("seq"), 1)?.remove(0);
     Ok(Some((t.elapsed().as_secs_f64(), serde_json::to_value(&score)?)))
 }
 

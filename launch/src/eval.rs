@@ -347,11 +347,7 @@ pub fn eval_one(a: &EvalArgs) -> anyhow::Result<EvalRun> {
         if orbslam3 {
             let (j, repeats) = a.judge.resolve()?;
             let Judge::Orbslam3(j) = j else { unreachable!("asked for orbslam3") };
-            let gt: Option<Vec<_>> = run.frames.iter().map(|f| f.pose).collect();
-            let gt = gt.with_context(|| {
-                format!("{}: ORB-SLAM3 is judged against ground truth, and there is none", seq.display())
-            })?;
-            let scores = judge::judge_saved(&j, &dir, &gt, repeats);
+            let scores = judge::judge_run(&j, &dir, &run, seq, repeats)?;
             let median = judge::median(&scores);
             std::fs::write(
                 out.join("orbslam3.json"),
@@ -537,6 +533,8 @@ fn label(spec: &str) -> String {
 fn cell_of(seq: &str, speed: usize, spec: &str, run: &EvalRun) -> Cell {
     let s = &run.summary;
     let vo = s.vo.as_ref();
+    // A NaN RMSE fails too.
+    let failed = vo.is_none_or(|v| v.stays_lost || v.rpe_trans_rmse.is_nan() || v.rpe_trans_rmse > FAILURE_RMSE);
     Cell {
         seq: seq.to_string(),
         speed,
@@ -550,14 +548,13 @@ fn cell_of(seq: &str, speed: usize, spec: &str, run: &EvalRun) -> Cell {
         rpe_trans_max_all: vo.map(|v| v.rpe_trans_max),
         rmse_spread: None,
         repeats: Vec::new(),
-        expo_rpe_trans_rmse: vo.filter(|v| !v.stays_lost && v.rpe_trans_rmse <= FAILURE_RMSE).map(|v| v.rpe_trans_rmse),
+        expo_rpe_trans_rmse: vo.filter(|_| !failed).map(|v| v.rpe_trans_rmse),
         rpe_trans_max: vo.map(|v| v.rpe_trans_max),
         rpe_trans_rmse: vo.map(|v| v.rpe_trans_rmse),
         rpe_rot_rmse_deg: vo.map(|v| v.rpe_rot_rmse_deg),
         relocalisations: vo.map(|v| v.relocalisations),
         lost_pairs: vo.map(|v| v.lost_pairs),
-        // A NaN RMSE fails too.
-        failed: vo.is_none_or(|v| v.stays_lost || v.rpe_trans_rmse.is_nan() || v.rpe_trans_rmse > FAILURE_RMSE),
+        failed,
         mean_inliers: s.mean_inliers,
         on_target_fraction: s.on_target_fraction,
         reaction_frames: s.reaction_frames.clone(),
@@ -641,12 +638,8 @@ pub fn table(a: &TableArgs) -> anyhow::Result<(String, Vec<Cell>)> {
             }
             let mut cell = cell_of(&seq, speed, spec, &run);
             if let Judge::Orbslam3(j) = &judge {
-                let gt: Option<Vec<_>> = run.frames.iter().map(|f| f.pose).collect();
-                let gt = gt.with_context(|| {
-                    format!("{}: ORB-SLAM3 is judged against ground truth, and there is none", a.seq[i].display())
-                })?;
                 anyhow::ensure!(d.intrinsics.is_some(), "{}: no camera.txt for ORB-SLAM3", a.seq[i].display());
-                let scores = judge::judge_saved(j, &dir, &gt, repeats);
+                let scores = judge::judge_run(j, &dir, &run, &a.seq[i], repeats)?;
                 apply_scores(&mut cell, scores);
                 if a.judge.save_frames.is_none() {
                     // Judged: the frames need not wait for the whole table (GBs at 512x384).

@@ -536,6 +536,21 @@ pub fn score(gt: &[Isometry3<f64>], run: &TrackRun, wall_s: f64) -> Score {
     }
 }
 
+/// Runs ORB-SLAM3 `repeats` times over `dir`, where `run`'s frames were saved, scoring each run
+/// against their ground truth; `seq` names the sequence in the error when it has none.
+pub fn judge_run(
+    judge: &Orbslam3,
+    dir: &Path,
+    run: &EvalRun,
+    seq: &Path,
+    repeats: usize,
+) -> anyhow::Result<Vec<Score>> {
+    let gt: Option<Vec<Isometry3<f64>>> = run.frames.iter().map(|f| f.pose).collect();
+    let gt =
+        gt.with_context(|| format!("{}: ORB-SLAM3 is judged against ground truth, and there is none", seq.display()))?;
+    Ok(judge_saved(judge, dir, &gt, repeats))
+}
+
 /// Runs ORB-SLAM3 `repeats` times over a saved folder and scores each run.
 pub fn judge_saved(judge: &Orbslam3, dir: &Path, gt: &[Isometry3<f64>], repeats: usize) -> Vec<Score> {
     (0..repeats)

@@ -14,7 +14,7 @@
 //! Every random draw comes from one seeded ChaCha stream and children are made in order, so the
 //! same descriptors and seed give the same file.
 
-use crate::features::Descriptor;
+use crate::features::{hamming, Descriptor};
 use crate::{Error, Result};
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
@@ -42,10 +42,6 @@ pub struct Vocabulary {
     pub k: usize,
     pub levels: usize,
     pub nodes: Vec<Node>,
-}
-
-pub fn hamming(a: &Descriptor, b: &Descriptor) -> u32 {
-    a.iter().zip(b).map(|(x, y)| (x ^ y).count_ones()).sum()
 }
 
 /// The bitwise majority of `members` (a bit is set when more than half have it), as DBoW2's
