@@ -3,6 +3,7 @@
 //! rewards, the classical controllers and the evaluation harness build on them. Cargo keeps
 //! libtorch and Zenoh out of this crate: it opens no socket and runs no network.
 
+pub mod ba;
 pub mod borealhdr;
 pub mod calibrate;
 pub mod control;

@@ -11,18 +11,22 @@
 //!   on the inliers of a second, tighter search.
 //! - **Keyframes**: when the tracked landmarks drop under [`KEYFRAME_TRACKED_RATIO`] of the last
 //!   keyframe's, or after [`KEYFRAME_MAX_GAP`] frames, the frame becomes a keyframe: new
-//!   landmarks are triangulated against the previous keyframe from unmatched features, and every
-//!   landmark it tracked is triangulated again from all its keyframe views (poses held; there is
-//!   no bundle adjustment).
+//!   landmarks are triangulated against the previous keyframe from unmatched features.
+//! - **Local bundle adjustment** ([`crate::ba`]) after each keyframe, as ORB-SLAM's local
+//!   mapping: the poses of the local keyframes and every landmark they see are refined together
+//!   (Huber on the reprojection error, points by Schur complement), older keyframes that see
+//!   those landmarks held fixed (at least two poses fixed, which holds the monocular scale);
+//!   sightings still off by more than the Huber threshold afterwards are dropped.
 //! - **Lost**: too few matches or PnP inliers. The map is dropped and the VO initialises again
 //!   from scratch; each success after a loss counts as a relocalisation and opens a new segment.
 //!
-//! [`Vo::trajectory`] fits the scale to the ground truth per [`SCALE_WINDOW`] frames of each
-//! segment (least squares over the frame-to-frame translations, as evo's scale correction does
-//! for a whole run; without bundle adjustment the monocular scale drifts too fast for one factor
-//! a segment) and chains the frame-to-frame motions into a trajectory for the relative pose
-//! error; a pair of frames not tracked within one segment contributes no motion (identity), so
-//! being lost costs RPE as well as the count.
+//! A frame's pose is kept relative to its reference keyframe (as ORB-SLAM writes its
+//! trajectory), so the bundle adjustment's corrections to a keyframe move the frames tracked from
+//! it. [`Vo::trajectory`] fits one scale to the ground truth per segment (one map: least squares
+//! over its frame-to-frame translations, as evo's scale correction does for a whole run) and
+//! chains the frame-to-frame motions into a trajectory for the relative pose error; a pair of
+//! frames not tracked within one segment contributes no motion (identity), so being lost costs
+//! RPE as well as the count.
 
 use crate::features::{hamming, matched_points, Descriptor, Features, Match, Matcher};
 use crate::geometry::Intrinsics;
@@ -66,9 +70,8 @@ pub const LOCAL_KEYFRAMES: usize = 5;
 pub const KEYFRAME_TRACKED_RATIO: f64 = 0.7;
 /// ... or this many frames after the last keyframe.
 pub const KEYFRAME_MAX_GAP: usize = 8;
-/// Monocular scale drifts (there is no bundle adjustment): the trajectory's scale is fitted to
-/// the ground truth over windows of this many frames within each segment.
-pub const SCALE_WINDOW: usize = 10;
+/// Levenberg-Marquardt steps of each local bundle adjustment.
+pub const BA_ITERATIONS: usize = 10;
 /// A run lost over more than this fraction of its frame pairs "stays lost": a failure.
 pub const STAYS_LOST_FRACTION: f64 = 0.5;
 
@@ -101,20 +104,33 @@ pub struct VoStats {
 struct Landmark {
     pos: Vector3<f64>,
     desc: Descriptor,
-    /// Keyframes (pose, pixel) that saw it, the first kept and at most `MAX_VIEWS`: each
-    /// keyframe that sees it again triangulates it from all of them (structure-only refinement,
-    /// the poses held; there is no bundle adjustment).
+    /// Keyframes that saw it (the first kept, at most `MAX_VIEWS`): the bundle adjustment's
+    /// observations.
     views: Vec<View>,
 }
 
-type View = (Isometry3<f64>, (f32, f32));
+/// A sighting: keyframe id, its feature index, the pixel.
+#[derive(Clone, Copy)]
+struct View {
+    keyframe: usize,
+    feature: usize,
+    px: (f32, f32),
+}
+
+/// A frame's tracked pose: world-to-camera = `rel * keyframe pose`.
+#[derive(Clone, Copy, Debug)]
+struct FramePose {
+    segment: usize,
+    keyframe: usize,
+    rel: Isometry3<f64>,
+}
 
 /// Views a landmark keeps for its triangulation.
 const MAX_VIEWS: usize = 8;
 
 struct Keyframe {
-    /// World (segment) to camera.
-    pose: Isometry3<f64>,
+    /// Index into `Vo::kf_poses` (its world-to-camera pose).
+    id: usize,
     features: Features,
     landmark_of: Vec<Option<usize>>,
 }
@@ -166,14 +182,17 @@ pub struct Vo {
     keyframes: VecDeque<Keyframe>,
     last: Isometry3<f64>,
     velocity: Isometry3<f64>,
-    /// Per frame: (segment, world-to-camera pose) where tracked.
-    poses: Vec<Option<(usize, Isometry3<f64>)>>,
+    /// Every keyframe's world (segment) to camera pose, by id, as the bundle adjustment left it.
+    kf_poses: Vec<Isometry3<f64>>,
+    /// Per frame, where tracked.
+    poses: Vec<Option<FramePose>>,
     segment: usize,
     kf_tracked: usize,
     since_kf: usize,
     stats: VoStats,
-    /// Per-landmark stamp for de-duplicating the local map.
+    /// Per-landmark stamp for de-duplicating the local map, and the last stamp given.
     stamp: Vec<usize>,
+    tag: usize,
 }
 
 impl Vo {
@@ -190,12 +209,14 @@ impl Vo {
             keyframes: VecDeque::new(),
             last: Isometry3::identity(),
             velocity: Isometry3::identity(),
+            kf_poses: Vec::new(),
             poses: Vec::new(),
             segment: 0,
             kf_tracked: 0,
             since_kf: 0,
             stats: VoStats::default(),
             stamp: Vec::new(),
+            tag: 0,
         })
     }
 
@@ -226,8 +247,13 @@ impl Vo {
                 }
             }
         };
-        self.poses.push(pose.map(|p| (self.segment, p)));
+        self.poses.push(pose);
         Ok(state)
+    }
+
+    /// Frame `i`'s segment and world-to-camera pose, where tracked.
+    fn pose(&self, i: usize) -> Option<(usize, Isometry3<f64>)> {
+        self.poses[i].map(|p| (p.segment, p.rel * self.kf_poses[p.keyframe]))
     }
 
     fn lose(&mut self, idx: usize, f: &Features) {
@@ -237,7 +263,7 @@ impl Vo {
         self.reference = (f.len() >= MIN_FEATURES).then(|| (idx, f.clone()));
     }
 
-    fn initialise(&mut self, idx: usize, f: &Features) -> Result<Option<Isometry3<f64>>> {
+    fn initialise(&mut self, idx: usize, f: &Features) -> Result<Option<FramePose>> {
         if f.len() < MIN_FEATURES {
             self.reference = None;
             return Ok(None);
@@ -275,29 +301,35 @@ impl Vo {
             self.reference = Some((ridx, rf));
             return Ok(None);
         }
+        let (k0, k1) = (self.kf_poses.len(), self.kf_poses.len() + 1);
+        self.kf_poses.extend([t0, t1]);
         let (mut lm_ref, mut lm_cur) = (vec![None; rf.len()], vec![None; f.len()]);
         for (x, _, q, t) in points {
             lm_ref[t] = Some(self.landmarks.len());
             lm_cur[q] = Some(self.landmarks.len());
-            let views = vec![(t0, rf.points[t]), (t1, f.points[q])];
+            let views = vec![
+                View { keyframe: k0, feature: t, px: rf.points[t] },
+                View { keyframe: k1, feature: q, px: f.points[q] },
+            ];
             self.landmarks.push(Landmark { pos: x, desc: f.descriptors[q], views });
         }
         let tracked = self.landmarks.len();
-        self.keyframes.push_back(Keyframe { pose: t0, features: rf, landmark_of: lm_ref });
-        self.keyframes.push_back(Keyframe { pose: t1, features: f.clone(), landmark_of: lm_cur });
+        self.keyframes.push_back(Keyframe { id: k0, features: rf, landmark_of: lm_ref });
+        self.keyframes.push_back(Keyframe { id: k1, features: f.clone(), landmark_of: lm_cur });
         self.stats.keyframes += 2;
         self.stats.landmarks += tracked;
         if self.segment > 0 {
             self.stats.relocalisations += 1;
         }
         self.segment += 1;
-        self.poses[ridx] = Some((self.segment, t0));
+        let at = |keyframe| FramePose { segment: self.segment, keyframe, rel: Isometry3::identity() };
+        self.poses[ridx] = Some(at(k0));
         self.last = t1;
         // One frame apart the init motion is the velocity; over a longer span assume none.
         self.velocity = if idx - ridx == 1 { t1 } else { Isometry3::identity() };
         self.kf_tracked = tracked;
         self.since_kf = 0;
-        Ok(Some(t1))
+        Ok(Some(at(k1)))
     }
 
     /// The second view's pose (`x1 = R x0 + t`, |t| = 1) from the essential matrix of the current
@@ -334,7 +366,7 @@ impl Vo {
     /// Linear (DLT) triangulation of a point seen from world-to-camera poses, kept when in front
     /// of every view, re-projecting within `REPROJ_PX` in each and with enough parallax between
     /// the first and the last view. Returns the point and that parallax's cosine.
-    fn triangulate(&self, views: &[View]) -> Option<(Vector3<f64>, f64)> {
+    fn triangulate(&self, views: &[(Isometry3<f64>, (f32, f32))]) -> Option<(Vector3<f64>, f64)> {
         let k = &self.k;
         let mut ata = Matrix4::zeros();
         for (t, p) in views {
@@ -406,9 +438,10 @@ impl Vo {
     }
 
     fn local_map(&mut self) -> Vec<usize> {
-        self.stamp.resize(self.landmarks.len(), usize::MAX);
+        self.stamp.resize(self.landmarks.len(), 0);
         let mut ids = Vec::new();
-        let tag = self.poses.len();
+        self.tag += 1;
+        let tag = self.tag;
         for kf in &self.keyframes {
             for &l in kf.landmark_of.iter().flatten() {
                 if self.stamp[l] != tag {
@@ -489,7 +522,7 @@ impl Vo {
             .is_some_and(|(u, v)| (u - p.0 as f64).powi(2) + (v - p.1 as f64).powi(2) <= REPROJ_PX * REPROJ_PX)
     }
 
-    fn track_map(&mut self, f: &Features) -> Result<Option<Isometry3<f64>>> {
+    fn track_map(&mut self, f: &Features) -> Result<Option<FramePose>> {
         if f.len() < MIN_FEATURES {
             return Ok(None);
         }
@@ -531,20 +564,27 @@ impl Vo {
         self.last = pose;
         self.since_kf += 1;
         let tracked = pairs.len();
+        let segment = self.segment;
         if self.since_kf >= KEYFRAME_MAX_GAP || (tracked as f64) < KEYFRAME_TRACKED_RATIO * self.kf_tracked as f64 {
-            self.keyframe(f, &pose, &pairs);
+            let keyframe = self.keyframe(f, &pose, &pairs);
+            self.last = self.kf_poses[keyframe];
+            return Ok(Some(FramePose { segment, keyframe, rel: Isometry3::identity() }));
         }
-        Ok(Some(pose))
+        let keyframe = self.keyframes.back().expect("tracking implies keyframes").id;
+        Ok(Some(FramePose { segment, keyframe, rel: pose * self.kf_poses[keyframe].inverse() }))
     }
 
-    /// Makes the frame a keyframe: new landmarks from its unmatched features matched with the
-    /// previous keyframe's unmatched ones.
-    fn keyframe(&mut self, f: &Features, pose: &Isometry3<f64>, pairs: &[(usize, usize)]) {
+    /// Makes the frame a keyframe (its id returned): new landmarks from its unmatched features
+    /// matched with the previous keyframe's unmatched ones, then the local bundle adjustment.
+    fn keyframe(&mut self, f: &Features, pose: &Isometry3<f64>, pairs: &[(usize, usize)]) -> usize {
+        let id = self.kf_poses.len();
+        self.kf_poses.push(*pose);
         let mut landmark_of = vec![None; f.len()];
         for &(l, j) in pairs {
             landmark_of[j] = Some(l);
         }
         let prev = self.keyframes.back().expect("tracking implies keyframes");
+        let prev_pose = self.kf_poses[prev.id];
         let free_cur: Vec<usize> = (0..f.len()).filter(|&j| landmark_of[j].is_none()).collect();
         let free_prev: Vec<usize> = (0..prev.features.len()).filter(|&j| prev.landmark_of[j].is_none()).collect();
         let dq: Vec<Descriptor> = free_cur.iter().map(|&j| f.descriptors[j]).collect();
@@ -555,26 +595,23 @@ impl Vo {
         let mut added = 0;
         for m in matches.iter().filter(|m| m.distance <= MAX_HAMMING) {
             let (jc, jp) = (free_cur[m.query], free_prev[m.train]);
-            let views = vec![(prev.pose, prev.features.points[jp]), (*pose, f.points[jc])];
-            if let Some((x, _)) = self.triangulate(&views) {
+            let (pp, pc) = (prev.features.points[jp], f.points[jc]);
+            if let Some((x, _)) = self.triangulate(&[(prev_pose, pp), (*pose, pc)]) {
                 let l = self.landmarks.len() + added;
                 landmark_of[jc] = Some(l);
+                let views =
+                    vec![View { keyframe: prev.id, feature: jp, px: pp }, View { keyframe: id, feature: jc, px: pc }];
                 new_prev.push((jp, l, Landmark { pos: x, desc: f.descriptors[jc], views }));
                 added += 1;
             }
         }
-        // Landmarks tracked since older keyframes: this view joins theirs and they are
-        // triangulated again from all (kept as they were when that fails its checks).
+        // Landmarks tracked since older keyframes: this sighting joins theirs.
         for &(l, j) in pairs {
-            let mut views = std::mem::take(&mut self.landmarks[l].views);
+            let views = &mut self.landmarks[l].views;
             if views.len() >= MAX_VIEWS {
                 views.remove(1);
             }
-            views.push((*pose, f.points[j]));
-            if let Some((x, _)) = self.triangulate(&views) {
-                self.landmarks[l].pos = x;
-            }
-            self.landmarks[l].views = views;
+            views.push(View { keyframe: id, feature: j, px: f.points[j] });
         }
         let prev = self.keyframes.back_mut().expect("tracking implies keyframes");
         for &(jp, l, _) in &new_prev {
@@ -582,31 +619,103 @@ impl Vo {
         }
         self.landmarks.extend(new_prev.into_iter().map(|(_, _, lm)| lm));
         self.stats.landmarks += added;
-        self.keyframes.push_back(Keyframe { pose: *pose, features: f.clone(), landmark_of });
+        self.keyframes.push_back(Keyframe { id, features: f.clone(), landmark_of });
         while self.keyframes.len() > LOCAL_KEYFRAMES {
             self.keyframes.pop_front();
         }
         self.stats.keyframes += 1;
         self.kf_tracked = pairs.len() + added;
         self.since_kf = 0;
+        self.local_ba();
+        id
+    }
+
+    /// The local bundle adjustment: the local keyframes' poses and their landmarks refined, the
+    /// older keyframes that see those landmarks fixed (and the oldest local ones, until two are
+    /// fixed: the monocular scale needs two); sightings left off by more than the Huber
+    /// threshold, or behind their camera, are dropped from the landmark and its keyframe.
+    fn local_ba(&mut self) {
+        let ids = self.local_map();
+        let mut slot_of: std::collections::HashMap<usize, usize> = Default::default();
+        let (mut kfs, mut fixed) = (Vec::new(), Vec::new());
+        let mut add = |kf: usize, fix: bool, kfs: &mut Vec<usize>, fixed: &mut Vec<bool>| {
+            *slot_of.entry(kf).or_insert_with(|| {
+                kfs.push(kf);
+                fixed.push(fix);
+                kfs.len() - 1
+            })
+        };
+        for kf in &self.keyframes {
+            add(kf.id, false, &mut kfs, &mut fixed);
+        }
+        let mut observations = Vec::new();
+        for (p, &l) in ids.iter().enumerate() {
+            for v in &self.landmarks[l].views {
+                let pose = add(v.keyframe, true, &mut kfs, &mut fixed);
+                let px = nalgebra::Vector2::new(v.px.0 as f64, v.px.1 as f64);
+                observations.push(crate::ba::Observation { pose, point: p, px });
+            }
+        }
+        let mut held = fixed.iter().filter(|&&f| f).count();
+        for f in fixed.iter_mut().take(self.keyframes.len()) {
+            if held >= 2 {
+                break;
+            }
+            if !*f {
+                *f = true;
+                held += 1;
+            }
+        }
+        if ids.is_empty() {
+            return;
+        }
+        let mut problem = crate::ba::Problem {
+            k: self.k,
+            poses: kfs.iter().map(|&k| self.kf_poses[k]).collect(),
+            fixed,
+            points: ids.iter().map(|&l| self.landmarks[l].pos).collect(),
+            observations,
+        };
+        let (_, dropped) = problem.solve_dropping_outliers(BA_ITERATIONS);
+        for (i, &kf) in kfs.iter().enumerate() {
+            if !problem.fixed[i] {
+                self.kf_poses[kf] = problem.poses[i];
+            }
+        }
+        let still_off =
+            problem.observations.iter().filter(|o| problem.error(o).is_none_or(|e| e.norm() > crate::ba::HUBER_PX));
+        let bad: Vec<(usize, usize)> = dropped.iter().chain(still_off).map(|o| (ids[o.point], kfs[o.pose])).collect();
+        for (p, &l) in ids.iter().enumerate() {
+            self.landmarks[l].pos = problem.points[p];
+        }
+        for (l, kf) in bad {
+            let views = &mut self.landmarks[l].views;
+            let Some(at) = views.iter().position(|v| v.keyframe == kf) else { continue };
+            let v = views.remove(at);
+            if let Some(k) = self.keyframes.iter_mut().find(|k| k.id == kf) {
+                if k.landmark_of[v.feature] == Some(l) {
+                    k.landmark_of[v.feature] = None;
+                }
+            }
+        }
     }
 
     /// Frame pairs `(i, i + 1)` tracked within one segment.
     pub fn tracked_pairs(&self) -> usize {
-        self.poses.windows(2).filter(|w| matches!((w[0], w[1]), (Some((a, _)), Some((b, _))) if a == b)).count()
+        self.poses.windows(2).filter(|w| matches!((w[0], w[1]), (Some(a), Some(b)) if a.segment == b.segment)).count()
     }
 
     /// The camera-to-world trajectory over the frames seen, starting at `gt[0]`: within a
-    /// segment each frame-to-frame motion at the scale of its window (`SCALE_WINDOW` frames of
-    /// one segment; least squares against the ground truth's frame-to-frame translations),
-    /// elsewhere no motion. `gt` holds the camera-to-world ground truth of the same frames.
+    /// segment each frame-to-frame motion at its segment's scale (one per map; least squares
+    /// against the ground truth's frame-to-frame translations), elsewhere no motion. `gt` holds
+    /// the camera-to-world ground truth of the same frames.
     pub fn trajectory(&self, gt: &[Isometry3<f64>]) -> Vec<Isometry3<f64>> {
         let n = self.poses.len().min(gt.len());
-        let rel = |i: usize| match (self.poses[i], self.poses[i + 1]) {
-            (Some((s, a)), Some((t, b))) if s == t => Some(((s, i / SCALE_WINDOW), a * b.inverse())),
+        let rel = |i: usize| match (self.pose(i), self.pose(i + 1)) {
+            (Some((s, a)), Some((t, b))) if s == t => Some((s, a * b.inverse())),
             _ => None,
         };
-        let mut fit: std::collections::HashMap<(usize, usize), (f64, f64)> = Default::default();
+        let mut fit: std::collections::HashMap<usize, (f64, f64)> = Default::default();
         for i in 0..n.saturating_sub(1) {
             if let Some((w, e)) = rel(i) {
                 let g = gt[i].inverse() * gt[i + 1];
@@ -732,8 +841,8 @@ mod tests {
         assert_eq!(stats.losses, 0, "{stats:?}");
         assert!(tracked >= 60, "{tracked} pairs tracked, {stats:?}");
         assert!(rmse < 1e-3 * still, "RMSE {rmse} against {still} for no motion");
-        // Half a pixel of jitter: still tracked throughout, the error a few % of the step (5.7%
-        // measured).
+        // Half a pixel of jitter: still tracked throughout, the error a few % of the step (5.5%
+        // measured, one scale for the whole map).
         let (feats, gt) = walk(80, 0.5, 2);
         let (rmse, stats, tracked, still) = rpe_of(&feats, &gt);
         assert!(stats.losses == 0 && tracked >= 55, "{tracked} tracked, {stats:?}");
@@ -757,11 +866,20 @@ mod tests {
     fn the_trajectory_takes_each_segments_scale_and_no_motion_where_lost() {
         let (_, gt) = walk(30, 0.0, 4);
         let mut vo = Vo::new(camera()).unwrap();
-        // Segment 1 at half scale, frame 12 lost, segment 2 at three times the scale.
+        // Segment 1 at half scale, frame 12 lost, segment 2 at three times the scale. Even frames
+        // are keyframes, odd ones held relative to the keyframe before them.
         for (i, g) in gt.iter().enumerate() {
             let s = if i < 12 { 0.5 } else { 3.0 };
-            let scaled = Isometry3::from_parts(Translation3::from(g.translation.vector * s), g.rotation);
-            vo.poses.push((i != 12).then(|| (if i < 12 { 1 } else { 2 }, scaled.inverse())));
+            let scaled = Isometry3::from_parts(Translation3::from(g.translation.vector * s), g.rotation).inverse();
+            let segment = if i < 12 { 1 } else { 2 };
+            let pose = if i % 2 == 0 || i == 13 {
+                vo.kf_poses.push(scaled);
+                FramePose { segment, keyframe: vo.kf_poses.len() - 1, rel: Isometry3::identity() }
+            } else {
+                let keyframe = vo.kf_poses.len() - 1;
+                FramePose { segment, keyframe, rel: scaled * vo.kf_poses[keyframe].inverse() }
+            };
+            vo.poses.push((i != 12).then_some(pose));
         }
         vo.segment = 2;
         let est = vo.trajectory(&gt);
