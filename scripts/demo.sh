@@ -43,7 +43,9 @@ fi
 # every baseline, judged by ORB-SLAM3 (3 runs a cell, the median shown) at the paper's size,
 # 512x384: the held-out switch scene at x1, and courtyard, corridor and parking at x1 and x2 in
 # versions the agents never saw (seed 2; they trained on seed 1 of the first two, at 256x192, and
-# never saw a car park). Two cells run at a time; both tables take about 16 minutes on 2 cores.
+# never saw a car park). One ORB-SLAM3 run at a time, with the machine to itself (its verdict
+# depends on the CPU it gets; README, "Pace" and "CPU"): both tables take about TABLE_MIN minutes on
+# 2 cores.
 heldout="${EXPO_HELDOUT:-$root/data/heldout-512x384}"
 for scene in switch corridor courtyard parking; do
   if [ ! -f "$heldout/$scene/cam0.txt" ]; then

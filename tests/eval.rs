@@ -43,6 +43,7 @@ fn eval_writes_its_outputs_and_our_rpe_matches_evos() {
         out: Some(out.clone()),
         json: true,
         crf: None,
+        size: launch::eval::WORK_SIZE,
         judge: Default::default(),
     };
     let run = launch::eval::eval_one(&args).unwrap();

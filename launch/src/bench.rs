@@ -401,7 +401,7 @@ fn agent_figures(iters: usize) -> anyhow::Result<serde_json::Value> {
 /// a warning) when ORB-SLAM3 or the vocabulary is missing.
 fn orbslam3_cell() -> anyhow::Result<Option<(f64, serde_json::Value)>> {
     let vocab = crate::eval::default_vocabulary();
-    let judge = match crate::judge::Orbslam3::new(&vocab, crate::judge::DEFAULT_PERIOD_MS) {
+    let judge = match crate::judge::Orbslam3::new(&vocab, crate::judge::DEFAULT_PERIOD_MS, 1) {
         Ok(j) => j,
         Err(e) => {
             tracing::warn!("orbslam3_cell_s not measured: {e:#}");

@@ -57,7 +57,7 @@ pub struct TableArgs {
 }
 
 /// Which judge scores the runs, and how.
-#[derive(Args, Debug, Clone, Default)]
+#[derive(Args, Debug, Clone)]
 pub struct JudgeArgs {
     /// The judge: orbslam3 (the paper's; the default when scripts/setup.sh installed it and a
     /// vocabulary exists) or expo (its own VO).
@@ -74,10 +74,28 @@ pub struct JudgeArgs {
     /// Wall-clock milliseconds between frames handed to ORB-SLAM3 (0: as fast as it tracks).
     #[arg(long, default_value_t = judge::DEFAULT_PERIOD_MS)]
     pub judge_period_ms: f64,
+    /// ORB-SLAM3 runs at a time. Default 1: each run has the machine, the table's other work
+    /// waits at the lowest priority (on 2 cores, sharing them changed the verdict).
+    #[arg(long, default_value_t = judge::DEFAULT_JOBS)]
+    pub judge_jobs: usize,
     /// Keep the frames as the judge saw them (one folder per run: rgb.txt, frames/,
     /// exposure.txt, groundtruth.txt, camera.txt, orbslam3.yaml).
     #[arg(long)]
     pub save_frames: Option<PathBuf>,
+}
+
+/// The command line's defaults.
+impl Default for JudgeArgs {
+    fn default() -> Self {
+        JudgeArgs {
+            judge: None,
+            repeats: None,
+            vocab: None,
+            judge_period_ms: judge::DEFAULT_PERIOD_MS,
+            judge_jobs: judge::DEFAULT_JOBS,
+            save_frames: None,
+        }
+    }
 }
 
 /// The vocabulary scripts/demo.sh makes (`expo vo vocabulary` over the agents' training scenes,
@@ -107,7 +125,9 @@ impl JudgeArgs {
         anyhow::ensure!(repeats >= 1, "--repeats must be at least 1");
         Ok(match kind {
             JudgeKind::Expo => (Judge::Expo, repeats),
-            JudgeKind::Orbslam3 => (Judge::Orbslam3(judge::Orbslam3::new(&vocab, self.judge_period_ms)?), repeats),
+            JudgeKind::Orbslam3 => {
+                (Judge::Orbslam3(judge::Orbslam3::new(&vocab, self.judge_period_ms, self.judge_jobs)?), repeats)
+            }
         })
     }
 }
@@ -179,6 +199,10 @@ pub struct EvalArgs {
     /// Response file; default: the sequence's own.
     #[arg(long)]
     pub crf: Option<String>,
+    /// The size frames are rendered, controlled and judged at, WIDTHxHEIGHT (as `eval table
+    /// --size`; a sequence made at 512x384 is judged at the paper's size with `--size 512x384`).
+    #[arg(long, default_value = "256x192", value_parser = crate::parse_size)]
+    pub size: (usize, usize),
     /// `--judge orbslam3` also runs ORB-SLAM3 over the frames (OUT/orbslam3.json); `--save-frames
     /// DIR` keeps them as it saw them.
     #[command(flatten)]
@@ -334,7 +358,7 @@ pub fn eval_one(a: &EvalArgs) -> anyhow::Result<EvalRun> {
         a.out.as_ref().context("--out")?,
     );
     let mut cfg = config(a.speed, a.reward)?;
-    let data = load(seq, a.crf.as_deref())?;
+    let data = load_at(seq, a.crf.as_deref(), a.size)?;
     let (mut c, side) = controller(spec, &data)?;
     cfg.state_size = side;
     let orbslam3 = a.judge.judge == Some(JudgeKind::Orbslam3);
@@ -473,6 +497,8 @@ pub struct TableJson {
     pub judge: JudgeKind,
     pub repeats: usize,
     pub judge_period_ms: Option<f64>,
+    /// ORB-SLAM3 runs that went at once.
+    pub judge_jobs: Option<usize>,
     pub vocabulary: Option<String>,
     /// The frames' size as the judge saw them.
     pub frame_size: Option<(usize, usize)>,
@@ -616,40 +642,54 @@ pub fn table(a: &TableArgs) -> anyhow::Result<(String, Vec<Cell>)> {
     let scratch = tempfile::tempdir().context("a temporary folder for the judge's frames")?;
     let frames_root = a.judge.save_frames.clone().unwrap_or_else(|| scratch.path().to_path_buf());
     let pb = crate::progress(jobs.len(), "table");
-    let cells: Vec<Cell> = jobs
-        .par_iter()
-        .map(|&(i, speed, spec)| -> anyhow::Result<Cell> {
-            let d = &data[i];
-            let seq = a.seq[i].file_name().map(|n| n.to_string_lossy().into_owned()).unwrap_or_default();
-            let (mut c, side) = controller(spec, d)?;
-            let cfg = EvalConfig {
-                speed,
-                state_size: side,
-                // expo's VO runs beside ORB-SLAM3 too: the judges' agreement.
-                vo: true,
-                keep_all_frames: matches!(judge, Judge::Orbslam3(_)) || a.judge.save_frames.is_some(),
-                ..config(speed, RewardKind::Stat)?
-            };
-            let run = evaluate(d, c.as_mut(), &cfg)
-                .with_context(|| format!("evaluating {spec} on {} at x{speed}", a.seq[i].display()))?;
-            let dir = frames_root.join(format!("{seq}-x{speed}")).join(label(spec).replace([':', '/'], "_"));
-            if cfg.keep_all_frames {
-                judge::save_frames(&dir, &run, d.intrinsics.as_ref())?;
+    // With ORB-SLAM3, rendering and expo's VO run at the lowest priority beside its runs (which
+    // its own thread starts at ours): the judge's verdict depends on the CPU it gets.
+    let orbslam3 = matches!(judge, Judge::Orbslam3(_));
+    let pool = rayon::ThreadPoolBuilder::new()
+        .num_threads(rayon::current_num_threads())
+        .thread_name(|i| format!("table-{i}"))
+        .start_handler(move |_| {
+            if orbslam3 {
+                judge::lower_this_threads_priority();
             }
-            let mut cell = cell_of(&seq, speed, spec, &run);
-            if let Judge::Orbslam3(j) = &judge {
-                anyhow::ensure!(d.intrinsics.is_some(), "{}: no camera.txt for ORB-SLAM3", a.seq[i].display());
-                let scores = judge::judge_run(j, &dir, &run, &a.seq[i], repeats)?;
-                apply_scores(&mut cell, scores);
-                if a.judge.save_frames.is_none() {
-                    // Judged: the frames need not wait for the whole table (GBs at 512x384).
-                    let _ = std::fs::remove_dir_all(&dir);
-                }
-            }
-            pb.inc(1);
-            Ok(cell)
         })
-        .collect::<anyhow::Result<_>>()?;
+        .build()
+        .context("the table's worker threads")?;
+    let cells: Vec<Cell> = pool.install(|| {
+        jobs.par_iter()
+            .map(|&(i, speed, spec)| -> anyhow::Result<Cell> {
+                let d = &data[i];
+                let seq = a.seq[i].file_name().map(|n| n.to_string_lossy().into_owned()).unwrap_or_default();
+                let (mut c, side) = controller(spec, d)?;
+                let cfg = EvalConfig {
+                    speed,
+                    state_size: side,
+                    // expo's VO runs beside ORB-SLAM3 too: the judges' agreement.
+                    vo: true,
+                    keep_all_frames: matches!(judge, Judge::Orbslam3(_)) || a.judge.save_frames.is_some(),
+                    ..config(speed, RewardKind::Stat)?
+                };
+                let run = evaluate(d, c.as_mut(), &cfg)
+                    .with_context(|| format!("evaluating {spec} on {} at x{speed}", a.seq[i].display()))?;
+                let dir = frames_root.join(format!("{seq}-x{speed}")).join(label(spec).replace([':', '/'], "_"));
+                if cfg.keep_all_frames {
+                    judge::save_frames(&dir, &run, d.intrinsics.as_ref())?;
+                }
+                let mut cell = cell_of(&seq, speed, spec, &run);
+                if let Judge::Orbslam3(j) = &judge {
+                    anyhow::ensure!(d.intrinsics.is_some(), "{}: no camera.txt for ORB-SLAM3", a.seq[i].display());
+                    let scores = judge::judge_run(j, &dir, &run, &a.seq[i], repeats)?;
+                    apply_scores(&mut cell, scores);
+                    if a.judge.save_frames.is_none() {
+                        // Judged: the frames need not wait for the whole table (GBs at 512x384).
+                        let _ = std::fs::remove_dir_all(&dir);
+                    }
+                }
+                pb.inc(1);
+                Ok(cell)
+            })
+            .collect::<anyhow::Result<_>>()
+    })?;
     pb.finish_and_clear();
     std::fs::create_dir_all(&a.out).with_context(|| format!("creating {}", a.out.display()))?;
     let labels: Vec<String> = a.controllers.iter().map(|c| label(c)).collect();
@@ -745,9 +785,11 @@ pub fn table(a: &TableArgs) -> anyhow::Result<(String, Vec<Cell>)> {
             list.join(", ")
         );
     }
-    let (judge_kind, period_ms, vocabulary) = match &judge {
-        Judge::Expo => (JudgeKind::Expo, None, None),
-        Judge::Orbslam3(j) => (JudgeKind::Orbslam3, Some(j.period_ms), Some(j.vocabulary.display().to_string())),
+    let (judge_kind, period_ms, jobs, vocabulary) = match &judge {
+        Judge::Expo => (JudgeKind::Expo, None, None, None),
+        Judge::Orbslam3(j) => {
+            (JudgeKind::Orbslam3, Some(j.period_ms), Some(j.jobs), Some(j.vocabulary.display().to_string()))
+        }
     };
     match judge_kind {
         JudgeKind::Expo => {
@@ -759,10 +801,11 @@ pub fn table(a: &TableArgs) -> anyhow::Result<(String, Vec<Cell>)> {
         JudgeKind::Orbslam3 => {
             let _ = writeln!(
                 md,
-                "\nJudge: ORB-SLAM3 v1.0 monocular, the median of {repeats} runs a cell (frames {}x{}, one handed over per {} ms). Translation RPE MAX / RMSE (m) over every consecutive pair, a pair not tracked within one map counted as no motion (the row's ranking; the no-motion column is this figure for a VO that never tracks), each map's scale fitted once to ground truth; frames tracked, times lost, maps, and the RMSE over the tracked pairs alone; [lowest-highest RMSE over the runs] where a run could change the row's best. \"-\": a failure (a crash, RMSE over {FAILURE_RMSE}, or tracked on no more than half the frames). \"no motion\": the RPE of a camera estimated never to move, for scale.",
+                "\nJudge: ORB-SLAM3 v1.0 monocular, the median of {repeats} runs a cell (frames {}x{}, one handed over per {} ms, {} run(s) at a time, the table's other work at the lowest priority). Translation RPE MAX / RMSE (m) over every consecutive pair, a pair not tracked within one map counted as no motion (the row's ranking; the no-motion column is this figure for a VO that never tracks), each map's scale fitted once to ground truth; frames tracked, times lost, maps, and the RMSE over the tracked pairs alone; [lowest-highest RMSE over the runs] where a run could change the row's best. \"-\": a failure (a crash, RMSE over {FAILURE_RMSE}, or tracked on no more than half the frames). \"no motion\": the RPE of a camera estimated never to move, for scale.",
                 data.first().map_or(0, |d| d.work_size.0),
                 data.first().map_or(0, |d| d.work_size.1),
-                period_ms.unwrap_or(0.0)
+                period_ms.unwrap_or(0.0),
+                jobs.unwrap_or(1)
             );
         }
     }
@@ -771,6 +814,7 @@ pub fn table(a: &TableArgs) -> anyhow::Result<(String, Vec<Cell>)> {
         judge: judge_kind,
         repeats,
         judge_period_ms: period_ms,
+        judge_jobs: jobs,
         vocabulary,
         frame_size: data.first().map(|d| d.work_size),
         cells: cells.clone(),

@@ -20,6 +20,8 @@ use nalgebra::{Isometry3, Matrix3, Rotation3, Translation3, UnitQuaternion};
 use serde::{Deserialize, Serialize};
 use std::fmt::Write as _;
 use std::path::{Path, PathBuf};
+use std::process::{Child, Command};
+use std::sync::{mpsc, Condvar, Mutex};
 use std::time::{Duration, Instant};
 
 /// Which judge scores the table.
@@ -42,8 +44,14 @@ pub const ORB_FAST_INITIAL: u32 = 20;
 pub const ORB_FAST_MIN: u32 = 7;
 
 /// Frames are handed to ORB-SLAM3 no faster than one per this many milliseconds of wall clock
-/// (30 frames a second, a machine-vision camera's rate): see [`Orbslam3`] for why it matters.
-pub const DEFAULT_PERIOD_MS: f64 = 33.0;
+/// (40 a second; see [`Orbslam3`] for why it matters). Measured here (AMD EPYC, 6-8 runs a
+/// cell): 25 ms keeps the medians of 33 ms (a 30 fps camera) within those runs' spread on four
+/// cells (corridor x2 fixed 20 ms at 512x384: 0.050 [0.046-0.054] against 0.046 [0.045-0.051];
+/// at 256x192 0.087 against 0.083, parking x2 Built-in 0.152 against 0.154, courtyard x2 Zhang
+/// 2024 0.168 against 0.176), and runs 20% sooner; 20 ms moved the corridor cell outside that
+/// spread (0.098 [0.089-0.100]) and 0 ms starves the mapper (67 of 150 tracked against 132).
+/// At 512x384 ORB-SLAM3 tracks a frame in about 12 ms here, so 25 ms leaves it twice that.
+pub const DEFAULT_PERIOD_MS: f64 = 25.0;
 /// A run that has not finished in this long is killed and counted as a crash.
 pub const RUN_TIMEOUT: Duration = Duration::from_secs(600);
 /// A run is the paper's failure ("-") when its RMSE exceeds this (m, after scale alignment)...
@@ -292,23 +300,50 @@ pub fn orbslam3_python() -> Option<PathBuf> {
         .filter(|p| p.is_file())
 }
 
+/// ORB-SLAM3 runs at a time by default: one, and the table's other work at the lowest priority.
+/// The CPU a run gets changes its verdict more than the pace does. Measured here (AMD EPYC, 2
+/// cores, held-out parking x2 at 512x384, Shim, 3 runs each): alone on the machine 140, 140 and
+/// 140 of 150 frames tracked; pinned to one core 74, 82 and 124 (one a failure); in a table
+/// running two cells at a time beside their evaluations, a failure.
+pub const DEFAULT_JOBS: usize = 1;
+
+/// Lowers the calling thread's scheduling priority to the least (nice 19; Linux applies it to
+/// the thread alone). The table's workers call it so that rendering and expo's own VO never take
+/// CPU from an ORB-SLAM3 run; those runs are started by [`Orbslam3`]'s own thread, at the
+/// priority `expo` started with. Best effort: where it fails the work just competes.
+pub fn lower_this_threads_priority() {
+    // SAFETY: plain system calls on the calling thread; no memory is handed over.
+    unsafe {
+        let tid = libc::gettid();
+        libc::setpriority(libc::PRIO_PROCESS, tid as libc::id_t, 19);
+    }
+}
+
 /// ORB-SLAM3 as a judge: the venv's interpreter, the script (written once into a private
-/// temporary folder), a vocabulary, and the pace.
+/// temporary folder), a vocabulary, the pace, and how many runs may go at once.
 ///
 /// Pace: ORB-SLAM3's monocular tracker makes no keyframe while its local mapper is busy, so how
 /// fast frames arrive changes what it tracks. Frames are handed over no faster than one per
-/// `period_ms` of wall clock (default 33 ms: a 30 fps camera), each with the sequence's own
+/// `period_ms` of wall clock (default [`DEFAULT_PERIOD_MS`], 25 ms), each with the sequence's own
 /// timestamp; the demo's bench shows the verdict at other paces.
 pub struct Orbslam3 {
     python: PathBuf,
     script: PathBuf,
     _dir: tempfile::TempDir,
+    /// Runs going now; at most `jobs`.
+    running: Mutex<usize>,
+    freed: Condvar,
+    pub jobs: usize,
+    /// Children are started by a thread made in [`Orbslam3::new`], so that they take the
+    /// priority of its caller, not that of a table worker (see [`lower_this_threads_priority`]).
+    spawner: mpsc::Sender<(Command, mpsc::Sender<std::io::Result<Child>>)>,
     pub vocabulary: PathBuf,
     pub period_ms: f64,
 }
 
 impl Orbslam3 {
-    pub fn new(vocabulary: &Path, period_ms: f64) -> anyhow::Result<Self> {
+    pub fn new(vocabulary: &Path, period_ms: f64, jobs: usize) -> anyhow::Result<Self> {
+        anyhow::ensure!(jobs >= 1, "--judge-jobs must be at least 1");
         let python = orbslam3_python()
             .context("ORB-SLAM3 is not installed: run scripts/setup.sh (it makes the pyorbslam3 venv), or set EXPO_ORBSLAM3_PYTHON")?;
         anyhow::ensure!(
@@ -320,7 +355,37 @@ impl Orbslam3 {
         let dir = tempfile::tempdir().context("a temporary folder for the judge's script")?;
         let script = dir.path().join("orbslam3_judge.py");
         io(std::fs::write(&script, SCRIPT), "writing", &script)?;
-        Ok(Orbslam3 { python, script, _dir: dir, vocabulary: vocabulary.to_path_buf(), period_ms })
+        let (spawner, requests) = mpsc::channel::<(Command, mpsc::Sender<std::io::Result<Child>>)>();
+        std::thread::Builder::new()
+            .name("orbslam3-spawner".into())
+            .spawn(move || {
+                // Ends when the judge (every sender) is gone.
+                for (mut cmd, reply) in requests {
+                    let _ = reply.send(cmd.spawn());
+                }
+            })
+            .context("starting the judge's spawner thread")?;
+        Ok(Orbslam3 {
+            python,
+            script,
+            _dir: dir,
+            running: Mutex::new(0),
+            freed: Condvar::new(),
+            jobs,
+            spawner,
+            vocabulary: vocabulary.to_path_buf(),
+            period_ms,
+        })
+    }
+
+    /// Waits for one of the `jobs` slots; the slot is freed when the guard goes.
+    fn slot(&self) -> Slot<'_> {
+        let mut n = self.running.lock().unwrap_or_else(|e| e.into_inner());
+        while *n >= self.jobs {
+            n = self.freed.wait(n).unwrap_or_else(|e| e.into_inner());
+        }
+        *n += 1;
+        Slot(self)
     }
 
     /// One run over a folder from [`save_frames`]; `tag` names its JSON and log beside the
@@ -330,8 +395,8 @@ impl Orbslam3 {
         let log_path = frames.join(format!("orbslam3-{tag}.log"));
         let log = io(std::fs::File::create(&log_path), "creating", &log_path)?;
         let _ = std::fs::remove_file(&out);
-        let mut child = std::process::Command::new(&self.python)
-            .arg(&self.script)
+        let mut cmd = Command::new(&self.python);
+        cmd.arg(&self.script)
             .arg("--frames")
             .arg(frames)
             .arg("--vocab")
@@ -344,8 +409,13 @@ impl Orbslam3 {
             .arg(&out)
             .stdin(std::process::Stdio::null())
             .stdout(log.try_clone().context("the judge's log")?)
-            .stderr(log)
-            .spawn()
+            .stderr(log);
+        let _slot = self.slot();
+        let (reply, spawned) = mpsc::channel();
+        self.spawner.send((cmd, reply)).ok().context("the judge's spawner thread is gone")?;
+        let mut child = spawned
+            .recv()
+            .context("the judge's spawner thread is gone")?
             .with_context(|| format!("starting {}", self.python.display()))?;
         let start = Instant::now();
         let status = loop {
@@ -375,6 +445,16 @@ impl Orbslam3 {
             bail!("ORB-SLAM3 exited with {status} on {} (log {}: {tail})", frames.display(), log_path.display());
         }
         TrackRun::parse(&io(std::fs::read(&out), "reading", &out)?, &out)
+    }
+}
+
+struct Slot<'a>(&'a Orbslam3);
+
+impl Drop for Slot<'_> {
+    fn drop(&mut self) {
+        let mut n = self.0.running.lock().unwrap_or_else(|e| e.into_inner());
+        *n -= 1;
+        self.0.freed.notify_one();
     }
 }
 

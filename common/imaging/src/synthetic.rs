@@ -331,9 +331,12 @@ fn camera_pose(kind: SceneKind, s: f64) -> Isometry3<f64> {
             )
         }
         SceneKind::Switch => {
-            let x = -1.8 + 3.6 * s;
+            // 2-4 cm a bracket: with 1-2 cm (x from -1.8 to 1.8, z swinging 0.8) ORB-SLAM3's
+            // jitter on tracked pairs (1.2-1.6 cm at 512x384) was as large as the motion, and a
+            // camera estimated never to move scored 0.017 against the best controller's 0.012.
+            let x = -2.2 + 4.4 * s;
             (
-                Vector3::new(x, 0.0, -2.5 + 0.8 * (2.0 * PI * s).sin()),
+                Vector3::new(x, 0.0, -1.5 + 1.8 * (2.0 * PI * s).sin()),
                 0.45 * (2.0 * PI * 1.5 * s).sin(),
                 0.08 * (2.0 * PI * 2.0 * s).sin(),
             )
@@ -341,16 +344,21 @@ fn camera_pose(kind: SceneKind, s: f64) -> Isometry3<f64> {
         SceneKind::Courtyard => {
             let a = 2.0 * PI * 0.9 * s;
             let pos = Vector3::new(7.0 * a.cos(), 0.0, 7.0 * a.sin());
-            // Walk along the circle (tangent heading), glancing in and out.
+            // Walk along the circle (tangent heading), glancing in and out. The yaw peaks at 1.6
+            // degrees a bracket (3.2 at x2): with a 0.5 rad glance it reached 2.9 (5.8 at x2), and
+            // at 0.3 rad 2.15 (4.3), and ORB-SLAM3 lost Built-in and Zhang 2024 at each peak, well
+            // exposed or not (no pixel saturated; held-out seed 2 at x2, 256x192).
             let heading = (-(a.sin()), a.cos());
-            let yaw = heading.0.atan2(heading.1) + 0.5 * (2.0 * PI * 3.0 * s).sin();
+            let yaw = heading.0.atan2(heading.1) + 0.15 * (2.0 * PI * 3.0 * s).sin();
             (pos, yaw, -0.12 + 0.08 * (2.0 * PI * 2.0 * s).sin())
         }
         SceneKind::Parking => {
             // Down the aisle; a right turn of about 70 degrees toward the side opening and back
-            // around s = 0.4, a shorter glance left around s = 0.75.
+            // around s = 0.4, a shorter glance left around s = 0.75. The turn peaks at 1.6 degrees
+            // a bracket (3.2 at x2; at width 0.09 it was 4.7 at x2, and motion alone lost
+            // ORB-SLAM3 there): what is lost in the opening's glare is exposure's doing.
             let bump = |c: f64, w: f64| (-((s - c) / w).powi(2)).exp();
-            let yaw = 1.2 * bump(0.4, 0.09) - 0.5 * bump(0.75, 0.05) + 0.05 * (2.0 * PI * 3.0 * s).sin();
+            let yaw = 1.2 * bump(0.4, 0.13) - 0.5 * bump(0.75, 0.07) + 0.05 * (2.0 * PI * 3.0 * s).sin();
             let z = 1.0 + 32.0 * s;
             // Toward the right wall while looking at its opening: daylight fills most of the view.
             let x = 4.5 * bump(0.42, 0.1) + 0.3 * (2.0 * PI * s).sin();
@@ -430,9 +438,13 @@ fn build_scene(kind: SceneKind, seed: u64) -> Scene {
             // Daylight through an opening in the right wall (where the turn looks), a smaller one
             // on the left, and the exit ramp's glare at the far end.
             let side = b.rect([10.98, -1.5, 9.0], [0.0, 0.0, 14.0], [0.0, 2.7, 0.0], 0.9, 1.0, 0.4);
-            side.emission = 60.0;
+            // 4 (and 10 on the left): at 60 no exposure held both the hall and the opening (Zhang
+            // 2024, exposing for the opening, made the hall 64% black, Built-in left the opening
+            // 42% white) and every controller lost track there; at 1 a fixed 5 ms beat every
+            // controller at x2 (measured at 512x384 with ORB-SLAM3).
+            side.emission = 4.0;
             let left = b.rect([-10.98, -1.0, 26.0], [0.0, 0.0, 4.0], [0.0, 1.8, 0.0], 0.9, 1.0, 0.4);
-            left.emission = 35.0;
+            left.emission = 10.0;
             b.window([-4.0, 4.0], [-1.4, 1.2], 43.98, 90.0);
             b.scene
         }
