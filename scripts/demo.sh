@@ -44,7 +44,7 @@ fi
 # 512x384: the held-out switch scene at x1, and courtyard, corridor and parking at x1 and x2 in
 # versions the agents never saw (seed 2; they trained on seed 1 of the first two, at 256x192, and
 # never saw a car park). One ORB-SLAM3 run at a time, with the machine to itself (its verdict
-# depends on the CPU it gets; README, "Pace" and "CPU"): both tables take about TABLE_MIN minutes on
+# depends on the CPU it gets; README, "Pace" and "CPU"): both tables take about 22 minutes on
 # 2 cores.
 heldout="${EXPO_HELDOUT:-$root/data/heldout-512x384}"
 for scene in switch corridor courtyard parking; do
