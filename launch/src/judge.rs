@@ -745,4 +745,39 @@ mod tests {
         let s = [mk(None, true), mk(None, true), mk(Some(0.1), false)];
         assert!(median(&s).unwrap().failed);
     }
+
+    /// The nice value of a process, read from /proc (field 19 of `stat`, after the command name).
+    fn nice_of(stat: &str) -> i64 {
+        let after = &stat[stat.rfind(')').expect("stat has a command name") + 2..];
+        after.split_whitespace().nth(16).and_then(|v| v.parse().ok()).expect("stat has a nice field")
+    }
+
+    /// What the table relies on: lowering one thread's priority leaves the others alone, a
+    /// child started from a lowered thread inherits it (why ORB-SLAM3's runs are started by a
+    /// thread of their own), and one started elsewhere does not.
+    #[test]
+    fn a_lowered_worker_leaves_the_judges_children_at_our_priority() {
+        let ours = nice_of(&std::fs::read_to_string("/proc/thread-self/stat").unwrap());
+        let child_nice = || {
+            let out = Command::new("cat").arg("/proc/self/stat").output().unwrap();
+            nice_of(&String::from_utf8(out.stdout).unwrap())
+        };
+        let (tx, rx) = mpsc::channel();
+        let spawner = std::thread::spawn(move || {
+            for () in rx {
+                assert_eq!(child_nice(), ours, "a child of an untouched thread keeps our priority");
+            }
+        });
+        std::thread::spawn(move || {
+            lower_this_threads_priority();
+            let me = nice_of(&std::fs::read_to_string("/proc/thread-self/stat").unwrap());
+            assert_eq!(me, 19, "the worker is at the lowest priority");
+            assert_eq!(child_nice(), 19, "its own children inherit it");
+            tx.send(()).unwrap();
+        })
+        .join()
+        .unwrap();
+        spawner.join().unwrap();
+        assert_eq!(nice_of(&std::fs::read_to_string("/proc/thread-self/stat").unwrap()), ours);
+    }
 }
