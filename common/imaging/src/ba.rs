@@ -317,8 +317,8 @@ mod tests {
         let report = problem.solve(30);
         assert!(report.final_cost < 1e-12 * report.initial_cost.max(1.0) + 1e-9, "{report:?}");
         // Two fixed poses pin scale and frame: the truth comes back, not a similar copy of it.
-        for i in 0..5 {
-            let (t, r) = pose_error(&problem.poses[i], &poses[i]);
+        for (i, (got, want)) in problem.poses.iter().zip(&poses).enumerate() {
+            let (t, r) = pose_error(got, want);
             assert!(t < 1e-6 && r < 1e-7, "pose {i}: {t} m, {r} rad ({report:?})");
         }
         assert_eq!(problem.poses[0], poses[0]);
@@ -366,8 +366,8 @@ mod tests {
         // A mismatch along its epipolar line, on a point seen twice, is absorbed by moving the
         // point and survives: 1.1-1.3 cm here, where the same sightings less exactly the
         // mismatches give 2.5-4.7 mm. Still under 4% of the 0.37 m step, and better than Huber.
-        for i in 2..5 {
-            let (t, r) = pose_error(&problem.poses[i], &poses[i]);
+        for (i, (got, want)) in problem.poses.iter().zip(&poses).enumerate().skip(2) {
+            let (t, r) = pose_error(got, want);
             assert!(t < 0.015 && r < 2e-3, "pose {i}: {t} m, {r} rad ({report:?})");
         }
         assert!(worst(&problem) < 0.8 * worst(&huber_only), "{} against {}", worst(&problem), worst(&huber_only));
