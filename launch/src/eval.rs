@@ -666,7 +666,7 @@ pub fn table(a: &TableArgs) -> anyhow::Result<(String, Vec<Cell>)> {
                     state_size: side,
                     // expo's VO runs beside ORB-SLAM3 too: the judges' agreement.
                     vo: true,
-                    keep_all_frames: matches!(judge, Judge::Orbslam3(_)) || a.judge.save_frames.is_some(),
+                    keep_all_frames: orbslam3 || a.judge.save_frames.is_some(),
                     ..config(speed, RewardKind::Stat)?
                 };
                 let run = evaluate(d, c.as_mut(), &cfg)

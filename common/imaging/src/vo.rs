@@ -125,7 +125,7 @@ struct FramePose {
     rel: Isometry3<f64>,
 }
 
-/// Views a landmark keeps for its triangulation.
+/// Sightings a landmark keeps for the bundle adjustment.
 const MAX_VIEWS: usize = 8;
 
 struct Keyframe {
@@ -636,6 +636,9 @@ impl Vo {
     /// threshold, or behind their camera, are dropped from the landmark and its keyframe.
     fn local_ba(&mut self) {
         let ids = self.local_map();
+        if ids.is_empty() {
+            return;
+        }
         let mut slot_of: std::collections::HashMap<usize, usize> = Default::default();
         let (mut kfs, mut fixed) = (Vec::new(), Vec::new());
         let mut add = |kf: usize, fix: bool, kfs: &mut Vec<usize>, fixed: &mut Vec<bool>| {
@@ -665,9 +668,6 @@ impl Vo {
                 *f = true;
                 held += 1;
             }
-        }
-        if ids.is_empty() {
-            return;
         }
         let mut problem = crate::ba::Problem {
             k: self.k,
