@@ -204,6 +204,20 @@ fn held_exposures_are_judged_worse(judge: &str, repeats: usize) {
     args.judge.judge = Some(<launch::judge::JudgeKind as clap::ValueEnum>::from_str(judge, true).unwrap());
     let (md, cells) = launch::eval::table(&args).unwrap();
     let cell = |c: &str| cells.iter().find(|x| x.controller == c).unwrap();
+    // The row's verdict in table.json: the best leads its group, and a controller every one of
+    // whose runs failed is not in it.
+    let doc: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(args.out.join("table.json")).unwrap()).unwrap();
+    let rows = doc["rows"].as_array().unwrap();
+    assert_eq!(rows.len(), 1, "{doc}");
+    let leading: Vec<&str> = rows[0]["leading"].as_array().unwrap().iter().map(|v| v.as_str().unwrap()).collect();
+    if let Some(best) = rows[0]["best"].as_str() {
+        assert!(leading.contains(&best), "{doc}");
+    }
+    for c in &cells {
+        let never_tracked = c.failed && c.repeats.iter().all(|r| r.failed);
+        assert!(!(never_tracked && leading.contains(&c.controller.as_str())), "{} failed every run:\n{md}", c.controller);
+    }
     let b = cell("builtin");
     assert!(!b.failed, "Built-in keeps the corridor tracked: {md}");
     let (b_lo, b_hi) = b.rmse_spread.unwrap_or((b.rpe_trans_rmse_all.unwrap(), b.rpe_trans_rmse_all.unwrap()));

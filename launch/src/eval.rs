@@ -50,7 +50,7 @@ pub struct TableArgs {
     /// The size frames are rendered, controlled and judged at, WIDTHxHEIGHT (a sequence made
     /// at 512x384, the paper's camera after binning, is judged at that size with `--size
     /// 512x384`; a smaller one would be upsampled).
-    #[arg(long, default_value = "256x192", value_parser = crate::parse_size)]
+    #[arg(long, default_value = WORK_SIZE_ARG, value_parser = crate::parse_size)]
     pub size: (usize, usize),
     #[command(flatten)]
     pub judge: JudgeArgs,
@@ -201,7 +201,7 @@ pub struct EvalArgs {
     pub crf: Option<String>,
     /// The size frames are rendered, controlled and judged at, WIDTHxHEIGHT (as `eval table
     /// --size`; a sequence made at 512x384 is judged at the paper's size with `--size 512x384`).
-    #[arg(long, default_value = "256x192", value_parser = crate::parse_size)]
+    #[arg(long, default_value = WORK_SIZE_ARG, value_parser = crate::parse_size)]
     pub size: (usize, usize),
     /// `--judge orbslam3` also runs ORB-SLAM3 over the frames (OUT/orbslam3.json); `--save-frames
     /// DIR` keeps them as it saw them.
@@ -270,6 +270,8 @@ pub fn run(cmd: EvalCmd) -> anyhow::Result<()> {
 
 /// The working size frames are rendered, controlled and judged at unless `--size` says otherwise.
 pub const WORK_SIZE: (usize, usize) = (256, 192);
+/// `WORK_SIZE` as `--size` spells it (the default of `eval` and `eval table`).
+const WORK_SIZE_ARG: &str = "256x192";
 
 fn load(seq: &Path, crf: Option<&str>) -> anyhow::Result<Arc<SequenceData>> {
     load_at(seq, crf, WORK_SIZE)
@@ -506,6 +508,47 @@ pub struct TableJson {
     pub no_motion: Vec<NoMotion>,
     /// With ORB-SLAM3: how expo's own VO ranks the controllers against it, per row.
     pub agreement: Vec<Agreement>,
+    /// Per row, the best controller and those the judge cannot tell from it.
+    pub rows: Vec<RowVerdict>,
+}
+
+/// What a row says: the controller with the lowest median RMSE, and the leading group, the
+/// best and every controller one of whose runs came at or under the best's worst run (a failed
+/// run counts as worst of all). With one run a cell (expo's deterministic VO) the group is the
+/// best and its ties; with ORB-SLAM3's repeats, a controller outside it lost to the best on
+/// every pair of runs, and one inside could have taken the row in another set of runs.
+#[derive(Clone, Debug, PartialEq, serde::Serialize)]
+pub struct RowVerdict {
+    pub seq: String,
+    pub speed: usize,
+    /// `None` when every controller failed.
+    pub best: Option<String>,
+    pub leading: Vec<String>,
+}
+
+/// A cell's RMSE over its runs, a failed run as infinite.
+fn run_rmses(c: &Cell) -> Vec<f64> {
+    if c.repeats.is_empty() {
+        vec![if c.failed { f64::INFINITY } else { c.rpe_trans_rmse_all.unwrap_or(f64::INFINITY) }]
+    } else {
+        c.repeats.iter().map(|r| if r.failed { f64::INFINITY } else { r.rpe_trans_rmse_all }).collect()
+    }
+}
+
+/// The row's best (lowest median RMSE among the cells that did not fail) and its leading group
+/// (`RowVerdict`), as indices into `row`.
+pub fn leading_group(row: &[&Cell]) -> Option<(usize, Vec<usize>)> {
+    let key = |c: &Cell| c.rpe_trans_rmse_all.unwrap_or(f64::INFINITY);
+    let best = (0..row.len())
+        .filter(|&i| !row[i].failed && row[i].rpe_trans_rmse_all.is_some_and(f64::is_finite))
+        .min_by(|&x, &y| key(row[x]).total_cmp(&key(row[y])))?;
+    let worst_of_best = run_rmses(row[best]).into_iter().fold(f64::NEG_INFINITY, f64::max);
+    let group = (0..row.len())
+        .filter(|&i| {
+            i == best || run_rmses(row[i]).into_iter().fold(f64::INFINITY, f64::min) <= worst_of_best
+        })
+        .collect();
+    Some((best, group))
 }
 
 /// The judges' agreement on one row.
@@ -614,7 +657,8 @@ fn apply_scores(cell: &mut Cell, scores: Vec<Score>) {
 
 /// `expo eval table`: every (sequence, speed, controller) evaluated in parallel (rayon), with a
 /// progress bar; writes `table.md` (per sequence and speed a row, per controller "MAX / RMSE"
-/// translation RPE and VO failures, the lowest RMSE of a row in bold, "-" for a failure),
+/// translation RPE and VO failures, the lowest RMSE of a row in bold, the controllers the judge
+/// cannot tell from it marked "≈" (`leading_group`), "-" for a failure),
 /// `table.json` (every cell), and `reaction.png` (frames to return on target after each step of
 /// light, per controller, on the sequences that have steps). Returns the markdown and the cells.
 pub fn table(a: &TableArgs) -> anyhow::Result<(String, Vec<Cell>)> {
@@ -697,21 +741,27 @@ pub fn table(a: &TableArgs) -> anyhow::Result<(String, Vec<Cell>)> {
     md += &"---|".repeat(a.controllers.len() + 1);
     md.push('\n');
     let mut no_motion = Vec::new();
+    let mut rows = Vec::new();
     for (seq, d) in a.seq.iter().zip(&data) {
         let name = seq.file_name().map(|n| n.to_string_lossy().into_owned()).unwrap_or_default();
         for &speed in &a.speeds {
             let row: Vec<&Cell> = cells.iter().filter(|c| c.seq == name && c.speed == speed).collect();
-            let key = |c: &Cell| c.rpe_trans_rmse_all.unwrap_or(f64::INFINITY);
-            let best_cell = row
-                .iter()
-                .filter(|c| !c.failed && c.rpe_trans_rmse_all.is_some())
-                .min_by(|x, y| key(x).total_cmp(&key(y)));
-            let best = best_cell.map_or(f64::INFINITY, |c| key(c));
-            // A repeat of another cell below the best's median could have taken the row: those
-            // cells show their spread.
-            let best_high = best_cell.and_then(|c| c.rmse_spread).map_or(best, |s| s.1);
+            let verdict = leading_group(&row);
+            let best = verdict.as_ref().map(|v| v.0);
+            let group = verdict.as_ref().map(|v| v.1.clone()).unwrap_or_default();
+            rows.push(RowVerdict {
+                seq: name.clone(),
+                speed,
+                best: best.map(|i| row[i].controller.clone()),
+                leading: group.iter().map(|&i| row[i].controller.clone()).collect(),
+            });
             let _ = write!(md, "| {name} | x{speed} |");
-            for c in &row {
+            for (i, c) in row.iter().enumerate() {
+                // The leading group shows its spread: the runs that could reorder it.
+                let spread = match c.rmse_spread {
+                    Some((lo, hi)) if c.repeats.len() > 1 && group.contains(&i) => format!(" [{lo:.3}-{hi:.3}]"),
+                    _ => String::new(),
+                };
                 let text = match (c.failed, c.rpe_trans_max_all, c.rpe_trans_rmse_all) {
                     (false, Some(mx), Some(rm)) => {
                         let t = match c.judge {
@@ -725,20 +775,17 @@ pub fn table(a: &TableArgs) -> anyhow::Result<(String, Vec<Cell>)> {
                                 c.rpe_trans_rmse.unwrap_or(f64::NAN)
                             ),
                         };
-                        let t = match c.rmse_spread {
-                            Some((lo, hi)) if c.repeats.len() > 1 && (lo < best_high || rm == best) => {
-                                format!("{t} [{lo:.3}-{hi:.3}]")
-                            }
-                            _ => t,
-                        };
-                        if rm == best {
-                            format!("**{t}**")
+                        if best == Some(i) {
+                            format!("**{t}{spread}**")
+                        } else if group.contains(&i) {
+                            format!("≈ {t}{spread}")
                         } else {
                             t
                         }
                     }
                     _ if c.judge == JudgeKind::Orbslam3 => {
-                        format!("- ({}/{} tracked)", c.tracked_frames.unwrap_or(0), c.frames)
+                        let mark = if group.contains(&i) { "≈ " } else { "" };
+                        format!("{mark}- ({}/{} tracked){spread}", c.tracked_frames.unwrap_or(0), c.frames)
                     }
                     _ => "-".into(),
                 };
@@ -785,6 +832,20 @@ pub fn table(a: &TableArgs) -> anyhow::Result<(String, Vec<Cell>)> {
             list.join(", ")
         );
     }
+    if repeats > 1 {
+        let list: Vec<String> = rows
+            .iter()
+            .map(|r| {
+                let names: Vec<String> = r.leading.iter().map(|c| label(c)).collect();
+                format!("{} x{}: {}", r.seq, r.speed, if names.is_empty() { "-".into() } else { names.join(", ") })
+            })
+            .collect();
+        let _ = writeln!(
+            md,
+            "\nLeading groups (the controllers {repeats} runs a cell cannot order against the best): {}.",
+            list.join("; ")
+        );
+    }
     let (judge_kind, period_ms, jobs, vocabulary) = match &judge {
         Judge::Expo => (JudgeKind::Expo, None, None, None),
         Judge::Orbslam3(j) => {
@@ -801,7 +862,7 @@ pub fn table(a: &TableArgs) -> anyhow::Result<(String, Vec<Cell>)> {
         JudgeKind::Orbslam3 => {
             let _ = writeln!(
                 md,
-                "\nJudge: ORB-SLAM3 v1.0 monocular, the median of {repeats} runs a cell (frames {}x{}, one handed over per {} ms, {} run(s) at a time, the table's other work at the lowest priority). Translation RPE MAX / RMSE (m) over every consecutive pair, a pair not tracked within one map counted as no motion (the row's ranking; the no-motion column is this figure for a VO that never tracks), each map's scale fitted once to ground truth; frames tracked, times lost, maps, and the RMSE over the tracked pairs alone; [lowest-highest RMSE over the runs] where a run could change the row's best. \"-\": a failure (a crash, RMSE over {FAILURE_RMSE}, or tracked on no more than half the frames). \"no motion\": the RPE of a camera estimated never to move, for scale.",
+                "\nJudge: ORB-SLAM3 v1.0 monocular, the median of {repeats} runs a cell (frames {}x{}, one handed over per {} ms, {} run(s) at a time, the table's other work at the lowest priority). Translation RPE MAX / RMSE (m) over every consecutive pair, a pair not tracked within one map counted as no motion (the row's ranking; the no-motion column is this figure for a VO that never tracks), each map's scale fitted once to ground truth; frames tracked, times lost, maps, and the RMSE over the tracked pairs alone; the lowest median RMSE of a row in bold; \"≈\": the leading group, a controller one of whose runs came at or under the best's worst run, which another set of runs could make the best ([lowest-highest RMSE over the runs] on each of them). \"-\": a failure (a crash, RMSE over {FAILURE_RMSE}, or tracked on no more than half the frames). \"no motion\": the RPE of a camera estimated never to move, for scale.",
                 data.first().map_or(0, |d| d.work_size.0),
                 data.first().map_or(0, |d| d.work_size.1),
                 period_ms.unwrap_or(0.0),
@@ -820,6 +881,7 @@ pub fn table(a: &TableArgs) -> anyhow::Result<(String, Vec<Cell>)> {
         cells: cells.clone(),
         no_motion,
         agreement,
+        rows,
     };
     std::fs::write(a.out.join("table.json"), serde_json::to_string_pretty(&doc)?).context("writing table.json")?;
     // Reaction: per controller, frames to recover after each light step (x1 runs).
@@ -856,6 +918,87 @@ pub fn table(a: &TableArgs) -> anyhow::Result<(String, Vec<Cell>)> {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    /// A cell judged by ORB-SLAM3 with these runs' RMSE (`None`: a failed run).
+    fn judged(name: &str, runs: &[Option<f64>]) -> Cell {
+        let mut c = Cell {
+            seq: "s".into(),
+            speed: 1,
+            controller: name.into(),
+            judge: JudgeKind::Expo,
+            frames: 100,
+            tracked_frames: None,
+            new_maps: None,
+            losses: None,
+            rpe_trans_rmse_all: None,
+            rpe_trans_max_all: None,
+            rmse_spread: None,
+            repeats: Vec::new(),
+            expo_rpe_trans_rmse: None,
+            rpe_trans_max: None,
+            rpe_trans_rmse: None,
+            rpe_rot_rmse_deg: None,
+            relocalisations: None,
+            lost_pairs: None,
+            failed: true,
+            mean_inliers: 0.0,
+            on_target_fraction: 0.0,
+            reaction_frames: Vec::new(),
+            ms_per_frame: 0.0,
+        };
+        let scores = runs
+            .iter()
+            .map(|r| match r {
+                None => Score::crash(100, "lost".into(), 1.0),
+                Some(v) => Score {
+                    tracked: 100,
+                    rpe_trans_rmse: Some(*v),
+                    rpe_trans_max: Some(*v),
+                    rpe_trans_rmse_all: *v,
+                    rpe_trans_max_all: *v,
+                    failed: false,
+                    crashed: None,
+                    ..Score::crash(100, String::new(), 1.0)
+                },
+            })
+            .collect();
+        apply_scores(&mut c, scores);
+        c
+    }
+
+    #[test]
+    fn the_leading_group_holds_what_the_runs_cannot_order() {
+        let row = [
+            judged("a", &[Some(0.050), Some(0.060), Some(0.070)]),
+            // Median 0.055 under a's 0.060: the best.
+            judged("b", &[Some(0.040), Some(0.055), Some(0.090)]),
+            // Its best run, 0.085, is under b's worst: in the group.
+            judged("c", &[Some(0.085), Some(0.100), Some(0.110)]),
+            // Every run over b's worst: out.
+            judged("d", &[Some(0.095), Some(0.100), Some(0.120)]),
+            // A failure by its median, but one run at 0.080: in the group.
+            judged("e", &[None, Some(0.080), None]),
+            judged("f", &[None, None, None]),
+        ];
+        let refs: Vec<&Cell> = row.iter().collect();
+        assert_eq!(leading_group(&refs), Some((1, vec![0, 1, 2, 4])));
+        // A best with a failed run cannot be told from anything that ever tracked.
+        let row = [judged("a", &[Some(0.05), Some(0.06), None]), judged("b", &[Some(0.5), Some(0.6), Some(0.7)])];
+        let refs: Vec<&Cell> = row.iter().collect();
+        assert_eq!(leading_group(&refs), Some((0, vec![0, 1])));
+        // One run a cell: the best and its ties alone.
+        let row = [judged("a", &[Some(0.05)]), judged("b", &[Some(0.05)]), judged("c", &[Some(0.051)])];
+        let refs: Vec<&Cell> = row.iter().collect();
+        assert_eq!(leading_group(&refs), Some((0, vec![0, 1])));
+        let row = [judged("a", &[None]), judged("b", &[None, None])];
+        let refs: Vec<&Cell> = row.iter().collect();
+        assert_eq!(leading_group(&refs), None);
+    }
+
+    #[test]
+    fn the_size_flags_default_is_the_working_size() {
+        assert_eq!(crate::parse_size(WORK_SIZE_ARG).unwrap(), WORK_SIZE);
+    }
 
     #[test]
     fn spearman_on_ranks_with_ties_and_failures() {
