@@ -117,3 +117,34 @@ fn a_small_policy_learns_to_hold_mid_grey_on_a_held_out_sequence() {
 fn bf16_mixed_precision_learns_too() {
     learns(Precision::Bf16);
 }
+
+/// `--precision auto` (the default) as the CPU allows: float32 unless the kernel lists
+/// bfloat16 units, read here from /proc/cpuinfo rather than from the code under test. On this
+/// project's AMD EPYC (AVX2, no AVX-512) emulated bf16 made an update 13 times slower.
+#[test]
+fn auto_precision_picks_float32_on_a_cpu_without_bfloat16_units() {
+    let cpuinfo = std::fs::read_to_string("/proc/cpuinfo").unwrap();
+    let flags: Vec<&str> = cpuinfo
+        .lines()
+        .find(|l| l.starts_with("flags"))
+        .and_then(|l| l.split(':').nth(1))
+        .unwrap_or("")
+        .split_whitespace()
+        .collect();
+    let native = flags.contains(&"avx512_bf16") || flags.contains(&"amx_bf16");
+    eprintln!(
+        "auto_precision: this CPU ({}) {} bfloat16 units: expecting {}",
+        agent::cpu::model(),
+        if native { "has" } else { "has no" },
+        if native { "bfloat16" } else { "float32" }
+    );
+    assert_eq!(SacConfig::default().precision, Precision::Auto, "auto is the default");
+    let net = NetConfig { input: 42, channels: [16, 32, 32], hidden: 64, ..NetConfig::default() };
+    let sac = agent::Sac::new(SacConfig { net, cuda: false, threads: 1, ..SacConfig::default() }).unwrap();
+    assert_eq!(sac.cfg.precision, if native { Precision::Bf16 } else { Precision::F32 });
+    // An explicit request is kept (with a warning where it is emulated).
+    let net = NetConfig { input: 42, channels: [16, 32, 32], hidden: 64, ..NetConfig::default() };
+    let sac = agent::Sac::new(SacConfig { net, precision: Precision::Bf16, cuda: false, threads: 1, ..SacConfig::default() })
+        .unwrap();
+    assert_eq!(sac.cfg.precision, Precision::Bf16);
+}

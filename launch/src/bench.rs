@@ -375,6 +375,8 @@ fn agent_figures(iters: usize) -> anyhow::Result<serde_json::Value> {
         "replay_bytes_per_transition_naive_f64": naive_bytes,
         "sac_update_ms": f32_ms,
         "sac_update_only_ms": f32_only,
+        "cpu": agent::cpu::model(),
+        "cpu_native_bf16": agent::cpu::native_bf16(),
         "sac_update_bf16_ms": bf16_ms,
         "sac_update_bf16_only_ms": bf16_only,
         "sac_threads": 2,

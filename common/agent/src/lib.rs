@@ -5,6 +5,7 @@
 //! - `nets`: the encoder, actor and twin critic with the reference's parameter names;
 //! - `adam`: Adam written out so its state can be checkpointed (same update as torch.optim.Adam);
 //! - `sac`: the update (twin Q, target networks, adaptive alpha), float32 or bfloat16 compute;
+//! - `cpu`: what the CPU computes natively (`--precision auto`), its name for reports;
 //! - `replay`: the compact replay buffer (each frame stored once) and the samples-per-insert limiter;
 //! - `checkpoint`: whole-learner save and resume, atomic on disk;
 //! - `ingest`: transition batches from many actors into the replay, episode by episode;
@@ -13,6 +14,7 @@
 
 pub mod adam;
 pub mod checkpoint;
+pub mod cpu;
 pub mod ingest;
 pub mod nets;
 pub mod policy;

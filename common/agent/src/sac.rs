@@ -16,10 +16,10 @@ use serde::Serialize;
 pub use settings::train::{Precision, SacConfig};
 use tch::{Device, Kind, Tensor};
 
-/// The tch kind of a compute precision.
+/// The tch kind of a compute precision (`Auto` unresolved: float32; `Sac::new` resolves it).
 pub fn kind(p: Precision) -> Kind {
     match p {
-        Precision::F32 => Kind::Float,
+        Precision::F32 | Precision::Auto => Kind::Float,
         Precision::Bf16 => Kind::BFloat16,
     }
 }
@@ -98,7 +98,8 @@ pub fn gaussian(rng: &mut ChaCha8Rng, n: usize, device: Device) -> Tensor {
 }
 
 impl Sac {
-    pub fn new(cfg: SacConfig) -> Result<Self> {
+    /// A fresh learner; `cfg.precision` comes back resolved for this machine (`cpu::resolve`).
+    pub fn new(mut cfg: SacConfig) -> Result<Self> {
         cfg.net.validate()?;
         if cfg.batch == 0 || !(0.0..=1.0).contains(&cfg.tau) || !(0.0..=1.0).contains(&cfg.gamma) {
             return Err(Error::invalid("sac", "batch must be positive, tau and gamma in [0, 1]"));
@@ -107,6 +108,7 @@ impl Sac {
             tch::set_num_threads(cfg.threads as i32);
         }
         let device = if cfg.cuda { Device::cuda_if_available() } else { Device::Cpu };
+        cfg.precision = crate::cpu::resolve(cfg.precision, device.is_cuda());
         let mut rng = ChaCha8Rng::seed_from_u64(cfg.seed);
         let actor = Params::init(&cfg.net.actor_shapes()?, &mut rng, device);
         let critic = Params::init(&cfg.net.critic_shapes()?, &mut rng, device);

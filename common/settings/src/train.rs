@@ -17,6 +17,20 @@ pub enum Precision {
     /// PyTorch's CPU autocast does); losses in float32.
     #[value(alias = "bfloat16")]
     Bf16,
+    /// What this machine runs fast (`agent::cpu::resolve`): bfloat16 on a CPU with bfloat16
+    /// units (AVX512-BF16, AMX), float32 elsewhere (emulated bfloat16 is over ten times slower)
+    /// and on CUDA. The default.
+    Auto,
+}
+
+impl Precision {
+    pub fn name(self) -> &'static str {
+        match self {
+            Precision::F32 => "float32",
+            Precision::Bf16 => "bfloat16",
+            Precision::Auto => "auto",
+        }
+    }
 }
 
 /// SAC hyper-parameters; defaults are the paper's.
@@ -57,7 +71,7 @@ impl Default for SacConfig {
             gamma: 0.99,
             tau: 0.005,
             batch: 256,
-            precision: Precision::F32,
+            precision: Precision::Auto,
             threads: 2,
             cuda: true,
             seed: 0,
