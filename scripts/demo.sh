@@ -44,7 +44,7 @@ fi
 # 512x384: the held-out switch scene at x1, and courtyard, corridor and parking at x1 and x2 in
 # versions the agents never saw (seed 2; they trained on seed 1 of the first two, at 256x192, and
 # never saw a car park). One ORB-SLAM3 run at a time, with the machine to itself (its verdict
-# depends on the CPU it gets; README, "Pace" and "CPU"): both tables take about 22 minutes on
+# depends on the CPU it gets; README, "Pace" and "CPU"): both tables take about 25 minutes on
 # 2 cores.
 heldout="${EXPO_HELDOUT:-$root/data/heldout-512x384}"
 for scene in switch corridor courtyard parking; do
@@ -56,6 +56,10 @@ for scene in switch corridor courtyard parking; do
 done
 methods="builtin,shim,zhang,kim,zhang24"
 for agent in drl-stat drl-feat drl-pose; do methods="$methods,policy:$root/models/$agent.safetensors"; done
+# And one exposure held all the way: 5 ms, the best single exposure found by trial on held-out
+# parking x2 (so an oracle's choice, not a controller). A row it ties is a row exposure control
+# does not decide (README, "The table").
+methods="$methods,fixed:5000"
 "$expo" eval table --seq "$heldout/switch" --speeds 1 --size 512x384 --controllers "$methods" \
   --judge orbslam3 --vocab "$vocab" --out "$out/table-switch-x1" >/dev/null
 "$expo" eval table --seq "$heldout/courtyard" --seq "$heldout/corridor" --seq "$heldout/parking" --speeds 1,2 \

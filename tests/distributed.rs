@@ -461,3 +461,22 @@ fn a_one_shot_monitor_whose_router_is_down_says_so_instead_of_waiting_for_ever()
     assert!(err.contains("no router answered"), "{err}");
     assert!(t.elapsed() < Duration::from_secs(60), "it took {:?}", t.elapsed());
 }
+
+/// `expo bench train`'s per-reward figures: a shipped agent's configuration (DRL-feat, the
+/// costliest reward that needs no poses) launched as it ships gives frames and updates per
+/// second from the learner's own counters, at the samples-per-insert ratio it asks for, in the
+/// precision `auto` picks here.
+#[test]
+fn bench_train_runs_a_shipped_configuration_as_it_ships() {
+    let d = fixture::tempdir();
+    let config = launch::bench::shipped_train_configs().into_iter().find(|p| p.ends_with("drl-feat.toml")).unwrap();
+    let v = launch::bench_bus::shipped_figures(&[config], 4.0, d.path()).unwrap();
+    let feat = &v["feat"];
+    let (frames, updates) = (feat["frames_per_s"].as_f64().unwrap(), feat["updates_per_s"].as_f64().unwrap());
+    assert!(frames > 0.0 && updates > 0.0, "{v}");
+    // The learner holds the configured ratio (5.12 samples per inserted frame by default).
+    let spi = feat["samples_per_insert"].as_f64().unwrap();
+    assert!((2.5..8.0).contains(&spi), "samples per insert {spi}: {v}");
+    assert_eq!(feat["batch"], 64, "{v}");
+    assert_eq!(feat["precision"], if agent::cpu::native_bf16() { "bfloat16" } else { "float32" }, "{v}");
+}

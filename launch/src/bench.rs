@@ -48,6 +48,17 @@ pub struct BenchArgs {
     /// Sequence for the environment and controller figures (default: a generated corridor).
     #[arg(long)]
     pub seq: Option<std::path::PathBuf>,
+    /// With `train`: training configurations to run as they ship, one after another (repeatable;
+    /// default configs/train/drl-{stat,feat,pose}.toml, the shipped agents').
+    #[arg(long)]
+    pub config: Vec<std::path::PathBuf>,
+}
+
+/// The shipped agents' training configurations (`scripts/train_agents.sh`).
+pub fn shipped_train_configs() -> Vec<std::path::PathBuf> {
+    let dir = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("../configs/train");
+    let dir = std::fs::canonicalize(&dir).unwrap_or(dir);
+    ["stat", "feat", "pose"].iter().map(|r| dir.join(format!("drl-{r}.toml"))).collect()
 }
 
 /// Steps of each episode the environment figures leave untimed (the controller settles).
@@ -437,7 +448,14 @@ pub fn run(a: BenchArgs) -> anyhow::Result<()> {
                     dir.path().join("corridor")
                 }
             };
-            let v = crate::bench_bus::train_figures(&seq, a.seconds, &dir.path().join("run"))?;
+            let configs = if a.config.is_empty() { shipped_train_configs() } else { a.config.clone() };
+            let shipped = crate::bench_bus::shipped_figures(&configs, a.seconds, &dir.path().join("shipped"))?;
+            let mut v = crate::bench_bus::train_figures(&seq, a.seconds, &dir.path().join("run"))?;
+            if let Some(m) = v.as_object_mut() {
+                m.insert("cpu".into(), json!(agent::cpu::model()));
+                m.insert("cpu_native_bf16".into(), json!(agent::cpu::native_bf16()));
+                m.insert("per_reward".into(), shipped);
+            }
             println!("{}", serde_json::to_string_pretty(&v)?);
             return Ok(());
         }

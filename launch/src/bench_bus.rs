@@ -14,7 +14,9 @@
 //! - `train_frames_per_s` (`expo bench train`): environment frames per second a learner and 2
 //!   actor processes sustain at the paper's settings (batch 256, 256 samples per 50 inserted,
 //!   stat reward), beside the sequential loop (step, insert, update every 50 steps) in this
-//!   process with the same settings.
+//!   process with the same settings; and `per_reward`: the shipped agents' own configurations
+//!   (`configs/train/drl-*.toml`) launched as they ship, frames and updates per second each
+//!   (`shipped_figures`), with the CPU named.
 
 use agent::policy::Policy;
 use agent::replay::{ReplayBuffer, ReplayConfig};
@@ -415,4 +417,110 @@ pub fn camera_figures(iters: usize, kernel: policy::fast::Kernel) -> anyhow::Res
     }
     pauses.sort_by(f64::total_cmp);
     Ok((step_ms, pauses[pauses.len() / 2]))
+}
+
+/// The agents' own training configurations (`configs/train/drl-*.toml`, what
+/// `scripts/train_agents.sh` runs), each launched as it ships (a learner and its actor
+/// processes over Zenoh) and measured over `seconds` once updates run: environment frames and
+/// SAC updates per second, per reward. A training sequence of a config that is missing here
+/// (the demo generates `data/synthetic/`) is generated short (60 brackets, seed 1) in `out`:
+/// the per-frame cost does not depend on the sequence's length.
+pub fn shipped_figures(configs: &[std::path::PathBuf], seconds: f64, out: &Path) -> anyhow::Result<serde_json::Value> {
+    use imaging::synthetic::{generate, GeneratorConfig, SceneKind};
+    use settings::cluster::ClusterConfig;
+    let mut rows = serde_json::Map::new();
+    for file in configs {
+        let name = file.file_stem().map(|s| s.to_string_lossy().into_owned()).unwrap_or_default();
+        let mut cfg = ClusterConfig::read(file).with_context(|| format!("bench train: {}", file.display()))?;
+        for s in &mut cfg.actors.seq {
+            if s.join("cam0.txt").is_file() {
+                continue;
+            }
+            let scene = s.file_name().and_then(|n| SceneKind::parse(&n.to_string_lossy()).ok()).with_context(|| {
+                format!("{}: training sequence {} is missing and is no generated scene", file.display(), s.display())
+            })?;
+            let dir = out.join("seq").join(scene.name());
+            if !dir.join("cam0.txt").is_file() {
+                eprintln!("bench train: generating a short {} (60 brackets) for {name}", scene.name());
+                generate(&GeneratorConfig::new(scene, 60, 1), &dir, &|| {})?;
+            }
+            *s = dir;
+        }
+        let reward = cfg.train.env.reward.kind;
+        let precision = agent::cpu::resolve(cfg.train.sac.precision, false);
+        // As shipped, but on a bus of its own and without an update budget.
+        cfg.bus.prefix = format!("bench-{name}");
+        cfg.bus.listen = vec![bus::LOOPBACK_ANY.into()];
+        cfg.train.updates = 100_000_000;
+        let run = out.join(&name);
+        std::fs::create_dir_all(&run)?;
+        let launch_file = run.join("launch.toml");
+        std::fs::write(&launch_file, toml::to_string(&cfg).context("the launch file as TOML")?)?;
+        eprintln!(
+            "bench train: {name} ({} reward, {} actors x {} envs) for {seconds:.0} s after its warm-up of {} frames",
+            reward.name(),
+            cfg.actors.count,
+            cfg.actors.envs,
+            cfg.train.warmup
+        );
+        let stop = Arc::new(AtomicBool::new(false));
+        let status = Arc::new(Mutex::new(crate::cluster::LaunchStatus::default()));
+        let opts = crate::cluster::LaunchOptions {
+            file: launch_file,
+            out: run.join("cluster"),
+            budget_updates: None,
+            budget_minutes: Some(10.0),
+            progress: false,
+        };
+        let (st, sp) = (status.clone(), stop.clone());
+        let started = Instant::now();
+        let h = std::thread::spawn(move || crate::cluster::launch(&opts, sp, st));
+        let learner = |k: &str| status.lock().ok()?.metrics.get("learner")?.values.get(k).copied();
+        let deadline = Instant::now() + Duration::from_secs(300);
+        while learner("updates").unwrap_or(0.0) < 2.0 {
+            if Instant::now() >= deadline || h.is_finished() {
+                stop.store(true, std::sync::atomic::Ordering::Relaxed);
+                let why = h.join().map_err(|_| anyhow::anyhow!("launcher thread panicked"))?.err();
+                // The logs go with the temporary folder: their last lines come with the error.
+                let logs = run.join("cluster/logs");
+                let mut tails = String::new();
+                for node in ["learner", "actor-0"] {
+                    if let Ok(text) = std::fs::read_to_string(logs.join(format!("{node}.log"))) {
+                        let lines: Vec<&str> = text.lines().collect();
+                        tails += &format!("\n{node}.log:\n  {}", lines[lines.len().saturating_sub(4)..].join("\n  "));
+                    }
+                }
+                anyhow::bail!(
+                    "bench train: {name} did not start updating{}{tails}",
+                    why.map_or(String::new(), |e| format!(": {e:#}"))
+                );
+            }
+            std::thread::sleep(Duration::from_millis(200));
+        }
+        let warmup_s = started.elapsed().as_secs_f64();
+        let (i0, u0, t0) = (learner("inserted").unwrap_or(0.0), learner("updates").unwrap_or(0.0), Instant::now());
+        std::thread::sleep(Duration::from_secs_f64(seconds));
+        let (i1, u1, dt) =
+            (learner("inserted").unwrap_or(0.0), learner("updates").unwrap_or(0.0), t0.elapsed().as_secs_f64());
+        stop.store(true, std::sync::atomic::Ordering::Relaxed);
+        h.join().map_err(|_| anyhow::anyhow!("launcher thread panicked"))??;
+        let net = &cfg.train.sac.net;
+        rows.insert(
+            reward.name().to_string(),
+            json!({
+                "config": file.display().to_string(),
+                "frames_per_s": (i1 - i0) / dt,
+                "updates_per_s": (u1 - u0) / dt,
+                "samples_per_insert": (u1 - u0) * cfg.train.sac.batch as f64 / (i1 - i0).max(1.0),
+                "start_to_first_update_s": warmup_s,
+                "net": format!("{} px, channels {:?}, hidden {}", net.input, net.channels, net.hidden),
+                "batch": cfg.train.sac.batch,
+                "learner_threads": cfg.train.sac.threads,
+                "precision": precision.name(),
+                "actors": cfg.actors.count,
+                "envs_per_actor": cfg.actors.envs,
+            }),
+        );
+    }
+    Ok(serde_json::Value::Object(rows))
 }
