@@ -449,8 +449,8 @@ pub fn run(a: BenchArgs) -> anyhow::Result<()> {
                 }
             };
             let configs = if a.config.is_empty() { shipped_train_configs() } else { a.config.clone() };
-            let shipped = crate::bench_bus::shipped_figures(&configs, a.seconds, &dir.path().join("shipped"))?;
             let mut v = crate::bench_bus::train_figures(&seq, a.seconds, &dir.path().join("run"))?;
+            let shipped = crate::bench_bus::shipped_figures(&configs, a.seconds, &dir.path().join("shipped"))?;
             if let Some(m) = v.as_object_mut() {
                 m.insert("cpu".into(), json!(agent::cpu::model()));
                 m.insert("cpu_native_bf16".into(), json!(agent::cpu::native_bf16()));
