@@ -41,13 +41,14 @@ fi
 "$expo" bench --json > "$out/bench.json"
 # The paper's table with the agents shipped in models/ (trained by scripts/train_agents.sh) and
 # every baseline, judged by ORB-SLAM3 (3 runs a cell, the median shown) at the paper's size,
-# 512x384: the held-out switch scene at x1, and courtyard, corridor and parking at x1 and x2 in
-# versions the agents never saw (seed 2; they trained on seed 1 of the first two, at 256x192, and
-# never saw a car park). One ORB-SLAM3 run at a time, with the machine to itself (its verdict
-# depends on the CPU it gets; README, "Pace" and "CPU"): both tables take about 25 minutes on
+# 512x384: the held-out switch scene and tunnel at x1, and courtyard, corridor and parking at x1
+# and x2, in versions the agents never saw (seed 2; they trained on seed 1 of tunnel, corridor and
+# courtyard, at 256x192, and never saw a car park). Tunnel is judged at x1 only: at x2 every
+# controller lost the portal (101 of 150 frames tracked at best, a held 150 ms as many). One ORB-SLAM3 run at a time, with the machine to itself (its verdict
+# depends on the CPU it gets; README, "Pace" and "CPU"): both tables take about 28 minutes on
 # 2 cores.
 heldout="${EXPO_HELDOUT:-$root/data/heldout-512x384}"
-for scene in switch corridor courtyard parking; do
+for scene in switch tunnel corridor courtyard parking; do
   if [ ! -f "$heldout/$scene/cam0.txt" ]; then
     seed=2
     [ "$scene" = switch ] && seed=1 # switch is held out whole: its seed-1 version
@@ -60,8 +61,8 @@ for agent in drl-stat drl-feat drl-pose; do methods="$methods,policy:$root/model
 # parking x2 (so an oracle's choice, not a controller). A row it ties is a row exposure control
 # does not decide (README, "The table").
 methods="$methods,fixed:5000"
-"$expo" eval table --seq "$heldout/switch" --speeds 1 --size 512x384 --controllers "$methods" \
-  --judge orbslam3 --vocab "$vocab" --out "$out/table-switch-x1" >/dev/null
+"$expo" eval table --seq "$heldout/switch" --seq "$heldout/tunnel" --speeds 1 --size 512x384 --controllers "$methods" \
+  --judge orbslam3 --vocab "$vocab" --out "$out/table-x1" >/dev/null
 "$expo" eval table --seq "$heldout/courtyard" --seq "$heldout/corridor" --seq "$heldout/parking" --speeds 1,2 \
   --size 512x384 --controllers "$methods" --judge orbslam3 --vocab "$vocab" --out "$out/table-heldout" >/dev/null
 echo "demo: datasets in $data and $heldout, contact sheets and figures in $out:"
@@ -69,5 +70,5 @@ ls -1 "$out"/*.png "$out"/*.json "$out"/compare-switch/summary.md "$out"/train/p
 cat "$out"/compare-switch/summary.md
 echo
 echo "The paper's table (models/*.md say how each agent was trained; reaction times in table.json and reaction.png):"
-cat "$out"/table-switch-x1/table.md
+cat "$out"/table-x1/table.md
 cat "$out"/table-heldout/table.md

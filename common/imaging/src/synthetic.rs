@@ -323,7 +323,14 @@ fn camera_pose(kind: SceneKind, s: f64) -> Isometry3<f64> {
             )
         }
         SceneKind::Tunnel => {
-            let z = 4.0 + 80.0 * s;
+            // The last 24 m of the tunnel and 12 m outside (the portal at z = 60, s = 2/3): 12 cm
+            // a bracket. From z = 4 to 84 (27 cm a bracket, 54 at x2) ORB-SLAM3 kept 0-10 of 150
+            // frames of any controller at x2, so motion decided. The light changes by 7.4 EV at
+            // the portal (mid-grey at about 200 ms inside, 1.3 ms outside), more than one
+            // exposure holds: on held-out seed 2 at 512x384 and x1, held 1.5, 15 and 150 ms kept
+            // 184, 1 and 203 of 300 frames tracked by ORB-SLAM3, Built-in 297. At x2 everyone
+            // lost the portal (101 of 150 at best).
+            let z = 36.0 + 36.0 * s;
             (
                 Vector3::new(0.6 * (2.0 * PI * s).sin(), -0.2, z),
                 0.12 * (2.0 * PI * 2.5 * s).sin(),
