@@ -324,7 +324,10 @@ fn an_actor_without_a_learner_blocks_or_drops_and_counts_what_it_dropped() {
     let stop = Arc::new(AtomicBool::new(false));
     let s2 = stop.clone();
     let h = std::thread::spawn(move || actor_node::run(lone_actor(&file, "blocker", 100_000), s2));
-    std::thread::sleep(Duration::from_secs(4));
+    // Long enough to start beside a heavy test on 2 cores (4 s once saw no step at all while
+    // the bench-train test ran 5 processes), and a longer wait only gives a non-blocking actor
+    // more time to overshoot the bound below.
+    std::thread::sleep(Duration::from_secs(12));
     stop.store(true, std::sync::atomic::Ordering::Relaxed);
     let s = h.join().unwrap().unwrap();
     assert!(s.steps > 0 && s.steps <= 64 + 2 * 32, "{} steps made with nobody taking them", s.steps);
