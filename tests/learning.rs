@@ -120,7 +120,7 @@ fn bf16_mixed_precision_learns_too() {
 
 /// `--precision auto` (the default) as the CPU allows: float32 unless the kernel lists
 /// bfloat16 units, read here from /proc/cpuinfo rather than from the code under test. On this
-/// project's AMD EPYC (AVX2, no AVX-512) emulated bf16 made an update 13 times slower.
+/// project's AMD EPYC (AVX2, no AVX-512) emulated bf16 made an update 13-14 times slower.
 #[test]
 fn auto_precision_picks_float32_on_a_cpu_without_bfloat16_units() {
     let cpuinfo = std::fs::read_to_string("/proc/cpuinfo").unwrap();

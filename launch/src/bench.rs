@@ -3,6 +3,7 @@
 //!
 //! - `synth_ms`: one 256x192 frame synthesised to a new exposure and resized to 84x84;
 //! - `env_step_{stat,feat,pose}_ms`: one environment step (render, stack, reward);
+//!   `feat_reward_ms` the feature reward's parts (ORB, matching, RANSAC) on its frames;
 //! - `builtin_ms`, `shim_ms`, `zhang_ms`: one controller decision on a 256x192 frame;
 //!   `zhang24_ms` one bracket decision of Zhang 2024 (40 candidates from a 5-image bracket);
 //!   `kim_ms` one decision of Kim 2020 (10 synthesised images, a GP fitted to each new one);
@@ -151,6 +152,7 @@ pub fn figures(iters: usize, seq: Option<&std::path::Path>) -> anyhow::Result<se
     } else {
         None
     };
+    let feat = feat_reward_parts(&data, iters)?;
     let mut env = Env::new(data.clone(), EnvConfig { augment: Augment::none(), ..EnvConfig::default() }, 1)?;
     env.reset()?;
     env.step(0.0)?;
@@ -203,6 +205,7 @@ pub fn figures(iters: usize, seq: Option<&std::path::Path>) -> anyhow::Result<se
         "env_step_stat_ms": env_step_stat_ms,
         "env_step_feat_ms": env_step_feat_ms,
         "env_step_pose_ms": env_step_pose_ms,
+        "feat_reward_ms": feat,
         "builtin_ms": builtin_ms,
         "shim_ms": shim_ms,
         "zhang24_ms": zhang24_ms,
@@ -264,6 +267,80 @@ pub fn figures(iters: usize, seq: Option<&std::path::Path>) -> anyhow::Result<se
         );
     }
     Ok(out)
+}
+
+/// What the feature reward's share of an environment step is made of, median ms each, on
+/// consecutive frames a Built-in-driven episode renders at the working size: the 8-bit
+/// conversion and ORB (500 features, OpenCV), the cross-checked match against the previous
+/// frame's descriptors, and the homography RANSAC that counts inliers.
+fn feat_reward_parts(data: &Arc<SequenceData>, iters: usize) -> anyhow::Result<serde_json::Value> {
+    use imaging::features::{homography_inliers, Features, Match, Matcher, Orb};
+    let cfg = RewardConfig::with_kind(RewardKind::Feat);
+    let mut env = Env::new(data.clone(), EnvConfig { augment: Augment::none(), ..EnvConfig::default() }, 1)?;
+    env.reset()?;
+    let mut driver = imaging::control::classical("builtin", &data.response)?;
+    let mut frames = Vec::new();
+    for k in 0..(ENV_WARMUP_STEPS + 24) {
+        let e = driver.next_exposure(
+            &Observation { frame: env.frame_image(), stack: env.state(), bracket: None },
+            env.exposure(),
+        );
+        if env.step_to(e)?.done {
+            break;
+        }
+        if k >= ENV_WARMUP_STEPS {
+            let mut u8img = Image::default();
+            env.frame_image().to_u8_into(&mut u8img);
+            frames.push(u8img);
+        }
+    }
+    anyhow::ensure!(frames.len() >= 2, "the benchmark sequence is too short for the feature reward's figures");
+    let mut orb = Orb::new(cfg.orb_features)?;
+    let mut feats: Vec<Features> = Vec::new();
+    for f in &frames {
+        let mut out = Features::default();
+        orb.detect(f, &mut out)?;
+        feats.push(out);
+    }
+    let n = frames.len();
+    let reps = (iters / 50).max(4);
+    let (mut k, mut scratch) = (0usize, Features::default());
+    let (detect, ..) = time_ms(reps * n, || {
+        orb.detect(&frames[k % n], &mut scratch).ok();
+        k += 1;
+    });
+    let mut matcher = Matcher::default();
+    let mut matches: Vec<Match> = Vec::new();
+    let mut k = 1usize;
+    let (matching, ..) = time_ms(reps * n, || {
+        let i = 1 + k % (n - 1);
+        matcher.match_cross_checked(&feats[i].descriptors, &feats[i - 1].descriptors, &mut matches);
+        k += 1;
+    });
+    let pairs: Vec<Vec<Match>> = (1..n)
+        .map(|i| {
+            let mut m = Vec::new();
+            matcher.match_cross_checked(&feats[i].descriptors, &feats[i - 1].descriptors, &mut m);
+            m
+        })
+        .collect();
+    let mut k = 0usize;
+    let mut inliers = 0usize;
+    let (ransac, ..) = time_ms(reps * n, || {
+        let i = k % (n - 1);
+        inliers = homography_inliers(&feats[i + 1], &feats[i], &pairs[i], cfg.ransac_px).unwrap_or(0);
+        k += 1;
+    });
+    let mean = |v: Vec<usize>| v.iter().sum::<usize>() as f64 / v.len().max(1) as f64;
+    Ok(json!({
+        "orb_detect_ms": detect,
+        "match_ms": matching,
+        "ransac_ms": ransac,
+        "features_per_frame": mean(feats.iter().map(|f| f.len()).collect()),
+        "matches_per_pair": mean(pairs.iter().map(|m| m.len()).collect()),
+        "frames": n,
+        "size": format!("{}x{}", frames[0].width, frames[0].height),
+    }))
 }
 
 /// Replay memory, SAC update (float32 and bf16, batch 256, paper sizes, 2 threads), and the

@@ -61,7 +61,7 @@ pub struct TrainArgs {
     pub lr: Option<f64>,
     /// Compute precision of the SAC update: auto (the default: bfloat16 where the CPU has
     /// bfloat16 units, AVX512-BF16 or AMX, float32 elsewhere), f32, or bf16 (warned about where
-    /// it is emulated: 13 times slower than float32 on an AMD EPYC with AVX2).
+    /// it is emulated: 13-14 times slower than float32 on an AMD EPYC with AVX2).
     #[arg(long, value_enum)]
     pub precision: Option<Precision>,
     /// libtorch threads.

@@ -3,7 +3,7 @@
 //! libtorch runs bfloat16 on any x86 CPU, but only AVX512-BF16 or AMX-BF16 units make it fast:
 //! elsewhere it is converted to and from float32 around every operation. Measured on an AMD EPYC
 //! with AVX2 and no AVX-512: one SAC update (batch 256, the paper's network, 2 threads) took
-//! 9 752 ms in bf16 against 684 ms in float32.
+//! 7 753 ms in bf16 against 543 ms in float32 (`expo bench`; 8 316 against 634 in another run).
 
 use crate::sac::Precision;
 
@@ -73,7 +73,7 @@ pub fn resolve(requested: Precision, cuda: bool) -> Precision {
         Precision::Bf16 if !cuda && !native => {
             tracing::warn!(
                 "precision bf16 on {}, which has no bfloat16 units (AVX512-BF16, AMX): libtorch emulates it, \
-                 and an update can take over ten times as long as in float32 (9 752 ms against 684 ms on an \
+                 and an update can take over ten times as long as in float32 (7 753 ms against 543 ms on an \
                  AMD EPYC with AVX2); --precision auto or f32 chooses float32 here",
                 model()
             );
