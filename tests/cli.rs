@@ -55,6 +55,15 @@ fn bench_reports_the_synthesis_figure() {
         let ms = v[k].as_f64().unwrap_or(f64::NAN);
         assert!(ms.is_finite() && ms > 0.0, "{k}: {v}");
     }
+    // The feature reward's parts, measured on frames that have features to match.
+    let feat = &v["feat_reward_ms"];
+    for k in ["orb_detect_ms", "match_ms", "ransac_ms"] {
+        let ms = feat[k].as_f64().unwrap_or(f64::NAN);
+        assert!(ms.is_finite() && ms > 0.0, "feat_reward_ms.{k}: {feat}");
+    }
+    assert!(feat["features_per_frame"].as_f64().unwrap() > 50.0, "{feat}");
+    assert!(feat["matches_per_pair"].as_f64().unwrap() > 10.0, "{feat}");
+    assert_eq!(v["cpu_native_bf16"].as_bool(), Some(agent::cpu::native_bf16()), "{v}");
 }
 
 #[test]

@@ -216,7 +216,11 @@ fn held_exposures_are_judged_worse(judge: &str, repeats: usize) {
     }
     for c in &cells {
         let never_tracked = c.failed && c.repeats.iter().all(|r| r.failed);
-        assert!(!(never_tracked && leading.contains(&c.controller.as_str())), "{} failed every run:\n{md}", c.controller);
+        assert!(
+            !(never_tracked && leading.contains(&c.controller.as_str())),
+            "{} failed every run:\n{md}",
+            c.controller
+        );
     }
     let b = cell("builtin");
     assert!(!b.failed, "Built-in keeps the corridor tracked: {md}");

@@ -144,7 +144,8 @@ fn auto_precision_picks_float32_on_a_cpu_without_bfloat16_units() {
     assert_eq!(sac.cfg.precision, if native { Precision::Bf16 } else { Precision::F32 });
     // An explicit request is kept (with a warning where it is emulated).
     let net = NetConfig { input: 42, channels: [16, 32, 32], hidden: 64, ..NetConfig::default() };
-    let sac = agent::Sac::new(SacConfig { net, precision: Precision::Bf16, cuda: false, threads: 1, ..SacConfig::default() })
-        .unwrap();
+    let sac =
+        agent::Sac::new(SacConfig { net, precision: Precision::Bf16, cuda: false, threads: 1, ..SacConfig::default() })
+            .unwrap();
     assert_eq!(sac.cfg.precision, Precision::Bf16);
 }

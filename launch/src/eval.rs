@@ -544,9 +544,7 @@ pub fn leading_group(row: &[&Cell]) -> Option<(usize, Vec<usize>)> {
         .min_by(|&x, &y| key(row[x]).total_cmp(&key(row[y])))?;
     let worst_of_best = run_rmses(row[best]).into_iter().fold(f64::NEG_INFINITY, f64::max);
     let group = (0..row.len())
-        .filter(|&i| {
-            i == best || run_rmses(row[i]).into_iter().fold(f64::INFINITY, f64::min) <= worst_of_best
-        })
+        .filter(|&i| i == best || run_rmses(row[i]).into_iter().fold(f64::INFINITY, f64::min) <= worst_of_best)
         .collect();
     Some((best, group))
 }

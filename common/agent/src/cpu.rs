@@ -66,7 +66,13 @@ pub fn resolve(requested: Precision, cuda: bool) -> Precision {
                 "precision auto: {} ({}{})",
                 p.name(),
                 if cuda { "CUDA".to_string() } else { model() },
-                if cuda { "" } else if native { ", native bfloat16" } else { ", no native bfloat16" }
+                if cuda {
+                    ""
+                } else if native {
+                    ", native bfloat16"
+                } else {
+                    ", no native bfloat16"
+                }
             );
             p
         }
