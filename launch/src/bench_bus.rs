@@ -447,7 +447,7 @@ pub fn shipped_figures(configs: &[std::path::PathBuf], seconds: f64, out: &Path)
             *s = dir;
         }
         let reward = cfg.train.env.reward.kind;
-        let precision = agent::cpu::resolve(cfg.train.sac.precision, false);
+        let precision = agent::cpu::resolve(cfg.train.sac.precision, cfg.train.sac.cuda && tch::Cuda::is_available());
         // As shipped, but on a bus of its own and without an update budget.
         cfg.bus.prefix = format!("bench-{name}");
         cfg.bus.listen = vec![bus::LOOPBACK_ANY.into()];
@@ -505,8 +505,10 @@ pub fn shipped_figures(configs: &[std::path::PathBuf], seconds: f64, out: &Path)
         stop.store(true, std::sync::atomic::Ordering::Relaxed);
         h.join().map_err(|_| anyhow::anyhow!("launcher thread panicked"))??;
         let net = &cfg.train.sac.net;
+        // Keyed by reward; a second configuration of the same reward by its file's name.
+        let key = if rows.contains_key(reward.name()) { name.clone() } else { reward.name().to_string() };
         rows.insert(
-            reward.name().to_string(),
+            key,
             json!({
                 "config": file.display().to_string(),
                 "frames_per_s": (i1 - i0) / dt,
