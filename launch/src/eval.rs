@@ -514,7 +514,7 @@ pub struct TableJson {
 
 /// What a row says: the controller with the lowest median RMSE, and the leading group, the
 /// best and every controller one of whose runs came at or under the best's worst run (a failed
-/// run counts as worst of all). With one run a cell (expo's deterministic VO) the group is the
+/// run counts as worst of all; a controller whose every run failed is never in it). With one run a cell (expo's deterministic VO) the group is the
 /// best and its ties; with ORB-SLAM3's repeats, a controller outside it lost to the best on
 /// every pair of runs, and one inside could have taken the row in another set of runs.
 #[derive(Clone, Debug, PartialEq, serde::Serialize)]
@@ -544,7 +544,11 @@ pub fn leading_group(row: &[&Cell]) -> Option<(usize, Vec<usize>)> {
         .min_by(|&x, &y| key(row[x]).total_cmp(&key(row[y])))?;
     let worst_of_best = run_rmses(row[best]).into_iter().fold(f64::NEG_INFINITY, f64::max);
     let group = (0..row.len())
-        .filter(|&i| i == best || run_rmses(row[i]).into_iter().fold(f64::INFINITY, f64::min) <= worst_of_best)
+        .filter(|&i| {
+            // A cell that never tracked is never in it, even beside a best that once failed.
+            let its_best = run_rmses(row[i]).into_iter().fold(f64::INFINITY, f64::min);
+            i == best || (its_best.is_finite() && its_best <= worst_of_best)
+        })
         .collect();
     Some((best, group))
 }
@@ -980,8 +984,13 @@ mod tests {
         ];
         let refs: Vec<&Cell> = row.iter().collect();
         assert_eq!(leading_group(&refs), Some((1, vec![0, 1, 2, 4])));
-        // A best with a failed run cannot be told from anything that ever tracked.
-        let row = [judged("a", &[Some(0.05), Some(0.06), None]), judged("b", &[Some(0.5), Some(0.6), Some(0.7)])];
+        // A best with a failed run cannot be told from anything that ever tracked, and still
+        // from what never did.
+        let row = [
+            judged("a", &[Some(0.05), Some(0.06), None]),
+            judged("b", &[Some(0.5), Some(0.6), Some(0.7)]),
+            judged("c", &[None, None, None]),
+        ];
         let refs: Vec<&Cell> = row.iter().collect();
         assert_eq!(leading_group(&refs), Some((0, vec![0, 1])));
         // One run a cell: the best and its ties alone.
