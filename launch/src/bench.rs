@@ -325,10 +325,9 @@ fn feat_reward_parts(data: &Arc<SequenceData>, iters: usize) -> anyhow::Result<s
         })
         .collect();
     let mut k = 0usize;
-    let mut inliers = 0usize;
     let (ransac, ..) = time_ms(reps * n, || {
         let i = k % (n - 1);
-        inliers = homography_inliers(&feats[i + 1], &feats[i], &pairs[i], cfg.ransac_px).unwrap_or(0);
+        std::hint::black_box(homography_inliers(&feats[i + 1], &feats[i], &pairs[i], cfg.ransac_px).ok());
         k += 1;
     });
     let mean = |v: Vec<usize>| v.iter().sum::<usize>() as f64 / v.len().max(1) as f64;

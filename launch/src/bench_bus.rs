@@ -322,44 +322,14 @@ pub fn train_figures(seq: &Path, seconds: f64, out: &Path) -> anyhow::Result<ser
             seq.display()
         ),
     )?;
-    let stop = Arc::new(AtomicBool::new(false));
-    let status = Arc::new(Mutex::new(crate::cluster::LaunchStatus::default()));
-    let opts = crate::cluster::LaunchOptions {
-        file,
-        out: out.join("cluster"),
-        budget_updates: None,
-        budget_minutes: Some(10.0),
-        progress: false,
-    };
-    let (st, sp) = (status.clone(), stop.clone());
-    let h = std::thread::spawn(move || crate::cluster::launch(&opts, sp, st));
-    let learner = |k: &str| status.lock().ok()?.metrics.get("learner")?.values.get(k).copied();
-    let deadline = Instant::now() + Duration::from_secs(300);
-    while learner("updates").unwrap_or(0.0) < 2.0 {
-        anyhow::ensure!(Instant::now() < deadline && !h.is_finished(), "the cluster did not start updating in 300 s");
-        std::thread::sleep(Duration::from_millis(200));
-    }
-    let (i0, u0, t0) = (learner("inserted").unwrap_or(0.0), learner("updates").unwrap_or(0.0), Instant::now());
-    std::thread::sleep(Duration::from_secs_f64(seconds));
-    let (i1, u1, dt) =
-        (learner("inserted").unwrap_or(0.0), learner("updates").unwrap_or(0.0), t0.elapsed().as_secs_f64());
-    let lag: Vec<f64> = status
-        .lock()
-        .map(|s| {
-            s.metrics.get("learner").map_or(Vec::new(), |m| {
-                m.values.iter().filter(|(k, _)| k.starts_with("lag.")).map(|(_, v)| *v).collect()
-            })
-        })
-        .unwrap_or_default();
-    stop.store(true, std::sync::atomic::Ordering::Relaxed);
-    h.join().map_err(|_| anyhow::anyhow!("launcher thread panicked"))??;
-    let distributed = (i1 - i0) / dt;
+    let rate = watch_launch(file, out, seconds)?;
+    let (distributed, lag) = (rate.frames_per_s, rate.lag);
     // The reference's loop at the same settings, from its figures measured on this machine
     // (shared/MISSION.md): one stat env step plus a 50th of one SAC update per frame.
     let reference = 1000.0 / (REFERENCE_ENV_STEP_STAT_MS + REFERENCE_SAC_UPDATE_MS / 50.0);
     Ok(json!({
         "train_frames_per_s": distributed,
-        "train_updates_per_s": (u1 - u0) / dt,
+        "train_updates_per_s": rate.updates_per_s,
         "train_policy_lag_updates": if lag.is_empty() { serde_json::Value::Null } else { json!(lag.iter().sum::<f64>() / lag.len() as f64) },
         "train_sequential_frames_per_s": sequential,
         "train_sequential_updates": seq_updates,
@@ -463,47 +433,7 @@ pub fn shipped_figures(configs: &[std::path::PathBuf], seconds: f64, out: &Path)
             cfg.actors.envs,
             cfg.train.warmup
         );
-        let stop = Arc::new(AtomicBool::new(false));
-        let status = Arc::new(Mutex::new(crate::cluster::LaunchStatus::default()));
-        let opts = crate::cluster::LaunchOptions {
-            file: launch_file,
-            out: run.join("cluster"),
-            budget_updates: None,
-            budget_minutes: Some(10.0),
-            progress: false,
-        };
-        let (st, sp) = (status.clone(), stop.clone());
-        let started = Instant::now();
-        let h = std::thread::spawn(move || crate::cluster::launch(&opts, sp, st));
-        let learner = |k: &str| status.lock().ok()?.metrics.get("learner")?.values.get(k).copied();
-        let deadline = Instant::now() + Duration::from_secs(300);
-        while learner("updates").unwrap_or(0.0) < 2.0 {
-            if Instant::now() >= deadline || h.is_finished() {
-                stop.store(true, std::sync::atomic::Ordering::Relaxed);
-                let why = h.join().map_err(|_| anyhow::anyhow!("launcher thread panicked"))?.err();
-                // The logs go with the temporary folder: their last lines come with the error.
-                let logs = run.join("cluster/logs");
-                let mut tails = String::new();
-                for node in ["learner", "actor-0"] {
-                    if let Ok(text) = std::fs::read_to_string(logs.join(format!("{node}.log"))) {
-                        let lines: Vec<&str> = text.lines().collect();
-                        tails += &format!("\n{node}.log:\n  {}", lines[lines.len().saturating_sub(4)..].join("\n  "));
-                    }
-                }
-                anyhow::bail!(
-                    "bench train: {name} did not start updating{}{tails}",
-                    why.map_or(String::new(), |e| format!(": {e:#}"))
-                );
-            }
-            std::thread::sleep(Duration::from_millis(200));
-        }
-        let warmup_s = started.elapsed().as_secs_f64();
-        let (i0, u0, t0) = (learner("inserted").unwrap_or(0.0), learner("updates").unwrap_or(0.0), Instant::now());
-        std::thread::sleep(Duration::from_secs_f64(seconds));
-        let (i1, u1, dt) =
-            (learner("inserted").unwrap_or(0.0), learner("updates").unwrap_or(0.0), t0.elapsed().as_secs_f64());
-        stop.store(true, std::sync::atomic::Ordering::Relaxed);
-        h.join().map_err(|_| anyhow::anyhow!("launcher thread panicked"))??;
+        let rate = watch_launch(launch_file, &run, seconds).with_context(|| format!("bench train: {name}"))?;
         let net = &cfg.train.sac.net;
         // Keyed by reward; a second configuration of the same reward by its file's name.
         let key = if rows.contains_key(reward.name()) { name.clone() } else { reward.name().to_string() };
@@ -511,10 +441,10 @@ pub fn shipped_figures(configs: &[std::path::PathBuf], seconds: f64, out: &Path)
             key,
             json!({
                 "config": file.display().to_string(),
-                "frames_per_s": (i1 - i0) / dt,
-                "updates_per_s": (u1 - u0) / dt,
-                "samples_per_insert": (u1 - u0) * cfg.train.sac.batch as f64 / (i1 - i0).max(1.0),
-                "start_to_first_update_s": warmup_s,
+                "frames_per_s": rate.frames_per_s,
+                "updates_per_s": rate.updates_per_s,
+                "samples_per_insert": rate.updates_per_s * cfg.train.sac.batch as f64 / rate.frames_per_s.max(1e-9),
+                "start_to_first_update_s": rate.start_s,
                 "net": format!("{} px, channels {:?}, hidden {}", net.input, net.channels, net.hidden),
                 "batch": cfg.train.sac.batch,
                 "learner_threads": cfg.train.sac.threads,
@@ -525,4 +455,71 @@ pub fn shipped_figures(configs: &[std::path::PathBuf], seconds: f64, out: &Path)
         );
     }
     Ok(serde_json::Value::Object(rows))
+}
+
+/// What a launched cluster sustained once its learner updated.
+struct LaunchRate {
+    /// Frames inserted into the learner's replay per second.
+    frames_per_s: f64,
+    updates_per_s: f64,
+    /// From the launch to the learner's second update.
+    start_s: f64,
+    /// The learner's policy lag per actor, updates.
+    lag: Vec<f64>,
+}
+
+/// Runs `file` with the launcher (its logs in `out/cluster/logs`) until the learner updates,
+/// watches its counters for `seconds`, and stops it. A cluster that does not start updating
+/// within 300 s is an error carrying the last lines of the learner's and an actor's logs (the
+/// logs may be in a temporary folder that goes with the caller).
+fn watch_launch(file: std::path::PathBuf, out: &Path, seconds: f64) -> anyhow::Result<LaunchRate> {
+    let stop = Arc::new(AtomicBool::new(false));
+    let status = Arc::new(Mutex::new(crate::cluster::LaunchStatus::default()));
+    let logs = out.join("cluster/logs");
+    let opts = crate::cluster::LaunchOptions {
+        file,
+        out: out.join("cluster"),
+        budget_updates: None,
+        budget_minutes: Some(10.0),
+        progress: false,
+    };
+    let (st, sp) = (status.clone(), stop.clone());
+    let started = Instant::now();
+    let h = std::thread::spawn(move || crate::cluster::launch(&opts, sp, st));
+    let learner = |k: &str| status.lock().ok()?.metrics.get("learner")?.values.get(k).copied();
+    let deadline = Instant::now() + Duration::from_secs(300);
+    while learner("updates").unwrap_or(0.0) < 2.0 {
+        if Instant::now() >= deadline || h.is_finished() {
+            stop.store(true, std::sync::atomic::Ordering::Relaxed);
+            let why = h.join().map_err(|_| anyhow::anyhow!("launcher thread panicked"))?.err();
+            let mut tails = String::new();
+            for node in ["learner", "actor-0"] {
+                if let Ok(text) = std::fs::read_to_string(logs.join(format!("{node}.log"))) {
+                    let lines: Vec<&str> = text.lines().collect();
+                    tails += &format!("\n{node}.log:\n  {}", lines[lines.len().saturating_sub(4)..].join("\n  "));
+                }
+            }
+            anyhow::bail!(
+                "the cluster did not start updating{}{tails}",
+                why.map_or(String::new(), |e| format!(": {e:#}"))
+            );
+        }
+        std::thread::sleep(Duration::from_millis(200));
+    }
+    let start_s = started.elapsed().as_secs_f64();
+    let (i0, u0, t0) = (learner("inserted").unwrap_or(0.0), learner("updates").unwrap_or(0.0), Instant::now());
+    std::thread::sleep(Duration::from_secs_f64(seconds));
+    let (i1, u1, dt) =
+        (learner("inserted").unwrap_or(0.0), learner("updates").unwrap_or(0.0), t0.elapsed().as_secs_f64());
+    let lag: Vec<f64> = status
+        .lock()
+        .map(|s| {
+            s.metrics.get("learner").map_or(Vec::new(), |m| {
+                m.values.iter().filter(|(k, _)| k.starts_with("lag.")).map(|(_, v)| *v).collect()
+            })
+        })
+        .unwrap_or_default();
+    stop.store(true, std::sync::atomic::Ordering::Relaxed);
+    h.join().map_err(|_| anyhow::anyhow!("launcher thread panicked"))??;
+    Ok(LaunchRate { frames_per_s: (i1 - i0) / dt, updates_per_s: (u1 - u0) / dt, start_s, lag })
 }
