@@ -88,6 +88,21 @@ fn the_switch_scene_turns_the_lights_off_and_on() {
     assert!(off > 5.0 * on && off > 5.0 * on_again, "reference exposures {on} / {off} / {on_again}");
 }
 
+#[test]
+fn the_parking_scene_spends_half_its_path_in_a_hall_far_darker_than_the_yard_outside() {
+    // What makes exposure decide on parking (README, "The table"): no held exposure serves both
+    // halves. The hall's mid-grey exposure is over 5 EV above the yard's (6.5 measured at
+    // 512x384), and the yard holds the whole second half of the path.
+    let dir = fixture::tempdir();
+    generate(&GeneratorConfig::new(SceneKind::Parking, 20, 1), dir.path(), &|| {}).unwrap();
+    let refs: Vec<f64> = Sequence::open(dir.path()).unwrap().expo_ref.unwrap().iter().map(|e| e.0).collect();
+    let hall = refs[..5].iter().cloned().fold(f64::INFINITY, f64::min);
+    let yard = refs[10..].iter().cloned().fold(0.0, f64::max);
+    assert!(hall > 32.0 * yard, "hall {hall} µs against yard {yard} µs: under 5 EV apart ({refs:?})");
+    let yard_min = refs[10..].iter().cloned().fold(f64::INFINITY, f64::min);
+    assert!(yard < 2.0 * yard_min, "the second half is not all yard: {refs:?}");
+}
+
 /// Writes a BorealHDR-style folder from the real grey sample: each grey pixel becomes a 2x2
 /// Bayer cell of 12-bit values, in `<ms>/<ns>.png`.
 fn boreal_layout(root: &std::path::Path) -> Vec<Image<u16>> {

@@ -44,7 +44,7 @@ pub enum SceneKind {
     /// An outdoor courtyard with sunlit walls, hard shadows and sky.
     Courtyard,
     /// An underground car park: dim lamps between rows of pillars, a turn toward a daylight
-    /// opening in the side wall and back, then up the aisle toward the bright exit ramp.
+    /// opening in the side wall and back, then out through the exit into a sunlit yard.
     Parking,
 }
 
@@ -248,6 +248,8 @@ struct Scene {
     sun: Option<(V3, f32)>,
     ambient: f32,
     sky: f32,
+    /// Skylight on sunlit surfaces, in shadow or not (0 but for parking's yard).
+    sky_fill: f32,
 }
 
 struct Builder {
@@ -258,7 +260,11 @@ struct Builder {
 
 impl Builder {
     fn new(seed: u64, ambient: f32, sky: f32) -> Self {
-        Builder { scene: Scene { rects: Vec::new(), lamps: Vec::new(), sun: None, ambient, sky }, seed, n: 0 }
+        Builder {
+            scene: Scene { rects: Vec::new(), lamps: Vec::new(), sun: None, ambient, sky, sky_fill: 0.0 },
+            seed,
+            n: 0,
+        }
     }
     fn tex(&mut self, tile: f32, albedo: f32, posters: f32) -> Texture {
         self.n += 1;
@@ -360,15 +366,20 @@ fn camera_pose(kind: SceneKind, s: f64) -> Isometry3<f64> {
             (pos, yaw, -0.12 + 0.08 * (2.0 * PI * 2.0 * s).sin())
         }
         SceneKind::Parking => {
-            // Down the aisle; a right turn of about 70 degrees toward the side opening and back
-            // around s = 0.4, a shorter glance left around s = 0.75. The turn peaks at 1.6 degrees
-            // a bracket (3.2 at x2; at width 0.09 it was 4.7 at x2, and motion alone lost
-            // ORB-SLAM3 there): what is lost in the opening's glare is exposure's doing.
+            // Half in the hall, half outside (the exit at z = 30, s = 1/2): 12 cm a bracket. In the
+            // hall a turn of about 46 degrees toward the daylight opening in the right wall and
+            // back around s = 0.22 (1.5 degrees a bracket at its peak, 3 at x2: at 4.7 at x2
+            // motion alone lost ORB-SLAM3), then out through the exit into a sunlit yard with a
+            // glance left around s = 0.78. The hall is darker than the yard by several EV and the
+            // path spends as long in each, so no single exposure should hold the sequence: with
+            // the exit only a glare at the end of a 32 m hall (3.1 EV along the path), a fixed
+            // 5 ms was in the leading group at x2 under ORB-SLAM3, which forgives under-exposure.
             let bump = |c: f64, w: f64| (-((s - c) / w).powi(2)).exp();
-            let yaw = 1.2 * bump(0.4, 0.13) - 0.5 * bump(0.75, 0.07) + 0.05 * (2.0 * PI * 3.0 * s).sin();
-            let z = 1.0 + 32.0 * s;
-            // Toward the right wall while looking at its opening: daylight fills most of the view.
-            let x = 4.5 * bump(0.42, 0.1) + 0.3 * (2.0 * PI * s).sin();
+            let yaw = 0.8 * bump(0.2, 0.09) - 0.4 * bump(0.78, 0.07) + 0.05 * (2.0 * PI * 3.0 * s).sin();
+            let z = 15.0 + 30.0 * s;
+            // Toward the right wall while looking at its opening (between the pillars at z = 17
+            // and 23), so daylight fills most of the view.
+            let x = 4.2 * bump(0.2, 0.07) + 0.3 * (2.0 * PI * s).sin();
             (Vector3::new(x, 0.05 * (2.0 * PI * 5.0 * s).sin(), z), yaw, 0.04 * (2.0 * PI * 2.0 * s).sin())
         }
     };
@@ -431,28 +442,50 @@ fn build_scene(kind: SceneKind, seed: u64) -> Scene {
             b.scene
         }
         SceneKind::Parking => {
-            // Concrete, dim: a low hall, sparse lamps over the aisle, pillar rows either side.
-            let mut b = Builder::new(seed, 0.02, 0.0);
-            b.room([-11.0, -1.6, -1.0], [11.0, 1.3, 44.0], 0.45, false);
-            for k in 0..6 {
-                b.lamp([0.0, -1.5, 3.0 + 8.0 * k as f32], 5.0, false);
+            // Concrete, dim: a low hall, sparse lamps over the aisle, pillar rows either side; its
+            // far wall has the exit (8 m wide) onto a sunlit yard with parked cars and buildings.
+            let mut b = Builder::new(seed, 0.02, 3.0);
+            b.room([-11.0, -1.6, -1.0], [11.0, 1.3, 30.0], 0.45, true);
+            b.rect([-11.0, -1.6, 30.0], [7.0, 0.0, 0.0], [0.0, 2.9, 0.0], 0.8, 0.45, 0.3);
+            b.rect([4.0, -1.6, 30.0], [7.0, 0.0, 0.0], [0.0, 2.9, 0.0], 0.8, 0.45, 0.3);
+            b.rect([-4.0, -1.6, 30.0], [8.0, 0.0, 0.0], [0.0, 0.6, 0.0], 0.8, 0.45, 0.3);
+            for k in 0..4 {
+                b.lamp([0.0, -1.5, 3.0 + 8.0 * k as f32], 1.5, false);
             }
-            for z in [5.0, 11.0, 17.0, 23.0, 29.0, 35.0] {
+            let first_pillar = b.scene.rects.len();
+            for z in [5.0, 11.0, 17.0, 23.0] {
                 for x in [-3.8, 3.8] {
                     b.block([x - 0.3, -1.6, z - 0.3], [x + 0.3, 1.3, z + 0.3], 0.5);
                 }
             }
-            // Daylight through an opening in the right wall (where the turn looks), a smaller one
-            // on the left, and the exit ramp's glare at the far end.
-            let side = b.rect([10.98, -1.5, 9.0], [0.0, 0.0, 14.0], [0.0, 2.7, 0.0], 0.9, 1.0, 0.4);
-            // 4 (and 10 on the left): at 60 no exposure held both the hall and the opening (Zhang
-            // 2024, exposing for the opening, made the hall 64% black, Built-in left the opening
-            // 42% white) and every controller lost track there; at 1 a fixed 5 ms beat every
-            // controller at x2 (measured at 512x384 with ORB-SLAM3).
+            // Indoors: no skylight on the pillars.
+            b.scene.rects[first_pillar..].iter_mut().for_each(|r| r.sunlit = false);
+            // Daylight through an opening in the right wall, where the turn looks: at 60 no
+            // exposure held both the hall and the opening (Zhang 2024, exposing for the opening,
+            // made the hall 64% black, Built-in left the opening 42% white) and every controller
+            // lost track there.
+            let side = b.rect([10.98, -1.5, 14.0], [0.0, 0.0, 10.0], [0.0, 2.7, 0.0], 0.9, 1.0, 0.4);
             side.emission = 4.0;
-            let left = b.rect([-10.98, -1.0, 26.0], [0.0, 0.0, 4.0], [0.0, 1.8, 0.0], 0.9, 1.0, 0.4);
-            left.emission = 10.0;
-            b.window([-4.0, 4.0], [-1.4, 1.2], 43.98, 90.0);
+            // Outside: sunlit ground, parked cars either side of the lane, buildings around.
+            let outdoors = b.scene.rects.len();
+            let ground = b.rect([-60.0, 1.3, 30.0], [120.0, 0.0, 0.0], [0.0, 0.0, 90.0], 1.2, 0.4, 0.05);
+            ground.sunlit = true;
+            for z in [35.0, 41.0, 47.0, 53.0] {
+                b.block([-5.3, -0.2, z], [-3.5, 1.3, z + 4.3], 0.5);
+                b.block([3.2, -0.2, z + 1.5], [5.0, 1.3, z + 5.8], 0.45);
+            }
+            b.block([-30.0, -10.0, 32.0], [-12.0, 1.3, 80.0], 0.55);
+            b.block([11.0, -8.0, 36.0], [30.0, 1.3, 70.0], 0.5);
+            b.block([-10.0, -14.0, 72.0], [12.0, 1.3, 85.0], 0.6);
+            // No posters outdoors (their darkest are 3.5 EV under the tiles): with them a held
+            // 20 ms, 4 EV over the yard, kept ORB-SLAM3 tracking on the posters alone (99% of
+            // the pixels white) and was the best cell at x2.
+            b.scene.rects[outdoors..].iter_mut().for_each(|r| r.tex.posters = 0.0);
+            b.scene.sun = Some((V3::new(0.3, -0.7, -0.65).normalize(), 4.0));
+            // Skylight in the shadows, about 1.9 EV under the sunlit ground: with the hall's fill
+            // alone (7.6 EV under) a held 30 ms, right for the hall, tracked the yard by its
+            // shadows and was the best cell at x2.
+            b.scene.sky_fill = 1.5;
             b.scene
         }
     }
@@ -498,6 +531,9 @@ impl Scene {
                 let k = if l.switchable { lamps_on } else { 1.0 };
                 irr += k * l.intensity * cos / d2;
             }
+        }
+        if r.sunlit {
+            irr += self.sky_fill;
         }
         if let (Some((sun, e)), true) = (self.sun, r.sunlit) {
             let cos = n.dot(&sun);
