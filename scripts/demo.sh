@@ -57,8 +57,9 @@ for scene in switch tunnel corridor courtyard parking; do
 done
 methods="builtin,shim,zhang,kim,zhang24"
 for agent in drl-stat drl-feat drl-pose; do methods="$methods,policy:$root/models/$agent.safetensors"; done
-# And one exposure held all the way: 5 ms, the best single exposure found by trial on held-out
-# parking x2 (so an oracle's choice, not a controller). A row it ties is a row exposure control
+# And one exposure held all the way: 5 ms, the best single exposure found by trial on the old
+# held-out parking x2 (so an oracle's choice, not a controller; on today's parking no held
+# exposure of 5 to 40 ms reaches a row's leading group). A row it ties is a row exposure control
 # does not decide (README, "The table").
 methods="$methods,fixed:5000"
 "$expo" eval table --seq "$heldout/switch" --seq "$heldout/tunnel" --speeds 1 --size 512x384 --controllers "$methods" \
