@@ -366,14 +366,17 @@ fn camera_pose(kind: SceneKind, s: f64) -> Isometry3<f64> {
             (pos, yaw, -0.12 + 0.08 * (2.0 * PI * 2.0 * s).sin())
         }
         SceneKind::Parking => {
-            // Half in the hall, half outside (the exit at z = 30, s = 1/2): 12 cm a bracket. In the
+            // Half in the hall, half outside (the exit at z = 30, s = 1/2): 10 cm a bracket. In the
             // hall a turn of about 46 degrees toward the daylight opening in the right wall and
-            // back around s = 0.22 (1.5 degrees a bracket at its peak, 3 at x2: at 4.7 at x2
+            // back around s = 0.2 (1.5 degrees a bracket at its peak, 3 at x2: at 4.7 at x2
             // motion alone lost ORB-SLAM3), then out through the exit into a sunlit yard with a
-            // glance left around s = 0.78. The hall is darker than the yard by several EV and the
-            // path spends as long in each, so no single exposure should hold the sequence: with
-            // the exit only a glare at the end of a 32 m hall (3.1 EV along the path), a fixed
-            // 5 ms was in the leading group at x2 under ORB-SLAM3, which forgives under-exposure.
+            // glance left around s = 0.78. The hall's mid-grey exposure is 6.5 EV over the
+            // yard's (50-100 ms against 1.0 ms on held-out seed 2) and the path spends as long in
+            // each, so no held exposure serves both: with the exit only a glare at the end of a
+            // 32 m hall (3.1 EV along the path), a fixed 5 ms was in the leading group at x2
+            // under ORB-SLAM3, which forgives under-exposure; now no held exposure of 5-40 ms is
+            // in a group. At x2 every column, held ones too, is still lost early in the hall
+            // (its first 30 frames) in some runs: a slower turn did not stop it.
             let bump = |c: f64, w: f64| (-((s - c) / w).powi(2)).exp();
             let yaw = 0.8 * bump(0.2, 0.09) - 0.4 * bump(0.78, 0.07) + 0.05 * (2.0 * PI * 3.0 * s).sin();
             let z = 15.0 + 30.0 * s;
@@ -449,6 +452,7 @@ fn build_scene(kind: SceneKind, seed: u64) -> Scene {
             b.rect([-11.0, -1.6, 30.0], [7.0, 0.0, 0.0], [0.0, 2.9, 0.0], 0.8, 0.45, 0.3);
             b.rect([4.0, -1.6, 30.0], [7.0, 0.0, 0.0], [0.0, 2.9, 0.0], 0.8, 0.45, 0.3);
             b.rect([-4.0, -1.6, 30.0], [8.0, 0.0, 0.0], [0.0, 0.6, 0.0], 0.8, 0.45, 0.3);
+            // 1.5 (5 when the path stayed indoors): the hall 6.5 EV under the yard.
             for k in 0..4 {
                 b.lamp([0.0, -1.5, 3.0 + 8.0 * k as f32], 1.5, false);
             }
