@@ -45,8 +45,8 @@ fi
 # and x2, in versions the agents never saw (seed 2; they trained on seed 1 of tunnel, corridor and
 # courtyard, at 256x192, and never saw a car park). Tunnel is judged at x1 only: at x2 every
 # controller lost the portal (101 of 150 frames tracked at best, a held 150 ms as many). One ORB-SLAM3 run at a time, with the machine to itself (its verdict
-# depends on the CPU it gets; README, "Pace" and "CPU"): both tables take about 28 minutes on
-# 2 cores.
+# depends on the CPU it gets; README, "Pace" and "CPU"): both tables took about 28 minutes on
+# 2 cores before parking's second half moved outdoors (not re-measured whole since).
 heldout="${EXPO_HELDOUT:-$root/data/heldout-512x384}"
 for scene in switch tunnel corridor courtyard parking; do
   if [ ! -f "$heldout/$scene/cam0.txt" ]; then
