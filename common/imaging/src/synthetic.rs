@@ -538,11 +538,11 @@ impl Scene {
         }
         if r.sunlit {
             irr += self.sky_fill;
-        }
-        if let (Some((sun, e)), true) = (self.sun, r.sunlit) {
-            let cos = n.dot(&sun);
-            if cos > 0.0 && !self.occluded(&(p + n * 1e-3), &sun, i) {
-                irr += e * cos;
+            if let Some((sun, e)) = self.sun {
+                let cos = n.dot(&sun);
+                if cos > 0.0 && !self.occluded(&(p + n * 1e-3), &sun, i) {
+                    irr += e * cos;
+                }
             }
         }
         albedo * irr
