@@ -242,7 +242,7 @@ fn broken_checkpoints_and_weights_are_refused_and_the_old_state_kept() {
     let e = checkpoint::load_latest(d.path()).err().expect("truncated").to_string();
     assert!(e.contains("model.safetensors") && e.contains("truncated or corrupt"), "{e}");
     // The trainer that fails to resume keeps what it had.
-    let seq = fixture::corridor();
+    let seq = fixture::hallway();
     let data = fixture::data(seq);
     let mut cfg = agent::trainer::TrainConfig {
         sac: SacConfig { net: small_net(), batch: 16, cuda: false, ..SacConfig::default() },

@@ -329,7 +329,7 @@ fn camera_input_errors_are_clear() {
 #[test]
 fn a_simulated_camera_beside_a_learner_follows_its_policy_versions() {
     let d = fixture::tempdir();
-    let seq = fixture::corridor();
+    let seq = fixture::hallway();
     let text = format!(
         r#"
 [bus]
@@ -464,7 +464,7 @@ fn over_mutual_tls_only_the_learners_certificate_delivers_weights_to_the_camera(
     let robot_ep = tls_ep(bus::free_loopback_endpoint().unwrap());
     let robot_cfg = zenoh_file(&tls, "robot-mtls.json5", "robot", prefix, &robot_ep);
     let net = NetConfig { input: 42, frames: 4, channels: [16, 32, 32], hidden: 64 };
-    let mut a = args(&format!("sim:{}", fixture::corridor().display()), "topic", 1_000_000, None);
+    let mut a = args(&format!("sim:{}", fixture::hallway().display()), "topic", 1_000_000, None);
     a.bus.config = Some(camera_launch_file(d.path(), prefix, &net));
     a.bus.zenoh_config = Some(robot_cfg);
     // Unsigned weights would be taken: whatever stops the intruder here is the transport.
@@ -577,7 +577,7 @@ impl Deployment {
         let net = NetConfig { input: 42, frames: 4, channels: [16, 32, 32], hidden: 64 };
         let (secret, public) = policy::signing::generate(&d.path().join("keys"), "deploy").unwrap();
         let ep = bus::free_loopback_endpoint().unwrap();
-        let mut a = args(&format!("sim:{}", fixture::corridor().display()), "topic", 1_000_000, None);
+        let mut a = args(&format!("sim:{}", fixture::hallway().display()), "topic", 1_000_000, None);
         a.bus.config = Some(camera_launch_file(d.path(), prefix, &net));
         a.bus.listen = vec![ep.clone()];
         a.bus.trust = vec![public];
@@ -731,7 +731,7 @@ fn the_simulated_camera_publishes_frames_stamped_with_their_own_settings() {
     let (hub, ep) = bus_pair(prefix);
     let (got, _sub) = frames_of(&hub, prefix, "sim");
     let csv = d.path().join("sim.csv");
-    let cam = format!("sim:{}", fixture::corridor().display());
+    let cam = format!("sim:{}", fixture::hallway().display());
     let mut a = args(&cam, "builtin", 40, Some(&csv));
     a.bus.connect = vec![ep];
     a.bus.prefix = Some(prefix.into());

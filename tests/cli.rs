@@ -37,8 +37,11 @@ fn generate_check_render_and_validate_from_the_command_line() {
 fn unknown_scene_and_bad_exposure_are_clear_errors() {
     let d = fixture::tempdir();
     let e = expo(&["dataset", "generate", "--scene", "moon", "--out", d.path().to_str().unwrap()]).unwrap_err();
-    assert!(e.to_string().contains("unknown scene `moon`; known: corridor, tunnel, switch, courtyard"), "{e}");
-    let seq = fixture::corridor().to_str().unwrap();
+    assert!(
+        e.to_string().contains("unknown scene `moon`; known: corridor, tunnel, switch, courtyard, parking, hallway"),
+        "{e}"
+    );
+    let seq = fixture::hallway().to_str().unwrap();
     let e =
         expo(&["sim", "render", "--seq", seq, "--exposure-us=-5", "--out", d.path().to_str().unwrap()]).unwrap_err();
     assert!(e.to_string().contains("must be a positive number"), "{e}");
@@ -79,7 +82,7 @@ fn check_counts_the_real_sample() {
 fn train_locally_writes_its_outputs_and_resumes() {
     let d = fixture::tempdir();
     let out = d.path().join("train");
-    let seq = fixture::corridor().to_str().unwrap().to_string();
+    let seq = fixture::hallway().to_str().unwrap().to_string();
     let args = |updates: &str| {
         vec![
             "train",

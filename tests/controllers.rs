@@ -21,7 +21,7 @@ fn run(scene: &'static str, spec: &str) -> imaging::eval::EvalRun {
 
 #[test]
 fn builtin_holds_the_target_from_a_bad_start_where_a_fixed_exposure_does_not() {
-    for scene in ["switch", "corridor"] {
+    for scene in ["switch", "hallway"] {
         let data = data_for(scene);
         for ev in [-4.0, 4.0] {
             let r = run_from(scene, "builtin", ev);

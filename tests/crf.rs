@@ -34,7 +34,7 @@ fn a_response_calibrated_from_the_sample_predicts_it() {
 
 #[test]
 fn calibration_recovers_the_synthetic_cameras_curve() {
-    let dir = fixture::corridor();
+    let dir = fixture::hallway();
     let seq = Sequence::open(dir).unwrap();
     let truth = Response::from_g_func_yaml(&dir.join("crf.yaml")).unwrap();
     let cal = calibrate(&seq, &CalibrateConfig::default()).unwrap();

@@ -89,18 +89,22 @@ fn the_switch_scene_turns_the_lights_off_and_on() {
 }
 
 #[test]
-fn the_parking_scene_spends_half_its_path_in_a_hall_far_darker_than_the_yard_outside() {
-    // What makes exposure decide on parking (README, "The table"): no held exposure serves both
-    // halves. The hall's mid-grey exposure is over 5 EV above the yard's (6.5 measured at
-    // 512x384), and the yard holds the whole second half of the path.
-    let dir = fixture::tempdir();
-    generate(&GeneratorConfig::new(SceneKind::Parking, 20, 1), dir.path(), &|| {}).unwrap();
-    let refs: Vec<f64> = Sequence::open(dir.path()).unwrap().expo_ref.unwrap().iter().map(|e| e.0).collect();
-    let hall = refs[..5].iter().cloned().fold(f64::INFINITY, f64::min);
-    let yard = refs[10..].iter().cloned().fold(0.0, f64::max);
-    assert!(hall > 32.0 * yard, "hall {hall} µs against yard {yard} µs: under 5 EV apart ({refs:?})");
-    let yard_min = refs[10..].iter().cloned().fold(f64::INFINITY, f64::min);
-    assert!(yard < 2.0 * yard_min, "the second half is not all yard: {refs:?}");
+fn corridor_and_parking_spend_half_their_path_far_darker_than_the_other_half() {
+    // What makes exposure decide on them (README, "The table"): no held exposure serves both
+    // halves. The corridor's lamp-lit first half and parking's hall have a mid-grey exposure over
+    // 5 EV above the sunlit alley's and yard's (6.4 and 6.5 measured at 512x384), and the bright
+    // part holds the whole second half of the path.
+    for scene in [SceneKind::Corridor, SceneKind::Parking] {
+        let dir = fixture::tempdir();
+        generate(&GeneratorConfig::new(scene, 20, 1), dir.path(), &|| {}).unwrap();
+        let refs: Vec<f64> = Sequence::open(dir.path()).unwrap().expo_ref.unwrap().iter().map(|e| e.0).collect();
+        let dark = refs[..5].iter().cloned().fold(f64::INFINITY, f64::min);
+        let bright = refs[10..].iter().cloned().fold(0.0, f64::max);
+        let name = scene.name();
+        assert!(dark > 32.0 * bright, "{name}: {dark} µs against {bright} µs: under 5 EV apart ({refs:?})");
+        let bright_min = refs[10..].iter().cloned().fold(f64::INFINITY, f64::min);
+        assert!(bright < 2.0 * bright_min, "{name}: the second half is not all bright: {refs:?}");
+    }
 }
 
 /// Writes a BorealHDR-style folder from the real grey sample: each grey pixel becomes a 2x2

@@ -121,7 +121,7 @@ fn learner_and_actors_train_survive_garbage_late_joiners_and_a_learner_restart()
     let logs = d.path().join("logs");
     std::fs::create_dir_all(&logs).unwrap();
     let prefix = "t-dist";
-    let file = launch_file(d.path(), fixture::corridor(), prefix, "");
+    let file = launch_file(d.path(), fixture::hallway(), prefix, "");
     let (session, ep) = hub(prefix);
     let monitor = Monitor::new(std::slice::from_ref(&ep), prefix).unwrap();
     let out = d.path().join("learner");
@@ -226,7 +226,7 @@ fn learner_and_actors_train_survive_garbage_late_joiners_and_a_learner_restart()
 fn the_launcher_restarts_a_killed_actor_and_stops_on_its_budget_with_a_policy_and_plots() {
     let d = fixture::tempdir();
     let prefix = "t-launch";
-    let file = launch_file(d.path(), fixture::corridor(), prefix, "count = 2");
+    let file = launch_file(d.path(), fixture::hallway(), prefix, "count = 2");
     let out = d.path().join("run");
     let opts = launch::cluster::LaunchOptions {
         file,
@@ -313,14 +313,14 @@ fn lone_actor(file: &Path, name: &str, steps: u64) -> actor_node::Args {
 fn an_actor_without_a_learner_blocks_or_drops_and_counts_what_it_dropped() {
     let d = fixture::tempdir();
     // drop-oldest: it keeps stepping, the outbox stays at 2 batches, the rest is counted.
-    let file = launch_file(d.path(), fixture::corridor(), "t-lone", "backpressure = \"drop-oldest\"\noutbox = 2");
+    let file = launch_file(d.path(), fixture::hallway(), "t-lone", "backpressure = \"drop-oldest\"\noutbox = 2");
     let s = actor_node::run(lone_actor(&file, "dropper", 600), Arc::new(AtomicBool::new(false))).unwrap();
     assert_eq!(s.steps, 600);
     // 600 steps plus the episodes' first frames, in batches of 32; at most 2 batches kept.
     let made = 600 + s.episodes + 2;
     assert!(s.dropped >= made - 2 * 32 - 32 && s.dropped <= made, "dropped {} of {made}", s.dropped);
     // block: it stops after `in_flight` unacknowledged steps and waits.
-    let file = launch_file(d.path(), fixture::corridor(), "t-lone", "in_flight = 64");
+    let file = launch_file(d.path(), fixture::hallway(), "t-lone", "in_flight = 64");
     let stop = Arc::new(AtomicBool::new(false));
     let s2 = stop.clone();
     let h = std::thread::spawn(move || actor_node::run(lone_actor(&file, "blocker", 100_000), s2));
@@ -385,7 +385,7 @@ fn the_learner_ingest_links_episodes_counts_orphans_and_skips_stale_steps() {
 fn a_learner_and_an_actor_train_over_the_in_memory_bus() {
     use clap::Parser;
     let d = fixture::tempdir();
-    let file = launch_file(d.path(), fixture::corridor(), "t-mem", "");
+    let file = launch_file(d.path(), fixture::hallway(), "t-mem", "");
     let cfg = settings::ClusterConfig::read(&file).unwrap();
     let hub = bus::MemoryHub::new();
     let stop = Arc::new(AtomicBool::new(false));

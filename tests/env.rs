@@ -10,7 +10,7 @@ fn env(dir: &std::path::Path, kind: RewardKind, augment: Augment, seed: u64) -> 
 
 #[test]
 fn reversed_and_flipped_playback_shows_mirrored_frames_in_reverse_order() {
-    let dir = fixture::corridor();
+    let dir = fixture::hallway();
     let mut e = env(dir, RewardKind::Stat, Augment::none(), 0);
     let n = e.data().len();
     let at = Exposure(3000.0);
@@ -53,7 +53,7 @@ fn reversed_and_flipped_playback_shows_mirrored_frames_in_reverse_order() {
 
 #[test]
 fn reset_stacks_the_first_frame_and_steps_push_new_ones() {
-    let mut e = env(fixture::corridor(), RewardKind::Stat, Augment::none(), 0);
+    let mut e = env(fixture::hallway(), RewardKind::Stat, Augment::none(), 0);
     let init = Exposure(2000.0);
     let s0 = e
         .reset_with(Episode { start: 2, hflip: false, vflip: false, reverse: false, speed: 2, initial: init })
@@ -83,7 +83,7 @@ fn reset_stacks_the_first_frame_and_steps_push_new_ones() {
 
 #[test]
 fn episodes_end_at_their_length_or_the_sequence_end() {
-    let dir = fixture::corridor();
+    let dir = fixture::hallway();
     let cfg = EnvConfig { episode_len: 5, augment: Augment::none(), ..EnvConfig::default() };
     let mut e = Env::new(fixture::data(dir), cfg, 0).unwrap();
     e.reset_with(Episode { start: 0, hflip: false, vflip: false, reverse: false, speed: 1, initial: Exposure(1000.0) })
@@ -152,7 +152,7 @@ fn episodes_are_deterministic_from_the_seed_and_augmented() {
 
 #[test]
 fn stat_reward_is_the_papers_formula() {
-    let mut e = env(fixture::corridor(), RewardKind::Stat, Augment::none(), 0);
+    let mut e = env(fixture::hallway(), RewardKind::Stat, Augment::none(), 0);
     e.reset_with(Episode { start: 0, hflip: false, vflip: false, reverse: false, speed: 1, initial: Exposure(1500.0) })
         .unwrap();
     let m0 = e.frame_image().mean_normalised();
@@ -164,7 +164,7 @@ fn stat_reward_is_the_papers_formula() {
 
 #[test]
 fn feat_reward_describes_each_frame_once() {
-    let mut e = env(fixture::corridor(), RewardKind::Feat, Augment::none(), 0);
+    let mut e = env(fixture::hallway(), RewardKind::Feat, Augment::none(), 0);
     e.reset_with(Episode { start: 0, hflip: false, vflip: false, reverse: false, speed: 1, initial: Exposure(4000.0) })
         .unwrap();
     let mut rewards = Vec::new();
@@ -176,7 +176,7 @@ fn feat_reward_describes_each_frame_once() {
         rewards.push(r.reward);
     }
     assert_eq!(e.reward_state().frames_described(), 7, "reset + 6 steps, no frame described twice");
-    // Four EV darker, much of the corridor sinks into noise: fewer features, still a number.
+    // Four EV darker, much of the hallway sinks into noise: fewer features, still a number.
     e.step(-1.0).unwrap();
     let r = e.step(-1.0).unwrap();
     assert!(r.reward.is_finite() && r.info.n_detect < (rewards[0] / 0.005) as usize, "{:?}", r.info);
@@ -184,7 +184,7 @@ fn feat_reward_describes_each_frame_once() {
 
 #[test]
 fn pose_reward_tracks_ground_truth_and_has_a_documented_failure_value() {
-    let mut e = env(fixture::corridor(), RewardKind::Pose, Augment::none(), 0);
+    let mut e = env(fixture::hallway(), RewardKind::Pose, Augment::none(), 0);
     let data = e.data().clone();
     e.reset_with(Episode { start: 0, hflip: false, vflip: false, reverse: false, speed: 1, initial: data.expo_ref[0] })
         .unwrap();
@@ -246,7 +246,7 @@ fn environments_run_side_by_side_on_threads() {
 
 #[test]
 fn broken_environment_settings_are_errors_not_panics() {
-    let data = fixture::data(fixture::corridor());
+    let data = fixture::data(fixture::hallway());
     let bad = [
         EnvConfig { bounds: imaging::ExposureBounds { min: 5000.0, max: 50.0 }, ..EnvConfig::default() },
         EnvConfig { bounds: imaging::ExposureBounds { min: f64::NAN, max: 50.0 }, ..EnvConfig::default() },

@@ -127,7 +127,7 @@ fn compare_draws_shared_charts_a_table_and_a_strip() {
 fn bad_controllers_and_missing_ground_truth_are_clear_errors() {
     let d = fixture::tempdir();
     let o = d.path().to_str().unwrap();
-    let seq = fixture::corridor().to_str().unwrap();
+    let seq = fixture::hallway().to_str().unwrap();
     let e = expo(&["eval", "--seq", seq, "--controller", "autopilot", "--out", o]).unwrap_err();
     assert!(format!("{e:#}").contains("unknown controller `autopilot`"), "{e:#}");
     let e = expo(&["eval", "--seq", seq, "--controller", "fixed:x", "--out", o]).unwrap_err();
@@ -239,12 +239,12 @@ impl imaging::control::Controller for Blackout {
 
 #[test]
 fn the_vo_loses_track_on_black_frames_counts_it_and_tracks_again() {
-    let seq = fixture::scene("corridor", 120);
+    let seq = fixture::scene("hallway", 120);
     let data = std::sync::Arc::new(imaging::env::SequenceData::load(seq, (256, 192), None).unwrap());
     let cfg = imaging::eval::EvalConfig { reward: imaging::reward::RewardKind::Stat, ..Default::default() };
     let mut bright = imaging::control::BuiltIn::default();
     let clean = imaging::eval::evaluate(&data, &mut bright, &cfg).unwrap().summary.vo.unwrap();
-    assert!(!clean.stays_lost && clean.lost_pairs < 30, "auto exposure over the corridor keeps track: {clean:?}");
+    assert!(!clean.stays_lost && clean.lost_pairs < 30, "auto exposure over the hallway keeps track: {clean:?}");
     let mut dark = Blackout { inner: imaging::control::BuiltIn::default(), dark: 50..65, frame: 0 };
     let run = imaging::eval::evaluate(&data, &mut dark, &cfg).unwrap();
     let means: Vec<f64> = run.records[50..65].iter().map(|r| r.mean_intensity).collect();

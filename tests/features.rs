@@ -26,7 +26,7 @@ fn opencv_matches(q: &[Descriptor], t: &[Descriptor]) -> Vec<Match> {
 
 #[test]
 fn the_matcher_agrees_with_opencvs_cross_checked_bfmatcher_on_real_orb_descriptors_with_ties() {
-    let data = fixture::data(fixture::corridor());
+    let data = fixture::data(fixture::hallway());
     let mut env = Env::new(data, EnvConfig { augment: Augment::none(), ..EnvConfig::default() }, 4).unwrap();
     env.reset().unwrap();
     let mut orb = Orb::new(500).unwrap();

@@ -22,13 +22,14 @@ pub fn tempdir() -> tempfile::TempDir {
     tempfile::tempdir().expect("temp dir")
 }
 
-/// A small synthetic corridor sequence (12 brackets), generated once per test run.
-pub fn corridor() -> &'static Path {
+/// A small synthetic hallway sequence (12 brackets: the gentle lamp-lit corridor, its light
+/// changing only toward the window at its end), generated once per test run.
+pub fn hallway() -> &'static Path {
     static DIR: OnceLock<tempfile::TempDir> = OnceLock::new();
     DIR.get_or_init(|| {
         let d = tempdir();
-        let cfg = imaging::synthetic::GeneratorConfig::new(imaging::synthetic::SceneKind::Corridor, 12, 3);
-        imaging::synthetic::generate(&cfg, d.path(), &|| {}).expect("generate corridor");
+        let cfg = imaging::synthetic::GeneratorConfig::new(imaging::synthetic::SceneKind::Hallway, 12, 3);
+        imaging::synthetic::generate(&cfg, d.path(), &|| {}).expect("generate hallway");
         d
     })
     .path()

@@ -178,7 +178,7 @@ fn the_expo_judge_gives_the_same_table_twice() {
 }
 
 /// Built-in against an exposure held 3 EV under and 3 EV over the scene's first reference
-/// exposure, on the corridor at x2 (lamps, then a window 30 times brighter): each judge must
+/// exposure, on the corridor at x2 (dim lamps, then a sunlit alley 6.5 EV brighter): each judge must
 /// find both held exposures worse (a failure, more losses or relocalisations, or an RMSE larger
 /// by more than the repeats' spread). A judge that ties them is blind to what the table is for.
 fn held_exposures_are_judged_worse(judge: &str, repeats: usize) {

@@ -71,7 +71,7 @@ seq = ["{seq}"]
 envs = 2
 metrics_every_s = 0.3
 "#,
-            seq = fixture::corridor().display()
+            seq = fixture::hallway().display()
         ),
     )
     .unwrap();
@@ -115,7 +115,7 @@ fn through_a_router_hosts_that_share_no_network_stack_train_and_all_show_in_the_
         &logs.join("learner.log"),
     );
     spawn_actors(&mut bed, f, &logs);
-    let seq = format!("sim:{}", fixture::corridor().display());
+    let seq = format!("sim:{}", fixture::hallway().display());
     bed.spawn(
         "robot",
         &bin("camera_node"),
@@ -445,7 +445,7 @@ fn a_robot_on_a_20_mbit_link_pulls_paper_size_weights_without_slowing_the_learne
     let (alone, _) = update_rate(&bed, &router, prefix, 15);
 
     // The robot on its 20 Mbit/s link pulls the weights a piece at a time.
-    let seq = format!("sim:{}", fixture::corridor().display());
+    let seq = format!("sim:{}", fixture::hallway().display());
     let camera_args = ["--config", f, "--camera", &seq, "--controller", "topic", "--insecure-accept-any-weights"];
     let mut pulling = camera_args.to_vec();
     pulling.extend(["--fps", "20", "--weights-pull"]);
@@ -527,7 +527,7 @@ fn a_robot_over_mutual_tls_to_the_router_takes_signed_weights_and_a_stranger_can
     );
     bed.spawn("actor0", &bin("actor_node"), &["--config", f, "--name", "actor-0"], &logs.join("actor-0.log"));
     // The robot: a client over mutual TLS only, trusting the learner's key, pulling.
-    let seq = format!("sim:{}", fixture::corridor().display());
+    let seq = format!("sim:{}", fixture::hallway().display());
     let public = keys.join("learner.pub");
     let camera = |name: &str, zcfg: &Path| {
         [

@@ -23,7 +23,7 @@ fn script(name: &str) -> PathBuf {
 
 fn sim_args(csv: &Path) -> camera_node::Args {
     use clap::Parser;
-    let cam = format!("sim:{}", fixture::corridor().display());
+    let cam = format!("sim:{}", fixture::hallway().display());
     let csv = csv.display().to_string();
     camera_node::Args::try_parse_from([
         "camera_node",

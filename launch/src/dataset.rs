@@ -36,7 +36,7 @@ pub struct ImportMcapArgs {
 
 #[derive(Args, Debug)]
 pub struct GenerateArgs {
-    /// corridor | tunnel | switch | courtyard | parking
+    /// corridor | tunnel | switch | courtyard | parking | hallway
     #[arg(long)]
     pub scene: String,
     /// Number of brackets (each 5 images: 50, 200, 1000, 5000, 20000 µs).

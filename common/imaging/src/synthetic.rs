@@ -35,7 +35,7 @@ const IMAGE_PERIOD_S: f64 = 0.05;
 /// The scenes the generator knows.
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
 pub enum SceneKind {
-    /// A corridor with ceiling lamps, walking toward a bright window at its end.
+    /// A dim lamp-lit corridor, then through a door into a sunlit alley (6.5 EV brighter).
     Corridor,
     /// Driving out of a dim tunnel into sunlight.
     Tunnel,
@@ -46,11 +46,20 @@ pub enum SceneKind {
     /// An underground car park: dim lamps between rows of pillars, a turn toward a daylight
     /// opening in the side wall and back, then out through the exit into a sunlit yard.
     Parking,
+    /// A corridor with ceiling lamps, walking toward a bright window at its end: the gentle
+    /// scene (the corridor before its alley), for smoke tests and a first look.
+    Hallway,
 }
 
 impl SceneKind {
-    pub const ALL: [SceneKind; 5] =
-        [SceneKind::Corridor, SceneKind::Tunnel, SceneKind::Switch, SceneKind::Courtyard, SceneKind::Parking];
+    pub const ALL: [SceneKind; 6] = [
+        SceneKind::Corridor,
+        SceneKind::Tunnel,
+        SceneKind::Switch,
+        SceneKind::Courtyard,
+        SceneKind::Parking,
+        SceneKind::Hallway,
+    ];
     pub fn name(self) -> &'static str {
         match self {
             SceneKind::Corridor => "corridor",
@@ -58,6 +67,7 @@ impl SceneKind {
             SceneKind::Switch => "switch",
             SceneKind::Courtyard => "courtyard",
             SceneKind::Parking => "parking",
+            SceneKind::Hallway => "hallway",
         }
     }
     pub fn parse(name: &str) -> Result<Self> {
@@ -320,7 +330,7 @@ impl Builder {
 fn camera_pose(kind: SceneKind, s: f64) -> Isometry3<f64> {
     use std::f64::consts::PI;
     let (pos, yaw, pitch) = match kind {
-        SceneKind::Corridor => {
+        SceneKind::Corridor | SceneKind::Hallway => {
             let z = 1.0 + 24.0 * s;
             (
                 Vector3::new(0.35 * (2.0 * PI * 1.5 * s).sin(), 0.0, z),
@@ -394,6 +404,30 @@ fn camera_pose(kind: SceneKind, s: f64) -> Isometry3<f64> {
 fn build_scene(kind: SceneKind, seed: u64) -> Scene {
     match kind {
         SceneKind::Corridor => {
+            // A lamp-lit corridor (its first half, z < 13) ending in a wall with a door onto a
+            // sunlit alley open to the sky (its second half): the door is a small glare until
+            // the camera is nearly through it, then the view turns bright within a few brackets.
+            let mut b = Builder::new(seed, 0.01, 6.0);
+            b.room([-1.5, -1.4, -1.0], [1.5, 1.2, 13.0], 0.6, true);
+            b.rect([-1.5, -1.4, 13.0], [0.7, 0.0, 0.0], [0.0, 2.6, 0.0], 0.8, 0.6, 0.3);
+            b.rect([0.8, -1.4, 13.0], [0.7, 0.0, 0.0], [0.0, 2.6, 0.0], 0.8, 0.6, 0.3);
+            b.rect([-0.8, -1.4, 13.0], [1.6, 0.0, 0.0], [0.0, 0.4, 0.0], 0.8, 0.6, 0.3);
+            for k in 0..4 {
+                b.lamp([0.0, -1.3, 0.5 + 4.0 * k as f32], 0.2, false);
+            }
+            // The alley: walls 6 m high, no roof, a building at its end; no posters outdoors
+            // (as on parking's yard: their dark squares let a held over-exposure track).
+            let outdoors = b.scene.rects.len();
+            b.rect([-2.5, -5.0, 13.0], [0.0, 0.0, 19.0], [0.0, 6.2, 0.0], 0.8, 0.55, 0.0);
+            b.rect([2.5, -5.0, 13.0], [0.0, 0.0, 19.0], [0.0, 6.2, 0.0], 0.8, 0.5, 0.0);
+            b.rect([-2.5, 1.2, 13.0], [5.0, 0.0, 0.0], [0.0, 0.0, 19.0], 0.5, 0.4, 0.0);
+            b.rect([-2.5, -5.0, 32.0], [5.0, 0.0, 0.0], [0.0, 6.2, 0.0], 0.7, 0.55, 0.0);
+            b.scene.rects[outdoors..].iter_mut().for_each(|r| r.sunlit = true);
+            b.scene.sun = Some((V3::new(0.3, -0.7, -0.65).normalize(), 8.0));
+            b.scene.sky_fill = 3.0;
+            b.scene
+        }
+        SceneKind::Hallway => {
             let mut b = Builder::new(seed, 0.01, 0.0);
             b.room([-1.5, -1.4, -1.0], [1.5, 1.2, 30.0], 0.6, false);
             b.window([-1.1, 1.1], [-1.0, 0.7], 29.98, 8.0);
