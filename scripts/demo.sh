@@ -12,10 +12,10 @@ data="${EXPO_DATA:-$root/data/synthetic}"
 out="$root/out/demo"
 brackets="${EXPO_DEMO_BRACKETS:-300}"
 mkdir -p "$out"
+# --if-stale: kept where generator.txt says it is this very generation, remade where a scene
+# changed since (or the settings differ).
 for scene in corridor tunnel switch courtyard; do
-  if [ ! -f "$data/$scene/cam0.txt" ]; then
-    "$expo" dataset generate --scene "$scene" --brackets "$brackets" --seed 1 --out "$data/$scene"
-  fi
+  "$expo" dataset generate --if-stale --scene "$scene" --brackets "$brackets" --seed 1 --out "$data/$scene"
   "$expo" dataset check "$data/$scene" >/dev/null
   cp "$data/$scene/contact_sheet.png" "$out/$scene-brackets.png"
   "$expo" sim render --seq "$data/$scene" --exposure-us 2000 --out "$out/$scene-2ms" >/dev/null
@@ -34,7 +34,8 @@ sed "s#\.\./data/synthetic#$data#g" "$root/configs/demo.toml" > "$out/demo-launc
 # the agents' training scenes only: corridor, tunnel and courtyard at seed 1 and the BorealHDR
 # sample (about 5 s).
 vocab="$root/data/vocabulary/orbvoc-expo.txt"
-if [ ! -f "$vocab" ]; then
+if [ ! -f "$vocab" ] || [ "$data/corridor/generator.txt" -nt "$vocab" ] || [ "$data/tunnel/generator.txt" -nt "$vocab" ] \
+  || [ "$data/courtyard/generator.txt" -nt "$vocab" ]; then
   "$expo" vo vocabulary --seq "$data/corridor" --seq "$data/tunnel" --seq "$data/courtyard" \
     --seq "$root/../shared/data/borealhdr_sample" --out "$vocab"
 fi
@@ -49,11 +50,10 @@ fi
 # 2 cores before parking's second half moved outdoors (not re-measured whole since).
 heldout="${EXPO_HELDOUT:-$root/data/heldout-512x384}"
 for scene in switch tunnel corridor courtyard parking; do
-  if [ ! -f "$heldout/$scene/cam0.txt" ]; then
-    seed=2
-    [ "$scene" = switch ] && seed=1 # switch is held out whole: its seed-1 version
-    "$expo" dataset generate --scene "$scene" --brackets "$brackets" --seed "$seed" --size 512x384 --out "$heldout/$scene"
-  fi
+  seed=2
+  [ "$scene" = switch ] && seed=1 # switch is held out whole: its seed-1 version
+  "$expo" dataset generate --if-stale --scene "$scene" --brackets "$brackets" --seed "$seed" --size 512x384 \
+    --out "$heldout/$scene"
 done
 methods="builtin,shim,zhang,kim,zhang24"
 for agent in drl-stat drl-feat drl-pose; do methods="$methods,policy:$root/models/$agent.safetensors"; done

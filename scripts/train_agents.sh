@@ -11,7 +11,7 @@ cd "$root"
 expo="${EXPO_BIN:-$root/target/release/expo}"
 [ -x "$expo" ] || { echo "train_agents: $expo not built (cargo build --release --workspace --bins)" >&2; exit 1; }
 for scene in corridor tunnel courtyard; do
-  [ -f "data/synthetic/$scene/cam0.txt" ] || "$expo" dataset generate --scene "$scene" --brackets 300 --seed 1 --out "data/synthetic/$scene"
+  "$expo" dataset generate --if-stale --scene "$scene" --brackets 300 --seed 1 --out "data/synthetic/$scene"
 done
 [ -f ../shared/data/borealhdr_sample/cam0.txt ] || { echo "train_agents: ../shared/data/borealhdr_sample missing" >&2; exit 1; }
 mkdir -p models out/agents

@@ -80,6 +80,43 @@ fn generation_is_deterministic_from_the_seed() {
 }
 
 #[test]
+fn generate_if_stale_keeps_a_current_sequence_and_remakes_a_stale_one() {
+    // A sequence made before a scene changed must not be judged as today's scene: the demo and
+    // the training script regenerate with --if-stale, which trusts only generator.txt.
+    let d = fixture::tempdir();
+    let args = |seed: u64| launch::dataset::GenerateArgs {
+        scene: "hallway".into(),
+        brackets: 2,
+        seed,
+        out: d.path().to_path_buf(),
+        size: (64, 48),
+        crf: None,
+        if_stale: true,
+    };
+    let stamp = || std::fs::metadata(d.path().join("cam0/00000003.png")).unwrap().modified().unwrap();
+    launch::dataset::generate(&args(1)).unwrap();
+    let text = std::fs::read_to_string(d.path().join("generator.txt")).unwrap();
+    assert!(text.contains("scene hallway, seed 1, 64x48, 2 brackets"), "{text}");
+    let first = stamp();
+    std::thread::sleep(std::time::Duration::from_millis(20));
+    launch::dataset::generate(&args(1)).unwrap();
+    assert_eq!(stamp(), first, "an up-to-date sequence was regenerated");
+    // Another seed, or a generator.txt from an older scene version, is stale.
+    launch::dataset::generate(&args(2)).unwrap();
+    let second = stamp();
+    assert_ne!(second, first, "a sequence with another seed was kept");
+    std::thread::sleep(std::time::Duration::from_millis(20));
+    let old = std::fs::read_to_string(d.path().join("generator.txt")).unwrap().replacen(
+        &format!("generator {}:", imaging::synthetic::GENERATOR_VERSION),
+        "generator 1:",
+        1,
+    );
+    std::fs::write(d.path().join("generator.txt"), old).unwrap();
+    launch::dataset::generate(&args(2)).unwrap();
+    assert_ne!(stamp(), second, "a sequence from an older scene version was kept");
+}
+
+#[test]
 fn the_switch_scene_turns_the_lights_off_and_on() {
     let dir = fixture::tempdir();
     generate(&GeneratorConfig::new(SceneKind::Switch, 20, 1), dir.path(), &|| {}).unwrap();
@@ -92,7 +129,7 @@ fn the_switch_scene_turns_the_lights_off_and_on() {
 fn corridor_and_parking_spend_half_their_path_far_darker_than_the_other_half() {
     // What makes exposure decide on them (README, "The table"): no held exposure serves both
     // halves. The corridor's lamp-lit first half and parking's hall have a mid-grey exposure over
-    // 5 EV above the sunlit alley's and yard's (6.4 and 6.5 measured at 512x384), and the bright
+    // 5 EV above the sunlit alley's and yard's (6.5 measured on both at 512x384), and the bright
     // part holds the whole second half of the path.
     for scene in [SceneKind::Corridor, SceneKind::Parking] {
         let dir = fixture::tempdir();

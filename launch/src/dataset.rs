@@ -52,6 +52,11 @@ pub struct GenerateArgs {
     /// Render through this response (g_func YAML or pcalib) instead of the built-in one.
     #[arg(long)]
     pub crf: Option<PathBuf>,
+    /// Only where OUT does not hold this very generation already (its generator.txt names the
+    /// same scene version, seed, size and brackets, its crf.yaml the same response): the demo's
+    /// and the training script's way to regenerate what a scene change made stale.
+    #[arg(long)]
+    pub if_stale: bool,
 }
 
 #[derive(Args, Debug)]
@@ -129,6 +134,10 @@ pub fn generate(a: &GenerateArgs) -> anyhow::Result<PathBuf> {
     (cfg.width, cfg.height) = a.size;
     if let Some(p) = &a.crf {
         cfg.response = imaging::Response::from_file(p).with_context(|| format!("loading response {}", p.display()))?;
+    }
+    if a.if_stale && cfg.generated_in(&a.out) {
+        println!("{}: up to date ({})", a.out.display(), cfg.describe().trim_end());
+        return Ok(a.out.join("contact_sheet.png"));
     }
     let pb = crate::progress(a.brackets, scene.name());
     synthetic::generate(&cfg, &a.out, &|| pb.inc(1)).with_context(|| format!("generating into {}", a.out.display()))?;

@@ -82,6 +82,10 @@ impl SceneKind {
     }
 }
 
+/// Bumped whenever a scene's geometry, light or camera path changes, so that a sequence made
+/// before can be told stale (`generator.txt`; 2: the corridor's alley, the hallway).
+pub const GENERATOR_VERSION: u32 = 2;
+
 /// Generator settings.
 #[derive(Clone, Debug)]
 pub struct GeneratorConfig {
@@ -115,6 +119,28 @@ impl GeneratorConfig {
     /// Focal length in pixels (about 64 degrees horizontal field of view).
     pub fn focal(&self) -> f64 {
         0.8 * self.width as f64
+    }
+    /// What `generator.txt` says of a sequence generated from this configuration (the response
+    /// it was rendered through is its `crf.yaml`).
+    pub fn describe(&self) -> String {
+        format!(
+            "expo synthetic generator {GENERATOR_VERSION}: scene {}, seed {}, {}x{}, {} brackets of {:?} us, path {} brackets\n",
+            self.scene.name(),
+            self.seed,
+            self.width,
+            self.height,
+            self.brackets,
+            self.bracket_us,
+            self.path_brackets.unwrap_or(self.brackets)
+        )
+    }
+    /// Whether `out` already holds exactly this generation: its `generator.txt` and `crf.yaml`
+    /// say so (a sequence from an older scene version, or with other settings, does not).
+    pub fn generated_in(&self, out: &Path) -> bool {
+        let read = |name: &str| std::fs::read_to_string(out.join(name)).ok();
+        out.join("cam0.txt").is_file()
+            && read("generator.txt").as_deref() == Some(self.describe().as_str())
+            && read("crf.yaml").as_deref() == Some(self.response.to_g_func_yaml().as_str())
     }
 }
 
@@ -692,7 +718,8 @@ impl SceneCache {
 }
 
 /// Generates a whole sequence into `out` in the paper's layout, plus `crf.yaml` (the response),
-/// `expo_ref.txt`, `groundtruth.txt` (TUM) and `camera.txt` (`fx fy cx cy width height`).
+/// `expo_ref.txt`, `groundtruth.txt` (TUM), `camera.txt` (`fx fy cx cy width height`) and
+/// `generator.txt` ([`GeneratorConfig::describe`]).
 /// `progress` is called once per finished bracket (from worker threads).
 pub fn generate(cfg: &GeneratorConfig, out: &Path, progress: &(dyn Fn() + Sync)) -> Result<()> {
     if cfg.brackets == 0 {
@@ -733,6 +760,7 @@ pub fn generate(cfg: &GeneratorConfig, out: &Path, progress: &(dyn Fn() + Sync))
         ("expo_ref.txt", expo_ref),
         ("groundtruth.txt", crate::trajectory::to_tum(&poses)),
         ("crf.yaml", cfg.response.to_g_func_yaml()),
+        ("generator.txt", cfg.describe()),
         (
             "camera.txt",
             format!("{f} {f} {} {} {} {}\n", cfg.width as f64 / 2.0, cfg.height as f64 / 2.0, cfg.width, cfg.height),
