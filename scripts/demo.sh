@@ -45,9 +45,9 @@ fi
 # 512x384: the held-out switch scene and tunnel at x1, and courtyard, corridor and parking at x1
 # and x2, in versions the agents never saw (seed 2; they trained on seed 1 of tunnel, corridor and
 # courtyard, at 256x192, and never saw a car park). Tunnel is judged at x1 only: at x2 every
-# controller lost the portal (101 of 150 frames tracked at best, a held 150 ms as many). One ORB-SLAM3 run at a time, with the machine to itself (its verdict
-# depends on the CPU it gets; README, "Pace" and "CPU"): both tables took about 28 minutes on
-# 2 cores before parking's second half moved outdoors (not re-measured whole since).
+# controller lost the portal (101 of 150 frames tracked at best, a held 150 ms as many). One
+# ORB-SLAM3 run at a time, with the machine to itself (its verdict depends on the CPU it gets;
+# README, "Pace" and "CPU"): both tables took 28 minutes on 2 cores (2026-12-21).
 heldout="${EXPO_HELDOUT:-$root/data/heldout-512x384}"
 for scene in switch tunnel corridor courtyard parking; do
   seed=2
@@ -57,10 +57,10 @@ for scene in switch tunnel corridor courtyard parking; do
 done
 methods="builtin,shim,zhang,kim,zhang24"
 for agent in drl-stat drl-feat drl-pose; do methods="$methods,policy:$root/models/$agent.safetensors"; done
-# And one exposure held all the way: 5 ms, the best single exposure found by trial on the old
+# And one exposure held all the way: 5 ms, the best single exposure found by trial on an older
 # held-out parking x2 (so an oracle's choice, not a controller; on today's parking no held
-# exposure of 5 to 40 ms reaches a row's leading group). A row it ties is a row exposure control
-# does not decide (README, "The table").
+# exposure of 5 to 40 ms reaches a row's leading group, on today's corridor 5 ms ties at x2).
+# A row it ties is a row exposure control does not decide (README, "The table").
 methods="$methods,fixed:5000"
 "$expo" eval table --seq "$heldout/switch" --seq "$heldout/tunnel" --speeds 1 --size 512x384 --controllers "$methods" \
   --judge orbslam3 --vocab "$vocab" --out "$out/table-x1" >/dev/null
