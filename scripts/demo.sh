@@ -43,8 +43,8 @@ fi
 # The paper's table with the agents shipped in models/ (trained by scripts/train_agents.sh) and
 # every baseline, judged by ORB-SLAM3 (3 runs a cell, the median shown) at the paper's size,
 # 512x384: the held-out switch scene and tunnel at x1, and courtyard, corridor and parking at x1
-# and x2, in versions the agents never saw (seed 2; they trained on seed 1 of tunnel, corridor and
-# courtyard, at 256x192, and never saw a car park). Tunnel is judged at x1 only: at x2 every
+# and x2, in versions the agents never saw (seed 2; the shipped ones trained on seed 1 of the old
+# tunnel, the old corridor (today's hallway) and courtyard, at 256x192, and never saw a car park). Tunnel is judged at x1 only: at x2 every
 # controller lost the portal (101 of 150 frames tracked at best, a held 150 ms as many). One
 # ORB-SLAM3 run at a time, with the machine to itself (its verdict depends on the CPU it gets;
 # README, "Pace" and "CPU"): both tables took 28 minutes on 2 cores (2026-12-21).
