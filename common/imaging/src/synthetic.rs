@@ -433,6 +433,12 @@ fn build_scene(kind: SceneKind, seed: u64) -> Scene {
             // A lamp-lit corridor (its first half, z < 13) ending in a wall with a door onto a
             // sunlit alley open to the sky (its second half): the door is a small glare until
             // the camera is nearly through it, then the view turns bright within a few brackets.
+            // Mid-grey at about 62 ms inside, 0.7-0.85 ms in the alley (6.5 EV; held-out seed 2
+            // at 512x384). Tuned under ORB-SLAM3 at x2: with the alley half as bright (sun 4,
+            // fill 1.5, 5.5 EV) a held 8 ms was in the leading group; with the corridor darker
+            // instead (lamps 0.1, 125 ms, so gain noise) every controller was lost and held 6
+            // and 13 ms led. Built-in loses the door (its lag); Zhang and Kim expose for the
+            // alley through it early, leave the corridor 2-5 EV dark, and keep tracking.
             let mut b = Builder::new(seed, 0.01, 6.0);
             b.room([-1.5, -1.4, -1.0], [1.5, 1.2, 13.0], 0.6, true);
             b.rect([-1.5, -1.4, 13.0], [0.7, 0.0, 0.0], [0.0, 2.6, 0.0], 0.8, 0.6, 0.3);
