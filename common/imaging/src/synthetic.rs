@@ -327,6 +327,14 @@ impl Builder {
             // far end
         }
     }
+    /// The wall closing a room that `room` left open at `z`: from `lo` to `hi` (x, y), with an
+    /// opening between `door` (x) from the floor up to `lintel` under the ceiling.
+    fn wall_with_opening(&mut self, lo: [f32; 2], hi: [f32; 2], z: f32, door: [f32; 2], lintel: f32, albedo: f32) {
+        let ([x0, y0], [x1, y1]) = (lo, hi);
+        self.rect([x0, y0, z], [door[0] - x0, 0.0, 0.0], [0.0, y1 - y0, 0.0], 0.8, albedo, 0.3);
+        self.rect([door[1], y0, z], [x1 - door[1], 0.0, 0.0], [0.0, y1 - y0, 0.0], 0.8, albedo, 0.3);
+        self.rect([door[0], y0, z], [door[1] - door[0], 0.0, 0.0], [0.0, lintel, 0.0], 0.8, albedo, 0.3);
+    }
     /// A window: an emitting rectangle just in front of the wall at `z`.
     fn window(&mut self, x: [f32; 2], y: [f32; 2], z: f32, radiance: f32) {
         let r = self.rect([x[0], y[0], z], [x[1] - x[0], 0.0, 0.0], [0.0, y[1] - y[0], 0.0], 0.9, 1.0, 0.4);
@@ -441,9 +449,7 @@ fn build_scene(kind: SceneKind, seed: u64) -> Scene {
             // alley through it early, leave the corridor 2-5 EV dark, and keep tracking.
             let mut b = Builder::new(seed, 0.01, 6.0);
             b.room([-1.5, -1.4, -1.0], [1.5, 1.2, 13.0], 0.6, true);
-            b.rect([-1.5, -1.4, 13.0], [0.7, 0.0, 0.0], [0.0, 2.6, 0.0], 0.8, 0.6, 0.3);
-            b.rect([0.8, -1.4, 13.0], [0.7, 0.0, 0.0], [0.0, 2.6, 0.0], 0.8, 0.6, 0.3);
-            b.rect([-0.8, -1.4, 13.0], [1.6, 0.0, 0.0], [0.0, 0.4, 0.0], 0.8, 0.6, 0.3);
+            b.wall_with_opening([-1.5, -1.4], [1.5, 1.2], 13.0, [-0.8, 0.8], 0.4, 0.6);
             for k in 0..4 {
                 b.lamp([0.0, -1.3, 0.5 + 4.0 * k as f32], 0.2, false);
             }
@@ -515,9 +521,7 @@ fn build_scene(kind: SceneKind, seed: u64) -> Scene {
             // far wall has the exit (8 m wide) onto a sunlit yard with parked cars and buildings.
             let mut b = Builder::new(seed, 0.02, 3.0);
             b.room([-11.0, -1.6, -1.0], [11.0, 1.3, 30.0], 0.45, true);
-            b.rect([-11.0, -1.6, 30.0], [7.0, 0.0, 0.0], [0.0, 2.9, 0.0], 0.8, 0.45, 0.3);
-            b.rect([4.0, -1.6, 30.0], [7.0, 0.0, 0.0], [0.0, 2.9, 0.0], 0.8, 0.45, 0.3);
-            b.rect([-4.0, -1.6, 30.0], [8.0, 0.0, 0.0], [0.0, 0.6, 0.0], 0.8, 0.45, 0.3);
+            b.wall_with_opening([-11.0, -1.6], [11.0, 1.3], 30.0, [-4.0, 4.0], 0.6, 0.45);
             // 1.5 (5 when the path stayed indoors): the hall 6.5 EV under the yard.
             for k in 0..4 {
                 b.lamp([0.0, -1.5, 3.0 + 8.0 * k as f32], 1.5, false);
