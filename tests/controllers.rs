@@ -124,3 +124,32 @@ fn kim_reaches_the_target_range_and_reacts_to_each_light_step() {
         assert!((ok as f64) < 0.8 * (h.records.len() - 30) as f64, "a fixed exposure passes the range test");
     }
 }
+
+/// A controller that aims low (Built-in at 0.2, as DRL-pose may aim) never comes back within
+/// 0.1 of mid-grey, so its reaction to the switch's steps is measured back to within 20% of its
+/// own level (`settle_frames`; the switch's steps are about 1.1 EV, so a fixed ±0.1 band around
+/// 0.2 would hold the darkened frames too): it gets there within 60 frames of each step; a held exposure gets back to
+/// its level only when the light itself comes back (75 frames after the first step here), or
+/// never.
+#[test]
+fn a_controller_aiming_low_is_timed_back_to_its_own_level_and_a_held_exposure_never_gets_there() {
+    let data = data_for("switch");
+    let cfg = EvalConfig { vo: false, ..EvalConfig::default() };
+    let mut low = imaging::control::BuiltIn { target: 0.2, ..Default::default() };
+    let s = evaluate(&data, &mut low, &cfg).unwrap().summary;
+    assert_eq!(s.settle_frames.len(), 2, "{s:?}");
+    assert!(s.mean_intensity < 0.35, "it aims low: {}", s.mean_intensity);
+    assert!(s.settle_frames.iter().all(|f| f.is_some_and(|f| f > 0 && f < 60)), "{:?}", s.settle_frames);
+    // Mid-grey is not its target: the mid-grey reaction cannot time it.
+    assert!(s.on_target_fraction < 0.5, "{s:?}");
+    let mut held = imaging::control::Fixed(imaging::Exposure(data.expo_ref[0].0));
+    let h = evaluate(&data, &mut held, &cfg).unwrap().summary;
+    assert!(h.settle_frames.iter().all(|f| f.is_none_or(|f| f >= 60)), "{:?}", h.settle_frames);
+    assert!(h.settle_frames.iter().any(|f| f.is_none()), "{:?}", h.settle_frames);
+    // Built-in at mid-grey: both measures agree within a few frames.
+    let b = run("switch", "builtin").summary;
+    for (r, s) in b.reaction_frames.iter().zip(&b.settle_frames) {
+        let (r, s) = (r.unwrap(), s.unwrap());
+        assert!(r.abs_diff(s) <= 5, "{:?} against {:?}", b.reaction_frames, b.settle_frames);
+    }
+}

@@ -162,6 +162,46 @@ fn stat_reward_is_the_papers_formula() {
     assert!((r.reward - want).abs() < 1e-12, "{} vs {want}", r.reward);
 }
 
+/// The over-exposure term (`w_over`, beyond the paper): the stat reward less `w_over` times the
+/// square root of the fraction of pixels above 98%, counted here from the frame itself; nothing
+/// taken off a frame with no burnt-out pixel.
+#[test]
+fn the_over_exposure_term_prices_burnt_out_pixels_only() {
+    let data = fixture::data(fixture::hallway());
+    let reward = RewardConfig { w_over: 0.5, ..RewardConfig::with_kind(RewardKind::Stat) };
+    let cfg = EnvConfig { augment: Augment::none(), reward, ..EnvConfig::default() };
+    let mut e = Env::new(data, cfg, 0).unwrap();
+    let mut seen = (false, false);
+    for initial in [300.0, 1500.0, 40_000.0, 200_000.0] {
+        e.reset_with(Episode {
+            start: 0,
+            hflip: false,
+            vflip: false,
+            reverse: false,
+            speed: 1,
+            initial: Exposure(initial),
+        })
+        .unwrap();
+        let m0 = e.frame_image().mean_normalised();
+        let r = e.step(0.0).unwrap();
+        let img = e.frame_image();
+        let m1 = img.mean_normalised();
+        let over = img.data.iter().filter(|&&v| v as f64 > 0.98 * 65535.0).count() as f64 / img.data.len() as f64;
+        let paper = -(m1 - 0.5).abs().sqrt() - 0.2 * (m1 - m0).abs().sqrt();
+        let want = paper - 0.5 * over.sqrt();
+        assert!((r.reward - want).abs() < 1e-12, "at {initial}: {} vs {want}", r.reward);
+        assert!((r.info.over - over).abs() < 1e-12);
+        if over == 0.0 {
+            seen.0 = true;
+            assert_eq!(r.reward, paper);
+        } else if over > 0.2 {
+            seen.1 = true;
+            assert!(r.reward < paper - 0.2, "{} against {paper}", r.reward);
+        }
+    }
+    assert!(seen.0 && seen.1, "one frame with no burnt-out pixel and one with many: {seen:?}");
+}
+
 #[test]
 fn feat_reward_describes_each_frame_once() {
     let mut e = env(fixture::hallway(), RewardKind::Feat, Augment::none(), 0);
@@ -253,6 +293,9 @@ fn broken_environment_settings_are_errors_not_panics() {
         EnvConfig { init_spread_ev: -1.0, ..EnvConfig::default() },
         EnvConfig { episode_len: 0, ..EnvConfig::default() },
         EnvConfig { augment: Augment { speeds: vec![], ..Augment::paper() }, ..EnvConfig::default() },
+        EnvConfig { reward: RewardConfig { w_over: -1.0, ..RewardConfig::default() }, ..EnvConfig::default() },
+        EnvConfig { reward: RewardConfig { mean_target: 1.5, ..RewardConfig::default() }, ..EnvConfig::default() },
+        EnvConfig { reward: RewardConfig { w_flicker: f64::NAN, ..RewardConfig::default() }, ..EnvConfig::default() },
     ];
     for cfg in bad {
         let e = Env::new(data.clone(), cfg, 0).err().expect("refused").to_string();

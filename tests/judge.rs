@@ -246,3 +246,57 @@ fn orbslam3_judges_a_held_exposure_worse_than_auto_exposure() {
 fn expos_vo_judges_a_held_exposure_worse_than_auto_exposure() {
     held_exposures_are_judged_worse("expo", 1);
 }
+
+/// Whether `h` is judged worse than `b`: it failed where `b` did not, lost track or relocalised
+/// more often, or its all-pairs RMSE is above `b`'s by more than their repeats' spread.
+fn judged_worse(h: &launch::eval::Cell, b: &launch::eval::Cell) -> bool {
+    let losses = |c: &launch::eval::Cell| c.losses.unwrap_or(0) + c.relocalisations.unwrap_or(0);
+    let rmse = |c: &launch::eval::Cell| c.rpe_trans_rmse_all.unwrap_or(f64::INFINITY);
+    let (h_lo, b_hi) = (h.rmse_spread.map_or(rmse(h), |s| s.0), b.rmse_spread.map_or(rmse(b), |s| s.1));
+    (h.failed && !b.failed) || (!b.failed && losses(h) > losses(b)) || (!h.failed && !b.failed && h_lo > b_hi)
+}
+
+/// Each shipped agent, on the short corridor at x2 (dim lamps, a door, a sunlit alley 6.5 EV
+/// brighter), against the two exposures a user who sets the camera once would pick: right for
+/// where the run starts (the corridor's first reference exposure), and right for where it ends
+/// (the alley's last). ORB-SLAM3 must judge both held exposures worse than every agent. A held
+/// exposure between the two (5 ms, the corridor 3.6 EV under) ties some agents on the demo's
+/// corridor x2 (README, "The table"): ORB-SLAM3 forgives under-exposure; this test is about the
+/// camera set for one half of the scene, which an agent must beat.
+#[test]
+fn orbslam3_judges_every_shipped_agent_better_than_an_exposure_held_for_either_half_of_the_corridor() {
+    let repo = Path::new(env!("CARGO_MANIFEST_DIR")).join("..");
+    let seq = fixture::scene("corridor", 300);
+    let data = fixture::data(seq);
+    let (start, end) = (data.expo_ref[0].0, data.expo_ref[data.len() - 1].0);
+    assert!(start / end > 32.0, "the corridor is 5 EV or more darker than its alley: {start} against {end}");
+    let held = [format!("fixed:{start:.0}"), format!("fixed:{end:.0}")];
+    let agents: Vec<String> = ["drl-stat", "drl-feat", "drl-pose"]
+        .iter()
+        .map(|a| format!("policy:{}", repo.join(format!("models/{a}.safetensors")).display()))
+        .collect();
+    let d = fixture::tempdir();
+    let args = launch::eval::TableArgs {
+        seq: vec![seq.to_path_buf()],
+        speeds: vec![2],
+        controllers: agents.iter().chain(&held).cloned().collect(),
+        out: d.path().join("table"),
+        json: true,
+        size: (256, 192),
+        judge: launch::eval::JudgeArgs {
+            judge: Some(launch::judge::JudgeKind::Orbslam3),
+            repeats: Some(2),
+            vocab: Some(vocabulary().to_path_buf()),
+            ..Default::default()
+        },
+    };
+    let (md, cells) = launch::eval::table(&args).unwrap();
+    let cell = |c: &str| cells.iter().find(|x| x.controller == c).unwrap();
+    for a in &agents {
+        let agent = cell(a);
+        assert!(!agent.failed, "{a} keeps the corridor tracked:\n{md}");
+        for h in &held {
+            assert!(judged_worse(cell(h), agent), "{h} is not judged worse than {a}:\n{md}");
+        }
+    }
+}

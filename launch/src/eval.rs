@@ -174,6 +174,9 @@ pub struct Cell {
     pub mean_inliers: f64,
     pub on_target_fraction: f64,
     pub reaction_frames: Vec<Option<usize>>,
+    /// Frames back to the level the controller held before each step (`Summary::settle_frames`).
+    #[serde(default)]
+    pub settle_frames: Vec<Option<usize>>,
     pub ms_per_frame: f64,
 }
 
@@ -312,7 +315,7 @@ fn human(s: &Summary) -> String {
         s.ms_per_frame
     );
     if !s.reaction_frames.is_empty() {
-        let _ = write!(t, ", reaction {:?} frames", s.reaction_frames);
+        let _ = write!(t, ", reaction {:?} frames ({:?} to its own level)", s.reaction_frames, s.settle_frames);
     }
     if let Some(v) = &s.vo {
         let _ = write!(t, ", VO RPE {:.4} m / {:.3} deg RMSE", v.rpe_trans_rmse, v.rpe_rot_rmse_deg);
@@ -452,18 +455,24 @@ pub fn compare(a: &CompareArgs) -> anyhow::Result<String> {
     let tiles: Vec<_> = runs.iter().flat_map(|r| r.thumbnails.iter().map(|(_, t)| t.clone())).collect();
     let strip = contact_sheet(&tiles, runs[0].thumbnails.len().max(1), (192, 144), 4)?;
     imaging::imageio::write(&a.out.join("strip.png"), &strip)?;
-    let mut md = String::from("| controller | frames | mean intensity | saturated | inliers | reward | on target | ms/frame | reaction (frames) | VO RPE m | VO RPE deg |\n|---|---|---|---|---|---|---|---|---|---|---|\n");
+    let mut md = String::from("| controller | frames | mean intensity | saturated | inliers | reward | on target | ms/frame | reaction (frames) | to own level (frames) | VO RPE m | VO RPE deg |\n|---|---|---|---|---|---|---|---|---|---|---|---|\n");
     for r in &runs {
         let s = &r.summary;
-        let react: Vec<String> =
-            s.reaction_frames.iter().map(|f| f.map(|v| v.to_string()).unwrap_or_else(|| "never".into())).collect();
+        let frames = |v: &[Option<usize>]| -> String {
+            let f: Vec<String> = v.iter().map(|f| f.map(|v| v.to_string()).unwrap_or_else(|| "never".into())).collect();
+            if f.is_empty() {
+                "-".into()
+            } else {
+                f.join(", ")
+            }
+        };
         let (vt, vr) =
             s.vo.as_ref()
                 .map(|v| (format!("{:.4}", v.rpe_trans_rmse), format!("{:.3}", v.rpe_rot_rmse_deg)))
                 .unwrap_or(("-".into(), "-".into()));
         let _ = writeln!(
             md,
-            "| {} | {} | {:.3} | {:.3} | {:.1} | {:.4} | {:.0}% | {:.3} | {} | {} | {} |",
+            "| {} | {} | {:.3} | {:.3} | {:.1} | {:.4} | {:.0}% | {:.3} | {} | {} | {} | {} |",
             s.controller,
             s.frames,
             s.mean_intensity,
@@ -472,7 +481,8 @@ pub fn compare(a: &CompareArgs) -> anyhow::Result<String> {
             s.mean_reward,
             100.0 * s.on_target_fraction,
             s.ms_per_frame,
-            if react.is_empty() { "-".into() } else { react.join(", ") },
+            frames(&s.reaction_frames),
+            frames(&s.settle_frames),
             vt,
             vr
         );
@@ -629,6 +639,7 @@ fn cell_of(seq: &str, speed: usize, spec: &str, run: &EvalRun) -> Cell {
         mean_inliers: s.mean_inliers,
         on_target_fraction: s.on_target_fraction,
         reaction_frames: s.reaction_frames.clone(),
+        settle_frames: s.settle_frames.clone(),
         ms_per_frame: s.ms_per_frame,
     }
 }
@@ -946,6 +957,7 @@ mod tests {
             mean_inliers: 0.0,
             on_target_fraction: 0.0,
             reaction_frames: Vec::new(),
+            settle_frames: Vec::new(),
             ms_per_frame: 0.0,
         };
         let scores = runs

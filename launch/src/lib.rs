@@ -9,6 +9,7 @@ pub mod crf;
 pub mod dataset;
 pub mod eval;
 pub mod fuzz;
+pub mod imitate;
 pub mod judge;
 pub mod keys;
 pub mod monitor;
@@ -50,6 +51,9 @@ pub enum Command {
     /// Train a policy: `--local` (one process) or `--launch FILE.toml` (learner and actors
     /// over Zenoh).
     Train(train::TrainArgs),
+    /// A policy that copies a classical controller (Zhang 2024 by default) from single frames:
+    /// behaviour cloning in the agents' network, written as a policy file.
+    Imitate(imitate::ImitateArgs),
     /// Watch a running cluster: every node's role, rates, returns, versions, lag and drops.
     Monitor(monitor::MonitorArgs),
     /// A Zenoh router (Zenoh's own router mode) for nodes on other hosts to join in client mode
@@ -104,6 +108,7 @@ pub fn run(cli: Cli) -> anyhow::Result<()> {
         Command::Eval(c) => eval::run(c),
         Command::Vo(c) => vo::run(c),
         Command::Train(a) => train::run(a),
+        Command::Imitate(a) => imitate::run(a),
         Command::Policy(c) => policy::run(c),
         Command::Keys(c) => keys::run(c),
         Command::Tls(TlsCmd::Init(a)) => tls::run(a),

@@ -202,6 +202,8 @@ impl Env {
                 msg: "the pose reward needs ground-truth poses, and this sequence has none".into(),
             });
         }
+        // Weights first: the error below names camera.txt, which is only right for intrinsics.
+        cfg.reward.validate()?;
         let reward = Reward::new(cfg.reward.clone(), data.intrinsics).map_err(|e| match e {
             Error::Invalid { msg, .. } => Error::Dataset { path: data.dir.join("camera.txt"), msg },
             e => e,

@@ -17,7 +17,7 @@ use std::time::Instant;
 
 /// Pixels below this normalised level count as under-exposed, above `OVER` as over-exposed.
 pub const UNDER: f64 = 0.02;
-pub const OVER: f64 = 0.98;
+pub const OVER: f64 = crate::reward::OVER_LEVEL;
 /// The VO's own ORB detector (ORB-SLAM's monocular setting is 1000 to 2000 features; fewer
 /// pyramid levels than the rewards' 8 keep keypoint positions fine on small frames).
 pub const VO_FEATURES: usize = 1000;
@@ -28,6 +28,8 @@ pub const ON_TARGET: f64 = 0.1;
 pub const OPENCV_SEED: i32 = 0x5eed;
 /// Consecutive reference exposures differing by more than this factor mark a lighting step.
 pub const STEP_RATIO: f64 = 2.5;
+/// Frames before a lighting step whose median mean intensity is a controller's own level.
+pub const OWN_LEVEL_FRAMES: usize = 10;
 
 #[derive(Clone, Debug)]
 pub struct EvalConfig {
@@ -116,6 +118,12 @@ pub struct Summary {
     /// Frames until mean intensity is back within 0.1 of the target after each lighting step
     /// (`null`: never within the run).
     pub reaction_frames: Vec<Option<usize>>,
+    /// Frames until mean intensity is back within 20% of the level the controller held before
+    /// each lighting step (the median of its last [`OWN_LEVEL_FRAMES`] frames before it; 20% of
+    /// mid-grey is the on-target band, 0.1): the
+    /// reaction of a controller that does not aim at mid-grey (DRL-pose may aim low, as the
+    /// paper says). A held exposure never gets back to its level after a step.
+    pub settle_frames: Vec<Option<usize>>,
     pub vo: Option<VoSummary>,
 }
 
@@ -139,11 +147,7 @@ pub struct EvalRun {
 }
 
 fn exposure_fractions(img: &Image<u16>) -> (f64, f64) {
-    let (lo, hi) = ((UNDER * 65535.0) as u16, (OVER * 65535.0) as u16);
-    let n = img.data.len().max(1) as f64;
-    let under = img.data.iter().filter(|&&v| v < lo).count() as f64 / n;
-    let over = img.data.iter().filter(|&&v| v > hi).count() as f64 / n;
-    (under, over)
+    (img.fraction_below(UNDER), img.fraction_above(OVER))
 }
 
 /// Relative pose error over consecutive pairs, as evo computes it with delta = 1 frame and no
@@ -299,10 +303,18 @@ pub fn evaluate(data: &Arc<SequenceData>, controller: &mut dyn Controller, cfg: 
         None => 0.0,
     };
     let mut reaction_frames = Vec::new();
+    let mut settle_frames = Vec::new();
     for w in 1..records.len() {
         let (a, b) = (data.expo_ref[records[w - 1].bracket].0, data.expo_ref[records[w].bracket].0);
         if a.max(b) / a.min(b) > STEP_RATIO {
             reaction_frames.push(records[w..].iter().position(|r| (r.mean_intensity - 0.5).abs() <= ON_TARGET));
+            let mut before: Vec<f64> =
+                records[w.saturating_sub(OWN_LEVEL_FRAMES)..w].iter().map(|r| r.mean_intensity).collect();
+            before.sort_by(f64::total_cmp);
+            let level = before[before.len() / 2];
+            // The on-target band scaled to the level: ±0.1 at mid-grey is ±20% of it.
+            let band = ON_TARGET * level / 0.5;
+            settle_frames.push(records[w..].iter().position(|r| (r.mean_intensity - level).abs() <= band));
         }
     }
     let g: Vec<Isometry3<f64>> = gt_poses.iter().map(|p| p.pose).collect();
@@ -348,6 +360,7 @@ pub fn evaluate(data: &Arc<SequenceData>, controller: &mut dyn Controller, cfg: 
         on_target_fraction,
         ms_per_frame: times.get(times.len() / 2).copied().unwrap_or(0.0),
         reaction_frames,
+        settle_frames,
         vo: vo_summary,
     };
     let trajectories = vo.map(|_| (gt_poses, vo_poses));

@@ -59,6 +59,16 @@ impl Image<u16> {
         let sum: u64 = self.data.iter().map(|&v| v as u64).sum();
         sum as f64 / (self.data.len().max(1) as f64 * 65535.0)
     }
+    /// Fraction of pixels strictly above `level` (normalised, in [0, 1]).
+    pub fn fraction_above(&self, level: f64) -> f64 {
+        let hi = (level.clamp(0.0, 1.0) * 65535.0) as u16;
+        self.data.iter().filter(|&&v| v > hi).count() as f64 / self.data.len().max(1) as f64
+    }
+    /// Fraction of pixels strictly below `level` (normalised, in [0, 1]).
+    pub fn fraction_below(&self, level: f64) -> f64 {
+        let lo = (level.clamp(0.0, 1.0) * 65535.0) as u16;
+        self.data.iter().filter(|&&v| v < lo).count() as f64 / self.data.len().max(1) as f64
+    }
     /// 8-bit copy for feature detection and viewing: `level8` of every pixel.
     pub fn to_u8(&self) -> Image<u8> {
         let mut out = Image::default();

@@ -7,6 +7,13 @@
 //! - pose: `-w_rot * min(rot_err, rot_cap) - w_trans * trans_err` against the ground-truth
 //!   relative pose. When no pose can be recovered the reward is [`RewardConfig::pose_failure`],
 //!   the worst value the formula can take (`-(w_rot * rot_cap + 2 w_trans)`), never NaN.
+//!
+//! Beyond the paper, any kind may add `-w_over * over^0.5`, `over` the fraction of pixels above
+//! 98% of full scale (what the evaluation counts as over-exposed). Its default weight is 0, the
+//! paper's rewards. A mean-intensity reward alone is blind to where the light is: a dark corridor
+//! with a sunlit door at its end averages to mid-grey with the door burnt out, and ORB-SLAM3
+//! loses track in glare where it forgives under-exposure (measured on the corridor scene, see
+//! models/drl-stat.md). The term prices the burnt-out pixels themselves.
 
 use crate::features::{homography_inliers, Features, Match, Matcher, Orb};
 use crate::geometry::{pose_errors, relative_pose, Intrinsics};
@@ -37,6 +44,9 @@ impl RewardKind {
     }
 }
 
+/// The level above which a pixel counts as burnt out (the evaluation's over-exposed level).
+pub const OVER_LEVEL: f64 = 0.98;
+
 /// Reward weights; the defaults are the paper's.
 #[derive(Clone, Debug, Serialize, Deserialize)]
 #[serde(default, deny_unknown_fields)]
@@ -57,6 +67,8 @@ pub struct RewardConfig {
     pub w_rot: f64,
     pub w_trans: f64,
     pub rot_cap: f64,
+    /// Weight of the over-exposure term (any kind; 0 is the paper's reward).
+    pub w_over: f64,
 }
 
 impl Default for RewardConfig {
@@ -72,6 +84,7 @@ impl Default for RewardConfig {
             w_rot: 10.0,
             w_trans: 1.0,
             rot_cap: 1.0,
+            w_over: 0.0,
         }
     }
 }
@@ -79,6 +92,35 @@ impl Default for RewardConfig {
 impl RewardConfig {
     pub fn with_kind(kind: RewardKind) -> Self {
         RewardConfig { kind, ..Default::default() }
+    }
+    /// Checks the weights a config file set: finite, the target and the over-exposure weight in
+    /// range, so that no reward is NaN and none rewards burnt-out pixels.
+    pub fn validate(&self) -> Result<()> {
+        let weights = [
+            ("w_flicker", self.w_flicker),
+            ("w_detect", self.w_detect),
+            ("w_match", self.w_match),
+            ("ransac_px", self.ransac_px),
+            ("w_rot", self.w_rot),
+            ("w_trans", self.w_trans),
+            ("rot_cap", self.rot_cap),
+            ("w_over", self.w_over),
+        ];
+        for (name, v) in weights {
+            if !v.is_finite() {
+                return Err(Error::invalid(&format!("reward.{name}"), format!("{v} is not a finite number")));
+            }
+        }
+        if !(0.0..=1.0).contains(&self.mean_target) {
+            return Err(Error::invalid("reward.mean_target", format!("{} is not in [0, 1]", self.mean_target)));
+        }
+        if self.w_over < 0.0 {
+            return Err(Error::invalid(
+                "reward.w_over",
+                format!("{} would reward burnt-out pixels; use 0 (the paper's reward) or more", self.w_over),
+            ));
+        }
+        Ok(())
     }
     /// The pose reward when no relative pose can be recovered.
     pub fn pose_failure(&self) -> f64 {
@@ -91,6 +133,8 @@ impl RewardConfig {
 pub struct RewardInfo {
     pub reward: f64,
     pub mean: f64,
+    /// Fraction of pixels above 98% of full scale.
+    pub over: f64,
     pub n_detect: usize,
     pub n_inliers: usize,
     /// Rotation and translation errors (pose reward, when a pose was recovered).
@@ -117,6 +161,7 @@ impl Reward {
         if cfg.kind == RewardKind::Pose && intrinsics.is_none() {
             return Err(Error::invalid("reward", "the pose reward needs camera intrinsics (camera.txt)"));
         }
+        cfg.validate()?;
         let orb = if cfg.kind.needs_features() { Some(Orb::new(cfg.orb_features)?) } else { None };
         Ok(Reward {
             cfg,
@@ -166,7 +211,8 @@ impl Reward {
     /// frame (pose reward only).
     pub fn step(&mut self, frame: &Image<u16>, gt: Option<&Isometry3<f64>>) -> Result<RewardInfo> {
         let mean = frame.mean_normalised();
-        let mut info = RewardInfo { mean, ..Default::default() };
+        let over = frame.fraction_above(OVER_LEVEL);
+        let mut info = RewardInfo { mean, over, ..Default::default() };
         let c = self.cfg.clone();
         match c.kind {
             RewardKind::Stat => {
@@ -195,6 +241,9 @@ impl Reward {
                 }
                 std::mem::swap(&mut self.prev, &mut self.cur);
             }
+        }
+        if c.w_over != 0.0 {
+            info.reward -= c.w_over * over.sqrt();
         }
         self.prev_mean = mean;
         Ok(info)
