@@ -253,7 +253,7 @@ fn judged_worse(h: &launch::eval::Cell, b: &launch::eval::Cell) -> bool {
     let losses = |c: &launch::eval::Cell| c.losses.unwrap_or(0) + c.relocalisations.unwrap_or(0);
     let rmse = |c: &launch::eval::Cell| c.rpe_trans_rmse_all.unwrap_or(f64::INFINITY);
     let (h_lo, b_hi) = (h.rmse_spread.map_or(rmse(h), |s| s.0), b.rmse_spread.map_or(rmse(b), |s| s.1));
-    (h.failed && !b.failed) || (!b.failed && losses(h) > losses(b)) || (!h.failed && !b.failed && h_lo > b_hi)
+    !b.failed && (h.failed || losses(h) > losses(b) || h_lo > b_hi)
 }
 
 /// Each shipped agent, on the short corridor at x2 (dim lamps, a door, a sunlit alley 6.5 EV

@@ -151,9 +151,9 @@ fn auto_precision_picks_float32_on_a_cpu_without_bfloat16_units() {
 }
 
 /// `expo imitate`: a network copies Built-in from its stacked frames alone. Its held-back action
-/// error falls well under that of holding still, and the copy controls: from 3 EV under on a
-/// sequence it never saw, it brings the frames to mid-grey as Built-in does, where holding the
-/// start exposure stays dark.
+/// error falls well under that of holding still, and the copy controls: from 3 EV under on the
+/// switch scene, which it never saw, it brings the frames to mid-grey as Built-in does, where
+/// holding the start exposure stays dark.
 #[test]
 fn imitation_copies_a_classical_controller_into_a_policy_that_controls() {
     let d = fixture::tempdir();
@@ -180,20 +180,20 @@ fn imitation_copies_a_classical_controller_into_a_policy_that_controls() {
     assert!(mse < 0.3 * still, "held-back MSE {mse} against holding still {still}");
     assert!(d.path().join("training.png").is_file() && d.path().join("losses.csv").is_file());
 
-    let held_out = fixture::data(fixture::hallway());
-    let initial = Some(Exposure(held_out.expo_ref[0].0 / 8.0));
-    let cfg = EvalConfig { vo: false, state_size: 42, initial, ..EvalConfig::default() };
+    let held_out = fixture::data(fixture::scene("switch", 300));
+    let start = Exposure(held_out.expo_ref[0].0 / 8.0);
+    let cfg = EvalConfig { vo: false, state_size: 42, initial: Some(start), ..EvalConfig::default() };
     let mut copy = Policy::load(&d.path().join("policy.safetensors")).unwrap();
     let c = evaluate(&held_out, &mut copy, &cfg).unwrap().summary;
     let mut teacher = imaging::control::BuiltIn::default();
     let t = evaluate(&held_out, &mut teacher, &cfg).unwrap().summary;
-    let mut still = imaging::control::Fixed(initial.unwrap());
+    let mut still = imaging::control::Fixed(start);
     let s = evaluate(&held_out, &mut still, &cfg).unwrap().summary;
     eprintln!(
         "on target: copy {:.2}, Built-in {:.2}, held {:.2}",
         c.on_target_fraction, t.on_target_fraction, s.on_target_fraction
     );
-    assert!(c.on_target_fraction >= 0.6 && s.mean_intensity < 0.25, "{c:?}\n{s:?}");
+    assert!(c.on_target_fraction >= 0.6 && s.on_target_fraction < 0.2, "{c:?}\n{s:?}");
     assert!(
         (c.mean_intensity - t.mean_intensity).abs() < 0.1,
         "copy {} against Built-in {}",

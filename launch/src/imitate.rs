@@ -117,7 +117,7 @@ fn collect(a: &ImitateArgs, data: &[Arc<SequenceData>], net: &NetConfig) -> anyh
     let per = net.stack_len();
     let empty = || Labelled { per, states: Vec::new(), actions: Vec::new() };
     let (mut train, mut held) = (empty(), empty());
-    let mut rng = ChaCha8Rng::seed_from_u64(a.seed ^ 0x1417_a7e);
+    let mut rng = ChaCha8Rng::seed_from_u64(a.seed ^ 0x0141_7a7e);
     let pb = crate::progress(a.samples, "collecting");
     let mut episode = 0usize;
     let mut total = 0usize;
