@@ -4,7 +4,9 @@
 # 15 000 updates or 25 minutes each, whichever comes first, on this 2-core machine. The policies
 # and their curves land in models/ (models/<agent>.safetensors, models/<agent>-training.png,
 # models/<agent>-returns.csv); the model cards (models/<agent>.md) are written from these.
-# Usage: scripts/train_agents.sh [stat|feat|pose ...]   (default: all three)
+# `bc-zhang24` and `bc-kim` are not SAC agents: `expo imitate` copies the classical controller
+# into the same network from single frames (behaviour cloning; about 15 minutes each).
+# Usage: scripts/train_agents.sh [stat|feat|pose|bc-zhang24|bc-kim ...]   (default: the three SAC agents)
 set -euo pipefail
 root="$(cd "$(dirname "${BASH_SOURCE[0]}")/.." && pwd)"
 cd "$root"
@@ -17,6 +19,19 @@ done
 mkdir -p models out/agents
 for reward in "${@:-stat feat pose}"; do
   for r in $reward; do
+    if [[ "$r" == bc-* ]]; then
+      out="out/agents/$r"
+      rm -rf "$out"
+      "$expo" imitate --teacher "${r#bc-}" --seq data/synthetic/corridor --seq data/synthetic/tunnel \
+        --seq data/synthetic/courtyard --seq ../shared/data/borealhdr_sample --samples 40000 --steps 10000 \
+        --seed 1 --out "$out"
+      cp "$out/policy.safetensors" "models/$r.safetensors"
+      cp "$out/training.png" "models/$r-training.png"
+      cp "$out/losses.csv" "models/$r-losses.csv"
+      cp "$out/imitate.json" "models/$r-imitate.json"
+      "$expo" policy inspect "models/$r.safetensors"
+      continue
+    fi
     out="out/agents/drl-$r"
     rm -rf "$out"
     "$expo" train --launch "configs/train/drl-$r.toml" --out "$out" --budget-minutes 25

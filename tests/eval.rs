@@ -289,8 +289,11 @@ fn the_shipped_agents_load_and_beat_a_fixed_exposure_on_inliers_on_the_held_out_
             s.mean_inliers,
             fixed.mean_inliers
         );
-        // It reacts to the lights going off and on (a held exposure never does).
-        assert!(s.reaction_frames.iter().all(|r| r.is_some()), "{agent}: {:?}", s.reaction_frames);
+        // It reacts to the lights going off and on, timed back to the level it held before each
+        // step (DRL-feat sits over mid-grey and DRL-pose may sit under it, so mid-grey cannot
+        // time them); a held exposure does not get back to its level after the second.
+        assert_eq!(s.settle_frames.len(), 2, "{agent}: {:?}", s.settle_frames);
+        assert!(s.settle_frames.iter().all(|r| r.is_some_and(|f| f < 60)), "{agent}: {:?}", s.settle_frames);
     }
-    assert!(fixed.reaction_frames.iter().any(|r| r.is_none()), "{:?}", fixed.reaction_frames);
+    assert!(fixed.settle_frames.iter().any(|r| r.is_none()), "{:?}", fixed.settle_frames);
 }

@@ -66,15 +66,21 @@ pub fn scene(name: &'static str, brackets: usize) -> &'static Path {
 /// The first `brackets` brackets of `scene` paced as a sequence of `path` brackets (a short
 /// sequence that moves per frame as the demo's long ones do), made once per test run.
 pub fn scene_part(name: &'static str, brackets: usize, path: usize) -> &'static Path {
+    scene_seeded(name, brackets, path, 1)
+}
+
+/// As `scene_part`, from generator seed `seed` (1 is the agents' training seed; 2 gives the
+/// held-out versions the README's table judges, other textures on the same geometry).
+pub fn scene_seeded(name: &'static str, brackets: usize, path: usize, seed: u64) -> &'static Path {
     use std::collections::HashMap;
     use std::sync::Mutex;
-    type Key = (&'static str, usize, usize);
+    type Key = (&'static str, usize, usize, u64);
     static DIRS: OnceLock<Mutex<HashMap<Key, &'static tempfile::TempDir>>> = OnceLock::new();
     let mut dirs = DIRS.get_or_init(Default::default).lock().unwrap();
-    let d = dirs.entry((name, brackets, path)).or_insert_with(|| {
+    let d = dirs.entry((name, brackets, path, seed)).or_insert_with(|| {
         let d = Box::leak(Box::new(tempdir()));
         let kind = imaging::synthetic::SceneKind::parse(name).unwrap();
-        let mut cfg = imaging::synthetic::GeneratorConfig::new(kind, brackets, 1);
+        let mut cfg = imaging::synthetic::GeneratorConfig::new(kind, brackets, seed);
         cfg.path_brackets = Some(path);
         imaging::synthetic::generate(&cfg, d.path(), &|| {}).expect("generate scene");
         d

@@ -256,7 +256,7 @@ fn judged_worse(h: &launch::eval::Cell, b: &launch::eval::Cell) -> bool {
     !b.failed && (h.failed || losses(h) > losses(b) || h_lo > b_hi)
 }
 
-/// Each shipped agent, on the short corridor at x2 (dim lamps, a door, a sunlit alley 6.5 EV
+/// Each shipped agent, on the held-out corridor at x2 (dim lamps, a door, a sunlit alley 6.5 EV
 /// brighter), against the two exposures a user who sets the camera once would pick: right for
 /// where the run starts (the corridor's first reference exposure), and right for where it ends
 /// (the alley's last). ORB-SLAM3 must judge both held exposures worse than every agent. A held
@@ -266,7 +266,8 @@ fn judged_worse(h: &launch::eval::Cell, b: &launch::eval::Cell) -> bool {
 #[test]
 fn orbslam3_judges_every_shipped_agent_better_than_an_exposure_held_for_either_half_of_the_corridor() {
     let repo = Path::new(env!("CARGO_MANIFEST_DIR")).join("..");
-    let seq = fixture::scene("corridor", 300);
+    // Seed 2: the held-out version (the agents trained on seed 1, as the vocabulary was made).
+    let seq = fixture::scene_seeded("corridor", 300, 300, 2);
     let data = fixture::data(seq);
     let (start, end) = (data.expo_ref[0].0, data.expo_ref[data.len() - 1].0);
     assert!(start / end > 32.0, "the corridor is 5 EV or more darker than its alley: {start} against {end}");
