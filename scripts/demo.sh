@@ -43,11 +43,11 @@ fi
 # The paper's table with the agents shipped in models/ (trained by scripts/train_agents.sh) and
 # every baseline, judged by ORB-SLAM3 (3 runs a cell, the median shown) at the paper's size,
 # 512x384: the held-out switch scene and tunnel at x1, and courtyard, corridor and parking at x1
-# and x2, in versions the agents never saw (seed 2; the shipped ones trained on seed 1 of the old
-# tunnel, the old corridor (today's hallway) and courtyard, at 256x192, and never saw a car park). Tunnel is judged at x1 only: at x2 every
+# and x2, in versions the agents never saw (seed 2; the shipped ones trained on seed 1 of
+# corridor, tunnel and courtyard at 256x192, and never saw a car park or the switch). Tunnel is judged at x1 only: at x2 every
 # controller lost the portal (101 of 150 frames tracked at best, a held 150 ms as many). One
 # ORB-SLAM3 run at a time, with the machine to itself (its verdict depends on the CPU it gets;
-# README, "Pace" and "CPU"): both tables took 28 minutes on 2 cores (2026-12-21).
+# README, "Pace" and "CPU"): both tables took 34 minutes on 2 cores (2026-12-22, eleven columns).
 heldout="${EXPO_HELDOUT:-$root/data/heldout-512x384}"
 for scene in switch tunnel corridor courtyard parking; do
   seed=2
@@ -56,7 +56,9 @@ for scene in switch tunnel corridor courtyard parking; do
     --out "$heldout/$scene"
 done
 methods="builtin,shim,zhang,kim,zhang24"
-for agent in drl-stat drl-feat drl-pose; do methods="$methods,policy:$root/models/$agent.safetensors"; done
+# The three SAC agents (the paper's rows) and the two policies that copy a classical controller
+# from single frames (expo imitate; their own columns, not the paper's).
+for agent in drl-stat drl-feat drl-pose bc-zhang24 bc-kim; do methods="$methods,policy:$root/models/$agent.safetensors"; done
 # And one exposure held all the way: 5 ms, the best single exposure found by trial on an older
 # held-out parking x2 (so an oracle's choice, not a controller; on today's parking no held
 # exposure of 5 to 40 ms reaches a row's leading group, on today's corridor 5 ms ties at x2).
