@@ -120,9 +120,9 @@ pub struct Summary {
     pub reaction_frames: Vec<Option<usize>>,
     /// Frames until mean intensity is back within 20% of the level the controller held before
     /// each lighting step (the median of its last [`OWN_LEVEL_FRAMES`] frames before it; 20% of
-    /// mid-grey is the on-target band, 0.1): the
-    /// reaction of a controller that does not aim at mid-grey (DRL-pose may aim low, as the
-    /// paper says). A held exposure never gets back to its level after a step.
+    /// mid-grey is the on-target band, 0.1): the reaction of a controller that does not aim at
+    /// mid-grey (DRL-pose may aim low, as the paper says). A held exposure gets back to its
+    /// level only when the light itself does.
     pub settle_frames: Vec<Option<usize>>,
     pub vo: Option<VoSummary>,
 }
