@@ -190,7 +190,7 @@ fn the_over_exposure_term_prices_burnt_out_pixels_only() {
         let paper = -(m1 - 0.5).abs().sqrt() - 0.2 * (m1 - m0).abs().sqrt();
         let want = paper - 0.5 * over.sqrt();
         assert!((r.reward - want).abs() < 1e-12, "at {initial}: {} vs {want}", r.reward);
-        assert!((r.info.over - over).abs() < 1e-12);
+        assert!((r.info.over.unwrap() - over).abs() < 1e-12);
         if over == 0.0 {
             seen.0 = true;
             assert_eq!(r.reward, paper);

@@ -168,13 +168,7 @@ pub fn run(a: ImitateArgs) -> anyhow::Result<()> {
         anyhow::bail!("--batch must be positive, --samples at least 20, --lr a positive number");
     }
     let net = NetConfig { input: a.input, channels, hidden: a.hidden, ..NetConfig::default() };
-    let data: Vec<Arc<SequenceData>> = a
-        .seq
-        .iter()
-        .map(|s| {
-            SequenceData::load(s, (256, 192), None).map(Arc::new).with_context(|| format!("loading {}", s.display()))
-        })
-        .collect::<anyhow::Result<_>>()?;
+    let data = crate::train::load_sequences(&a.seq)?;
     std::fs::create_dir_all(&a.out).with_context(|| format!("creating {}", a.out.display()))?;
     let t0 = std::time::Instant::now();
     let (train, held) = collect(&a, &data, &net)?;

@@ -179,15 +179,18 @@ pub fn run(a: TrainArgs) -> anyhow::Result<()> {
     Ok(())
 }
 
-/// Trains and writes all outputs; returns a one-line summary.
-pub fn train(a: &TrainArgs, cfg: TrainConfig) -> anyhow::Result<String> {
-    let data: Vec<Arc<SequenceData>> = a
-        .seq
-        .iter()
+/// Training sequences at the working size (256x192), each error naming its folder.
+pub fn load_sequences(seqs: &[PathBuf]) -> anyhow::Result<Vec<Arc<SequenceData>>> {
+    seqs.iter()
         .map(|s| {
             SequenceData::load(s, (256, 192), None).map(Arc::new).with_context(|| format!("loading {}", s.display()))
         })
-        .collect::<anyhow::Result<_>>()?;
+        .collect()
+}
+
+/// Trains and writes all outputs; returns a one-line summary.
+pub fn train(a: &TrainArgs, cfg: TrainConfig) -> anyhow::Result<String> {
+    let data = load_sequences(&a.seq)?;
     std::fs::create_dir_all(&a.out).with_context(|| format!("creating {}", a.out.display()))?;
     std::fs::write(a.out.join("config.toml"), toml::to_string_pretty(&cfg)?).context("writing config.toml")?;
     let ckpt = a.out.join("checkpoints");

@@ -202,12 +202,14 @@ impl Env {
                 msg: "the pose reward needs ground-truth poses, and this sequence has none".into(),
             });
         }
-        // Weights first: the error below names camera.txt, which is only right for intrinsics.
-        cfg.reward.validate()?;
-        let reward = Reward::new(cfg.reward.clone(), data.intrinsics).map_err(|e| match e {
-            Error::Invalid { msg, .. } => Error::Dataset { path: data.dir.join("camera.txt"), msg },
-            e => e,
-        })?;
+        if cfg.reward.kind == RewardKind::Pose && data.intrinsics.is_none() {
+            return Err(Error::Dataset {
+                path: data.dir.join("camera.txt"),
+                msg: "the pose reward needs camera intrinsics (camera.txt)".into(),
+            });
+        }
+        // Checks the weights too (`RewardConfig::validate`), naming the field.
+        let reward = Reward::new(cfg.reward.clone(), data.intrinsics)?;
         let n = cfg.state_size;
         let episode =
             Episode { start: 0, hflip: false, vflip: false, reverse: false, speed: 1, initial: data.expo_ref[0] };

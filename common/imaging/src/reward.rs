@@ -133,8 +133,9 @@ impl RewardConfig {
 pub struct RewardInfo {
     pub reward: f64,
     pub mean: f64,
-    /// Fraction of pixels above 98% of full scale.
-    pub over: f64,
+    /// Fraction of pixels above 98% of full scale, counted only where the reward prices it
+    /// (`w_over` > 0: no extra pass over the frame on the paper's rewards).
+    pub over: Option<f64>,
     pub n_detect: usize,
     pub n_inliers: usize,
     /// Rotation and translation errors (pose reward, when a pose was recovered).
@@ -211,7 +212,7 @@ impl Reward {
     /// frame (pose reward only).
     pub fn step(&mut self, frame: &Image<u16>, gt: Option<&Isometry3<f64>>) -> Result<RewardInfo> {
         let mean = frame.mean_normalised();
-        let over = frame.fraction_above(OVER_LEVEL);
+        let over = (self.cfg.w_over > 0.0).then(|| frame.fraction_above(OVER_LEVEL));
         let mut info = RewardInfo { mean, over, ..Default::default() };
         let c = self.cfg.clone();
         match c.kind {
@@ -242,7 +243,7 @@ impl Reward {
                 std::mem::swap(&mut self.prev, &mut self.cur);
             }
         }
-        if c.w_over != 0.0 {
+        if let Some(over) = over {
             info.reward -= c.w_over * over.sqrt();
         }
         self.prev_mean = mean;
