@@ -1,5 +1,5 @@
 use crate::fixture;
-use imaging::env::{Augment, Env, EnvConfig, Episode};
+use imaging::env::{Augment, Env, EnvConfig, Episode, Schedule};
 use imaging::reward::{RewardConfig, RewardKind};
 use imaging::Exposure;
 
@@ -151,6 +151,41 @@ fn episodes_are_deterministic_from_the_seed_and_augmented() {
 }
 
 #[test]
+fn a_difficulty_schedule_starts_slow_and_near_the_reference_and_reaches_the_full_draw() {
+    let dir = fixture::scene("corridor", 60);
+    let schedule = Schedule { ramp_episodes: 100, start_spread_ev: 0.5 };
+    let cfg = EnvConfig {
+        augment: Augment::paper(),
+        reward: RewardConfig::with_kind(RewardKind::Stat),
+        schedule,
+        ..EnvConfig::default()
+    };
+    let mut e = Env::new(fixture::data(dir), cfg, 3).unwrap();
+    let refs = e.data().expo_ref.clone();
+    let ev = |ep: &Episode| (ep.initial.0 / refs[ep.start].0).log2().abs();
+    assert_eq!(e.difficulty(), 0.0);
+    let draws: Vec<Episode> = (0..400).map(|_| e.sample_episode()).collect();
+    assert_eq!(e.difficulty(), 1.0);
+    // The first half of the ramp: speed 1 only, starts within the easy spread and a little more.
+    for (k, ep) in draws[..50].iter().enumerate() {
+        assert_eq!(ep.speed, 1, "episode {k} drawn at speed {} before difficulty 0.5", ep.speed);
+        let limit = 0.5 + (k as f64 / 100.0) * 2.5 + 1e-9;
+        assert!(ev(ep) <= limit, "episode {k}: {} EV from the reference, over {limit}", ev(ep));
+    }
+    // Speed 2 joins at difficulty 0.5, speed 3 only at the top.
+    assert!(draws[50..100].iter().any(|ep| ep.speed == 2) && draws[50..99].iter().all(|ep| ep.speed < 3));
+    let full = &draws[100..];
+    for s in [1, 2, 3] {
+        assert!(full.iter().any(|ep| ep.speed == s), "speed {s} drawn once the ramp is done");
+    }
+    assert!(full.iter().filter(|ep| ev(ep) > 2.0).count() > 30, "the full 3 EV spread after the ramp");
+    // Off by default: the full speeds and spread from the first episode.
+    let mut plain = env(dir, RewardKind::Stat, Augment::paper(), 3);
+    let first: Vec<Episode> = (0..60).map(|_| plain.sample_episode()).collect();
+    assert!(first.iter().any(|ep| ep.speed == 3) && first.iter().any(|ep| ev(ep) > 2.0));
+}
+
+#[test]
 fn stat_reward_is_the_papers_formula() {
     let mut e = env(fixture::hallway(), RewardKind::Stat, Augment::none(), 0);
     e.reset_with(Episode { start: 0, hflip: false, vflip: false, reverse: false, speed: 1, initial: Exposure(1500.0) })
@@ -296,6 +331,7 @@ fn broken_environment_settings_are_errors_not_panics() {
         EnvConfig { reward: RewardConfig { w_over: -1.0, ..RewardConfig::default() }, ..EnvConfig::default() },
         EnvConfig { reward: RewardConfig { mean_target: 1.5, ..RewardConfig::default() }, ..EnvConfig::default() },
         EnvConfig { reward: RewardConfig { w_flicker: f64::NAN, ..RewardConfig::default() }, ..EnvConfig::default() },
+        EnvConfig { schedule: Schedule { ramp_episodes: 10, start_spread_ev: -0.5 }, ..EnvConfig::default() },
     ];
     for cfg in bad {
         let e = Env::new(data.clone(), cfg, 0).err().expect("refused").to_string();

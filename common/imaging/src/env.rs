@@ -119,6 +119,29 @@ pub struct EnvConfig {
     pub init_spread_ev: f64,
     pub augment: Augment,
     pub reward: RewardConfig,
+    /// Easy episodes first (off by default: the paper draws every episode at full difficulty).
+    pub schedule: Schedule,
+}
+
+/// A difficulty schedule for training: an environment's first episodes are drawn easy (the
+/// slowest playback speed only, initial exposures close to the reference) and difficulty rises
+/// linearly to the full draw (`augment.speeds`, `init_spread_ev`) over `ramp_episodes` of that
+/// environment's episodes. Difficulty `d` in [0, 1] allows the speeds up to
+/// `min + d * (max - min)` and an initial spread of `start_spread_ev + d * (init_spread_ev -
+/// start_spread_ev)`. Counted per environment, so it repeats for a seed whatever the cluster.
+#[derive(Clone, Debug, Serialize, Deserialize, PartialEq)]
+#[serde(default, deny_unknown_fields)]
+pub struct Schedule {
+    /// Episodes over which difficulty rises from 0 to 1; 0 turns the schedule off.
+    pub ramp_episodes: usize,
+    /// Initial-exposure spread at difficulty 0, in EV.
+    pub start_spread_ev: f64,
+}
+
+impl Default for Schedule {
+    fn default() -> Self {
+        Schedule { ramp_episodes: 0, start_spread_ev: 0.5 }
+    }
 }
 
 impl Default for EnvConfig {
@@ -131,6 +154,7 @@ impl Default for EnvConfig {
             init_spread_ev: 3.0,
             augment: Augment::paper(),
             reward: RewardConfig::default(),
+            schedule: Schedule::default(),
         }
     }
 }
@@ -167,6 +191,8 @@ pub struct Env {
     episode: Episode,
     frame: usize,
     steps: usize,
+    /// Episodes drawn so far (the difficulty schedule's clock).
+    episodes: usize,
     exposure: Exposure,
     reward: Reward,
 }
@@ -196,6 +222,10 @@ impl Env {
         if cfg.augment.speeds.is_empty() || cfg.augment.speeds.contains(&0) {
             return Err(Error::invalid("augment.speeds", "need at least one speed, each >= 1"));
         }
+        let s0 = cfg.schedule.start_spread_ev;
+        if !(s0.is_finite() && s0 >= 0.0) {
+            return Err(Error::invalid("schedule.start_spread_ev", format!("{s0} must be a finite number of EV >= 0")));
+        }
         if cfg.reward.kind == RewardKind::Pose && data.poses.is_none() {
             return Err(Error::Dataset {
                 path: data.dir.join("groundtruth.txt"),
@@ -222,6 +252,7 @@ impl Env {
             episode,
             frame: 0,
             steps: 0,
+            episodes: 0,
             reward,
             data,
             cfg,
@@ -235,18 +266,39 @@ impl Env {
         &self.data
     }
 
+    /// Where the difficulty schedule stands for the next episode: 0 (easiest) to 1 (the full
+    /// draw); always 1 without a schedule.
+    pub fn difficulty(&self) -> f64 {
+        match self.cfg.schedule.ramp_episodes {
+            0 => 1.0,
+            n => (self.episodes as f64 / n as f64).min(1.0),
+        }
+    }
+
     /// Draws an episode as training does: augmentations per the config, a start that leaves room
-    /// for a whole episode where the sequence allows, a log-uniform initial exposure.
+    /// for a whole episode where the sequence allows, a log-uniform initial exposure; speeds and
+    /// spread narrowed by the difficulty schedule while it ramps.
     pub fn sample_episode(&mut self) -> Episode {
+        let d = self.difficulty();
+        self.episodes = self.episodes.saturating_add(1);
         let a = &self.cfg.augment;
         let n = self.data.len();
         let hflip = a.hflip && self.rng.gen_bool(0.5);
         let vflip = a.vflip && self.rng.gen_bool(0.5);
         let reverse = a.reverse && self.rng.gen_bool(0.5);
-        let speed = a.speeds[self.rng.gen_range(0..a.speeds.len())];
+        let (lo, hi) = (a.speeds.iter().min().copied().unwrap_or(1), a.speeds.iter().max().copied().unwrap_or(1));
+        let reach = lo as f64 + d * (hi - lo) as f64 + 1e-9;
+        let allowed: Vec<usize> = a.speeds.iter().copied().filter(|&s| s as f64 <= reach).collect();
+        let speed = allowed[self.rng.gen_range(0..allowed.len())];
         let span = self.cfg.episode_len.saturating_mul(speed).min(n - 1);
         let start = if reverse { self.rng.gen_range(span..n) } else { self.rng.gen_range(0..n - span) };
-        let u: f64 = self.rng.gen_range(-self.cfg.init_spread_ev..=self.cfg.init_spread_ev);
+        let full = self.cfg.init_spread_ev;
+        let spread = if d >= 1.0 {
+            full
+        } else {
+            self.cfg.schedule.start_spread_ev + d * (full - self.cfg.schedule.start_spread_ev)
+        };
+        let u: f64 = self.rng.gen_range(-spread..=spread);
         let initial = self.cfg.bounds.clamp(self.data.expo_ref[start].shifted(u));
         Episode { start, hflip, vflip, reverse, speed, initial }
     }
