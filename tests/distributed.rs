@@ -380,7 +380,8 @@ fn the_learner_ingest_links_episodes_counts_orphans_and_skips_stale_steps() {
 
 /// The learner and an actor wired through the in-memory bus (no sockets, no processes): batches
 /// flow to the learner, credit flows back, the learner updates and broadcasts weights, the actor
-/// applies them, and nothing is dropped.
+/// applies them, and nothing is dropped. The actor is named `run`, a valid name that the credit
+/// once shared with the learner's run id (it was granted the id as its count, so never held).
 #[test]
 fn a_learner_and_an_actor_train_over_the_in_memory_bus() {
     use clap::Parser;
@@ -396,7 +397,7 @@ fn a_learner_and_an_actor_train_over_the_in_memory_bus() {
     let learner = std::thread::spawn(move || learner_node::run_on(largs, c, &bus::Bus::memory(&h), s));
     let (h, c, s) = (hub.clone(), cfg, stop.clone());
     let actor = std::thread::spawn(move || {
-        actor_node::run_on(lone_actor(&file, "mem-actor", 1_000_000), c, &bus::Bus::memory(&h), s)
+        actor_node::run_on(lone_actor(&file, "run", 1_000_000), c, &bus::Bus::memory(&h), s)
     });
     let l = learner.join().unwrap().expect("learner");
     // The learner has spent its budget; the actor waits for credit that no longer comes.
@@ -409,6 +410,10 @@ fn a_learner_and_an_actor_train_over_the_in_memory_bus() {
     assert!(!a.versions_applied.is_empty(), "the actor never applied broadcast weights");
     assert!(a.versions_applied.windows(2).all(|w| w[0] < w[1]), "versions {:?}", a.versions_applied);
     assert_eq!(a.dropped, 0);
+    // Held by its own credit: no more than the default window (in_flight 64 and a batch of 32)
+    // beyond what the learner took in.
+    let taken = l.ingest.counters.transitions;
+    assert!(a.steps <= taken + 64 + 32, "{} steps made, {taken} taken in: credit did not hold the actor", a.steps);
     assert!(hub.puts() > 10, "traffic went through the hub");
     assert!(out.join("policy.safetensors").exists());
 }

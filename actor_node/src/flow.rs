@@ -12,13 +12,13 @@ use std::collections::VecDeque;
 #[derive(Clone, Debug, Default)]
 pub struct Credit {
     /// (learner run id, offset from the learner's count to ours).
-    run: Option<(f64, i64)>,
+    run: Option<(u64, i64)>,
 }
 
 impl Credit {
     /// Steps acknowledged, given the newest credit (run id, the learner's count of our steps)
     /// and the steps produced so far.
-    pub fn acked(&mut self, credit: Option<(f64, u64)>, produced: u64) -> i64 {
+    pub fn acked(&mut self, credit: Option<(u64, u64)>, produced: u64) -> i64 {
         match (credit, self.run) {
             (Some((id, n)), Some((rid, off))) if id == rid => n as i64 + off,
             (Some((id, n)), _) => {
@@ -31,7 +31,7 @@ impl Credit {
 
     /// Whether the actor may make another batch: fewer than `in_flight + batch` steps are
     /// unacknowledged.
-    pub fn may_step(&mut self, credit: Option<(f64, u64)>, produced: u64, in_flight: u64, batch: u64) -> bool {
+    pub fn may_step(&mut self, credit: Option<(u64, u64)>, produced: u64, in_flight: u64, batch: u64) -> bool {
         (produced as i64 - self.acked(credit, produced)) < (in_flight + batch) as i64
     }
 }
@@ -80,14 +80,14 @@ mod tests {
         assert!(c.may_step(None, 95, 64, 32));
         assert!(!c.may_step(None, 96, 64, 32));
         // A learner run appears having counted 10 of our steps: all 96 in flight count as taken.
-        assert_eq!(c.acked(Some((7.0, 10)), 96), 96);
-        assert!(c.may_step(Some((7.0, 10)), 96 + 95, 64, 32));
-        assert!(!c.may_step(Some((7.0, 10)), 96 + 96, 64, 32));
+        assert_eq!(c.acked(Some((7, 10)), 96), 96);
+        assert!(c.may_step(Some((7, 10)), 96 + 95, 64, 32));
+        assert!(!c.may_step(Some((7, 10)), 96 + 96, 64, 32));
         // The same run takes in 50 more: 50 more may go out.
-        assert_eq!(c.acked(Some((7.0, 60)), 192), 146);
+        assert_eq!(c.acked(Some((7, 60)), 192), 146);
         // The learner restarts (new run id, its count back at 0): the new run starts even.
-        assert_eq!(c.acked(Some((9.0, 0)), 200), 200);
-        assert_eq!(c.acked(Some((9.0, 32)), 232), 232);
+        assert_eq!(c.acked(Some((9, 0)), 200), 200);
+        assert_eq!(c.acked(Some((9, 32)), 232), 232);
     }
 
     #[test]

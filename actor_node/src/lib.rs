@@ -221,13 +221,11 @@ pub fn run_on(args: Args, mut cfg: ClusterConfig, bus: &Bus, stop: Arc<AtomicBoo
         Policy::from_weights(&pw, &wkey).map(|p| (next, p)).map_err(|e| Reject::Invalid(e.to_string()))
     };
     // Flow control: the learner's count of our steps it took in, and its run id.
-    let credit: Arc<bus::Newest<(f64, u64)>> = Arc::default();
+    let credit: Arc<bus::Newest<(u64, u64)>> = Arc::default();
     let (c2, me) = (credit.clone(), name.clone());
     let _csub = bus.subscribe(&keys::credit(&prefix), bus::counter(), move |_, m| {
-        if let Message::Metrics(m) = m {
-            if let Some(&run) = m.values.get("run") {
-                c2.put((run, m.values.get(&me).copied().unwrap_or(0.0) as u64));
-            }
+        if let Message::Credit(c) = m {
+            c2.put((c.run, c.received.get(&me).copied().unwrap_or(0)));
         }
     })?;
     // A late joiner asks for the current weights instead of waiting for the next broadcast.

@@ -417,6 +417,11 @@ fn wire_seeds() -> Vec<Message> {
             policy_version: 3,
             pixels: vec![7; 16],
         }),
+        Message::Credit(wire::Credit {
+            learner: "learner".into(),
+            run: 5,
+            received: [("actor-0".to_string(), 96), ("actor-1".to_string(), 64)].into(),
+        }),
     ]
 }
 
@@ -469,6 +474,15 @@ fn mutate_message(m: &mut Mutator, msg: &mut Message) {
             0 => (p.width, p.height) = (m.int() as u16, m.int() as u16),
             1 => m.resize(&mut p.pixels),
             _ => m.string(&mut p.node),
+        },
+        Message::Credit(c) => match m.rng.gen_range(0..3) {
+            0 => m.string(&mut c.learner),
+            1 => c.run = m.int(),
+            _ => {
+                let mut k = String::from("actor-");
+                m.string(&mut k);
+                c.received.insert(k, m.int());
+            }
         },
         Message::Image(f) => match m.rng.gen_range(0..5) {
             0 => (f.width, f.height) = (m.int() as u32, m.int() as u32),

@@ -341,9 +341,7 @@ pub fn run_on(args: Args, mut cfg: ClusterConfig, bus: &Bus, stop: Arc<AtomicBoo
         publish(&mut l)?;
     }
 
-    // Flow control: steps taken in per actor, with the run id so actors notice a restart
-    // (microseconds since the epoch are exact in a float64).
-    let run_id = l.run as f64;
+    // Flow control: steps taken in per actor, with the run id so actors notice a restart.
     let ckey = keys::credit(&prefix);
     let mut last_credit = Instant::now();
     let mut credit_dirty = true;
@@ -386,9 +384,8 @@ pub fn run_on(args: Args, mut cfg: ClusterConfig, bus: &Bus, stop: Arc<AtomicBoo
         if (credit_dirty && last_credit.elapsed() >= CREDIT_MIN_INTERVAL)
             || last_credit.elapsed() >= CREDIT_MAX_INTERVAL
         {
-            let mut v: BTreeMap<String, f64> = l.ingest.received().into_iter().map(|(a, n)| (a, n as f64)).collect();
-            v.insert("run".into(), run_id);
-            let m = Message::Metrics(wire::Metrics { node: name.clone(), role: "credit".into(), values: v });
+            let received = l.ingest.received().into_iter().collect();
+            let m = Message::Credit(wire::Credit { learner: name.clone(), run: l.run, received });
             if let Err(e) = bus.put(&ckey, &m) {
                 tracing::warn!("credit: {e}");
             }
@@ -419,7 +416,7 @@ pub fn run_on(args: Args, mut cfg: ClusterConfig, bus: &Bus, stop: Arc<AtomicBoo
                 budget_updates: budget,
                 samples_per_insert: l.limiter.achieved(inserted),
                 uptime_s: started.elapsed().as_secs_f64(),
-                run: run_id,
+                run: l.run as f64,
                 mean_return: (!l.returns_window.is_empty())
                     .then(|| l.returns_window.iter().sum::<f64>() / l.returns_window.len() as f64),
                 critic_loss: last_stats.as_ref().map(|s| s.critic_loss),

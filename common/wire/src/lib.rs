@@ -9,6 +9,7 @@
 //! Messages by direction:
 //! - actor to learner: [`TransitionBatch`] (each new frame once, never whole stacks);
 //! - learner to everyone: [`Weights`];
+//! - learner to actors: [`Credit`] (flow control: the steps of each actor it took in);
 //! - any node to monitors: [`Metrics`]; camera node: [`CameraTelemetry`] and [`Preview`];
 //! - camera node to the robot's software (visual odometry, recorders): [`ImageFrame`], every
 //!   frame at full resolution with the exposure and gain that made it.
@@ -162,6 +163,17 @@ pub struct Metrics {
     pub values: BTreeMap<String, f64>,
 }
 
+/// Flow control, learner to actors: how many steps of each actor this learner run has taken
+/// in. The run id tells an actor that the learner restarted (its counts start again).
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct Credit {
+    pub learner: String,
+    /// The learner run's id (microseconds since the epoch at its start; `Weights::run` too).
+    pub run: u64,
+    /// Steps taken in, by actor name.
+    pub received: BTreeMap<String, u64>,
+}
+
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 pub struct CameraTelemetry {
     pub node: String,
@@ -253,6 +265,7 @@ pub enum Message {
     CameraTelemetry(CameraTelemetry),
     Preview(Preview),
     Image(ImageFrame),
+    Credit(Credit),
 }
 
 /// The one table of message kinds: the tag on the wire, a name for errors, the payload limit.
@@ -266,11 +279,19 @@ pub enum Kind {
     CameraTelemetry = 4,
     Preview = 5,
     Image = 6,
+    Credit = 7,
 }
 
 impl Kind {
-    pub const ALL: [Kind; 6] =
-        [Kind::Transitions, Kind::Weights, Kind::Metrics, Kind::CameraTelemetry, Kind::Preview, Kind::Image];
+    pub const ALL: [Kind; 7] = [
+        Kind::Transitions,
+        Kind::Weights,
+        Kind::Metrics,
+        Kind::CameraTelemetry,
+        Kind::Preview,
+        Kind::Image,
+        Kind::Credit,
+    ];
 
     pub fn from_tag(tag: u8) -> Option<Kind> {
         Kind::ALL.into_iter().find(|k| *k as u8 == tag)
@@ -284,6 +305,7 @@ impl Kind {
             Kind::CameraTelemetry => "camera telemetry",
             Kind::Preview => "preview",
             Kind::Image => "image",
+            Kind::Credit => "credit",
         }
     }
 
@@ -292,7 +314,7 @@ impl Kind {
         match self {
             Kind::Transitions => MAX_TRANSITIONS,
             Kind::Weights => MAX_WEIGHTS,
-            Kind::Metrics | Kind::CameraTelemetry => MAX_SMALL,
+            Kind::Metrics | Kind::CameraTelemetry | Kind::Credit => MAX_SMALL,
             Kind::Preview => MAX_PREVIEW,
             Kind::Image => MAX_IMAGE,
         }
@@ -308,6 +330,7 @@ impl Message {
             Message::CameraTelemetry(_) => Kind::CameraTelemetry,
             Message::Preview(_) => Kind::Preview,
             Message::Image(_) => Kind::Image,
+            Message::Credit(_) => Kind::Credit,
         }
     }
 }
@@ -327,6 +350,7 @@ pub fn encode(msg: &Message) -> Result<Vec<u8>, WireError> {
         Message::CameraTelemetry(m) => bincode::serde::encode_to_vec(m, config()),
         Message::Preview(m) => bincode::serde::encode_to_vec(m, config()),
         Message::Image(m) => bincode::serde::encode_to_vec(m, config()),
+        Message::Credit(m) => bincode::serde::encode_to_vec(m, config()),
     }
     .map_err(|e| WireError::Payload { kind: name, msg: e.to_string() })?;
     let max = kind.limit();
@@ -506,6 +530,14 @@ pub fn decode(bytes: &[u8]) -> Result<Message, WireError> {
             }
             Ok(Message::Metrics(m))
         }
+        Kind::Credit => {
+            let m: Credit = body(payload, name)?;
+            name_ok(name, "learner", &m.learner)?;
+            for actor in m.received.keys() {
+                name_ok(name, "received", actor)?;
+            }
+            Ok(Message::Credit(m))
+        }
         Kind::Preview => {
             let m: Preview = body(payload, name)?;
             name_ok(name, "node", &m.node)?;
@@ -557,7 +589,7 @@ pub fn decode(bytes: &[u8]) -> Result<Message, WireError> {
 /// | `<prefix>/telemetry/<node>` | `CameraTelemetry`, every frame | camera nodes |
 /// | `<prefix>/preview/<node>` | `Preview`, every N frames (`--preview-every`) | camera nodes |
 /// | `<prefix>/image/<node>` | `ImageFrame`, every N frames (`--publish-every`) | camera nodes |
-/// | `<prefix>/credit` | `Metrics` of role `credit`: steps received per actor, and the learner's run id | the learner |
+/// | `<prefix>/credit` | `Credit`: steps received per actor, and the learner's run id | the learner |
 /// | `<prefix>/alive/<node>` | liveliness token | every node |
 pub mod keys {
     pub const DEFAULT_PREFIX: &str = "expo";
@@ -691,6 +723,11 @@ mod tests {
                 pixels: vec![1, 2, 3, 4, 5, 6],
             }),
             Message::Image(image()),
+            Message::Credit(Credit {
+                learner: "learner".into(),
+                run: 1_766_000_000_000_000,
+                received: [("actor-0".to_string(), 640), ("run".to_string(), 3)].into(),
+            }),
         ];
         for m in msgs {
             let bytes = encode(&m).unwrap();
