@@ -138,3 +138,43 @@ fn train_locally_writes_its_outputs_and_resumes() {
     let e = expo(&["train", "--seq", &seq]).unwrap_err();
     assert!(e.to_string().contains("--local"), "{e}");
 }
+
+/// The help of every binary and subcommand that takes a controller names every controller of
+/// the registry with its help line, and the camera node's also a policy file and the topic:
+/// the lists are generated, so a controller added to the registry shows up everywhere.
+#[test]
+fn every_controller_of_the_registry_is_in_every_binarys_help() {
+    use clap::CommandFactory;
+    use imaging::control::{LEARNED_USAGE, REGISTRY};
+    fn help(cmd: &mut clap::Command, path: &[&str]) -> String {
+        let mut c = cmd;
+        for p in path {
+            c = c.find_subcommand_mut(p).unwrap_or_else(|| panic!("no subcommand {p}"));
+        }
+        c.render_long_help().to_string()
+    }
+    let mut cam = camera_node::Args::command();
+    let mut expo = launch::Cli::command();
+    let cases = [
+        ("camera_node --help", help(&mut cam, &[]), true),
+        ("expo eval --help", help(&mut expo, &["eval"]), true),
+        ("expo eval compare --help", help(&mut expo, &["eval", "compare"]), true),
+        ("expo eval table --help", help(&mut expo, &["eval", "table"]), true),
+        ("expo imitate --help", help(&mut expo, &["imitate"]), false),
+    ];
+    for (what, text, learned) in cases {
+        for r in REGISTRY {
+            assert!(text.contains(&r.usage()) && text.contains(r.help), "{what} lacks `{}`:\n{text}", r.usage());
+        }
+        if learned {
+            for (usage, _) in LEARNED_USAGE {
+                assert!(text.contains(usage), "{what} lacks `{usage}`");
+            }
+        }
+    }
+    // And what the help lists parses: every usage with its argument filled in.
+    for r in REGISTRY {
+        let spec = r.usage().replace("<us>", "2500");
+        spec.parse::<imaging::control::ControllerSpec>().unwrap_or_else(|e| panic!("{spec}: {e}"));
+    }
+}

@@ -92,14 +92,14 @@ fn learns(precision: Precision) {
     let achieved = run.achieved;
     assert!((achieved - 5.12).abs() < 0.1, "samples per insert {achieved}");
     let weights = policy::PolicyWeights::read(&run.policy, None).unwrap();
-    let mut untrained = Policy::load(&run.untrained).unwrap();
-    let mut trained = Policy::from_weights(&weights, "trained").unwrap();
+    let mut untrained = Policy::load(&run.untrained).unwrap().into_controller();
+    let mut trained = Policy::from_weights(&weights, "trained").unwrap().into_controller();
     let (p_trained, p_untrained) = (on_target(&mut trained, &held_out), on_target(&mut untrained, &held_out));
     let p_random = on_target(&mut RandomActions(ChaCha8Rng::seed_from_u64(3)), &held_out);
     // The camera's fast inference path (16-bit integer hidden layers) holds the target as well.
     let mut fast = Policy::from_weights(&weights, "trained, fast").unwrap();
     fast.set_inference(agent::policy::Inference::Fast);
-    let p_fast = on_target(&mut fast, &held_out);
+    let p_fast = on_target(&mut fast.into_controller(), &held_out);
     assert!((p_fast - p_trained).abs() <= 0.05, "fast path on target {p_fast:.3} vs exact {p_trained:.3}");
     eprintln!("{precision:?}: on target {p_trained:.3} trained, {p_random:.3} random, {p_untrained:.3} untrained");
     assert!(
@@ -183,7 +183,7 @@ fn imitation_copies_a_classical_controller_into_a_policy_that_controls() {
     let held_out = fixture::data(fixture::scene("switch", 300));
     let start = Exposure(held_out.expo_ref[0].0 / 8.0);
     let cfg = EvalConfig { vo: false, state_size: 42, initial: Some(start), ..EvalConfig::default() };
-    let mut copy = Policy::load(&d.path().join("policy.safetensors")).unwrap();
+    let mut copy = Policy::load(&d.path().join("policy.safetensors")).unwrap().into_controller();
     let c = evaluate(&held_out, &mut copy, &cfg).unwrap().summary;
     let mut teacher = imaging::control::BuiltIn::default();
     let t = evaluate(&held_out, &mut teacher, &cfg).unwrap().summary;

@@ -232,28 +232,19 @@ pub fn run_on(args: Args, mut cfg: ClusterConfig, bus: &Bus, stop: Arc<AtomicBoo
     let mut policy: Option<Policy> = None;
     let mut summary = Summary::default();
     if a.weights_timeout_s > 0.0 {
-        match bus.weights_replies(&prefix, Duration::from_secs_f64(a.weights_timeout_s)) {
-            Ok(replies) if replies.is_empty() => {
-                tracing::info!("no weights yet: random actions until the first broadcast")
+        let none = "no weights yet: random actions until the first broadcast";
+        bus.first_weights(&prefix, Duration::from_secs_f64(a.weights_timeout_s), none, |w| match accept(w, order) {
+            Ok((o, p)) => {
+                (order, policy) = (o, Some(p));
+                summary.versions_applied.push(w.version);
+                true
             }
-            // The newest reply that passes every check (any peer may answer).
-            Ok(replies) => {
-                for w in &replies {
-                    match accept(w, order) {
-                        Ok((o, p)) => {
-                            (order, policy) = (o, Some(p));
-                            summary.versions_applied.push(w.version);
-                            break;
-                        }
-                        Err(e) => {
-                            summary.rejected += 1;
-                            tracing::warn!("rejected weights run {} version {}: {e}", w.run, w.version);
-                        }
-                    }
-                }
+            Err(e) => {
+                summary.rejected += 1;
+                tracing::warn!("rejected weights run {} version {}: {e}", w.run, w.version);
+                false
             }
-            Err(e) => tracing::warn!("asking for the current weights: {e}"),
-        }
+        });
     }
 
     // The sender: holds batches while nobody subscribes, puts them (blocking when congested).
@@ -295,9 +286,8 @@ pub fn run_on(args: Args, mut cfg: ClusterConfig, bus: &Bus, stop: Arc<AtomicBoo
         bus,
         key: keys::metrics(&prefix, &name),
         name: name.clone(),
-        every: a.metrics_every_s,
-        last: Instant::now(),
-        last_steps: 0,
+        every: bus::Every::secs(a.metrics_every_s),
+        steps: bus::Rate::default(),
         sent: sent.clone(),
         bad: bad.clone(),
     };
@@ -431,22 +421,18 @@ struct Reporter<'a> {
     bus: &'a Bus,
     key: String,
     name: String,
-    every: f64,
-    last: Instant,
-    last_steps: u64,
+    every: bus::Every,
+    steps: bus::Rate,
     sent: Arc<AtomicU64>,
     bad: Arc<AtomicU64>,
 }
 
 impl Reporter<'_> {
     fn maybe(&mut self, s: &Summary, version: u64, returns: &VecDeque<f64>, blocked: Duration, outbox: usize) {
-        let dt = self.last.elapsed().as_secs_f64();
-        if dt < self.every {
-            return;
-        }
+        let Some(dt) = self.every.due() else { return };
         let m = ActorMetrics {
             steps: s.steps,
-            steps_per_s: (s.steps - self.last_steps) as f64 / dt,
+            steps_per_s: self.steps.per_s(s.steps, dt),
             episodes: s.episodes,
             policy_version: version,
             dropped: s.dropped,
@@ -460,6 +446,5 @@ impl Reporter<'_> {
         if let Err(e) = self.bus.publish_metrics(&self.key, &self.name, "actor", &m) {
             tracing::warn!("metrics: {e}");
         }
-        (self.last, self.last_steps) = (Instant::now(), s.steps);
     }
 }

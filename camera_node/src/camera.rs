@@ -142,10 +142,6 @@ impl Commands {
         self.latency
     }
 
-    pub fn set_latency(&mut self, frames: u64) {
-        self.latency = frames;
-    }
-
     /// A command sent once frame `after` had arrived.
     pub fn sent(&mut self, after: u64, time_us: f64, gain_db: f64) {
         let from = after + self.latency;

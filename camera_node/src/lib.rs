@@ -57,9 +57,9 @@ pub struct Args {
     /// aravis (the first camera found), aravis:ID, or sim:SEQ_DIR (a bracketed sequence).
     #[arg(long, default_value = "aravis")]
     pub camera: String,
-    /// builtin | shim | zhang | fixed:<us> | policy:FILE.safetensors | topic (follow the weights
-    /// topic; Built-in until valid weights arrive).
-    #[arg(long, default_value = "builtin")]
+    /// The controller (`--help` lists them; `topic` follows the weights topic, Built-in until
+    /// valid weights arrive)
+    #[arg(long, default_value = "builtin", long_help = imaging::control::help_text("The controller, one of:"))]
     pub controller: ControllerSpec,
     /// Stop after this many frames.
     #[arg(long)]
@@ -181,7 +181,7 @@ pub fn build_policy(w: &PolicyWeights, name: &str, mode: InferenceMode) -> anyho
         #[cfg(feature = "exact")]
         InferenceMode::Exact => {
             let exact = agent::policy::Policy::from_weights(w, name)?;
-            Ok(Policy::with_backend(w, name, Box::new(exact)))
+            Ok(exact.into_controller())
         }
         #[cfg(not(feature = "exact"))]
         InferenceMode::Exact => anyhow::bail!(
@@ -656,19 +656,8 @@ pub fn run_on(
         let (s3, st) = (swap.clone(), stop.clone());
         swap_thread = Some(std::thread::Builder::new().name("swap".into()).spawn(move || s3.serve(&st))?);
         // The current weights: the newest reply that passes every check (any peer may answer).
-        match bus.weights_replies(prefix, WEIGHTS_QUERY_TIMEOUT) {
-            Ok(replies) if replies.is_empty() => {
-                tracing::info!("no weights on {}: Built-in until they come", keys::weights(prefix))
-            }
-            Ok(replies) => {
-                for w in &replies {
-                    if swap.take_decoded(&w.as_ref()).is_ok() {
-                        break;
-                    }
-                }
-            }
-            Err(e) => tracing::warn!("asking for the current weights: {e}"),
-        }
+        let none = format!("no weights on {}: Built-in until they come", keys::weights(prefix));
+        bus.first_weights(prefix, WEIGHTS_QUERY_TIMEOUT, &none, |w| swap.take_decoded(&w.as_ref()).is_ok());
     }
     let telemetry = bus.publisher(&keys::telemetry(prefix, &name))?;
     let preview_key = keys::preview(prefix, &name);
@@ -753,7 +742,7 @@ pub fn run_on(
         None => None,
     };
     let max_frames = a.frames.map(|n| if a.bracket.is_some() { n * 5 } else { n }).unwrap_or(u64::MAX);
-    let (mut last_metrics, mut last_frames) = (Instant::now(), 0u64);
+    let (mut metrics_every, mut fps) = (bus::Every::secs(METRICS_EVERY_S), bus::Rate::default());
     let mut timeouts = 0u32;
     let mut bracketer = Bracketer::new(&BRACKET_US);
     // A bracket being captured for the controller (Zhang 2024 asks for one every 15 frames).
@@ -978,13 +967,12 @@ pub fn run_on(
                 tracing::warn!("preview: {e}");
             }
         }
-        let dt = last_metrics.elapsed().as_secs_f64();
-        if dt >= METRICS_EVERY_S {
+        if let Some(dt) = metrics_every.due() {
             let rb = cam.read_back().ok();
             s.read_back = rb;
             let m = CameraMetrics {
                 frames: s.frames,
-                fps: (s.frames - last_frames) as f64 / dt,
+                fps: fps.per_s(s.frames, dt),
                 skipped: s.skipped,
                 incomplete: s.incomplete,
                 command_latency_frames: s.command_latency,
@@ -1012,7 +1000,6 @@ pub fn run_on(
             if let Err(e) = bus.publish_metrics(&mkey, &name, "camera", &m) {
                 tracing::warn!("metrics: {e}");
             }
-            (last_metrics, last_frames) = (Instant::now(), s.frames);
         }
     }
     if let Some(f) = csv.as_mut() {

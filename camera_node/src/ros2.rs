@@ -82,9 +82,4 @@ impl Ros2Out {
         }
         Ok(())
     }
-
-    /// The key the frames go out on.
-    pub fn image_key(&self) -> &str {
-        self.image.publisher.key()
-    }
 }

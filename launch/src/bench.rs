@@ -4,7 +4,8 @@
 //! - `synth_ms`: one 256x192 frame synthesised to a new exposure and resized to 84x84;
 //! - `env_step_{stat,feat,pose}_ms`: one environment step (render, stack, reward);
 //!   `feat_reward_ms` the feature reward's parts (ORB, matching, RANSAC) on its frames;
-//! - `builtin_ms`, `shim_ms`, `zhang_ms`: one controller decision on a 256x192 frame;
+//! - `<name>_ms` for every controller of `imaging::control::REGISTRY` that takes no argument
+//!   (`builtin_ms`, `shim_ms`, `zhang_ms`, ...): one controller decision on a 256x192 frame;
 //!   `zhang24_ms` one bracket decision of Zhang 2024 (40 candidates from a 5-image bracket);
 //!   `kim_ms` one decision of Kim 2020 (10 synthesised images, a GP fitted to each new one);
 //! - `vo_eval_ms_per_frame_512x384`: one frame of `expo eval` with the keyframe VO at 512x384
@@ -168,10 +169,13 @@ pub fn figures(iters: usize, seq: Option<&std::path::Path>) -> anyhow::Result<se
         })
         .0)
     };
-    let builtin_ms = controller_ms("builtin", iters)?;
-    let shim_ms = controller_ms("shim", (iters / 10).max(20))?;
-    let zhang_ms = controller_ms("zhang", (iters / 10).max(20))?;
-    let kim_ms = controller_ms("kim", (iters / 50).max(20))?;
+    // Every registered controller that takes no argument, `<name>_ms`; Built-in, the cheapest,
+    // with the most repetitions.
+    let mut per_controller = serde_json::Map::new();
+    for r in imaging::control::REGISTRY.iter().filter(|r| r.arg.is_none()) {
+        let reps = if r.name == "builtin" { iters } else { (iters / 20).max(20) };
+        per_controller.insert(format!("{}_ms", r.name), json!(controller_ms(r.name, reps)?));
+    }
     // Every decision a bracket decision (the worst case; between brackets it is Built-in's cost).
     let zhang24_ms = {
         use imaging::control::Controller as _;
@@ -197,6 +201,9 @@ pub fn figures(iters: usize, seq: Option<&std::path::Path>) -> anyhow::Result<se
     };
     let orbslam3 = orbslam3_cell()?;
     let agent = agent_figures(iters)?;
+    // Zhang 2024's figure is its worst case, a bracket decision every frame (the registry's
+    // loop above timed it with its period of 15, mostly the online control in between).
+    per_controller.insert("zhang24_ms".into(), json!(zhang24_ms));
     let mut out = json!({
         "orbslam3_cell_s": orbslam3.as_ref().map(|o| o.0),
         "orbslam3_cell": orbslam3.as_ref().map(|o| o.1.clone()),
@@ -206,11 +213,6 @@ pub fn figures(iters: usize, seq: Option<&std::path::Path>) -> anyhow::Result<se
         "env_step_feat_ms": env_step_feat_ms,
         "env_step_pose_ms": env_step_pose_ms,
         "feat_reward_ms": feat,
-        "builtin_ms": builtin_ms,
-        "shim_ms": shim_ms,
-        "zhang24_ms": zhang24_ms,
-        "kim_ms": kim_ms,
-        "zhang_ms": zhang_ms,
         "synth_ms": synth_ms,
         "synth_ms_p90": synth_p90,
         "synth_ms_mean": synth_mean,
@@ -221,6 +223,7 @@ pub fn figures(iters: usize, seq: Option<&std::path::Path>) -> anyhow::Result<se
     });
     if let (Some(o), serde_json::Value::Object(a)) = (out.as_object_mut(), agent) {
         o.extend(a);
+        o.extend(per_controller);
     }
     // Twice the replay's capacity, so eviction and retirement are timed too.
     let ingest = crate::bench_bus::ingest_per_s(2 * agent::replay::ReplayConfig::default().capacity)?;

@@ -39,8 +39,8 @@ pub struct TableArgs {
     /// Playback speeds, brackets per frame, comma-separated.
     #[arg(long, value_delimiter = ',', default_value = "1,2")]
     pub speeds: Vec<usize>,
-    /// Comma-separated controllers, e.g. builtin,shim,zhang,kim,zhang24,policy:models/drl-feat.safetensors
-    #[arg(long, value_delimiter = ',', required = true)]
+    /// Comma-separated controllers (`--help` lists them), e.g. builtin,zhang24,policy:models/drl-feat.safetensors
+    #[arg(long, value_delimiter = ',', required = true, long_help = controllers_help())]
     pub controllers: Vec<String>,
     #[arg(long)]
     pub out: PathBuf,
@@ -185,8 +185,8 @@ pub struct EvalArgs {
     /// Sequence to play (no augmentation).
     #[arg(long)]
     pub seq: Option<PathBuf>,
-    /// builtin | shim | zhang | fixed:<us> | policy:<file.safetensors>
-    #[arg(long)]
+    /// The controller to run (`--help` lists them)
+    #[arg(long, long_help = imaging::control::help_text("The controller to run, one of:"))]
     pub controller: Option<String>,
     /// Playback speed, brackets per frame.
     #[arg(long, default_value_t = 1)]
@@ -216,8 +216,8 @@ pub struct EvalArgs {
 pub struct CompareArgs {
     #[arg(long)]
     pub seq: PathBuf,
-    /// Comma-separated controllers, e.g. builtin,shim,zhang,fixed:2000
-    #[arg(long, value_delimiter = ',')]
+    /// Comma-separated controllers (`--help` lists them), e.g. builtin,shim,zhang,fixed:2000
+    #[arg(long, value_delimiter = ',', long_help = controllers_help())]
     pub controllers: Vec<String>,
     #[arg(long, default_value_t = 1)]
     pub speed: usize,
@@ -288,13 +288,18 @@ fn load_at(seq: &Path, crf: Option<&str>, size: (usize, usize)) -> anyhow::Resul
     Ok(Arc::new(SequenceData::load(seq, size, resp).with_context(|| format!("loading {}", seq.display()))?))
 }
 
+/// `--controllers`' long help: every controller, from the registry.
+fn controllers_help() -> String {
+    imaging::control::help_text("Comma-separated controllers, any of:")
+}
+
 /// A controller from its command-line name, with the side of the stacked input it takes.
 pub fn controller(spec: &str, data: &SequenceData) -> anyhow::Result<(Box<dyn Controller>, usize)> {
     let parsed: ControllerSpec = spec.parse()?;
     if let ControllerSpec::Policy(file) = &parsed {
         let p = agent::policy::Policy::load(file).with_context(|| format!("controller `{spec}`"))?;
         let side = p.net.input;
-        return Ok((Box::new(p), side));
+        return Ok((Box::new(p.into_controller()), side));
     }
     let c = parsed
         .classical(&data.response)

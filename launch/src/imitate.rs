@@ -27,8 +27,8 @@ use tch::{Kind, Tensor};
 
 #[derive(Args, Debug, Clone)]
 pub struct ImitateArgs {
-    /// The controller to copy (as `expo eval --controller`): zhang24, kim, zhang, shim, builtin.
-    #[arg(long, default_value = "zhang24")]
+    /// The classical controller to copy (`--help` lists them)
+    #[arg(long, default_value = "zhang24", long_help = imaging::control::help_text("The classical controller to copy, one of:"))]
     pub teacher: String,
     /// Training sequences; episodes take them in turn.
     #[arg(long, required = true)]

@@ -349,8 +349,9 @@ pub fn run_on(args: Args, mut cfg: ClusterConfig, bus: &Bus, stop: Arc<AtomicBoo
     let budget = cfg.train.updates;
     let mkey = keys::metrics(&prefix, &name);
     let started = Instant::now();
-    let (mut last_metrics, mut last_ckpt) = (Instant::now(), Instant::now());
-    let (mut last_updates, mut last_inserted) = (l.sac.updates, 0u64);
+    let (mut metrics_every, mut ckpt_every) =
+        (bus::Every::secs(lcfg.metrics_every_s), bus::Every::secs(lcfg.checkpoint_every_s));
+    let (mut updates_rate, mut frames_rate) = (bus::Rate::from(l.sac.updates), bus::Rate::default());
     let mut last_stats: Option<UpdateStats> = None;
     tracing::info!(
         "learner `{name}` up: prefix `{prefix}`, budget {budget} updates, device {:?}, version {}",
@@ -391,8 +392,7 @@ pub fn run_on(args: Args, mut cfg: ClusterConfig, bus: &Bus, stop: Arc<AtomicBoo
             }
             (last_credit, credit_dirty) = (Instant::now(), false);
         }
-        let dt = last_metrics.elapsed().as_secs_f64();
-        if dt >= lcfg.metrics_every_s {
+        if let Some(dt) = metrics_every.due() {
             for e in &l.ingest.finished {
                 l.returns_window.push_back(e.ret);
             }
@@ -403,9 +403,9 @@ pub fn run_on(args: Args, mut cfg: ClusterConfig, bus: &Bus, stop: Arc<AtomicBoo
             let c = &l.ingest.counters;
             let mut m = LearnerMetrics {
                 updates: l.sac.updates,
-                updates_per_s: (l.sac.updates - last_updates) as f64 / dt,
+                updates_per_s: updates_rate.per_s(l.sac.updates, dt),
                 inserted: l.inserted_before + inserted,
-                frames_per_s: (inserted - last_inserted) as f64 / dt,
+                frames_per_s: frames_rate.per_s(inserted, dt),
                 replay_len: l.ingest.replay.len(),
                 replay_fill: l.ingest.replay.len() as f64 / cfg.train.replay.capacity as f64,
                 version: l.published_version,
@@ -431,11 +431,9 @@ pub fn run_on(args: Args, mut cfg: ClusterConfig, bus: &Bus, stop: Arc<AtomicBoo
                 tracing::warn!("metrics: {e}");
             }
             l.write_curves()?;
-            (last_metrics, last_updates, last_inserted) = (Instant::now(), l.sac.updates, inserted);
         }
-        if last_ckpt.elapsed().as_secs_f64() >= lcfg.checkpoint_every_s {
+        if ckpt_every.due().is_some() {
             l.checkpoint()?;
-            last_ckpt = Instant::now();
         }
     }
     // Budget spent or asked to stop: the final policy goes out, then to disk with a checkpoint.

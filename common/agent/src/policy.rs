@@ -5,8 +5,7 @@
 
 use crate::nets::{actor_forward, squash, NetConfig, Params};
 use crate::sac::gaussian;
-use imaging::control::{Controller, Observation};
-use imaging::{Error, Exposure, ExposureBounds, Result};
+use imaging::{Error, ExposureBounds, Result};
 use policy::fast::FastHead;
 use policy::PolicyWeights;
 use std::path::Path;
@@ -72,6 +71,13 @@ impl Policy {
     pub fn load(path: &Path) -> Result<Self> {
         let w = PolicyWeights::read(path, None)?;
         Self::from_weights(&w, &format!("policy:{}", path.display()))
+    }
+
+    /// This policy as a `Controller` (`policy::PolicyController`, the one controller over any
+    /// backend that computes a stack's action).
+    pub fn into_controller(self) -> policy::PolicyController {
+        let (net, version, name) = (self.net.clone(), self.version, self.name.clone());
+        policy::PolicyController::with_backend(&net, version, &name, Box::new(self))
     }
 
     /// What computes one-stack actions, in words (`exact`, or the fast kernel).
@@ -143,19 +149,6 @@ impl Policy {
         let mut out = vec![0f32; n];
         a.copy_data(&mut out, n);
         Ok(out)
-    }
-}
-
-impl Controller for Policy {
-    fn name(&self) -> String {
-        self.name.clone()
-    }
-    fn next_exposure(&mut self, obs: &Observation, e: Exposure) -> Exposure {
-        match self.action(obs.stack) {
-            Ok(a) => self.bounds.step(e, a as f64),
-            // A stack of the wrong size was refused when the controller was built; keep exposure.
-            Err(_) => e,
-        }
     }
 }
 

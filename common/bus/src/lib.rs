@@ -14,9 +14,11 @@
 pub mod chunks;
 pub mod memory;
 pub mod newest;
+pub mod periodic;
 
 pub use memory::MemoryHub;
 pub use newest::Newest;
+pub use periodic::{Every, Rate};
 pub use settings::BusConfig;
 use std::path::PathBuf;
 use std::sync::atomic::{AtomicBool, AtomicU64, Ordering};
@@ -251,15 +253,21 @@ pub fn decode_or_count(bytes: &[u8], key: &str, bad: &std::sync::atomic::AtomicU
     }
 }
 
-/// What every node binary does first: logs to stderr (colours only on a terminal, filter from
-/// `RUST_LOG`, else `LOG_FILTER`), SIGINT and SIGTERM set the flag `run` gets, and an error
-/// ends the process with status 1 after one line naming it.
-pub fn node_main<T>(name: &str, run: impl FnOnce(std::sync::Arc<std::sync::atomic::AtomicBool>) -> anyhow::Result<T>) {
+/// Every binary's log: to standard error, filtered by `RUST_LOG` (else `LOG_FILTER`), coloured
+/// only on a terminal so a log redirected to a file stays plain text.
+pub fn init_logging() {
     tracing_subscriber::fmt()
         .with_env_filter(tracing_subscriber::EnvFilter::try_from_default_env().unwrap_or_else(|_| LOG_FILTER.into()))
         .with_writer(std::io::stderr)
         .with_ansi(std::io::IsTerminal::is_terminal(&std::io::stderr()))
         .init();
+}
+
+/// What every node binary does first: logs to stderr (colours only on a terminal, filter from
+/// `RUST_LOG`, else `LOG_FILTER`; `init_logging`), SIGINT and SIGTERM set the flag `run` gets, and an error
+/// ends the process with status 1 after one line naming it.
+pub fn node_main<T>(name: &str, run: impl FnOnce(std::sync::Arc<std::sync::atomic::AtomicBool>) -> anyhow::Result<T>) {
+    init_logging();
     let stop = std::sync::Arc::new(std::sync::atomic::AtomicBool::new(false));
     let s = stop.clone();
     let res = ctrlc::set_handler(move || s.store(true, std::sync::atomic::Ordering::Relaxed))
@@ -739,6 +747,30 @@ impl Bus {
             out.extend_from_slice(&piece);
         }
         Ok(out)
+    }
+
+    /// The current weights, for a node that joins after the last broadcast: asks
+    /// (`weights_replies`) and offers the replies, newest first, to `take` until it takes one
+    /// (returns true; it does its own checks, since any peer may answer). Logs `none` when
+    /// nobody answers and a failed query as a warning: either way the node goes on without.
+    pub fn first_weights(
+        &self,
+        prefix: &str,
+        timeout: Duration,
+        none: &str,
+        mut take: impl FnMut(&wire::Weights) -> bool,
+    ) -> bool {
+        match self.weights_replies(prefix, timeout) {
+            Ok(replies) if replies.is_empty() => {
+                tracing::info!("{none}");
+                false
+            }
+            Ok(replies) => replies.iter().any(&mut take),
+            Err(e) => {
+                tracing::warn!("asking for the current weights: {e}");
+                false
+            }
+        }
     }
 
     /// Asks the weights queryables for their weights: the replies (unverified: any peer may

@@ -6,7 +6,6 @@ use crate::fast::{FastHead, Kernel};
 use crate::{NetConfig, PolicyWeights};
 use imaging::control::{Controller, Observation};
 use imaging::{Error, Exposure, ExposureBounds, Result};
-use std::path::Path;
 
 /// Something that computes an actor's pre-tanh mean action for one stack of frames.
 pub trait OneStack: Send {
@@ -44,11 +43,11 @@ pub struct PolicyController {
 }
 
 impl PolicyController {
-    /// Runs `w` on `backend`.
-    pub fn with_backend(w: &PolicyWeights, name: &str, backend: Box<dyn OneStack>) -> Self {
+    /// Runs a network of shape `net` (at `version`) on `backend`.
+    pub fn with_backend(net: &NetConfig, version: u64, name: &str, backend: Box<dyn OneStack>) -> Self {
         PolicyController {
-            net: w.net.clone(),
-            version: w.version,
+            net: net.clone(),
+            version,
             bounds: ExposureBounds::default(),
             name: name.to_string(),
             backend,
@@ -58,19 +57,13 @@ impl PolicyController {
     /// Runs `w` on the fast path with `kernel`.
     pub fn fast_with(w: &PolicyWeights, name: &str, kernel: Kernel) -> Result<Self> {
         let head = FastHead::new(&w.tensors, kernel).map_err(|msg| Error::Weights { origin: name.to_string(), msg })?;
-        Ok(Self::with_backend(w, name, Box::new(Fast { head, input: w.net.input })))
+        Ok(Self::with_backend(&w.net, w.version, name, Box::new(Fast { head, input: w.net.input })))
     }
 
     /// Runs `w` on the fast path with the kernel `EXPO_SIMD` names, else the best this CPU runs.
     pub fn fast(w: &PolicyWeights, name: &str) -> Result<Self> {
         let kernel = Kernel::from_env().map_err(|m| Error::invalid("EXPO_SIMD", m))?;
         Self::fast_with(w, name, kernel)
-    }
-
-    /// Reads a policy file and runs it on the fast path.
-    pub fn load_fast(path: &Path) -> Result<Self> {
-        let w = PolicyWeights::read(path, None)?;
-        Self::fast(&w, &format!("policy:{}", path.display()))
     }
 
     /// Values in one stack.

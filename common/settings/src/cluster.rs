@@ -198,7 +198,8 @@ impl Default for ActorsConfig {
 pub struct CameraConfig {
     /// `aravis`, `aravis:ID` or `sim:SEQ_DIR`; empty: no camera node.
     pub camera: String,
-    /// What camera_node's --controller takes; `topic` follows the learner.
+    /// What camera_node's --controller takes (`imaging::control::REGISTRY`, a policy file, or
+    /// `topic`, which follows the learner).
     pub controller: String,
     pub fps: f64,
     pub restart: Restart,
