@@ -18,7 +18,8 @@ log() { printf '[setup] %s\n' "$*" >&2; }
 
 # --- Debian packages -------------------------------------------------------------------------
 # iproute2: the tests' bed of separate hosts (network namespaces, veths, a bridge).
-debs=(libopencv-dev clang libclang-dev libaravis-dev aravis-tools libusb-1.0-0-dev pkg-config python3-venv fonts-dejavu-core iproute2)
+# prometheus: its promtool checks the monitor's metrics page as a Prometheus user would.
+debs=(libopencv-dev clang libclang-dev libaravis-dev aravis-tools libusb-1.0-0-dev pkg-config python3-venv fonts-dejavu-core iproute2 prometheus)
 missing=()
 for p in "${debs[@]}"; do
   dpkg-query -W -f='${Status}' "$p" 2>/dev/null | grep -q "install ok installed" || missing+=("$p")

@@ -418,40 +418,124 @@ fn a_learner_and_an_actor_train_over_the_in_memory_bus() {
     assert!(out.join("policy.safetensors").exists());
 }
 
+/// Every figure the three nodes publish, as they publish it (their metrics structs, every
+/// optional figure present), each a distinct value.
+fn every_nodes_metrics() -> Vec<(&'static str, wire::Metrics)> {
+    let learner = learner_node::LearnerMetrics {
+        mean_return: Some(1.0),
+        critic_loss: Some(0.5),
+        alpha: Some(0.1),
+        per_actor: [("lag.actor-0".to_string(), 3.0), ("received.actor-0".to_string(), 640.0)].into(),
+        updates_per_s: 12.5,
+        updates: 400,
+        ..Default::default()
+    };
+    let actor = actor_node::ActorMetrics { mean_return: Some(-2.0), steps: 96, blocked_s: 1.5, ..Default::default() };
+    let camera = camera_node::CameraMetrics {
+        exposure_readback_us: Some(5000.0),
+        gain_readback_db: Some(0.0),
+        latency_ms: 0.4,
+        exposure_us: 5000.0,
+        ..Default::default()
+    };
+    let msg = |m: bus::Result<Message>| match m.expect("metrics encode") {
+        Message::Metrics(x) => x,
+        other => panic!("{other:?}"),
+    };
+    vec![
+        ("learner", msg(bus::metrics_message("learner", "learner", &learner))),
+        ("actor", msg(bus::metrics_message("actor-0", "actor", &actor))),
+        ("camera", msg(bus::metrics_message("camera", "camera", &camera))),
+    ]
+}
+
 #[test]
-fn the_monitor_serves_every_nodes_figures_as_openmetrics() {
+fn every_figure_the_nodes_publish_has_a_type_a_unit_and_help_on_the_metrics_page() {
+    use launch::metrics_page::{describe, RATES};
+    for (role, m) in every_nodes_metrics() {
+        assert!(m.values.len() > 5, "{role}: {:?}", m.values);
+        for k in m.values.keys() {
+            assert!(
+                RATES.contains(&k.as_str()) || describe(k).is_some(),
+                "the {role}'s figure `{k}` has no row in launch::metrics_page::FIGURES"
+            );
+        }
+    }
+}
+
+#[test]
+fn the_monitor_serves_every_nodes_figures_as_prometheus_text_and_openmetrics_that_promtool_accepts() {
     let hub = bus::MemoryHub::new();
     let node = bus::Bus::memory(&hub);
-    let _alive = node.alive("t-om", "learner").unwrap();
+    let mut alive = Vec::new();
     let m = Arc::new(Monitor::on(bus::Bus::memory(&hub), "t-om").unwrap());
-    let values: std::collections::BTreeMap<String, f64> =
-        [("updates_per_s".to_string(), 12.5), ("lag.actor-0".to_string(), 3.0)].into();
-    node.put(
-        &keys::metrics("t-om", "learner"),
-        &Message::Metrics(wire::Metrics { node: "learner".into(), role: "learner".into(), values }),
-    )
-    .unwrap();
+    for (_, metrics) in every_nodes_metrics() {
+        alive.push(node.alive("t-om", &metrics.node).unwrap());
+        node.put(&keys::metrics("t-om", &metrics.node), &Message::Metrics(metrics)).unwrap();
+    }
     let l = std::net::TcpListener::bind("127.0.0.1:0").unwrap();
     let addr = l.local_addr().unwrap();
     let stop = Arc::new(AtomicBool::new(false));
     let (m2, st) = (m.clone(), stop.clone());
     let h = std::thread::spawn(move || launch::monitor::serve(l, m2, st));
-    let get = |path: &str| {
+    let get = |path: &str, accept: &str| {
         use std::io::{Read, Write};
         let mut s = std::net::TcpStream::connect(addr).unwrap();
-        write!(s, "GET {path} HTTP/1.1\r\nHost: x\r\n\r\n").unwrap();
+        write!(s, "GET {path} HTTP/1.1\r\nHost: x\r\n{accept}\r\n").unwrap();
         let mut out = String::new();
         s.read_to_string(&mut out).unwrap();
         out
     };
-    let page = get("/metrics");
+    let body = |page: &str| page.split_once("\r\n\r\n").map(|(_, b)| b.to_string()).unwrap_or_default();
+
+    // What curl and promtool get: the Prometheus text format.
+    let page = get("/metrics", "");
     assert!(page.starts_with("HTTP/1.1 200 OK"), "{page}");
+    assert!(page.contains("Content-Type: text/plain; version=0.0.4"), "{page}");
+    let text = body(&page);
+    assert!(text.contains("# TYPE expo_updates_total counter\n"), "{text}");
+    assert!(text.contains(r#"expo_updates_total{node="learner",role="learner"} 400"#), "{text}");
+    assert!(text.contains(r#"expo_policy_lag_versions{node="learner",role="learner",peer="actor-0"} 3"#), "{text}");
+    assert!(text.contains(r#"expo_blocked_seconds_total{node="actor-0",role="actor"} 1.5"#), "{text}");
+    assert!(text.contains(r#"expo_frame_handling_seconds{node="camera",role="camera"} 0.0004"#), "{text}");
+    assert!(text.contains(r#"expo_exposure_seconds{node="camera",role="camera"} 0.005"#), "{text}");
+    assert!(text.contains(r#"expo_up{node="learner",role="learner"} 1"#), "{text}");
+    assert!(!text.contains("_per_s") && !text.contains("expo figure"), "rates and placeholder help: {text}");
+    // Debian's promtool, as a Prometheus user checks a target (installed by scripts/setup.sh).
+    let check = |what: &str, page: &str| {
+        let mut p = Command::new("promtool")
+            .args(["check", "metrics"])
+            .stdin(Stdio::piped())
+            .stdout(Stdio::piped())
+            .stderr(Stdio::piped())
+            .spawn()
+            .expect("promtool (Debian's prometheus package; scripts/setup.sh installs it)");
+        use std::io::Write;
+        p.stdin.take().unwrap().write_all(page.as_bytes()).unwrap();
+        let out = p.wait_with_output().unwrap();
+        let said = format!("{}{}", String::from_utf8_lossy(&out.stdout), String::from_utf8_lossy(&out.stderr));
+        assert!(
+            out.status.success() && said.trim().is_empty(),
+            "promtool check metrics on the {what} page: {said}\n{page}"
+        );
+    };
+    check("text", &text);
+
+    // What Prometheus asks for: OpenMetrics, the same families.
+    let page = get("/metrics", "Accept: application/openmetrics-text;version=1.0.0,text/plain;version=0.0.4;q=0.5\r\n");
     assert!(page.contains("Content-Type: application/openmetrics-text"), "{page}");
-    assert!(page.contains(r#"expo_updates_per_s{node="learner",role="learner"} 12.5"#), "{page}");
-    assert!(page.contains(r#"expo_lag{node="learner",role="learner",peer="actor-0"} 3.0"#), "{page}");
-    assert!(page.contains(r#"expo_up{node="learner",role="learner"} 1.0"#), "{page}");
-    assert!(page.trim_end().ends_with("# EOF"), "OpenMetrics ends with # EOF: {page}");
-    assert!(get("/other").starts_with("HTTP/1.1 404"));
+    let om = body(&page);
+    assert!(
+        om.contains("# TYPE expo_updates counter\n") && om.contains("# UNIT expo_blocked_seconds seconds\n"),
+        "{om}"
+    );
+    assert!(om.contains(r#"expo_updates_total{node="learner",role="learner"} 400"#), "{om}");
+    assert!(om.trim_end().ends_with("# EOF"), "OpenMetrics ends with # EOF: {om}");
+    assert!(get("/other", "").starts_with("HTTP/1.1 404"));
+    // A node gone (its token dropped): up 0, its figures kept until they age out.
+    drop(alive);
+    let text = body(&get("/metrics", ""));
+    assert!(text.contains(r#"expo_up{node="learner",role="learner"} 0"#), "{text}");
     stop.store(true, std::sync::atomic::Ordering::Relaxed);
     h.join().unwrap();
 }

@@ -12,6 +12,7 @@ pub mod fuzz;
 pub mod imitate;
 pub mod judge;
 pub mod keys;
+pub mod metrics_page;
 pub mod monitor;
 pub mod netbed;
 pub mod npy;

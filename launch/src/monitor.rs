@@ -33,8 +33,8 @@ pub struct MonitorArgs {
     /// `client`: through a Zenoh router (`expo router`) named by --connect.
     #[arg(long, value_enum, default_value = "peer")]
     pub mode: settings::BusMode,
-    /// Also serve every node's figures as OpenMetrics text on http://ADDR/metrics (for
-    /// Prometheus to scrape), e.g. `0.0.0.0:9464`.
+    /// Also serve every node's figures on http://ADDR/metrics for Prometheus to scrape
+    /// (OpenMetrics when asked for, else Prometheus text), e.g. `0.0.0.0:9464`.
     #[arg(long)]
     pub serve: Option<std::net::SocketAddr>,
     /// Seconds to listen before a snapshot (metrics come about once a second).
@@ -165,53 +165,9 @@ pub fn table(s: &Snapshot) -> String {
     out
 }
 
-/// The figure `key` of a node as an OpenMetrics metric name and an extra label: `updates_per_s`
-/// -> `expo_updates_per_s`; per-peer figures `lag.actor-0` -> `expo_lag` with `peer="actor-0"`.
-fn metric_name(key: &str) -> (String, Option<&str>) {
-    let (base, peer) = match key.split_once('.') {
-        Some((b, p)) => (b, Some(p)),
-        None => (key, None),
-    };
-    let clean: String =
-        base.chars().map(|c| if c.is_ascii_alphanumeric() { c.to_ascii_lowercase() } else { '_' }).collect();
-    (format!("expo_{clean}"), peer)
-}
-
-type GaugeFamily = prometheus_client::metrics::family::Family<
-    Vec<(String, String)>,
-    prometheus_client::metrics::gauge::Gauge<f64, std::sync::atomic::AtomicU64>,
->;
-
-/// A snapshot as OpenMetrics text: one series per node and figure, labelled `node` and `role`
-/// (and `peer` for per-actor figures), plus `expo_up` (1 while the node's liveliness token is
-/// seen).
-pub fn openmetrics(s: &Snapshot) -> anyhow::Result<String> {
-    let mut reg = prometheus_client::registry::Registry::default();
-    let mut families: BTreeMap<String, GaugeFamily> = BTreeMap::new();
-    let mut family = |name: &str| families.entry(name.to_string()).or_default().clone();
-    for n in &s.nodes {
-        let labels = vec![("node".to_string(), n.name.clone()), ("role".to_string(), n.role.clone())];
-        family("expo_up").get_or_create(&labels).set(if n.alive { 1.0 } else { 0.0 });
-        for (k, v) in &n.values {
-            let (name, peer) = metric_name(k);
-            let mut l = labels.clone();
-            if let Some(p) = peer {
-                l.push(("peer".to_string(), p.to_string()));
-            }
-            family(&name).get_or_create(&l).set(*v);
-        }
-    }
-    for (name, f) in families {
-        let help =
-            if name == "expo_up" { "1 while the node is alive".to_string() } else { format!("expo figure {name}") };
-        reg.register(name, help, f);
-    }
-    let mut out = String::new();
-    prometheus_client::encoding::text::encode(&mut out, &reg).map_err(|e| anyhow::anyhow!("OpenMetrics: {e}"))?;
-    Ok(out)
-}
-
-/// Answers `GET /metrics` on `listener` with `openmetrics` of a fresh snapshot, until `stop`.
+/// Answers `GET /metrics` on `listener` with a fresh snapshot, until `stop`: OpenMetrics to a
+/// scraper whose `Accept` asks for it (Prometheus does), else the Prometheus text format
+/// (`metrics_page`).
 pub fn serve(listener: std::net::TcpListener, m: Arc<Monitor>, stop: Arc<std::sync::atomic::AtomicBool>) {
     use std::io::{BufRead, Write};
     let _ = listener.set_nonblocking(true);
@@ -234,15 +190,22 @@ pub fn serve(listener: std::net::TcpListener, m: Arc<Monitor>, stop: Arc<std::sy
         if reader.read_line(&mut line).is_err() {
             continue;
         }
-        // The rest of the request head.
-        let mut h = String::new();
+        // The rest of the request head: only `Accept` matters.
+        let (mut h, mut openmetrics) = (String::new(), false);
         while reader.read_line(&mut h).is_ok_and(|n| n > 2) {
+            let l = h.to_ascii_lowercase();
+            openmetrics |= l.starts_with("accept:") && l.contains("application/openmetrics-text");
             h.clear();
         }
         let (status, kind, body) = if line.starts_with("GET /metrics ") {
-            match m.snapshot().and_then(|s| openmetrics(&s)) {
-                Ok(b) => ("200 OK", "application/openmetrics-text; version=1.0.0; charset=utf-8", b),
-                Err(e) => ("500 Internal Server Error", "text/plain", format!("{e:#}\n")),
+            let page = m.snapshot().and_then(|s| match openmetrics {
+                true => crate::metrics_page::openmetrics(&s),
+                false => Ok(crate::metrics_page::text(&s)),
+            });
+            match (page, openmetrics) {
+                (Ok(b), true) => ("200 OK", "application/openmetrics-text; version=1.0.0; charset=utf-8", b),
+                (Ok(b), false) => ("200 OK", "text/plain; version=0.0.4; charset=utf-8", b),
+                (Err(e), _) => ("500 Internal Server Error", "text/plain", format!("{e:#}\n")),
             }
         } else {
             ("404 Not Found", "text/plain", "expo monitor serves /metrics\n".to_string())

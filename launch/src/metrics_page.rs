@@ -1,0 +1,314 @@
+//! What `expo monitor --serve` exports, by Prometheus's conventions: every figure a node
+//! publishes has one row in [`FIGURES`] (its type, base unit and a help line), counts are
+//! counters (`_total`), times are seconds, and rates are left to PromQL (`rate(...)`): the
+//! nodes' `_per_s` figures, which the live table shows, are not exported.
+//!
+//! The page is OpenMetrics (prometheus-client's encoder) for a scraper that asks for it, as
+//! Prometheus does, and the Prometheus text format (0.0.4) otherwise: what `promtool check
+//! metrics` and `curl` read.
+
+use crate::monitor::Snapshot;
+use prometheus_client::metrics::counter::Counter;
+use prometheus_client::metrics::family::Family;
+use prometheus_client::metrics::gauge::Gauge;
+use prometheus_client::registry::{Registry, Unit};
+use std::collections::BTreeMap;
+use std::sync::atomic::AtomicU64;
+
+/// A figure's Prometheus type.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum Type {
+    /// A count that only grows while the node runs.
+    Counter,
+    /// A value that goes up and down.
+    Gauge,
+}
+
+/// The base unit of a figure, where it has one.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum BaseUnit {
+    Seconds,
+    Bytes,
+}
+
+/// How one figure of a node's metrics is exported.
+#[derive(Clone, Copy, Debug)]
+pub struct Figure {
+    /// The key in the node's metrics (`blocked_s`; `lag` for the per-actor `lag.<actor>`).
+    pub key: &'static str,
+    /// The exported family without unit or `_total` (`expo_blocked`).
+    pub name: &'static str,
+    pub kind: Type,
+    pub unit: Option<BaseUnit>,
+    /// Multiplies the node's figure into the base unit (milliseconds to seconds: 1e-3).
+    pub scale: f64,
+    pub help: &'static str,
+}
+
+const fn count(key: &'static str, name: &'static str, help: &'static str) -> Figure {
+    Figure { key, name, kind: Type::Counter, unit: None, scale: 1.0, help }
+}
+const fn gauge(key: &'static str, name: &'static str, help: &'static str) -> Figure {
+    Figure { key, name, kind: Type::Gauge, unit: None, scale: 1.0, help }
+}
+const fn seconds(key: &'static str, name: &'static str, kind: Type, scale: f64, help: &'static str) -> Figure {
+    Figure { key, name, kind, unit: Some(BaseUnit::Seconds), scale, help }
+}
+
+/// The nodes' figures left out of the page: rates, which PromQL derives from the counters.
+pub const RATES: [&str; 4] = ["steps_per_s", "updates_per_s", "frames_per_s", "fps"];
+
+/// Every figure the actor, learner and camera node publish (`ActorMetrics`, `LearnerMetrics`,
+/// `CameraMetrics`; `tests/distributed.rs` checks that none is missing), but `RATES`.
+pub const FIGURES: &[Figure] = &[
+    // Any node.
+    gauge(
+        "policy_version",
+        "expo_policy_version",
+        "Version of the policy the node runs (its run in expo_policy_run_id)",
+    ),
+    count("bad_messages", "expo_bad_messages", "Messages that did not decode or came on the wrong key"),
+    count(
+        "weights_rejected",
+        "expo_weights_rejected",
+        "Weights messages refused: unsigned, untrusted, stale or invalid",
+    ),
+    gauge("mean_return", "expo_mean_return", "Mean return of the last episodes"),
+    seconds("uptime_s", "expo_uptime", Type::Gauge, 1.0, "Time since the node started"),
+    // The actor.
+    count("steps", "expo_steps", "Environment steps the actor made"),
+    count("episodes", "expo_episodes", "Episodes the actor finished"),
+    count("dropped", "expo_dropped_transitions", "Transitions the actor dropped from a full outbox (drop-oldest)"),
+    seconds(
+        "blocked_s",
+        "expo_blocked",
+        Type::Counter,
+        1.0,
+        "Time the actor waited for credit or for room in its outbox",
+    ),
+    gauge("outbox", "expo_outbox_batches", "Batches waiting in the actor's outbox"),
+    count("sent", "expo_sent_transitions", "Transitions the actor put on the bus"),
+    // The learner.
+    count("updates", "expo_updates", "SAC updates the learner made"),
+    count(
+        "inserted",
+        "expo_inserted_transitions",
+        "Transitions inserted into the replay, earlier runs of the learner included",
+    ),
+    gauge("replay_len", "expo_replay_transitions", "Transitions held in the replay"),
+    gauge("replay_fill", "expo_replay_fill_ratio", "The replay's fill, 0 to 1"),
+    gauge("version", "expo_published_version", "The newest policy version the learner broadcast"),
+    count("orphans", "expo_orphan_steps", "Steps taken in whose episode start never came"),
+    count("dropped_lag", "expo_stale_steps_dropped", "Steps dropped for a policy lag over the learner's limit"),
+    gauge("queue", "expo_queue_batches", "Batches waiting in the learner's queue"),
+    gauge("budget_updates", "expo_update_budget", "The update count the learner stops at"),
+    gauge("samples_per_insert", "expo_samples_per_insert", "Samples drawn per inserted transition, as achieved"),
+    gauge("run", "expo_run_id", "The learner run's id: its start, microseconds since the Unix epoch"),
+    gauge("critic_loss", "expo_critic_loss", "The critic's loss at the last update"),
+    gauge("alpha", "expo_entropy_alpha", "SAC's entropy temperature at the last update"),
+    gauge("lag", "expo_policy_lag_versions", "Mean policy lag of an actor's steps since the last report, versions"),
+    count("received", "expo_received_steps", "Steps taken in from an actor (the flow-control credit)"),
+    // The camera node.
+    count("frames", "expo_frames", "Frames the camera node controlled"),
+    count("skipped", "expo_skipped_frames", "Frames that came while a step ran (the loop takes the newest)"),
+    count("incomplete", "expo_incomplete_frames", "Frames that never became complete (packets lost past the resends)"),
+    gauge(
+        "command_latency_frames",
+        "expo_command_latency_frames",
+        "Frames from an exposure command to the first frame taken with it",
+    ),
+    count("published", "expo_published_frames", "Frames put on the image key"),
+    count(
+        "weights_unsigned",
+        "expo_weights_unsigned",
+        "Weights refused for want of a signature while keys are trusted",
+    ),
+    count("weights_untrusted", "expo_weights_untrusted", "Weights refused: signed by no trusted key"),
+    count("weights_stale", "expo_weights_stale", "Weights refused: not newer than the running ones"),
+    count("weights_invalid", "expo_weights_invalid", "Weights refused: malformed, or of another architecture"),
+    count("weights_pulls", "expo_weights_pulls", "Weights pulled whole a piece at a time (--weights-pull)"),
+    count("weights_pull_failed", "expo_weights_pull_failures", "Weights pulls that failed (tried again)"),
+    seconds("weights_pull_s", "expo_weights_last_pull", Type::Gauge, 1.0, "Duration of the last whole weights pull"),
+    Figure {
+        key: "weights_pull_bytes",
+        name: "expo_weights_last_pull",
+        kind: Type::Gauge,
+        unit: Some(BaseUnit::Bytes),
+        scale: 1.0,
+        help: "Size of the last whole weights pull",
+    },
+    gauge("policy_run", "expo_policy_run_id", "The learner run of the running weights (0: none from the topic yet)"),
+    seconds(
+        "latency_ms",
+        "expo_frame_handling",
+        Type::Gauge,
+        1e-3,
+        "The last frame's time from arrival to its exposure command sent",
+    ),
+    gauge("mean_intensity", "expo_mean_intensity", "The last frame's mean intensity, 0 to 1"),
+    seconds("exposure_us", "expo_exposure", Type::Gauge, 1e-6, "The exposure time commanded"),
+    gauge("gain_db", "expo_gain_decibels", "The analog gain commanded"),
+    count("reconnects", "expo_reconnects", "Times the camera was opened again after it was lost"),
+    count("outages", "expo_outages", "Times the camera stopped sending frames"),
+    seconds(
+        "exposure_readback_us",
+        "expo_exposure_readback",
+        Type::Gauge,
+        1e-6,
+        "The exposure time the camera reports it runs",
+    ),
+    gauge("gain_readback_db", "expo_gain_readback_decibels", "The analog gain the camera reports it runs"),
+];
+
+impl Figure {
+    /// The family's name with its unit (`expo_blocked_seconds`), as OpenMetrics names it.
+    pub fn family(&self) -> String {
+        match self.unit {
+            Some(BaseUnit::Seconds) => format!("{}_seconds", self.name),
+            Some(BaseUnit::Bytes) => format!("{}_bytes", self.name),
+            None => self.name.to_string(),
+        }
+    }
+
+    /// The sample's name (a counter's ends in `_total`).
+    pub fn sample(&self) -> String {
+        match self.kind {
+            Type::Counter => format!("{}_total", self.family()),
+            Type::Gauge => self.family(),
+        }
+    }
+}
+
+/// The row describing a node's metrics key (`lag.actor-0` is `lag` with peer `actor-0`), or
+/// `None` for a rate or a key no row describes.
+pub fn describe(key: &str) -> Option<(&'static Figure, Option<&str>)> {
+    let (base, peer) = match key.split_once('.') {
+        Some((b, p)) => (b, Some(p)),
+        None => (key, None),
+    };
+    FIGURES.iter().find(|f| f.key == base).map(|f| (f, peer))
+}
+
+type Labels = Vec<(String, String)>;
+type Series = Vec<(Labels, f64)>;
+
+/// The snapshot's series, by figure: `expo_up` first, then every described figure.
+fn series(s: &Snapshot) -> (Series, BTreeMap<usize, Series>) {
+    let mut up = Vec::new();
+    let mut by: BTreeMap<usize, Series> = BTreeMap::new();
+    for n in &s.nodes {
+        let labels = vec![("node".to_string(), n.name.clone()), ("role".to_string(), n.role.clone())];
+        up.push((labels.clone(), if n.alive { 1.0 } else { 0.0 }));
+        for (k, v) in &n.values {
+            let Some((f, peer)) = describe(k) else { continue };
+            let i = FIGURES.iter().position(|x| std::ptr::eq(x, f)).expect("a row of FIGURES");
+            let mut l = labels.clone();
+            if let Some(p) = peer {
+                l.push(("peer".to_string(), p.to_string()));
+            }
+            by.entry(i).or_default().push((l, v * f.scale));
+        }
+    }
+    (up, by)
+}
+
+const UP_HELP: &str = "1 while the node's liveliness token is seen";
+
+/// OpenMetrics text (prometheus-client's encoder), ending `# EOF`.
+pub fn openmetrics(s: &Snapshot) -> anyhow::Result<String> {
+    let mut reg = Registry::default();
+    let (up, by) = series(s);
+    let fam: Family<Labels, Gauge<f64, AtomicU64>> = Family::default();
+    for (l, v) in &up {
+        fam.get_or_create(l).set(*v);
+    }
+    reg.register("expo_up", UP_HELP, fam);
+    for (i, samples) in by {
+        let f = &FIGURES[i];
+        let unit = f.unit.map(|u| match u {
+            BaseUnit::Seconds => Unit::Seconds,
+            BaseUnit::Bytes => Unit::Bytes,
+        });
+        match f.kind {
+            Type::Counter => {
+                let c: Family<Labels, Counter<f64, AtomicU64>> = Family::default();
+                for (l, v) in &samples {
+                    c.get_or_create(l).inc_by(v.max(0.0));
+                }
+                match unit {
+                    Some(u) => reg.register_with_unit(f.name, f.help, u, c),
+                    None => reg.register(f.name, f.help, c),
+                }
+            }
+            Type::Gauge => {
+                let g: Family<Labels, Gauge<f64, AtomicU64>> = Family::default();
+                for (l, v) in &samples {
+                    g.get_or_create(l).set(*v);
+                }
+                match unit {
+                    Some(u) => reg.register_with_unit(f.name, f.help, u, g),
+                    None => reg.register(f.name, f.help, g),
+                }
+            }
+        }
+    }
+    let mut out = String::new();
+    prometheus_client::encoding::text::encode(&mut out, &reg).map_err(|e| anyhow::anyhow!("OpenMetrics: {e}"))?;
+    Ok(out)
+}
+
+/// A label value escaped for the text formats (backslash, quote, newline).
+fn escape(v: &str) -> String {
+    v.replace('\\', "\\\\").replace('"', "\\\"").replace('\n', "\\n")
+}
+
+/// The Prometheus text format 0.0.4: `# HELP` and `# TYPE` per family, a counter's family
+/// named by its `_total` sample.
+pub fn text(s: &Snapshot) -> String {
+    let (up, by) = series(s);
+    let mut out = String::new();
+    let mut family = |name: &str, kind: &str, help: &str, samples: &[(Labels, f64)]| {
+        out.push_str(&format!("# HELP {name} {help}.\n# TYPE {name} {kind}\n"));
+        for (l, v) in samples {
+            let labels: Vec<String> = l.iter().map(|(k, v)| format!("{k}=\"{}\"", escape(v))).collect();
+            out.push_str(&format!("{name}{{{}}} {v}\n", labels.join(",")));
+        }
+    };
+    family("expo_up", "gauge", UP_HELP, &up);
+    for (i, samples) in by {
+        let f = &FIGURES[i];
+        let kind = match f.kind {
+            Type::Counter => "counter",
+            Type::Gauge => "gauge",
+        };
+        family(&f.sample(), kind, f.help, &samples);
+    }
+    out
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn families_follow_the_naming_conventions_and_are_told_apart() {
+        let mut seen = std::collections::BTreeSet::new();
+        for f in FIGURES {
+            let s = f.sample();
+            assert!(seen.insert(s.clone()), "two rows export {s}");
+            assert!(s.starts_with("expo_") && s.chars().all(|c| c.is_ascii_lowercase() || c == '_'), "{s}");
+            assert_eq!(f.kind == Type::Counter, s.ends_with("_total"), "{s}");
+            for abbr in ["_s", "_ms", "_us", "_db", "_per_s"] {
+                assert!(!f.family().ends_with(abbr), "{s}: an abbreviated unit");
+            }
+            assert!(f.help.len() > 10 && !f.help.contains("expo figure"), "{s}: a real help line");
+        }
+        for r in RATES {
+            assert!(describe(r).is_none(), "{r} is a rate: PromQL's job");
+        }
+        assert_eq!(
+            describe("lag.actor-0").map(|(f, p)| (f.name, p)),
+            Some(("expo_policy_lag_versions", Some("actor-0")))
+        );
+    }
+}
