@@ -38,6 +38,10 @@ fn launch_file(dir: &Path, prefix: &str, router: &str) -> PathBuf {
 }
 
 /// The same with the network `net` (`[train.sac.net]`'s lines).
+///
+/// No `bus.mode`: every node, and the monitor, is told where the router is and not where to
+/// listen, which joins it as a client by default (`BusMode::Auto`); as a peer it would hand
+/// its loopback endpoint around and, measured on this bed, train nothing.
 fn launch_file_with(dir: &Path, prefix: &str, router: &str, net: &str) -> PathBuf {
     let file = dir.join("launch.toml");
     std::fs::write(
@@ -46,7 +50,6 @@ fn launch_file_with(dir: &Path, prefix: &str, router: &str, net: &str) -> PathBu
             r#"
 [bus]
 prefix = "{prefix}"
-mode = "client"
 connect = ["{router}"]
 [train]
 warmup = 200
@@ -166,8 +169,6 @@ fn monitor(bed: &Bed, host: &str, router: &str, prefix: &str) -> std::collection
             "monitor",
             "--once",
             "--json",
-            "--mode",
-            "client",
             "--connect",
             router,
             "--prefix",

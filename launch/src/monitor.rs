@@ -30,8 +30,9 @@ pub struct MonitorArgs {
     /// A Zenoh JSON5 configuration instead of the defaults (see configs/zenoh/).
     #[arg(long)]
     pub zenoh_config: Option<std::path::PathBuf>,
-    /// `client`: through a Zenoh router (`expo router`) named by --connect.
-    #[arg(long, value_enum, default_value = "peer")]
+    /// `client`: through a Zenoh router (`expo router`) named by --connect; `peer`: as one of
+    /// the cluster's peers; `auto`: client unless --zenoh-config says otherwise.
+    #[arg(long, value_enum, default_value = "auto")]
     pub mode: settings::BusMode,
     /// Also serve every node's figures on http://ADDR/metrics for Prometheus to scrape
     /// (OpenMetrics when asked for, else Prometheus text), e.g. `0.0.0.0:9464`.
@@ -234,7 +235,7 @@ pub fn run(a: MonitorArgs) -> anyhow::Result<()> {
     let m = Arc::new(m);
     if let Some(addr) = a.serve {
         let l = std::net::TcpListener::bind(addr).with_context(|| format!("--serve {addr}"))?;
-        eprintln!("expo: OpenMetrics on http://{addr}/metrics");
+        eprintln!("expo: metrics for Prometheus on http://{addr}/metrics");
         let (m2, stop) = (m.clone(), Arc::new(std::sync::atomic::AtomicBool::new(false)));
         std::thread::Builder::new().name("metrics-http".into()).spawn(move || serve(l, m2, stop))?;
     }

@@ -86,13 +86,13 @@ fn zenoh_config(cfg: &BusConfig) -> Result<zenoh::Config> {
         Some(p) => zenoh::Config::from_file(p).map_err(bus_err(format!("reading {}", p.display())))?,
         None => {
             let mut z = zenoh::Config::default();
-            z.insert_json5("mode", &format!("\"{}\"", cfg.mode.as_str())).map_err(bus_err("mode"))?;
+            z.insert_json5("mode", &format!("\"{}\"", cfg.joins_as().as_str())).map_err(bus_err("mode"))?;
             z.insert_json5("scouting/multicast/enabled", "false").map_err(bus_err("scouting"))?;
             // Room for 16 batches (1 MB) per link before a put blocks: a weights broadcast then
             // fills every subscriber's link at once instead of one link after the other
             // (4 subscribers: 45 ms instead of 55 here).
             z.insert_json5("transport/link/tx/queue/size/data", "16").map_err(bus_err("tx queue"))?;
-            if cfg.mode == settings::BusMode::Client {
+            if cfg.joins_as() == settings::BusMode::Client {
                 // A node may start before its router: keep trying (as peers do) instead of
                 // failing to open; a lost router is reconnected the same way.
                 z.insert_json5("connect/exit_on_failure", "false").map_err(bus_err("connect"))?;
@@ -108,7 +108,7 @@ fn zenoh_config(cfg: &BusConfig) -> Result<zenoh::Config> {
         }
     }
     let list = |v: &[String]| serde_json::to_string(v).expect("strings serialise");
-    let listen = match (&cfg.zenoh_config, cfg.listen.is_empty(), cfg.mode) {
+    let listen = match (&cfg.zenoh_config, cfg.listen.is_empty(), cfg.joins_as()) {
         // A client reaches everything through its router and listens on nothing.
         (_, _, settings::BusMode::Client) => Vec::new(),
         (None, true, _) => vec![LOOPBACK_ANY.to_string()],
@@ -293,7 +293,8 @@ pub struct BusArgs {
     #[arg(long)]
     pub listen: Vec<String>,
     /// `client`: join through a Zenoh router (`expo router`) named by --connect, listening on
-    /// nothing (replaces the launch file's `bus.mode`; default peer).
+    /// nothing; `peer`; `auto` (the default): client when given --connect and nothing to
+    /// listen on, else peer (replaces the launch file's `bus.mode`).
     #[arg(long, value_enum)]
     pub mode: Option<settings::BusMode>,
     /// A Zenoh JSON5 configuration (TLS, user/password, access control: see configs/zenoh/);
@@ -506,7 +507,7 @@ impl Bus {
     /// as nodes do). A JSON5 file's own connect settings are left as they are.
     pub fn open_within(cfg: &BusConfig, within: Duration) -> Result<Bus> {
         let mut z = zenoh_config(cfg)?;
-        if cfg.mode == settings::BusMode::Client && cfg.zenoh_config.is_none() {
+        if cfg.joins_as() == settings::BusMode::Client && cfg.zenoh_config.is_none() {
             z.insert_json5("connect/exit_on_failure", "true").map_err(bus_err("connect"))?;
             z.insert_json5("connect/timeout_ms", &within.as_millis().to_string()).map_err(bus_err("connect"))?;
         }

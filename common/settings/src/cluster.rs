@@ -16,7 +16,8 @@ pub struct BusConfig {
     pub prefix: String,
     /// Endpoints to connect to, e.g. `tcp/10.0.0.5:7447`.
     pub connect: Vec<String>,
-    /// `peer` (the default: nodes connect to each other and to what `connect` names) or
+    /// `auto` (the default: `client` when `connect` names endpoints and nothing says to listen,
+    /// else `peer`), `peer` (nodes connect to each other and to what `connect` names) or
     /// `client` (through a Zenoh router, `expo router`: the node listens on nothing, so no
     /// locator that means something on one host only is passed around).
     pub mode: BusMode,
@@ -35,7 +36,11 @@ pub struct BusConfig {
 #[derive(Clone, Copy, Debug, Default, PartialEq, Eq, Serialize, Deserialize, clap::ValueEnum)]
 #[serde(rename_all = "lowercase")]
 pub enum BusMode {
+    /// `client` when the node is told where to connect and not where to listen (no `listen`,
+    /// no Zenoh file): joining a router across hosts, where a peer would hand its loopback
+    /// endpoint around and train nothing; `peer` otherwise.
     #[default]
+    Auto,
     Peer,
     Client,
 }
@@ -43,8 +48,22 @@ pub enum BusMode {
 impl BusMode {
     pub fn as_str(self) -> &'static str {
         match self {
+            BusMode::Auto => "auto",
             BusMode::Peer => "peer",
             BusMode::Client => "client",
+        }
+    }
+}
+
+impl BusConfig {
+    /// The mode this node joins in, `auto` decided (see `BusMode::Auto`).
+    pub fn joins_as(&self) -> BusMode {
+        match self.mode {
+            BusMode::Auto if !self.connect.is_empty() && self.listen.is_empty() && self.zenoh_config.is_none() => {
+                BusMode::Client
+            }
+            BusMode::Auto => BusMode::Peer,
+            m => m,
         }
     }
 }
@@ -53,7 +72,7 @@ impl Default for BusConfig {
     fn default() -> Self {
         BusConfig {
             prefix: keys::DEFAULT_PREFIX.into(),
-            mode: BusMode::Peer,
+            mode: BusMode::Auto,
             connect: Vec::new(),
             listen: Vec::new(),
             zenoh_config: None,
