@@ -449,6 +449,37 @@ fn every_nodes_metrics() -> Vec<(&'static str, wire::Metrics)> {
     ]
 }
 
+/// A node that runs no policy says so by leaving its policy version out (the monitor shows
+/// `-`), where it once said 0, the figure a policy published at version 0 also shows.
+#[test]
+fn a_node_without_a_policy_reports_none_rather_than_version_0() {
+    let none = |m: bus::Result<Message>| match m.unwrap() {
+        Message::Metrics(x) => x.values,
+        other => panic!("{other:?}"),
+    };
+    let cam = none(bus::metrics_message("camera", "camera", &camera_node::CameraMetrics::default()));
+    let actor = none(bus::metrics_message("actor-0", "actor", &actor_node::ActorMetrics::default()));
+    assert!(!cam.contains_key("policy_version") && !actor.contains_key("policy_version"), "{cam:?} {actor:?}");
+    let v0 = camera_node::CameraMetrics { policy_version: Some(0), policy_run: 7, ..Default::default() };
+    let v0 = none(bus::metrics_message("camera", "camera", &v0));
+    assert_eq!((v0.get("policy_version"), v0.get("policy_run")), (Some(&0.0), Some(&7.0)));
+    let snapshot = launch::monitor::Snapshot {
+        prefix: "p".into(),
+        nodes: vec![launch::monitor::NodeView {
+            name: "camera".into(),
+            role: "camera".into(),
+            alive: true,
+            age_s: Some(0.1),
+            values: cam,
+        }],
+    };
+    let table = launch::monitor::table(&snapshot);
+    let (head, row) = (table.lines().next().unwrap(), table.lines().nth(1).unwrap());
+    // The version column (right-aligned, 8 wide) ends where the header's `version` ends.
+    let end = head.find("version").unwrap() + "version".len();
+    assert_eq!(row.get(end - 8..end).map(str::trim), Some("-"), "the version column of\n{table}");
+}
+
 #[test]
 fn every_figure_the_nodes_publish_has_a_type_a_unit_and_help_on_the_metrics_page() {
     use launch::metrics_page::{describe, RATES};

@@ -124,7 +124,10 @@ pub struct ActorMetrics {
     pub steps: u64,
     pub steps_per_s: f64,
     pub episodes: u64,
-    pub policy_version: u64,
+    /// The version of the weights the actor acts with; absent while it has none (random
+    /// actions), so that no figure stands for both "none" and a policy of version 0.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub policy_version: Option<u64>,
     /// Transitions dropped by `drop-oldest`.
     pub dropped: u64,
     /// Seconds spent waiting for credit or for room in the outbox.
@@ -314,7 +317,7 @@ pub fn run_on(args: Args, mut cfg: ClusterConfig, bus: &Bus, stop: Arc<AtomicBoo
                     break;
                 }
                 std::thread::sleep(CREDIT_POLL);
-                reporter.maybe(&summary, policy.as_ref().map_or(0, |p| p.version), &returns, blocked + t.elapsed(), 0);
+                reporter.maybe(&summary, policy.as_ref().map(|p| p.version), &returns, blocked + t.elapsed(), 0);
             }
             blocked += t.elapsed();
         }
@@ -387,7 +390,7 @@ pub fn run_on(args: Args, mut cfg: ClusterConfig, bus: &Bus, stop: Arc<AtomicBoo
                         q = outbox.room.wait_timeout(q, ROOM_POLL).expect("outbox lock").0;
                         blocked += t.elapsed();
                         // Still reporting while blocked: a monitor sees why the actor stands.
-                        reporter.maybe(&summary, version, &returns, blocked, q.len());
+                        reporter.maybe(&summary, policy.as_ref().map(|p| p.version), &returns, blocked, q.len());
                     }
                 }
             }
@@ -396,7 +399,7 @@ pub fn run_on(args: Args, mut cfg: ClusterConfig, bus: &Bus, stop: Arc<AtomicBoo
             outbox.ready.notify_one();
         }
         let outbox_len = outbox.q.lock().map(|q| q.len()).unwrap_or(0);
-        reporter.maybe(&summary, version, &returns, blocked, outbox_len);
+        reporter.maybe(&summary, policy.as_ref().map(|p| p.version), &returns, blocked, outbox_len);
     }
     summary.policy_version = policy.as_ref().map_or(0, |p| p.version);
     // What is still in the outbox goes out if a learner is there to take it (a second at most).
@@ -428,7 +431,7 @@ struct Reporter<'a> {
 }
 
 impl Reporter<'_> {
-    fn maybe(&mut self, s: &Summary, version: u64, returns: &VecDeque<f64>, blocked: Duration, outbox: usize) {
+    fn maybe(&mut self, s: &Summary, version: Option<u64>, returns: &VecDeque<f64>, blocked: Duration, outbox: usize) {
         let Some(dt) = self.every.due() else { return };
         let m = ActorMetrics {
             steps: s.steps,

@@ -487,7 +487,12 @@ pub struct CameraMetrics {
     pub weights_pull_bytes: u64,
     /// The learner run of the running weights (0: none from the topic yet).
     pub policy_run: u64,
-    pub policy_version: u64,
+    /// The version of the policy that steers the camera; absent while none does (Built-in,
+    /// a classical controller, or the topic before valid weights came), so that no figure
+    /// stands for both "none" and a policy of version 0 (`expo policy publish` of a file at
+    /// version 0 runs as `policy_run` = the publish's run, version 0).
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub policy_version: Option<u64>,
     pub latency_ms: f64,
     pub mean_intensity: f64,
     pub exposure_us: f64,
@@ -987,7 +992,7 @@ pub fn run_on(
                 weights_pull_s: pulls.last_us.load(Ordering::Relaxed) as f64 * 1e-6,
                 weights_pull_bytes: pulls.last_bytes.load(Ordering::Relaxed),
                 policy_run: swap.accepted().run,
-                policy_version: version,
+                policy_version: policy.as_ref().map(|p| p.version),
                 latency_ms,
                 mean_intensity: out.mean,
                 exposure_us: t_us,

@@ -18,7 +18,9 @@ use serde::{Deserialize, Serialize};
 use std::collections::BTreeMap;
 
 pub const MAGIC: [u8; 4] = *b"EXPO";
-pub const PROTOCOL_VERSION: u16 = 1;
+/// 2: flow-control credit became a message kind of its own (`Credit`); a node of version 1
+/// would read it as an unknown kind and never be granted credit, so the header says so first.
+pub const PROTOCOL_VERSION: u16 = 2;
 const HEADER: usize = 12;
 
 /// Largest payload per kind, bytes.
@@ -793,7 +795,10 @@ mod tests {
         assert!(matches!(decode(&b), Err(WireError::Magic(_))));
         let mut b = good.clone();
         b[4] = 9;
-        assert_eq!(decode(&b), Err(WireError::Version { got: 9, expected: 1 }));
+        assert_eq!(decode(&b), Err(WireError::Version { got: 9, expected: 2 }));
+        // A node of the first protocol (credit as a metrics map) is refused by name.
+        b[4] = 1;
+        assert_eq!(decode(&b), Err(WireError::Version { got: 1, expected: 2 }));
         let mut b = good.clone();
         b[6] = 42;
         assert_eq!(decode(&b), Err(WireError::Kind(42)));
