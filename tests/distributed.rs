@@ -152,7 +152,7 @@ fn learner_and_actors_train_survive_garbage_late_joiners_and_a_learner_restart()
     // A late joiner gets the current weights before its first step.
     let learner_version = value(&monitor, "learner", "version").unwrap();
     let args = actor_node::Args {
-        bus: bus::BusArgs {
+        bus: node::BusArgs {
             config: Some(file.clone()),
             connect: vec![ep.clone()],
             listen: vec!["tcp/127.0.0.1:0".into()],
@@ -277,7 +277,7 @@ fn the_launcher_restarts_a_killed_actor_and_stops_on_its_budget_with_a_policy_an
 #[test]
 fn the_example_configs_parse() {
     let root = Path::new(env!("CARGO_MANIFEST_DIR")).join("..");
-    let demo = settings::cluster::ClusterConfig::read(&root.join("configs/demo.toml")).expect("configs/demo.toml");
+    let demo = node::cluster::ClusterConfig::read(&root.join("configs/demo.toml")).expect("configs/demo.toml");
     assert_eq!(demo.actors.count, 2);
     assert_eq!(demo.bus.listen, ["tcp/127.0.0.1:7447"]);
     for f in ["learner-gpu", "actor", "router-client", "robot-auth"] {
@@ -289,19 +289,19 @@ fn the_example_configs_parse() {
     let d = fixture::tempdir();
     let p = d.path().join("bad.toml");
     std::fs::write(&p, "[actors]\ncount = 2\nenvz = 3\n").unwrap();
-    let e = settings::cluster::ClusterConfig::read(&p).unwrap_err().to_string();
+    let e = node::cluster::ClusterConfig::read(&p).unwrap_err().to_string();
     assert!(e.contains("bad.toml") && e.contains("envz"), "{e}");
     std::fs::write(&p, "[learner]\npublish_every = 0\n").unwrap();
-    let e = settings::cluster::ClusterConfig::read(&p).unwrap_err().to_string();
+    let e = node::cluster::ClusterConfig::read(&p).unwrap_err().to_string();
     assert!(e.contains("learner.publish_every"), "{e}");
     std::fs::write(&p, "[camera]\ncamera = \"sim:seq\"\ncontroller = \"autopilot\"\n").unwrap();
-    let e = settings::cluster::ClusterConfig::read(&p).unwrap_err().to_string();
+    let e = node::cluster::ClusterConfig::read(&p).unwrap_err().to_string();
     assert!(e.contains("camera.controller") && e.contains("unknown controller `autopilot`"), "{e}");
 }
 
 fn lone_actor(file: &Path, name: &str, steps: u64) -> actor_node::Args {
     actor_node::Args {
-        bus: bus::BusArgs { config: Some(file.to_path_buf()), name: Some(name.into()), ..Default::default() },
+        bus: node::BusArgs { config: Some(file.to_path_buf()), name: Some(name.into()), ..Default::default() },
         seq: vec![],
         envs: Some(2),
         seed: Some(1),
@@ -387,7 +387,7 @@ fn a_learner_and_an_actor_train_over_the_in_memory_bus() {
     use clap::Parser;
     let d = fixture::tempdir();
     let file = launch_file(d.path(), fixture::hallway(), "t-mem", "");
-    let cfg = settings::ClusterConfig::read(&file).unwrap();
+    let cfg = node::ClusterConfig::read(&file).unwrap();
     let hub = bus::MemoryHub::new();
     let stop = Arc::new(AtomicBool::new(false));
     let out = d.path().join("learner");

@@ -20,7 +20,7 @@ fn tree(args: &[&str]) -> Vec<String> {
     String::from_utf8_lossy(&out.stdout).lines().map(|l| l.split(' ').next().unwrap_or("").to_string()).collect()
 }
 
-const OURS: [&str; 12] = [
+const OURS: [&str; 13] = [
     "wire",
     "ros",
     "imaging",
@@ -28,6 +28,7 @@ const OURS: [&str; 12] = [
     "settings",
     "agent",
     "bus",
+    "node",
     "actor_node",
     "learner_node",
     "camera_node",
@@ -39,6 +40,17 @@ const OURS: [&str; 12] = [
 fn exactly_one_workspace_crate_depends_on_zenoh() {
     let direct: BTreeSet<String> = tree(&["-i", "zenoh", "--depth", "1"]).into_iter().skip(1).collect();
     assert_eq!(direct, BTreeSet::from(["bus".to_string()]), "crates that name zenoh");
+}
+
+/// The transport is transport only: no OpenCV, no libtorch, none of the imaging or policy
+/// code, so a tool that only moves messages builds in a fraction of the time.
+#[test]
+fn the_bus_builds_without_opencv_libtorch_or_the_imaging_core() {
+    let deps = tree(&["-p", "bus"]);
+    for banned in ["opencv", "tch", "torch-sys", "imaging", "policy", "settings", "agent"] {
+        assert!(!deps.iter().any(|d| d == banned), "bus depends on {banned}");
+    }
+    assert!(deps.iter().any(|d| d == "zenoh") && deps.iter().any(|d| d == "wire"), "{deps:?}");
 }
 
 #[test]

@@ -194,7 +194,7 @@ fn expo_record_takes_a_cameras_frames_from_the_bus_to_mcap_and_to_a_sequence() {
             seconds: Some(60.0),
         };
         std::thread::spawn(move || {
-            let bus = bus::Bus::open(&settings::BusConfig {
+            let bus = bus::Bus::open(&bus::BusConfig {
                 prefix: "t-rec".into(),
                 connect: args.connect.clone(),
                 ..Default::default()

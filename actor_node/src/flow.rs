@@ -1,7 +1,7 @@
 //! The actor's flow control, as plain arithmetic (no threads, no bus): credit from the learner
 //! and what a full outbox does.
 
-use settings::cluster::Backpressure;
+use node::cluster::Backpressure;
 use std::collections::VecDeque;
 
 /// Credit-based flow control. The learner broadcasts, per actor, how many of its steps the

@@ -2,5 +2,5 @@ use clap::Parser;
 
 fn main() {
     let args = actor_node::Args::parse();
-    bus::node_main("actor_node", |stop| actor_node::run(args, stop));
+    node::node_main("actor_node", |stop| actor_node::run(args, stop));
 }

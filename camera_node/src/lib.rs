@@ -24,10 +24,11 @@ pub mod camera;
 pub mod ros2;
 
 use anyhow::Context;
-use bus::{Bus, BusArgs};
+use bus::Bus;
 use camera::{Camera, Commands, FrameError, FrameIds, Grab, Limits};
 use imaging::control::{Allocation, Controller, ControllerSpec};
 use imaging::Exposure;
+use node::BusArgs;
 use policy::signing::Trust;
 use policy::step::{ControlStep, StepOut};
 use policy::swap::{Accept, Swap};
@@ -157,7 +158,7 @@ fn parse_frame_id(s: &str) -> Result<String, String> {
 
 fn parse_fps(s: &str) -> Result<f64, String> {
     let v: f64 = s.trim().parse().map_err(|_| format!("`{s}` is not a number"))?;
-    settings::cluster::check_fps("--fps", v).map_err(|(_, m)| m)?;
+    node::cluster::check_fps("--fps", v).map_err(|(_, m)| m)?;
     Ok(v)
 }
 
@@ -572,7 +573,7 @@ pub fn run(a: Args, stop: Arc<AtomicBool>) -> anyhow::Result<Summary> {
 /// What the node takes from the weights topic: signed by the launch file's `bus.trust` and
 /// `--trust` keys (or anything, with `--insecure-accept-any-weights`, said loudly), for this
 /// prefix, of the launch file's architecture (`train.sac.net`, the paper's by default).
-pub fn weights_acceptance(a: &Args, cfg: &settings::ClusterConfig) -> anyhow::Result<Accept> {
+pub fn weights_acceptance(a: &Args, cfg: &node::ClusterConfig) -> anyhow::Result<Accept> {
     let trust = match (cfg.bus.trust.is_empty(), a.insecure_accept_any_weights) {
         (false, _) => Some(Trust::read(&cfg.bus.trust)?),
         (true, true) => None,
@@ -595,7 +596,7 @@ pub fn weights_acceptance(a: &Args, cfg: &settings::ClusterConfig) -> anyhow::Re
 /// (its prefix and architecture), taking weights as `accept` says.
 pub fn run_on(
     a: Args,
-    cfg: &settings::ClusterConfig,
+    cfg: &node::ClusterConfig,
     accept: Accept,
     bus: &Bus,
     stop: Arc<AtomicBool>,

@@ -2,5 +2,5 @@ use clap::Parser;
 
 fn main() {
     let args = camera_node::Args::parse();
-    bus::node_main("camera_node", |stop| camera_node::run(args, stop));
+    node::node_main("camera_node", |stop| camera_node::run(args, stop));
 }

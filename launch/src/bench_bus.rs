@@ -397,7 +397,7 @@ pub fn camera_figures(iters: usize, kernel: policy::fast::Kernel) -> anyhow::Res
 /// the per-frame cost does not depend on the sequence's length.
 pub fn shipped_figures(configs: &[std::path::PathBuf], seconds: f64, out: &Path) -> anyhow::Result<serde_json::Value> {
     use imaging::synthetic::{generate, GeneratorConfig, SceneKind};
-    use settings::cluster::ClusterConfig;
+    use node::cluster::ClusterConfig;
     let mut rows = serde_json::Map::new();
     for file in configs {
         let name = file.file_stem().map(|s| s.to_string_lossy().into_owned()).unwrap_or_default();

@@ -68,7 +68,7 @@ pub struct BenchNodeArgs {
 fn client(prefix: &str, router: &str) -> anyhow::Result<Bus> {
     let cfg = BusConfig {
         prefix: prefix.into(),
-        mode: settings::BusMode::Client,
+        mode: bus::BusMode::Client,
         connect: vec![router.into()],
         ..BusConfig::default()
     };

@@ -9,7 +9,7 @@
 
 use anyhow::Context;
 use bus;
-use settings::cluster::{ClusterConfig, Restart};
+use node::cluster::{ClusterConfig, Restart};
 use std::collections::BTreeMap;
 use std::path::{Path, PathBuf};
 use std::process::{Child, Command, Stdio};

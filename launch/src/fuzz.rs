@@ -586,7 +586,7 @@ fn text_seeds(target: Target, extra: &[PathBuf]) -> anyhow::Result<Vec<(String, 
         }
         Target::Launch => vec![
             (include_str!("../../configs/demo.toml").to_string(), "demo.toml".into()),
-            (settings::ClusterConfig::default().to_toml(), "defaults.toml".into()),
+            (node::ClusterConfig::default().to_toml(), "defaults.toml".into()),
         ],
         _ => Vec::new(),
     };
@@ -788,7 +788,7 @@ pub fn run_target(
                         .map_err(|e| e.to_string())
                 }
                 Target::Launch => {
-                    settings::ClusterConfig::parse(&String::from_utf8_lossy(&input), Path::new("launch.toml"))
+                    node::ClusterConfig::parse(&String::from_utf8_lossy(&input), Path::new("launch.toml"))
                         .map(|_| ())
                         .map_err(|e| e.to_string())
                 }

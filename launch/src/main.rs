@@ -3,7 +3,7 @@
 use clap::Parser;
 
 fn main() {
-    bus::init_logging();
+    node::init_logging();
     let cli = launch::Cli::parse();
     if let Err(e) = launch::run(cli) {
         eprintln!("error: {e}");

@@ -33,7 +33,7 @@ pub struct MonitorArgs {
     /// `client`: through a Zenoh router (`expo router`) named by --connect; `peer`: as one of
     /// the cluster's peers; `auto`: client unless --zenoh-config says otherwise.
     #[arg(long, value_enum, default_value = "auto")]
-    pub mode: settings::BusMode,
+    pub mode: bus::BusMode,
     /// Also serve every node's figures on http://ADDR/metrics for Prometheus to scrape
     /// (OpenMetrics when asked for, else Prometheus text), e.g. `0.0.0.0:9464`.
     #[arg(long)]
@@ -240,7 +240,7 @@ pub fn run(a: MonitorArgs) -> anyhow::Result<()> {
         std::thread::Builder::new().name("metrics-http".into()).spawn(move || serve(l, m2, stop))?;
     }
     if a.once {
-        let wait = if a.wait.is_finite() { a.wait.clamp(0.0, settings::cluster::MAX_SECONDS) } else { 0.0 };
+        let wait = if a.wait.is_finite() { a.wait.clamp(0.0, node::cluster::MAX_SECONDS) } else { 0.0 };
         std::thread::sleep(Duration::from_secs_f64(wait));
         let s = m.snapshot()?;
         if a.json {

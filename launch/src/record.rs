@@ -114,7 +114,7 @@ pub fn record_on(bus: &Bus, a: &RecordArgs, stop: &AtomicBool) -> anyhow::Result
             bad.fetch_add(1, Ordering::Relaxed);
         }
     })?;
-    let end = a.seconds.map(|s| Instant::now() + Duration::from_secs_f64(s.clamp(0.0, settings::cluster::MAX_SECONDS)));
+    let end = a.seconds.map(|s| Instant::now() + Duration::from_secs_f64(s.clamp(0.0, node::cluster::MAX_SECONDS)));
     let mut s = RecordSummary::default();
     let mut node = None;
     let mut last_report = Instant::now();

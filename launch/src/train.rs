@@ -139,7 +139,7 @@ pub fn config(a: &TrainArgs) -> anyhow::Result<TrainConfig> {
 pub fn run(a: TrainArgs) -> anyhow::Result<()> {
     if let Some(file) = &a.launch {
         if a.print_config {
-            print!("{}", settings::cluster::ClusterConfig::read(file)?.to_toml());
+            print!("{}", node::cluster::ClusterConfig::read(file)?.to_toml());
             return Ok(());
         }
         let stop = Arc::new(std::sync::atomic::AtomicBool::new(false));

@@ -2,5 +2,5 @@ use clap::Parser;
 
 fn main() {
     let args = learner_node::Args::parse();
-    bus::node_main("learner_node", |stop| learner_node::run(args, stop));
+    node::node_main("learner_node", |stop| learner_node::run(args, stop));
 }

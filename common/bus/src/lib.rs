@@ -19,8 +19,8 @@ pub mod periodic;
 pub use memory::MemoryHub;
 pub use newest::Newest;
 pub use periodic::{Every, Rate};
-pub use settings::BusConfig;
-use std::path::PathBuf;
+pub mod config;
+pub use config::{BusConfig, BusMode};
 use std::sync::atomic::{AtomicBool, AtomicU64, Ordering};
 use std::sync::Arc;
 use std::time::Duration;
@@ -50,7 +50,7 @@ pub enum Error {
 pub type Result<T, E = Error> = std::result::Result<T, E>;
 
 impl Error {
-    fn invalid(name: &str, msg: impl Into<String>) -> Self {
+    pub fn invalid(name: &str, msg: impl Into<String>) -> Self {
         Error::Invalid { name: name.to_string(), msg: msg.into() }
     }
     fn io(path: &str, source: std::io::Error) -> Self {
@@ -92,7 +92,7 @@ fn zenoh_config(cfg: &BusConfig) -> Result<zenoh::Config> {
             // fills every subscriber's link at once instead of one link after the other
             // (4 subscribers: 45 ms instead of 55 here).
             z.insert_json5("transport/link/tx/queue/size/data", "16").map_err(bus_err("tx queue"))?;
-            if cfg.joins_as() == settings::BusMode::Client {
+            if cfg.joins_as() == BusMode::Client {
                 // A node may start before its router: keep trying (as peers do) instead of
                 // failing to open; a lost router is reconnected the same way.
                 z.insert_json5("connect/exit_on_failure", "false").map_err(bus_err("connect"))?;
@@ -110,7 +110,7 @@ fn zenoh_config(cfg: &BusConfig) -> Result<zenoh::Config> {
     let list = |v: &[String]| serde_json::to_string(v).expect("strings serialise");
     let listen = match (&cfg.zenoh_config, cfg.listen.is_empty(), cfg.joins_as()) {
         // A client reaches everything through its router and listens on nothing.
-        (_, _, settings::BusMode::Client) => Vec::new(),
+        (_, _, BusMode::Client) => Vec::new(),
         (None, true, _) => vec![LOOPBACK_ANY.to_string()],
         _ => cfg.listen.clone(),
     };
@@ -250,99 +250,6 @@ pub fn decode_or_count(bytes: &[u8], key: &str, bad: &std::sync::atomic::AtomicU
             }
             None
         }
-    }
-}
-
-/// Every binary's log: to standard error, filtered by `RUST_LOG` (else `LOG_FILTER`), coloured
-/// only on a terminal so a log redirected to a file stays plain text.
-pub fn init_logging() {
-    tracing_subscriber::fmt()
-        .with_env_filter(tracing_subscriber::EnvFilter::try_from_default_env().unwrap_or_else(|_| LOG_FILTER.into()))
-        .with_writer(std::io::stderr)
-        .with_ansi(std::io::IsTerminal::is_terminal(&std::io::stderr()))
-        .init();
-}
-
-/// What every node binary does first: logs to stderr (colours only on a terminal, filter from
-/// `RUST_LOG`, else `LOG_FILTER`; `init_logging`), SIGINT and SIGTERM set the flag `run` gets, and an error
-/// ends the process with status 1 after one line naming it.
-pub fn node_main<T>(name: &str, run: impl FnOnce(std::sync::Arc<std::sync::atomic::AtomicBool>) -> anyhow::Result<T>) {
-    init_logging();
-    let stop = std::sync::Arc::new(std::sync::atomic::AtomicBool::new(false));
-    let s = stop.clone();
-    let res = ctrlc::set_handler(move || s.store(true, std::sync::atomic::Ordering::Relaxed))
-        .map_err(|e| anyhow::anyhow!("installing the SIGINT/SIGTERM handler: {e}"))
-        .and_then(|()| run(stop));
-    if let Err(e) = res {
-        eprintln!("{name}: error: {e:#}");
-        std::process::exit(1);
-    }
-}
-
-/// The bus flags every node takes (flattened into each binary's arguments).
-#[derive(clap::Args, Clone, Debug, Default)]
-pub struct BusArgs {
-    /// A launch file (TOML, see configs/demo.toml): its [bus] section, and this node's own.
-    #[arg(long)]
-    pub config: Option<PathBuf>,
-    /// Zenoh endpoints to connect to, e.g. `tcp/198.18.0.1:7447` (repeatable; replaces the
-    /// launch file's `bus.connect`).
-    #[arg(long)]
-    pub connect: Vec<String>,
-    /// Endpoints to listen on (repeatable; default `tcp/127.0.0.1:0`, loopback on a free port).
-    #[arg(long)]
-    pub listen: Vec<String>,
-    /// `client`: join through a Zenoh router (`expo router`) named by --connect, listening on
-    /// nothing; `peer`; `auto` (the default): client when given --connect and nothing to
-    /// listen on, else peer (replaces the launch file's `bus.mode`).
-    #[arg(long, value_enum)]
-    pub mode: Option<settings::BusMode>,
-    /// A Zenoh JSON5 configuration (TLS, user/password, access control: see configs/zenoh/);
-    /// `--connect`/`--listen` replace its endpoints.
-    #[arg(long)]
-    pub zenoh_config: Option<PathBuf>,
-    /// Every key starts with this (default: the launch file's `bus.prefix`, else `expo`).
-    #[arg(long)]
-    pub prefix: Option<String>,
-    /// This node's name, one key chunk of [A-Za-z0-9-_.] (default: the node's kind, e.g.
-    /// `learner`, `camera`).
-    #[arg(long)]
-    pub name: Option<String>,
-    /// A public key (SPKI PEM, from `expo keys generate`) whose signed weights this node takes
-    /// (repeatable; added to the launch file's `bus.trust`).
-    #[arg(long, value_name = "FILE.pub")]
-    pub trust: Vec<PathBuf>,
-}
-
-impl BusArgs {
-    /// The launch file (or the defaults) with these flags on top, checked.
-    pub fn cluster(&self) -> anyhow::Result<settings::ClusterConfig> {
-        let mut c = settings::ClusterConfig::for_node(
-            self.config.as_deref(),
-            &self.connect,
-            &self.listen,
-            self.zenoh_config.as_deref(),
-        )?;
-        if let Some(p) = &self.prefix {
-            keys::check_prefix(p).map_err(|m| anyhow::anyhow!("--prefix: {m}"))?;
-            c.bus.prefix = p.clone();
-        }
-        if let Some(m) = self.mode {
-            c.bus.mode = m;
-            anyhow::ensure!(
-                m != settings::BusMode::Client || !c.bus.connect.is_empty() || c.bus.zenoh_config.is_some(),
-                "--mode client: give the router's endpoint with --connect"
-            );
-        }
-        c.bus.trust.extend(self.trust.iter().cloned());
-        Ok(c)
-    }
-
-    /// `--name`, or `default`; checked as a key chunk.
-    pub fn name_or(&self, default: &str) -> Result<String> {
-        let n = self.name.clone().unwrap_or_else(|| default.to_string());
-        wire::check_name(&n).map_err(|m| Error::invalid("--name", m))?;
-        Ok(n)
     }
 }
 
@@ -507,7 +414,7 @@ impl Bus {
     /// as nodes do). A JSON5 file's own connect settings are left as they are.
     pub fn open_within(cfg: &BusConfig, within: Duration) -> Result<Bus> {
         let mut z = zenoh_config(cfg)?;
-        if cfg.joins_as() == settings::BusMode::Client && cfg.zenoh_config.is_none() {
+        if cfg.joins_as() == BusMode::Client && cfg.zenoh_config.is_none() {
             z.insert_json5("connect/exit_on_failure", "true").map_err(bus_err("connect"))?;
             z.insert_json5("connect/timeout_ms", &within.as_millis().to_string()).map_err(bus_err("connect"))?;
         }
