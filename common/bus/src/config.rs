@@ -17,8 +17,8 @@ pub struct BusConfig {
     /// `client` (through a Zenoh router, `expo router`: the node listens on nothing, so no
     /// locator that means something on one host only is passed around).
     pub mode: BusMode,
-    /// Endpoints to listen on; none given: `tcp/127.0.0.1:0` (loopback, any free port), or
-    /// what the Zenoh file says.
+    /// Endpoints to listen on; none given: nothing for a client, `tcp/127.0.0.1:0` (loopback,
+    /// any free port) for a peer, or what the Zenoh file says.
     pub listen: Vec<String>,
     /// A Zenoh JSON5 configuration file (see configs/zenoh/); `connect` and `listen`, when
     /// given, replace its endpoints.

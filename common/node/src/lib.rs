@@ -50,7 +50,8 @@ pub struct BusArgs {
     /// launch file's `bus.connect`).
     #[arg(long)]
     pub connect: Vec<String>,
-    /// Endpoints to listen on (repeatable; default `tcp/127.0.0.1:0`, loopback on a free port).
+    /// Endpoints to listen on (repeatable; default: none for a client, else `tcp/127.0.0.1:0`,
+    /// loopback on a free port; one given makes an `auto` node a peer).
     #[arg(long)]
     pub listen: Vec<String>,
     /// `client`: join through a Zenoh router (`expo router`) named by --connect, listening on
