@@ -521,14 +521,10 @@ pub fn usage_line() -> String {
 
 /// A help text naming every controller, one a line, for `--help`.
 pub fn help_text(lead: &str) -> String {
-    let mut t = format!("{lead}\n");
-    for r in REGISTRY {
-        t.push_str(&format!("  {:<28}{}\n", r.usage(), r.help));
-    }
-    for (u, h) in LEARNED_USAGE {
-        t.push_str(&format!("  {u:<28}{h}\n"));
-    }
-    t
+    let mut lines = vec![lead.to_string()];
+    lines.extend(REGISTRY.iter().map(|r| format!("  {:<28}{}", r.usage(), r.help)));
+    lines.extend(LEARNED_USAGE.iter().map(|(u, h)| format!("  {u:<28}{h}")));
+    lines.join("\n")
 }
 
 /// A controller as a command line names it: a row of [`REGISTRY`] (with its argument),
