@@ -170,9 +170,9 @@ pub fn figures(iters: usize, seq: Option<&std::path::Path>) -> anyhow::Result<se
         .0)
     };
     // Every registered controller that takes no argument, `<name>_ms`; Built-in, the cheapest,
-    // with the most repetitions.
+    // with the most repetitions. Zhang 2024 is timed below, at its worst case.
     let mut per_controller = serde_json::Map::new();
-    for r in imaging::control::REGISTRY.iter().filter(|r| r.arg.is_none()) {
+    for r in imaging::control::REGISTRY.iter().filter(|r| r.arg.is_none() && r.name != "zhang24") {
         let reps = if r.name == "builtin" { iters } else { (iters / 20).max(20) };
         per_controller.insert(format!("{}_ms", r.name), json!(controller_ms(r.name, reps)?));
     }
@@ -201,8 +201,8 @@ pub fn figures(iters: usize, seq: Option<&std::path::Path>) -> anyhow::Result<se
     };
     let orbslam3 = orbslam3_cell()?;
     let agent = agent_figures(iters)?;
-    // Zhang 2024's figure is its worst case, a bracket decision every frame (the registry's
-    // loop above timed it with its period of 15, mostly the online control in between).
+    // Zhang 2024's figure is its worst case, a bracket decision every frame (with its period of
+    // 15 a decision is mostly the online control in between).
     per_controller.insert("zhang24_ms".into(), json!(zhang24_ms));
     let mut out = json!({
         "orbslam3_cell_s": orbslam3.as_ref().map(|o| o.0),
@@ -221,9 +221,11 @@ pub fn figures(iters: usize, seq: Option<&std::path::Path>) -> anyhow::Result<se
         "iters": iters,
         "env_sequence": seq_dir.display().to_string(),
     });
-    if let (Some(o), serde_json::Value::Object(a)) = (out.as_object_mut(), agent) {
-        o.extend(a);
+    if let Some(o) = out.as_object_mut() {
         o.extend(per_controller);
+        if let serde_json::Value::Object(a) = agent {
+            o.extend(a);
+        }
     }
     // Twice the replay's capacity, so eviction and retirement are timed too.
     let ingest = crate::bench_bus::ingest_per_s(2 * agent::replay::ReplayConfig::default().capacity)?;

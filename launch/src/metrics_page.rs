@@ -182,11 +182,16 @@ impl Figure {
 /// The row describing a node's metrics key (`lag.actor-0` is `lag` with peer `actor-0`), or
 /// `None` for a rate or a key no row describes.
 pub fn describe(key: &str) -> Option<(&'static Figure, Option<&str>)> {
+    row(key).map(|(i, peer)| (&FIGURES[i], peer))
+}
+
+/// `describe`'s row, as its index in `FIGURES`.
+fn row(key: &str) -> Option<(usize, Option<&str>)> {
     let (base, peer) = match key.split_once('.') {
         Some((b, p)) => (b, Some(p)),
         None => (key, None),
     };
-    FIGURES.iter().find(|f| f.key == base).map(|f| (f, peer))
+    FIGURES.iter().position(|f| f.key == base).map(|i| (i, peer))
 }
 
 type Labels = Vec<(String, String)>;
@@ -200,13 +205,12 @@ fn series(s: &Snapshot) -> (Series, BTreeMap<usize, Series>) {
         let labels = vec![("node".to_string(), n.name.clone()), ("role".to_string(), n.role.clone())];
         up.push((labels.clone(), if n.alive { 1.0 } else { 0.0 }));
         for (k, v) in &n.values {
-            let Some((f, peer)) = describe(k) else { continue };
-            let i = FIGURES.iter().position(|x| std::ptr::eq(x, f)).expect("a row of FIGURES");
+            let Some((i, peer)) = row(k) else { continue };
             let mut l = labels.clone();
             if let Some(p) = peer {
                 l.push(("peer".to_string(), p.to_string()));
             }
-            by.entry(i).or_default().push((l, v * f.scale));
+            by.entry(i).or_default().push((l, v * FIGURES[i].scale));
         }
     }
     (up, by)
@@ -225,36 +229,35 @@ pub fn openmetrics(s: &Snapshot) -> anyhow::Result<String> {
     reg.register("expo_up", UP_HELP, fam);
     for (i, samples) in by {
         let f = &FIGURES[i];
-        let unit = f.unit.map(|u| match u {
-            BaseUnit::Seconds => Unit::Seconds,
-            BaseUnit::Bytes => Unit::Bytes,
-        });
         match f.kind {
             Type::Counter => {
                 let c: Family<Labels, Counter<f64, AtomicU64>> = Family::default();
                 for (l, v) in &samples {
                     c.get_or_create(l).inc_by(v.max(0.0));
                 }
-                match unit {
-                    Some(u) => reg.register_with_unit(f.name, f.help, u, c),
-                    None => reg.register(f.name, f.help, c),
-                }
+                register(&mut reg, f, c);
             }
             Type::Gauge => {
                 let g: Family<Labels, Gauge<f64, AtomicU64>> = Family::default();
                 for (l, v) in &samples {
                     g.get_or_create(l).set(*v);
                 }
-                match unit {
-                    Some(u) => reg.register_with_unit(f.name, f.help, u, g),
-                    None => reg.register(f.name, f.help, g),
-                }
+                register(&mut reg, f, g);
             }
         }
     }
     let mut out = String::new();
     prometheus_client::encoding::text::encode(&mut out, &reg).map_err(|e| anyhow::anyhow!("OpenMetrics: {e}"))?;
     Ok(out)
+}
+
+/// Registers `metric` as `f`'s family, with its unit where it has one.
+fn register(reg: &mut Registry, f: &Figure, metric: impl prometheus_client::registry::Metric) {
+    match f.unit {
+        Some(BaseUnit::Seconds) => reg.register_with_unit(f.name, f.help, Unit::Seconds, metric),
+        Some(BaseUnit::Bytes) => reg.register_with_unit(f.name, f.help, Unit::Bytes, metric),
+        None => reg.register(f.name, f.help, metric),
+    }
 }
 
 /// A label value escaped for the text formats (backslash, quote, newline).
