@@ -82,8 +82,11 @@ fn args(camera: &str, controller: &str, frames: u64, csv: Option<&Path>) -> came
     camera_node::Args::try_parse_from(v).unwrap()
 }
 
-/// CSV rows as (frame, exposure_us, mean, version, skipped, incomplete).
-fn rows(p: &Path) -> Vec<(u64, f64, f64, u64, u64, u64)> {
+/// A CSV row as (frame, exposure_us, mean, version, skipped, incomplete); the version column is
+/// empty while no policy steers the camera.
+type Row = (u64, f64, f64, Option<u64>, u64, u64);
+
+fn rows(p: &Path) -> Vec<Row> {
     std::fs::read_to_string(p)
         .unwrap()
         .lines()
@@ -94,7 +97,7 @@ fn rows(p: &Path) -> Vec<(u64, f64, f64, u64, u64, u64)> {
                 c[0].parse().unwrap(),
                 c[1].parse().unwrap(),
                 c[3].parse().unwrap(),
-                c[7].parse().unwrap(),
+                (!c[7].is_empty()).then(|| c[7].parse().unwrap()),
                 c[8].parse().unwrap(),
                 c[9].parse().unwrap(),
             )
@@ -104,7 +107,7 @@ fn rows(p: &Path) -> Vec<(u64, f64, f64, u64, u64, u64)> {
 
 /// Every frame the camera sent between the first row and the last is accounted for: a row,
 /// or counted as skipped (the loop was busy) or incomplete (packets lost). Nothing vanishes.
-fn accounted(r: &[(u64, f64, f64, u64, u64, u64)]) -> Result<(), String> {
+fn accounted(r: &[Row]) -> Result<(), String> {
     let span = r[r.len() - 1].0 - r[0].0;
     let counted = (r.len() - 1) as u64 + r[1..].iter().map(|x| x.4 + x.5).sum::<u64>();
     if span != counted {
@@ -116,7 +119,7 @@ fn accounted(r: &[(u64, f64, f64, u64, u64, u64)]) -> Result<(), String> {
     Ok(())
 }
 
-fn settled(r: &[(u64, f64, f64, u64, u64, u64)], last: usize) -> (f64, f64) {
+fn settled(r: &[Row], last: usize) -> (f64, f64) {
     let tail = &r[r.len() - last..];
     let mean = tail.iter().map(|x| x.2).sum::<f64>() / last as f64;
     let spread = tail.iter().map(|x| (x.2 - mean).abs()).fold(0.0, f64::max);
@@ -148,7 +151,7 @@ fn builtin_and_a_policy_hold_the_fake_camera_at_mid_grey_through_genicam() {
     let r = rows(&csv);
     let (mean, spread) = settled(&r, 30);
     assert!((mean - 0.5).abs() < 0.15 && spread < 0.1, "the policy settles at {mean:.3} (spread {spread:.3})");
-    assert!(r.iter().all(|x| x.3 == 1_500), "the pinned policy's version in every row");
+    assert!(r.iter().all(|x| x.3 == Some(1_500)), "the pinned policy's version in every row");
     assert!(s.read_back.is_some());
 }
 
@@ -253,13 +256,13 @@ fn weights_swap_in_while_streaming_and_only_trusted_newer_weights_of_its_network
     assert!(sizes.len() >= 10, "{} previews", sizes.len());
     assert!(sizes.iter().all(|&p| p == (42, 42, 42 * 42)), "preview sizes {sizes:?}");
     let r = rows(&csv);
-    let versions: Vec<u64> = r.iter().map(|x| x.3).collect();
+    let versions: Vec<u64> = r.iter().map(|x| x.3.unwrap_or(0)).collect();
     let first = |v, from: usize| {
         from + versions[from..].iter().position(|&x| x == v).unwrap_or_else(|| panic!("version {v} never ran"))
     };
     let (i1, i2) = (first(1, 0), first(2, 0));
     let i3 = first(1, i2);
-    assert!(versions[..i1].iter().all(|&v| v == 0), "{versions:?}");
+    assert!(r[..i1].iter().all(|x| x.3.is_none()), "no policy before the first: {versions:?}");
     assert!(versions[i2..i3].iter().all(|&v| v == 2), "the refused weights never ran: {versions:?}");
     assert!(versions[i3..].iter().all(|&v| v == 1), "{versions:?}");
     // Nothing went missing unreported; around each swap at most one frame passed while a step
@@ -837,4 +840,52 @@ fn zhang24_captures_its_brackets_from_the_live_camera_and_holds_mid_grey_between
         .collect();
     let mean = between.iter().sum::<f64>() / between.len() as f64;
     assert!(between.len() >= 20 && (mean - 0.5).abs() < 0.08, "{} frames between brackets at {mean:.3}", between.len());
+}
+
+/// A full disk under one recording (Linux's /dev/full fails every write with ENOSPC): the node
+/// controls the camera to the end of its run, the other recording is whole, the log names the
+/// file and the frame at once, and the node ends with status 1 naming what was not recorded.
+#[test]
+fn a_recording_that_fails_stops_alone_and_the_node_says_so_when_it_ends() {
+    let d = fixture::tempdir();
+    let mcap = d.path().join("run.mcap");
+    let bin = launch::cluster::bin_dir().expect("node binaries built").join("camera_node");
+    let cam = format!("sim:{}", fixture::hallway().display());
+    let out = Command::new(bin)
+        .args(["--camera", &cam, "--sim-size", "160x120", "--fps", "60", "--frames", "120"])
+        .args(["--controller", "builtin", "--command-latency", "1", "--telemetry-csv", "/dev/full"])
+        .arg("--record-mcap")
+        .arg(&mcap)
+        .env("RUST_LOG", "info")
+        .output()
+        .unwrap();
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert_eq!(out.status.code(), Some(1), "{err}");
+    let logged = err.lines().position(|l| {
+        l.contains("ERROR") && l.contains("--telemetry-csv /dev/full") && l.contains("recording stopped at frame")
+    });
+    let stopped = err.lines().position(|l| l.contains("camera node stopped: 120 frames"));
+    assert!(logged.is_some() && logged < stopped, "said at once, not only at the end: {err}");
+    let last = err.lines().last().unwrap_or_default();
+    assert!(
+        last.contains("--telemetry-csv /dev/full: stopped at frame")
+            && last.contains("No space left on device")
+            && last.contains("120 frames not recorded"),
+        "{last}"
+    );
+    // The other recording has every frame, and control went on: the exposure moved from its
+    // 5 ms start to put the scene on target.
+    let t: Vec<ros::msg::FrameTelemetry> =
+        ros::record::read(&mcap).unwrap().into_iter().filter_map(|r| r.telemetry).collect();
+    assert_eq!(t.len(), 120, "every frame recorded in the MCAP");
+    assert!(t.windows(2).all(|w| w[1].frame > w[0].frame));
+    let tail: Vec<f64> = t[80..].iter().map(|x| x.mean_intensity).collect();
+    let mean = tail.iter().sum::<f64>() / tail.len() as f64;
+    let moved = t.iter().map(|x| x.exposure_us).fold(f64::NAN, f64::min) < 0.8 * t[0].exposure_us
+        || t.iter().map(|x| x.exposure_us).fold(f64::NAN, f64::max) > 1.25 * t[0].exposure_us;
+    assert!(
+        moved && (mean - 0.5).abs() < 0.12,
+        "controlled: settles at {mean:.3}, exposures {:?}",
+        t.iter().map(|x| x.exposure_us as u64).collect::<Vec<_>>()
+    );
 }

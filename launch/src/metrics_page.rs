@@ -119,6 +119,16 @@ pub const FIGURES: &[Figure] = &[
     ),
     count("published", "expo_published_frames", "Frames put on the image key"),
     count(
+        "publish_failures",
+        "expo_publish_failures",
+        "Network publishes of the camera node (frames, ROS 2, telemetry, preview, metrics) that failed",
+    ),
+    count(
+        "frames_unrecorded",
+        "expo_unrecorded_frames",
+        "Frames a recording missed after a failed write stopped it (the run ends with an error)",
+    ),
+    count(
         "weights_unsigned",
         "expo_weights_unsigned",
         "Weights refused for want of a signature while keys are trusted",
