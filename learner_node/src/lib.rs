@@ -7,6 +7,8 @@
 //! the learner thread (inserts, updates, publishes, checkpoints). Nothing an actor sends can stop
 //! it: bad messages are counted and logged.
 
+pub mod links;
+
 use agent::checkpoint;
 pub use agent::ingest::{Counters, EpisodeRecord, Ingest};
 use agent::replay::{Limiter, ReplayBuffer};
@@ -24,22 +26,17 @@ use std::collections::{BTreeMap, VecDeque};
 use std::path::{Path, PathBuf};
 use std::sync::atomic::{AtomicBool, Ordering};
 use std::sync::Arc;
-use std::time::{Duration, Instant};
-use wire::{self, keys, Message, TransitionBatch};
+use std::time::Duration;
 
 /// How long the transitions callback waits for room in the queue before looking at `stop`.
-const QUEUE_POLL: Duration = Duration::from_millis(100);
+pub(crate) const QUEUE_POLL: Duration = Duration::from_millis(100);
 /// How long the learner thread waits for a batch when it has nothing else to do.
 const IDLE_WAIT: Duration = Duration::from_millis(20);
-/// Credit goes out at most this often while batches come in...
-const CREDIT_MIN_INTERVAL: Duration = Duration::from_millis(2);
-/// ...and at least this often (so a restarted actor hears the run id soon).
-const CREDIT_MAX_INTERVAL: Duration = Duration::from_millis(500);
 /// Episode returns the reported mean runs over.
-const RETURN_WINDOW: usize = 20;
+pub(crate) const RETURN_WINDOW: usize = 20;
 /// Weights messages kept for pulls: a pull started on one finishes on it while newer ones go
 /// out (8 broadcasts; a paper-size message is 7.8 MB, so 62 MB at most).
-const SERVED_VERSIONS: usize = 8;
+pub(crate) const SERVED_VERSIONS: usize = 8;
 
 #[derive(clap::Parser, Debug, Clone)]
 #[command(name = "learner_node", version, about = "SAC learner: replay buffer, updates, weight broadcast over Zenoh")]
@@ -111,9 +108,9 @@ pub struct Learner {
     pub limiter: Limiter,
     rng: ChaCha8Rng,
     /// Inserted by earlier runs of this learner (the replay restarts empty on resume).
-    inserted_before: u64,
+    pub(crate) inserted_before: u64,
     losses: Vec<(u64, UpdateStats)>,
-    returns_window: VecDeque<f64>,
+    pub(crate) returns_window: VecDeque<f64>,
     pub published_version: u64,
     /// This run's id (its start, µs since the Unix epoch): receivers order weights by (run,
     /// version), so a restarted learner's weights are taken.
@@ -201,7 +198,7 @@ impl Learner {
         })
     }
 
-    fn update(&mut self) -> anyhow::Result<UpdateStats> {
+    pub(crate) fn update(&mut self) -> anyhow::Result<UpdateStats> {
         let batch = self.ingest.replay.sample(self.sac.cfg.batch, &mut self.rng, self.sac.device)?;
         let s = self.sac.update(&batch)?;
         self.limiter.record_update();
@@ -216,7 +213,7 @@ impl Learner {
     }
 
     /// returns.csv and losses.csv (appended across restarts; `expo train --launch` draws them).
-    fn write_curves(&mut self) -> anyhow::Result<()> {
+    pub(crate) fn write_curves(&mut self) -> anyhow::Result<()> {
         append_rows(&self.out.join("returns.csv"), self.ingest.finished.iter().map(ReturnRow::from))?;
         append_rows(&self.out.join("losses.csv"), self.losses.iter().map(|(u, s)| LossRow::new(*u, s)))?;
         self.ingest.finished.clear();
@@ -279,7 +276,8 @@ pub fn run(args: Args, stop: Arc<AtomicBool>) -> anyhow::Result<Learner> {
 }
 
 /// Runs the learner on `bus` (Zenoh, or a `MemoryHub` in tests) with the launch file `cfg`
-/// (the arguments' overrides are applied here).
+/// (the arguments' overrides are applied here): take batches in under the samples-per-insert
+/// limiter, update, broadcast, checkpoint, credit the actors, report.
 pub fn run_on(args: Args, mut cfg: ClusterConfig, bus: &Bus, stop: Arc<AtomicBool>) -> anyhow::Result<Learner> {
     let name = args.bus.name_or("learner")?;
     if let Some(u) = args.updates {
@@ -292,68 +290,16 @@ pub fn run_on(args: Args, mut cfg: ClusterConfig, bus: &Bus, stop: Arc<AtomicBoo
     std::fs::write(args.out.join("launch.toml"), cfg.to_toml()).context("writing launch.toml")?;
     tch::set_num_threads(cfg.train.sac.threads as i32);
     let mut l = Learner::new(cfg.clone(), &name, &args.out, args.fresh)?;
-    let prefix = cfg.bus.prefix.clone();
+    let (prefix, lcfg, budget) = (cfg.bus.prefix.clone(), cfg.learner.clone(), cfg.train.updates);
     let _alive = bus.alive(&prefix, &name)?;
-
-    // Transitions: decoded and validated on the bus's threads, queued for the learner thread.
-    let bad = bus::counter();
-    let (tx, rx) = flume::bounded::<TransitionBatch>(cfg.learner.queue);
-    let (bad2, stop2) = (bad.clone(), stop.clone());
-    let _sub = bus.subscribe(&keys::all_transitions(&prefix), bad.clone(), move |key, m| match m {
-        Message::Transitions(b) => {
-            if keys::last(key) != b.actor {
-                bad2.fetch_add(1, Ordering::Relaxed);
-                tracing::warn!("{key}: batch names actor `{}`", b.actor);
-                return;
-            }
-            // Blocks while the queue is full: the actor's publisher then blocks too.
-            let mut b = Some(b);
-            while let Some(m) = b.take() {
-                match tx.send_timeout(m, QUEUE_POLL) {
-                    Ok(()) => {}
-                    Err(flume::SendTimeoutError::Timeout(m)) if !stop2.load(Ordering::Relaxed) => b = Some(m),
-                    Err(_) => {}
-                }
-            }
-        }
-        _ => {
-            bad2.fetch_add(1, Ordering::Relaxed);
-            tracing::warn!("{key}: not a transition batch");
-        }
-    })?;
-
-    // Weights: broadcast, and the newest kept for the queryable.
-    let wkey = keys::weights(&prefix);
-    let latest = bus.serve_latest(&wkey)?;
-    // Robots on slow links pull the weights a piece at a time instead (a push through a router
-    // waits for its slowest subscriber; bus::chunks).
-    let pieces = bus.serve_pieces(&keys::weights_pieces(&prefix), SERVED_VERSIONS)?;
-    let publisher = bus.publisher(&wkey)?;
-    let publish = |l: &mut Learner| -> anyhow::Result<()> {
-        let msg = Arc::new(l.weights_message()?);
-        latest.set(msg.clone());
-        pieces.set(&format!("{}-{}", l.run, l.version()), msg.clone());
-        publisher.put_bytes(msg.as_slice()).context("publishing weights")?;
-        l.published_version = l.version();
-        Ok(())
-    };
+    let inbox = links::Inbox::subscribe(bus, &prefix, lcfg.queue, &stop)?;
+    let weights = links::Broadcast::open(bus, &prefix)?;
     if l.version() > 0 {
         // Resumed: actors carry on with the restored policy at once.
-        publish(&mut l)?;
+        weights.publish(&mut l)?;
     }
-
-    // Flow control: steps taken in per actor, with the run id so actors notice a restart.
-    let ckey = keys::credit(&prefix);
-    let mut last_credit = Instant::now();
-    let mut credit_dirty = true;
-    let lcfg = cfg.learner.clone();
-    let budget = cfg.train.updates;
-    let mkey = keys::metrics(&prefix, &name);
-    let started = Instant::now();
-    let (mut metrics_every, mut ckpt_every) =
-        (bus::Every::secs(lcfg.metrics_every_s), bus::Every::secs(lcfg.checkpoint_every_s));
-    let (mut updates_rate, mut frames_rate) = (bus::Rate::from(l.sac.updates), bus::Rate::default());
-    let mut last_stats: Option<UpdateStats> = None;
+    let (mut credit, mut reporter) = (links::CreditOut::new(&prefix), links::Reporter::new(&prefix, &l));
+    let mut ckpt_every = bus::Every::secs(lcfg.checkpoint_every_s);
     tracing::info!(
         "learner `{name}` up: prefix `{prefix}`, budget {budget} updates, device {:?}, version {}",
         l.sac.device,
@@ -362,94 +308,41 @@ pub fn run_on(args: Args, mut cfg: ClusterConfig, bus: &Bus, stop: Arc<AtomicBoo
     while l.sac.updates < budget && !stop.load(Ordering::Relaxed) {
         let mut busy = false;
         while l.limiter.can_insert(l.ingest.replay.inserted(), lcfg.insert_slack) {
-            let Ok(b) = rx.try_recv() else { break };
+            let Ok(b) = inbox.rx.try_recv() else { break };
             l.ingest.insert(&b, l.version(), l.sac.updates);
-            busy = true;
-            credit_dirty = true;
+            (busy, credit.dirty) = (true, true);
         }
         if l.limiter.can_update(l.ingest.replay.inserted()) && !l.ingest.replay.is_empty() {
-            last_stats = Some(l.update()?);
+            reporter.last_stats = Some(l.update()?);
             busy = true;
             if l.sac.updates.is_multiple_of(lcfg.publish_every) {
-                publish(&mut l)?;
+                weights.publish(&mut l)?;
             }
             if cfg.train.checkpoint_every > 0 && l.sac.updates.is_multiple_of(cfg.train.checkpoint_every) {
                 l.checkpoint()?;
             }
         }
         if !busy && l.limiter.can_insert(l.ingest.replay.inserted(), lcfg.insert_slack) {
-            if let Ok(b) = rx.recv_timeout(IDLE_WAIT) {
+            if let Ok(b) = inbox.rx.recv_timeout(IDLE_WAIT) {
                 l.ingest.insert(&b, l.version(), l.sac.updates);
-                credit_dirty = true;
+                credit.dirty = true;
             }
         }
-        if (credit_dirty && last_credit.elapsed() >= CREDIT_MIN_INTERVAL)
-            || last_credit.elapsed() >= CREDIT_MAX_INTERVAL
-        {
-            let received = l.ingest.received().into_iter().collect();
-            let m = Message::Credit(wire::Credit { learner: name.clone(), run: l.run, received });
-            if let Err(e) = bus.put(&ckey, &m) {
-                tracing::warn!("credit: {e}");
-            }
-            (last_credit, credit_dirty) = (Instant::now(), false);
-        }
-        if let Some(dt) = metrics_every.due() {
-            for e in &l.ingest.finished {
-                l.returns_window.push_back(e.ret);
-            }
-            while l.returns_window.len() > RETURN_WINDOW {
-                l.returns_window.pop_front();
-            }
-            let inserted = l.ingest.replay.inserted();
-            let c = &l.ingest.counters;
-            let mut m = LearnerMetrics {
-                updates: l.sac.updates,
-                updates_per_s: updates_rate.per_s(l.sac.updates, dt),
-                inserted: l.inserted_before + inserted,
-                frames_per_s: frames_rate.per_s(inserted, dt),
-                replay_len: l.ingest.replay.len(),
-                replay_fill: l.ingest.replay.len() as f64 / cfg.train.replay.capacity as f64,
-                version: l.published_version,
-                bad_messages: bus::count(&bad),
-                orphans: c.orphans,
-                dropped_lag: c.dropped_lag,
-                queue: rx.len(),
-                budget_updates: budget,
-                samples_per_insert: l.limiter.achieved(inserted),
-                uptime_s: started.elapsed().as_secs_f64(),
-                run: l.run as f64,
-                mean_return: (!l.returns_window.is_empty())
-                    .then(|| l.returns_window.iter().sum::<f64>() / l.returns_window.len() as f64),
-                critic_loss: last_stats.as_ref().map(|s| s.critic_loss),
-                alpha: last_stats.as_ref().map(|s| s.alpha),
-                per_actor: BTreeMap::new(),
-            };
-            for (actor, (lag, received)) in l.ingest.take_lags() {
-                m.per_actor.insert(format!("lag.{actor}"), lag);
-                m.per_actor.insert(format!("received.{actor}"), received as f64);
-            }
-            if let Err(e) = bus.publish_metrics(&mkey, &name, "learner", &m) {
-                tracing::warn!("metrics: {e}");
-            }
-            l.write_curves()?;
-        }
+        credit.maybe_send(bus, &l);
+        reporter.maybe(bus, &mut l, &inbox)?;
         if ckpt_every.due().is_some() {
             l.checkpoint()?;
         }
     }
     // Budget spent or asked to stop: the final policy goes out, then to disk with a checkpoint.
     if l.sac.updates > l.published_version {
-        publish(&mut l)?;
+        weights.publish(&mut l)?;
     }
     let dir = l.checkpoint()?;
-    l.weights().write(&args.out.join("policy.safetensors"))?;
+    let policy = args.out.join("policy.safetensors");
+    l.weights().write(&policy)?;
     l.write_curves()?;
-    tracing::info!(
-        "learner stopped at update {} ({}); policy {}",
-        l.sac.updates,
-        dir.display(),
-        args.out.join("policy.safetensors").display()
-    );
-    drop(_sub);
+    tracing::info!("learner stopped at update {} ({}); policy {}", l.sac.updates, dir.display(), policy.display());
+    drop(inbox);
     Ok(l)
 }
