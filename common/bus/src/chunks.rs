@@ -66,7 +66,7 @@ impl ChunkStore {
 
     /// Serves `bytes` under `tag` (a key chunk: no `/`, `*`, `$`, `?`, `#`), the newest from now.
     pub fn set(&self, tag: &str, bytes: Arc<Vec<u8>>) {
-        debug_assert!(!tag.is_empty() && !tag.contains(['/', '*', '$', '?', '#']), "tag {tag:?}");
+        assert!(!tag.is_empty() && !tag.contains(['/', '*', '$', '?', '#']), "tag {tag:?}");
         let mut v = self.lock();
         v.retain(|(t, _)| t != tag);
         v.push_back((tag.to_string(), bytes));

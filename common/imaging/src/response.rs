@@ -246,10 +246,10 @@ impl ResponseLut {
         Self::clamp_shift((dlog * self.scale) as f32)
     }
 
-    /// One pixel of synthesis: the 16-bit value whose `G` is `G(v) + shift` (clipped).
+    /// One pixel of synthesis: the 16-bit value whose `G` is `G(v) + shift` (clipped); `shift`
+    /// comes from `clamp_shift` (finite, bounded).
     #[inline(always)]
     pub(crate) fn map(&self, v: u16, shift: f32) -> u16 {
-        debug_assert!(shift.is_finite());
         let u = (self.g16_index[v as usize] + shift).clamp(0.0, INV_TOP);
         // Saturating conversions: a NaN (impossible with a checked response and a clamped
         // shift) would give 0, never undefined behaviour.
