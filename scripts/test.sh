@@ -12,8 +12,9 @@ cargo build --release --workspace --bins
 cargo test --release --workspace "$@"
 # The policy runtime builds without overflow checks in release (its kernels are the control
 # step; Cargo.toml): its own tests run again with them and with debug assertions (the standard
-# library's checks of its SIMD kernels' unchecked loads and pointer offsets). Only that crate recompiles, as a second
-# copy beside the release one, which the binaries keep using.
+# library's checks of its SIMD kernels' unchecked loads and pointer offsets). It and the two
+# crates under it compile a second time (2 minutes, once), beside the release copies the
+# binaries keep using.
 if [ "$#" -eq 0 ]; then
   CARGO_PROFILE_RELEASE_PACKAGE_POLICY_DEBUG_ASSERTIONS=true CARGO_PROFILE_RELEASE_PACKAGE_POLICY_OVERFLOW_CHECKS=true \
     cargo test --release -p policy --lib
