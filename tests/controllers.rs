@@ -1,21 +1,21 @@
 use crate::fixture;
 use imaging::control::{classical, Allocation, Controller};
-use imaging::eval::{evaluate, EvalConfig};
+use sim::eval::{evaluate, EvalConfig};
 
-fn data_for(scene: &'static str) -> std::sync::Arc<imaging::env::SequenceData> {
+fn data_for(scene: &'static str) -> std::sync::Arc<sim::env::SequenceData> {
     // The switch scene needs length for its lights-off stretch to outlast a reaction.
     fixture::data(fixture::scene(scene, if scene == "switch" { 300 } else { 160 }))
 }
 
 /// `spec` over `scene` from an initial exposure `ev` stops off the sequence's reference.
-fn run_from(scene: &'static str, spec: &str, ev: f64) -> imaging::eval::EvalRun {
+fn run_from(scene: &'static str, spec: &str, ev: f64) -> sim::eval::EvalRun {
     let data = data_for(scene);
     let initial = imaging::Exposure(data.expo_ref[0].0 * 2f64.powf(ev));
     let mut c: Box<dyn Controller> = classical(spec, &data.response).unwrap();
     evaluate(&data, c.as_mut(), &EvalConfig { vo: false, initial: Some(initial), ..EvalConfig::default() }).unwrap()
 }
 
-fn run(scene: &'static str, spec: &str) -> imaging::eval::EvalRun {
+fn run(scene: &'static str, spec: &str) -> sim::eval::EvalRun {
     run_from(scene, spec, 0.0)
 }
 

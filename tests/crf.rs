@@ -1,8 +1,8 @@
 use crate::fixture;
-use imaging::calibrate::{calibrate, CalibrateConfig};
 use imaging::dataset::Sequence;
-use imaging::validate::{validate, ValidateConfig};
 use imaging::Response;
+use launch::calibrate::{calibrate, CalibrateConfig};
+use launch::validate::{validate, ValidateConfig};
 
 #[test]
 fn the_datasets_own_pcalib_predicts_real_brackets() {

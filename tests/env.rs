@@ -1,7 +1,7 @@
 use crate::fixture;
-use imaging::env::{Augment, Env, EnvConfig, Episode, Schedule};
-use imaging::reward::{RewardConfig, RewardKind};
 use imaging::Exposure;
+use sim::env::{Augment, Env, EnvConfig, Episode, Schedule};
+use sim::reward::{RewardConfig, RewardKind};
 
 fn env(dir: &std::path::Path, kind: RewardKind, augment: Augment, seed: u64) -> Env {
     let cfg = EnvConfig { augment, reward: RewardConfig::with_kind(kind), ..EnvConfig::default() };
@@ -276,7 +276,7 @@ fn pose_reward_tracks_ground_truth_and_has_a_documented_failure_value() {
     assert!(rot[rot.len() / 2] < 0.05, "median rotation error {} rad", rot[rot.len() / 2]);
     // Featureless frames give no pose: the documented penalty, not a NaN.
     let k = data.intrinsics.unwrap();
-    let mut reward = imaging::reward::Reward::new(RewardConfig::with_kind(RewardKind::Pose), Some(k)).unwrap();
+    let mut reward = sim::reward::Reward::new(RewardConfig::with_kind(RewardKind::Pose), Some(k)).unwrap();
     let flat = imaging::Image::from_vec(256, 192, vec![20_000u16; 256 * 192]).unwrap();
     reward.begin(&flat).unwrap();
     let gt = nalgebra::Isometry3::translation(0.0, 0.0, 0.1);

@@ -39,7 +39,7 @@ fn eval_writes_its_outputs_and_our_rpe_matches_evos() {
         seq: Some(seq.into()),
         controller: Some("builtin".into()),
         speed: 2,
-        reward: imaging::reward::RewardKind::Feat,
+        reward: sim::reward::RewardKind::Feat,
         out: Some(out.clone()),
         json: true,
         crf: None,
@@ -240,13 +240,13 @@ impl imaging::control::Controller for Blackout {
 #[test]
 fn the_vo_loses_track_on_black_frames_counts_it_and_tracks_again() {
     let seq = fixture::scene("hallway", 120);
-    let data = std::sync::Arc::new(imaging::env::SequenceData::load(seq, (256, 192), None).unwrap());
-    let cfg = imaging::eval::EvalConfig { reward: imaging::reward::RewardKind::Stat, ..Default::default() };
+    let data = std::sync::Arc::new(sim::env::SequenceData::load(seq, (256, 192), None).unwrap());
+    let cfg = sim::eval::EvalConfig { reward: sim::reward::RewardKind::Stat, ..Default::default() };
     let mut bright = imaging::control::BuiltIn::default();
-    let clean = imaging::eval::evaluate(&data, &mut bright, &cfg).unwrap().summary.vo.unwrap();
+    let clean = sim::eval::evaluate(&data, &mut bright, &cfg).unwrap().summary.vo.unwrap();
     assert!(!clean.stays_lost && clean.lost_pairs < 30, "auto exposure over the hallway keeps track: {clean:?}");
     let mut dark = Blackout { inner: imaging::control::BuiltIn::default(), dark: 50..65, frame: 0 };
-    let run = imaging::eval::evaluate(&data, &mut dark, &cfg).unwrap();
+    let run = sim::eval::evaluate(&data, &mut dark, &cfg).unwrap();
     let means: Vec<f64> = run.records[50..65].iter().map(|r| r.mean_intensity).collect();
     assert!(means.iter().all(|&m| m < 0.02), "the dark frames are black: {means:?}");
     let vo = run.summary.vo.unwrap();
@@ -257,7 +257,7 @@ fn the_vo_loses_track_on_black_frames_counts_it_and_tracks_again() {
     assert!(!vo.stays_lost, "{vo:?}");
     // Held black throughout, it never starts: a failure.
     let mut black = imaging::control::Fixed(imaging::Exposure(30.0));
-    let vo = imaging::eval::evaluate(&data, &mut black, &cfg).unwrap().summary.vo.unwrap();
+    let vo = sim::eval::evaluate(&data, &mut black, &cfg).unwrap().summary.vo.unwrap();
     assert!(vo.stays_lost && vo.lost_pairs * 10 >= vo.pairs * 9, "{vo:?}");
 }
 
@@ -265,16 +265,16 @@ fn the_vo_loses_track_on_black_frames_counts_it_and_tracks_again() {
 fn the_shipped_agents_load_and_beat_a_fixed_exposure_on_inliers_on_the_held_out_switch_scene() {
     let models = Path::new(env!("CARGO_MANIFEST_DIR")).join("../models");
     let seq = fixture::scene("switch", 160);
-    let data = std::sync::Arc::new(imaging::env::SequenceData::load(seq, (256, 192), None).unwrap());
+    let data = std::sync::Arc::new(sim::env::SequenceData::load(seq, (256, 192), None).unwrap());
     let run = |spec: &str| {
         let (mut c, side) = launch::eval::controller(spec, &data).unwrap();
-        let cfg = imaging::eval::EvalConfig {
-            reward: imaging::reward::RewardKind::Feat,
+        let cfg = sim::eval::EvalConfig {
+            reward: sim::reward::RewardKind::Feat,
             state_size: side,
             vo: false,
             ..Default::default()
         };
-        imaging::eval::evaluate(&data, c.as_mut(), &cfg).unwrap().summary
+        sim::eval::evaluate(&data, c.as_mut(), &cfg).unwrap().summary
     };
     // The demo's fixed exposure: right for the lit office, far too dark when the lights go off.
     let fixed = run("fixed:3000");

@@ -2,10 +2,10 @@
 //! on real ORB descriptors of rendered frames, with exact ties forced in.
 
 use crate::fixture;
-use imaging::env::{Augment, Env, EnvConfig};
-use imaging::features::{Descriptor, Features, Match, Matcher, Orb};
 use opencv::core::{no_array, DMatch, Mat, Vector};
 use opencv::prelude::*;
+use sim::env::{Augment, Env, EnvConfig};
+use vision::features::{Descriptor, Features, Match, Matcher, Orb};
 
 fn to_mat(d: &[Descriptor]) -> Mat {
     let bytes: Vec<u8> = d.iter().flat_map(|w| w.iter().flat_map(|x| x.to_le_bytes())).collect();

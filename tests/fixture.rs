@@ -28,8 +28,8 @@ pub fn hallway() -> &'static Path {
     static DIR: OnceLock<tempfile::TempDir> = OnceLock::new();
     DIR.get_or_init(|| {
         let d = tempdir();
-        let cfg = imaging::synthetic::GeneratorConfig::new(imaging::synthetic::SceneKind::Hallway, 12, 3);
-        imaging::synthetic::generate(&cfg, d.path(), &|| {}).expect("generate hallway");
+        let cfg = launch::synthetic::GeneratorConfig::new(launch::synthetic::SceneKind::Hallway, 12, 3);
+        launch::synthetic::generate(&cfg, d.path(), &|| {}).expect("generate hallway");
         d
     })
     .path()
@@ -79,18 +79,18 @@ pub fn scene_seeded(name: &'static str, brackets: usize, path: usize, seed: u64)
     let mut dirs = DIRS.get_or_init(Default::default).lock().unwrap();
     let d = dirs.entry((name, brackets, path, seed)).or_insert_with(|| {
         let d = Box::leak(Box::new(tempdir()));
-        let kind = imaging::synthetic::SceneKind::parse(name).unwrap();
-        let mut cfg = imaging::synthetic::GeneratorConfig::new(kind, brackets, seed);
+        let kind = launch::synthetic::SceneKind::parse(name).unwrap();
+        let mut cfg = launch::synthetic::GeneratorConfig::new(kind, brackets, seed);
         cfg.path_brackets = Some(path);
-        imaging::synthetic::generate(&cfg, d.path(), &|| {}).expect("generate scene");
+        launch::synthetic::generate(&cfg, d.path(), &|| {}).expect("generate scene");
         d
     });
     d.path()
 }
 
 /// A loaded sequence for environments and evaluation.
-pub fn data(dir: &Path) -> std::sync::Arc<imaging::env::SequenceData> {
-    std::sync::Arc::new(imaging::env::SequenceData::load(dir, (256, 192), None).expect("load sequence"))
+pub fn data(dir: &Path) -> std::sync::Arc<sim::env::SequenceData> {
+    std::sync::Arc::new(sim::env::SequenceData::load(dir, (256, 192), None).expect("load sequence"))
 }
 
 /// The text of `configs/zenoh/EXAMPLE` with its certificate files taken from `tls` and its own

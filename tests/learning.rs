@@ -4,11 +4,11 @@ use agent::replay::ReplayConfig;
 use agent::trainer::{TrainConfig, Trainer};
 use agent::{Precision, SacConfig};
 use imaging::control::{Controller, Observation};
-use imaging::eval::{evaluate, EvalConfig};
 use imaging::{Exposure, ExposureBounds};
 use policy::NetConfig;
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
+use sim::eval::{evaluate, EvalConfig};
 
 /// Uniformly random actions.
 struct RandomActions(ChaCha8Rng);
@@ -23,7 +23,7 @@ impl Controller for RandomActions {
 }
 
 /// Fraction of all frames within 0.1 of mid-grey on the held-out sequence.
-fn on_target(c: &mut dyn Controller, data: &std::sync::Arc<imaging::env::SequenceData>) -> f64 {
+fn on_target(c: &mut dyn Controller, data: &std::sync::Arc<sim::env::SequenceData>) -> f64 {
     let cfg = EvalConfig { vo: false, state_size: 42, ..EvalConfig::default() };
     let run = evaluate(data, c, &cfg).unwrap();
     run.records.iter().filter(|r| (r.mean_intensity - 0.5).abs() <= 0.1).count() as f64 / run.records.len() as f64

@@ -5,9 +5,9 @@
 use agent::policy::Policy;
 use agent::replay::quantise_u8;
 use anyhow::Context;
-use imaging::env::{Env, EnvConfig, SequenceData};
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
+use sim::env::{Env, EnvConfig, SequenceData};
 use std::collections::VecDeque;
 use std::path::PathBuf;
 use std::sync::Arc;

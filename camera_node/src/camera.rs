@@ -2,7 +2,7 @@
 //! camera that replays a bracketed sequence through the photometric simulator.
 
 use anyhow::Context;
-use imaging::env::SequenceData;
+use imaging::sequence::SequenceData;
 use imaging::synth::{choose_seed, synthesize_into};
 use imaging::{Exposure, Image};
 use std::sync::atomic::{AtomicBool, Ordering};

@@ -596,7 +596,8 @@ pub fn open(
     }
     let info = match &a.camera_info {
         Some(p) => {
-            let i = imaging::geometry::Intrinsics::read(p).with_context(|| format!("--camera-info {}", p.display()))?;
+            let i =
+                imaging::intrinsics::Intrinsics::read(p).with_context(|| format!("--camera-info {}", p.display()))?;
             let (width, height) = (i.width as u32, i.height as u32);
             Some(ros::msg::PinholeInfo { fx: i.fx, fy: i.fy, cx: i.cx, cy: i.cy, width, height })
         }

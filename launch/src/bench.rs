@@ -19,15 +19,15 @@ use clap::Args;
 
 /// The weight scale of a trained actor relative to a fresh one (as `tests/agent.rs` uses).
 const TRAINED_SCALE: f32 = 2.6;
+use crate::synthetic::{render_bracket, GeneratorConfig, SceneCache, SceneKind};
 use imaging::control::Observation;
-use imaging::env::{Augment, Env, EnvConfig, SequenceData};
-use imaging::reward::{RewardConfig, RewardKind};
 use imaging::synth::{synthesize_into, Renderer};
-use imaging::synthetic::{render_bracket, GeneratorConfig, SceneCache, SceneKind};
 use imaging::{Exposure, Image};
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 use serde_json::json;
+use sim::env::{Augment, Env, EnvConfig, SequenceData};
+use sim::reward::{RewardConfig, RewardKind};
 use std::sync::Arc;
 use std::time::Instant;
 
@@ -110,7 +110,7 @@ pub fn figures(iters: usize, seq: Option<&std::path::Path>) -> anyhow::Result<se
         Some(s) => s.to_path_buf(),
         None => {
             let gen = GeneratorConfig::new(SceneKind::Corridor, 40, 7);
-            imaging::synthetic::generate(&gen, dir.path(), &|| {})?;
+            crate::synthetic::generate(&gen, dir.path(), &|| {})?;
             dir.path().to_path_buf()
         }
     };
@@ -193,10 +193,10 @@ pub fn figures(iters: usize, seq: Option<&std::path::Path>) -> anyhow::Result<se
     let vo_ms = {
         let big = Arc::new(SequenceData::load(&seq_dir, (512, 384), None)?);
         let mut c = imaging::control::classical("builtin", &big.response)?;
-        let cfg = imaging::eval::EvalConfig { reward: RewardKind::Stat, ..Default::default() };
-        imaging::eval::evaluate(&big, c.as_mut(), &cfg)?;
+        let cfg = sim::eval::EvalConfig { reward: RewardKind::Stat, ..Default::default() };
+        sim::eval::evaluate(&big, c.as_mut(), &cfg)?;
         let t = Instant::now();
-        let run = imaging::eval::evaluate(&big, c.as_mut(), &cfg)?;
+        let run = sim::eval::evaluate(&big, c.as_mut(), &cfg)?;
         t.elapsed().as_secs_f64() * 1e3 / run.records.len().max(1) as f64
     };
     let orbslam3 = orbslam3_cell()?;
@@ -279,7 +279,7 @@ pub fn figures(iters: usize, seq: Option<&std::path::Path>) -> anyhow::Result<se
 /// conversion and ORB (500 features, OpenCV), the cross-checked match against the previous
 /// frame's descriptors, and the homography RANSAC that counts inliers.
 fn feat_reward_parts(data: &Arc<SequenceData>, iters: usize) -> anyhow::Result<serde_json::Value> {
-    use imaging::features::{homography_inliers, Features, Match, Matcher, Orb};
+    use vision::features::{homography_inliers, Features, Match, Matcher, Orb};
     let cfg = RewardConfig::with_kind(RewardKind::Feat);
     let mut env = Env::new(data.clone(), EnvConfig { augment: Augment::none(), ..EnvConfig::default() }, 1)?;
     env.reset()?;
@@ -504,12 +504,12 @@ fn orbslam3_cell() -> anyhow::Result<Option<(f64, serde_json::Value)>> {
     };
     let dir = tempfile::tempdir()?;
     let gen = GeneratorConfig::new(SceneKind::Corridor, 300, 2);
-    imaging::synthetic::generate(&gen, &dir.path().join("seq"), &|| {})?;
+    crate::synthetic::generate(&gen, &dir.path().join("seq"), &|| {})?;
     let data = Arc::new(SequenceData::load(&dir.path().join("seq"), (256, 192), None)?);
     let t = Instant::now();
     let mut c = imaging::control::classical("builtin", &data.response)?;
-    let cfg = imaging::eval::EvalConfig { vo: false, keep_all_frames: true, ..Default::default() };
-    let run = imaging::eval::evaluate(&data, c.as_mut(), &cfg)?;
+    let cfg = sim::eval::EvalConfig { vo: false, keep_all_frames: true, ..Default::default() };
+    let run = sim::eval::evaluate(&data, c.as_mut(), &cfg)?;
     let frames = dir.path().join("frames");
     crate::judge::save_frames(&frames, &run, data.intrinsics.as_ref())?;
     let score = crate::judge::judge_run(&judge, &frames, &run, &dir.path().join("seq"), 1)?.remove(0);
@@ -525,7 +525,7 @@ pub fn run(a: BenchArgs) -> anyhow::Result<()> {
                 Some(s) => s.clone(),
                 None => {
                     let gen = GeneratorConfig::new(SceneKind::Corridor, 60, 7);
-                    imaging::synthetic::generate(&gen, &dir.path().join("corridor"), &|| {})?;
+                    crate::synthetic::generate(&gen, &dir.path().join("corridor"), &|| {})?;
                     dir.path().join("corridor")
                 }
             };

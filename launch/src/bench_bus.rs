@@ -283,12 +283,12 @@ pub fn weights_broadcast_ms(subscribers: usize, reps: usize) -> anyhow::Result<(
 /// processes, both at the paper's settings, each measured over `seconds` once updates run.
 pub fn train_figures(seq: &Path, seconds: f64, out: &Path) -> anyhow::Result<serde_json::Value> {
     use agent::trainer::{TrainConfig, Trainer};
-    use imaging::env::SequenceData;
+    use sim::env::SequenceData;
     let warmup = 1000;
     let mut cfg = TrainConfig { warmup, updates: u64::MAX, ..TrainConfig::default() };
     cfg.sac.cuda = false;
     cfg.sac.threads = 2;
-    cfg.env.reward = imaging::reward::RewardConfig::with_kind(imaging::reward::RewardKind::Stat);
+    cfg.env.reward = sim::reward::RewardConfig::with_kind(sim::reward::RewardKind::Stat);
     cfg.replay.capacity = 20_000;
     eprintln!("bench train: sequential loop for {seconds:.0} s after a warm-up of {warmup} steps");
     let data =
@@ -396,7 +396,7 @@ pub fn camera_figures(iters: usize, kernel: policy::fast::Kernel) -> anyhow::Res
 /// (the demo generates `data/synthetic/`) is generated short (60 brackets, seed 1) in `out`:
 /// the per-frame cost does not depend on the sequence's length.
 pub fn shipped_figures(configs: &[std::path::PathBuf], seconds: f64, out: &Path) -> anyhow::Result<serde_json::Value> {
-    use imaging::synthetic::{generate, GeneratorConfig, SceneKind};
+    use crate::synthetic::{generate, GeneratorConfig, SceneKind};
     use node::cluster::ClusterConfig;
     let mut rows = serde_json::Map::new();
     for file in configs {

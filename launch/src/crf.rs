@@ -1,10 +1,10 @@
 //! `expo crf calibrate | validate`.
 
+use crate::calibrate::{calibrate, CalibrateConfig};
+use crate::validate::{validate, ValidateConfig, Validation};
 use anyhow::Context;
 use clap::{Args, Subcommand};
-use imaging::calibrate::{calibrate, CalibrateConfig};
 use imaging::dataset::Sequence;
-use imaging::validate::{validate, ValidateConfig, Validation};
 use imaging::Response;
 use std::path::{Path, PathBuf};
 
@@ -81,7 +81,7 @@ pub fn run(cmd: CrfCmd) -> anyhow::Result<()> {
     }
 }
 
-pub fn calibrate_cmd(a: &CalibrateArgs) -> anyhow::Result<imaging::calibrate::Calibration> {
+pub fn calibrate_cmd(a: &CalibrateArgs) -> anyhow::Result<crate::calibrate::Calibration> {
     let seq = Sequence::open(&a.seq)?;
     let cfg = CalibrateConfig { lambda: a.lambda, samples_per_bracket: a.samples, ..Default::default() };
     let cal = calibrate(&seq, &cfg).with_context(|| format!("calibrating from {}", a.seq.display()))?;

@@ -1,10 +1,10 @@
 //! `expo dataset generate | import-borealhdr | check`.
 
+use crate::synthetic::{self, GeneratorConfig, SceneKind};
 use anyhow::Context;
 use clap::{Args, Subcommand};
 use imaging::dataset::Sequence;
 use imaging::image::{contact_sheet, Image};
-use imaging::synthetic::{self, GeneratorConfig, SceneKind};
 use serde::Serialize;
 use std::path::{Path, PathBuf};
 

@@ -5,10 +5,10 @@ use crate::plot::{line_chart, Series};
 use anyhow::Context;
 use clap::{Args, Subcommand};
 use imaging::control::{Controller, ControllerSpec};
-use imaging::env::SequenceData;
-use imaging::eval::{evaluate, EvalConfig, EvalRun, Summary};
 use imaging::image::contact_sheet;
-use imaging::reward::RewardKind;
+use sim::env::SequenceData;
+use sim::eval::{evaluate, EvalConfig, EvalRun, Summary};
+use sim::reward::RewardKind;
 use std::fmt::Write as _;
 use std::path::{Path, PathBuf};
 use std::sync::Arc;
@@ -425,7 +425,7 @@ pub fn compare(a: &CompareArgs) -> anyhow::Result<String> {
         write_run(&run, &a.out.join(spec.replace([':', '/'], "_")))?;
         runs.push(run);
     }
-    let series = |f: &dyn Fn(&imaging::eval::FrameRecord) -> f64| -> Vec<Series> {
+    let series = |f: &dyn Fn(&sim::eval::FrameRecord) -> f64| -> Vec<Series> {
         runs.iter()
             .map(|r| Series {
                 name: r.summary.controller.clone(),
@@ -813,7 +813,7 @@ pub fn table(a: &TableArgs) -> anyhow::Result<(String, Vec<Cell>)> {
             // has told about the motion.
             let still = d.poses.as_ref().filter(|p| !p.is_empty()).map(|p| {
                 let shown: Vec<_> = p.iter().step_by(speed).copied().collect();
-                let (rm, mx, _, _) = imaging::eval::relative_pose_error(&shown, &vec![shown[0]; shown.len()]);
+                let (rm, mx, _, _) = sim::eval::relative_pose_error(&shown, &vec![shown[0]; shown.len()]);
                 no_motion.push(NoMotion { seq: name.clone(), speed, rpe_trans_max: mx, rpe_trans_rmse: rm });
                 format!("{mx:.3} / {rm:.3}")
             });

@@ -1,6 +1,6 @@
 //! The table's judges and the frames they see.
 //!
-//! - `expo`: the keyframe VO of `imaging::vo`, run inside `imaging::eval::evaluate`.
+//! - `expo`: the keyframe VO of `vision::vo`, run inside `sim::eval::evaluate`.
 //! - `orbslam3`: the paper's judge, ORB-SLAM3 v1.0 in monocular mode (PyPI's `pyorbslam3`,
 //!   GPL-3.0), run by `launch/judge/orbslam3_judge.py` as a separate process per run, never
 //!   linked into expo. It reads a folder written by [`save_frames`]; its per-frame tracking
@@ -13,16 +13,16 @@
 //! height` at the frames' size) and `orbslam3.yaml` (ORB-SLAM3's settings for them).
 
 use anyhow::{bail, Context};
-use imaging::eval::{relative_pose_error, EvalRun};
-use imaging::geometry::Intrinsics;
 use imaging::trajectory::StampedPose;
 use nalgebra::{Isometry3, Matrix3, Rotation3, Translation3, UnitQuaternion};
 use serde::{Deserialize, Serialize};
+use sim::eval::{relative_pose_error, EvalRun};
 use std::fmt::Write as _;
 use std::path::{Path, PathBuf};
 use std::process::{Child, Command};
 use std::sync::{mpsc, Condvar, Mutex};
 use std::time::{Duration, Instant};
+use vision::geometry::Intrinsics;
 
 /// Which judge scores the table.
 #[derive(Clone, Copy, Debug, PartialEq, Eq, clap::ValueEnum, Serialize)]

@@ -4,6 +4,7 @@
 pub mod bench;
 pub mod bench_bus;
 pub mod bench_cluster;
+pub mod calibrate;
 pub mod cluster;
 pub mod crf;
 pub mod dataset;
@@ -20,8 +21,10 @@ pub mod plot;
 pub mod policy;
 pub mod record;
 pub mod sim;
+pub mod synthetic;
 pub mod tls;
 pub mod train;
+pub mod validate;
 pub mod vo;
 
 use clap::{Parser, Subcommand};

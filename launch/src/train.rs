@@ -8,8 +8,8 @@ use agent::trainer::{TrainConfig, Trainer};
 use agent::Precision;
 use anyhow::Context;
 use clap::Args;
-use imaging::env::SequenceData;
-use imaging::reward::{RewardConfig, RewardKind};
+use sim::env::SequenceData;
+use sim::reward::{RewardConfig, RewardKind};
 use std::path::{Path, PathBuf};
 use std::sync::Arc;
 

@@ -3,10 +3,10 @@
 
 use anyhow::Context;
 use clap::{Args, Subcommand};
-use imaging::env::SequenceData;
-use imaging::features::{Features, Orb};
-use imaging::vocabulary::Vocabulary;
+use sim::env::SequenceData;
 use std::path::PathBuf;
+use vision::features::{Features, Orb};
+use vision::vocabulary::Vocabulary;
 
 #[derive(Subcommand, Debug)]
 pub enum VoCmd {
@@ -76,11 +76,11 @@ pub fn vocabulary(a: &VocabularyArgs) -> anyhow::Result<VocabularyReport> {
     use rayon::prelude::*;
     anyhow::ensure!(a.every >= 1, "--every must be at least 1");
     anyhow::ensure!(a.levels >= 5, "--levels {}: ORB-SLAM3 needs at least 5 (see --help)", a.levels);
-    let mut images: Vec<Vec<imaging::features::Descriptor>> = Vec::new();
+    let mut images: Vec<Vec<vision::features::Descriptor>> = Vec::new();
     for seq in &a.seq {
         let data = SequenceData::load(seq, (256, 192), None).with_context(|| format!("loading {}", seq.display()))?;
         let picked: Vec<usize> = (0..data.len()).step_by(a.every).collect();
-        let per: Vec<Vec<Vec<imaging::features::Descriptor>>> = picked
+        let per: Vec<Vec<Vec<vision::features::Descriptor>>> = picked
             .par_iter()
             .map(|&b| -> anyhow::Result<_> {
                 // ORB-SLAM3's extractor settings: 1000 features, scale 1.2, 8 levels, FAST 20.

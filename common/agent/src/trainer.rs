@@ -8,13 +8,13 @@
 use crate::checkpoint;
 use crate::replay::{Cursor, Limiter, ReplayBuffer};
 use crate::sac::{Sac, SacConfig, UpdateStats};
-use imaging::env::{Env, SequenceData};
 use imaging::{Error, Result};
 use policy::PolicyWeights;
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 use serde::{Deserialize, Serialize};
 pub use settings::train::TrainConfig;
+use sim::env::{Env, SequenceData};
 use std::path::Path;
 use std::sync::Arc;
 

@@ -98,14 +98,14 @@ impl Pixel for u16 {}
 impl Pixel for f32 {}
 
 /// Borrows an image as an OpenCV Mat header (no copy) and runs `f` on it.
-pub(crate) fn with_mat<T: Pixel, R>(img: &Image<T>, f: impl FnOnce(&BoxedRef<Mat>) -> Result<R>) -> Result<R> {
+pub fn with_mat<T: Pixel, R>(img: &Image<T>, f: impl FnOnce(&BoxedRef<Mat>) -> Result<R>) -> Result<R> {
     let mat = Mat::new_rows_cols_with_data(img.height as i32, img.width as i32, &img.data)
         .map_err(Error::cv("wrapping an image"))?;
     f(&mat)
 }
 
 /// Copies a continuous single-channel Mat of element type `T` into an Image.
-pub(crate) fn from_mat<T: Pixel>(mat: &Mat) -> Result<Image<T>> {
+pub fn from_mat<T: Pixel>(mat: &Mat) -> Result<Image<T>> {
     let mat = if mat.is_continuous() { mat.clone() } else { mat.try_clone().map_err(Error::cv("copying"))? };
     let data = mat.data_typed::<T>().map_err(Error::cv("reading pixels"))?.to_vec();
     Image::from_vec(mat.cols() as usize, mat.rows() as usize, data)

@@ -62,6 +62,25 @@ pub fn read_tum(path: &Path) -> Result<Vec<StampedPose>> {
     parse_tum(&text, path)
 }
 
+/// Relative pose error over consecutive pairs, as evo computes it with delta = 1 frame and no
+/// alignment: `E_i = (Q_i^-1 Q_{i+1})^-1 (P_i^-1 P_{i+1})`; RMSE and max of `|t(E)|` and of the
+/// rotation angle of E (degrees).
+pub fn relative_pose_error(gt: &[Isometry3<f64>], est: &[Isometry3<f64>]) -> (f64, f64, f64, f64) {
+    let n = gt.len().min(est.len());
+    let (mut t2, mut tmax, mut r2, mut rmax) = (0.0, 0.0f64, 0.0, 0.0f64);
+    for i in 0..n.saturating_sub(1) {
+        let e = (gt[i].inverse() * gt[i + 1]).inverse() * (est[i].inverse() * est[i + 1]);
+        let t = e.translation.vector.norm();
+        let r = e.rotation.angle().to_degrees();
+        t2 += t * t;
+        r2 += r * r;
+        tmax = tmax.max(t);
+        rmax = rmax.max(r);
+    }
+    let m = (n.saturating_sub(1)).max(1) as f64;
+    ((t2 / m).sqrt(), tmax, (r2 / m).sqrt(), rmax)
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;

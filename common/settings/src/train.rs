@@ -2,7 +2,7 @@
 //! distributed trainers. Plain data (no tch), so a config file is checked by every node, the
 //! camera node's lean build included. Defaults are the paper's.
 
-use imaging::env::EnvConfig;
+use crate::env::EnvConfig;
 use imaging::{Error, Result};
 use policy::NetConfig;
 use serde::{Deserialize, Serialize};

@@ -3,11 +3,11 @@
 //! get a 5x5 Gaussian blur (so sensor noise does not dominate), and the 8-bit mean absolute error
 //! is taken over the pixels that are unsaturated in both real frames.
 
-use crate::dataset::Sequence;
-use crate::image::{gaussian_blur5, Image};
-use crate::response::Response;
-use crate::synth::synthesize;
-use crate::Result;
+use imaging::dataset::Sequence;
+use imaging::image::{gaussian_blur5, Image};
+use imaging::response::Response;
+use imaging::synth::synthesize;
+use imaging::Result;
 use serde::Serialize;
 
 /// 8-bit levels at or below `lo`, or at or above `hi`, count as saturated.

@@ -3,63 +3,15 @@
 //! decomposed), and the SO(3) error against ground truth.
 
 use crate::features::{matched_points, Features, Match};
-use crate::{Error, Result};
+pub use imaging::intrinsics::Intrinsics;
+use imaging::{Error, Result};
 use nalgebra::{Isometry3, Matrix3, Rotation3, Unit, Vector3};
 use opencv::core::{Mat, Point2f, Vector};
 use opencv::prelude::*;
-use std::path::Path;
 
-/// Pinhole intrinsics in pixels.
-#[derive(Clone, Copy, Debug, PartialEq)]
-pub struct Intrinsics {
-    pub fx: f64,
-    pub fy: f64,
-    pub cx: f64,
-    pub cy: f64,
-    pub width: usize,
-    pub height: usize,
-}
-
-impl Intrinsics {
-    /// Reads `camera.txt`: `fx fy cx cy width height` on one line.
-    pub fn read(path: &Path) -> Result<Self> {
-        let text = std::fs::read_to_string(path).map_err(|e| Error::io(path, e))?;
-        let line = text.lines().position(|l| !l.trim().is_empty() && !l.trim_start().starts_with('#')).unwrap_or(0);
-        let v: Vec<f64> = text
-            .lines()
-            .nth(line)
-            .unwrap_or("")
-            .split_whitespace()
-            .map(|t| t.parse::<f64>())
-            .collect::<std::result::Result<_, _>>()
-            .map_err(|_| Error::Parse {
-                path: path.into(),
-                line: line + 1,
-                msg: "expected numbers `fx fy cx cy width height`".into(),
-            })?;
-        if v.len() != 6 || v.iter().any(|x| !x.is_finite()) || v[0] <= 0.0 || v[1] <= 0.0 || v[4] < 1.0 || v[5] < 1.0 {
-            return Err(Error::Parse {
-                path: path.into(),
-                line: line + 1,
-                msg: "expected `fx fy cx cy width height`, positive".into(),
-            });
-        }
-        Ok(Intrinsics { fx: v[0], fy: v[1], cx: v[2], cy: v[3], width: v[4] as usize, height: v[5] as usize })
-    }
-
-    /// The same camera for images resized to `width` x `height`.
-    pub fn scaled(&self, width: usize, height: usize) -> Self {
-        let (sx, sy) = (width as f64 / self.width as f64, height as f64 / self.height as f64);
-        Intrinsics { fx: self.fx * sx, fy: self.fy * sy, cx: self.cx * sx, cy: self.cy * sy, width, height }
-    }
-
-    fn matrix(&self) -> Matrix3<f64> {
-        Matrix3::new(self.fx, 0.0, self.cx, 0.0, self.fy, self.cy, 0.0, 0.0, 1.0)
-    }
-
-    fn normalise(&self, p: &Point2f) -> Vector3<f64> {
-        Vector3::new((p.x as f64 - self.cx) / self.fx, (p.y as f64 - self.cy) / self.fy, 1.0)
-    }
+/// A pixel as a ray on the normalised image plane of `k`.
+fn normalise(k: &Intrinsics, p: &Point2f) -> Vector3<f64> {
+    Vector3::new((p.x as f64 - k.cx) / k.fx, (p.y as f64 - k.cy) / k.fy, 1.0)
 }
 
 fn to_mat3(m: &Matrix3<f64>) -> Result<Mat> {
@@ -180,7 +132,7 @@ pub fn relative_pose(
     };
     let (h0, h1) = (pix(&p0), pix(&p1));
     let (n0, n1): (Vec<_>, Vec<_>) =
-        (p0.iter().map(|p| k.normalise(&p)).collect(), p1.iter().map(|p| k.normalise(&p)).collect());
+        (p0.iter().map(|p| normalise(k, &p)).collect(), p1.iter().map(|p| normalise(k, &p)).collect());
     let mut mask = Mat::default();
     let hm = opencv::calib3d::find_homography(&p0, &p1, &mut mask, opencv::calib3d::RANSAC, 3.0)
         .map_err(Error::cv("findHomography"))?;

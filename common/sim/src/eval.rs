@@ -1,19 +1,20 @@
 //! Running one controller over a whole sequence without augmentation: per-frame records, a
-//! summary, reaction times after lighting steps, and the keyframe visual odometry of [`crate::vo`]
+//! summary, reaction times after lighting steps, and the keyframe visual odometry of [`vision::vo`]
 //! with relative pose error computed as evo does.
 
-use crate::control::{Allocation, Controller, Observation};
 use crate::env::{Augment, Env, EnvConfig, Episode, SequenceData};
-use crate::features::{homography_inliers, Features, Orb};
-use crate::image::Image;
 use crate::reward::{Reward, RewardConfig, RewardKind};
-use crate::trajectory::StampedPose;
-use crate::vo::{Vo, STAYS_LOST_FRACTION};
-use crate::{Error, Exposure, Result};
+use imaging::control::{Allocation, Controller, Observation};
+use imaging::image::Image;
+pub use imaging::trajectory::relative_pose_error;
+use imaging::trajectory::StampedPose;
+use imaging::{Error, Exposure, Result};
 use nalgebra::Isometry3;
 use serde::Serialize;
 use std::sync::Arc;
 use std::time::Instant;
+use vision::features::{homography_inliers, Features, Orb};
+use vision::vo::{Vo, STAYS_LOST_FRACTION};
 
 /// Pixels below this normalised level count as under-exposed, above `OVER` as over-exposed.
 pub const UNDER: f64 = 0.02;
@@ -148,25 +149,6 @@ pub struct EvalRun {
 
 fn exposure_fractions(img: &Image<u16>) -> (f64, f64) {
     (img.fraction_below(UNDER), img.fraction_above(OVER))
-}
-
-/// Relative pose error over consecutive pairs, as evo computes it with delta = 1 frame and no
-/// alignment: `E_i = (Q_i^-1 Q_{i+1})^-1 (P_i^-1 P_{i+1})`; RMSE and max of `|t(E)|` and of the
-/// rotation angle of E (degrees).
-pub fn relative_pose_error(gt: &[Isometry3<f64>], est: &[Isometry3<f64>]) -> (f64, f64, f64, f64) {
-    let n = gt.len().min(est.len());
-    let (mut t2, mut tmax, mut r2, mut rmax) = (0.0, 0.0f64, 0.0, 0.0f64);
-    for i in 0..n.saturating_sub(1) {
-        let e = (gt[i].inverse() * gt[i + 1]).inverse() * (est[i].inverse() * est[i + 1]);
-        let t = e.translation.vector.norm();
-        let r = e.rotation.angle().to_degrees();
-        t2 += t * t;
-        r2 += r * r;
-        tmax = tmax.max(t);
-        rmax = rmax.max(r);
-    }
-    let m = (n.saturating_sub(1)).max(1) as f64;
-    ((t2 / m).sqrt(), tmax, (r2 / m).sqrt(), rmax)
 }
 
 /// Runs `controller` over the whole of `data` from its first bracket.

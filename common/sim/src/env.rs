@@ -8,156 +8,16 @@
 //! the sequence. Everything random (start, flips, reversal, speed, initial exposure) comes from
 //! the environment's seeded RNG.
 
-use crate::dataset::{Bracket, Sequence};
-use crate::geometry::{mirror, relative_ground_truth, Intrinsics};
-use crate::image::Image;
-use crate::response::{Response, ResponseLut};
-use crate::reward::{Reward, RewardConfig, RewardInfo, RewardKind};
-use crate::synth::{choose_seed, reference_exposure, Renderer};
-use crate::{Error, Exposure, ExposureBounds, Result};
-use nalgebra::Isometry3;
+use crate::reward::{Reward, RewardInfo, RewardKind};
+use imaging::image::Image;
+pub use imaging::sequence::SequenceData;
+use imaging::synth::{choose_seed, Renderer};
+use imaging::{Error, Exposure, ExposureBounds, Result};
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
-use rayon::prelude::*;
-use serde::{Deserialize, Serialize};
-use std::path::{Path, PathBuf};
+pub use settings::env::{Augment, EnvConfig, Schedule};
 use std::sync::Arc;
-
-/// A sequence loaded for simulation: every bracket at the working size, the reference exposures,
-/// the response, and (when the sequence has them) ground-truth poses and intrinsics.
-pub struct SequenceData {
-    pub dir: PathBuf,
-    pub brackets: Vec<Bracket>,
-    /// Per bracket: from expo_ref.txt, else the exposure whose synthesised mean is 0.5.
-    pub expo_ref: Vec<Exposure>,
-    pub poses: Option<Vec<Isometry3<f64>>>,
-    /// Scaled to the working size.
-    pub intrinsics: Option<Intrinsics>,
-    pub response: Response,
-    pub lut: ResponseLut,
-    pub work_size: (usize, usize),
-}
-
-impl SequenceData {
-    /// Loads `dir`; `response` overrides the sequence's own pcalib.txt / crf.yaml.
-    pub fn load(dir: &Path, work_size: (usize, usize), response: Option<Response>) -> Result<Self> {
-        let seq = Sequence::open(dir)?;
-        let response = match response {
-            Some(r) => r,
-            None => {
-                let p = seq.response_path().ok_or_else(|| Error::Dataset {
-                    path: dir.into(),
-                    msg: "no response curve (pcalib.txt or crf.yaml); pass one explicitly".into(),
-                })?;
-                Response::from_file(&p)?
-            }
-        };
-        let lut = response.lut();
-        let brackets: Vec<Bracket> =
-            (0..seq.len()).into_par_iter().map(|b| seq.load_bracket(b, Some(work_size))).collect::<Result<_>>()?;
-        let expo_ref = match &seq.expo_ref {
-            Some(r) => r.clone(),
-            None => brackets.par_iter().map(|b| reference_exposure(&lut, b, 0.5, &ExposureBounds::default())).collect(),
-        };
-        let gt = dir.join("groundtruth.txt");
-        let poses = if gt.is_file() {
-            let p = crate::trajectory::read_tum(&gt)?;
-            if p.len() != brackets.len() {
-                return Err(Error::Dataset {
-                    path: gt,
-                    msg: format!("{} poses for {} brackets", p.len(), brackets.len()),
-                });
-            }
-            Some(p.into_iter().map(|s| s.pose).collect())
-        } else {
-            None
-        };
-        let cam = dir.join("camera.txt");
-        let intrinsics =
-            if cam.is_file() { Some(Intrinsics::read(&cam)?.scaled(work_size.0, work_size.1)) } else { None };
-        Ok(SequenceData { dir: dir.into(), brackets, expo_ref, poses, intrinsics, response, lut, work_size })
-    }
-
-    pub fn len(&self) -> usize {
-        self.brackets.len()
-    }
-    pub fn is_empty(&self) -> bool {
-        self.brackets.is_empty()
-    }
-}
-
-/// Which augmentations training draws per episode (evaluation uses none).
-#[derive(Clone, Debug, Serialize, Deserialize)]
-pub struct Augment {
-    pub hflip: bool,
-    pub vflip: bool,
-    pub reverse: bool,
-    /// Playback speeds to draw from, in brackets per step (the paper: 1, 2, 3).
-    pub speeds: Vec<usize>,
-}
-
-impl Augment {
-    pub fn paper() -> Self {
-        Augment { hflip: true, vflip: true, reverse: true, speeds: vec![1, 2, 3] }
-    }
-    pub fn none() -> Self {
-        Augment { hflip: false, vflip: false, reverse: false, speeds: vec![1] }
-    }
-}
-
-#[derive(Clone, Debug, Serialize, Deserialize)]
-#[serde(default, deny_unknown_fields)]
-pub struct EnvConfig {
-    /// Steps per episode (the paper: 500).
-    pub episode_len: usize,
-    /// Frames in the state stack (4) and their side in pixels (84).
-    pub frame_stack: usize,
-    pub state_size: usize,
-    pub bounds: ExposureBounds,
-    /// Initial exposure: the bracket's reference times 2^u, u uniform in [-spread, spread] EV
-    /// (log-uniform; the reference's uniform factor in [-1, 1) clamps half its starts to 50).
-    pub init_spread_ev: f64,
-    pub augment: Augment,
-    pub reward: RewardConfig,
-    /// Easy episodes first (off by default: the paper draws every episode at full difficulty).
-    pub schedule: Schedule,
-}
-
-/// A difficulty schedule for training: an environment's first episodes are drawn easy (the
-/// slowest playback speed only, initial exposures close to the reference) and difficulty rises
-/// linearly to the full draw (`augment.speeds`, `init_spread_ev`) over `ramp_episodes` of that
-/// environment's episodes. Difficulty `d` in [0, 1] allows the speeds up to
-/// `min + d * (max - min)` and an initial spread of `start_spread_ev + d * (init_spread_ev -
-/// start_spread_ev)`. Counted per environment, so it repeats for a seed whatever the cluster.
-#[derive(Clone, Debug, Serialize, Deserialize, PartialEq)]
-#[serde(default, deny_unknown_fields)]
-pub struct Schedule {
-    /// Episodes over which difficulty rises from 0 to 1; 0 turns the schedule off.
-    pub ramp_episodes: usize,
-    /// Initial-exposure spread at difficulty 0, in EV.
-    pub start_spread_ev: f64,
-}
-
-impl Default for Schedule {
-    fn default() -> Self {
-        Schedule { ramp_episodes: 0, start_spread_ev: 0.5 }
-    }
-}
-
-impl Default for EnvConfig {
-    fn default() -> Self {
-        EnvConfig {
-            episode_len: 500,
-            frame_stack: 4,
-            state_size: 84,
-            bounds: ExposureBounds::default(),
-            init_spread_ev: 3.0,
-            augment: Augment::paper(),
-            reward: RewardConfig::default(),
-            schedule: Schedule::default(),
-        }
-    }
-}
+use vision::geometry::{mirror, relative_ground_truth};
 
 /// One episode's draw.
 #[derive(Clone, Debug, PartialEq)]
@@ -388,7 +248,7 @@ impl Env {
         self.frame
     }
     /// The sequence's bracket at the current frame (working size).
-    pub fn bracket(&self) -> &crate::dataset::Bracket {
+    pub fn bracket(&self) -> &imaging::dataset::Bracket {
         &self.data.brackets[self.frame]
     }
     pub fn exposure(&self) -> Exposure {

@@ -9,11 +9,11 @@
 //! with exposure `e` records `X = L * e * RADIANCE_SCALE` through the response, with shot and read
 //! noise, quantised to 12 bits and stored in 16 (like BorealHDR's data).
 
-use crate::exposure::Exposure;
-use crate::image::Image;
-use crate::response::Response;
-use crate::trajectory::StampedPose;
-use crate::{Error, Result};
+use imaging::exposure::Exposure;
+use imaging::image::Image;
+use imaging::response::Response;
+use imaging::trajectory::StampedPose;
+use imaging::{Error, Result};
 use nalgebra::{Isometry3, Rotation3, Translation3, UnitQuaternion, Vector3};
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
@@ -747,7 +747,7 @@ pub fn generate(cfg: &GeneratorConfig, out: &Path, progress: &(dyn Fn() + Sync))
         .map(|k| {
             let b = render_bracket(cfg, &cache, k);
             for (j, img) in b.images.iter().enumerate() {
-                crate::imageio::write(&cam_dir.join(format!("{:08}.png", k * n_exp + j)), img)?;
+                imaging::imageio::write(&cam_dir.join(format!("{:08}.png", k * n_exp + j)), img)?;
             }
             progress();
             Ok((b.pose, b.expo_ref))
@@ -768,7 +768,7 @@ pub fn generate(cfg: &GeneratorConfig, out: &Path, progress: &(dyn Fn() + Sync))
     let files = [
         ("cam0.txt", cam0),
         ("expo_ref.txt", expo_ref),
-        ("groundtruth.txt", crate::trajectory::to_tum(&poses)),
+        ("groundtruth.txt", imaging::trajectory::to_tum(&poses)),
         ("crf.yaml", cfg.response.to_g_func_yaml()),
         ("generator.txt", cfg.describe()),
         (

@@ -15,7 +15,7 @@
 //! same descriptors and seed give the same file.
 
 use crate::features::{hamming, Descriptor};
-use crate::{Error, Result};
+use imaging::{Error, Result};
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 use std::fmt::Write as _;

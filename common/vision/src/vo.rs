@@ -30,7 +30,7 @@
 
 use crate::features::{hamming, matched_points, Descriptor, Features, Match, Matcher};
 use crate::geometry::Intrinsics;
-use crate::{Error, Result};
+use imaging::{Error, Result};
 use nalgebra::{Isometry3, Matrix3x4, Matrix4, Translation3, UnitQuaternion, Vector3};
 use opencv::core::{Mat, Point2f, Point3f, TermCriteria, TermCriteria_Type, Vector};
 use opencv::prelude::*;
@@ -772,7 +772,7 @@ fn from_rt(rvec: &Mat, tvec: &Mat) -> Result<Option<Isometry3<f64>>> {
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::eval::relative_pose_error;
+    use imaging::trajectory::relative_pose_error;
     use rand::{Rng, SeedableRng};
 
     fn camera() -> Intrinsics {

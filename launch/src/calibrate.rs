@@ -8,10 +8,10 @@
 //! left out. The per-sample unknowns are eliminated exactly (Schur complement), leaving a dense
 //! 256x256 system solved by Cholesky.
 
-use crate::dataset::Sequence;
-use crate::image::{level8, resize, Interpolation};
-use crate::response::{Response, LEVELS};
-use crate::{Error, Result};
+use imaging::dataset::Sequence;
+use imaging::image::{level8, resize, Interpolation};
+use imaging::response::{Response, LEVELS};
+use imaging::{Error, Result};
 use nalgebra::{DMatrix, DVector};
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;

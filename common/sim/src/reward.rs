@@ -15,118 +15,12 @@
 //! loses track in glare where it forgives under-exposure (measured on the corridor scene, see
 //! models/drl-stat.md). The term prices the burnt-out pixels themselves.
 
-use crate::features::{homography_inliers, Features, Match, Matcher, Orb};
-use crate::geometry::{pose_errors, relative_pose, Intrinsics};
-use crate::image::Image;
-use crate::{Error, Result};
+use imaging::image::Image;
+use imaging::{Error, Result};
 use nalgebra::Isometry3;
-use serde::{Deserialize, Serialize};
-
-#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize, clap::ValueEnum)]
-#[serde(rename_all = "lowercase")]
-pub enum RewardKind {
-    Stat,
-    Feat,
-    Pose,
-}
-
-impl RewardKind {
-    pub fn name(self) -> &'static str {
-        match self {
-            RewardKind::Stat => "stat",
-            RewardKind::Feat => "feat",
-            RewardKind::Pose => "pose",
-        }
-    }
-    /// Whether the reward needs ORB features of every frame.
-    pub fn needs_features(self) -> bool {
-        self != RewardKind::Stat
-    }
-}
-
-/// The level above which a pixel counts as burnt out (the evaluation's over-exposed level).
-pub const OVER_LEVEL: f64 = 0.98;
-
-/// Reward weights; the defaults are the paper's.
-#[derive(Clone, Debug, Serialize, Deserialize)]
-#[serde(default, deny_unknown_fields)]
-pub struct RewardConfig {
-    pub kind: RewardKind,
-    /// Target mean intensity, in [0, 1].
-    pub mean_target: f64,
-    /// Weight of the flicker term (stat).
-    pub w_flicker: f64,
-    /// Reward per ORB detection and per homography inlier (feat).
-    pub w_detect: f64,
-    pub w_match: f64,
-    /// ORB features per frame.
-    pub orb_features: usize,
-    /// RANSAC reprojection threshold, pixels.
-    pub ransac_px: f64,
-    /// Weights of rotation error (radians, capped) and translation-direction error (pose).
-    pub w_rot: f64,
-    pub w_trans: f64,
-    pub rot_cap: f64,
-    /// Weight of the over-exposure term (any kind; 0 is the paper's reward).
-    pub w_over: f64,
-}
-
-impl Default for RewardConfig {
-    fn default() -> Self {
-        RewardConfig {
-            kind: RewardKind::Stat,
-            mean_target: 0.5,
-            w_flicker: 0.2,
-            w_detect: 0.005,
-            w_match: 0.005,
-            orb_features: 500,
-            ransac_px: 3.0,
-            w_rot: 10.0,
-            w_trans: 1.0,
-            rot_cap: 1.0,
-            w_over: 0.0,
-        }
-    }
-}
-
-impl RewardConfig {
-    pub fn with_kind(kind: RewardKind) -> Self {
-        RewardConfig { kind, ..Default::default() }
-    }
-    /// Checks the weights a config file set: finite, the target and the over-exposure weight in
-    /// range, so that no reward is NaN and none rewards burnt-out pixels.
-    pub fn validate(&self) -> Result<()> {
-        let weights = [
-            ("w_flicker", self.w_flicker),
-            ("w_detect", self.w_detect),
-            ("w_match", self.w_match),
-            ("ransac_px", self.ransac_px),
-            ("w_rot", self.w_rot),
-            ("w_trans", self.w_trans),
-            ("rot_cap", self.rot_cap),
-            ("w_over", self.w_over),
-        ];
-        for (name, v) in weights {
-            if !v.is_finite() {
-                return Err(Error::invalid(&format!("reward.{name}"), format!("{v} is not a finite number")));
-            }
-        }
-        if !(0.0..=1.0).contains(&self.mean_target) {
-            return Err(Error::invalid("reward.mean_target", format!("{} is not in [0, 1]", self.mean_target)));
-        }
-        if self.w_over < 0.0 {
-            return Err(Error::invalid(
-                "reward.w_over",
-                format!("{} would reward burnt-out pixels; use 0 (the paper's reward) or more", self.w_over),
-            ));
-        }
-        Ok(())
-    }
-    /// The pose reward when no relative pose can be recovered.
-    pub fn pose_failure(&self) -> f64 {
-        -(self.w_rot * self.rot_cap + 2.0 * self.w_trans)
-    }
-}
+pub use settings::reward::{RewardConfig, RewardKind, OVER_LEVEL};
+use vision::features::{homography_inliers, Features, Match, Matcher, Orb};
+use vision::geometry::{pose_errors, relative_pose, Intrinsics};
 
 /// What one reward evaluation measured, beside the reward itself.
 #[derive(Clone, Copy, Debug, Default, PartialEq)]

@@ -6,8 +6,8 @@
 //! computes the whole distance table once with hardware popcount, where OpenCV's cross-check runs
 //! the search twice.
 
-use crate::image::Image;
-use crate::{Error, Result};
+use imaging::image::Image;
+use imaging::{Error, Result};
 use opencv::core::{KeyPoint, Mat, Point2f, Vector};
 use opencv::prelude::*;
 
@@ -61,7 +61,7 @@ impl Orb {
 
     /// Detects and describes keypoints of an 8-bit image.
     pub fn detect(&mut self, img: &Image<u8>, out: &mut Features) -> Result<()> {
-        crate::image::with_mat(img, |m| {
+        imaging::image::with_mat(img, |m| {
             self.orb
                 .detect_and_compute(m, &opencv::core::no_array(), &mut self.keypoints, &mut self.descriptors, false)
                 .map_err(Error::cv("ORB detectAndCompute"))
