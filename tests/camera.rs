@@ -488,12 +488,14 @@ fn over_mutual_tls_only_the_learners_certificate_delivers_weights_to_the_camera(
         .unwrap()
     };
     let learner = peer("learner");
+    // The running version by the camera's telemetry (NO_POLICY: it says none runs).
+    const NO_POLICY: u64 = u64::MAX - 1;
     let version = Arc::new(std::sync::atomic::AtomicU64::new(u64::MAX));
     let v2 = version.clone();
     let _tsub = learner
         .subscribe(&keys::telemetry(prefix, "camera"), bus::counter(), move |_, m| {
             if let Message::CameraTelemetry(t) = m {
-                v2.store(t.policy_version, std::sync::atomic::Ordering::Relaxed);
+                v2.store(t.policy_version.unwrap_or(NO_POLICY), std::sync::atomic::Ordering::Relaxed);
             }
         })
         .unwrap();
@@ -508,7 +510,7 @@ fn over_mutual_tls_only_the_learners_certificate_delivers_weights_to_the_camera(
     };
     let lp = learner.publisher(&key).unwrap();
     wait("the learner never saw the camera's weights subscriber over mTLS", &|| lp.has_subscribers());
-    wait("no telemetry reached the learner", &|| running() == 0);
+    wait("no telemetry (without a policy) reached the learner", &|| running() == NO_POLICY);
     lp.put_bytes(weights_msg(&net, 1, None, |_| {})).unwrap();
     wait("the learner's weights never ran", &|| running() == 1);
 

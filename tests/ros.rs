@@ -167,6 +167,8 @@ fn ros2_nodes_and_mcap_readers_take_the_camera_nodes_frames() {
         // (serde_json reads floats to within an ulp or so, not bit for bit.)
         assert!((field(t, "exposure_us").as_f64().unwrap() - us).abs() <= 1e-9 * us, "frame {frame}");
         assert_eq!(field(t, "from_chunk_data").as_bool(), Some(true), "the simulated camera stamps its own settings");
+        // Built-in steers: mcap-ros2-support reads `has_policy` false, so no version.
+        assert!(field(t, "policy_version").is_null(), "frame {frame}: {t}");
     }
 }
 

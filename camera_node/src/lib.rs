@@ -288,7 +288,7 @@ pub fn image_message(
     id: u64,
     f: &camera::Frame,
     (exposure_us, gain_db, meta): (f64, f64, wire::FrameMeta),
-    policy_version: u64,
+    policy_version: Option<u64>,
 ) -> wire::ImageFrame {
     let pixels = wire::mono_pixels(&f.image.data, f.bits);
     wire::ImageFrame {

@@ -97,7 +97,7 @@ impl<'a> FrameRecord<'a> {
                 self.id,
                 self.frame,
                 (self.shown.exposure_us, self.shown.gain_db, self.shown.meta),
-                self.policy_version.unwrap_or(0),
+                self.policy_version,
             ))
         })
     }
@@ -120,7 +120,7 @@ impl<'a> FrameRecord<'a> {
             under_fraction: self.out.under,
             over_fraction: self.out.over,
             latency_ms: self.latency_ms,
-            policy_version: self.policy_version.unwrap_or(0),
+            policy_version: self.policy_version,
         }
     }
 
@@ -137,7 +137,7 @@ impl<'a> FrameRecord<'a> {
             under_fraction: self.out.under,
             over_fraction: self.out.over,
             latency_ms: self.latency_ms,
-            policy_version: self.policy_version.unwrap_or(0),
+            policy_version: self.policy_version,
         }
     }
 }
@@ -718,7 +718,10 @@ mod tests {
         let frames: Vec<u64> = rec.iter().filter_map(|r| r.telemetry.as_ref().map(|t| t.frame)).collect();
         assert_eq!(frames, [1, 2, 3, 4]);
         let t = rec[0].telemetry.as_ref().unwrap();
-        assert_eq!((t.exposure_us, t.gain_db, t.policy_version, t.frame_id.as_str()), (100.0, 1.5, 7, "cam_optical"));
+        assert_eq!(
+            (t.exposure_us, t.gain_db, t.policy_version, t.frame_id.as_str()),
+            (100.0, 1.5, Some(7), "cam_optical")
+        );
         assert_eq!((rec[0].image.width, rec[0].image.height), (32, 24));
     }
 
@@ -745,14 +748,14 @@ mod tests {
         let s = run(&mut sinks, 6, Some(4), Some(&step));
         assert_eq!(sinks.delivered(IMAGE_SINK), 3, "every 2nd of 6");
         let images = images.lock().unwrap();
-        let ids: Vec<(u64, u64, f64)> = images
+        let ids: Vec<(u64, Option<u64>, f64)> = images
             .iter()
             .map(|m| match m {
                 Message::Image(f) => (f.frame, f.policy_version, f.exposure_us),
                 _ => panic!("{m:?}"),
             })
             .collect();
-        assert_eq!(ids, [(2, 4, 200.0), (4, 4, 400.0), (6, 4, 600.0)]);
+        assert_eq!(ids, [(2, Some(4), 200.0), (4, Some(4), 400.0), (6, Some(4), 600.0)]);
         let tele = tele.lock().unwrap();
         assert_eq!(tele.len(), 6);
         assert!(

@@ -182,7 +182,7 @@ pub fn frame_publish_latency_ms(frames: usize) -> anyhow::Result<(f64, f64, usiz
             exposure_us: 1000.0,
             gain_db: 0.0,
             meta: wire::FrameMeta::Commanded,
-            policy_version: 1,
+            policy_version: Some(1),
             pixels: wire::mono_pixels(&image, 16),
         };
         let msg = wire::encode(&Message::Image(m))?;

@@ -307,7 +307,7 @@ fn ros_seeds() -> anyhow::Result<Vec<Vec<u8>>> {
         exposure_us: 500.0,
         gain_db: 1.0,
         meta: wire::FrameMeta::Chunk,
-        policy_version: 2,
+        policy_version: Some(2),
         pixels: (0..24).collect(),
     };
     let t = ros::msg::FrameTelemetry {
@@ -321,7 +321,7 @@ fn ros_seeds() -> anyhow::Result<Vec<Vec<u8>>> {
         under_fraction: 0.0,
         over_fraction: 0.1,
         latency_ms: 0.3,
-        policy_version: 2,
+        policy_version: Some(2),
     };
     let dir = tempfile::tempdir()?;
     let p = dir.path().join("seed.mcap");
@@ -400,7 +400,7 @@ fn wire_seeds() -> Vec<Message> {
             under_fraction: 0.01,
             over_fraction: 0.02,
             latency_ms: 0.4,
-            policy_version: 2,
+            policy_version: Some(2),
         }),
         Message::Preview(Preview { node: "camera".into(), frame: 1, width: 3, height: 2, pixels: vec![9; 6] }),
         Message::Image(wire::ImageFrame {
@@ -414,7 +414,7 @@ fn wire_seeds() -> Vec<Message> {
             exposure_us: 800.0,
             gain_db: 1.0,
             meta: wire::FrameMeta::Commanded,
-            policy_version: 3,
+            policy_version: Some(3),
             pixels: vec![7; 16],
         }),
         Message::Credit(wire::Credit {

@@ -38,7 +38,8 @@ def main():
             elif schema.name == "expo_msgs/msg/FrameTelemetry":
                 out["telemetry"].append({"stamp_ns": stamp, "frame": m.frame, "exposure_us": m.exposure_us,
                                          "gain_db": m.gain_db, "from_chunk_data": m.from_chunk_data,
-                                         "mean_intensity": m.mean_intensity, "policy_version": m.policy_version})
+                                         "mean_intensity": m.mean_intensity,
+                                         "policy_version": m.policy_version if m.has_policy else None})
     print(json.dumps(out))
 
 

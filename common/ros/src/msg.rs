@@ -91,6 +91,9 @@ float64 mean_intensity
 float64 under_fraction
 float64 over_fraction
 float64 latency_ms
+# false: no policy steered the camera (a classical controller, Built-in before weights came, a
+# bracket capture); policy_version is then 0 and means nothing
+bool has_policy
 uint64 policy_version
 
 ================================================================================
@@ -205,7 +208,9 @@ pub struct FrameTelemetry {
     pub under_fraction: f64,
     pub over_fraction: f64,
     pub latency_ms: f64,
-    pub policy_version: u64,
+    /// The policy that chose the next setting; none while none steers (`has_policy` false on
+    /// the wire).
+    pub policy_version: Option<u64>,
 }
 
 impl FrameTelemetry {
@@ -214,7 +219,7 @@ impl FrameTelemetry {
         w.i32(self.stamp.sec).u32(self.stamp.nanosec).string(&self.frame_id);
         w.u64(self.frame).f64(self.exposure_us).f64(self.gain_db).bool(self.from_chunk_data);
         w.f64(self.mean_intensity).f64(self.under_fraction).f64(self.over_fraction).f64(self.latency_ms);
-        w.u64(self.policy_version);
+        w.bool(self.policy_version.is_some()).u64(self.policy_version.unwrap_or(0));
         w.finish()
     }
 
@@ -231,7 +236,11 @@ impl FrameTelemetry {
             under_fraction: r.f64("under_fraction")?,
             over_fraction: r.f64("over_fraction")?,
             latency_ms: r.f64("latency_ms")?,
-            policy_version: r.u64("policy_version")?,
+            policy_version: {
+                let has = r.bool("has_policy")?;
+                let v = r.u64("policy_version")?;
+                has.then_some(v)
+            },
         })
     }
 }
@@ -253,7 +262,7 @@ mod tests {
             exposure_us: 100.0,
             gain_db: 0.0,
             meta: wire::FrameMeta::Commanded,
-            policy_version: 0,
+            policy_version: None,
             pixels: (0..n as u8).collect(),
         }
     }
@@ -306,9 +315,14 @@ mod tests {
             under_fraction: 0.01,
             over_fraction: 0.02,
             latency_ms: 0.3,
-            policy_version: 4,
+            policy_version: Some(4),
         };
         assert_eq!(FrameTelemetry::from_cdr(&t.to_cdr()).unwrap(), t);
+        // No policy and a policy of version 0 are two things.
+        for v in [None, Some(0)] {
+            let t = FrameTelemetry { policy_version: v, ..t.clone() };
+            assert_eq!(FrameTelemetry::from_cdr(&t.to_cdr()).unwrap().policy_version, v);
+        }
         assert_eq!(Time::from_ns(3_000_000_001), Time { sec: 3, nanosec: 1 });
     }
 }

@@ -240,7 +240,7 @@ mod tests {
                 exposure_us: 100.0 * (k + 1) as f64,
                 gain_db: 0.0,
                 meta: wire::FrameMeta::Commanded,
-                policy_version: 2,
+                policy_version: Some(2),
                 pixels: vec![k as u8; 16],
             };
             r.write(&f, None).unwrap();
@@ -251,7 +251,7 @@ mod tests {
         assert_eq!(back[1].topic, "/camera/image_raw");
         assert_eq!((back[1].image.width, back[1].image.encoding.as_str()), (4, "mono16"));
         let t = back[2].telemetry.as_ref().expect("telemetry of the frame");
-        assert_eq!((t.frame, t.exposure_us, t.policy_version), (12, 300.0, 2));
+        assert_eq!((t.frame, t.exposure_us, t.policy_version), (12, 300.0, Some(2)));
         assert!(read(&d.path().join("none.mcap")).unwrap_err().contains("none.mcap"));
         std::fs::write(d.path().join("junk.mcap"), b"not mcap at all").unwrap();
         assert!(read(&d.path().join("junk.mcap")).unwrap_err().contains("junk.mcap"));

@@ -20,7 +20,9 @@ use std::collections::BTreeMap;
 pub const MAGIC: [u8; 4] = *b"EXPO";
 /// 2: flow-control credit became a message kind of its own (`Credit`); a node of version 1
 /// would read it as an unknown kind and never be granted credit, so the header says so first.
-pub const PROTOCOL_VERSION: u16 = 2;
+/// 3: a camera's frames and telemetry say "no policy" as none rather than version 0
+/// (`policy_version: Option<u64>`), which changes their encoding.
+pub const PROTOCOL_VERSION: u16 = 3;
 const HEADER: usize = 12;
 
 /// Largest payload per kind, bytes.
@@ -186,7 +188,9 @@ pub struct CameraTelemetry {
     pub under_fraction: f64,
     pub over_fraction: f64,
     pub latency_ms: f64,
-    pub policy_version: u64,
+    /// The policy that chose the next setting; none while none steers (Built-in, a classical
+    /// controller, the weights topic before valid weights came, a bracket capture).
+    pub policy_version: Option<u64>,
 }
 
 /// A downscaled 8-bit grey frame from a camera node, for people watching.
@@ -229,8 +233,8 @@ pub struct ImageFrame {
     pub exposure_us: f64,
     pub gain_db: f64,
     pub meta: FrameMeta,
-    /// The policy version that set the exposure of the next frames (0: no policy).
-    pub policy_version: u64,
+    /// The policy version that set the exposure of the next frames (none: no policy steers).
+    pub policy_version: Option<u64>,
     /// Row-major, `width * height * bits / 8` bytes.
     #[serde(with = "bytes")]
     pub pixels: Vec<u8>,
@@ -715,7 +719,7 @@ mod tests {
                 under_fraction: 0.0,
                 over_fraction: 0.01,
                 latency_ms: 0.4,
-                policy_version: 3,
+                policy_version: Some(3),
             }),
             Message::Preview(Preview {
                 node: "cam".into(),
@@ -763,7 +767,7 @@ mod tests {
             exposure_us: 1000.0,
             gain_db: 2.0,
             meta: FrameMeta::Chunk,
-            policy_version: 4,
+            policy_version: Some(4),
             pixels: (0..12).collect(),
         }
     }
@@ -795,10 +799,13 @@ mod tests {
         assert!(matches!(decode(&b), Err(WireError::Magic(_))));
         let mut b = good.clone();
         b[4] = 9;
-        assert_eq!(decode(&b), Err(WireError::Version { got: 9, expected: 2 }));
-        // A node of the first protocol (credit as a metrics map) is refused by name.
+        assert_eq!(decode(&b), Err(WireError::Version { got: 9, expected: 3 }));
+        // A node of the first protocol (credit as a metrics map) is refused by name, and one of
+        // the second (version 0 for "no policy" in a camera's frames).
         b[4] = 1;
-        assert_eq!(decode(&b), Err(WireError::Version { got: 1, expected: 2 }));
+        assert_eq!(decode(&b), Err(WireError::Version { got: 1, expected: 3 }));
+        b[4] = 2;
+        assert_eq!(decode(&b), Err(WireError::Version { got: 2, expected: 3 }));
         let mut b = good.clone();
         b[6] = 42;
         assert_eq!(decode(&b), Err(WireError::Kind(42)));
