@@ -390,9 +390,10 @@ fps = 20
         }
         std::thread::sleep(Duration::from_millis(200));
         let (Some(lv), Some(cv)) = (value("learner", "version"), value("camera", "policy_version")) else { continue };
-        // Take a learner version, then see the camera reach it.
+        // Take a learner version, then see the camera reach it (and control a second's worth
+        // of frames: a small learner can publish ten versions before the camera's tenth frame).
         let t = *target.get_or_insert(lv.max(10.0));
-        if cv >= t {
+        if cv >= t && value("camera", "frames").is_some_and(|n| n >= 20.0) {
             break true;
         }
     };
@@ -402,7 +403,7 @@ fps = 20
     assert!(ok, "the camera's policy version never reached the learner's {target:?}; camera log:\n{log}");
     res.unwrap();
     let csv = std::fs::read_to_string(out.join("camera-telemetry.csv")).unwrap();
-    assert!(csv.lines().count() > 10, "camera telemetry rows");
+    assert!(csv.lines().count() > 20, "a row per frame the camera controlled: {csv}\n{log}");
 }
 
 #[test]
