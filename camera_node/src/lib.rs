@@ -242,7 +242,12 @@ pub struct Summary {
     pub max_swap_pause_ms: f64,
     /// Brackets captured for the controller (Zhang 2024).
     pub brackets: u64,
-    /// What each sink did (frames taken, failed publishes, a recording stopped and why).
+    /// Publishes that failed, over every best-effort sink.
+    pub publish_failures: u64,
+    /// Frames some recording did not record (it stopped at a failed write).
+    pub frames_unrecorded: u64,
+    /// What each sink did (frames taken, failed publishes, a recording stopped and why), filled
+    /// in when the run ends.
     pub sinks: Vec<SinkReport>,
 }
 
@@ -253,16 +258,6 @@ impl Summary {
         (self.skipped, self.incomplete, self.outages, self.reconnects) =
             (c.skipped, c.incomplete, c.outages, c.reconnects);
         (self.mean_intensity, self.last_exposure, self.brackets) = (mean, setting, brackets);
-    }
-
-    /// Publishes that failed, over every best-effort sink.
-    pub fn publish_failures(&self) -> u64 {
-        self.sinks.iter().map(|s| s.failed).sum()
-    }
-
-    /// Frames some recording did not record (it stopped at a failed write).
-    pub fn unrecorded(&self) -> u64 {
-        self.sinks.iter().map(|s| s.unrecorded).sum()
     }
 
     /// An error naming every recording that stopped: the run controlled the camera to its
@@ -456,10 +451,11 @@ pub fn run_on(
         s.read_back = src.read_back(false);
         let version = stage.policy_version();
         sinks.frame(&FrameRecord::new(&name, &f, out, setting, latency_ms, version, stage.control(), &s));
-        (s.sinks, s.published) = (sinks.reports(), sinks.delivered(sinks::IMAGE_SINK));
+        sinks.tally(&mut s);
     }
     sinks.finish();
     (s.sinks, s.read_back) = (sinks.reports(), src.read_back(true));
+    sinks.tally(&mut s);
     s.tally(&src, s.mean_intensity, s.last_exposure, stage.brackets());
     let r = &weights.swap.rejected;
     s.rejected = r.total();
@@ -472,7 +468,7 @@ pub fn run_on(
         s.skipped,
         s.rejected,
         s.reconnects,
-        s.unrecorded()
+        s.frames_unrecorded
     );
     Ok(s)
 }

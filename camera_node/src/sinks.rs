@@ -54,7 +54,8 @@ pub struct FrameRecord<'a> {
     pub incomplete: u64,
     /// The control step, for the network's view (none while capturing brackets).
     pub control: Option<&'a ControlStep>,
-    /// The run so far (counts up to the frame before this one's sinks).
+    /// The run so far (the sinks' counts up to the frame before this one; `sinks` empty until
+    /// the end).
     pub totals: &'a Summary,
     image: OnceCell<Message>,
 }
@@ -252,6 +253,14 @@ impl Sinks {
 
     pub fn reports(&self) -> Vec<SinkReport> {
         self.slots.iter().map(|s| s.report.clone()).collect()
+    }
+
+    /// The run's counts of what the sinks did (no allocation: this runs every frame): frames
+    /// on the bus, publishes that failed, frames a recording missed.
+    pub fn tally(&self, s: &mut Summary) {
+        s.published = self.delivered(IMAGE_SINK);
+        s.publish_failures = self.slots.iter().map(|x| x.report.failed).sum();
+        s.frames_unrecorded = self.slots.iter().map(|x| x.report.unrecorded).sum();
     }
 
     /// Frames delivered by the sink of this name.
@@ -552,8 +561,8 @@ impl Sink for MetricsSink {
             incomplete: s.incomplete,
             command_latency_frames: s.command_latency,
             published: s.published,
-            publish_failures: s.publish_failures(),
-            frames_unrecorded: s.unrecorded(),
+            publish_failures: s.publish_failures,
+            frames_unrecorded: s.frames_unrecorded,
             weights_rejected: w.total(),
             weights_unsigned: load(&w.unsigned),
             weights_untrusted: load(&w.untrusted),
@@ -662,10 +671,11 @@ mod tests {
             s.frames += 1;
             let out = StepOut { time_us: 999.0, gain_db: 0.0, mean: 0.3, under: 0.01, over: 0.02 };
             sinks.frame(&FrameRecord::new("cam", &a, out, (1000.0, 0.0), 0.5, version, control, &s));
-            s.sinks = sinks.reports();
+            sinks.tally(&mut s);
         }
         sinks.finish();
         s.sinks = sinks.reports();
+        sinks.tally(&mut s);
         s
     }
 
@@ -765,7 +775,7 @@ mod tests {
         assert!(
             matches!(&prev[..], [Message::Preview(a), Message::Preview(b)] if a.frame == 3 && b.frame == 6 && a.pixels.len() == 64)
         );
-        assert_eq!(s.publish_failures(), 0);
+        assert_eq!(s.publish_failures, 0);
     }
 
     #[test]
@@ -821,7 +831,7 @@ mod tests {
         assert_eq!((flaky.delivered, flaky.failed, flaky.stopped.is_none()), (5, 5, true), "a publish goes on");
         assert_eq!((ok.delivered, ok.unrecorded), (10, 0));
         assert_eq!(std::fs::read_to_string(&kept).unwrap().lines().count(), 11, "the other recording is whole");
-        assert_eq!((s.unrecorded(), s.publish_failures()), (10, 5));
+        assert_eq!((s.frames_unrecorded, s.publish_failures), (10, 5));
         let e = s.check_recordings().unwrap_err().to_string();
         assert!(
             e.contains("--telemetry-csv /dev/full: stopped at frame 1") && e.contains("10 frames not recorded"),
