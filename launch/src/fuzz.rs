@@ -422,6 +422,44 @@ fn wire_seeds() -> Vec<Message> {
             run: 5,
             received: [("actor-0".to_string(), 96), ("actor-1".to_string(), 64)].into(),
         }),
+        Message::Upload(wire::Upload::Offer {
+            manifest: wire::Manifest {
+                robot: "robot1".into(),
+                sequence: "robot1-0001".into(),
+                collected_unix_ms: 1_700_000_000_000,
+                policy_version: Some(4),
+                brightness: [0.1, 0.7],
+                brackets: 2,
+                chunk_size: 8,
+                files: vec![
+                    wire::ManifestFile { path: "cam0.txt".into(), size: 12, chunks: vec![[1; 32], [2; 32]] },
+                    wire::ManifestFile { path: "cam0/00000000.png".into(), size: 8, chunks: vec![[3; 32]] },
+                ],
+            },
+            signature: vec![5; wire::SIGNATURE_LEN],
+        }),
+        Message::Upload(wire::Upload::Chunk {
+            robot: "robot1".into(),
+            sequence: "robot1-0001".into(),
+            hash: [1; 32],
+            bytes: vec![9; 8],
+        }),
+        Message::Upload(wire::Upload::Commit { robot: "robot1".into(), sequence: "robot1-0001".into() }),
+        Message::UploadReply(wire::UploadReply::Need { missing: vec![[1; 32], [3; 32]] }),
+        Message::UploadReply(wire::UploadReply::Refused { reason: "1 bracket".into(), retry: false }),
+        Message::Dataset(wire::DatasetEntry {
+            store: "store".into(),
+            sequence: "robot1-0001".into(),
+            path: "/data/robot1-0001".into(),
+            robot: "robot1".into(),
+            collected_unix_ms: 1_700_000_000_000,
+            stored_unix_ms: 1_700_000_001_000,
+            policy_version: None,
+            brightness: [0.1, 0.7],
+            brackets: 2,
+            frames: 6,
+            bytes: 20,
+        }),
     ]
 }
 
@@ -490,6 +528,43 @@ fn mutate_message(m: &mut Mutator, msg: &mut Message) {
             2 => m.resize(&mut f.pixels),
             3 => (f.exposure_us, f.gain_db) = (m.float(), m.float()),
             _ => m.string(&mut f.node),
+        },
+        Message::Upload(wire::Upload::Offer { manifest: f, signature }) => match m.rng.gen_range(0..7) {
+            0 => m.string(&mut f.sequence),
+            1 => m.resize(signature),
+            2 => f.chunk_size = m.int() as u32,
+            3 => f.brightness[m.rng.gen_range(0..2)] = m.float(),
+            4 => m.resize(&mut f.files),
+            _ if f.files.is_empty() => {}
+            k => {
+                let i = m.rng.gen_range(0..f.files.len());
+                if k == 5 {
+                    m.string(&mut f.files[i].path);
+                } else {
+                    f.files[i].size = m.int();
+                }
+            }
+        },
+        Message::Upload(wire::Upload::Chunk { robot, bytes, .. }) => match m.rng.gen_range(0..3) {
+            0 => m.string(robot),
+            1 => m.resize(bytes),
+            _ => m.bytes(bytes),
+        },
+        Message::Upload(wire::Upload::Commit { robot, sequence }) => {
+            if m.rng.gen_bool(0.5) {
+                m.string(robot)
+            } else {
+                m.string(sequence)
+            }
+        }
+        Message::UploadReply(wire::UploadReply::Need { missing }) => m.resize(missing),
+        Message::UploadReply(wire::UploadReply::Refused { reason, .. }) => m.string(reason),
+        Message::UploadReply(_) => {}
+        Message::Dataset(d) => match m.rng.gen_range(0..4) {
+            0 => m.string(&mut d.sequence),
+            1 => m.string(&mut d.robot),
+            2 => d.brightness[m.rng.gen_range(0..2)] = m.float(),
+            _ => (d.frames, d.bytes) = (m.int() as u32, m.int()),
         },
     }
 }

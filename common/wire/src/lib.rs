@@ -32,6 +32,12 @@ pub const MAX_SMALL: usize = 64 << 10;
 pub const MAX_PREVIEW: usize = 1 << 20;
 /// A full frame: 64 MiB holds a 20-megapixel Mono16 image with room to spare.
 pub const MAX_IMAGE: usize = 64 << 20;
+/// An upload request or its reply: a chunk (`MAX_CHUNK`) or a manifest with room to spare.
+pub const MAX_UPLOAD: usize = 4 << 20;
+/// Bytes of one uploaded chunk at most.
+pub const MAX_CHUNK: usize = 1 << 20;
+/// Files in one uploaded sequence at most (frames and their index).
+pub const MAX_FILES: usize = 100_000;
 
 #[derive(Debug, PartialEq)]
 pub enum WireError {
@@ -263,6 +269,182 @@ pub fn mono_values(pixels: &[u8], bits: u8) -> Vec<u16> {
     }
 }
 
+/// A chunk's address: the BLAKE3 digest of its bytes.
+pub type Hash = [u8; 32];
+
+/// One file of an uploaded sequence: its path inside the sequence (`cam0.txt`,
+/// `cam0/00000012.png`), its size, and its chunks in order (each `MAX_CHUNK` bytes but the last).
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct ManifestFile {
+    pub path: String,
+    pub size: u64,
+    pub chunks: Vec<Hash>,
+}
+
+/// What a robot collected, as it offers it to a dataset store: the files of one sequence in the
+/// paper's layout and where they came from. The robot signs its encoding (`Upload::Offer`).
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct Manifest {
+    /// The robot (its camera node's name), whose key must have signed the offer.
+    pub robot: String,
+    /// The sequence's name, unique per robot (the store names its folder by it).
+    pub sequence: String,
+    /// When the burst started, milliseconds since the Unix epoch.
+    pub collected_unix_ms: u64,
+    /// The policy steering the camera when the burst began (none: no policy steered).
+    pub policy_version: Option<u64>,
+    /// The scene's range: the lowest and highest mean intensity (0..1) of the frames the
+    /// controller saw during the burst's brackets at their reference exposure.
+    pub brightness: [f64; 2],
+    /// Full brackets in it, and the chunk size its files were cut at.
+    pub brackets: u32,
+    pub chunk_size: u32,
+    pub files: Vec<ManifestFile>,
+}
+
+impl Manifest {
+    /// The distinct chunks, in first-use order.
+    pub fn chunks(&self) -> Vec<Hash> {
+        let mut seen = std::collections::HashSet::new();
+        self.files.iter().flat_map(|f| f.chunks.iter().copied()).filter(|h| seen.insert(*h)).collect()
+    }
+
+    /// The size of chunk `i` of `file`.
+    pub fn chunk_len(&self, file: &ManifestFile, i: usize) -> u64 {
+        let cs = self.chunk_size as u64;
+        file.size.saturating_sub(i as u64 * cs).min(cs)
+    }
+
+    /// Bytes in all files.
+    pub fn bytes(&self) -> u64 {
+        self.files.iter().map(|f| f.size).sum()
+    }
+
+    /// The bytes a robot signs: the manifest's own encoding (bincode, as on the wire).
+    pub fn encoded(&self) -> Vec<u8> {
+        bincode::serde::encode_to_vec(self, config()).unwrap_or_default()
+    }
+}
+
+/// A robot's upload to a dataset store, one request per message (a query with this payload on
+/// `keys::upload`); the store answers each with an `UploadReply`.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub enum Upload {
+    /// A sequence offered, signed (ed25519 over `collect`'s statement of the manifest).
+    Offer {
+        manifest: Manifest,
+        #[serde(with = "bytes")]
+        signature: Vec<u8>,
+    },
+    /// One chunk of an offered sequence.
+    Chunk {
+        robot: String,
+        sequence: String,
+        hash: Hash,
+        #[serde(with = "bytes")]
+        bytes: Vec<u8>,
+    },
+    /// Every chunk sent: assemble, check and keep the sequence.
+    Commit { robot: String, sequence: String },
+}
+
+/// A dataset store's answer to one `Upload`.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub enum UploadReply {
+    /// The offer is taken: the chunks the store still lacks (none: send the commit).
+    Need { missing: Vec<Hash> },
+    /// The chunk is kept.
+    Stored { hash: Hash },
+    /// The sequence is in the dataset (now, or already: a second commit changes nothing).
+    Done { sequence: String, frames: u32 },
+    /// Refused, with the reason the robot logs; `retry`: the same request may pass later (the
+    /// store was busy, the offer was forgotten), else the robot gives the sequence up.
+    Refused { reason: String, retry: bool },
+}
+
+/// A sequence a dataset store took in: announced on `keys::dataset_new`, and the store's list
+/// (`keys::dataset_list`) answers with one per sequence.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct DatasetEntry {
+    /// The store's node name, and the sequence's folder name under its directory.
+    pub store: String,
+    pub sequence: String,
+    /// The folder on the store's host, for actors that share its filesystem.
+    pub path: String,
+    pub robot: String,
+    pub collected_unix_ms: u64,
+    pub stored_unix_ms: u64,
+    pub policy_version: Option<u64>,
+    pub brightness: [f64; 2],
+    pub brackets: u32,
+    pub frames: u32,
+    pub bytes: u64,
+}
+
+/// Whether `p` is a relative path of plain chunks of `[A-Za-z0-9-_.]` (no `.` or `..` chunk,
+/// at most 4 deep): what an uploaded sequence may name.
+pub fn safe_relative_path(p: &str) -> bool {
+    let parts: Vec<&str> = p.split('/').collect();
+    p.len() <= 200
+        && parts.len() <= 4
+        && parts.iter().all(|c| {
+            !c.is_empty()
+                && *c != "."
+                && *c != ".."
+                && c.chars().all(|c| c.is_ascii_alphanumeric() || "-_.".contains(c))
+        })
+}
+
+fn check_upload(name: &'static str, m: &Upload) -> Result<(), WireError> {
+    let bad = |field: &str, msg: String| WireError::Invalid { kind: name, field: field.into(), msg };
+    match m {
+        Upload::Offer { manifest: f, signature } => {
+            name_ok(name, "robot", &f.robot)?;
+            name_ok(name, "sequence", &f.sequence)?;
+            if signature.len() != SIGNATURE_LEN {
+                return Err(bad("signature", format!("{} bytes, expected {SIGNATURE_LEN}", signature.len())));
+            }
+            for (k, v) in f.brightness.iter().enumerate() {
+                finite(name, &format!("brightness[{k}]"), *v)?;
+            }
+            if f.chunk_size == 0 || f.chunk_size as usize > MAX_CHUNK {
+                return Err(bad("chunk_size", format!("{}: 1 to {MAX_CHUNK}", f.chunk_size)));
+            }
+            if f.files.is_empty() || f.files.len() > MAX_FILES {
+                return Err(bad("files", format!("{} files: 1 to {MAX_FILES}", f.files.len())));
+            }
+            let mut paths = std::collections::HashSet::new();
+            for (i, file) in f.files.iter().enumerate() {
+                if !safe_relative_path(&file.path) {
+                    return Err(bad(&format!("files[{i}].path"), format!("`{}` is no plain relative path", file.path)));
+                }
+                if !paths.insert(file.path.as_str()) {
+                    return Err(bad(&format!("files[{i}].path"), format!("`{}` twice", file.path)));
+                }
+                let want = file.size.div_ceil(f.chunk_size as u64);
+                if file.chunks.len() as u64 != want {
+                    return Err(bad(
+                        &format!("files[{i}].chunks"),
+                        format!("{} chunks for {} bytes at {} per chunk", file.chunks.len(), file.size, f.chunk_size),
+                    ));
+                }
+            }
+        }
+        Upload::Chunk { robot, sequence, bytes, .. } => {
+            name_ok(name, "robot", robot)?;
+            name_ok(name, "sequence", sequence)?;
+            if bytes.is_empty() || bytes.len() > MAX_CHUNK {
+                return Err(bad("bytes", format!("{} bytes: 1 to {MAX_CHUNK}", bytes.len())));
+            }
+        }
+        Upload::Commit { robot, sequence } => {
+            name_ok(name, "robot", robot)?;
+            name_ok(name, "sequence", sequence)?;
+        }
+    }
+    Ok(())
+}
+
 #[derive(Clone, Debug, PartialEq)]
 pub enum Message {
     Transitions(TransitionBatch),
@@ -272,6 +454,9 @@ pub enum Message {
     Preview(Preview),
     Image(ImageFrame),
     Credit(Credit),
+    Upload(Upload),
+    UploadReply(UploadReply),
+    Dataset(DatasetEntry),
 }
 
 /// The one table of message kinds: the tag on the wire, a name for errors, the payload limit.
@@ -286,10 +471,13 @@ pub enum Kind {
     Preview = 5,
     Image = 6,
     Credit = 7,
+    Upload = 8,
+    UploadReply = 9,
+    Dataset = 10,
 }
 
 impl Kind {
-    pub const ALL: [Kind; 7] = [
+    pub const ALL: [Kind; 10] = [
         Kind::Transitions,
         Kind::Weights,
         Kind::Metrics,
@@ -297,6 +485,9 @@ impl Kind {
         Kind::Preview,
         Kind::Image,
         Kind::Credit,
+        Kind::Upload,
+        Kind::UploadReply,
+        Kind::Dataset,
     ];
 
     pub fn from_tag(tag: u8) -> Option<Kind> {
@@ -312,6 +503,9 @@ impl Kind {
             Kind::Preview => "preview",
             Kind::Image => "image",
             Kind::Credit => "credit",
+            Kind::Upload => "upload",
+            Kind::UploadReply => "upload reply",
+            Kind::Dataset => "dataset",
         }
     }
 
@@ -323,6 +517,8 @@ impl Kind {
             Kind::Metrics | Kind::CameraTelemetry | Kind::Credit => MAX_SMALL,
             Kind::Preview => MAX_PREVIEW,
             Kind::Image => MAX_IMAGE,
+            Kind::Upload | Kind::UploadReply => MAX_UPLOAD,
+            Kind::Dataset => MAX_SMALL,
         }
     }
 }
@@ -337,6 +533,9 @@ impl Message {
             Message::Preview(_) => Kind::Preview,
             Message::Image(_) => Kind::Image,
             Message::Credit(_) => Kind::Credit,
+            Message::Upload(_) => Kind::Upload,
+            Message::UploadReply(_) => Kind::UploadReply,
+            Message::Dataset(_) => Kind::Dataset,
         }
     }
 }
@@ -357,6 +556,9 @@ pub fn encode(msg: &Message) -> Result<Vec<u8>, WireError> {
         Message::Preview(m) => bincode::serde::encode_to_vec(m, config()),
         Message::Image(m) => bincode::serde::encode_to_vec(m, config()),
         Message::Credit(m) => bincode::serde::encode_to_vec(m, config()),
+        Message::Upload(m) => bincode::serde::encode_to_vec(m, config()),
+        Message::UploadReply(m) => bincode::serde::encode_to_vec(m, config()),
+        Message::Dataset(m) => bincode::serde::encode_to_vec(m, config()),
     }
     .map_err(|e| WireError::Payload { kind: name, msg: e.to_string() })?;
     let max = kind.limit();
@@ -561,6 +763,34 @@ pub fn decode(bytes: &[u8]) -> Result<Message, WireError> {
             check_image(name, &m)?;
             Ok(Message::Image(m))
         }
+        Kind::Upload => {
+            let m: Upload = body(payload, name)?;
+            check_upload(name, &m)?;
+            Ok(Message::Upload(m))
+        }
+        Kind::UploadReply => {
+            let m: UploadReply = body(payload, name)?;
+            if let UploadReply::Refused { reason, .. } = &m {
+                if reason.len() > 4096 {
+                    return Err(WireError::Invalid {
+                        kind: name,
+                        field: "reason".into(),
+                        msg: "over 4096 bytes".into(),
+                    });
+                }
+            }
+            Ok(Message::UploadReply(m))
+        }
+        Kind::Dataset => {
+            let m: DatasetEntry = body(payload, name)?;
+            name_ok(name, "sequence", &m.sequence)?;
+            name_ok(name, "robot", &m.robot)?;
+            name_ok(name, "store", &m.store)?;
+            for (f, v) in [("brightness[0]", m.brightness[0]), ("brightness[1]", m.brightness[1])] {
+                finite(name, f, v)?;
+            }
+            Ok(Message::Dataset(m))
+        }
         Kind::CameraTelemetry => {
             let m: CameraTelemetry = body(payload, name)?;
             name_ok(name, "node", &m.node)?;
@@ -597,6 +827,9 @@ pub fn decode(bytes: &[u8]) -> Result<Message, WireError> {
 /// | `<prefix>/image/<node>` | `ImageFrame`, every N frames (`--publish-every`) | camera nodes |
 /// | `<prefix>/credit` | `Credit`: steps received per actor, and the learner's run id | the learner |
 /// | `<prefix>/alive/<node>` | liveliness token | every node |
+/// | `<prefix>/dataset/upload/<robot>` | `Upload` queries, `UploadReply` answers | robots ask, the store answers |
+/// | `<prefix>/dataset/new/<sequence>` | `DatasetEntry`, once per sequence taken in | the dataset store |
+/// | `<prefix>/dataset/list` | a query: one `DatasetEntry` per sequence | the store answers |
 pub mod keys {
     pub const DEFAULT_PREFIX: &str = "expo";
 
@@ -647,6 +880,24 @@ pub mod keys {
     /// Flow control: how many steps of each actor the learner has taken in.
     pub fn credit(prefix: &str) -> String {
         format!("{prefix}/credit")
+    }
+    /// A robot's uploads to the dataset store (queries with an `Upload` payload).
+    pub fn upload(prefix: &str, robot: &str) -> String {
+        format!("{prefix}/dataset/upload/{robot}")
+    }
+    pub fn all_uploads(prefix: &str) -> String {
+        format!("{prefix}/dataset/upload/*")
+    }
+    /// A sequence the store took in (`DatasetEntry`).
+    pub fn dataset_new(prefix: &str, sequence: &str) -> String {
+        format!("{prefix}/dataset/new/{sequence}")
+    }
+    pub fn all_dataset_new(prefix: &str) -> String {
+        format!("{prefix}/dataset/new/*")
+    }
+    /// The store's list: a query answered with one `DatasetEntry` per sequence.
+    pub fn dataset_list(prefix: &str) -> String {
+        format!("{prefix}/dataset/list")
     }
     pub fn all_alive(prefix: &str) -> String {
         format!("{prefix}/alive/*")
