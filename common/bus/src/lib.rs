@@ -598,6 +598,56 @@ impl Bus {
         Ok(Served { store, _decl: decl })
     }
 
+    /// A queryable on `pattern` that answers each query by `f(key, payload)`: the replies, none
+    /// to end the query unanswered (requests: a robot's uploads to the dataset store). The
+    /// payload is whatever the asker sent: `f` trusts none of it.
+    pub fn respond(
+        &self,
+        pattern: &str,
+        f: impl Fn(&str, &[u8]) -> Vec<Vec<u8>> + Send + Sync + 'static,
+    ) -> Result<Declared> {
+        let inner = match &self.inner {
+            Inner::Zenoh(s) => DeclInner::Queryable(
+                s.declare_queryable(pattern.to_string())
+                    .callback(move |q| {
+                        let payload = q.payload().map(|p| p.to_bytes().into_owned()).unwrap_or_default();
+                        for r in f(q.key_expr().as_str(), &payload) {
+                            if let Err(e) = q.reply(q.key_expr().clone(), r).wait() {
+                                tracing::warn!("answering a query on {}: {e}", q.key_expr());
+                            }
+                        }
+                    })
+                    .wait()
+                    .map_err(bus_err(format!("declaring the queryable {pattern}")))?,
+            ),
+            Inner::Memory(hub) => DeclInner::Memory(hub.clone(), hub.respond(pattern, Arc::new(f))),
+        };
+        Ok(Declared { _inner: inner })
+    }
+
+    /// Asks `key` with `payload` and waits up to `timeout` for the answers (`respond`): every
+    /// reply that came, none when nobody answered in time. Unverified: any peer may answer.
+    pub fn request(&self, key: &str, payload: &[u8], timeout: Duration) -> Result<Vec<Vec<u8>>> {
+        match &self.inner {
+            Inner::Zenoh(s) => {
+                let replies = s
+                    .get(key)
+                    .payload(payload.to_vec())
+                    .timeout(timeout)
+                    .wait()
+                    .map_err(bus_err(format!("query {key}")))?;
+                let mut out = Vec::new();
+                while let Ok(reply) = replies.recv() {
+                    if let Ok(sample) = reply.result() {
+                        out.push(sample.payload().to_bytes().into_owned());
+                    }
+                }
+                Ok(out)
+            }
+            Inner::Memory(hub) => Ok(hub.request(key, payload)),
+        }
+    }
+
     /// The tag and length of the newest value served on `key` (`serve_pieces`); none when no
     /// server answers within `timeout` or it has no value yet. Unverified: any peer may answer.
     pub fn pull_head(&self, key: &str, timeout: Duration) -> Result<Option<(String, usize)>> {

@@ -9,12 +9,15 @@ use std::sync::{Arc, Mutex};
 pub(crate) type Callback = Arc<dyn Fn(&str, &[u8]) + Send + Sync>;
 /// A newest-value slot behind a queryable.
 pub(crate) type Slot = Arc<crate::Newest<Vec<u8>>>;
+/// A queryable that answers each request: key, payload in; the replies out.
+pub(crate) type Responder = Arc<dyn Fn(&str, &[u8]) -> Vec<Vec<u8>> + Send + Sync>;
 
 #[derive(Default)]
 struct State {
     next_id: u64,
     subscribers: Vec<(u64, String, Callback)>,
     queryables: Vec<(u64, String, Slot)>,
+    responders: Vec<(u64, String, Responder)>,
     tokens: Vec<(u64, String)>,
     /// Every put, for tests that count traffic.
     puts: u64,
@@ -72,6 +75,20 @@ impl MemoryHub {
         id
     }
 
+    pub(crate) fn respond(&self, pattern: &str, r: Responder) -> u64 {
+        let mut s = self.lock();
+        let id = Self::id(&mut s);
+        s.responders.push((id, pattern.to_string(), r));
+        id
+    }
+
+    /// The replies of every responder whose pattern matches `key` (called outside the lock).
+    pub(crate) fn request(&self, key: &str, payload: &[u8]) -> Vec<Vec<u8>> {
+        let rs: Vec<Responder> =
+            self.lock().responders.iter().filter(|(_, p, _)| key_matches(p, key)).map(|(_, _, r)| r.clone()).collect();
+        rs.iter().flat_map(|r| r(key, payload)).collect()
+    }
+
     pub(crate) fn token(&self, key: &str) -> u64 {
         let mut s = self.lock();
         let id = Self::id(&mut s);
@@ -84,6 +101,7 @@ impl MemoryHub {
         let mut s = self.lock();
         s.subscribers.retain(|e| e.0 != id);
         s.queryables.retain(|e| e.0 != id);
+        s.responders.retain(|e| e.0 != id);
         s.tokens.retain(|e| e.0 != id);
     }
 
