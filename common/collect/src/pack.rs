@@ -1,0 +1,104 @@
+//! A sequence folder as a manifest of content-addressed chunks, and a chunk read back from it.
+
+use anyhow::{bail, Context as _, Result};
+use std::collections::HashMap;
+use std::io::{Read as _, Seek as _, SeekFrom};
+use std::path::{Path, PathBuf};
+use wire::{Hash, Manifest, ManifestFile};
+
+/// What a robot knows of a sequence besides its files (the manifest's provenance).
+#[derive(Clone, Debug, PartialEq, serde::Serialize, serde::Deserialize)]
+pub struct Collected {
+    pub robot: String,
+    pub sequence: String,
+    pub collected_unix_ms: u64,
+    pub policy_version: Option<u64>,
+    pub brightness: [f64; 2],
+    pub brackets: u32,
+    /// Bytes of the frames as the camera gave them (width x height x 2 per 16-bit frame),
+    /// against the PNG files' bytes: the compression ratio.
+    pub raw_bytes: u64,
+}
+
+/// The name of the provenance file the robot writes beside a collected sequence (it travels
+/// with it, and the store reads the provenance from the signed manifest, not from this file).
+pub const COLLECTED: &str = "collected.json";
+
+/// Every regular file under `dir` as a relative path with `/`, sorted.
+fn files(dir: &Path) -> Result<Vec<String>> {
+    fn walk(root: &Path, d: &Path, out: &mut Vec<String>) -> Result<()> {
+        for e in std::fs::read_dir(d).with_context(|| format!("reading {}", d.display()))? {
+            let e = e.with_context(|| format!("reading {}", d.display()))?;
+            let p = e.path();
+            if p.is_dir() {
+                walk(root, &p, out)?;
+            } else {
+                let rel = p.strip_prefix(root).expect("under root");
+                let rel = rel.to_str().with_context(|| format!("{}: a name that is not UTF-8", p.display()))?;
+                out.push(rel.replace(std::path::MAIN_SEPARATOR, "/"));
+            }
+        }
+        Ok(())
+    }
+    let mut out = Vec::new();
+    walk(dir, dir, &mut out)?;
+    out.sort();
+    Ok(out)
+}
+
+/// The manifest of the sequence in `dir`: every file cut at `chunk_size`, each chunk's BLAKE3.
+pub fn manifest(dir: &Path, c: &Collected, chunk_size: u32) -> Result<Manifest> {
+    let mut out = Vec::new();
+    for rel in files(dir)? {
+        if !wire::safe_relative_path(&rel) {
+            bail!("{}: `{rel}` is not a name an upload may carry", dir.display());
+        }
+        let p = dir.join(&rel);
+        let bytes = std::fs::read(&p).with_context(|| format!("reading {}", p.display()))?;
+        let chunks = bytes.chunks(chunk_size as usize).map(|c| *blake3::hash(c).as_bytes()).collect();
+        out.push(ManifestFile { path: rel, size: bytes.len() as u64, chunks });
+    }
+    Ok(Manifest {
+        robot: c.robot.clone(),
+        sequence: c.sequence.clone(),
+        collected_unix_ms: c.collected_unix_ms,
+        policy_version: c.policy_version,
+        brightness: c.brightness,
+        brackets: c.brackets,
+        chunk_size,
+        files: out,
+    })
+}
+
+/// Where each chunk of a manifest lies: its file and offset (the first place it occurs).
+pub struct Chunks {
+    dir: PathBuf,
+    at: HashMap<Hash, (String, u64, u64)>,
+}
+
+impl Chunks {
+    pub fn new(dir: &Path, m: &Manifest) -> Chunks {
+        let mut at = HashMap::new();
+        for f in &m.files {
+            for (i, h) in f.chunks.iter().enumerate() {
+                at.entry(*h).or_insert((f.path.clone(), i as u64 * m.chunk_size as u64, m.chunk_len(f, i)));
+            }
+        }
+        Chunks { dir: dir.to_path_buf(), at }
+    }
+
+    /// The chunk's bytes, read from its file again (checked against its digest: a file changed
+    /// since the manifest was made is an error, not a chunk the store would refuse).
+    pub fn read(&self, h: &Hash) -> Result<Vec<u8>> {
+        let (rel, offset, len) = self.at.get(h).with_context(|| format!("chunk {} is in no file", crate::hex(h)))?;
+        let p = self.dir.join(rel);
+        let mut f = std::fs::File::open(&p).with_context(|| format!("opening {}", p.display()))?;
+        f.seek(SeekFrom::Start(*offset)).with_context(|| format!("reading {}", p.display()))?;
+        let mut b = vec![0; *len as usize];
+        f.read_exact(&mut b).with_context(|| format!("reading {} at {offset}", p.display()))?;
+        if blake3::hash(&b).as_bytes() != h {
+            bail!("{} changed since it was collected (chunk at {offset})", p.display());
+        }
+        Ok(b)
+    }
+}
