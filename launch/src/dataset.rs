@@ -20,6 +20,33 @@ pub enum DatasetCmd {
     /// sequence: each frame with the exposure its telemetry names (a bracketing capture
     /// becomes a training sequence).
     ImportMcap(ImportMcapArgs),
+    /// The dataset store on the learner's host: takes robots' signed uploads (`camera_node
+    /// --collect`), keeps each whole sequence under DIR with its provenance, and announces it
+    /// to the actors (`<prefix>/dataset/new/<sequence>`).
+    Serve(ServeArgs),
+}
+
+#[derive(Args, Debug)]
+pub struct ServeArgs {
+    #[command(flatten)]
+    pub bus: node::BusArgs,
+    /// Where sequences are kept: DIR/<sequence>/ in the paper's layout beside its
+    /// provenance.json; uploads in progress under DIR/.staging.
+    #[arg(long)]
+    pub dir: PathBuf,
+    /// A robot's public key (from `expo keys generate --name ROBOT`; the file's stem names the
+    /// robot): only robots named here may upload (repeatable).
+    #[arg(long = "robots", value_name = "ROBOT.pub", required = true, num_args = 1..)]
+    pub robots: Vec<PathBuf>,
+    /// The largest sequence taken, MiB.
+    #[arg(long, default_value_t = 2048)]
+    pub max_sequence_mb: u64,
+    /// Seconds between the store's metrics.
+    #[arg(long, default_value_t = 1.0)]
+    pub metrics_every_s: f64,
+    /// Stop after this many seconds (default: until Ctrl-C).
+    #[arg(long)]
+    pub seconds: Option<f64>,
 }
 
 #[derive(Args, Debug)]
@@ -110,6 +137,12 @@ pub fn run(cmd: DatasetCmd) -> anyhow::Result<()> {
                 a.out.display()
             );
             Ok(())
+        }
+        DatasetCmd::Serve(a) => {
+            let stop = std::sync::Arc::new(std::sync::atomic::AtomicBool::new(false));
+            let st = stop.clone();
+            ctrlc::set_handler(move || st.store(true, std::sync::atomic::Ordering::Relaxed))?;
+            serve(&a, &stop)
         }
         DatasetCmd::Check(a) => {
             let r = check(&a.dir)?;
@@ -275,4 +308,67 @@ pub fn check(dir: &Path) -> anyhow::Result<CheckReport> {
         image_size,
         problems,
     })
+}
+
+/// Runs the dataset store until `stop` (or `--seconds`): answers uploads and the list, and
+/// publishes its metrics (role `store`).
+pub fn serve(a: &ServeArgs, stop: &std::sync::atomic::AtomicBool) -> anyhow::Result<()> {
+    use std::sync::atomic::Ordering;
+    anyhow::ensure!(
+        a.metrics_every_s.is_finite() && a.metrics_every_s > 0.0,
+        "--metrics-every-s {}: a positive number of seconds",
+        a.metrics_every_s
+    );
+    let c = a.bus.cluster()?;
+    let name = a.bus.name_or("store")?;
+    let prefix = c.bus.prefix.clone();
+    let robots = collect::Robots::read(&a.robots)?;
+    let store = std::sync::Arc::new(collect::store::Store::open(collect::store::StoreConfig {
+        dir: a.dir.clone(),
+        prefix: prefix.clone(),
+        name: name.clone(),
+        robots: robots.clone(),
+        max_sequence_bytes: a.max_sequence_mb.saturating_mul(1 << 20),
+    })?);
+    let bus = bus::Bus::open(&c.bus)?;
+    let _served = store.serve(&bus)?;
+    let _alive = bus.alive(&prefix, &name)?;
+    let m = store.metrics();
+    eprintln!(
+        "expo: dataset store `{name}` at {} ({} sequences, {} MiB), taking uploads from {} on `{}`",
+        a.dir.display(),
+        m.sequences,
+        m.bytes >> 20,
+        robots.names().join(", "),
+        wire::keys::all_uploads(&prefix)
+    );
+    let metrics_key = wire::keys::metrics(&prefix, &name);
+    let mut every = bus::Every::secs(a.metrics_every_s);
+    let t0 = std::time::Instant::now();
+    let mut known = m.sequences;
+    while !stop.load(Ordering::Relaxed) && a.seconds.is_none_or(|s| t0.elapsed().as_secs_f64() < s) {
+        std::thread::sleep(std::time::Duration::from_millis(100));
+        if every.due().is_none() {
+            continue;
+        }
+        let m = store.metrics();
+        if m.sequences != known {
+            if let Some(e) = store.newest() {
+                eprintln!(
+                    "expo: {} sequences ({} MiB); newest {} from {} ({} brackets, policy {})",
+                    m.sequences,
+                    m.bytes >> 20,
+                    e.sequence,
+                    e.robot,
+                    e.brackets,
+                    e.policy_version.map_or("none".into(), |v| format!("v{v}"))
+                );
+            }
+            known = m.sequences;
+        }
+        if let Err(e) = bus.publish_metrics(&metrics_key, &name, "store", &m) {
+            tracing::warn!("metrics: {e}");
+        }
+    }
+    Ok(())
 }

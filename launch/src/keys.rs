@@ -1,4 +1,6 @@
-//! `expo keys generate`: the ed25519 key pair a learner signs weights with and receivers trust.
+//! `expo keys generate`: an ed25519 key pair: the one a learner signs weights with and
+//! receivers trust, or a robot's, which signs its uploads and the dataset store trusts
+//! (`--name robot1`: the store reads the robot's name from the public key file's stem).
 
 use clap::{Args, Subcommand};
 use std::path::PathBuf;
@@ -28,8 +30,11 @@ pub fn run(cmd: KeysCmd) -> anyhow::Result<()> {
                 a.name
             );
             let (secret, public) = policy::signing::generate(&a.out, &a.name)?;
-            println!("secret key (give to the learner: --signing-key, or learner.signing_key): {}", secret.display());
-            println!("public key (give to receivers: --trust, or bus.trust): {}", public.display());
+            println!("secret key (the learner's --signing-key, or a robot's --robot-key): {}", secret.display());
+            println!(
+                "public key (receivers' --trust for a learner's; `expo dataset serve --robots` for a robot's): {}",
+                public.display()
+            );
             Ok(())
         }
     }

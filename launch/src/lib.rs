@@ -70,7 +70,7 @@ pub enum Command {
     /// to running camera nodes.
     #[command(subcommand)]
     Policy(policy::PolicyCmd),
-    /// Signing keys for weights: `generate` a pair.
+    /// Signing keys: `generate` a pair (a learner's for its weights, a robot's for its uploads).
     #[command(subcommand)]
     Keys(keys::KeysCmd),
     /// Certificates for Zenoh's mutual TLS: `init` a CA and one certificate per node name.

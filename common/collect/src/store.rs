@@ -51,6 +51,27 @@ pub struct StoreStats {
     pub bytes: AtomicU64,
 }
 
+/// The store's figures, published as its metrics (role `store`) for the monitor.
+#[derive(Debug, Clone, PartialEq, serde::Serialize)]
+pub struct StoreMetrics {
+    /// Sequences held, their bytes and brackets.
+    pub sequences: u64,
+    pub bytes: u64,
+    pub brackets: u64,
+    /// The newest sequence's arrival and collection (ms since the Unix epoch; 0: none yet).
+    pub newest_stored_unix_ms: u64,
+    pub newest_collected_unix_ms: u64,
+    pub offers: u64,
+    pub offers_refused: u64,
+    pub open_offers: u64,
+    pub chunks_stored: u64,
+    pub chunks_refused: u64,
+    pub duplicate_chunks: u64,
+    pub sequences_refused: u64,
+    /// Robots whose keys the store trusts.
+    pub robots: u64,
+}
+
 struct Offer {
     manifest: Manifest,
     /// Chunk digest to its length (every position it takes has this length, checked at offer).
@@ -127,6 +148,32 @@ impl Store {
     /// The sequences held, by name.
     pub fn entries(&self) -> Vec<DatasetEntry> {
         self.entries.lock().unwrap_or_else(|p| p.into_inner()).clone()
+    }
+
+    /// The newest sequence held (by arrival), if any.
+    pub fn newest(&self) -> Option<DatasetEntry> {
+        self.entries().into_iter().max_by_key(|e| (e.stored_unix_ms, e.sequence.clone()))
+    }
+
+    pub fn metrics(&self) -> StoreMetrics {
+        let entries = self.entries();
+        let newest = entries.iter().max_by_key(|e| (e.stored_unix_ms, e.sequence.clone()));
+        let n = |a: &AtomicU64| a.load(Ordering::Relaxed);
+        StoreMetrics {
+            sequences: entries.len() as u64,
+            bytes: entries.iter().map(|e| e.bytes).sum(),
+            brackets: entries.iter().map(|e| e.brackets as u64).sum(),
+            newest_stored_unix_ms: newest.map_or(0, |e| e.stored_unix_ms),
+            newest_collected_unix_ms: newest.map_or(0, |e| e.collected_unix_ms),
+            offers: n(&self.stats.offers),
+            offers_refused: n(&self.stats.offers_refused),
+            open_offers: self.offers.lock().unwrap_or_else(|p| p.into_inner()).len() as u64,
+            chunks_stored: n(&self.stats.chunks_stored),
+            chunks_refused: n(&self.stats.chunks_refused),
+            duplicate_chunks: n(&self.stats.duplicate_chunks),
+            sequences_refused: n(&self.stats.sequences_refused),
+            robots: self.cfg.robots.names().len() as u64,
+        }
     }
 
     fn chunk_path(&self, h: &Hash) -> PathBuf {
