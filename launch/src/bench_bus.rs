@@ -183,6 +183,7 @@ pub fn frame_publish_latency_ms(frames: usize) -> anyhow::Result<(f64, f64, usiz
             gain_db: 0.0,
             meta: wire::FrameMeta::Commanded,
             policy_version: Some(1),
+            collecting: false,
             pixels: wire::mono_pixels(&image, 16),
         };
         let msg = wire::encode(&Message::Image(m))?;

@@ -308,6 +308,7 @@ fn ros_seeds() -> anyhow::Result<Vec<Vec<u8>>> {
         gain_db: 1.0,
         meta: wire::FrameMeta::Chunk,
         policy_version: Some(2),
+        collecting: false,
         pixels: (0..24).collect(),
     };
     let t = ros::msg::FrameTelemetry {
@@ -322,6 +323,7 @@ fn ros_seeds() -> anyhow::Result<Vec<Vec<u8>>> {
         over_fraction: 0.1,
         latency_ms: 0.3,
         policy_version: Some(2),
+        collecting: false,
     };
     let dir = tempfile::tempdir()?;
     let p = dir.path().join("seed.mcap");
@@ -401,6 +403,7 @@ fn wire_seeds() -> Vec<Message> {
             over_fraction: 0.02,
             latency_ms: 0.4,
             policy_version: Some(2),
+            collecting: false,
         }),
         Message::Preview(Preview { node: "camera".into(), frame: 1, width: 3, height: 2, pixels: vec![9; 6] }),
         Message::Image(wire::ImageFrame {
@@ -415,6 +418,7 @@ fn wire_seeds() -> Vec<Message> {
             gain_db: 1.0,
             meta: wire::FrameMeta::Commanded,
             policy_version: Some(3),
+            collecting: true,
             pixels: vec![7; 16],
         }),
         Message::Credit(wire::Credit {

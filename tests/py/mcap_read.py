@@ -39,7 +39,8 @@ def main():
                 out["telemetry"].append({"stamp_ns": stamp, "frame": m.frame, "exposure_us": m.exposure_us,
                                          "gain_db": m.gain_db, "from_chunk_data": m.from_chunk_data,
                                          "mean_intensity": m.mean_intensity,
-                                         "policy_version": m.policy_version if m.has_policy else None})
+                                         "policy_version": m.policy_version if m.has_policy else None,
+                                         "collecting": m.collecting})
     print(json.dumps(out))
 
 

@@ -95,6 +95,10 @@ float64 latency_ms
 # bracket capture); policy_version is then 0 and means nothing
 bool has_policy
 uint64 policy_version
+# true: taken during a burst of brackets for the learner (data collection), the controller
+# paused; its exposure is the bracket's, so visual odometry should skip it (the image topic
+# withholds these frames; this message still reports them)
+bool collecting
 
 ================================================================================
 MSG: std_msgs/Header
@@ -211,6 +215,8 @@ pub struct FrameTelemetry {
     /// The policy that chose the next setting; none while none steers (`has_policy` false on
     /// the wire).
     pub policy_version: Option<u64>,
+    /// Taken during a burst of data collection (see the message definition).
+    pub collecting: bool,
 }
 
 impl FrameTelemetry {
@@ -220,6 +226,7 @@ impl FrameTelemetry {
         w.u64(self.frame).f64(self.exposure_us).f64(self.gain_db).bool(self.from_chunk_data);
         w.f64(self.mean_intensity).f64(self.under_fraction).f64(self.over_fraction).f64(self.latency_ms);
         w.bool(self.policy_version.is_some()).u64(self.policy_version.unwrap_or(0));
+        w.bool(self.collecting);
         w.finish()
     }
 
@@ -241,6 +248,7 @@ impl FrameTelemetry {
                 let v = r.u64("policy_version")?;
                 has.then_some(v)
             },
+            collecting: r.bool("collecting")?,
         })
     }
 }
@@ -263,6 +271,7 @@ mod tests {
             gain_db: 0.0,
             meta: wire::FrameMeta::Commanded,
             policy_version: None,
+            collecting: false,
             pixels: (0..n as u8).collect(),
         }
     }
@@ -316,6 +325,7 @@ mod tests {
             over_fraction: 0.02,
             latency_ms: 0.3,
             policy_version: Some(4),
+            collecting: true,
         };
         assert_eq!(FrameTelemetry::from_cdr(&t.to_cdr()).unwrap(), t);
         // No policy and a policy of version 0 are two things.

@@ -115,6 +115,7 @@ impl Recorder {
                 over_fraction: 0.0,
                 latency_ms: 0.0,
                 policy_version: f.policy_version,
+                collecting: f.collecting,
             },
         };
         self.put(self.telemetry, stamp, &tm.to_cdr())?;
@@ -241,6 +242,7 @@ mod tests {
                 gain_db: 0.0,
                 meta: wire::FrameMeta::Commanded,
                 policy_version: Some(2),
+                collecting: false,
                 pixels: vec![k as u8; 16],
             };
             r.write(&f, None).unwrap();

@@ -22,7 +22,10 @@ pub const MAGIC: [u8; 4] = *b"EXPO";
 /// would read it as an unknown kind and never be granted credit, so the header says so first.
 /// 3: a camera's frames and telemetry say "no policy" as none rather than version 0
 /// (`policy_version: Option<u64>`), which changes their encoding.
-pub const PROTOCOL_VERSION: u16 = 3;
+/// 4: a camera's frames and telemetry say whether the frame was taken for data collection (a
+/// burst of brackets, `collecting`: its exposure is no controller's, unfit for VO); uploads to
+/// the dataset store (`Upload`, `UploadReply`, `Dataset`) came with it.
+pub const PROTOCOL_VERSION: u16 = 4;
 const HEADER: usize = 12;
 
 /// Largest payload per kind, bytes.
@@ -197,6 +200,9 @@ pub struct CameraTelemetry {
     /// The policy that chose the next setting; none while none steers (Built-in, a classical
     /// controller, the weights topic before valid weights came, a bracket capture).
     pub policy_version: Option<u64>,
+    /// The frame was taken for data collection (a burst of brackets for the learner): its
+    /// exposure is the bracket's, not the controller's.
+    pub collecting: bool,
 }
 
 /// A downscaled 8-bit grey frame from a camera node, for people watching.
@@ -241,6 +247,9 @@ pub struct ImageFrame {
     pub meta: FrameMeta,
     /// The policy version that set the exposure of the next frames (none: no policy steers).
     pub policy_version: Option<u64>,
+    /// The frame was taken for data collection (a burst of brackets for the learner, the
+    /// controller paused): its exposure is the bracket's, so a VO consumer should skip it.
+    pub collecting: bool,
     /// Row-major, `width * height * bits / 8` bytes.
     #[serde(with = "bytes")]
     pub pixels: Vec<u8>,
@@ -971,6 +980,7 @@ mod tests {
                 over_fraction: 0.01,
                 latency_ms: 0.4,
                 policy_version: Some(3),
+                collecting: false,
             }),
             Message::Preview(Preview {
                 node: "cam".into(),
@@ -1019,6 +1029,7 @@ mod tests {
             gain_db: 2.0,
             meta: FrameMeta::Chunk,
             policy_version: Some(4),
+            collecting: false,
             pixels: (0..12).collect(),
         }
     }
@@ -1050,13 +1061,14 @@ mod tests {
         assert!(matches!(decode(&b), Err(WireError::Magic(_))));
         let mut b = good.clone();
         b[4] = 9;
-        assert_eq!(decode(&b), Err(WireError::Version { got: 9, expected: 3 }));
-        // A node of the first protocol (credit as a metrics map) is refused by name, and one of
-        // the second (version 0 for "no policy" in a camera's frames).
-        b[4] = 1;
-        assert_eq!(decode(&b), Err(WireError::Version { got: 1, expected: 3 }));
-        b[4] = 2;
-        assert_eq!(decode(&b), Err(WireError::Version { got: 2, expected: 3 }));
+        assert_eq!(decode(&b), Err(WireError::Version { got: 9, expected: 4 }));
+        // A node of the first protocol (credit as a metrics map) is refused by name, one of the
+        // second (version 0 for "no policy" in a camera's frames), and one of the third (frames
+        // without the `collecting` mark).
+        for old in 1..=3 {
+            b[4] = old;
+            assert_eq!(decode(&b), Err(WireError::Version { got: old as u16, expected: 4 }));
+        }
         let mut b = good.clone();
         b[6] = 42;
         assert_eq!(decode(&b), Err(WireError::Kind(42)));
