@@ -438,6 +438,21 @@ fn every_nodes_metrics() -> Vec<(&'static str, wire::Metrics)> {
         exposure_us: 5000.0,
         ..Default::default()
     };
+    let store = collect::store::StoreMetrics {
+        dataset_sequences: 2,
+        dataset_bytes: 1 << 20,
+        dataset_brackets: 6,
+        dataset_newest_stored_unix_ms: 1_700_000_000_000,
+        dataset_newest_collected_unix_ms: 1_699_999_990_000,
+        store_offers: 3,
+        store_offers_refused: 1,
+        store_open_offers: 0,
+        store_chunks_stored: 40,
+        store_chunks_refused: 1,
+        store_duplicate_chunks: 0,
+        store_sequences_refused: 0,
+        store_robots: 1,
+    };
     let msg = |m: bus::Result<Message>| match m.expect("metrics encode") {
         Message::Metrics(x) => x,
         other => panic!("{other:?}"),
@@ -446,6 +461,7 @@ fn every_nodes_metrics() -> Vec<(&'static str, wire::Metrics)> {
         ("learner", msg(bus::metrics_message("learner", "learner", &learner))),
         ("actor", msg(bus::metrics_message("actor-0", "actor", &actor))),
         ("camera", msg(bus::metrics_message("camera", "camera", &camera))),
+        ("store", msg(bus::metrics_message("store", "store", &store))),
     ]
 }
 

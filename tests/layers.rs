@@ -25,7 +25,7 @@ fn tree_lines(args: &[&str]) -> Vec<String> {
     String::from_utf8_lossy(&out.stdout).lines().map(str::to_string).collect()
 }
 
-const OURS: [&str; 15] = [
+const OURS: [&str; 16] = [
     "wire",
     "ros",
     "imaging",
@@ -35,6 +35,7 @@ const OURS: [&str; 15] = [
     "settings",
     "agent",
     "bus",
+    "collect",
     "node",
     "actor_node",
     "learner_node",
@@ -83,6 +84,19 @@ fn the_command_line_tool_and_its_bench_depend_on_no_node_crate() {
     for node in ["actor_node", "learner_node", "camera_node"] {
         assert!(!deps.iter().any(|d| d == node), "launch depends on {node}");
     }
+}
+
+/// The upload path is the robot's: no libtorch, no simulator or VO, no launch tool, and the
+/// network only through the bus; the robot's camera node builds it.
+#[test]
+fn the_upload_path_builds_for_the_robot_and_talks_only_through_the_bus() {
+    let deps = tree(&["-p", "collect"]);
+    for banned in ["tch", "torch-sys", "vision", "sim", "agent", "launch", "node"] {
+        assert!(!deps.iter().any(|d| d == banned), "collect depends on {banned}");
+    }
+    assert!(deps.iter().any(|d| d == "bus"), "{deps:?}");
+    let lean = tree(&["-p", "camera_node", "--no-default-features"]);
+    assert!(lean.iter().any(|d| d == "collect"), "the robot's camera node collects and uploads");
 }
 
 #[test]

@@ -11,6 +11,8 @@ mod bad_input;
 mod camera;
 /// The `expo` commands end to end.
 mod cli;
+/// The robot's bursts of brackets uploaded, signed, to the dataset store over Zenoh.
+mod collect;
 /// The classical baselines behind the controller trait.
 mod controllers;
 /// Response validation and calibration on real BorealHDR brackets.

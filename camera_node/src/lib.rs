@@ -28,6 +28,7 @@
 
 pub mod aravis_cam;
 pub mod camera;
+pub mod collect;
 pub mod ros2;
 pub mod sinks;
 pub mod source;
@@ -146,6 +147,33 @@ pub struct Args {
     /// with the camera; 9000 needs jumbo frames on every hop).
     #[arg(long, value_parser = clap::value_parser!(u32).range(576..=65_000))]
     pub packet_size: Option<u32>,
+    /// Collect training data for the learner while controlling: `burst:K,every:T` (K
+    /// consecutive brackets of the paper's five exposures every T seconds, the controller
+    /// paused meanwhile) or `burst:K,on-change[:F]` (when the scene's brightness moved by more
+    /// than a factor F, 2 by default, since the last burst; with `,every:T` at most one per T
+    /// seconds). Needs --spool; frames of a burst are marked `collecting` (see README).
+    #[arg(long, requires = "spool", conflicts_with = "bracket")]
+    pub collect: Option<collect::CollectSpec>,
+    /// The robot's bounded spool of collected sequences (kept across restarts; uploaded
+    /// oldest first with --robot-key).
+    #[arg(long)]
+    pub spool: Option<PathBuf>,
+    /// The spool's limit, MB: past it the oldest sequences are dropped (and counted).
+    #[arg(long, default_value_t = 2048, value_parser = clap::value_parser!(u64).range(1..))]
+    pub spool_mb: u64,
+    /// Upload the spool's sequences to the dataset store (`expo dataset serve`), signed with
+    /// this robot's secret key (`expo keys generate --name ROBOT`; the store trusts ROBOT.pub,
+    /// and this node's --name must be ROBOT).
+    #[arg(long, requires = "spool")]
+    pub robot_key: Option<PathBuf>,
+    /// The upload's pace, kbit/s: what the frames stream and control keep of a robot's link
+    /// (5000 leaves three quarters of a 20 Mbit/s link; 0: unpaced).
+    #[arg(long, default_value_t = 5000.0, value_parser = parse_kbps)]
+    pub upload_kbps: f64,
+    /// At the end of a run (--frames), wait this many seconds at most for the spool's
+    /// uploads to finish.
+    #[arg(long, default_value_t = 0.0, value_parser = parse_kbps)]
+    pub upload_wait_s: f64,
     /// Frame size of the simulated camera.
     #[arg(long, default_value = "512x384", value_parser = |s: &str| imaging::image::parse_size(s, 16))]
     pub sim_size: (usize, usize),
@@ -156,6 +184,14 @@ fn parse_frame_id(s: &str) -> Result<String, String> {
         return Err(format!("`{s}`: 1 to 128 printable characters, no spaces"));
     }
     Ok(s.to_string())
+}
+
+fn parse_kbps(s: &str) -> Result<f64, String> {
+    let v: f64 = s.trim().parse().map_err(|_| format!("`{s}` is not a number"))?;
+    if !v.is_finite() || v < 0.0 {
+        return Err(format!("`{s}`: zero or more"));
+    }
+    Ok(v)
 }
 
 fn parse_fps(s: &str) -> Result<f64, String> {
@@ -249,6 +285,8 @@ pub struct Summary {
     /// What each sink did (frames taken, failed publishes, a recording stopped and why), filled
     /// in when the run ends.
     pub sinks: Vec<SinkReport>,
+    /// `--collect` and the upload: bursts, frames off target, spool, upload (at the end).
+    pub collect: collect::CollectFigures,
 }
 
 impl Summary {
@@ -284,6 +322,7 @@ pub fn image_message(
     f: &camera::Frame,
     (exposure_us, gain_db, meta): (f64, f64, wire::FrameMeta),
     policy_version: Option<u64>,
+    collecting: bool,
 ) -> wire::ImageFrame {
     let pixels = wire::mono_pixels(&f.image.data, f.bits);
     wire::ImageFrame {
@@ -298,6 +337,7 @@ pub fn image_message(
         gain_db,
         meta,
         policy_version,
+        collecting,
         pixels,
     }
 }
@@ -352,6 +392,9 @@ pub struct CameraMetrics {
     pub exposure_readback_us: Option<f64>,
     #[serde(skip_serializing_if = "Option::is_none")]
     pub gain_readback_db: Option<f64>,
+    /// `--collect`, the spool and the upload.
+    #[serde(flatten)]
+    pub collect: collect::CollectFigures,
 }
 
 /// Opens the bus the arguments describe and runs the camera node on it.
@@ -421,9 +464,14 @@ pub fn run_on(
     );
     let follow = a.controller == ControllerSpec::Topic && a.bracket.is_none();
     let weights = weights::Follow::start(bus, prefix, swap, follow, a.weights_pull, &stop)?;
-    let mut sinks = sinks::open(&a, bus, prefix, &name, (&weights.swap, &weights.pulls))?;
+    let (mut collector, collecting, uploader) = start_collecting(&a, bus, prefix, &name, &stop)?;
+    let mut sinks = sinks::open(&a, bus, prefix, &name, (&weights.swap, &weights.pulls), &collecting)?;
     let latency = src.start(stage.first_setting(), a.command_latency, stage.hold());
+    if let Some(c) = collector.as_mut() {
+        c.set_latency(latency);
+    }
     let mut s = Summary { command_latency: latency, ..Summary::default() };
+    let started = Instant::now();
     let max_frames = a.frames.map(|n| if a.bracket.is_some() { n * 5 } else { n }).unwrap_or(u64::MAX);
     tracing::info!("camera node `{}`: {} with {}", name, src.describe(), a.controller);
     while s.frames < max_frames && !stop.load(Ordering::Relaxed) {
@@ -442,7 +490,21 @@ pub fn run_on(
             Next::Stopped => break,
         };
         let t0 = Instant::now();
-        let Some(out) = stage.process(&f)? else { continue };
+        // A burst of data collection takes the frame before the controller does.
+        let (burst, collecting) = match collector.as_mut() {
+            Some(c) => {
+                let now = if s.frames == 0 { stage.first_setting() } else { s.last_exposure };
+                c.frame(&f, started.elapsed().as_secs_f64(), ::collect::unix_ms(), now, stage.policy_version())
+            }
+            None => (None, false),
+        };
+        let out = match burst {
+            Some(out) => out,
+            None => match stage.process(&f)? {
+                Some(out) => out,
+                None => continue,
+            },
+        };
         let setting = src.command(f.id, out.time_us, out.gain_db);
         let latency_ms = t0.elapsed().as_secs_f64() * 1e3;
         drop(retired);
@@ -450,9 +512,16 @@ pub fn run_on(
         s.tally(&src, out.mean, setting, stage.brackets());
         s.read_back = src.read_back(false);
         let version = stage.policy_version();
-        sinks.frame(&FrameRecord::new(&name, &f, out, setting, latency_ms, version, stage.control(), &s));
+        let mut record = FrameRecord::new(&name, &f, out, setting, latency_ms, version, stage.control(), &s);
+        record.collecting = collecting;
+        sinks.frame(&record);
         sinks.tally(&mut s);
     }
+    if let Some(c) = collector.as_mut() {
+        c.finish();
+    }
+    finish_uploads(&a, uploader, &collecting, &stop);
+    s.collect = collecting.figures();
     sinks.finish();
     (s.sinks, s.read_back) = (sinks.reports(), src.read_back(true));
     sinks.tally(&mut s);
@@ -471,6 +540,65 @@ pub fn run_on(
         s.frames_unrecorded
     );
     Ok(s)
+}
+
+/// `--collect`'s state machine and writer, and `--robot-key`'s uploader on a thread of its own.
+#[allow(clippy::type_complexity)]
+fn start_collecting(
+    a: &Args,
+    bus: &Bus,
+    prefix: &str,
+    name: &str,
+    stop: &Arc<AtomicBool>,
+) -> anyhow::Result<(Option<collect::Collector>, collect::Collecting, Option<std::thread::JoinHandle<()>>)> {
+    let mut handles = collect::Collecting::default();
+    let Some(dir) = &a.spool else { return Ok((None, handles, None)) };
+    let spool = Arc::new(::collect::spool::Spool::open(dir, a.spool_mb.saturating_mul(1_000_000))?);
+    handles.spool = Some(spool.clone());
+    let collector = match &a.collect {
+        Some(spec) => {
+            let c = collect::Collector::new(spec.clone(), name, spool.clone())?;
+            handles.collect = Some(c.stats.clone());
+            tracing::info!("collecting bursts ({spec:?}) into the spool {}", dir.display());
+            Some(c)
+        }
+        None => None,
+    };
+    let uploader = match &a.robot_key {
+        Some(k) => {
+            let key = ::collect::RobotKey::read(k).with_context(|| format!("--robot-key {}", k.display()))?;
+            let cfg = ::collect::upload::UploadConfig::new(prefix, name, a.upload_kbps);
+            let mut up = ::collect::upload::Uploader::new(bus.clone(), cfg, key, spool);
+            handles.upload = Some(up.stats.clone());
+            let stop = stop.clone();
+            tracing::info!(
+                "uploading the spool {} to the dataset store as robot `{name}` at {} kbit/s",
+                dir.display(),
+                a.upload_kbps
+            );
+            Some(std::thread::Builder::new().name("upload".into()).spawn(move || up.run(&stop))?)
+        }
+        None => None,
+    };
+    Ok((collector, handles, uploader))
+}
+
+/// At the end of a run: waits up to `--upload-wait-s` for the spool to empty, then stops the
+/// uploader (a sequence under way resumes at the next start).
+fn finish_uploads(
+    a: &Args,
+    uploader: Option<std::thread::JoinHandle<()>>,
+    handles: &collect::Collecting,
+    stop: &AtomicBool,
+) {
+    let Some(thread) = uploader else { return };
+    let until = Instant::now() + std::time::Duration::from_secs_f64(a.upload_wait_s);
+    let waiting = || handles.spool.as_ref().is_some_and(|s| s.sequences().is_ok_and(|v| !v.is_empty()));
+    while Instant::now() < until && waiting() && !stop.load(Ordering::Relaxed) {
+        std::thread::sleep(std::time::Duration::from_millis(100));
+    }
+    stop.store(true, Ordering::Relaxed);
+    let _ = thread.join();
 }
 
 /// `--controller policy:FILE`: the policy, read and built before anything opens.

@@ -57,6 +57,8 @@ pub struct FrameRecord<'a> {
     /// The run so far (the sinks' counts up to the frame before this one; `sinks` empty until
     /// the end).
     pub totals: &'a Summary,
+    /// Taken during a burst of data collection (`--collect`): its exposure is the bracket's.
+    pub collecting: bool,
     image: OnceCell<Message>,
 }
 
@@ -86,6 +88,7 @@ impl<'a> FrameRecord<'a> {
             incomplete: a.incomplete,
             control,
             totals,
+            collecting: false,
             image: OnceCell::new(),
         }
     }
@@ -99,6 +102,7 @@ impl<'a> FrameRecord<'a> {
                 self.frame,
                 (self.shown.exposure_us, self.shown.gain_db, self.shown.meta),
                 self.policy_version,
+                self.collecting,
             ))
         })
     }
@@ -122,6 +126,7 @@ impl<'a> FrameRecord<'a> {
             over_fraction: self.out.over,
             latency_ms: self.latency_ms,
             policy_version: self.policy_version,
+            collecting: self.collecting,
         }
     }
 
@@ -139,6 +144,7 @@ impl<'a> FrameRecord<'a> {
             over_fraction: self.out.over,
             latency_ms: self.latency_ms,
             policy_version: self.policy_version,
+            collecting: self.collecting,
         }
     }
 }
@@ -436,7 +442,9 @@ impl Sink for ImageSink {
     }
 }
 
-/// `--ros2`: every Nth frame as `sensor_msgs/msg/Image` (and camera info).
+/// `--ros2`: every Nth frame as `sensor_msgs/msg/Image` (and camera info). Frames of a burst
+/// of data collection are withheld (a ROS consumer, VO, cannot tell a bracket's exposure from
+/// the controller's; `collect_frames` in the metrics counts them).
 pub struct Ros2Sink {
     out: crate::ros2::Ros2Out,
     topic: String,
@@ -458,6 +466,9 @@ impl Sink for Ros2Sink {
     }
     fn frame(&mut self, r: &FrameRecord) -> anyhow::Result<bool> {
         if !r.n.is_multiple_of(self.every) {
+            return Ok(false);
+        }
+        if r.collecting {
             return Ok(false);
         }
         self.out.publish(r.image())?;
@@ -525,6 +536,7 @@ pub struct MetricsSink {
     key: String,
     swap: Arc<Swap>,
     pulls: Arc<PullStats>,
+    collecting: crate::collect::Collecting,
     every: bus::Every,
     fps: bus::Rate,
 }
@@ -537,6 +549,7 @@ impl MetricsSink {
             key: keys::metrics(prefix, node),
             swap,
             pulls,
+            collecting: Default::default(),
             every: bus::Every::secs(every_s),
             fps: bus::Rate::default(),
         }
@@ -582,6 +595,7 @@ impl Sink for MetricsSink {
             outages: s.outages,
             exposure_readback_us: s.read_back.map(|r| r.0),
             gain_readback_db: s.read_back.map(|r| r.1),
+            collect: self.collecting.figures(),
         };
         self.bus.publish_metrics(&self.key, r.node, "camera", &m)?;
         Ok(true)
@@ -595,6 +609,7 @@ pub fn open(
     prefix: &str,
     node: &str,
     weights: (&Arc<Swap>, &Arc<PullStats>),
+    collecting: &crate::collect::Collecting,
 ) -> anyhow::Result<Sinks> {
     let mut s = Sinks::default();
     if let Some(d) = &a.record {
@@ -631,7 +646,9 @@ pub fn open(
         s.push(Box::new(PreviewSink::new(bus, prefix, node, a.preview_every)));
     }
     let weights = (weights.0.clone(), weights.1.clone());
-    s.push(Box::new(MetricsSink::new(bus, prefix, node, weights, METRICS_EVERY_S)));
+    let mut metrics = MetricsSink::new(bus, prefix, node, weights, METRICS_EVERY_S);
+    metrics.collecting = collecting.clone();
+    s.push(Box::new(metrics));
     Ok(s)
 }
 

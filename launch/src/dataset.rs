@@ -337,34 +337,34 @@ pub fn serve(a: &ServeArgs, stop: &std::sync::atomic::AtomicBool) -> anyhow::Res
     eprintln!(
         "expo: dataset store `{name}` at {} ({} sequences, {} MiB), taking uploads from {} on `{}`",
         a.dir.display(),
-        m.sequences,
-        m.bytes >> 20,
+        m.dataset_sequences,
+        m.dataset_bytes >> 20,
         robots.names().join(", "),
         wire::keys::all_uploads(&prefix)
     );
     let metrics_key = wire::keys::metrics(&prefix, &name);
     let mut every = bus::Every::secs(a.metrics_every_s);
     let t0 = std::time::Instant::now();
-    let mut known = m.sequences;
+    let mut known = m.dataset_sequences;
     while !stop.load(Ordering::Relaxed) && a.seconds.is_none_or(|s| t0.elapsed().as_secs_f64() < s) {
         std::thread::sleep(std::time::Duration::from_millis(100));
         if every.due().is_none() {
             continue;
         }
         let m = store.metrics();
-        if m.sequences != known {
+        if m.dataset_sequences != known {
             if let Some(e) = store.newest() {
                 eprintln!(
                     "expo: {} sequences ({} MiB); newest {} from {} ({} brackets, policy {})",
-                    m.sequences,
-                    m.bytes >> 20,
+                    m.dataset_sequences,
+                    m.dataset_bytes >> 20,
                     e.sequence,
                     e.robot,
                     e.brackets,
                     e.policy_version.map_or("none".into(), |v| format!("v{v}"))
                 );
             }
-            known = m.sequences;
+            known = m.dataset_sequences;
         }
         if let Err(e) = bus.publish_metrics(&metrics_key, &name, "store", &m) {
             tracing::warn!("metrics: {e}");

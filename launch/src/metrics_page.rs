@@ -51,6 +51,9 @@ const fn count(key: &'static str, name: &'static str, help: &'static str) -> Fig
 const fn gauge(key: &'static str, name: &'static str, help: &'static str) -> Figure {
     Figure { key, name, kind: Type::Gauge, unit: None, scale: 1.0, help }
 }
+const fn bytes(key: &'static str, name: &'static str, help: &'static str) -> Figure {
+    Figure { key, name, kind: Type::Gauge, unit: Some(BaseUnit::Bytes), scale: 1.0, help }
+}
 const fn seconds(key: &'static str, name: &'static str, kind: Type, scale: f64, help: &'static str) -> Figure {
     Figure { key, name, kind, unit: Some(BaseUnit::Seconds), scale, help }
 }
@@ -58,8 +61,9 @@ const fn seconds(key: &'static str, name: &'static str, kind: Type, scale: f64, 
 /// The nodes' figures left out of the page: rates, which PromQL derives from the counters.
 pub const RATES: [&str; 4] = ["steps_per_s", "updates_per_s", "frames_per_s", "fps"];
 
-/// Every figure the actor, learner and camera node publish (`ActorMetrics`, `LearnerMetrics`,
-/// `CameraMetrics`; `tests/distributed.rs` checks that none is missing), but `RATES`.
+/// Every figure the actor, learner, camera node and dataset store publish (`ActorMetrics`,
+/// `LearnerMetrics`, `CameraMetrics`, `StoreMetrics`; `tests/distributed.rs` checks that none
+/// is missing), but `RATES`.
 pub const FIGURES: &[Figure] = &[
     // Any node.
     gauge(
@@ -168,6 +172,72 @@ pub const FIGURES: &[Figure] = &[
         "The exposure time the camera reports it runs",
     ),
     gauge("gain_readback_db", "expo_gain_readback_decibels", "The analog gain the camera reports it runs"),
+    // The camera node's data collection (--collect, --spool, --robot-key).
+    count("collect_bursts", "expo_collect_bursts", "Bursts of brackets begun for the learner"),
+    count("collect_bursts_written", "expo_collect_bursts_written", "Bursts written whole into the spool"),
+    count("collect_bursts_abandoned", "expo_collect_bursts_abandoned", "Bursts given up (the camera, the disk)"),
+    count("collect_frames", "expo_collect_frames", "Frames taken for collection: off the controller's target"),
+    count("collect_brackets", "expo_collect_brackets", "Brackets kept for collection"),
+    bytes("collect_bytes_per_bracket", "expo_collect_bracket", "PNG bytes per collected bracket"),
+    gauge("collect_png_ratio", "expo_collect_png_ratio", "PNG bytes over the raw 16-bit frames' bytes"),
+    bytes("spool_bytes", "expo_spool", "Bytes in the robot's spool of collected sequences"),
+    count("spool_dropped", "expo_spool_dropped_sequences", "Sequences dropped from the full spool, oldest first"),
+    count("upload_sequences", "expo_upload_sequences", "Sequences the dataset store took from this robot"),
+    count("upload_chunks", "expo_upload_chunks", "Chunks the robot sent"),
+    Figure {
+        key: "upload_bytes",
+        name: "expo_upload",
+        kind: Type::Counter,
+        unit: Some(BaseUnit::Bytes),
+        scale: 1.0,
+        help: "Bytes of chunks the robot sent",
+    },
+    count(
+        "upload_chunks_refused",
+        "expo_upload_chunks_refused",
+        "Chunks the store refused for their digest (sent again)",
+    ),
+    count("upload_link_failures", "expo_upload_link_failures", "Upload attempts lost on the link (resumed)"),
+    count("upload_refused", "expo_upload_refused_sequences", "Sequences the store refused for good"),
+    gauge("upload_active", "expo_upload_active", "1 while an upload is under way"),
+    // The dataset store (expo dataset serve).
+    gauge("dataset_sequences", "expo_dataset_sequences", "Sequences the dataset store holds"),
+    bytes("dataset_bytes", "expo_dataset", "Bytes of the sequences the dataset store holds"),
+    gauge("dataset_brackets", "expo_dataset_brackets", "Brackets in the dataset store's sequences"),
+    seconds(
+        "dataset_newest_stored_unix_ms",
+        "expo_dataset_newest_stored_timestamp",
+        Type::Gauge,
+        1e-3,
+        "When the newest sequence arrived, since the Unix epoch",
+    ),
+    seconds(
+        "dataset_newest_collected_unix_ms",
+        "expo_dataset_newest_collected_timestamp",
+        Type::Gauge,
+        1e-3,
+        "When the newest sequence was collected, since the Unix epoch",
+    ),
+    count("store_offers", "expo_store_offers", "Upload offers the store was sent"),
+    count(
+        "store_offers_refused",
+        "expo_store_offers_refused",
+        "Offers refused: untrusted robot, bad signature, malformed",
+    ),
+    gauge("store_open_offers", "expo_store_open_offers", "Offers whose chunks are still coming"),
+    count("store_chunks_stored", "expo_store_chunks_stored", "Chunks the store kept"),
+    count(
+        "store_chunks_refused",
+        "expo_store_chunks_refused",
+        "Chunks refused: their bytes do not hash to their address",
+    ),
+    count("store_duplicate_chunks", "expo_store_duplicate_chunks", "Chunks sent although the store held them"),
+    count(
+        "store_sequences_refused",
+        "expo_store_sequences_refused",
+        "Sequences whose files failed the dataset's checks",
+    ),
+    gauge("store_robots", "expo_store_robots", "Robots whose keys the store trusts"),
 ];
 
 impl Figure {

@@ -633,6 +633,9 @@ impl Bus {
                 let replies = s
                     .get(key)
                     .payload(payload.to_vec())
+                    // Every reply: a list answers with one per entry, all on the same key, which
+                    // the default consolidation would fold into the newest.
+                    .consolidation(zenoh::query::ConsolidationMode::None)
                     .timeout(timeout)
                     .wait()
                     .map_err(bus_err(format!("query {key}")))?;

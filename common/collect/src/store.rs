@@ -55,21 +55,21 @@ pub struct StoreStats {
 #[derive(Debug, Clone, PartialEq, serde::Serialize)]
 pub struct StoreMetrics {
     /// Sequences held, their bytes and brackets.
-    pub sequences: u64,
-    pub bytes: u64,
-    pub brackets: u64,
+    pub dataset_sequences: u64,
+    pub dataset_bytes: u64,
+    pub dataset_brackets: u64,
     /// The newest sequence's arrival and collection (ms since the Unix epoch; 0: none yet).
-    pub newest_stored_unix_ms: u64,
-    pub newest_collected_unix_ms: u64,
-    pub offers: u64,
-    pub offers_refused: u64,
-    pub open_offers: u64,
-    pub chunks_stored: u64,
-    pub chunks_refused: u64,
-    pub duplicate_chunks: u64,
-    pub sequences_refused: u64,
+    pub dataset_newest_stored_unix_ms: u64,
+    pub dataset_newest_collected_unix_ms: u64,
+    pub store_offers: u64,
+    pub store_offers_refused: u64,
+    pub store_open_offers: u64,
+    pub store_chunks_stored: u64,
+    pub store_chunks_refused: u64,
+    pub store_duplicate_chunks: u64,
+    pub store_sequences_refused: u64,
     /// Robots whose keys the store trusts.
-    pub robots: u64,
+    pub store_robots: u64,
 }
 
 struct Offer {
@@ -160,19 +160,19 @@ impl Store {
         let newest = entries.iter().max_by_key(|e| (e.stored_unix_ms, e.sequence.clone()));
         let n = |a: &AtomicU64| a.load(Ordering::Relaxed);
         StoreMetrics {
-            sequences: entries.len() as u64,
-            bytes: entries.iter().map(|e| e.bytes).sum(),
-            brackets: entries.iter().map(|e| e.brackets as u64).sum(),
-            newest_stored_unix_ms: newest.map_or(0, |e| e.stored_unix_ms),
-            newest_collected_unix_ms: newest.map_or(0, |e| e.collected_unix_ms),
-            offers: n(&self.stats.offers),
-            offers_refused: n(&self.stats.offers_refused),
-            open_offers: self.offers.lock().unwrap_or_else(|p| p.into_inner()).len() as u64,
-            chunks_stored: n(&self.stats.chunks_stored),
-            chunks_refused: n(&self.stats.chunks_refused),
-            duplicate_chunks: n(&self.stats.duplicate_chunks),
-            sequences_refused: n(&self.stats.sequences_refused),
-            robots: self.cfg.robots.names().len() as u64,
+            dataset_sequences: entries.len() as u64,
+            dataset_bytes: entries.iter().map(|e| e.bytes).sum(),
+            dataset_brackets: entries.iter().map(|e| e.brackets as u64).sum(),
+            dataset_newest_stored_unix_ms: newest.map_or(0, |e| e.stored_unix_ms),
+            dataset_newest_collected_unix_ms: newest.map_or(0, |e| e.collected_unix_ms),
+            store_offers: n(&self.stats.offers),
+            store_offers_refused: n(&self.stats.offers_refused),
+            store_open_offers: self.offers.lock().unwrap_or_else(|p| p.into_inner()).len() as u64,
+            store_chunks_stored: n(&self.stats.chunks_stored),
+            store_chunks_refused: n(&self.stats.chunks_refused),
+            store_duplicate_chunks: n(&self.stats.duplicate_chunks),
+            store_sequences_refused: n(&self.stats.sequences_refused),
+            store_robots: self.cfg.robots.names().len() as u64,
         }
     }
 

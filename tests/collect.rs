@@ -1,0 +1,216 @@
+//! The robot's brackets back to the learner's host over Zenoh: a camera node collecting bursts
+//! on a simulated camera, its spool uploaded, signed, to `expo dataset serve` in another Zenoh
+//! session; the store keeps each burst as a whole sequence with its provenance and announces
+//! it; the frames of a burst are marked on the bus.
+
+use crate::fixture;
+use std::path::Path;
+use std::sync::atomic::{AtomicBool, AtomicU64, Ordering};
+use std::sync::{Arc, Mutex};
+use std::time::Duration;
+use wire::{keys, Message};
+
+fn serve_args(dir: &Path, robots: &[&Path], ep: &str, prefix: &str) -> launch::dataset::ServeArgs {
+    use clap::Parser;
+    #[derive(clap::Parser)]
+    struct Cli {
+        #[command(flatten)]
+        a: launch::dataset::ServeArgs,
+    }
+    let mut v = vec!["serve".to_string(), "--dir".into(), dir.display().to_string()];
+    v.extend([
+        "--listen".into(),
+        ep.into(),
+        "--prefix".into(),
+        prefix.into(),
+        "--metrics-every-s".into(),
+        "0.2".into(),
+    ]);
+    for r in robots {
+        v.extend(["--robots".into(), r.display().to_string()]);
+    }
+    Cli::try_parse_from(v).unwrap().a
+}
+
+#[test]
+fn a_robot_collects_bursts_and_the_store_keeps_each_whole_with_its_provenance() {
+    use clap::Parser;
+    let d = fixture::tempdir();
+    let (_, robot_pub) = policy::signing::generate(&d.path().join("keys"), "robot1").unwrap();
+    let robot_key = d.path().join("keys/robot1.key");
+    let store_dir = d.path().join("store");
+    let spool = d.path().join("spool");
+    let prefix = "collect-t";
+    let ep = bus::free_loopback_endpoint().unwrap();
+    let stop = Arc::new(AtomicBool::new(false));
+    let sa = serve_args(&store_dir, &[&robot_pub], &ep, prefix);
+    let st = stop.clone();
+    let store = std::thread::spawn(move || launch::dataset::serve(&sa, &st));
+
+    // The learner's side listens too: every announcement and every frame's mark.
+    let cfg = bus::BusConfig { prefix: prefix.into(), connect: vec![ep.clone()], ..Default::default() };
+    let watcher = bus::Bus::open_within(&cfg, Duration::from_secs(10)).unwrap();
+    let announced = Arc::new(Mutex::new(Vec::new()));
+    let a2 = announced.clone();
+    let _ann = watcher
+        .subscribe(&keys::all_dataset_new(prefix), bus::counter(), move |_, m| {
+            if let Message::Dataset(e) = m {
+                a2.lock().unwrap().push(e);
+            }
+        })
+        .unwrap();
+    let (marked, plain) = (Arc::new(AtomicU64::new(0)), Arc::new(AtomicU64::new(0)));
+    let (m2, p2) = (marked.clone(), plain.clone());
+    let _img = watcher
+        .subscribe(&keys::image(prefix, "robot1"), bus::counter(), move |_, m| {
+            if let Message::Image(f) = m {
+                if f.collecting { &m2 } else { &p2 }.fetch_add(1, Ordering::Relaxed);
+            }
+        })
+        .unwrap();
+
+    let seq = fixture::hallway().display().to_string();
+    let (spool_s, key_s) = (spool.display().to_string(), robot_key.display().to_string());
+    let argv = [
+        "camera_node",
+        "--camera",
+        &format!("sim:{seq}"),
+        "--sim-size",
+        "128x96",
+        "--fps",
+        "60",
+        "--frames",
+        "150",
+        "--command-latency",
+        "1",
+        "--collect",
+        "burst:2,every:0.8",
+        "--spool",
+        &spool_s,
+        "--robot-key",
+        &key_s,
+        "--upload-kbps",
+        "0",
+        "--upload-wait-s",
+        "30",
+        "--publish",
+        "--name",
+        "robot1",
+        "--prefix",
+        prefix,
+        "--connect",
+        &ep,
+    ];
+    let a = camera_node::Args::try_parse_from(argv).unwrap();
+    let s = camera_node::run(a, Arc::new(AtomicBool::new(false))).unwrap();
+    let c = &s.collect;
+    eprintln!("{c:?}");
+    assert!(c.collect_bursts_written >= 2, "150 frames at 60 fps with a burst every 0.8 s: {c:?}");
+    assert_eq!(c.upload_sequences, c.collect_bursts_written, "every burst written reached the store: {c:?}");
+    assert_eq!((c.upload_chunks_refused, c.upload_refused, c.spool_dropped), (0, 0, 0), "{c:?}");
+    assert!(std::fs::read_dir(&spool).unwrap().flatten().all(|e| e.file_name() == ".partial"), "the spool is empty");
+    // A burst of 2 brackets costs the controlled stream its 10 frames and the latency's tail.
+    let per_burst = c.collect_frames as f64 / c.collect_bursts.max(1) as f64;
+    assert!((10.0..=13.0).contains(&per_burst), "{per_burst} frames off target per burst: {c:?}");
+    assert!(c.collect_png_ratio > 0.0 && c.collect_png_ratio < 1.0, "PNG compresses the 16-bit frames: {c:?}");
+
+    // The store holds each burst whole, in the paper's layout, with its provenance.
+    let got = bus::wait_until(Duration::from_secs(5), || announced.lock().unwrap().len() as u64 >= c.upload_sequences);
+    assert!(got, "announcements: {:?}", announced.lock().unwrap());
+    let entries: Vec<wire::DatasetEntry> = watcher
+        .request(&keys::dataset_list(prefix), &[], Duration::from_secs(5))
+        .unwrap()
+        .iter()
+        .filter_map(|b| match wire::decode(b) {
+            Ok(Message::Dataset(e)) => Some(e),
+            _ => None,
+        })
+        .collect();
+    assert_eq!(entries.len() as u64, c.upload_sequences, "{entries:?}");
+    for e in &entries {
+        assert_eq!((e.robot.as_str(), e.brackets, e.frames, e.policy_version), ("robot1", 2, 10, None), "{e:?}");
+        assert!(e.brightness[0] > 0.0 && e.brightness[0] <= e.brightness[1], "{e:?}");
+        let dir = store_dir.join(&e.sequence);
+        let sq = imaging::dataset::Sequence::open(&dir).unwrap();
+        assert_eq!(sq.len(), 2);
+        let b = sq.load_bracket(0, None).unwrap();
+        let us: Vec<f64> = b.exposures.iter().map(|x| x.0).collect();
+        assert_eq!(us, camera_node::BRACKET_US.to_vec(), "the paper's five exposures");
+        let prov: serde_json::Value =
+            serde_json::from_str(&std::fs::read_to_string(dir.join("provenance.json")).unwrap()).unwrap();
+        assert_eq!(prov["robot"], "robot1");
+    }
+    // Nothing half-made beside them.
+    let staged = std::fs::read_dir(store_dir.join(".staging/chunks")).unwrap().count();
+    assert_eq!(staged, 0, "chunks left in staging");
+
+    // Consumers were told: as many marked frames on the bus as the node counted off target
+    // (best effort: allow a frame or two lost on the way).
+    let (marked, plain) = (marked.load(Ordering::Relaxed), plain.load(Ordering::Relaxed));
+    assert!(marked + 2 >= c.collect_frames && marked <= c.collect_frames, "{marked} marked, {c:?}");
+    assert!(plain + marked + 4 >= s.published && plain > marked, "{plain} plain, {marked} marked of {}", s.published);
+    stop.store(true, Ordering::Relaxed);
+    store.join().unwrap().unwrap();
+}
+
+/// A robot whose key the store was not given uploads nothing: its offer is refused with the
+/// reason, the sequence leaves its spool as refused, the store holds nothing.
+#[test]
+fn a_store_refuses_a_robot_it_was_not_given_the_key_of() {
+    use clap::Parser;
+    let d = fixture::tempdir();
+    let (_, trusted) = policy::signing::generate(&d.path().join("keys"), "robot1").unwrap();
+    // robot2 signs with a key of its own, which the store was not given.
+    policy::signing::generate(&d.path().join("other"), "robot2").unwrap();
+    let key = d.path().join("other/robot2.key");
+    let store_dir = d.path().join("store");
+    let prefix = "collect-u";
+    let ep = bus::free_loopback_endpoint().unwrap();
+    let stop = Arc::new(AtomicBool::new(false));
+    let sa = serve_args(&store_dir, &[&trusted], &ep, prefix);
+    let st = stop.clone();
+    let store = std::thread::spawn(move || launch::dataset::serve(&sa, &st));
+    let seq = format!("sim:{}", fixture::hallway().display());
+    let (spool, key) = (d.path().join("spool").display().to_string(), key.display().to_string());
+    let argv = [
+        "camera_node",
+        "--camera",
+        &seq,
+        "--sim-size",
+        "64x48",
+        "--fps",
+        "60",
+        "--frames",
+        "40",
+        "--command-latency",
+        "1",
+        "--collect",
+        "burst:2,every:0.1",
+        "--spool",
+        &spool,
+        "--robot-key",
+        &key,
+        "--upload-kbps",
+        "0",
+        "--upload-wait-s",
+        "20",
+        "--name",
+        "robot2",
+        "--prefix",
+        prefix,
+        "--connect",
+        &ep,
+    ];
+    let s =
+        camera_node::run(camera_node::Args::try_parse_from(argv).unwrap(), Arc::new(AtomicBool::new(false))).unwrap();
+    let c = &s.collect;
+    assert!(c.collect_bursts_written >= 1, "{c:?}");
+    assert_eq!(c.upload_sequences, 0, "{c:?}");
+    assert_eq!(c.upload_refused, c.collect_bursts_written, "each offer refused for good: {c:?}");
+    assert_eq!(c.upload_chunks, 0, "no chunk goes before an offer is taken: {c:?}");
+    let held: Vec<_> =
+        std::fs::read_dir(&store_dir).unwrap().flatten().filter(|e| e.file_name() != ".staging").collect();
+    assert!(held.is_empty(), "{held:?}");
+    stop.store(true, Ordering::Relaxed);
+    store.join().unwrap().unwrap();
+}
