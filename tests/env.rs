@@ -105,6 +105,28 @@ fn episodes_end_at_their_length_or_the_sequence_end() {
     assert!(e.step(0.0).is_err(), "stepping past the end is an error, not a panic");
 }
 
+/// A robot's burst may be two brackets: every drawn episode (any speed, reversed or not) has
+/// a step to make, where a speed past the sequence's end once made an episode with none.
+#[test]
+fn a_two_bracket_sequence_plays_episodes_at_any_drawn_speed() {
+    let d = fixture::tempdir();
+    fixture::copy_seq(fixture::hallway(), d.path());
+    let text = std::fs::read_to_string(d.path().join("cam0.txt")).unwrap();
+    let per = imaging::dataset::Sequence::open(fixture::hallway()).unwrap().load_bracket(0, None).unwrap().images.len();
+    let rows: Vec<&str> = text.lines().filter(|l| !l.starts_with('#') && !l.trim().is_empty()).take(2 * per).collect();
+    std::fs::write(d.path().join("cam0.txt"), rows.join("\n") + "\n").unwrap();
+    let _ = std::fs::remove_file(d.path().join("groundtruth.txt"));
+    let _ = std::fs::remove_file(d.path().join("expo_ref.txt"));
+    let cfg = EnvConfig { episode_len: 20, augment: Augment::paper(), ..EnvConfig::default() };
+    let mut e = Env::new(fixture::data(d.path()), cfg, 3).unwrap();
+    assert_eq!(e.data().len(), 2);
+    for k in 0..200 {
+        e.reset().unwrap();
+        let r = e.step(0.1).unwrap_or_else(|err| panic!("episode {k}: {err}"));
+        assert!(r.done, "one step across two brackets ends it");
+    }
+}
+
 #[test]
 fn episodes_are_deterministic_from_the_seed_and_augmented() {
     let dir = fixture::scene("corridor", 60);

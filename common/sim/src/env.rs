@@ -148,7 +148,12 @@ impl Env {
         let reverse = a.reverse && self.rng.gen_bool(0.5);
         let (lo, hi) = (a.speeds.iter().min().copied().unwrap_or(1), a.speeds.iter().max().copied().unwrap_or(1));
         let reach = lo as f64 + d * (hi - lo) as f64 + 1e-9;
-        let allowed: Vec<usize> = a.speeds.iter().copied().filter(|&s| s as f64 <= reach).collect();
+        // A speed that jumps past the sequence's end in one step makes no episode (a robot's
+        // burst may be only 2 brackets): at most n - 1, and 1 when no configured speed fits.
+        let mut allowed: Vec<usize> = a.speeds.iter().copied().filter(|&s| s as f64 <= reach && s < n).collect();
+        if allowed.is_empty() {
+            allowed.push(1);
+        }
         let speed = allowed[self.rng.gen_range(0..allowed.len())];
         let span = self.cfg.episode_len.saturating_mul(speed).min(n - 1);
         let start = if reverse { self.rng.gen_range(span..n) } else { self.rng.gen_range(0..n - span) };
