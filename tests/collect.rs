@@ -69,6 +69,33 @@ fn a_robot_collects_bursts_and_the_store_keeps_each_whole_with_its_provenance() 
         })
         .unwrap();
 
+    // An actor already running on the launch file's sequence takes the robot's in as they come.
+    let launch = d.path().join("launch.toml");
+    std::fs::write(&launch, actor_launch(fixture::hallway(), prefix, &d.path().join("cache"))).unwrap();
+    let actor_stop = Arc::new(AtomicBool::new(false));
+    let actor_args = actor_node::Args {
+        bus: node::BusArgs {
+            config: Some(launch),
+            name: Some("actor-0".into()),
+            connect: vec![ep.clone()],
+            ..Default::default()
+        },
+        seq: vec![],
+        envs: Some(2),
+        seed: Some(5),
+        steps: None,
+    };
+    let (st2, actor_metrics) = (actor_stop.clone(), Arc::new(Mutex::new(None::<wire::Metrics>)));
+    let am = actor_metrics.clone();
+    let _am = watcher
+        .subscribe(&keys::metrics(prefix, "actor-0"), bus::counter(), move |_, m| {
+            if let Message::Metrics(m) = m {
+                *am.lock().unwrap() = Some(m);
+            }
+        })
+        .unwrap();
+    let actor = std::thread::spawn(move || actor_node::run(actor_args, st2));
+
     let seq = fixture::hallway().display().to_string();
     let (spool_s, key_s) = (spool.display().to_string(), robot_key.display().to_string());
     let argv = [
@@ -149,8 +176,51 @@ fn a_robot_collects_bursts_and_the_store_keeps_each_whole_with_its_provenance() 
     let (marked, plain) = (marked.load(Ordering::Relaxed), plain.load(Ordering::Relaxed));
     assert!(marked + 2 >= c.collect_frames && marked <= c.collect_frames, "{marked} marked, {c:?}");
     assert!(plain + marked + 4 >= s.published && plain > marked, "{plain} plain, {marked} marked of {}", s.published);
+
+    // The actor fetched every sequence over the bus and plays about half its episodes on them.
+    let fig = |k: &str| actor_metrics.lock().unwrap().as_ref().and_then(|m| m.values.get(k).copied());
+    let took = bus::wait_until(Duration::from_secs(30), || {
+        fig("new_sequences") == Some(entries.len() as f64) && fig("episodes").is_some_and(|e| e >= 40.0)
+    });
+    actor_stop.store(true, Ordering::Relaxed);
+    let a = actor.join().unwrap().unwrap();
+    assert!(took, "the actor's figures: {:?}", actor_metrics.lock().unwrap());
+    assert_eq!(a.new_sequences, entries.len() as u64, "{a:?}");
+    assert!(fig("new_fetched_bytes").unwrap() > 0.0);
+    for e in &entries {
+        assert!(d.path().join("cache").join(&e.sequence).join("cam0.txt").is_file(), "{} fetched", e.sequence);
+    }
+    // Share 0.5 of the episodes begun since the first new sequence came: a binomial draw.
+    let share = fig("new_data_share").unwrap();
+    assert!(a.new_episodes >= 5 && (0.2..=0.8).contains(&share), "share {share}, {a:?}");
     stop.store(true, Ordering::Relaxed);
     store.join().unwrap().unwrap();
+}
+
+fn actor_launch(seq: &Path, prefix: &str, cache: &Path) -> String {
+    format!(
+        r#"
+[bus]
+prefix = "{prefix}"
+[train.sac.net]
+input = 42
+channels = [16, 32, 32]
+hidden = 64
+[train.env]
+episode_len = 20
+[actors]
+seq = ["{}"]
+envs = 2
+backpressure = "drop-oldest"
+outbox = 2
+metrics_every_s = 0.2
+weights_timeout_s = 0.0
+new_data_share = 0.5
+dataset_cache = "{}"
+"#,
+        seq.display(),
+        cache.display()
+    )
 }
 
 /// A robot whose key the store was not given uploads nothing: its offer is refused with the

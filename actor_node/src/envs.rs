@@ -1,6 +1,10 @@
 //! The actor's environments: K slots, each holding one environment per training sequence and
 //! playing one episode at a time on a sequence drawn at random. Stepping them makes the steps
 //! that go to the learner; each new frame goes out once.
+//!
+//! Sequences taken in while the actor runs (a robot's bursts, from the dataset store) are
+//! added to every slot (`add`); once there are any, an episode plays on one of them with
+//! probability `new_data_share`, else on the launch file's sequences.
 
 use agent::policy::Policy;
 use agent::replay::quantise_u8;
@@ -27,6 +31,15 @@ struct Slot {
 /// The environments of one actor, their random draws (seeded) and the episode count.
 pub struct Envs {
     slots: Vec<Slot>,
+    /// Which sequences (by index in every slot's `envs`) were taken in while running.
+    new: Vec<bool>,
+    /// The share of episodes on those, once there are any.
+    pub new_data_share: f64,
+    /// Episodes begun on them, and episodes begun since the first of them came.
+    pub new_episodes: u64,
+    pub since_new: u64,
+    cfg: EnvConfig,
+    seed: u64,
     rng: ChaCha8Rng,
     next_episode: u64,
     /// The stacked observations of every slot, one after the other.
@@ -70,6 +83,12 @@ impl Envs {
         Ok(Envs {
             stacks: vec![0.0; k * per],
             slots,
+            new: vec![false; data.len()],
+            new_data_share: 0.0,
+            new_episodes: 0,
+            since_new: 0,
+            cfg: cfg.clone(),
+            seed,
             rng: ChaCha8Rng::seed_from_u64(seed),
             next_episode: 0,
             per,
@@ -83,6 +102,40 @@ impl Envs {
         self.slots.len()
     }
 
+    /// Adds a sequence taken in while running to every slot (its episodes start from the next
+    /// episode on). An error (the pose reward on a sequence without ground truth) adds nothing.
+    pub fn add(&mut self, data: Arc<SequenceData>) -> imaging::Result<()> {
+        let i = self.new.len();
+        let k = self.slots.len();
+        let envs = (0..k)
+            .map(|s| {
+                let seed = self.seed.wrapping_mul(31).wrapping_add(0x5eed_0000 + (s * 4096 + i) as u64);
+                Env::new(data.clone(), self.cfg.clone(), seed)
+            })
+            .collect::<imaging::Result<Vec<_>>>()?;
+        for (slot, env) in self.slots.iter_mut().zip(envs) {
+            slot.envs.push(env);
+        }
+        self.new.push(true);
+        self.sequences += 1;
+        Ok(())
+    }
+
+    /// Sequences taken in while running.
+    pub fn new_sequences(&self) -> usize {
+        self.new.iter().filter(|&&n| n).count()
+    }
+
+    /// The share of episodes begun on sequences taken in while running, of those begun since
+    /// the first came (0 before).
+    pub fn new_share(&self) -> f64 {
+        if self.since_new == 0 {
+            0.0
+        } else {
+            self.new_episodes as f64 / self.since_new as f64
+        }
+    }
+
     pub fn is_empty(&self) -> bool {
         self.slots.is_empty()
     }
@@ -94,7 +147,12 @@ impl Envs {
 
     fn begin_slot(&mut self, i: usize) -> imaging::Result<Step> {
         let s = &mut self.slots[i];
-        s.cur = self.rng.gen_range(0..s.envs.len());
+        let (old, new): (Vec<usize>, Vec<usize>) = (0..s.envs.len()).partition(|&j| !self.new[j]);
+        let on_new = !new.is_empty() && (old.is_empty() || self.rng.gen_bool(self.new_data_share));
+        let pool = if on_new { &new } else { &old };
+        s.cur = pool[self.rng.gen_range(0..pool.len())];
+        self.new_episodes += on_new as u64;
+        self.since_new += !new.is_empty() as u64;
         s.envs[s.cur].reset()?;
         (s.episode, s.step, s.ret) = (self.next_episode, 0, 0.0);
         self.next_episode += 1;

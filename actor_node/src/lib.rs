@@ -10,6 +10,7 @@
 //! there is room (time blocked is reported), `drop-oldest` drops the oldest batch (transitions
 //! dropped are reported). Either way memory stays bounded and nothing is lost silently.
 
+pub mod dataset;
 pub mod envs;
 pub mod flow;
 pub mod outbox;
@@ -60,6 +61,9 @@ pub struct Summary {
     pub versions_applied: Vec<u64>,
     pub dropped: u64,
     pub rejected: u64,
+    /// Sequences taken in from the dataset store while running, and episodes played on them.
+    pub new_sequences: u64,
+    pub new_episodes: u64,
 }
 
 fn fnv(s: &str) -> u64 {
@@ -90,6 +94,15 @@ pub struct ActorMetrics {
     /// Mean return of the last episodes (absent before the first ends).
     #[serde(skip_serializing_if = "Option::is_none")]
     pub mean_return: Option<f64>,
+    /// Sequences taken in from the dataset store while running, those that could not be
+    /// (fetch or load failed), bytes fetched, and the newest one's collection time.
+    pub new_sequences: u64,
+    pub new_sequences_failed: u64,
+    pub new_fetched_bytes: u64,
+    pub new_newest_collected_unix_ms: u64,
+    /// The share of episodes begun on them since the first came (`actors.new_data_share` is
+    /// the share asked for).
+    pub new_data_share: f64,
 }
 
 /// Opens the bus the arguments describe and runs the actor on it.
@@ -118,7 +131,18 @@ pub fn run_on(args: Args, mut cfg: ClusterConfig, bus: &Bus, stop: Arc<AtomicBoo
     let (a, env_cfg, prefix) = (cfg.actors.clone(), cfg.train.env.clone(), cfg.bus.prefix.clone());
     tch::set_num_threads(a.threads as i32);
     let mut envs = Envs::load(&a.seq, a.envs, &env_cfg, args.seed.unwrap_or_else(|| fnv(&name)))?;
+    envs.new_data_share = a.new_data_share;
     let _alive = bus.alive(&prefix, &name)?;
+    let mut follower = match a.follow_dataset {
+        true => {
+            let cache = a
+                .dataset_cache
+                .clone()
+                .unwrap_or_else(|| std::env::temp_dir().join("expo-dataset").join(&prefix).join(&name));
+            Some(dataset::Follower::start(bus, &prefix, cache)?)
+        }
+        false => None,
+    };
     let mut weights = weights::Follow::start(bus, &cfg, a.weights_timeout_s)?;
     // Flow control: the learner's count of our steps it took in, and its run id.
     let credit: Arc<bus::Newest<(u64, u64)>> = Arc::default();
@@ -130,6 +154,7 @@ pub fn run_on(args: Args, mut cfg: ClusterConfig, bus: &Bus, stop: Arc<AtomicBoo
     })?;
     let outbox = outbox::Outbox::start(bus.publisher(&keys::transitions(&prefix, &name))?, a.outbox, a.backpressure)?;
     let mut reporter = Reporter::new(bus, &prefix, &name, a.metrics_every_s);
+    reporter.follow = follower.as_ref().map(|f| f.stats.clone());
     let mut s = Summary::default();
     let mut blocked = Duration::ZERO;
     // Every slot starts an episode: its first frame goes out as step 0.
@@ -151,6 +176,15 @@ pub fn run_on(args: Args, mut cfg: ClusterConfig, bus: &Bus, stop: Arc<AtomicBoo
         }
         // New weights, validated (names, shapes, finite values, checksum) before use.
         weights.update();
+        // New sequences from the dataset store, loaded on the follower's thread.
+        if let Some(f) = &follower {
+            while let Ok(arrived) = f.rx.try_recv() {
+                if let Err(e) = envs.add(arrived.data) {
+                    f.stats.failed.fetch_add(1, Ordering::Relaxed);
+                    tracing::warn!("new sequence {}: {e}; not used", arrived.entry.sequence);
+                }
+            }
+        }
         let actions = envs.act(weights.policy.as_ref())?;
         envs.step(&actions, weights.version().unwrap_or(0), &mut steps_out)?;
         s.steps += actions.len() as u64;
@@ -172,7 +206,11 @@ pub fn run_on(args: Args, mut cfg: ClusterConfig, bus: &Bus, stop: Arc<AtomicBoo
     }
     (s.episodes, s.policy_version, s.rejected) = (envs.episodes, weights.version().unwrap_or(0), weights.rejected);
     s.versions_applied = std::mem::take(&mut weights.applied);
+    (s.new_sequences, s.new_episodes) = (envs.new_sequences() as u64, envs.new_episodes);
     outbox.drain();
+    if let Some(f) = follower.as_mut() {
+        f.stop();
+    }
     tracing::info!(
         "actor `{name}` stopped: {} steps, {} episodes, policy version {}, {} dropped",
         s.steps,
@@ -190,12 +228,20 @@ struct Reporter<'a> {
     name: String,
     every: bus::Every,
     steps: bus::Rate,
+    follow: Option<Arc<dataset::FollowStats>>,
 }
 
 impl<'a> Reporter<'a> {
     fn new(bus: &'a Bus, prefix: &str, name: &str, every_s: f64) -> Self {
         let key = keys::metrics(prefix, name);
-        Reporter { bus, key, name: name.to_string(), every: bus::Every::secs(every_s), steps: bus::Rate::default() }
+        Reporter {
+            bus,
+            key,
+            name: name.to_string(),
+            every: bus::Every::secs(every_s),
+            steps: bus::Rate::default(),
+            follow: None,
+        }
     }
 
     fn maybe(
@@ -208,6 +254,9 @@ impl<'a> Reporter<'a> {
         outbox: usize,
     ) {
         let Some(dt) = self.every.due() else { return };
+        let f = |c: fn(&dataset::FollowStats) -> &std::sync::atomic::AtomicU64| {
+            self.follow.as_ref().map_or(0, |s| c(s).load(Ordering::Relaxed))
+        };
         let m = ActorMetrics {
             steps: s.steps,
             steps_per_s: self.steps.per_s(s.steps, dt),
@@ -220,6 +269,11 @@ impl<'a> Reporter<'a> {
             weights_rejected: w.rejected,
             bad_messages: w.bad.load(Ordering::Relaxed),
             mean_return: envs.mean_return(),
+            new_sequences: envs.new_sequences() as u64,
+            new_sequences_failed: f(|s| &s.failed),
+            new_fetched_bytes: f(|s| &s.fetched_bytes),
+            new_newest_collected_unix_ms: f(|s| &s.newest_collected_unix_ms),
+            new_data_share: envs.new_share(),
         };
         if let Err(e) = self.bus.publish_metrics(&self.key, &self.name, "actor", &m) {
             tracing::warn!("metrics: {e}");

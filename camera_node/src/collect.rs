@@ -117,8 +117,13 @@ pub struct CollectStats {
 }
 
 enum Job {
-    Begin(String),
-    Frame { image: imaging::Image<u16>, stamp_s: f64, exposure_us: f64 },
+    /// A burst's name, and the camera's response curve to write beside its frames.
+    Begin(String, Arc<(String, Vec<u8>)>),
+    Frame {
+        image: imaging::Image<u16>,
+        stamp_s: f64,
+        exposure_us: f64,
+    },
     End(Collected),
     Abandon,
 }
@@ -134,12 +139,13 @@ fn write_jobs(rx: Receiver<Job>, spool: Arc<Spool>, stats: Arc<CollectStats>) {
     let mut failed = false;
     for job in rx {
         match job {
-            Job::Begin(name) => {
+            Job::Begin(name, response) => {
                 if let Some((old, ..)) = open.take() {
                     spool.abandon(&old);
                 }
                 failed = false;
                 match spool.begin(&name).and_then(|dir| {
+                    std::fs::write(dir.join(&response.0), &response.1)?;
                     imaging::dataset::SequenceWriter::new(&dir).map(|w| (dir, w)).map_err(anyhow::Error::from)
                 }) {
                     Ok((dir, w)) => open = Some((name, dir, w)),
@@ -259,6 +265,8 @@ struct Burst {
 pub struct Collector {
     spec: CollectSpec,
     robot: String,
+    /// The camera's response curve as written beside each burst (its file name, its bytes).
+    response: Arc<(String, Vec<u8>)>,
     writer: Writer,
     burst: Option<Burst>,
     /// When the next burst may start (seconds).
@@ -279,7 +287,19 @@ fn scene_brightness(mean: f64, exposure_us: f64, gain_db: f64) -> Option<f64> {
 }
 
 impl Collector {
-    pub fn new(spec: CollectSpec, robot: &str, spool: Arc<Spool>) -> anyhow::Result<Collector> {
+    /// Bursts by `spec` for `robot` into `spool`, each with the camera's response curve
+    /// `response` (pcalib.txt or a g_func crf.yaml; checked here) beside its frames.
+    pub fn new(
+        spec: CollectSpec,
+        robot: &str,
+        spool: Arc<Spool>,
+        response: &std::path::Path,
+    ) -> anyhow::Result<Collector> {
+        imaging::Response::from_file(response)
+            .map_err(|e| anyhow::anyhow!("--response {}: {e}", response.display()))?;
+        let is_yaml = response.extension().is_some_and(|e| e == "yaml" || e == "yml");
+        let bytes = std::fs::read(response).map_err(|e| anyhow::anyhow!("--response {}: {e}", response.display()))?;
+        let response = Arc::new((if is_yaml { "crf.yaml" } else { "pcalib.txt" }.to_string(), bytes));
         let stats = Arc::new(CollectStats::default());
         let writer = Writer::start(spool, stats.clone())?;
         let next_at = match spec.trigger {
@@ -289,6 +309,7 @@ impl Collector {
         Ok(Collector {
             spec,
             robot: robot.to_string(),
+            response,
             writer,
             burst: None,
             next_at,
@@ -333,7 +354,7 @@ impl Collector {
             }
             if self.due(image.mean_normalised(), shown_us, shown_db, now_s) {
                 let name = format!("{}-{unix_ms:013}", self.robot);
-                if self.writer.send(Job::Begin(name.clone())) {
+                if self.writer.send(Job::Begin(name.clone(), self.response.clone())) {
                     self.stats.bursts.fetch_add(1, Ordering::Relaxed);
                     let bracketer = Bracketer::new(&BRACKET_US);
                     let first = bracketer.exposure();
@@ -557,6 +578,13 @@ mod tests {
         }
     }
 
+    /// A linear response curve as a g_func file, in `dir`.
+    fn linear(dir: &std::path::Path) -> std::path::PathBuf {
+        let p = dir.join("camera_crf.yaml");
+        std::fs::write(&p, imaging::Response::linear().to_g_func_yaml()).unwrap();
+        p
+    }
+
     fn arrival(level: u16, exposure_us: f64, ns: u64) -> Arrival {
         let mut image = imaging::Image::<u16>::new(32, 24);
         image.data.iter_mut().for_each(|p| *p = level);
@@ -573,7 +601,7 @@ mod tests {
         let d = tempfile::tempdir().unwrap();
         let spool = Arc::new(Spool::open(d.path(), 1 << 30).unwrap());
         let spec: CollectSpec = "burst:2,every:1".parse().unwrap();
-        let mut c = Collector::new(spec, "robot1", spool.clone()).unwrap();
+        let mut c = Collector::new(spec, "robot1", spool.clone(), &linear(d.path())).unwrap();
         c.set_latency(1);
         let setting = (2500.0, 3.0);
         let mut shown = setting.0;
@@ -605,6 +633,7 @@ mod tests {
         assert_eq!(seqs.len(), 1);
         let s = imaging::dataset::Sequence::open(&seqs[0]).unwrap();
         assert_eq!(s.len(), 2, "two whole brackets");
+        assert_eq!(s.response_path(), Some(seqs[0].join("crf.yaml")), "the camera's response beside them");
         let got = Spool::collected(&seqs[0]).unwrap();
         assert_eq!((got.brackets, got.policy_version, got.robot.as_str()), (2, Some(3), "robot1"));
         assert_eq!(got.raw_bytes, 10 * 32 * 24 * 2);
@@ -617,7 +646,8 @@ mod tests {
     fn a_burst_the_camera_cannot_show_is_given_up() {
         let d = tempfile::tempdir().unwrap();
         let spool = Arc::new(Spool::open(d.path(), 1 << 30).unwrap());
-        let mut c = Collector::new("burst:2,every:1".parse().unwrap(), "robot1", spool.clone()).unwrap();
+        let mut c =
+            Collector::new("burst:2,every:1".parse().unwrap(), "robot1", spool.clone(), &linear(d.path())).unwrap();
         let setting = (4000.0, 0.0);
         let mut last = None;
         for k in 0..(BRACKET_MAX_FRAMES as u64 + 3) {
@@ -640,7 +670,7 @@ mod tests {
     fn on_change_collects_when_the_scene_leaves_what_was_collected() {
         let d = tempfile::tempdir().unwrap();
         let spool = Arc::new(Spool::open(d.path(), 1 << 30).unwrap());
-        let mut c = Collector::new("burst:2,on-change:2".parse().unwrap(), "robot1", spool).unwrap();
+        let mut c = Collector::new("burst:2,on-change:2".parse().unwrap(), "robot1", spool, &linear(d.path())).unwrap();
         assert!(c.due(0.4, 1000.0, 0.0, 0.0), "the first scene");
         assert!(!c.due(0.5, 1000.0, 0.0, 1.0), "1.25 times: the same scene");
         assert!(!c.due(0.4, 600.0, 0.0, 2.0), "1.67 times");

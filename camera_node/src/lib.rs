@@ -154,6 +154,11 @@ pub struct Args {
     /// seconds). Needs --spool; frames of a burst are marked `collecting` (see README).
     #[arg(long, requires = "spool", conflicts_with = "bracket")]
     pub collect: Option<collect::CollectSpec>,
+    /// The camera's response curve (pcalib.txt, or a g_func crf.yaml as `expo crf calibrate`
+    /// writes it), written beside every collected sequence; a `sim:DIR` camera's default is
+    /// its sequence's own.
+    #[arg(long)]
+    pub response: Option<PathBuf>,
     /// The robot's bounded spool of collected sequences (kept across restarts; uploaded
     /// oldest first with --robot-key).
     #[arg(long)]
@@ -557,7 +562,17 @@ fn start_collecting(
     handles.spool = Some(spool.clone());
     let collector = match &a.collect {
         Some(spec) => {
-            let c = collect::Collector::new(spec.clone(), name, spool.clone())?;
+            let response = match (&a.response, &a.camera.parse::<source::CameraSpec>()?) {
+                (Some(r), _) => r.clone(),
+                (None, source::CameraSpec::Sim(dir)) => imaging::Response::find_beside(dir).ok_or_else(|| {
+                    anyhow::anyhow!("--collect: {} has no response curve; give --response FILE", dir.display())
+                })?,
+                (None, _) => anyhow::bail!(
+                    "--collect: give the camera's response curve with --response FILE (pcalib.txt, or the \
+                     crf.yaml `expo crf calibrate` writes): the simulator re-exposes collected frames through it"
+                ),
+            };
+            let c = collect::Collector::new(spec.clone(), name, spool.clone(), &response)?;
             handles.collect = Some(c.stats.clone());
             tracing::info!("collecting bursts ({spec:?}) into the spool {}", dir.display());
             Some(c)

@@ -92,6 +92,32 @@ pub const FIGURES: &[Figure] = &[
     ),
     gauge("outbox", "expo_outbox_batches", "Batches waiting in the actor's outbox"),
     count("sent", "expo_sent_transitions", "Transitions the actor put on the bus"),
+    gauge("new_sequences", "expo_new_sequences", "Sequences the actor took in from the dataset store while running"),
+    count(
+        "new_sequences_failed",
+        "expo_new_sequences_failed",
+        "Sequences from the dataset store the actor could not use",
+    ),
+    Figure {
+        key: "new_fetched_bytes",
+        name: "expo_new_fetched",
+        kind: Type::Counter,
+        unit: Some(BaseUnit::Bytes),
+        scale: 1.0,
+        help: "Bytes of new sequences the actor fetched from the dataset store",
+    },
+    seconds(
+        "new_newest_collected_unix_ms",
+        "expo_new_newest_collected_timestamp",
+        Type::Gauge,
+        1e-3,
+        "When the newest sequence the actor took in was collected, since the Unix epoch",
+    ),
+    gauge(
+        "new_data_share",
+        "expo_new_data_share_ratio",
+        "Share of the actor's episodes on new sequences since the first came",
+    ),
     // The learner.
     count("updates", "expo_updates", "SAC updates the learner made"),
     count(

@@ -22,6 +22,8 @@ use wire::{keys, DatasetEntry, Hash, Manifest, Message, Upload, UploadReply};
 pub const PROVENANCE: &str = "provenance.json";
 /// Offers one robot may have open at once (bounds what a robot can make the store keep).
 pub const MAX_OPEN_OFFERS: usize = 8;
+/// The largest file a fetch is answered with (a 16-bit frame of 4096 x 4096 is 32 MiB raw).
+pub const MAX_FILE_BYTES: u64 = 64 << 20;
 
 #[derive(Clone)]
 pub struct StoreConfig {
@@ -203,7 +205,35 @@ impl Store {
         let list = bus.respond(&keys::dataset_list(&self.cfg.prefix), move |_, _| {
             me.entries().into_iter().filter_map(|e| wire::encode(&Message::Dataset(e)).ok()).collect()
         })?;
-        Ok(vec![uploads, list])
+        let me = self.clone();
+        let files = bus.respond(&keys::all_dataset_files(&self.cfg.prefix), move |key, _| match me.file(key) {
+            Ok(bytes) => vec![bytes],
+            Err(why) => {
+                tracing::debug!("{key}: {why}");
+                Vec::new()
+            }
+        })?;
+        Ok(vec![uploads, list, files])
+    }
+
+    /// The bytes of one file of a held sequence, asked for as `<prefix>/dataset/file/<sequence>/<path>`;
+    /// only a held sequence's plain relative paths (no `..`, no links out of it).
+    pub fn file(&self, key: &str) -> std::result::Result<Vec<u8>, String> {
+        let base = keys::all_dataset_files(&self.cfg.prefix);
+        let rest = key.strip_prefix(base.trim_end_matches("**")).ok_or("not a file key")?;
+        let (sequence, path) = rest.split_once('/').ok_or("no file named")?;
+        if !self.entries().iter().any(|e| e.sequence == sequence) {
+            return Err(format!("no sequence `{sequence}` here"));
+        }
+        if !wire::safe_relative_path(path) {
+            return Err(format!("`{path}` is no plain relative path"));
+        }
+        let p = self.cfg.dir.join(sequence).join(path);
+        let meta = std::fs::symlink_metadata(&p).map_err(|e| format!("{}: {e}", p.display()))?;
+        if !meta.is_file() || meta.len() > MAX_FILE_BYTES {
+            return Err(format!("{}: not a plain file of at most {MAX_FILE_BYTES} bytes", p.display()));
+        }
+        std::fs::read(&p).map_err(|e| format!("{}: {e}", p.display()))
     }
 
     /// One request from the robot named by `key`'s last chunk; never panics on what it is sent.
@@ -463,6 +493,12 @@ pub fn check_sequence(dir: &Path, m: &Manifest) -> std::result::Result<u32, Stri
     if seq.len() != m.brackets as usize {
         return Err(format!("{} whole brackets, the manifest says {}", seq.len(), m.brackets));
     }
+    let Some(r) = seq.response_path() else {
+        return Err("no response curve (pcalib.txt or crf.yaml): the simulator cannot re-expose the frames \
+                    without the camera's (camera_node --response)"
+            .into());
+    };
+    imaging::Response::from_file(&r).map_err(|e| e.to_string())?;
     let mut size = None;
     let mut frames = 0u32;
     for b in 0..seq.len() {

@@ -23,6 +23,7 @@ fn burst(spool: &Spool, robot: &str, n: u64, brackets: usize) -> String {
     let name = format!("{robot}-{:013}", 1_700_000_000_000 + n);
     let dir = spool.begin(&name).unwrap();
     let mut w = imaging::dataset::SequenceWriter::new(&dir).unwrap();
+    std::fs::write(dir.join("crf.yaml"), imaging::Response::linear().to_g_func_yaml()).unwrap();
     for b in 0..brackets {
         for (k, t) in [100.0, 1000.0, 10_000.0].into_iter().enumerate() {
             let data = (0..64 * 48).map(|i| ((i * 37 + b * 11) % 4096 * (k + 1) * 4) as u16).collect();
@@ -286,8 +287,15 @@ fn a_sequence_that_fails_the_datasets_checks_is_refused_with_its_reason_and_neve
         Outcome::Refused(why) => assert!(why.contains("00000004.png"), "{why}"),
         other => panic!("{other:?}"),
     }
+    // No response curve: the simulator could not re-expose the frames.
+    let name = burst(&bed.spool, "robot1", 3, 2);
+    std::fs::remove_file(bed.spool.dir().join(&name).join("crf.yaml")).unwrap();
+    match up.upload(&bed.spool.dir().join(&name), &AtomicBool::new(false)) {
+        Outcome::Refused(why) => assert!(why.contains("no response curve"), "{why}"),
+        other => panic!("{other:?}"),
+    }
     assert!(store.entries().is_empty());
-    assert_eq!(store.stats.sequences_refused.load(Ordering::Relaxed), 2);
+    assert_eq!(store.stats.sequences_refused.load(Ordering::Relaxed), 3);
     assert!(!bed.store_dir.path().join(&name).exists());
     assert_eq!(std::fs::read_dir(bed.store_dir.path().join(".staging/assemble")).unwrap().count(), 0);
     staging_empty(bed.store_dir.path());

@@ -121,6 +121,15 @@ pub struct ActorsConfig {
     pub weights_timeout_s: f64,
     pub metrics_every_s: f64,
     pub restart: Restart,
+    /// Take in, while running, the sequences a dataset store (`expo dataset serve`) announces
+    /// (robots' bursts), fetched over the bus when the store's folder is not on this host.
+    pub follow_dataset: bool,
+    /// The share of episodes played on those sequences once there are any (0 to 1); the rest
+    /// play on `seq`.
+    pub new_data_share: f64,
+    /// Where fetched sequences are kept (default: the system's temp dir,
+    /// `expo-dataset/<prefix>/<actor>`).
+    pub dataset_cache: Option<PathBuf>,
 }
 
 impl Default for ActorsConfig {
@@ -137,6 +146,9 @@ impl Default for ActorsConfig {
             weights_timeout_s: 2.0,
             metrics_every_s: 1.0,
             restart: Restart::Always,
+            follow_dataset: true,
+            new_data_share: 0.5,
+            dataset_cache: None,
         }
     }
 }
@@ -205,6 +217,9 @@ impl ClusterConfig {
             if s.is_relative() && !s.exists() {
                 *s = base.join(&*s);
             }
+        }
+        if let Some(d) = c.actors.dataset_cache.as_mut().filter(|d| d.is_relative()) {
+            *d = base.join(&*d);
         }
         // So are key files.
         for k in c.bus.trust.iter_mut().chain(c.learner.signing_key.as_mut()) {
@@ -290,6 +305,10 @@ impl ClusterConfig {
                 .map_err(|e| ("camera.controller".to_string(), e.to_string()))?;
         }
         check_seconds("actors.weights_timeout_s", self.actors.weights_timeout_s, 0.0)?;
+        let share = self.actors.new_data_share;
+        if !(0.0..=1.0).contains(&share) {
+            return Err(("actors.new_data_share".into(), format!("{share}: a share from 0 to 1")));
+        }
         Ok(())
     }
 

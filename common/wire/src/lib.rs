@@ -839,6 +839,7 @@ pub fn decode(bytes: &[u8]) -> Result<Message, WireError> {
 /// | `<prefix>/dataset/upload/<robot>` | `Upload` queries, `UploadReply` answers | robots ask, the store answers |
 /// | `<prefix>/dataset/new/<sequence>` | `DatasetEntry`, once per sequence taken in | the dataset store |
 /// | `<prefix>/dataset/list` | a query: one `DatasetEntry` per sequence | the store answers |
+/// | `<prefix>/dataset/file/<sequence>/<path>` | a query: the file's bytes | the store answers |
 pub mod keys {
     pub const DEFAULT_PREFIX: &str = "expo";
 
@@ -907,6 +908,14 @@ pub mod keys {
     /// The store's list: a query answered with one `DatasetEntry` per sequence.
     pub fn dataset_list(prefix: &str) -> String {
         format!("{prefix}/dataset/list")
+    }
+    /// One file of a stored sequence (a query answered with its bytes): how actors on other
+    /// hosts fetch what the store took in.
+    pub fn dataset_file(prefix: &str, sequence: &str, path: &str) -> String {
+        format!("{prefix}/dataset/file/{sequence}/{path}")
+    }
+    pub fn all_dataset_files(prefix: &str) -> String {
+        format!("{prefix}/dataset/file/**")
     }
     pub fn all_alive(prefix: &str) -> String {
         format!("{prefix}/alive/*")
