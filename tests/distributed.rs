@@ -488,6 +488,7 @@ fn a_node_without_a_policy_reports_none_rather_than_version_0() {
             age_s: Some(0.1),
             values: cam,
         }],
+        newest_sequence: None,
     };
     let table = launch::monitor::table(&snapshot);
     let (head, row) = (table.lines().next().unwrap(), table.lines().nth(1).unwrap());

@@ -1,6 +1,9 @@
 //! `expo monitor`: every node seen through liveliness and metrics, as a live table or (with
 //! `--once --json`) one snapshot object for scripts. Cameras show their frame rate and, under
-//! `drops`, frames skipped / incomplete.
+//! `drops`, frames skipped / incomplete. Under `data`: a dataset store's sequences and size,
+//! an actor's share of episodes on new sequences (and how many it took in), a robot's
+//! sequences uploaded / waiting in its spool; below the table, the newest sequence the store
+//! announced.
 
 use anyhow::Context;
 use bus::{Bus, BusConfig, Declared};
@@ -57,6 +60,8 @@ pub struct NodeView {
 pub struct Snapshot {
     pub prefix: String,
     pub nodes: Vec<NodeView>,
+    /// The newest sequence a dataset store announced while the monitor watched.
+    pub newest_sequence: Option<wire::DatasetEntry>,
 }
 
 type Seen = Arc<Mutex<BTreeMap<String, (Instant, wire::Metrics)>>>;
@@ -70,7 +75,9 @@ pub struct Monitor {
     bus: Bus,
     prefix: String,
     seen: Seen,
+    newest: Arc<Mutex<Option<wire::DatasetEntry>>>,
     _sub: Declared,
+    _dataset: Declared,
 }
 
 impl Monitor {
@@ -93,7 +100,16 @@ impl Monitor {
                 }
             }
         })?;
-        Ok(Monitor { bus, prefix: prefix.to_string(), seen, _sub: sub })
+        let newest: Arc<Mutex<Option<wire::DatasetEntry>>> = Arc::default();
+        let n2 = newest.clone();
+        let dataset = bus.subscribe(&keys::all_dataset_new(prefix), bus::counter(), move |_, m| {
+            if let (Message::Dataset(e), Ok(mut g)) = (m, n2.lock()) {
+                if g.as_ref().is_none_or(|o| o.stored_unix_ms <= e.stored_unix_ms) {
+                    *g = Some(e);
+                }
+            }
+        })?;
+        Ok(Monitor { bus, prefix: prefix.to_string(), seen, newest, _sub: sub, _dataset: dataset })
     }
 
     pub fn snapshot(&self) -> anyhow::Result<Snapshot> {
@@ -115,7 +131,8 @@ impl Monitor {
                 }
             })
             .collect();
-        Ok(Snapshot { prefix: self.prefix.clone(), nodes })
+        let newest_sequence = self.newest.lock().ok().and_then(|g| g.clone());
+        Ok(Snapshot { prefix: self.prefix.clone(), nodes, newest_sequence })
     }
 }
 
@@ -126,8 +143,8 @@ fn fmt(v: Option<&f64>, digits: usize) -> String {
 /// The snapshot as a table.
 pub fn table(s: &Snapshot) -> String {
     let mut out = format!(
-        "{:<12} {:<8} {:<5} {:>10} {:>9} {:>8} {:>7} {:>8} {:>8}\n",
-        "node", "role", "alive", "rate", "return", "version", "lag", "drops", "replay"
+        "{:<12} {:<8} {:<5} {:>10} {:>9} {:>8} {:>7} {:>8} {:>8} {:>14}\n",
+        "node", "role", "alive", "rate", "return", "version", "lag", "drops", "replay", "data"
     );
     for n in &s.nodes {
         let v = &n.values;
@@ -150,8 +167,29 @@ pub fn table(s: &Snapshot) -> String {
             },
             _ => fmt(v.get("dropped").or(v.get("orphans")), 0),
         };
+        let data = match n.role.as_str() {
+            "store" => match (v.get("dataset_sequences"), v.get("dataset_bytes")) {
+                (Some(s), Some(b)) => format!("{s:.0} seq {:.0} MB", b / 1e6),
+                _ => "-".into(),
+            },
+            "actor" => match (v.get("new_sequences"), v.get("new_data_share")) {
+                (Some(s), Some(f)) if *s > 0.0 => format!("{:.0}% new of {s:.0}", 100.0 * f),
+                _ => "-".into(),
+            },
+            "camera"
+                if v.get("spool_bytes").is_some_and(|b| *b > 0.0)
+                    || v.get("upload_sequences").is_some_and(|u| *u > 0.0) =>
+            {
+                format!(
+                    "up {} spool {:.0} MB",
+                    fmt(v.get("upload_sequences"), 0),
+                    v.get("spool_bytes").copied().unwrap_or(0.0) / 1e6
+                )
+            }
+            _ => "-".into(),
+        };
         out.push_str(&format!(
-            "{:<12} {:<8} {:<5} {:>10} {:>9} {:>8} {:>7} {:>8} {:>8}\n",
+            "{:<12} {:<8} {:<5} {:>10} {:>9} {:>8} {:>7} {:>8} {:>8} {:>14}\n",
             n.name,
             n.role,
             if n.alive { "yes" } else { "no" },
@@ -161,9 +199,25 @@ pub fn table(s: &Snapshot) -> String {
             fmt(lag.as_ref(), 1),
             drops,
             v.get("replay_fill").map_or("-".into(), |f| format!("{:.0}%", 100.0 * f)),
+            data,
+        ));
+    }
+    if let Some(e) = &s.newest_sequence {
+        let age = (now_unix_ms().saturating_sub(e.stored_unix_ms)) as f64 / 1e3;
+        out.push_str(&format!(
+            "newest sequence: {} from {} ({} brackets, policy {}), stored {age:.0} s ago by {}\n",
+            e.sequence,
+            e.robot,
+            e.brackets,
+            e.policy_version.map_or("none".into(), |v| format!("v{v}")),
+            e.store
         ));
     }
     out
+}
+
+fn now_unix_ms() -> u64 {
+    std::time::SystemTime::now().duration_since(std::time::UNIX_EPOCH).map_or(0, |d| d.as_millis() as u64)
 }
 
 /// Answers `GET /metrics` on `listener` with a fresh snapshot, until `stop`: OpenMetrics to a
