@@ -136,9 +136,10 @@ fn a_robot_collects_bursts_and_the_store_keeps_each_whole_with_its_provenance() 
     assert_eq!(c.upload_sequences, c.collect_bursts_written, "every burst written reached the store: {c:?}");
     assert_eq!((c.upload_chunks_refused, c.upload_refused, c.spool_dropped), (0, 0, 0), "{c:?}");
     assert!(std::fs::read_dir(&spool).unwrap().flatten().all(|e| e.file_name() == ".partial"), "the spool is empty");
-    // A burst of 2 brackets costs the controlled stream its 10 frames and the latency's tail.
-    let per_burst = c.collect_frames as f64 / c.collect_bursts.max(1) as f64;
-    assert!((10.0..=13.0).contains(&per_burst), "{per_burst} frames off target per burst: {c:?}");
+    // A burst of 2 brackets costs the controlled stream its 10 frames and the latency's tail,
+    // and a few more where a frame came before the camera showed the exposure asked for.
+    let per_burst = c.collect_frames_per_burst;
+    assert!((11.0..=11.0 + 10.0).contains(&per_burst), "{per_burst} frames off target per burst: {c:?}");
     assert!(c.collect_png_ratio > 0.0 && c.collect_png_ratio < 1.0, "PNG compresses the 16-bit frames: {c:?}");
 
     // The store holds each burst whole, in the paper's layout, with its provenance.
@@ -188,7 +189,8 @@ fn a_robot_collects_bursts_and_the_store_keeps_each_whole_with_its_provenance() 
     assert_eq!(a.new_sequences, entries.len() as u64, "{a:?}");
     assert!(fig("new_fetched_bytes").unwrap() > 0.0);
     for e in &entries {
-        assert!(d.path().join("cache").join(&e.sequence).join("cam0.txt").is_file(), "{} fetched", e.sequence);
+        let got = d.path().join("cache/actor-0").join(&e.sequence);
+        assert!(got.join("cam0.txt").is_file() && got.join("crf.yaml").is_file(), "{} fetched", e.sequence);
     }
     // Share 0.5 of the episodes begun since the first new sequence came: a binomial draw.
     let share = fig("new_data_share").unwrap();

@@ -135,10 +135,12 @@ pub fn run_on(args: Args, mut cfg: ClusterConfig, bus: &Bus, stop: Arc<AtomicBoo
     let _alive = bus.alive(&prefix, &name)?;
     let mut follower = match a.follow_dataset {
         true => {
+            // Each actor fetches into a folder of its own (two on one host never share one).
             let cache = a
                 .dataset_cache
                 .clone()
-                .unwrap_or_else(|| std::env::temp_dir().join("expo-dataset").join(&prefix).join(&name));
+                .unwrap_or_else(|| std::env::temp_dir().join("expo-dataset").join(&prefix))
+                .join(&name);
             Some(dataset::Follower::start(bus, &prefix, cache)?)
         }
         false => None,

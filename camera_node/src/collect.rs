@@ -107,6 +107,9 @@ pub struct CollectStats {
     pub bursts_abandoned: AtomicU64,
     /// Frames taken for collection: off the controller's target (the burst's cost).
     pub frames: AtomicU64,
+    /// Of those, the frames of bursts kept whole with their tails (the cost per burst is this
+    /// over `bursts_written`).
+    pub frames_whole: AtomicU64,
     /// Brackets kept; of them, those in sequences written whole, and the PNG bytes those took
     /// on disk (index and provenance included).
     pub brackets: AtomicU64,
@@ -254,6 +257,8 @@ struct Burst {
     brackets: u32,
     /// Frames since the last one kept (a camera that cannot show an exposure gives up).
     since_kept: usize,
+    /// Frames taken in the burst.
+    frames: u64,
     /// The setting to command when the burst ends (the controller's, from before it).
     resume: (f64, f64),
     brightness: [f64; 2],
@@ -366,6 +371,7 @@ impl Collector {
                         kept: 0,
                         brackets: 0,
                         since_kept: 0,
+                        frames: 0,
                         resume: setting,
                         brightness: [f64::INFINITY, f64::NEG_INFINITY],
                         raw_bytes: 0,
@@ -380,6 +386,7 @@ impl Collector {
         };
         self.stats.frames.fetch_add(1, Ordering::Relaxed);
         b.since_kept += 1;
+        b.frames += 1;
         if shown_db.abs() < 0.1 && b.bracketer.frame(shown_us).is_some() {
             let slot = b.kept;
             b.kept += 1;
@@ -445,6 +452,9 @@ impl Collector {
     /// Ends the burst (kept whole, or given up): the setting to go back to.
     fn end(&mut self, whole: bool) -> StepOut {
         let b = self.burst.take().expect("a burst under way");
+        if whole {
+            self.stats.frames_whole.fetch_add(b.frames + self.latency, Ordering::Relaxed);
+        }
         self.tail = self.latency;
         let sent = if whole {
             let c = Collected {
@@ -494,6 +504,8 @@ pub struct CollectFigures {
     pub collect_bursts_abandoned: u64,
     /// Frames taken for collection: off the controller's target (a burst's cost).
     pub collect_frames: u64,
+    /// Frames off target per burst kept whole, its command-latency tail included.
+    pub collect_frames_per_burst: f64,
     pub collect_brackets: u64,
     /// PNG bytes per kept bracket, and PNG bytes over raw 16-bit bytes (the compression).
     pub collect_bytes_per_bracket: f64,
@@ -523,6 +535,10 @@ impl Collecting {
             f.collect_bursts_written = n(&c.bursts_written);
             f.collect_bursts_abandoned = n(&c.bursts_abandoned);
             f.collect_frames = n(&c.frames);
+            let whole = n(&c.bursts_written);
+            if whole > 0 {
+                f.collect_frames_per_burst = n(&c.frames_whole) as f64 / whole as f64;
+            }
             f.collect_brackets = n(&c.brackets);
             if raw > 0 && written > 0 {
                 f.collect_png_ratio = png as f64 / raw as f64;

@@ -362,6 +362,9 @@ struct TelemetryRow {
     incomplete: u64,
     /// `chunk` (the frame's own) or `commanded`.
     meta: &'static str,
+    /// 1: taken during a burst of data collection (the bracket's exposure, not the
+    /// controller's).
+    collecting: u8,
 }
 
 /// `--telemetry-csv FILE`: one row per frame, flushed every row.
@@ -400,6 +403,7 @@ impl Sink for CsvSink {
                 wire::FrameMeta::Chunk => "chunk",
                 wire::FrameMeta::Commanded => "commanded",
             },
+            collecting: r.collecting as u8,
         })?;
         self.w.flush()?;
         Ok(true)
@@ -707,9 +711,9 @@ mod tests {
         let lines: Vec<&str> = text.lines().collect();
         assert_eq!(
             lines[0],
-            "frame,exposure_us,gain_db,mean_intensity,under,over,latency_ms,policy_version,skipped,incomplete,meta"
+            "frame,exposure_us,gain_db,mean_intensity,under,over,latency_ms,policy_version,skipped,incomplete,meta,collecting"
         );
-        assert_eq!(lines[1], "1,100.0,1.5,0.3,0.01,0.02,0.5,,0,1,commanded");
+        assert_eq!(lines[1], "1,100.0,1.5,0.3,0.01,0.02,0.5,,0,1,commanded,0");
         assert_eq!(lines.len(), 4);
         let mut sinks = Sinks::default();
         sinks.push(Box::new(CsvSink::create(&p).unwrap()));

@@ -204,6 +204,11 @@ pub const FIGURES: &[Figure] = &[
     count("collect_bursts_abandoned", "expo_collect_bursts_abandoned", "Bursts given up (the camera, the disk)"),
     count("collect_frames", "expo_collect_frames", "Frames taken for collection: off the controller's target"),
     count("collect_brackets", "expo_collect_brackets", "Brackets kept for collection"),
+    gauge(
+        "collect_frames_per_burst",
+        "expo_collect_frames_per_burst",
+        "Frames off target per burst kept whole, its command-latency tail included",
+    ),
     bytes("collect_bytes_per_bracket", "expo_collect_bracket", "PNG bytes per collected bracket"),
     gauge("collect_png_ratio", "expo_collect_png_ratio", "PNG bytes over the raw 16-bit frames' bytes"),
     bytes("spool_bytes", "expo_spool", "Bytes in the robot's spool of collected sequences"),

@@ -127,8 +127,8 @@ pub struct ActorsConfig {
     /// The share of episodes played on those sequences once there are any (0 to 1); the rest
     /// play on `seq`.
     pub new_data_share: f64,
-    /// Where fetched sequences are kept (default: the system's temp dir,
-    /// `expo-dataset/<prefix>/<actor>`).
+    /// Where fetched sequences are kept, each actor in its folder `<actor>` under it (default:
+    /// the system's temp dir, `expo-dataset/<prefix>`).
     pub dataset_cache: Option<PathBuf>,
 }
 
