@@ -599,3 +599,161 @@ fn bench_cluster_measures_across_hosts_and_the_router_fans_weights_out() {
     assert!(ratio < 1.5, "the learner host sent {ratio} times the bytes for 4 subscribers as for 1");
     assert!(f("cluster_learner_bytes_per_broadcast_1_subscriber") >= f("cluster_weights_bytes"), "{v}");
 }
+
+/// On-target frames of a camera's `--telemetry-csv`: the share of frames a controller steered
+/// (no burst's) whose mean intensity is within 0.2 of mid-grey, for policy versions in
+/// `versions`; with the frames counted.
+fn on_target(csv: &Path, versions: impl Fn(u64) -> bool) -> (f64, usize) {
+    let text = std::fs::read_to_string(csv).unwrap_or_default();
+    let means: Vec<f64> = text
+        .lines()
+        .skip(1)
+        .filter_map(|l| {
+            let c: Vec<&str> = l.split(',').collect();
+            let version: u64 = c.get(7)?.parse().ok()?;
+            (versions(version) && c.get(11) == Some(&"0")).then(|| c[3].parse().ok())?
+        })
+        .collect();
+    let on = means.iter().filter(|m| (*m - 0.5).abs() <= 0.2).count();
+    (on as f64 / means.len().max(1) as f64, means.len())
+}
+
+/// The paper's loop closed with no human step: a robot (a simulated camera on a scene the
+/// learner never trained on, behind a 20 Mbit/s cap) collects bursts and uploads them, signed,
+/// to the dataset store on the learner's host; both actors take the sequences in while they
+/// run; the robot pulls newer weights trained on them. The robot's link goes down in the
+/// middle of an upload and comes back: the sequence arrives whole, once. The on-target share of
+/// the robot's frames is reported before and after.
+#[test]
+fn a_robot_closes_the_loop_over_a_20_mbit_link_that_drops_mid_upload() {
+    let d = fixture::tempdir();
+    let logs = d.path().join("logs");
+    std::fs::create_dir_all(&logs).unwrap();
+    let keys = d.path().join("keys");
+    let (robot_key, robot_pub) = policy::signing::generate(&keys, "robot1").unwrap();
+    let mut bed = Bed::new("loop", &["router", "learner", "actor0", "actor1", "robot", "obs"]).unwrap();
+    bed.shape("robot", "20mbit").unwrap();
+    let router = format!("tcp/{}:7447", bed.addr("router"));
+    let prefix = "t-loop";
+    let file = launch_file(d.path(), prefix, &router);
+    let mut text = std::fs::read_to_string(&file).unwrap();
+    text += &format!("new_data_share = 0.5\ndataset_cache = \"{}\"\n", d.path().join("cache").display());
+    std::fs::write(&file, text).unwrap();
+    let f = file.to_str().unwrap();
+    let store_dir = d.path().join("store");
+    bed.spawn("router", &bin("expo"), &["router", "--listen", &router], &logs.join("router.log"));
+    let out = d.path().join("run");
+    bed.spawn(
+        "learner",
+        &bin("learner_node"),
+        &["--config", f, "--name", "learner", "--out", out.to_str().unwrap()],
+        &logs.join("learner.log"),
+    );
+    let store_args =
+        ["dataset", "serve", "--config", f, "--name", "store", "--dir", store_dir.to_str().unwrap(), "--robots"];
+    let mut store_args = store_args.to_vec();
+    store_args.push(robot_pub.to_str().unwrap());
+    bed.spawn("learner", &bin("expo"), &store_args, &logs.join("store.log"));
+    spawn_actors(&mut bed, f, &logs);
+    until(&bed, &router, prefix, 180, "training with both actors and the store up", &logs, |m| {
+        fig(m, "learner", "updates") > 0.0
+            && ["actor-0", "actor-1"].iter().all(|a| fig(m, a, "policy_version") > 0.0)
+            && m.contains_key("store")
+    });
+
+    // The robot: a scene the learner never trained on (a tunnel; it trains on the hallway).
+    let scene = format!("sim:{}", fixture::scene("tunnel", 12).display());
+    let (spool, csv) = (d.path().join("spool"), d.path().join("robot.csv"));
+    let robot = [
+        "--config",
+        f,
+        "--camera",
+        &scene,
+        "--controller",
+        "topic",
+        "--insecure-accept-any-weights",
+        "--weights-pull",
+        "--fps",
+        "20",
+        "--name",
+        "robot1",
+        "--collect",
+        "burst:3,every:15",
+        "--spool",
+        spool.to_str().unwrap(),
+        "--robot-key",
+        robot_key.to_str().unwrap(),
+        "--upload-kbps",
+        "4000",
+        "--telemetry-csv",
+        csv.to_str().unwrap(),
+    ];
+    bed.spawn("robot", &bin("camera_node"), &robot, &logs.join("robot.log"));
+    let first =
+        until(&bed, &router, prefix, 120, "the robot's first sequence in the store and at both actors", &logs, |m| {
+            fig(m, "store", "dataset_sequences") >= 1.0
+                && ["actor-0", "actor-1"].iter().all(|a| fig(m, a, "new_sequences") >= 1.0)
+        });
+    let version_at_data = fig(&first, "learner", "version");
+
+    // The link down in the middle of an upload, 15 s (past the upload's 10 s answer timeout and
+    // Zenoh's 10 s lease: the attempt fails and the session is lost), then up: the robot
+    // offers again and resumes where the store stands.
+    let during =
+        until(&bed, &router, prefix, 90, "an upload under way", &logs, |m| fig(m, "robot1", "upload_active") > 0.0);
+    let held = fig(&during, "store", "dataset_sequences");
+    bed.link("robot", false).unwrap();
+    std::thread::sleep(Duration::from_secs(15));
+    bed.link("robot", true).unwrap();
+    let after =
+        until(&bed, &router, prefix, 120, "the interrupted sequence stored after the link came back", &logs, |m| {
+            fig(m, "robot1", "upload_link_failures") >= 1.0 && fig(m, "store", "dataset_sequences") > held
+        });
+    // Whole, once: every stored sequence loads, names are unique, nothing is left staged, and
+    // at most the one chunk in flight when the link went was sent twice.
+    let stored: Vec<_> = std::fs::read_dir(&store_dir)
+        .unwrap()
+        .flatten()
+        .filter(|e| e.file_name() != ".staging")
+        .map(|e| e.path())
+        .collect();
+    for s in &stored {
+        let sq = imaging::dataset::Sequence::open(s).unwrap_or_else(|e| panic!("{}: {e}", s.display()));
+        assert_eq!(sq.len(), 3, "{}", s.display());
+    }
+    let dup = fig(&after, "store", "store_duplicate_chunks");
+    assert!(dup <= 1.0, "{dup} chunks sent twice across the cut: {after:?}");
+    eprintln!(
+        "after the cut: {} attempts lost on the link, {} chunks sent twice, {} sequences stored",
+        fig(&after, "robot1", "upload_link_failures"),
+        dup,
+        fig(&after, "store", "dataset_sequences")
+    );
+    assert_eq!(fig(&after, "store", "store_chunks_refused"), 0.0);
+
+    // Newer weights trained with the robot's data reach the robot.
+    let swapped = until(&bed, &router, prefix, 180, "weights trained on the robot's data at the robot", &logs, |m| {
+        fig(m, "robot1", "policy_version") > version_at_data + 10.0
+            && ["actor-0", "actor-1"].iter().all(|a| fig(m, a, "new_data_share") > 0.0)
+    });
+    std::thread::sleep(Duration::from_secs(5));
+    let deployed = fig(&swapped, "robot1", "policy_version");
+    let (before, n_before) = on_target(&csv, |v| v <= version_at_data as u64);
+    let (after_share, n_after) = on_target(&csv, |v| v >= deployed as u64);
+    let kbps = fig(&swapped, "robot1", "upload_bytes") * 8.0 / 1e3;
+    eprintln!(
+        "the loop: {} sequences stored ({:.1} MB), {} chunks sent twice across a 15 s cut; actors' new-data \
+         share {:.2} / {:.2}; on-target frames at the robot {before:.2} ({n_before} frames, policy <= v{version_at_data}) \
+         before, {after_share:.2} ({n_after} frames, policy >= v{deployed}) after; {kbps:.0} kbit uploaded; \
+         {} frames off target for {} bursts",
+        fig(&swapped, "store", "dataset_sequences"),
+        fig(&swapped, "store", "dataset_bytes") / 1e6,
+        dup,
+        fig(&swapped, "actor-0", "new_data_share"),
+        fig(&swapped, "actor-1", "new_data_share"),
+        fig(&swapped, "robot1", "collect_frames"),
+        fig(&swapped, "robot1", "collect_bursts"),
+    );
+    assert!(n_before > 0 && n_after > 0, "frames before {n_before}, after {n_after}");
+    assert_eq!(fig(&swapped, "robot1", "upload_refused"), 0.0);
+}
