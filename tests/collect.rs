@@ -286,3 +286,19 @@ fn a_store_refuses_a_robot_it_was_not_given_the_key_of() {
     stop.store(true, Ordering::Relaxed);
     store.join().unwrap().unwrap();
 }
+
+/// `expo bench upload` measures what it says: every sequence reaches the store, and the paced
+/// upload never runs faster than its pace (a token bucket; the figure itself is reported, not
+/// judged here).
+#[test]
+fn the_upload_bench_uploads_everything_within_its_pace() {
+    let v = launch::bench_upload::figures(100).unwrap();
+    assert_eq!(v["upload_sequences"], 3, "{v}");
+    let kbps = v["upload_kbps"].as_f64().unwrap();
+    assert!(kbps > 0.0 && kbps <= launch::bench_upload::PACE_KBPS * 1.05, "{kbps} kbit/s: {v}");
+    let ratio = v["collect_png_ratio"].as_f64().unwrap();
+    assert!(ratio > 0.0 && ratio < 1.0, "PNG does not compress: {v}");
+    for k in ["control_step_p99_ms", "control_step_p99_during_upload_ms", "collect_bytes_per_bracket"] {
+        assert!(v[k].as_f64().is_some_and(|x| x > 0.0), "{k}: {v}");
+    }
+}

@@ -13,7 +13,9 @@
 //! - `orbslam3_cell_s`: one 300-frame cell of the ORB-SLAM3 table (render, save, one judge run at
 //!   the default pace), with what it tracked in `orbslam3_cell`;
 //! - the agent's figures (replay bytes, SAC update, actor forward) and the bus's
-//!   (`learner_ingest_per_s`, `weights_broadcast_ms`; see `bench_bus`).
+//!   (`learner_ingest_per_s`, `weights_broadcast_ms`; see `bench_bus`);
+//! - the loop back from the robot: bytes per bracket, the paced upload's throughput, the control
+//!   step's p99 idle and during an upload (`bench_upload`).
 
 use clap::Args;
 
@@ -35,7 +37,7 @@ use std::time::Instant;
 pub struct BenchArgs {
     /// `train`: only the end-to-end training figure (minutes; see bench_bus.rs). `cluster`: the
     /// transport across separate hosts through a router (network namespaces; needs root; see
-    /// bench_cluster.rs).
+    /// bench_cluster.rs). `upload`: only the robot's upload figures (bench_upload.rs).
     pub what: Option<String>,
     /// With `train`: seconds each of the two loops is measured; with `cluster`: seconds of
     /// ingest (at most 30).
@@ -259,6 +261,9 @@ pub fn figures(iters: usize, seq: Option<&std::path::Path>) -> anyhow::Result<se
             json!("512x384 u16 -> 84x84 stack -> policy (fast path, the *_kernel named) -> allocation, one thread"),
         );
         o.insert("swap_pause_ms".into(), json!(swap_pause));
+        if let serde_json::Value::Object(u) = crate::bench_upload::figures(iters.min(1000))? {
+            o.extend(u);
+        }
         o.insert("frame_publish_latency_ms".into(), json!(frame_median));
         o.insert("frame_publish_latency_ms_p90".into(), json!(frame_p90));
         o.insert("frame_publish_bytes".into(), json!(frame_bytes));
@@ -545,7 +550,15 @@ pub fn run(a: BenchArgs) -> anyhow::Result<()> {
             println!("{}", serde_json::to_string_pretty(&v)?);
             return Ok(());
         }
-        Some(other) => anyhow::bail!("expo bench {other}: the named benchmarks are `train` and `cluster`"),
+        Some("upload") => {
+            let mut v = crate::bench_upload::figures(a.iters.min(1000))?;
+            if let Some(m) = v.as_object_mut() {
+                m.insert("cpu".into(), json!(agent::cpu::model()));
+            }
+            println!("{}", serde_json::to_string_pretty(&v)?);
+            return Ok(());
+        }
+        Some(other) => anyhow::bail!("expo bench {other}: the named benchmarks are `train`, `cluster` and `upload`"),
     }
     if !a.json {
         eprintln!("timing on one thread, median of {} repetitions (ms)", a.iters);

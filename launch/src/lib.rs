@@ -4,6 +4,7 @@
 pub mod bench;
 pub mod bench_bus;
 pub mod bench_cluster;
+pub mod bench_upload;
 pub mod calibrate;
 pub mod cluster;
 pub mod crf;
