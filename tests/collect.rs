@@ -302,3 +302,38 @@ fn the_upload_bench_uploads_everything_within_its_pace() {
         assert!(v[k].as_f64().is_some_and(|x| x > 0.0), "{k}: {v}");
     }
 }
+
+/// `expo loop` on one machine: the launcher's store takes the simulated robot's bursts, the
+/// actors play on them, the robot runs the learner's weights, and each round says so.
+#[test]
+fn expo_loop_runs_the_whole_loop_on_one_machine_and_prints_its_rounds() {
+    let d = fixture::tempdir();
+    let text = std::fs::read_to_string(Path::new(env!("CARGO_MANIFEST_DIR")).join("../configs/loop.toml")).unwrap();
+    let text = text
+        .replace("../data/synthetic/corridor", &fixture::hallway().display().to_string())
+        .replace("../data/synthetic/switch", &fixture::scene("switch", 12).display().to_string())
+        .replace("every:20", "every:6")
+        .replace("tcp/127.0.0.1:7448", &bus::free_loopback_endpoint().unwrap());
+    let file = d.path().join("loop.toml");
+    std::fs::write(&file, text).unwrap();
+    let out = d.path().join("run");
+    let o = std::process::Command::new(launch::cluster::bin_dir().unwrap().join("expo"))
+        .args(["loop", "--launch", file.to_str().unwrap(), "--out", out.to_str().unwrap(), "--budget-minutes", "1"])
+        .output()
+        .unwrap();
+    let err = String::from_utf8_lossy(&o.stderr);
+    assert!(o.status.success(), "{err}");
+    let rounds: Vec<&str> = err.lines().filter(|l| l.starts_with("loop round")).collect();
+    assert!(rounds.len() >= 4, "{err}");
+    let last = rounds.last().unwrap();
+    let took = |k: &str| last.split(k).nth(1).and_then(|r| r.split_whitespace().next()).map(str::to_string);
+    let n: u64 = took("data in ").unwrap().parse().unwrap();
+    assert!(n >= 2, "{last}");
+    assert!(!last.contains("on new data -") && last.contains("robot runs v"), "{last}");
+    let stored = std::fs::read_dir(out.join("dataset"))
+        .unwrap()
+        .flatten()
+        .filter(|e| e.path().join("provenance.json").is_file())
+        .count();
+    assert!(stored as u64 >= n, "{stored} sequences on disk, the round said {n}");
+}

@@ -436,6 +436,7 @@ fn every_nodes_metrics() -> Vec<(&'static str, wire::Metrics)> {
         gain_readback_db: Some(0.0),
         latency_ms: 0.4,
         exposure_us: 5000.0,
+        on_target_share: Some(0.8),
         ..Default::default()
     };
     let store = collect::store::StoreMetrics {

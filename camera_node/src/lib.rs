@@ -400,6 +400,10 @@ pub struct CameraMetrics {
     /// `--collect`, the spool and the upload.
     #[serde(flatten)]
     pub collect: collect::CollectFigures,
+    /// The share of controlled frames (a burst's not counted) since the last report whose mean
+    /// intensity is within `sinks::ON_TARGET` (0.2) of mid-grey; absent when none came.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub on_target_share: Option<f64>,
 }
 
 /// Opens the bus the arguments describe and runs the camera node on it.

@@ -28,6 +28,9 @@ use std::sync::Arc;
 use std::time::{Duration, Instant};
 use wire::{keys, Message};
 
+/// A controlled frame is on target when its mean intensity is within this of mid-grey (the
+/// metrics' `on_target_share`).
+pub const ON_TARGET: f64 = 0.2;
 /// Metrics go out this often, seconds.
 const METRICS_EVERY_S: f64 = 1.0;
 /// A best-effort sink that keeps failing is logged about this often.
@@ -541,6 +544,8 @@ pub struct MetricsSink {
     swap: Arc<Swap>,
     pulls: Arc<PullStats>,
     collecting: crate::collect::Collecting,
+    /// Controlled frames since the last report, and those on target (see `ON_TARGET`).
+    window: (u64, u64),
     every: bus::Every,
     fps: bus::Rate,
 }
@@ -554,6 +559,7 @@ impl MetricsSink {
             swap,
             pulls,
             collecting: Default::default(),
+            window: (0, 0),
             every: bus::Every::secs(every_s),
             fps: bus::Rate::default(),
         }
@@ -568,7 +574,15 @@ impl Sink for MetricsSink {
         OnError::Count
     }
     fn frame(&mut self, r: &FrameRecord) -> anyhow::Result<bool> {
+        if !r.collecting {
+            self.window.0 += 1;
+            self.window.1 += ((r.out.mean - 0.5).abs() <= ON_TARGET) as u64;
+        }
         let Some(dt) = self.every.due() else { return Ok(false) };
+        let on_target_share = match std::mem::take(&mut self.window) {
+            (0, _) => None,
+            (n, on) => Some(on as f64 / n as f64),
+        };
         let (s, w, p) = (r.totals, &self.swap.rejected, &self.pulls);
         let load = |c: &std::sync::atomic::AtomicU64| c.load(Ordering::Relaxed);
         let m = CameraMetrics {
@@ -600,6 +614,7 @@ impl Sink for MetricsSink {
             exposure_readback_us: s.read_back.map(|r| r.0),
             gain_readback_db: s.read_back.map(|r| r.1),
             collect: self.collecting.figures(),
+            on_target_share,
         };
         self.bus.publish_metrics(&self.key, r.node, "camera", &m)?;
         Ok(true)

@@ -209,24 +209,44 @@ pub fn launch(
             done: false,
         });
     }
+    // The loop back from the robot: a dataset store on the hub's session, the robot's keys.
+    let collecting = !cfg.camera.camera.is_empty() && !cfg.camera.collect.is_empty();
+    let (store, _served) = match collecting {
+        true => {
+            let (s, d) = loop_store(&cfg, &opts.out, &hub)?;
+            (Some(s), d)
+        }
+        false => (None, Vec::new()),
+    };
     if !cfg.camera.camera.is_empty() {
+        let mut camera_args = vec![
+            "--camera".into(),
+            cfg.camera.camera.clone(),
+            "--controller".into(),
+            cfg.camera.controller.clone(),
+            "--fps".into(),
+            cfg.camera.fps.to_string(),
+            "--telemetry-csv".into(),
+            opts.out.join("camera-telemetry.csv").display().to_string(),
+        ];
+        if collecting {
+            camera_args.extend([
+                "--collect".into(),
+                cfg.camera.collect.clone(),
+                "--spool".into(),
+                opts.out.join("spool").display().to_string(),
+                "--spool-mb".into(),
+                cfg.camera.spool_mb.to_string(),
+                "--robot-key".into(),
+                opts.out.join("keys").join(format!("{ROBOT_KEY}.key")).display().to_string(),
+                "--upload-kbps".into(),
+                cfg.camera.upload_kbps.to_string(),
+            ]);
+        }
         nodes.push(Node {
             name: "camera".into(),
             role: "camera",
-            args: [
-                common_args("camera"),
-                vec![
-                    "--camera".into(),
-                    cfg.camera.camera.clone(),
-                    "--controller".into(),
-                    cfg.camera.controller.clone(),
-                    "--fps".into(),
-                    cfg.camera.fps.to_string(),
-                    "--telemetry-csv".into(),
-                    opts.out.join("camera-telemetry.csv").display().to_string(),
-                ],
-            ]
-            .concat(),
+            args: [common_args("camera"), camera_args].concat(),
             restart: cfg.camera.restart,
             child: None,
             restarts: 0,
@@ -250,6 +270,8 @@ pub fn launch(
         None
     };
     let mut last_line = Instant::now();
+    let (mut last_round, mut round) = (Instant::now(), 0u32);
+    let store_metrics = wire::keys::metrics(&prefix, "store");
     let mut updates = 0u64;
     let reason;
     loop {
@@ -326,6 +348,23 @@ pub fn launch(
                 cfg.actors.count
             )
         };
+        // The loop's rounds: what came in, what the learner made of it, what the robot runs.
+        if let Some(store) = &store {
+            if last_round.elapsed() >= LOOP_ROUND {
+                last_round = Instant::now();
+                round += 1;
+                let m = store.metrics();
+                if let Err(e) = hub.publish_metrics(&store_metrics, "store", "store", &m) {
+                    tracing::warn!("store metrics: {e}");
+                }
+                let s = status.lock().map_err(|_| anyhow::anyhow!("status lock"))?;
+                let text = loop_round(round, &m, &s.metrics);
+                match &pb {
+                    Some(pb) => pb.println(text),
+                    None => eprintln!("{text}"),
+                }
+            }
+        }
         match &pb {
             Some(pb) => {
                 pb.set_position(updates);
@@ -378,6 +417,63 @@ fn run_keys(cfg: &ClusterConfig, out: &Path) -> anyhow::Result<(Option<PathBuf>,
 
 /// The name of the key pair `expo train --launch` makes for a run.
 pub const RUN_KEY: &str = "run";
+/// The name of the robot key pair it makes when the camera collects (`camera.collect`).
+pub const ROBOT_KEY: &str = "camera";
+/// How often the loop's round line is printed (and the store's metrics put).
+pub const LOOP_ROUND: Duration = Duration::from_secs(10);
+
+/// The dataset store of a launch whose camera collects: OUT/dataset, trusting the robot key
+/// pair OUT/keys/camera.* (made once), answering on the launcher's own session while the
+/// handles it returns are kept.
+fn loop_store(
+    cfg: &ClusterConfig,
+    out: &Path,
+    hub: &bus::Bus,
+) -> anyhow::Result<(Arc<collect::store::Store>, Vec<bus::Declared>)> {
+    let dir = out.join("keys");
+    let public = dir.join(format!("{ROBOT_KEY}.pub"));
+    if !(dir.join(format!("{ROBOT_KEY}.key")).exists() && public.exists()) {
+        policy::signing::generate(&dir, ROBOT_KEY)?;
+    }
+    let store = Arc::new(collect::store::Store::open(collect::store::StoreConfig {
+        dir: out.join("dataset"),
+        prefix: cfg.bus.prefix.clone(),
+        name: "store".into(),
+        robots: collect::Robots::read(&[public])?,
+        max_sequence_bytes: 2 << 30,
+    })?);
+    let served = store.serve(hub)?;
+    eprintln!(
+        "expo: the loop: the camera collects ({}) into {}, uploads to the store at {}; actors take its sequences in",
+        cfg.camera.collect,
+        out.join("spool").display(),
+        out.join("dataset").display()
+    );
+    Ok((store, served))
+}
+
+/// One round line of the loop: data in, the learner's updates and version, what the robot
+/// runs and how its frames sit.
+pub fn loop_round(round: u32, store: &collect::store::StoreMetrics, nodes: &BTreeMap<String, wire::Metrics>) -> String {
+    let fig = |node: &str, k: &str| nodes.get(node).and_then(|m| m.values.get(k)).copied();
+    let share: Vec<String> = nodes
+        .values()
+        .filter(|m| m.role == "actor" && m.values.get("new_sequences").is_some_and(|n| *n > 0.0))
+        .filter_map(|m| m.values.get("new_data_share").map(|s| format!("{:.0}%", 100.0 * s)))
+        .collect();
+    format!(
+        "loop round {round}: data in {} sequences ({:.1} MB) | actors on new data {} | learner {} updates, v{} | \
+         robot runs {}, on target {}, {} frames collected",
+        store.dataset_sequences,
+        store.dataset_bytes as f64 / 1e6,
+        if share.is_empty() { "-".into() } else { share.join(" ") },
+        fig("learner", "updates").unwrap_or(0.0),
+        fig("learner", "version").unwrap_or(0.0),
+        fig("camera", "policy_version").map_or("no policy".into(), |v| format!("v{v}")),
+        fig("camera", "on_target_share").map_or("-".into(), |s| format!("{:.0}%", 100.0 * s)),
+        fig("camera", "collect_frames").unwrap_or(0.0)
+    )
+}
 
 /// SIGTERM to every running node, then SIGKILL to those still up after `grace`.
 fn shutdown(nodes: &mut [Node], grace: Duration) {

@@ -59,6 +59,11 @@ pub enum Command {
     /// A policy that copies a classical controller (Zhang 2024 by default) from single frames:
     /// behaviour cloning in the agents' network, written as a policy file.
     Imitate(imitate::ImitateArgs),
+    /// The whole loop on one machine: a learner, its actors, a dataset store and a simulated
+    /// robot that collects bursts, uploads them and runs the newest weights (a launch file whose
+    /// `[camera]` collects, configs/loop.toml by default); a line per round: data in, updates,
+    /// the version deployed, the robot's on-target share.
+    Loop(LoopArgs),
     /// Watch a running cluster: every node's role, rates, returns, versions, lag and drops.
     Monitor(monitor::MonitorArgs),
     /// A Zenoh router (Zenoh's own router mode) for nodes on other hosts to join in client mode
@@ -85,6 +90,22 @@ pub enum Command {
     /// Structure-aware fuzzing of every parser of outside input (wire messages, weights, cam0,
     /// pcalib, g_func, launch files); fails when an input panics.
     Fuzz(fuzz::FuzzArgs),
+}
+
+#[derive(clap::Args, Debug)]
+pub struct LoopArgs {
+    /// The launch file (its `[camera]` names a `sim:` camera and `collect`).
+    #[arg(long, default_value = "configs/loop.toml")]
+    pub launch: std::path::PathBuf,
+    /// Outputs: the learner's (policy, curves, checkpoints), OUT/dataset (the store), OUT/spool
+    /// (the robot's), OUT/keys, OUT/logs.
+    #[arg(long, default_value = "runs/loop")]
+    pub out: std::path::PathBuf,
+    /// Stop after this many minutes (default: the learner's update budget).
+    #[arg(long)]
+    pub budget_minutes: Option<f64>,
+    #[arg(long)]
+    pub budget_updates: Option<u64>,
 }
 
 #[derive(clap::Args, Debug)]
@@ -119,6 +140,7 @@ pub fn run(cli: Cli) -> anyhow::Result<()> {
         Command::Tls(TlsCmd::Init(a)) => tls::run(a),
         Command::Bench(a) => bench::run(a),
         Command::BenchNode(a) => bench_cluster::node(a),
+        Command::Loop(a) => run_loop(a),
         Command::Monitor(a) => monitor::run(a),
         Command::Record(a) => record::run(a),
         Command::Router(a) => {
@@ -131,6 +153,38 @@ pub fn run(cli: Cli) -> anyhow::Result<()> {
         }
         Command::Fuzz(a) => fuzz::run(a),
     }
+}
+
+/// `expo loop`: the launcher on a launch file whose camera collects, printing its rounds.
+fn run_loop(a: LoopArgs) -> anyhow::Result<()> {
+    let cfg = node::ClusterConfig::read(&a.launch)?;
+    anyhow::ensure!(
+        !cfg.camera.camera.is_empty() && !cfg.camera.collect.is_empty(),
+        "{}: the loop needs a robot: [camera] camera = \"sim:SEQ_DIR\" and collect = \"burst:3,every:20\" (see configs/loop.toml)",
+        a.launch.display()
+    );
+    std::fs::create_dir_all(&a.out)?;
+    let stop = std::sync::Arc::new(std::sync::atomic::AtomicBool::new(false));
+    let s = stop.clone();
+    ctrlc::set_handler(move || s.store(true, std::sync::atomic::Ordering::Relaxed))?;
+    let opts = cluster::LaunchOptions {
+        file: a.launch.clone(),
+        out: a.out.clone(),
+        budget_updates: a.budget_updates,
+        budget_minutes: a.budget_minutes,
+        progress: false,
+    };
+    let status = std::sync::Arc::new(std::sync::Mutex::new(cluster::LaunchStatus::default()));
+    let s = cluster::launch(&opts, stop, status)?;
+    println!(
+        "{}: {} updates in {:.0} s; policy {}, the robot's sequences in {}",
+        s.reason,
+        s.updates,
+        s.elapsed_s,
+        s.policy.display(),
+        a.out.join("dataset").display()
+    );
+    Ok(())
 }
 
 /// A progress bar on stderr for `n` steps of work (hidden when stderr is not a terminal).

@@ -198,6 +198,11 @@ pub const FIGURES: &[Figure] = &[
         "The exposure time the camera reports it runs",
     ),
     gauge("gain_readback_db", "expo_gain_readback_decibels", "The analog gain the camera reports it runs"),
+    gauge(
+        "on_target_share",
+        "expo_on_target_ratio",
+        "Share of controlled frames since the last report within 0.2 of mid-grey",
+    ),
     // The camera node's data collection (--collect, --spool, --robot-key).
     count("collect_bursts", "expo_collect_bursts", "Bursts of brackets begun for the learner"),
     count("collect_bursts_written", "expo_collect_bursts_written", "Bursts written whole into the spool"),

@@ -164,11 +164,27 @@ pub struct CameraConfig {
     pub controller: String,
     pub fps: f64,
     pub restart: Restart,
+    /// camera_node's `--collect` (`burst:K,every:T`, `burst:K,on-change`; empty: none): the
+    /// launcher then runs a dataset store beside the learner (OUT/dataset), makes the robot's
+    /// key pair (OUT/keys/camera.key) and starts the camera with a spool (OUT/spool) uploading
+    /// to it: the whole loop on one machine.
+    pub collect: String,
+    /// The camera's `--upload-kbps` and `--spool-mb` with `collect`.
+    pub upload_kbps: f64,
+    pub spool_mb: u64,
 }
 
 impl Default for CameraConfig {
     fn default() -> Self {
-        CameraConfig { camera: String::new(), controller: "topic".into(), fps: 30.0, restart: Restart::OnFailure }
+        CameraConfig {
+            camera: String::new(),
+            controller: "topic".into(),
+            fps: 30.0,
+            restart: Restart::OnFailure,
+            collect: String::new(),
+            upload_kbps: 5000.0,
+            spool_mb: 2048,
+        }
     }
 }
 
