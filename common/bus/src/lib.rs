@@ -197,6 +197,8 @@ pub fn wait_until(timeout: Duration, mut known: impl FnMut() -> bool) -> bool {
 
 /// Most replies to one weights query kept (any peer may answer; the receiver verifies each).
 const MAX_WEIGHT_REPLIES: usize = 8;
+/// Queries a `respond` queryable holds while its thread is busy.
+pub const RESPOND_QUEUE: usize = 64;
 
 /// The replies to a weights query that decode as weights; the others are logged. Unverified:
 /// the receiver takes the newest one that passes its checks (a forged reply claiming a later
@@ -600,26 +602,51 @@ impl Bus {
 
     /// A queryable on `pattern` that answers each query by `f(key, payload)`: the replies, none
     /// to end the query unanswered (requests: a robot's uploads to the dataset store). The
-    /// payload is whatever the asker sent: `f` trusts none of it.
+    /// payload is whatever the asker sent: `f` trusts none of it. On Zenoh, `f` runs on a thread
+    /// of its own, queries in arrival order (it may read and write files: Zenoh's own threads,
+    /// which carry every other message of the session, never wait for it); at most
+    /// `RESPOND_QUEUE` queries wait, one more is left unanswered (its asker times out and asks
+    /// again) and logged.
     pub fn respond(
         &self,
         pattern: &str,
         f: impl Fn(&str, &[u8]) -> Vec<Vec<u8>> + Send + Sync + 'static,
     ) -> Result<Declared> {
         let inner = match &self.inner {
-            Inner::Zenoh(s) => DeclInner::Queryable(
-                s.declare_queryable(pattern.to_string())
-                    .callback(move |q| {
-                        let payload = q.payload().map(|p| p.to_bytes().into_owned()).unwrap_or_default();
-                        for r in f(q.key_expr().as_str(), &payload) {
-                            if let Err(e) = q.reply(q.key_expr().clone(), r).wait() {
-                                tracing::warn!("answering a query on {}: {e}", q.key_expr());
+            Inner::Zenoh(s) => {
+                let (tx, rx) = std::sync::mpsc::sync_channel::<zenoh::query::Query>(RESPOND_QUEUE);
+                let name = pattern.to_string();
+                // Ends when the queryable goes (its callback, and so the sender, dropped).
+                std::thread::Builder::new()
+                    .name("respond".into())
+                    .spawn(move || {
+                        for q in rx {
+                            let payload = q.payload().map(|p| p.to_bytes().into_owned()).unwrap_or_default();
+                            for r in f(q.key_expr().as_str(), &payload) {
+                                if let Err(e) = q.reply(q.key_expr().clone(), r).wait() {
+                                    tracing::warn!("answering a query on {}: {e}", q.key_expr());
+                                }
                             }
                         }
                     })
-                    .wait()
-                    .map_err(bus_err(format!("declaring the queryable {pattern}")))?,
-            ),
+                    .map_err(|e| Error::invalid(pattern, format!("starting its responder thread: {e}")))?;
+                let full = std::sync::Mutex::new(Every::secs(10.0));
+                DeclInner::Queryable(
+                    s.declare_queryable(pattern.to_string())
+                        .callback(move |q| {
+                            if let Err(std::sync::mpsc::TrySendError::Full(q)) = tx.try_send(q) {
+                                if full.lock().ok().is_some_and(|mut e| e.due().is_some()) {
+                                    tracing::warn!(
+                                        "{name}: {RESPOND_QUEUE} queries waiting; {} left unanswered",
+                                        q.key_expr()
+                                    );
+                                }
+                            }
+                        })
+                        .wait()
+                        .map_err(bus_err(format!("declaring the queryable {pattern}")))?,
+                )
+            }
             Inner::Memory(hub) => DeclInner::Memory(hub.clone(), hub.respond(pattern, Arc::new(f))),
         };
         Ok(Declared { _inner: inner })
