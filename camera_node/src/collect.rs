@@ -14,7 +14,9 @@
 //! When: `every:T` (a burst every T seconds), or `on-change[:F]` (when the scene's brightness,
 //! the controlled frames' mean intensity per unit of exposure, has moved by more than a factor
 //! F, 2 by default, since the last burst: the policy meets a scene it has not seen collected;
-//! `every:T` then is the shortest time between two bursts).
+//! `every:T` then is the shortest time between two bursts), or `continuous` (one burst after the
+//! other and no control at all: a second camera beside the controlled one, as in the paper's
+//! rig, whose every frame is the collection's).
 //!
 //! The PNG writes happen on a thread of their own (`Writer`): the frame loop only copies the
 //! kept frame and hands it over; a writer that falls behind (a full queue) makes the burst be
@@ -38,6 +40,9 @@ const REFERENCE: usize = 2;
 #[derive(Clone, Debug, PartialEq)]
 pub enum Trigger {
     Every(f64),
+    /// One burst after the other, the camera never controlled: the paper's second camera,
+    /// bracketing beside the one that controls.
+    Continuous,
     /// The brightness factor, and the shortest time between bursts (seconds, 0: none).
     OnChange {
         factor: f64,
@@ -45,7 +50,7 @@ pub enum Trigger {
     },
 }
 
-/// `--collect burst:K,every:T` or `burst:K,on-change[:F][,every:T]`.
+/// `--collect burst:K,every:T`, `burst:K,on-change[:F][,every:T]` or `burst:K,continuous`.
 #[derive(Clone, Debug, PartialEq)]
 pub struct CollectSpec {
     pub brackets: u32,
@@ -55,8 +60,8 @@ pub struct CollectSpec {
 impl std::str::FromStr for CollectSpec {
     type Err = String;
     fn from_str(s: &str) -> Result<Self, String> {
-        let usage = "expected burst:K,every:T (seconds) or burst:K,on-change[:F][,every:T]";
-        let (mut k, mut every, mut change) = (None, None, None);
+        let usage = "expected burst:K,every:T (seconds), burst:K,on-change[:F][,every:T] or burst:K,continuous";
+        let (mut k, mut every, mut change, mut continuous) = (None, None, None, false);
         for part in s.split(',') {
             let (name, value) = part.split_once(':').map_or((part, None), |(n, v)| (n, Some(v)));
             let num = |v: Option<&str>| -> Result<f64, String> {
@@ -78,6 +83,7 @@ impl std::str::FromStr for CollectSpec {
                     k = Some(x as u32);
                 }
                 "every" => every = Some(num(value)?),
+                "continuous" if value.is_none() => continuous = true,
                 "on-change" => {
                     let f = if value.is_some() { num(value)? } else { 2.0 };
                     if f <= 1.0 {
@@ -90,6 +96,10 @@ impl std::str::FromStr for CollectSpec {
         }
         let brackets = k.ok_or_else(|| format!("`{s}`: no burst:K; {usage}"))?;
         let trigger = match (change, every) {
+            _ if continuous && (change.is_some() || every.is_some()) => {
+                return Err(format!("`{s}`: continuous takes no every or on-change"));
+            }
+            _ if continuous => Trigger::Continuous,
             (Some(factor), every) => Trigger::OnChange { factor, every: every.unwrap_or(0.0) },
             (None, Some(t)) => Trigger::Every(t),
             (None, None) => return Err(format!("`{s}`: no every:T or on-change; {usage}")),
@@ -309,7 +319,7 @@ impl Collector {
         let writer = Writer::start(spool, stats.clone())?;
         let next_at = match spec.trigger {
             Trigger::Every(t) => t,
-            Trigger::OnChange { .. } => 0.0,
+            Trigger::OnChange { .. } | Trigger::Continuous => 0.0,
         };
         Ok(Collector {
             spec,
@@ -376,9 +386,10 @@ impl Collector {
                         brightness: [f64::INFINITY, f64::NEG_INFINITY],
                         raw_bytes: 0,
                     });
-                    // This frame was the controller's: it goes out as usual, and the bracket's
-                    // first exposure is commanded after it.
-                    return (Some(held(first, image)), false);
+                    // This frame was the controller's (continuously: the last burst's): it goes
+                    // out as it was, and the bracket's first exposure is commanded after it.
+                    let continuous = self.spec.trigger == Trigger::Continuous;
+                    return (Some(held(first, image)), continuous);
                 }
                 tracing::warn!("collect: the spool's writer is behind; no burst now");
             }
@@ -428,7 +439,7 @@ impl Collector {
             return false;
         }
         match self.spec.trigger {
-            Trigger::Every(_) => true,
+            Trigger::Every(_) | Trigger::Continuous => true,
             Trigger::OnChange { factor, .. } => {
                 let Some(x) = scene_brightness(mean, shown_us, shown_db) else { return false };
                 match self.reference {
@@ -444,6 +455,7 @@ impl Collector {
                 + match self.spec.trigger {
                     Trigger::Every(t) => t,
                     Trigger::OnChange { every, .. } => every,
+                    Trigger::Continuous => 0.0,
                 };
         })
         .is_some()
@@ -452,10 +464,14 @@ impl Collector {
     /// Ends the burst (kept whole, or given up): the setting to go back to.
     fn end(&mut self, whole: bool) -> StepOut {
         let b = self.burst.take().expect("a burst under way");
+        // Continuously: no controller to hand back to; the next burst starts at the next frame
+        // (which shows the last bracket exposure: it is the trigger frame, not kept).
+        let continuous = self.spec.trigger == Trigger::Continuous;
+        let tail = if continuous { 0 } else { self.latency };
         if whole {
-            self.stats.frames_whole.fetch_add(b.frames + self.latency, Ordering::Relaxed);
+            self.stats.frames_whole.fetch_add(b.frames + tail, Ordering::Relaxed);
         }
-        self.tail = self.latency;
+        self.tail = tail;
         let sent = if whole {
             let c = Collected {
                 robot: self.robot.clone(),
@@ -475,7 +491,8 @@ impl Collector {
             // until the node starts again (the spool clears it then).
             self.stats.bursts_abandoned.fetch_add(1, Ordering::Relaxed);
         }
-        StepOut { time_us: b.resume.0, gain_db: b.resume.1, mean: 0.0, under: 0.0, over: 0.0 }
+        let resume = if continuous { (BRACKET_US[0], 0.0) } else { b.resume };
+        StepOut { time_us: resume.0, gain_db: resume.1, mean: 0.0, under: 0.0, over: 0.0 }
     }
 
     /// At the end of a run: a burst under way is given up, and every write waited for.
@@ -580,7 +597,10 @@ mod tests {
         assert_eq!(s.trigger, Trigger::OnChange { factor: 2.0, every: 0.0 });
         let s: CollectSpec = "burst:4,on-change:1.5,every:10".parse().unwrap();
         assert_eq!(s.trigger, Trigger::OnChange { factor: 1.5, every: 10.0 });
+        let s: CollectSpec = "burst:10,continuous".parse().unwrap();
+        assert_eq!(s.trigger, Trigger::Continuous);
         for (bad, says) in [
+            ("burst:3,continuous,every:4", "continuous takes no"),
             ("burst:1,every:3", "two"),
             ("burst:3", "no every"),
             ("every:3", "no burst"),
@@ -654,6 +674,29 @@ mod tests {
         assert_eq!((got.brackets, got.policy_version, got.robot.as_str()), (2, Some(3), "robot1"));
         assert_eq!(got.raw_bytes, 10 * 32 * 24 * 2);
         assert!(t < 2.0, "the next burst was not due");
+    }
+
+    /// `continuous` (a second camera bracketing beside the controlled one): one burst after the
+    /// other, every frame the collection's, one frame between two sequences.
+    #[test]
+    fn continuously_one_burst_follows_the_other_with_no_controller() {
+        let d = tempfile::tempdir().unwrap();
+        let spool = Arc::new(Spool::open(d.path(), 1 << 30).unwrap());
+        let spec: CollectSpec = "burst:2,continuous".parse().unwrap();
+        let mut c = Collector::new(spec, "robot1", spool.clone(), &linear(d.path())).unwrap();
+        let mut shown = 1234.0;
+        let mut all = true;
+        for k in 0..33 {
+            let (out, coll) =
+                c.frame(&arrival(30_000, shown, k), k as f64 * 0.03, 1_700_000_000_000 + k, (1234.0, 0.0), None);
+            all &= coll;
+            shown = out.expect("every frame is a burst's").time_us;
+        }
+        c.finish();
+        assert!(all, "every frame marked collecting");
+        // 1 trigger frame, then 10 kept, per sequence: 33 frames make 3.
+        assert_eq!(c.stats.bursts_written.load(Ordering::Relaxed), 3);
+        assert_eq!(spool.sequences().unwrap().len(), 3);
     }
 
     /// A camera stuck at one exposure: the burst is given up, nothing reaches the spool, and

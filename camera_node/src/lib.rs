@@ -151,7 +151,9 @@ pub struct Args {
     /// consecutive brackets of the paper's five exposures every T seconds, the controller
     /// paused meanwhile) or `burst:K,on-change[:F]` (when the scene's brightness moved by more
     /// than a factor F, 2 by default, since the last burst; with `,every:T` at most one per T
-    /// seconds). Needs --spool; frames of a burst are marked `collecting` (see README).
+    /// seconds), or `burst:K,continuous` (one burst after the other: a second camera that only
+    /// brackets, as in the paper's rig). Needs --spool; frames of a burst are marked
+    /// `collecting` (see README).
     #[arg(long, requires = "spool", conflicts_with = "bracket")]
     pub collect: Option<collect::CollectSpec>,
     /// The camera's response curve (pcalib.txt, or a g_func crf.yaml as `expo crf calibrate`
