@@ -757,3 +757,85 @@ fn a_robot_closes_the_loop_over_a_20_mbit_link_that_drops_mid_upload() {
     assert!(n_before > 0 && n_after > 0, "frames before {n_before}, after {n_after}");
     assert_eq!(fig(&swapped, "robot1", "upload_refused"), 0.0);
 }
+
+/// What the upload gets of a robot's 20 Mbit/s link, measured on the link itself (the robot
+/// host's transmitted bytes): unpaced with a backlog of bursts in the spool, it fills most of
+/// the link and no more than the cap lets through.
+#[test]
+fn an_unpaced_upload_fills_a_20_mbit_link_to_its_cap() {
+    let d = fixture::tempdir();
+    let logs = d.path().join("logs");
+    std::fs::create_dir_all(&logs).unwrap();
+    let (robot_key, robot_pub) = policy::signing::generate(&d.path().join("keys"), "robot1").unwrap();
+    let mut bed = Bed::new("cap", &["store", "robot"]).unwrap();
+    bed.shape("robot", "20mbit").unwrap();
+    let store = format!("tcp/{}:7447", bed.addr("store"));
+    let prefix = "t-cap";
+    let store_dir = d.path().join("store");
+    let spool = d.path().join("spool");
+    bed.spawn(
+        "store",
+        &bin("expo"),
+        &[
+            "dataset",
+            "serve",
+            "--listen",
+            &store,
+            "--prefix",
+            prefix,
+            "--dir",
+            store_dir.to_str().unwrap(),
+            "--robots",
+            robot_pub.to_str().unwrap(),
+        ],
+        &logs.join("store.log"),
+    );
+    let scene = format!("sim:{}", fixture::hallway().display());
+    bed.spawn(
+        "robot",
+        &bin("camera_node"),
+        &[
+            "--connect",
+            &store,
+            "--prefix",
+            prefix,
+            "--name",
+            "robot1",
+            "--camera",
+            &scene,
+            "--controller",
+            "builtin",
+            "--fps",
+            "30",
+            "--collect",
+            "burst:3,every:0.5",
+            "--spool",
+            spool.to_str().unwrap(),
+            "--robot-key",
+            robot_key.to_str().unwrap(),
+            "--upload-kbps",
+            "0",
+        ],
+        &logs.join("robot.log"),
+    );
+    // A backlog first: bursts come faster (about 28 Mbit/s of PNG) than the link takes them.
+    let waiting = || {
+        std::fs::read_dir(&spool)
+            .map(|r| r.flatten().filter(|e| e.path().join("collected.json").is_file()).count())
+            .unwrap_or(0)
+    };
+    let end = Instant::now() + Duration::from_secs(90);
+    while waiting() < 3 {
+        assert!(Instant::now() < end, "no backlog in the spool after 90 s\n{}", logs_tail(&logs));
+        std::thread::sleep(Duration::from_millis(200));
+    }
+    let stored_before = std::fs::read_dir(&store_dir).map(|r| r.count()).unwrap_or(0);
+    let (t0, tx0) = (Instant::now(), bed.tx_bytes("robot"));
+    std::thread::sleep(Duration::from_secs(10));
+    let kbps = (bed.tx_bytes("robot") - tx0) as f64 * 8.0 / t0.elapsed().as_secs_f64() / 1e3;
+    let stored = std::fs::read_dir(&store_dir).map(|r| r.count()).unwrap_or(0);
+    eprintln!("an unpaced upload through a 20 Mbit/s cap: {kbps:.0} kbit/s on the robot's link, {} sequences stored meanwhile", stored - stored_before);
+    assert!(stored > stored_before, "nothing stored while uploading\n{}", logs_tail(&logs));
+    assert!(kbps >= 10_000.0, "the upload took only {kbps:.0} kbit/s of a 20 Mbit/s link");
+    assert!(kbps <= 21_000.0, "{kbps:.0} kbit/s through a 20 Mbit/s cap: the cap is not on");
+}
