@@ -18,6 +18,9 @@ pub struct Spool {
     limit: u64,
     /// Sequences dropped to make room, since the spool was opened.
     pub dropped: Arc<AtomicU64>,
+    /// Bytes held at the last change the spool made or saw (opened, a burst finished and the
+    /// spool trimmed, a sequence removed): what `bytes` reads, so no caller walks the folder.
+    held: AtomicU64,
 }
 
 /// Bytes of the files under `p`.
@@ -44,7 +47,8 @@ impl Spool {
             std::fs::remove_dir_all(&partial).with_context(|| format!("clearing {}", partial.display()))?;
         }
         std::fs::create_dir_all(&partial).with_context(|| format!("creating the spool {}", partial.display()))?;
-        Ok(Spool { dir: dir.to_path_buf(), limit, dropped: Arc::new(AtomicU64::new(0)) })
+        let held = AtomicU64::new(size_of(dir));
+        Ok(Spool { dir: dir.to_path_buf(), limit, dropped: Arc::new(AtomicU64::new(0)), held })
     }
 
     pub fn dir(&self) -> &Path {
@@ -94,6 +98,7 @@ impl Spool {
                 n / 1000
             );
         }
+        self.held.store(total, Ordering::Relaxed);
         Ok(dropped)
     }
 
@@ -118,11 +123,16 @@ impl Spool {
 
     /// A sequence uploaded (or refused for good) leaves the spool.
     pub fn remove(&self, dir: &Path) -> Result<()> {
-        std::fs::remove_dir_all(dir).with_context(|| format!("removing {}", dir.display()))
+        let n = size_of(dir);
+        std::fs::remove_dir_all(dir).with_context(|| format!("removing {}", dir.display()))?;
+        // Saturating: a trim on the writer's thread may have stored a total meanwhile.
+        let _ = self.held.fetch_update(Ordering::Relaxed, Ordering::Relaxed, |h| Some(h.saturating_sub(n)));
+        Ok(())
     }
 
-    /// Bytes held now.
+    /// Bytes held, as of the spool's last change (no walk of the folder: the camera's metrics
+    /// read it on the frame loop).
     pub fn bytes(&self) -> u64 {
-        size_of(&self.dir)
+        self.held.load(Ordering::Relaxed)
     }
 }
