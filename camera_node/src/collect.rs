@@ -28,7 +28,7 @@ use collect::pack::Collected;
 use collect::spool::Spool;
 use policy::step::StepOut;
 use std::sync::atomic::{AtomicU64, Ordering};
-use std::sync::mpsc::{sync_channel, Receiver, SyncSender, TrySendError};
+use std::sync::mpsc::{sync_channel, Receiver, SyncSender};
 use std::sync::Arc;
 
 /// Kept frames the writer thread may lag behind by (a burst's frames in flight).
@@ -235,11 +235,7 @@ impl Writer {
 
     /// Hands a job over; false when the writer is behind (the queue full) or gone.
     fn send(&self, job: Job) -> bool {
-        match self.tx.as_ref().map(|tx| tx.try_send(job)) {
-            Some(Ok(())) => true,
-            Some(Err(TrySendError::Full(_))) => false,
-            _ => false,
-        }
+        self.tx.as_ref().is_some_and(|tx| tx.try_send(job).is_ok())
     }
 
     /// Waits for every queued write.

@@ -175,11 +175,11 @@ pub struct Args {
     pub robot_key: Option<PathBuf>,
     /// The upload's pace, kbit/s: what the frames stream and control keep of a robot's link
     /// (5000 leaves three quarters of a 20 Mbit/s link; 0: unpaced).
-    #[arg(long, default_value_t = 5000.0, value_parser = parse_kbps)]
+    #[arg(long, default_value_t = 5000.0, value_parser = parse_non_negative)]
     pub upload_kbps: f64,
     /// At the end of a run (--frames), wait this many seconds at most for the spool's
     /// uploads to finish.
-    #[arg(long, default_value_t = 0.0, value_parser = parse_kbps)]
+    #[arg(long, default_value_t = 0.0, value_parser = parse_non_negative)]
     pub upload_wait_s: f64,
     /// Frame size of the simulated camera.
     #[arg(long, default_value = "512x384", value_parser = |s: &str| imaging::image::parse_size(s, 16))]
@@ -193,7 +193,7 @@ fn parse_frame_id(s: &str) -> Result<String, String> {
     Ok(s.to_string())
 }
 
-fn parse_kbps(s: &str) -> Result<f64, String> {
+fn parse_non_negative(s: &str) -> Result<f64, String> {
     let v: f64 = s.trim().parse().map_err(|_| format!("`{s}` is not a number"))?;
     if !v.is_finite() || v < 0.0 {
         return Err(format!("`{s}`: zero or more"));

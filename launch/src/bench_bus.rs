@@ -347,29 +347,12 @@ pub fn train_figures(seq: &Path, seconds: f64, out: &Path) -> anyhow::Result<ser
 /// paper-size policy on its fast path, one thread), median ms; and the time the control loop
 /// is paused by a policy swap (taking the validated policy and putting it in place), median ms.
 pub fn camera_figures(iters: usize, kernel: policy::fast::Kernel) -> anyhow::Result<(f64, f64)> {
-    use policy::step::ControlStep;
     use policy::swap::{Accept, Swap};
     tch::set_num_threads(1);
     let sac = Sac::new(SacConfig { threads: 1, cuda: false, ..SacConfig::default() })?;
     let w = agent::policy_weights(&sac.cfg.net, &sac.actor, 1);
     let mut policy = policy::PolicyController::fast_with(&w, "bench", kernel)?;
-    let mut step = ControlStep::new(imaging::control::Allocation::default(), None, 84, 4);
-    let mut rng = ChaCha8Rng::seed_from_u64(2);
-    let frames: Vec<imaging::Image<u16>> = (0..8)
-        .map(|_| imaging::Image::from_vec(512, 384, (0..512 * 384).map(|_| rng.gen_range(5000..60000)).collect()))
-        .collect::<imaging::Result<_>>()?;
-    let mut e = imaging::Exposure(5000.0);
-    let mut times = Vec::with_capacity(iters);
-    for k in 0..iters + iters / 10 {
-        let t = Instant::now();
-        let out = step.step(&frames[k % frames.len()], e, Some(&mut policy))?;
-        let dt = t.elapsed().as_secs_f64() * 1e3;
-        e = imaging::Exposure(out.time_us * 10f64.powf(out.gain_db / 20.0));
-        if k >= iters / 10 {
-            times.push(dt);
-        }
-    }
-    times.sort_by(f64::total_cmp);
+    let times = control_step_times(&mut policy, iters)?;
     let step_ms = times[times.len() / 2];
     // Swaps: a validated policy waits in the slot; the loop takes it and puts it in place.
     let (signer, trust) = bench_signer("bench");
@@ -388,6 +371,30 @@ pub fn camera_figures(iters: usize, kernel: policy::fast::Kernel) -> anyhow::Res
     }
     pauses.sort_by(f64::total_cmp);
     Ok((step_ms, pauses[pauses.len() / 2]))
+}
+
+/// The control step's per-call times (ms), sorted: 512x384 16-bit frames in turn through the
+/// 84x84 stack, `policy` and the allocation, `iters` of them after a tenth as many untimed.
+pub fn control_step_times(policy: &mut policy::PolicyController, iters: usize) -> anyhow::Result<Vec<f64>> {
+    use policy::step::ControlStep;
+    let mut step = ControlStep::new(imaging::control::Allocation::default(), None, 84, 4);
+    let mut rng = ChaCha8Rng::seed_from_u64(2);
+    let frames: Vec<imaging::Image<u16>> = (0..8)
+        .map(|_| imaging::Image::from_vec(512, 384, (0..512 * 384).map(|_| rng.gen_range(5000..60000)).collect()))
+        .collect::<imaging::Result<_>>()?;
+    let mut e = imaging::Exposure(5000.0);
+    let mut times = Vec::with_capacity(iters);
+    for k in 0..iters + iters / 10 {
+        let t = Instant::now();
+        let out = step.step(&frames[k % frames.len()], e, Some(&mut *policy))?;
+        let dt = t.elapsed().as_secs_f64() * 1e3;
+        e = imaging::Exposure(out.time_us * 10f64.powf(out.gain_db / 20.0));
+        if k >= iters / 10 {
+            times.push(dt);
+        }
+    }
+    times.sort_by(f64::total_cmp);
+    Ok(times)
 }
 
 /// The agents' own training configurations (`configs/train/drl-*.toml`, what

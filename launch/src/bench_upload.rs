@@ -21,8 +21,6 @@ use collect::spool::Spool;
 use collect::store::{Store, StoreConfig};
 use collect::upload::{UploadConfig, Uploader};
 use ed25519_dalek::SigningKey;
-use rand::{Rng, SeedableRng};
-use rand_chacha::ChaCha8Rng;
 use serde_json::json;
 use std::path::{Path, PathBuf};
 use std::sync::atomic::{AtomicBool, Ordering};
@@ -86,29 +84,10 @@ fn fill_spool(spool: &Spool, robot: &str, work: &Path) -> anyhow::Result<String>
     Ok(what.to_string())
 }
 
-/// The control step's per-call times (ms) on `kernel` with the policy `w` (the paper's actor),
-/// `iters` of them after a warm-up, sorted.
+/// `bench_bus::control_step_times` on `kernel` with the policy `w` (the paper's actor).
 fn control_times(w: &policy::PolicyWeights, iters: usize, kernel: policy::fast::Kernel) -> anyhow::Result<Vec<f64>> {
-    use policy::step::ControlStep;
     let mut policy = policy::PolicyController::fast_with(w, "bench", kernel)?;
-    let mut step = ControlStep::new(imaging::control::Allocation::default(), None, 84, 4);
-    let mut rng = ChaCha8Rng::seed_from_u64(2);
-    let frames: Vec<imaging::Image<u16>> = (0..8)
-        .map(|_| imaging::Image::from_vec(512, 384, (0..512 * 384).map(|_| rng.gen_range(5000..60000)).collect()))
-        .collect::<imaging::Result<_>>()?;
-    let mut e = imaging::Exposure(5000.0);
-    let mut times = Vec::with_capacity(iters);
-    for k in 0..iters + iters / 10 {
-        let t = Instant::now();
-        let out = step.step(&frames[k % frames.len()], e, Some(&mut policy))?;
-        let dt = t.elapsed().as_secs_f64() * 1e3;
-        e = imaging::Exposure(out.time_us * 10f64.powf(out.gain_db / 20.0));
-        if k >= iters / 10 {
-            times.push(dt);
-        }
-    }
-    times.sort_by(f64::total_cmp);
-    Ok(times)
+    crate::bench_bus::control_step_times(&mut policy, iters)
 }
 
 fn p99(t: &[f64]) -> f64 {

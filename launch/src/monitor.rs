@@ -203,7 +203,7 @@ pub fn table(s: &Snapshot) -> String {
         ));
     }
     if let Some(e) = &s.newest_sequence {
-        let age = (now_unix_ms().saturating_sub(e.stored_unix_ms)) as f64 / 1e3;
+        let age = (collect::unix_ms().saturating_sub(e.stored_unix_ms)) as f64 / 1e3;
         out.push_str(&format!(
             "newest sequence: {} from {} ({} brackets, policy {}), stored {age:.0} s ago by {}\n",
             e.sequence,
@@ -214,10 +214,6 @@ pub fn table(s: &Snapshot) -> String {
         ));
     }
     out
-}
-
-fn now_unix_ms() -> u64 {
-    std::time::SystemTime::now().duration_since(std::time::UNIX_EPOCH).map_or(0, |d| d.as_millis() as u64)
 }
 
 /// Answers `GET /metrics` on `listener` with a fresh snapshot, until `stop`: OpenMetrics to a

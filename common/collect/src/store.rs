@@ -80,6 +80,11 @@ struct Offer {
     chunks: HashMap<Hash, u64>,
 }
 
+/// The newest by arrival (then name).
+fn newest_of(entries: &[DatasetEntry]) -> Option<&DatasetEntry> {
+    entries.iter().max_by_key(|e| (e.stored_unix_ms, e.sequence.as_str()))
+}
+
 pub struct Store {
     cfg: StoreConfig,
     offers: Mutex<HashMap<(String, String), Offer>>,
@@ -154,12 +159,12 @@ impl Store {
 
     /// The newest sequence held (by arrival), if any.
     pub fn newest(&self) -> Option<DatasetEntry> {
-        self.entries().into_iter().max_by_key(|e| (e.stored_unix_ms, e.sequence.clone()))
+        newest_of(&self.entries()).cloned()
     }
 
     pub fn metrics(&self) -> StoreMetrics {
         let entries = self.entries();
-        let newest = entries.iter().max_by_key(|e| (e.stored_unix_ms, e.sequence.clone()));
+        let newest = newest_of(&entries);
         let n = |a: &AtomicU64| a.load(Ordering::Relaxed);
         StoreMetrics {
             dataset_sequences: entries.len() as u64,
