@@ -10,14 +10,20 @@ use std::sync::{Arc, Mutex};
 use std::time::Duration;
 use wire::{keys, Message};
 
-fn serve_args(dir: &Path, robots: &[&Path], ep: &str, prefix: &str) -> launch::dataset::ServeArgs {
+/// The store's key pair under `dir/keys`: its secret half and its public half.
+pub fn store_keys(dir: &Path) -> (std::path::PathBuf, std::path::PathBuf) {
+    policy::signing::generate(&dir.join("keys"), "store").unwrap()
+}
+
+fn serve_args(dir: &Path, key: &Path, robots: &[&Path], ep: &str, prefix: &str) -> launch::dataset::ServeArgs {
     use clap::Parser;
     #[derive(clap::Parser)]
     struct Cli {
         #[command(flatten)]
         a: launch::dataset::ServeArgs,
     }
-    let mut v = vec!["serve".to_string(), "--dir".into(), dir.display().to_string()];
+    let mut v =
+        vec!["serve".to_string(), "--dir".into(), dir.display().to_string(), "--key".into(), key.display().to_string()];
     v.extend([
         "--listen".into(),
         ep.into(),
@@ -43,7 +49,8 @@ fn a_robot_collects_bursts_and_the_store_keeps_each_whole_with_its_provenance() 
     let prefix = "collect-t";
     let ep = bus::free_loopback_endpoint().unwrap();
     let stop = Arc::new(AtomicBool::new(false));
-    let sa = serve_args(&store_dir, &[&robot_pub], &ep, prefix);
+    let (store_key, store_pub) = store_keys(d.path());
+    let sa = serve_args(&store_dir, &store_key, &[&robot_pub], &ep, prefix);
     let st = stop.clone();
     let store = std::thread::spawn(move || launch::dataset::serve(&sa, &st));
 
@@ -84,6 +91,7 @@ fn a_robot_collects_bursts_and_the_store_keeps_each_whole_with_its_provenance() 
         envs: Some(2),
         seed: Some(5),
         steps: None,
+        trust_store: Some(store_pub.clone()),
     };
     let (st2, actor_metrics) = (actor_stop.clone(), Arc::new(Mutex::new(None::<wire::Metrics>)));
     let am = actor_metrics.clone();
@@ -98,6 +106,7 @@ fn a_robot_collects_bursts_and_the_store_keeps_each_whole_with_its_provenance() 
 
     let seq = fixture::hallway().display().to_string();
     let (spool_s, key_s) = (spool.display().to_string(), robot_key.display().to_string());
+    let store_pub_s = store_pub.display().to_string();
     let argv = [
         "camera_node",
         "--camera",
@@ -116,6 +125,8 @@ fn a_robot_collects_bursts_and_the_store_keeps_each_whole_with_its_provenance() 
         &spool_s,
         "--robot-key",
         &key_s,
+        "--store-key",
+        &store_pub_s,
         "--upload-kbps",
         "0",
         "--upload-wait-s",
@@ -239,11 +250,13 @@ fn a_store_refuses_a_robot_it_was_not_given_the_key_of() {
     let prefix = "collect-u";
     let ep = bus::free_loopback_endpoint().unwrap();
     let stop = Arc::new(AtomicBool::new(false));
-    let sa = serve_args(&store_dir, &[&trusted], &ep, prefix);
+    let (store_key, store_pub) = store_keys(d.path());
+    let sa = serve_args(&store_dir, &store_key, &[&trusted], &ep, prefix);
     let st = stop.clone();
     let store = std::thread::spawn(move || launch::dataset::serve(&sa, &st));
     let seq = format!("sim:{}", fixture::hallway().display());
     let (spool, key) = (d.path().join("spool").display().to_string(), key.display().to_string());
+    let store_pub = store_pub.display().to_string();
     let argv = [
         "camera_node",
         "--camera",
@@ -262,6 +275,8 @@ fn a_store_refuses_a_robot_it_was_not_given_the_key_of() {
         &spool,
         "--robot-key",
         &key,
+        "--store-key",
+        &store_pub,
         "--upload-kbps",
         "0",
         "--upload-wait-s",

@@ -163,6 +163,7 @@ fn learner_and_actors_train_survive_garbage_late_joiners_and_a_learner_restart()
         envs: Some(1),
         seed: Some(9),
         steps: Some(1),
+        trust_store: None,
     };
     let late = actor_node::run(args, Arc::new(AtomicBool::new(false))).expect("late actor");
     assert!(
@@ -306,6 +307,7 @@ fn lone_actor(file: &Path, name: &str, steps: u64) -> actor_node::Args {
         envs: Some(2),
         seed: Some(1),
         steps: Some(steps),
+        trust_store: None,
     }
 }
 
@@ -452,6 +454,11 @@ fn every_nodes_metrics() -> Vec<(&'static str, wire::Metrics)> {
         store_chunks_refused: 1,
         store_duplicate_chunks: 0,
         store_sequences_refused: 0,
+        store_offers_expired: 0,
+        store_offers_evicted: 0,
+        store_chunks_collected: 40,
+        store_commit_faults: 0,
+        store_requests_malformed: 0,
         store_robots: 1,
     };
     let msg = |m: bus::Result<Message>| match m.expect("metrics encode") {

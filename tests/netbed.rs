@@ -631,13 +631,18 @@ fn a_robot_closes_the_loop_over_a_20_mbit_link_that_drops_mid_upload() {
     std::fs::create_dir_all(&logs).unwrap();
     let keys = d.path().join("keys");
     let (robot_key, robot_pub) = policy::signing::generate(&keys, "robot1").unwrap();
+    let (store_key, store_pub) = policy::signing::generate(&keys, "store").unwrap();
     let mut bed = Bed::new("loop", &["router", "learner", "actor0", "actor1", "robot", "obs"]).unwrap();
     bed.shape("robot", "20mbit").unwrap();
     let router = format!("tcp/{}:7447", bed.addr("router"));
     let prefix = "t-loop";
     let file = launch_file(d.path(), prefix, &router);
     let mut text = std::fs::read_to_string(&file).unwrap();
-    text += &format!("new_data_share = 0.5\ndataset_cache = \"{}\"\n", d.path().join("cache").display());
+    text += &format!(
+        "new_data_share = 0.5\ndataset_cache = \"{}\"\ntrust_store = \"{}\"\n",
+        d.path().join("cache").display(),
+        store_pub.display()
+    );
     std::fs::write(&file, text).unwrap();
     let f = file.to_str().unwrap();
     let store_dir = d.path().join("store");
@@ -649,8 +654,19 @@ fn a_robot_closes_the_loop_over_a_20_mbit_link_that_drops_mid_upload() {
         &["--config", f, "--name", "learner", "--out", out.to_str().unwrap()],
         &logs.join("learner.log"),
     );
-    let store_args =
-        ["dataset", "serve", "--config", f, "--name", "store", "--dir", store_dir.to_str().unwrap(), "--robots"];
+    let store_args = [
+        "dataset",
+        "serve",
+        "--config",
+        f,
+        "--name",
+        "store",
+        "--dir",
+        store_dir.to_str().unwrap(),
+        "--key",
+        store_key.to_str().unwrap(),
+        "--robots",
+    ];
     let mut store_args = store_args.to_vec();
     store_args.push(robot_pub.to_str().unwrap());
     bed.spawn("learner", &bin("expo"), &store_args, &logs.join("store.log"));
@@ -683,6 +699,8 @@ fn a_robot_closes_the_loop_over_a_20_mbit_link_that_drops_mid_upload() {
         spool.to_str().unwrap(),
         "--robot-key",
         robot_key.to_str().unwrap(),
+        "--store-key",
+        store_pub.to_str().unwrap(),
         "--upload-kbps",
         "4000",
         "--telemetry-csv",
@@ -767,6 +785,7 @@ fn an_unpaced_upload_fills_a_20_mbit_link_to_its_cap() {
     let logs = d.path().join("logs");
     std::fs::create_dir_all(&logs).unwrap();
     let (robot_key, robot_pub) = policy::signing::generate(&d.path().join("keys"), "robot1").unwrap();
+    let (store_key, store_pub) = policy::signing::generate(&d.path().join("keys"), "store").unwrap();
     let mut bed = Bed::new("cap", &["store", "robot"]).unwrap();
     bed.shape("robot", "20mbit").unwrap();
     let store = format!("tcp/{}:7447", bed.addr("store"));
@@ -785,6 +804,8 @@ fn an_unpaced_upload_fills_a_20_mbit_link_to_its_cap() {
             prefix,
             "--dir",
             store_dir.to_str().unwrap(),
+            "--key",
+            store_key.to_str().unwrap(),
             "--robots",
             robot_pub.to_str().unwrap(),
         ],
@@ -813,6 +834,8 @@ fn an_unpaced_upload_fills_a_20_mbit_link_to_its_cap() {
             spool.to_str().unwrap(),
             "--robot-key",
             robot_key.to_str().unwrap(),
+            "--store-key",
+            store_pub.to_str().unwrap(),
             "--upload-kbps",
             "0",
         ],

@@ -2,33 +2,42 @@
 //! serve`) took in from robots. A thread of its own asks the store's list at start and every
 //! `RELIST` after (a store that came up later, an announcement missed), hears its announcements
 //! (`<prefix>/dataset/new/<sequence>`), and for each sequence not yet held fetches its files
-//! over the bus (`<prefix>/dataset/file/<sequence>/<path>`: its index `cam0.txt`, its
-//! provenance and response curve, then every image the index names)
-//! into the actor's cache (written whole, then renamed), loads it (decoding every image: what
-//! does not load is logged and skipped) and hands it to the actor loop, which adds it to its
+//! over the bus (`<prefix>/dataset/file/<sequence>/<path>`) into the actor's cache (written
+//! whole, then renamed), loads it and hands it to the actor loop, which adds it to its
 //! environments between two steps.
 //!
-//! Nothing received is trusted: an entry names a sequence (a key chunk) and nothing else is
-//! taken from it but provenance; a file's path must be a plain relative path of the index's
-//! own form; every image is bounded in size and must decode; a sequence must load as one.
+//! Nothing received is trusted. An entry counts only when the store's key (`trust_store`)
+//! signed it; any other (a peer announcing first, a forged list reply) is ignored and counted.
+//! The entry names its manifest by digest: the manifest is fetched and must hash to it, and
+//! every file the manifest lists is fetched and must have its size and chunk digests, so of
+//! all the peers that answer a fetch only the bytes the robot collected are taken. Every image
+//! must be a grey PNG of the manifest's size, read from its header before anything decodes it.
+//! A name is done only once its sequence is in; one that failed is tried again later. Every
+//! path the follower writes or removes is checked to stay inside its cache (`inside`), on top
+//! of the name rule (no `.`, `..` or leading dot).
 
 use anyhow::{anyhow, Context as _};
 use bus::Bus;
+use collect::TrustedStore;
 use sim::env::SequenceData;
-use std::collections::HashSet;
-use std::path::{Path, PathBuf};
+use std::collections::{HashMap, HashSet};
+use std::path::{Component, Path, PathBuf};
 use std::sync::atomic::{AtomicBool, AtomicU64, Ordering};
 use std::sync::mpsc::{channel, Receiver, Sender};
 use std::sync::{Arc, Mutex};
 use std::time::{Duration, Instant};
-use wire::{keys, DatasetEntry, Message};
+use wire::{keys, DatasetEntry, Manifest, ManifestFile, Message};
 
-/// How often the store's list is asked again.
+/// How often the store's list is asked again, and a failed sequence tried again.
 const RELIST: Duration = Duration::from_secs(10);
 /// How long one fetch of a file may take.
 const FETCH_TIMEOUT: Duration = Duration::from_secs(20);
 /// Files in one fetched sequence at most.
 const MAX_FILES: usize = 20_000;
+/// Bytes of one fetched sequence at most.
+const MAX_SEQUENCE_BYTES: u64 = 4 << 30;
+/// Pixels of one fetched frame at most (4096 x 4096).
+const MAX_FRAME_PIXELS: u64 = 4096 * 4096;
 
 /// A sequence ready for the environments.
 pub struct Arrived {
@@ -46,6 +55,10 @@ pub struct FollowStats {
     pub fetched_bytes: AtomicU64,
     /// The newest loaded sequence's collection time (ms since the Unix epoch).
     pub newest_collected_unix_ms: AtomicU64,
+    /// Entries not signed by the store, and file replies that did not match the manifest:
+    /// other peers' words, ignored.
+    pub rogue_entries: AtomicU64,
+    pub rogue_files: AtomicU64,
 }
 
 pub struct Follower {
@@ -57,23 +70,26 @@ pub struct Follower {
 }
 
 impl Follower {
-    /// Starts following the store under `prefix`, fetching into `cache`, loading at the
-    /// environment's working size.
-    pub fn start(bus: &Bus, prefix: &str, cache: PathBuf) -> anyhow::Result<Follower> {
+    /// Starts following the store under `prefix` whose key is `store`, fetching into `cache`.
+    pub fn start(bus: &Bus, prefix: &str, cache: PathBuf, store: TrustedStore) -> anyhow::Result<Follower> {
         let (tx, rx) = channel();
         let stats = Arc::new(FollowStats::default());
         let heard: Arc<Mutex<Vec<DatasetEntry>>> = Arc::default();
         let h2 = heard.clone();
         let sub = bus.subscribe(&keys::all_dataset_new(prefix), bus::counter(), move |_, m| {
             if let Message::Dataset(e) = m {
-                h2.lock().unwrap_or_else(|p| p.into_inner()).push(e);
+                let mut h = h2.lock().unwrap_or_else(|p| p.into_inner());
+                // Bounded: a peer flooding announcements costs at most this much memory.
+                if h.len() < 1024 {
+                    h.push(e);
+                }
             }
         })?;
+        std::fs::create_dir_all(&cache).with_context(|| format!("creating the dataset cache {}", cache.display()))?;
         let quit = Arc::new(AtomicBool::new(false));
-        let (bus, prefix, st, stop) = (bus.clone(), prefix.to_string(), stats.clone(), quit.clone());
-        let thread = std::thread::Builder::new()
-            .name("dataset".into())
-            .spawn(move || follow(&bus, &prefix, &cache, heard, tx, &st, &stop))?;
+        let f = Follow { bus: bus.clone(), prefix: prefix.to_string(), cache, store, stats: stats.clone() };
+        let stop = quit.clone();
+        let thread = std::thread::Builder::new().name("dataset".into()).spawn(move || f.run(heard, tx, &stop))?;
         Ok(Follower { rx, stats, quit, thread: Some(thread), _sub: Some(sub) })
     }
 
@@ -91,117 +107,256 @@ impl Drop for Follower {
     }
 }
 
-fn follow(
-    bus: &Bus,
-    prefix: &str,
-    cache: &Path,
-    heard: Arc<Mutex<Vec<DatasetEntry>>>,
-    tx: Sender<Arrived>,
-    stats: &FollowStats,
-    stop: &AtomicBool,
-) {
-    let mut done: HashSet<String> = HashSet::new();
-    let mut listed: Option<Instant> = None;
-    while !stop.load(Ordering::Relaxed) {
-        let mut todo: Vec<DatasetEntry> = std::mem::take(&mut *heard.lock().unwrap_or_else(|p| p.into_inner()));
-        if listed.is_none_or(|t| t.elapsed() >= RELIST) {
-            listed = Some(Instant::now());
-            match bus.request(&keys::dataset_list(prefix), &[], Duration::from_secs(2)) {
-                Ok(replies) => todo.extend(replies.iter().filter_map(|b| match wire::decode(b) {
-                    Ok(Message::Dataset(e)) => Some(e),
-                    _ => None,
-                })),
-                Err(e) => tracing::debug!("dataset list: {e}"),
-            }
+/// `root` joined with `rel`, when `rel` is a relative path of plain names (no `..`, no root, no
+/// prefix) and the result, with every link in what exists of it resolved, stays inside `root`:
+/// the one way the follower turns a name from the network into a path it writes or removes.
+pub fn inside(root: &Path, rel: &str) -> anyhow::Result<PathBuf> {
+    let r = Path::new(rel);
+    anyhow::ensure!(
+        !rel.is_empty()
+            && rel.split('/').all(|c| !c.is_empty() && c != "." && c != "..")
+            && r.components().all(|c| matches!(c, Component::Normal(_))),
+        "`{rel}` is no plain relative path"
+    );
+    let root_real = std::fs::canonicalize(root).with_context(|| format!("resolving {}", root.display()))?;
+    let p = root.join(r);
+    // The deepest part that exists, resolved (a link in it may point anywhere).
+    let mut probe = p.clone();
+    while !probe.exists() {
+        if !probe.pop() {
+            break;
         }
-        todo.sort_by_key(|e| e.collected_unix_ms);
-        for e in todo {
-            if stop.load(Ordering::Relaxed) || !done.insert(e.sequence.clone()) {
-                continue;
+    }
+    let real = std::fs::canonicalize(&probe).with_context(|| format!("resolving {}", probe.display()))?;
+    anyhow::ensure!(
+        real.starts_with(&root_real) && (real != root_real || probe == root),
+        "`{rel}` leads out of {}",
+        root.display()
+    );
+    Ok(p)
+}
+
+struct Follow {
+    bus: Bus,
+    prefix: String,
+    cache: PathBuf,
+    store: TrustedStore,
+    stats: Arc<FollowStats>,
+}
+
+impl Follow {
+    fn run(&self, heard: Arc<Mutex<Vec<DatasetEntry>>>, tx: Sender<Arrived>, stop: &AtomicBool) {
+        let mut done: HashSet<String> = HashSet::new();
+        let mut failed: HashMap<String, Instant> = HashMap::new();
+        let mut listed: Option<Instant> = None;
+        while !stop.load(Ordering::Relaxed) {
+            let mut todo: Vec<DatasetEntry> = std::mem::take(&mut *heard.lock().unwrap_or_else(|p| p.into_inner()));
+            if listed.is_none_or(|t| t.elapsed() >= RELIST) {
+                listed = Some(Instant::now());
+                match self.bus.request(&keys::dataset_list(&self.prefix), &[], Duration::from_secs(2)) {
+                    Ok(replies) => todo.extend(replies.iter().filter_map(|b| match wire::decode(b) {
+                        Ok(Message::Dataset(e)) => Some(e),
+                        _ => None,
+                    })),
+                    Err(e) => tracing::debug!("dataset list: {e}"),
+                }
             }
-            match take(bus, prefix, cache, &e, stats) {
-                Ok(data) => {
-                    stats.loaded.fetch_add(1, Ordering::Relaxed);
-                    stats.newest_collected_unix_ms.fetch_max(e.collected_unix_ms, Ordering::Relaxed);
-                    tracing::info!(
-                        "new training sequence {} from {} ({} brackets, collected under policy {})",
-                        e.sequence,
-                        e.robot,
-                        e.brackets,
-                        e.policy_version.map_or("none".into(), |v| format!("v{v}"))
-                    );
-                    if tx.send(Arrived { entry: e, data }).is_err() {
-                        return;
+            // Only the store's own entries: a peer's (unsigned, or signed by another key) is
+            // never fetched, whatever name it takes.
+            todo.retain(|e| match self.store.verify_entry(&self.prefix, e) {
+                Ok(()) => true,
+                Err(why) => {
+                    self.stats.rogue_entries.fetch_add(1, Ordering::Relaxed);
+                    tracing::debug!("{why}; ignored");
+                    false
+                }
+            });
+            todo.sort_by_key(|e| e.collected_unix_ms);
+            for e in todo {
+                if stop.load(Ordering::Relaxed)
+                    || done.contains(&e.sequence)
+                    || failed.get(&e.sequence).is_some_and(|t| t.elapsed() < RELIST)
+                {
+                    continue;
+                }
+                match self.take(&e) {
+                    Ok(data) => {
+                        done.insert(e.sequence.clone());
+                        failed.remove(&e.sequence);
+                        self.stats.loaded.fetch_add(1, Ordering::Relaxed);
+                        self.stats.newest_collected_unix_ms.fetch_max(e.collected_unix_ms, Ordering::Relaxed);
+                        tracing::info!(
+                            "new training sequence {} from {} ({} brackets, collected under policy {})",
+                            e.sequence,
+                            e.robot,
+                            e.brackets,
+                            e.policy_version.map_or("none".into(), |v| format!("v{v}"))
+                        );
+                        if tx.send(Arrived { entry: e, data }).is_err() {
+                            return;
+                        }
+                    }
+                    Err(err) => {
+                        failed.insert(e.sequence.clone(), Instant::now());
+                        self.stats.failed.fetch_add(1, Ordering::Relaxed);
+                        tracing::warn!("new sequence {} from store `{}` not taken (yet): {err:#}", e.sequence, e.store);
                     }
                 }
-                Err(err) => {
-                    stats.failed.fetch_add(1, Ordering::Relaxed);
-                    tracing::warn!("new sequence {} from store `{}` not taken: {err:#}", e.sequence, e.store);
-                }
             }
-        }
-        std::thread::sleep(Duration::from_millis(200));
-    }
-}
-
-/// The sequence fetched into the cache and loaded. Always over the bus, also when the store
-/// runs on this host: an entry's folder is the store's word, and a peer's word names no local
-/// path this actor reads.
-fn take(
-    bus: &Bus,
-    prefix: &str,
-    cache: &Path,
-    e: &DatasetEntry,
-    stats: &FollowStats,
-) -> anyhow::Result<Arc<SequenceData>> {
-    let dir = fetch(bus, prefix, cache, &e.sequence, stats)?;
-    let data = SequenceData::load(&dir, (256, 192), None).with_context(|| format!("loading {}", dir.display()))?;
-    Ok(Arc::new(data))
-}
-
-/// The store's provenance file beside each stored sequence (`collect::store::PROVENANCE`).
-const PROVENANCE: &str = "provenance.json";
-
-fn get(bus: &Bus, prefix: &str, sequence: &str, path: &str, stats: &FollowStats) -> anyhow::Result<Vec<u8>> {
-    let key = keys::dataset_file(prefix, sequence, path);
-    let mut replies = bus.request(&key, &[], FETCH_TIMEOUT)?;
-    let b = replies.pop().ok_or_else(|| anyhow!("{key}: no store answered"))?;
-    stats.fetched_bytes.fetch_add(b.len() as u64, Ordering::Relaxed);
-    Ok(b)
-}
-
-/// Fetches `sequence` into `cache/<sequence>`: the index, then each image it names, written
-/// into a partial folder renamed into place once whole.
-fn fetch(bus: &Bus, prefix: &str, cache: &Path, sequence: &str, stats: &FollowStats) -> anyhow::Result<PathBuf> {
-    wire::check_name(sequence).map_err(|m| anyhow!("sequence `{sequence}`: {m}"))?;
-    let to = cache.join(sequence);
-    if to.join("cam0.txt").is_file() {
-        return Ok(to);
-    }
-    let part = cache.join(format!(".{sequence}.partial"));
-    let _ = std::fs::remove_dir_all(&part);
-    std::fs::create_dir_all(part.join("cam0")).with_context(|| format!("creating {}", part.display()))?;
-    let index = get(bus, prefix, sequence, "cam0.txt", stats)?;
-    let text = std::str::from_utf8(&index).map_err(|_| anyhow!("{sequence}/cam0.txt: not text"))?;
-    let rows = imaging::dataset::parse_cam0(text, &part.join("cam0.txt"))?;
-    anyhow::ensure!(rows.len() <= MAX_FILES, "{sequence}/cam0.txt: {} rows, at most {MAX_FILES}", rows.len());
-    std::fs::write(part.join("cam0.txt"), &index)?;
-    // Its provenance, and the camera's response curve (one of the two the store requires).
-    for side in [PROVENANCE, "pcalib.txt", "crf.yaml"] {
-        if let Ok(b) = get(bus, prefix, sequence, side, stats) {
-            std::fs::write(part.join(side), b)?;
+            std::thread::sleep(Duration::from_millis(200));
         }
     }
-    for r in &rows {
-        // A robot's sequence is PNG (as its camera node writes it and the store checks).
-        let name = format!("cam0/{:08}.png", r.image_id);
-        anyhow::ensure!(wire::safe_relative_path(&name), "{sequence}/cam0.txt: image `{name}` is no plain file name");
-        let b = get(bus, prefix, sequence, &name, stats)?;
-        std::fs::write(part.join(&name), b).with_context(|| format!("writing {}", part.join(&name).display()))?;
+
+    /// The sequence fetched into the cache (or found there, checked again) and loaded. Always
+    /// over the bus, also when the store runs on this host: an entry's folder is the store's
+    /// word for its own disk, not a path this actor reads.
+    fn take(&self, e: &DatasetEntry) -> anyhow::Result<Arc<SequenceData>> {
+        let dir = self.fetch(e)?;
+        let data = SequenceData::load(&dir, (256, 192), None).with_context(|| format!("loading {}", dir.display()))?;
+        Ok(Arc::new(data))
     }
-    if to.exists() {
-        let _ = std::fs::remove_dir_all(&to);
+
+    /// Every reply to one file query, each counted as fetched.
+    fn replies(&self, sequence: &str, path: &str) -> anyhow::Result<Vec<Vec<u8>>> {
+        let key = keys::dataset_file(&self.prefix, sequence, path);
+        let replies = self.bus.request(&key, &[], FETCH_TIMEOUT)?;
+        let n: usize = replies.iter().map(Vec::len).sum();
+        self.stats.fetched_bytes.fetch_add(n as u64, Ordering::Relaxed);
+        anyhow::ensure!(!replies.is_empty(), "{key}: no store answered");
+        Ok(replies)
     }
-    std::fs::rename(&part, &to).with_context(|| format!("moving {} to {}", part.display(), to.display()))?;
-    Ok(to)
+
+    /// The manifest the entry names: the first reply that hashes to its digest and decodes.
+    fn manifest(&self, e: &DatasetEntry) -> anyhow::Result<(Manifest, Vec<u8>)> {
+        for b in self.replies(&e.sequence, collect::store::MANIFEST)? {
+            if blake3::hash(&b).as_bytes() != &e.manifest {
+                self.stats.rogue_files.fetch_add(1, Ordering::Relaxed);
+                continue;
+            }
+            let m =
+                Manifest::decode(&b).map_err(|err| anyhow!("{}/{}: {err}", e.sequence, collect::store::MANIFEST))?;
+            anyhow::ensure!(
+                m.sequence == e.sequence && m.robot == e.robot,
+                "{}: the manifest is of {} from {}",
+                e.sequence,
+                m.sequence,
+                m.robot
+            );
+            anyhow::ensure!(m.files.len() <= MAX_FILES, "{}: {} files, at most {MAX_FILES}", e.sequence, m.files.len());
+            anyhow::ensure!(
+                m.bytes() <= MAX_SEQUENCE_BYTES,
+                "{}: {} bytes, at most {MAX_SEQUENCE_BYTES}",
+                e.sequence,
+                m.bytes()
+            );
+            anyhow::ensure!(
+                m.width as u64 * m.height as u64 <= MAX_FRAME_PIXELS,
+                "{}: {}x{} frames, at most {MAX_FRAME_PIXELS} pixels",
+                e.sequence,
+                m.width,
+                m.height
+            );
+            return Ok((m, b));
+        }
+        anyhow::bail!("{}: no reply is the manifest the store signed", e.sequence)
+    }
+
+    /// Whether `b` is the file `f` of `m` (its size and every chunk's digest).
+    fn matches(m: &Manifest, f: &ManifestFile, b: &[u8]) -> bool {
+        b.len() as u64 == f.size
+            && b.chunks(m.chunk_size as usize).zip(&f.chunks).all(|(c, h)| blake3::hash(c).as_bytes() == h)
+            && b.len().div_ceil(m.chunk_size as usize) == f.chunks.len()
+    }
+
+    /// One file of `m`: the first reply that is it byte for byte; an image's header checked
+    /// against the manifest's frame size before it is written.
+    fn file(&self, m: &Manifest, f: &ManifestFile) -> anyhow::Result<Vec<u8>> {
+        for b in self.replies(&m.sequence, &f.path)? {
+            if !Self::matches(m, f, &b) {
+                self.stats.rogue_files.fetch_add(1, Ordering::Relaxed);
+                continue;
+            }
+            if f.path.ends_with(".png") {
+                let h = imaging::imageio::png_header(&b, Path::new(&f.path))?;
+                anyhow::ensure!(
+                    (h.width, h.height, h.bits, h.colour) == (m.width, m.height, m.bits, 0),
+                    "{}/{}: a {}x{} {}-bit PNG, the manifest declares {}x{} {}-bit grey",
+                    m.sequence,
+                    f.path,
+                    h.width,
+                    h.height,
+                    h.bits,
+                    m.width,
+                    m.height,
+                    m.bits
+                );
+            }
+            return Ok(b);
+        }
+        anyhow::bail!("{}/{}: no reply matches the manifest", m.sequence, f.path)
+    }
+
+    /// Whether the cached folder `dir` holds exactly what `m` lists (checked again each time:
+    /// a cache is a copy, not a trust).
+    fn cached(m: &Manifest, raw: &[u8], dir: &Path) -> bool {
+        std::fs::read(dir.join(collect::store::MANIFEST)).is_ok_and(|b| b == raw)
+            && m.files.iter().all(|f| std::fs::read(dir.join(&f.path)).is_ok_and(|b| Self::matches(m, f, &b)))
+    }
+
+    /// Fetches `e`'s sequence into `cache/<sequence>`: the manifest, then every file it lists,
+    /// written into a partial folder renamed into place once whole; the entry itself as its
+    /// provenance.
+    fn fetch(&self, e: &DatasetEntry) -> anyhow::Result<PathBuf> {
+        wire::check_name(&e.sequence).map_err(|m| anyhow!("sequence `{}`: {m}", e.sequence))?;
+        let to = inside(&self.cache, &e.sequence)?;
+        let (m, raw) = self.manifest(e)?;
+        if Self::cached(&m, &raw, &to) {
+            return Ok(to);
+        }
+        let part = inside(&self.cache, &format!("{}.partial", e.sequence))?;
+        if part.exists() {
+            std::fs::remove_dir_all(&part).with_context(|| format!("clearing {}", part.display()))?;
+        }
+        std::fs::create_dir_all(&part).with_context(|| format!("creating {}", part.display()))?;
+        for f in &m.files {
+            anyhow::ensure!(wire::safe_relative_path(&f.path), "{}: `{}` is no plain file name", e.sequence, f.path);
+            let b = self.file(&m, f)?;
+            let p = inside(&part, &f.path)?;
+            if let Some(d) = p.parent() {
+                std::fs::create_dir_all(d).with_context(|| format!("creating {}", d.display()))?;
+            }
+            std::fs::write(&p, b).with_context(|| format!("writing {}", p.display()))?;
+        }
+        std::fs::write(inside(&part, collect::store::MANIFEST)?, &raw)?;
+        let prov = serde_json::to_vec_pretty(e).expect("plain data");
+        std::fs::write(inside(&part, collect::store::PROVENANCE)?, prov)?;
+        if to.exists() {
+            std::fs::remove_dir_all(&to).with_context(|| format!("clearing {}", to.display()))?;
+        }
+        std::fs::rename(&part, &to).with_context(|| format!("moving {} to {}", part.display(), to.display()))?;
+        Ok(to)
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::inside;
+
+    #[test]
+    fn inside_keeps_every_path_in_its_folder_whatever_the_name_says() {
+        let d = tempfile::tempdir().unwrap();
+        let root = d.path().join("cache");
+        std::fs::create_dir_all(root.join("seq/cam0")).unwrap();
+        std::fs::create_dir_all(d.path().join("elsewhere")).unwrap();
+        assert_eq!(inside(&root, "seq").unwrap(), root.join("seq"));
+        assert_eq!(inside(&root, "seq/cam0/00000001.png").unwrap(), root.join("seq/cam0/00000001.png"));
+        assert_eq!(inside(&root, "new-one").unwrap(), root.join("new-one"), "a path not made yet");
+        for bad in ["..", ".", "", "/etc", "seq/../..", "../cache-sibling", "seq/./x", "a//b"] {
+            assert!(inside(&root, bad).is_err(), "`{bad}` accepted");
+        }
+        // A link inside the cache that points out of it is refused too (the name is plain).
+        std::os::unix::fs::symlink(d.path().join("elsewhere"), root.join("link")).unwrap();
+        assert!(inside(&root, "link").is_err());
+        assert!(inside(&root, "link/file").is_err());
+    }
 }

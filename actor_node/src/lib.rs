@@ -16,6 +16,7 @@ pub mod flow;
 pub mod outbox;
 pub mod weights;
 
+use anyhow::Context as _;
 use bus::Bus;
 use envs::Envs;
 use flow::Credit;
@@ -50,6 +51,10 @@ pub struct Args {
     /// Stop after this many environment steps (default: run until stopped).
     #[arg(long)]
     pub steps: Option<u64>,
+    /// The dataset store's public key: follow its sequences (replaces actors.trust_store, and
+    /// turns actors.follow_dataset on).
+    #[arg(long, value_name = "STORE.pub")]
+    pub trust_store: Option<PathBuf>,
 }
 
 /// What an actor did, for callers that embed one.
@@ -124,6 +129,10 @@ pub fn run_on(args: Args, mut cfg: ClusterConfig, bus: &Bus, stop: Arc<AtomicBoo
         anyhow::ensure!(k > 0, "--envs must be positive");
         cfg.actors.envs = k;
     }
+    if let Some(k) = &args.trust_store {
+        cfg.actors.trust_store = Some(k.clone());
+        cfg.actors.follow_dataset = true;
+    }
     anyhow::ensure!(
         !cfg.actors.seq.is_empty(),
         "actors.seq: no training sequence (give --seq or set it in the launch file)"
@@ -133,15 +142,24 @@ pub fn run_on(args: Args, mut cfg: ClusterConfig, bus: &Bus, stop: Arc<AtomicBoo
     let mut envs = Envs::load(&a.seq, a.envs, &env_cfg, args.seed.unwrap_or_else(|| fnv(&name)))?;
     envs.new_data_share = a.new_data_share;
     let _alive = bus.alive(&prefix, &name)?;
-    let mut follower = match a.follow_dataset {
+    let mut follower = match a.follow_dataset || a.trust_store.is_some() {
         true => {
+            let Some(k) = &a.trust_store else {
+                anyhow::bail!(
+                    "actors.follow_dataset: the store's public key is needed to follow it (actors.trust_store or \
+                     --trust-store); {}",
+                    collect::MAKE_STORE_KEY
+                )
+            };
+            let store =
+                collect::TrustedStore::read(k).with_context(|| format!("actors.trust_store {}", k.display()))?;
             // Each actor fetches into a folder of its own (two on one host never share one).
             let cache = a
                 .dataset_cache
                 .clone()
                 .unwrap_or_else(|| std::env::temp_dir().join("expo-dataset").join(&prefix))
                 .join(&name);
-            Some(dataset::Follower::start(bus, &prefix, cache)?)
+            Some(dataset::Follower::start(bus, &prefix, cache, store)?)
         }
         false => None,
     };

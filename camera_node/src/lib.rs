@@ -173,6 +173,12 @@ pub struct Args {
     /// and this node's --name must be ROBOT).
     #[arg(long, requires = "spool")]
     pub robot_key: Option<PathBuf>,
+    /// The dataset store's public key (`expo keys generate --name store`; the store runs with
+    /// its secret half): the uploader takes an answer only when the store signed it for that
+    /// very request, so no other peer can make the robot drop what it collected. Needed with
+    /// --robot-key.
+    #[arg(long, value_name = "STORE.pub")]
+    pub store_key: Option<PathBuf>,
     /// The upload's pace, kbit/s: what the frames stream and control keep of a robot's link
     /// (5000 leaves three quarters of a 20 Mbit/s link; 0: unpaced).
     #[arg(long, default_value_t = 5000.0, value_parser = parse_non_negative)]
@@ -588,8 +594,16 @@ fn start_collecting(
     let uploader = match &a.robot_key {
         Some(k) => {
             let key = ::collect::RobotKey::read(k).with_context(|| format!("--robot-key {}", k.display()))?;
+            let Some(sk) = &a.store_key else {
+                anyhow::bail!(
+                    "--robot-key: the dataset store's public key is needed too (--store-key STORE.pub), so that only \
+                     the store's answers count; {}",
+                    ::collect::MAKE_STORE_KEY
+                )
+            };
+            let store = ::collect::TrustedStore::read(sk).with_context(|| format!("--store-key {}", sk.display()))?;
             let cfg = ::collect::upload::UploadConfig::new(prefix, name, a.upload_kbps);
-            let mut up = ::collect::upload::Uploader::new(bus.clone(), cfg, key, spool);
+            let mut up = ::collect::upload::Uploader::new(bus.clone(), cfg, key, store, spool);
             handles.upload = Some(up.stats.clone());
             let stop = stop.clone();
             tracing::info!(

@@ -126,18 +126,24 @@ pub fn figures(iters: usize) -> anyhow::Result<serde_json::Value> {
         Duration::from_secs(10),
     )?;
     let key = SigningKey::from_bytes(&[7; 32]);
-    let store = Arc::new(Store::open(StoreConfig {
-        dir: work.path().join("store"),
-        prefix: prefix.into(),
-        name: "store".into(),
-        robots: collect::Robots::from_keys(vec![(robot.into(), key.verifying_key())]),
-        max_sequence_bytes: 1 << 32,
-    })?);
+    let store_key = SigningKey::from_bytes(&[8; 32]);
+    let trusted = collect::TrustedStore::from_key(store_key.verifying_key());
+    let mut cfg = StoreConfig::new(
+        &work.path().join("store"),
+        prefix,
+        "store",
+        collect::Robots::from_keys(vec![(robot.into(), key.verifying_key())]),
+        collect::StoreKey::from_key(store_key),
+    );
+    cfg.max_sequence_bytes = 1 << 32;
+    cfg.robot_quota_bytes = 1 << 33;
+    let store = Arc::new(Store::open(cfg)?);
     let _served = store.serve(&store_bus)?;
     let mut up = Uploader::new(
         robot_bus,
         UploadConfig::new(prefix, robot, PACE_KBPS),
         collect::RobotKey::from_key(key),
+        trusted,
         spool.clone(),
     );
     let stats = up.stats.clone();

@@ -194,10 +194,16 @@ pub fn launch(
         due: Some(Instant::now()),
         done: false,
     }];
+    let collecting = !cfg.camera.camera.is_empty() && !cfg.camera.collect.is_empty();
     for i in 0..cfg.actors.count {
         let name = format!("actor-{i}");
         let mut args = common_args(&name);
         args.extend(["--seed".into(), (1000 + i as u64).to_string()]);
+        if collecting {
+            // The actors follow the launch's store, under its key (made with the store, below).
+            let k = opts.out.join("keys").join(format!("{STORE_KEY}.pub"));
+            args.extend(["--trust-store".into(), k.display().to_string()]);
+        }
         nodes.push(Node {
             name,
             role: "actor",
@@ -210,7 +216,6 @@ pub fn launch(
         });
     }
     // The loop back from the robot: a dataset store on the hub's session, the robot's keys.
-    let collecting = !cfg.camera.camera.is_empty() && !cfg.camera.collect.is_empty();
     let (store, _served) = match collecting {
         true => {
             let (s, d) = loop_store(&cfg, &opts.out, &hub)?;
@@ -239,6 +244,8 @@ pub fn launch(
                 cfg.camera.spool_mb.to_string(),
                 "--robot-key".into(),
                 opts.out.join("keys").join(format!("{ROBOT_KEY}.key")).display().to_string(),
+                "--store-key".into(),
+                opts.out.join("keys").join(format!("{STORE_KEY}.pub")).display().to_string(),
                 "--upload-kbps".into(),
                 cfg.camera.upload_kbps.to_string(),
             ]);
@@ -419,6 +426,8 @@ fn run_keys(cfg: &ClusterConfig, out: &Path) -> anyhow::Result<(Option<PathBuf>,
 pub const RUN_KEY: &str = "run";
 /// The name of the robot key pair it makes when the camera collects (`camera.collect`).
 pub const ROBOT_KEY: &str = "camera";
+/// The store's key pair's name under OUT/keys (made once per launch folder).
+pub const STORE_KEY: &str = "store";
 /// How often the loop's round line is printed (and the store's metrics put).
 pub const LOOP_ROUND: Duration = Duration::from_secs(10);
 
@@ -435,13 +444,18 @@ fn loop_store(
     if !(dir.join(format!("{ROBOT_KEY}.key")).exists() && public.exists()) {
         policy::signing::generate(&dir, ROBOT_KEY)?;
     }
-    let store = Arc::new(collect::store::Store::open(collect::store::StoreConfig {
-        dir: out.join("dataset"),
-        prefix: cfg.bus.prefix.clone(),
-        name: "store".into(),
-        robots: collect::Robots::read(&[public])?,
-        max_sequence_bytes: 2 << 30,
-    })?);
+    // The store's own pair too: the camera and the actors take its word only under it.
+    let store_key = dir.join(format!("{STORE_KEY}.key"));
+    if !(store_key.exists() && dir.join(format!("{STORE_KEY}.pub")).exists()) {
+        policy::signing::generate(&dir, STORE_KEY)?;
+    }
+    let store = Arc::new(collect::store::Store::open(collect::store::StoreConfig::new(
+        &out.join("dataset"),
+        &cfg.bus.prefix,
+        "store",
+        collect::Robots::read(&[public])?,
+        collect::StoreKey::read(&store_key)?,
+    ))?);
     let served = store.serve(hub)?;
     eprintln!(
         "expo: the loop: the camera collects ({}) into {}, uploads to the store at {}; actors take its sequences in",

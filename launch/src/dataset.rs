@@ -38,9 +38,22 @@ pub struct ServeArgs {
     /// robot): only robots named here may upload (repeatable).
     #[arg(long = "robots", value_name = "ROBOT.pub", required = true, num_args = 1..)]
     pub robots: Vec<PathBuf>,
+    /// The store's secret key (`expo keys generate --name store`): it signs every answer to a
+    /// robot and every sequence it announces; robots (`--store-key`) and actors
+    /// (`[actors] trust_store`) take the store's word only under its public half.
+    #[arg(long, value_name = "STORE.key")]
+    pub key: PathBuf,
     /// The largest sequence taken, MiB.
     #[arg(long, default_value_t = 2048)]
     pub max_sequence_mb: u64,
+    /// Bytes one robot's open uploads may stage at once, MiB (its oldest offers are forgotten
+    /// for its newest past that).
+    #[arg(long, default_value_t = 4096)]
+    pub robot_quota_mb: u64,
+    /// The largest frame a robot may declare, pixels (its PNG headers are held to it before any
+    /// decoding).
+    #[arg(long, default_value_t = 4096 * 4096)]
+    pub max_frame_pixels: u64,
     /// Seconds between the store's metrics.
     #[arg(long, default_value_t = 1.0)]
     pub metrics_every_s: f64,
@@ -323,13 +336,12 @@ pub fn serve(a: &ServeArgs, stop: &std::sync::atomic::AtomicBool) -> anyhow::Res
     let name = a.bus.name_or("store")?;
     let prefix = c.bus.prefix.clone();
     let robots = collect::Robots::read(&a.robots)?;
-    let store = std::sync::Arc::new(collect::store::Store::open(collect::store::StoreConfig {
-        dir: a.dir.clone(),
-        prefix: prefix.clone(),
-        name: name.clone(),
-        robots: robots.clone(),
-        max_sequence_bytes: a.max_sequence_mb.saturating_mul(1 << 20),
-    })?);
+    let key = collect::StoreKey::read(&a.key).with_context(|| format!("--key {}", a.key.display()))?;
+    let mut cfg = collect::store::StoreConfig::new(&a.dir, &prefix, &name, robots.clone(), key);
+    cfg.max_sequence_bytes = a.max_sequence_mb.saturating_mul(1 << 20);
+    cfg.robot_quota_bytes = a.robot_quota_mb.saturating_mul(1 << 20);
+    cfg.max_frame_pixels = a.max_frame_pixels;
+    let store = std::sync::Arc::new(collect::store::Store::open(cfg)?);
     let bus = bus::Bus::open(&c.bus)?;
     let _served = store.serve(&bus)?;
     let _alive = bus.alive(&prefix, &name)?;

@@ -45,6 +45,11 @@ pub enum Target {
     Ros,
     /// Frame stacks through the `.npy` reader (what `expo policy act --stack` reads).
     Npy,
+    /// The dataset store (`Store::handle`, commits inline) fed sequences of requests: a real
+    /// small sequence's signed offers (fresh, replayed, expired, mutated), its chunks (right,
+    /// flipped, unknown), commits and junk, from its robot and from others; a fresh store every
+    /// 64 inputs. After each input the store's folder holds only whole sequences it lists.
+    Store,
 }
 
 impl Target {
@@ -53,7 +58,7 @@ impl Target {
         self.to_possible_value().map(|v| v.get_name().to_string()).unwrap_or_default()
     }
 
-    pub const ALL: [Target; 9] = [
+    pub const ALL: [Target; 10] = [
         Target::Wire,
         Target::WeightsMessage,
         Target::Weights,
@@ -63,6 +68,7 @@ impl Target {
         Target::Launch,
         Target::Ros,
         Target::Npy,
+        Target::Store,
     ];
 }
 
@@ -426,31 +432,58 @@ fn wire_seeds() -> Vec<Message> {
             run: 5,
             received: [("actor-0".to_string(), 96), ("actor-1".to_string(), 64)].into(),
         }),
-        Message::Upload(wire::Upload::Offer {
-            manifest: wire::Manifest {
+        Message::Upload(wire::UploadRequest {
+            nonce: [4; 16],
+            upload: wire::Upload::Offer {
+                manifest: wire::Manifest {
+                    robot: "robot1".into(),
+                    sequence: "robot1-0001".into(),
+                    collected_unix_ms: 1_700_000_000_000,
+                    policy_version: Some(4),
+                    brightness: [0.1, 0.7],
+                    brackets: 2,
+                    width: 64,
+                    height: 48,
+                    bits: 16,
+                    chunk_size: 8,
+                    files: vec![
+                        wire::ManifestFile { path: "cam0.txt".into(), size: 12, chunks: vec![[1; 32], [2; 32]] },
+                        wire::ManifestFile { path: "cam0/00000000.png".into(), size: 8, chunks: vec![[3; 32]] },
+                    ],
+                },
+                nonce: [6; 16],
+                expires_unix_ms: 1_700_000_100_000,
+                signature: vec![5; wire::SIGNATURE_LEN],
+            },
+        }),
+        Message::Upload(wire::UploadRequest {
+            nonce: [4; 16],
+            upload: wire::Upload::Chunk {
                 robot: "robot1".into(),
                 sequence: "robot1-0001".into(),
-                collected_unix_ms: 1_700_000_000_000,
-                policy_version: Some(4),
-                brightness: [0.1, 0.7],
-                brackets: 2,
-                chunk_size: 8,
-                files: vec![
-                    wire::ManifestFile { path: "cam0.txt".into(), size: 12, chunks: vec![[1; 32], [2; 32]] },
-                    wire::ManifestFile { path: "cam0/00000000.png".into(), size: 8, chunks: vec![[3; 32]] },
-                ],
+                hash: [1; 32],
+                bytes: vec![9; 8],
             },
-            signature: vec![5; wire::SIGNATURE_LEN],
         }),
-        Message::Upload(wire::Upload::Chunk {
-            robot: "robot1".into(),
-            sequence: "robot1-0001".into(),
-            hash: [1; 32],
-            bytes: vec![9; 8],
+        Message::Upload(wire::UploadRequest {
+            nonce: [4; 16],
+            upload: wire::Upload::Commit { robot: "robot1".into(), sequence: "robot1-0001".into() },
         }),
-        Message::Upload(wire::Upload::Commit { robot: "robot1".into(), sequence: "robot1-0001".into() }),
-        Message::UploadReply(wire::UploadReply::Need { missing: vec![[1; 32], [3; 32]] }),
-        Message::UploadReply(wire::UploadReply::Refused { reason: "1 bracket".into(), retry: false }),
+        Message::UploadReply(wire::UploadAnswer {
+            nonce: [4; 16],
+            reply: wire::UploadReply::Need { missing: vec![[1; 32], [3; 32]] },
+            signature: vec![7; wire::SIGNATURE_LEN],
+        }),
+        Message::UploadReply(wire::UploadAnswer {
+            nonce: [4; 16],
+            reply: wire::UploadReply::Refused { reason: "1 bracket".into(), retry: false },
+            signature: vec![7; wire::SIGNATURE_LEN],
+        }),
+        Message::UploadReply(wire::UploadAnswer {
+            nonce: [4; 16],
+            reply: wire::UploadReply::Pending { sequence: "robot1-0001".into() },
+            signature: vec![7; wire::SIGNATURE_LEN],
+        }),
         Message::Dataset(wire::DatasetEntry {
             store: "store".into(),
             sequence: "robot1-0001".into(),
@@ -463,6 +496,8 @@ fn wire_seeds() -> Vec<Message> {
             brackets: 2,
             frames: 6,
             bytes: 20,
+            manifest: [8; 32],
+            signature: vec![9; wire::SIGNATURE_LEN],
         }),
     ]
 }
@@ -533,10 +568,15 @@ fn mutate_message(m: &mut Mutator, msg: &mut Message) {
             3 => (f.exposure_us, f.gain_db) = (m.float(), m.float()),
             _ => m.string(&mut f.node),
         },
-        Message::Upload(wire::Upload::Offer { manifest: f, signature }) => match m.rng.gen_range(0..7) {
+        Message::Upload(wire::UploadRequest {
+            upload: wire::Upload::Offer { manifest: f, signature, expires_unix_ms, .. },
+            ..
+        }) => match m.rng.gen_range(0..9) {
             0 => m.string(&mut f.sequence),
             1 => m.resize(signature),
             2 => f.chunk_size = m.int() as u32,
+            7 => (f.width, f.height, f.bits) = (m.int() as u32, m.int() as u32, m.int() as u8),
+            8 => *expires_unix_ms = m.int(),
             3 => f.brightness[m.rng.gen_range(0..2)] = m.float(),
             4 => m.resize(&mut f.files),
             _ if f.files.is_empty() => {}
@@ -549,22 +589,31 @@ fn mutate_message(m: &mut Mutator, msg: &mut Message) {
                 }
             }
         },
-        Message::Upload(wire::Upload::Chunk { robot, bytes, .. }) => match m.rng.gen_range(0..3) {
-            0 => m.string(robot),
-            1 => m.resize(bytes),
-            _ => m.bytes(bytes),
-        },
-        Message::Upload(wire::Upload::Commit { robot, sequence }) => {
+        Message::Upload(wire::UploadRequest { upload: wire::Upload::Chunk { robot, bytes, .. }, .. }) => {
+            match m.rng.gen_range(0..3) {
+                0 => m.string(robot),
+                1 => m.resize(bytes),
+                _ => m.bytes(bytes),
+            }
+        }
+        Message::Upload(wire::UploadRequest { upload: wire::Upload::Commit { robot, sequence }, .. }) => {
             if m.rng.gen_bool(0.5) {
                 m.string(robot)
             } else {
                 m.string(sequence)
             }
         }
-        Message::UploadReply(wire::UploadReply::Need { missing }) => m.resize(missing),
-        Message::UploadReply(wire::UploadReply::Refused { reason, .. }) => m.string(reason),
-        Message::UploadReply(_) => {}
-        Message::Dataset(d) => match m.rng.gen_range(0..4) {
+        Message::UploadReply(a) => match (&mut a.reply, m.rng.gen_range(0..3)) {
+            (_, 0) => m.resize(&mut a.signature),
+            (wire::UploadReply::Need { missing }, _) => m.resize(missing),
+            (wire::UploadReply::Refused { reason, .. }, _) => m.string(reason),
+            (wire::UploadReply::Pending { sequence } | wire::UploadReply::Done { sequence, .. }, _) => {
+                m.string(sequence)
+            }
+            _ => {}
+        },
+        Message::Dataset(d) => match m.rng.gen_range(0..5) {
+            4 => m.resize(&mut d.signature),
             0 => m.string(&mut d.sequence),
             1 => m.string(&mut d.robot),
             2 => d.brightness[m.rng.gen_range(0..2)] = m.float(),
@@ -702,6 +751,166 @@ fn reason(e: &str) -> String {
     words.join(" ")
 }
 
+/// A real dataset store and a small real sequence to offer it, for `Target::Store`.
+struct StoreBed {
+    work: tempfile::TempDir,
+    store: Option<collect::store::Store>,
+    manifest: wire::Manifest,
+    chunks: Vec<(wire::Hash, Vec<u8>)>,
+    robot: collect::RobotKey,
+    /// Offers sent so far (a replay picks one).
+    sent: std::cell::RefCell<Vec<Vec<u8>>>,
+    generation: u32,
+}
+
+const STORE_PREFIX: &str = "fuzz";
+
+impl StoreBed {
+    fn new() -> anyhow::Result<StoreBed> {
+        let work = tempfile::tempdir()?;
+        let seq = work.path().join("robot1-1700000000000");
+        let mut w = imaging::dataset::SequenceWriter::new(&seq)?;
+        std::fs::write(seq.join("crf.yaml"), Response::linear().to_g_func_yaml())?;
+        for b in 0..2 {
+            for (k, t) in [100.0, 1000.0, 10_000.0].into_iter().enumerate() {
+                let data = (0..16 * 12).map(|i| ((i * 37 + b * 11) % 4096 * (k + 1) * 4) as u16).collect();
+                w.write_stamped(&imaging::Image::from_vec(16, 12, data)?, b as f64 * 0.1 + k as f64 * 0.02, t, 0.0)?;
+            }
+        }
+        let c = collect::pack::Collected {
+            robot: "robot1".into(),
+            sequence: "robot1-1700000000000".into(),
+            collected_unix_ms: 1_700_000_000_000,
+            policy_version: Some(1),
+            brightness: [0.2, 0.6],
+            brackets: 2,
+            raw_bytes: 6 * 16 * 12 * 2,
+        };
+        // Small chunks: a sequence of many, so chunk requests vary.
+        let manifest = collect::pack::manifest(&seq, &c, 256)?;
+        let at = collect::pack::Chunks::new(&seq, &manifest);
+        let chunks = manifest.chunks().into_iter().map(|h| Ok((h, at.read(&h)?))).collect::<anyhow::Result<_>>()?;
+        let robot = collect::RobotKey::from_key(ed25519_dalek::SigningKey::from_bytes(&[11; 32]));
+        let mut bed = StoreBed { work, store: None, manifest, chunks, robot, sent: Default::default(), generation: 0 };
+        bed.renew()?;
+        Ok(bed)
+    }
+
+    /// A fresh store in a folder of its own.
+    fn renew(&mut self) -> anyhow::Result<()> {
+        self.generation += 1;
+        let dir = self.work.path().join(format!("store-{}", self.generation));
+        let robots = collect::Robots::from_keys(vec![("robot1".into(), self.robot.verifying_key())]);
+        let key = collect::StoreKey::from_key(ed25519_dalek::SigningKey::from_bytes(&[12; 32]));
+        self.store = None;
+        let _ = std::fs::remove_dir_all(self.work.path().join(format!("store-{}", self.generation - 1)));
+        self.store = Some(collect::store::Store::open(collect::store::StoreConfig::new(
+            &dir,
+            STORE_PREFIX,
+            "store",
+            robots,
+            key,
+        ))?);
+        self.sent.borrow_mut().clear();
+        Ok(())
+    }
+
+    fn request(upload: wire::Upload, nonce: wire::Nonce) -> Vec<u8> {
+        wire::encode(&Message::Upload(wire::UploadRequest { nonce, upload })).unwrap_or_default()
+    }
+
+    /// 1 to 12 requests, each `[asker: u8][len: u32 LE][bytes]`.
+    fn input(&self, m: &mut Mutator, seeds: &[Message]) -> Vec<u8> {
+        let mut out = Vec::new();
+        let seq = self.manifest.sequence.clone();
+        for _ in 0..m.rng.gen_range(1..=12) {
+            let nonce: wire::Nonce = m.rng.gen();
+            let now = collect::unix_ms();
+            let req = match m.rng.gen_range(0..10) {
+                0 | 1 => {
+                    let b = Self::request(self.robot.offer(STORE_PREFIX, &self.manifest, now + 60_000), nonce);
+                    self.sent.borrow_mut().push(b.clone());
+                    b
+                }
+                // A replay of an offer sent before (after its commit, say).
+                2 => self.sent.borrow().last().cloned().unwrap_or_default(),
+                // Expired, or expiring too far ahead.
+                3 => {
+                    let when = [now.saturating_sub(1), now + (1u64 << 40), 0][m.rng.gen_range(0..3)];
+                    Self::request(self.robot.offer(STORE_PREFIX, &self.manifest, when), nonce)
+                }
+                4..=6 => {
+                    let (h, b) = &self.chunks[m.rng.gen_range(0..self.chunks.len())];
+                    let mut bytes = b.clone();
+                    let mut hash = *h;
+                    match m.rng.gen_range(0..6) {
+                        0 => m.bytes(&mut bytes),
+                        1 => hash[0] ^= 1,
+                        _ => {}
+                    }
+                    let up = wire::Upload::Chunk { robot: "robot1".into(), sequence: seq.clone(), hash, bytes };
+                    Self::request(up, nonce)
+                }
+                7 | 8 => Self::request(wire::Upload::Commit { robot: "robot1".into(), sequence: seq.clone() }, nonce),
+                _ => {
+                    // Any upload seed, mutated field by field or byte by byte.
+                    let ups: Vec<&Message> = seeds.iter().filter(|s| matches!(s, Message::Upload(_))).collect();
+                    let mut msg = ups[m.rng.gen_range(0..ups.len())].clone();
+                    mutate_message(m, &mut msg);
+                    let mut b = wire::encode(&msg).unwrap_or_default();
+                    if m.rng.gen_bool(0.3) {
+                        m.bytes(&mut b);
+                    }
+                    b
+                }
+            };
+            // Mostly the robot itself, sometimes another asking on its own key.
+            out.push(if m.rng.gen_bool(0.9) { 0 } else { 1 });
+            out.extend_from_slice(&(req.len() as u32).to_le_bytes());
+            out.extend_from_slice(&req);
+        }
+        out
+    }
+
+    /// Feeds the requests to the store; accepted when the sequence is kept by the end. Checks
+    /// the store's folder after: every sequence in it is listed, whole (its manifest and
+    /// provenance beside it), and nothing but sequences and `.staging` is there.
+    fn run(&self, input: &[u8]) -> Result<(), String> {
+        let store = self.store.as_ref().ok_or("no store")?;
+        let mut rest = input;
+        let mut last = String::from("no request");
+        while rest.len() >= 5 {
+            let asker = if rest[0] == 0 { "robot1" } else { "robot2" };
+            let n = (u32::from_le_bytes(rest[1..5].try_into().expect("4 bytes")) as usize).min(rest.len() - 5);
+            let key = wire::keys::upload(STORE_PREFIX, asker);
+            last = match store.handle(&key, &rest[5..5 + n]) {
+                Some(a) => match a.reply {
+                    wire::UploadReply::Refused { reason, .. } => reason,
+                    r => format!("{r:?}").split([' ', '{']).next().unwrap_or("").to_string(),
+                },
+                None => "no answer (malformed)".into(),
+            };
+            rest = &rest[5 + n..];
+        }
+        let listed: std::collections::HashSet<String> = store.entries().into_iter().map(|e| e.sequence).collect();
+        for e in std::fs::read_dir(store.dir()).map_err(|e| e.to_string())?.flatten() {
+            let name = e.file_name().to_string_lossy().into_owned();
+            if name == ".staging" {
+                continue;
+            }
+            assert!(listed.contains(&name), "{name} in the store's folder but not listed");
+            for f in [collect::store::MANIFEST, collect::store::PROVENANCE, "cam0.txt"] {
+                assert!(e.path().join(f).is_file(), "{name} lacks {f}");
+            }
+        }
+        if listed.contains(&self.manifest.sequence) {
+            Ok(())
+        } else {
+            Err(last)
+        }
+    }
+}
+
 /// Runs at least this many inputs per target log their progress every tenth.
 const PROGRESS_FROM: u64 = 100_000;
 
@@ -741,6 +950,7 @@ pub fn run_target(
     let ros = ros_seeds()?;
     let mcap_lengths = mcap_length_fields(&ros[ROS_MCAP_SEED]);
     // A stack as `expo policy act` takes it (stacks x frames x side x side), small.
+    let mut store_bed = if target == Target::Store { Some(StoreBed::new()?) } else { None };
     let npy_seed = crate::npy::to_bytes(&[2, 3, 4, 4], &(0..96).map(|x| x as f32 / 96.0).collect::<Vec<_>>());
     // Panics are findings, not crashes of the fuzzer: keep the default hook quiet meanwhile.
     let hook = std::panic::take_hook();
@@ -814,6 +1024,13 @@ pub fn run_target(
                 b.insert(0, k as u8);
                 b
             }
+            Target::Store => {
+                let bed = store_bed.as_mut().expect("made for this target");
+                if i % 64 == 0 {
+                    bed.renew()?;
+                }
+                bed.input(&mut m, &wire_msgs)
+            }
             Target::Npy => {
                 // The header is text (a Python dict literal), the rest float32 data.
                 let mut b = npy_seed.clone();
@@ -871,6 +1088,7 @@ pub fn run_target(
                         .map(|_| ())
                         .map_err(|e| e.to_string())
                 }
+                Target::Store => store_bed.as_ref().expect("made for this target").run(&input),
                 Target::Npy => crate::npy::parse_f32(&input, Path::new("stack.npy"))
                     .map(|(shape, data)| std::hint::black_box((shape, data.len())))
                     .map(|_| ())

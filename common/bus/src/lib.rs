@@ -23,7 +23,7 @@ pub mod config;
 pub use config::{BusConfig, BusMode};
 use std::sync::atomic::{AtomicBool, AtomicU64, Ordering};
 use std::sync::Arc;
-use std::time::Duration;
+use std::time::{Duration, Instant};
 use wire::{keys, Message};
 use zenoh::Wait;
 
@@ -197,8 +197,53 @@ pub fn wait_until(timeout: Duration, mut known: impl FnMut() -> bool) -> bool {
 
 /// Most replies to one weights query kept (any peer may answer; the receiver verifies each).
 const MAX_WEIGHT_REPLIES: usize = 8;
-/// Queries a `respond` queryable holds while its thread is busy.
+/// Queries a `respond` queryable holds while its threads are busy.
 pub const RESPOND_QUEUE: usize = 64;
+/// Threads answering one `respond` queryable.
+pub const RESPOND_WORKERS: usize = 4;
+/// A query that waited this long for a thread is skipped: its asker (10 s timeouts) is gone.
+pub const RESPOND_STALE: Duration = Duration::from_secs(10);
+
+/// Answers a query: its key and payload to the replies.
+pub type Responder = Arc<dyn Fn(&str, &[u8]) -> Vec<Vec<u8>> + Send + Sync>;
+
+/// One of a `respond` queryable's threads: takes the next query, skips it when stale, answers
+/// it, and keeps going past a panic of the answer (logged with the key).
+fn respond_worker(rx: &std::sync::Mutex<std::sync::mpsc::Receiver<(Instant, zenoh::query::Query)>>, f: &Responder) {
+    loop {
+        let next = match rx.lock() {
+            Ok(r) => r.recv(),
+            Err(p) => p.into_inner().recv(),
+        };
+        let Ok((arrived, q)) = next else { return };
+        let key = q.key_expr().as_str().to_string();
+        if arrived.elapsed() > RESPOND_STALE {
+            tracing::warn!(
+                "{key}: a query that waited {:.0} s skipped (its asker gave up)",
+                arrived.elapsed().as_secs_f64()
+            );
+            continue;
+        }
+        let payload = q.payload().map(|p| p.to_bytes().into_owned()).unwrap_or_default();
+        match std::panic::catch_unwind(std::panic::AssertUnwindSafe(|| f(&key, &payload))) {
+            Ok(replies) => {
+                for r in replies {
+                    if let Err(e) = q.reply(q.key_expr().clone(), r).wait() {
+                        tracing::warn!("answering a query on {key}: {e}");
+                    }
+                }
+            }
+            Err(p) => {
+                let what =
+                    p.downcast_ref::<&str>().map(|s| s.to_string()).or_else(|| p.downcast_ref::<String>().cloned());
+                tracing::error!(
+                    "answering {key} panicked ({}); the query goes unanswered, the next is served",
+                    what.unwrap_or_default()
+                );
+            }
+        }
+    }
+}
 
 /// The replies to a weights query that decode as weights; the others are logged. Unverified:
 /// the receiver takes the newest one that passes its checks (a forged reply claiming a later
@@ -602,43 +647,62 @@ impl Bus {
 
     /// A queryable on `pattern` that answers each query by `f(key, payload)`: the replies, none
     /// to end the query unanswered (requests: a robot's uploads to the dataset store). The
-    /// payload is whatever the asker sent: `f` trusts none of it. On Zenoh, `f` runs on a thread
-    /// of its own, queries in arrival order (it may read and write files: Zenoh's own threads,
-    /// which carry every other message of the session, never wait for it); at most
-    /// `RESPOND_QUEUE` queries wait, one more is left unanswered (its asker times out and asks
-    /// again) and logged.
+    /// payload is whatever the asker sent: `f` trusts none of it. `respond_with` with no busy
+    /// answer.
     pub fn respond(
         &self,
         pattern: &str,
         f: impl Fn(&str, &[u8]) -> Vec<Vec<u8>> + Send + Sync + 'static,
     ) -> Result<Declared> {
+        self.respond_with(pattern, None, f)
+    }
+
+    /// `respond` with a pool: on Zenoh, `RESPOND_WORKERS` threads of their own answer the
+    /// queries (they may read and write files: Zenoh's own threads, which carry every other
+    /// message of the session, never wait for them), so one slow request does not hold the
+    /// others up. At most `RESPOND_QUEUE` queries wait; one more is answered at once by
+    /// `busy(key, payload)` (a cheap "try again", the asker's to read) or, with none, left
+    /// unanswered; either is counted in the log. A query that waited longer than
+    /// `RESPOND_STALE` (its asker has given up) is skipped. A panic in `f` is logged with the
+    /// query's key and the worker goes on with the next query.
+    pub fn respond_with(
+        &self,
+        pattern: &str,
+        busy: Option<Responder>,
+        f: impl Fn(&str, &[u8]) -> Vec<Vec<u8>> + Send + Sync + 'static,
+    ) -> Result<Declared> {
+        let f: Responder = Arc::new(f);
         let inner = match &self.inner {
             Inner::Zenoh(s) => {
-                let (tx, rx) = std::sync::mpsc::sync_channel::<zenoh::query::Query>(RESPOND_QUEUE);
+                let (tx, rx) = std::sync::mpsc::sync_channel::<(Instant, zenoh::query::Query)>(RESPOND_QUEUE);
+                let rx = Arc::new(std::sync::Mutex::new(rx));
+                for i in 0..RESPOND_WORKERS {
+                    let (rx, f) = (rx.clone(), f.clone());
+                    // Each ends when the queryable goes (its callback, and so the sender, dropped).
+                    std::thread::Builder::new()
+                        .name(format!("respond-{i}"))
+                        .spawn(move || respond_worker(&rx, &f))
+                        .map_err(|e| Error::invalid(pattern, format!("starting its responder threads: {e}")))?;
+                }
                 let name = pattern.to_string();
-                // Ends when the queryable goes (its callback, and so the sender, dropped).
-                std::thread::Builder::new()
-                    .name("respond".into())
-                    .spawn(move || {
-                        for q in rx {
-                            let payload = q.payload().map(|p| p.to_bytes().into_owned()).unwrap_or_default();
-                            for r in f(q.key_expr().as_str(), &payload) {
-                                if let Err(e) = q.reply(q.key_expr().clone(), r).wait() {
-                                    tracing::warn!("answering a query on {}: {e}", q.key_expr());
-                                }
-                            }
-                        }
-                    })
-                    .map_err(|e| Error::invalid(pattern, format!("starting its responder thread: {e}")))?;
                 let full = std::sync::Mutex::new(Every::secs(10.0));
+                let turned = std::sync::atomic::AtomicU64::new(0);
                 DeclInner::Queryable(
                     s.declare_queryable(pattern.to_string())
                         .callback(move |q| {
-                            if let Err(std::sync::mpsc::TrySendError::Full(q)) = tx.try_send(q) {
+                            if let Err(std::sync::mpsc::TrySendError::Full((_, q))) = tx.try_send((Instant::now(), q)) {
+                                let n = turned.fetch_add(1, std::sync::atomic::Ordering::Relaxed) + 1;
+                                if let Some(b) = &busy {
+                                    let payload = q.payload().map(|p| p.to_bytes().into_owned()).unwrap_or_default();
+                                    for r in b(q.key_expr().as_str(), &payload) {
+                                        let _ = q.reply(q.key_expr().clone(), r).wait();
+                                    }
+                                }
                                 if full.lock().ok().is_some_and(|mut e| e.due().is_some()) {
                                     tracing::warn!(
-                                        "{name}: {RESPOND_QUEUE} queries waiting; {} left unanswered",
-                                        q.key_expr()
+                                        "{name}: {RESPOND_QUEUE} queries waiting; {} turned away ({n} so far, {})",
+                                        q.key_expr(),
+                                        if busy.is_some() { "told to try again" } else { "unanswered" }
                                     );
                                 }
                             }
@@ -647,7 +711,7 @@ impl Bus {
                         .map_err(bus_err(format!("declaring the queryable {pattern}")))?,
                 )
             }
-            Inner::Memory(hub) => DeclInner::Memory(hub.clone(), hub.respond(pattern, Arc::new(f))),
+            Inner::Memory(hub) => DeclInner::Memory(hub.clone(), hub.respond(pattern, f)),
         };
         Ok(Declared { _inner: inner })
     }

@@ -9,8 +9,7 @@ use std::sync::{Arc, Mutex};
 pub(crate) type Callback = Arc<dyn Fn(&str, &[u8]) + Send + Sync>;
 /// A newest-value slot behind a queryable.
 pub(crate) type Slot = Arc<crate::Newest<Vec<u8>>>;
-/// A queryable that answers each request: key, payload in; the replies out.
-pub(crate) type Responder = Arc<dyn Fn(&str, &[u8]) -> Vec<Vec<u8>> + Send + Sync>;
+pub(crate) use crate::Responder;
 
 #[derive(Default)]
 struct State {

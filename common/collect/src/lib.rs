@@ -25,25 +25,59 @@ pub mod upload;
 use anyhow::{anyhow, Context as _, Result};
 use ed25519_dalek::{Signature, Signer as _, SigningKey, VerifyingKey};
 use std::path::{Path, PathBuf};
-use wire::Manifest;
+use wire::{DatasetEntry, Hash, Manifest, Nonce, Upload, UploadAnswer, UploadReply};
 
-/// The first bytes of every signed upload statement (the scheme and its version).
-pub const STATEMENT_TAG: &[u8] = b"expo-upload-v1\0";
+/// The first bytes of every signed statement, by what it signs (the scheme and its version).
+pub const OFFER_TAG: &[u8] = b"expo-upload-offer-v2\0";
+pub const ANSWER_TAG: &[u8] = b"expo-store-answer-v1\0";
+pub const ENTRY_TAG: &[u8] = b"expo-store-entry-v1\0";
 
 /// Chunk size the robot cuts files at: 64 KiB keeps one request under 30 ms at 20 Mbit/s, so
 /// a paced upload never holds the link for long.
 pub const CHUNK_SIZE: u32 = 64 << 10;
 
-/// What an offer's signature covers: the tag, the key prefix, and the manifest's encoding (its
-/// robot, sequence, provenance and every chunk digest).
-pub fn statement(prefix: &str, m: &Manifest) -> Vec<u8> {
-    let body = m.encoded();
-    let mut s = Vec::with_capacity(STATEMENT_TAG.len() + 8 + prefix.len() + body.len());
-    s.extend_from_slice(STATEMENT_TAG);
-    s.extend_from_slice(&(prefix.len() as u64).to_le_bytes());
-    s.extend_from_slice(prefix.as_bytes());
-    s.extend_from_slice(&body);
+/// How long a robot's offer stays open by default (its expiry is in what it signs).
+pub const OFFER_TTL: std::time::Duration = std::time::Duration::from_secs(3600);
+
+/// `tag`, then each part with its length before it: no two different lists of parts make the
+/// same bytes.
+fn framed(tag: &[u8], parts: &[&[u8]]) -> Vec<u8> {
+    let mut s = Vec::with_capacity(tag.len() + parts.iter().map(|p| p.len() + 8).sum::<usize>());
+    s.extend_from_slice(tag);
+    for p in parts {
+        s.extend_from_slice(&(p.len() as u64).to_le_bytes());
+        s.extend_from_slice(p);
+    }
     s
+}
+
+/// What an offer's signature covers: the key prefix, the manifest's encoding (its robot,
+/// sequence, provenance, frame size and every chunk digest), the offer's nonce and expiry.
+pub fn offer_statement(prefix: &str, m: &Manifest, nonce: &Nonce, expires_unix_ms: u64) -> Vec<u8> {
+    framed(OFFER_TAG, &[prefix.as_bytes(), &m.encoded(), nonce, &expires_unix_ms.to_le_bytes()])
+}
+
+/// What a store's answer covers: the prefix, the robot asking, the request's nonce and the reply.
+pub fn answer_statement(prefix: &str, robot: &str, nonce: &Nonce, reply: &UploadReply) -> Vec<u8> {
+    framed(ANSWER_TAG, &[prefix.as_bytes(), robot.as_bytes(), nonce, &reply.encoded()])
+}
+
+/// What a store's signature on a `DatasetEntry` covers: the prefix and the entry, unsigned.
+pub fn entry_statement(prefix: &str, e: &DatasetEntry) -> Vec<u8> {
+    framed(ENTRY_TAG, &[prefix.as_bytes(), &e.signed_bytes()])
+}
+
+/// A BLAKE3 digest of a manifest's encoding: what a stored sequence's entry names it by.
+pub fn manifest_digest(m: &Manifest) -> Hash {
+    *blake3::hash(&m.encoded()).as_bytes()
+}
+
+/// 16 bytes from the operating system's generator.
+pub fn nonce() -> Nonce {
+    use rand::RngCore as _;
+    let mut n = [0u8; 16];
+    rand::rngs::OsRng.fill_bytes(&mut n);
+    n
 }
 
 /// The robot's secret key, signing its offers under one prefix.
@@ -65,8 +99,87 @@ impl RobotKey {
         self.key.verifying_key()
     }
 
-    pub fn sign(&self, prefix: &str, m: &Manifest) -> Vec<u8> {
-        self.key.sign(&statement(prefix, m)).to_bytes().to_vec()
+    /// A signed offer of `m` with a fresh nonce, open until `expires_unix_ms`.
+    pub fn offer(&self, prefix: &str, m: &Manifest, expires_unix_ms: u64) -> Upload {
+        let n = nonce();
+        let signature = self.key.sign(&offer_statement(prefix, m, &n, expires_unix_ms)).to_bytes().to_vec();
+        Upload::Offer { manifest: m.clone(), nonce: n, expires_unix_ms, signature }
+    }
+}
+
+/// The dataset store's secret key: it signs every answer to a robot and every entry it
+/// announces or lists (`expo keys generate --name store`).
+pub struct StoreKey {
+    key: SigningKey,
+}
+
+impl StoreKey {
+    pub fn read(path: &Path) -> Result<Self> {
+        Ok(StoreKey { key: policy::signing::read_signing_key(path).map_err(|e| anyhow!("{e}"))? })
+    }
+
+    pub fn from_key(key: SigningKey) -> Self {
+        StoreKey { key }
+    }
+
+    pub fn verifying_key(&self) -> VerifyingKey {
+        self.key.verifying_key()
+    }
+
+    pub fn answer(&self, prefix: &str, robot: &str, nonce: Nonce, reply: UploadReply) -> UploadAnswer {
+        let signature = self.key.sign(&answer_statement(prefix, robot, &nonce, &reply)).to_bytes().to_vec();
+        UploadAnswer { nonce, reply, signature }
+    }
+
+    pub fn sign_entry(&self, prefix: &str, e: &mut DatasetEntry) {
+        e.signature = Vec::new();
+        e.signature = self.key.sign(&entry_statement(prefix, e)).to_bytes().to_vec();
+    }
+}
+
+/// The store a robot or an actor trusts: its public key (`--store-key`, `[actors] trust_store`).
+#[derive(Clone)]
+pub struct TrustedStore {
+    key: VerifyingKey,
+}
+
+/// How to make the store's pair, for the errors of a robot or an actor given none.
+pub const MAKE_STORE_KEY: &str = "make the store's key pair with `expo keys generate --name store --out keys`, \
+     give the store `--key keys/store.key` and this side `keys/store.pub`";
+
+impl TrustedStore {
+    pub fn read(path: &Path) -> Result<Self> {
+        Ok(TrustedStore { key: policy::signing::read_verifying_key(path).map_err(|e| anyhow!("{e}"))? })
+    }
+
+    pub fn from_key(key: VerifyingKey) -> Self {
+        TrustedStore { key }
+    }
+
+    /// The reply, when `a` verifies under the store's key for this robot's request `nonce`.
+    pub fn verify_answer<'a>(
+        &self,
+        prefix: &str,
+        robot: &str,
+        nonce: &Nonce,
+        a: &'a UploadAnswer,
+    ) -> std::result::Result<&'a UploadReply, String> {
+        if &a.nonce != nonce {
+            return Err("an answer to another request (its nonce is not ours)".into());
+        }
+        let sig = Signature::from_slice(&a.signature).map_err(|e| format!("a malformed signature: {e}"))?;
+        self.key
+            .verify_strict(&answer_statement(prefix, robot, nonce, &a.reply), &sig)
+            .map_err(|_| "an answer not signed by the store's key".to_string())?;
+        Ok(&a.reply)
+    }
+
+    /// Whether the entry was signed by the store's key under `prefix`.
+    pub fn verify_entry(&self, prefix: &str, e: &DatasetEntry) -> std::result::Result<(), String> {
+        let sig = Signature::from_slice(&e.signature).map_err(|e| format!("a malformed signature: {e}"))?;
+        self.key
+            .verify_strict(&entry_statement(prefix, e), &sig)
+            .map_err(|_| format!("entry `{}` is not signed by the store's key", e.sequence))
     }
 }
 
@@ -104,16 +217,23 @@ impl Robots {
         self.keys.iter().map(|(n, _)| n.as_str()).collect()
     }
 
-    /// Checks that `m`'s robot has a key here and that it signed `m` for `prefix`; the reason
-    /// otherwise (what the robot is told and logs).
-    pub fn verify(&self, prefix: &str, m: &Manifest, signature: &[u8]) -> std::result::Result<(), String> {
+    /// Checks that `m`'s robot has a key here and that it signed this offer of `m` (its nonce
+    /// and expiry) for `prefix`; the reason otherwise (what the robot is told and logs).
+    pub fn verify(
+        &self,
+        prefix: &str,
+        m: &Manifest,
+        nonce: &Nonce,
+        expires_unix_ms: u64,
+        signature: &[u8],
+    ) -> std::result::Result<(), String> {
         let (_, key) = self
             .keys
             .iter()
             .find(|(n, _)| *n == m.robot)
             .ok_or_else(|| format!("robot `{}` has no trusted key here", m.robot))?;
         let sig = Signature::from_slice(signature).map_err(|e| format!("a malformed signature: {e}"))?;
-        key.verify_strict(&statement(prefix, m), &sig)
+        key.verify_strict(&offer_statement(prefix, m, nonce, expires_unix_ms), &sig)
             .map_err(|_| format!("the offer's signature does not verify under robot `{}`'s key", m.robot))
     }
 }
@@ -138,3 +258,18 @@ pub fn write_atomic(path: &Path, bytes: &[u8]) -> Result<()> {
 
 #[cfg(test)]
 mod tests;
+
+/// Writes `bytes` to `path` through a temporary file, fsynced before the rename: after a power
+/// cut the file is whole or absent (the folder's own fsync, `sync_dir`, keeps the rename).
+pub fn write_durable(path: &Path, bytes: &[u8]) -> Result<()> {
+    use std::io::Write as _;
+    let tmp = path.with_extension(format!("tmp{}", std::process::id()));
+    let mut f = std::fs::File::create(&tmp).with_context(|| format!("creating {}", tmp.display()))?;
+    f.write_all(bytes).and_then(|_| f.sync_all()).with_context(|| format!("writing {}", tmp.display()))?;
+    std::fs::rename(&tmp, path).with_context(|| format!("renaming {} to {}", tmp.display(), path.display()))
+}
+
+/// Fsyncs a folder: the names in it (a rename, a new file) survive a power cut.
+pub fn sync_dir(dir: &Path) -> Result<()> {
+    std::fs::File::open(dir).and_then(|d| d.sync_all()).with_context(|| format!("syncing the folder {}", dir.display()))
+}

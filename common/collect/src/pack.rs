@@ -46,18 +46,25 @@ fn files(dir: &Path) -> Result<Vec<String>> {
     Ok(out)
 }
 
-/// The manifest of the sequence in `dir`: every file cut at `chunk_size`, each chunk's BLAKE3.
+/// The manifest of the sequence in `dir`: every file cut at `chunk_size`, each chunk's BLAKE3,
+/// and the frames' size and depth as the first frame's PNG header gives them (the store holds
+/// every frame to it).
 pub fn manifest(dir: &Path, c: &Collected, chunk_size: u32) -> Result<Manifest> {
     let mut out = Vec::new();
+    let mut frame = None;
     for rel in files(dir)? {
         if !wire::safe_relative_path(&rel) {
             bail!("{}: `{rel}` is not a name an upload may carry", dir.display());
         }
         let p = dir.join(&rel);
         let bytes = std::fs::read(&p).with_context(|| format!("reading {}", p.display()))?;
+        if frame.is_none() && rel.starts_with("cam0/") && rel.ends_with(".png") {
+            frame = Some(imaging::imageio::png_header(&bytes, &p)?);
+        }
         let chunks = bytes.chunks(chunk_size as usize).map(|c| *blake3::hash(c).as_bytes()).collect();
         out.push(ManifestFile { path: rel, size: bytes.len() as u64, chunks });
     }
+    let frame = frame.with_context(|| format!("{}: no frame (cam0/*.png) to upload", dir.display()))?;
     Ok(Manifest {
         robot: c.robot.clone(),
         sequence: c.sequence.clone(),
@@ -65,6 +72,9 @@ pub fn manifest(dir: &Path, c: &Collected, chunk_size: u32) -> Result<Manifest> 
         policy_version: c.policy_version,
         brightness: c.brightness,
         brackets: c.brackets,
+        width: frame.width,
+        height: frame.height,
+        bits: frame.bits,
         chunk_size,
         files: out,
     })
@@ -85,6 +95,11 @@ impl Chunks {
             }
         }
         Chunks { dir: dir.to_path_buf(), at }
+    }
+
+    /// Whether the manifest names chunk `h`.
+    pub fn has(&self, h: &Hash) -> bool {
+        self.at.contains_key(h)
     }
 
     /// The chunk's bytes, read from its file again (checked against its digest: a file changed

@@ -8,16 +8,24 @@
 //! spool again and re-sent (a few times at most). A refusal for good (the store does not trust
 //! this robot, the sequence fails its checks) is logged with the store's reason, counted, and
 //! the sequence leaves the spool.
+//!
+//! Only the store's word counts: every request carries a fresh nonce, and an answer is taken
+//! only when it names that nonce and verifies under the store's key (`--store-key`); any other
+//! answer (a peer that declared a queryable on the upload keys) is ignored and counted
+//! (`rogue_answers`), so no peer can make the robot delete what it collected. Each attempt signs
+//! a fresh offer (its own nonce, an expiry `OFFER_TTL` ahead). A commit the store answers
+//! `Pending` is asked again until it is done. A sequence the spool dropped mid-upload is left
+//! (the store forgets its offer: the robot's next offers push it out, or it expires).
 
 use crate::pack::{self, Chunks};
 use crate::spool::Spool;
-use crate::RobotKey;
+use crate::{RobotKey, TrustedStore};
 use bus::Bus;
 use std::path::{Path, PathBuf};
 use std::sync::atomic::{AtomicBool, AtomicU64, Ordering};
 use std::sync::Arc;
 use std::time::{Duration, Instant};
-use wire::{keys, Message, Upload, UploadReply};
+use wire::{keys, Message, Upload, UploadReply, UploadRequest};
 
 /// Times a chunk refused for its digest is sent again before the attempt ends.
 pub const CHUNK_TRIES: u32 = 3;
@@ -32,6 +40,8 @@ pub struct UploadConfig {
     pub timeout: Duration,
     /// The wait before an attempt that failed on the link is made again.
     pub retry: Duration,
+    /// How long a commit the store answers `Pending` is asked after, at most.
+    pub commit_wait: Duration,
 }
 
 impl UploadConfig {
@@ -42,6 +52,7 @@ impl UploadConfig {
             kbps,
             timeout: Duration::from_secs(10),
             retry: Duration::from_secs(2),
+            commit_wait: Duration::from_secs(600),
         }
     }
 }
@@ -65,6 +76,11 @@ pub struct UploadStats {
     pub file_bytes: AtomicU64,
     /// 1 while an upload is under way.
     pub active: AtomicU64,
+    /// Answers that did not verify under the store's key or named another request's nonce:
+    /// another peer answering, ignored.
+    pub rogue_answers: AtomicU64,
+    /// Sequences the spool dropped while they were uploaded (the store forgets their offers).
+    pub dropped_mid_upload: AtomicU64,
 }
 
 /// How one attempt at a sequence ended.
@@ -76,6 +92,8 @@ pub enum Outcome {
     Refused(String),
     /// Try again later (no answer, or the store asked to), for this reason.
     Again(String),
+    /// The spool dropped the sequence meanwhile: nothing left to send.
+    Dropped,
 }
 
 /// A token bucket over bytes: `wait(n)` returns once `n` more bytes fit the pace.
@@ -110,39 +128,81 @@ pub struct Uploader {
     bus: Bus,
     cfg: UploadConfig,
     key: RobotKey,
+    store: TrustedStore,
     spool: Arc<Spool>,
     pace: Pace,
     pub stats: Arc<UploadStats>,
     /// Fault injection for the tests: the next N chunks go with one byte flipped (the store
     /// must refuse each and the uploader send it again).
     pub corrupt_next: Arc<AtomicU64>,
-    /// The sequence under way: its folder, manifest, chunks and signature (made once per
-    /// sequence, not per attempt).
-    current: Option<(PathBuf, wire::Manifest, Chunks, Vec<u8>, pack::Collected)>,
+    /// The sequence under way: its folder, manifest, chunks (made once per sequence, not per
+    /// attempt).
+    current: Option<(PathBuf, wire::Manifest, Chunks, pack::Collected)>,
 }
 
 impl Uploader {
-    pub fn new(bus: Bus, cfg: UploadConfig, key: RobotKey, spool: Arc<Spool>) -> Self {
+    /// An uploader of `spool`'s sequences signing with `key`, taking answers only from `store`.
+    pub fn new(bus: Bus, cfg: UploadConfig, key: RobotKey, store: TrustedStore, spool: Arc<Spool>) -> Self {
         let pace = Pace::new(cfg.kbps);
-        Uploader { bus, cfg, key, spool, pace, stats: Arc::default(), corrupt_next: Arc::default(), current: None }
+        Uploader {
+            bus,
+            cfg,
+            key,
+            store,
+            spool,
+            pace,
+            stats: Arc::default(),
+            corrupt_next: Arc::default(),
+            current: None,
+        }
+    }
+
+    /// The request's encoding (a fresh nonce with it) and the nonce.
+    fn request(&self, up: Upload) -> Result<(Vec<u8>, wire::Nonce), String> {
+        let nonce = crate::nonce();
+        let bytes = wire::encode(&Message::Upload(UploadRequest { nonce, upload: up }))
+            .map_err(|e| format!("encoding the request: {e}"))?;
+        Ok((bytes, nonce))
     }
 
     fn ask(&self, up: Upload) -> Result<UploadReply, String> {
-        let bytes = wire::encode(&Message::Upload(up)).map_err(|e| format!("encoding the request: {e}"))?;
-        self.ask_bytes(&bytes)
+        let (bytes, nonce) = self.request(up)?;
+        self.ask_bytes(&bytes, &nonce)
     }
 
-    fn ask_bytes(&self, bytes: &[u8]) -> Result<UploadReply, String> {
+    /// The store's answer to one request: the first reply that names `nonce` and verifies under
+    /// the store's key; every other reply is ignored and counted.
+    fn ask_bytes(&self, bytes: &[u8], nonce: &wire::Nonce) -> Result<UploadReply, String> {
         let key = keys::upload(&self.cfg.prefix, &self.cfg.robot);
         let replies = self.bus.request(&key, bytes, self.cfg.timeout).map_err(|e| e.to_string())?;
+        let mut ignored = 0;
+        let mut answer = None;
         for r in &replies {
-            match wire::decode(r) {
-                Ok(Message::UploadReply(m)) => return Ok(m),
-                Ok(other) => tracing::warn!("{key}: a {} message in answer to an upload", other.kind().name()),
-                Err(e) => tracing::warn!("{key}: an answer that does not decode: {e}"),
-            }
+            let why = match wire::decode(r) {
+                Ok(Message::UploadReply(a)) => {
+                    match self.store.verify_answer(&self.cfg.prefix, &self.cfg.robot, nonce, &a) {
+                        Ok(reply) => {
+                            if answer.is_none() {
+                                answer = Some(reply.clone());
+                            }
+                            continue;
+                        }
+                        Err(why) => why,
+                    }
+                }
+                Ok(other) => format!("a {} message in answer to an upload", other.kind().name()),
+                Err(e) => format!("an answer that does not decode: {e}"),
+            };
+            ignored += 1;
+            tracing::warn!("{key}: {why}; ignored");
         }
-        Err(format!("no answer from a dataset store within {:.0} s", self.cfg.timeout.as_secs_f64()))
+        self.stats.rogue_answers.fetch_add(ignored, Ordering::Relaxed);
+        answer.ok_or_else(|| {
+            format!(
+                "no answer from the dataset store within {:.0} s ({ignored} from other peers ignored)",
+                self.cfg.timeout.as_secs_f64()
+            )
+        })
     }
 
     /// Uploads every whole sequence the spool holds, oldest first, until `stop`; an attempt
@@ -161,8 +221,7 @@ impl Uploader {
                 continue;
             };
             match self.upload(&dir, stop) {
-                Outcome::Done => {}
-                Outcome::Refused(_) => {}
+                Outcome::Done | Outcome::Refused(_) | Outcome::Dropped => {}
                 Outcome::Again(why) => {
                     if !stop.load(Ordering::Relaxed) {
                         tracing::info!(
@@ -201,11 +260,19 @@ impl Uploader {
                 }
             }
             Outcome::Again(_) => {}
+            Outcome::Dropped => {
+                self.current = None;
+                self.stats.dropped_mid_upload.fetch_add(1, Ordering::Relaxed);
+                tracing::warn!("{} left the spool while it was uploaded (the spool was full)", dir.display());
+            }
         }
         out
     }
 
     fn attempt(&mut self, dir: &Path, stop: &AtomicBool) -> Outcome {
+        if !dir.join(pack::COLLECTED).is_file() {
+            return Outcome::Dropped;
+        }
         if self.current.as_ref().map(|c| c.0.as_path()) != Some(dir) {
             let made = Spool::collected(dir).and_then(|c| {
                 let m = pack::manifest(dir, &c, crate::CHUNK_SIZE)?;
@@ -213,25 +280,20 @@ impl Uploader {
             });
             let (m, c) = match made {
                 Ok(v) => v,
-                // The spool dropped it meanwhile, or it is unreadable: nothing to send.
+                Err(_) if !dir.exists() => return Outcome::Dropped,
                 Err(e) => return Outcome::Refused(format!("unreadable on the robot: {e:#}")),
             };
-            let sig = self.key.sign(&self.cfg.prefix, &m);
             let chunks = Chunks::new(dir, &m);
-            self.current = Some((dir.to_path_buf(), m, chunks, sig, c));
+            self.current = Some((dir.to_path_buf(), m, chunks, c));
         }
-        let (_, m, _, sig, _) = self.current.as_ref().expect("set above");
-        let offer = Upload::Offer { manifest: m.clone(), signature: sig.clone() };
+        let (_, m, _, _) = self.current.as_ref().expect("set above");
+        let expires = crate::unix_ms() + crate::OFFER_TTL.as_millis() as u64;
+        let offer = self.key.offer(&self.cfg.prefix, m, expires);
         let missing = match self.ask(offer) {
             Ok(UploadReply::Need { missing }) => missing,
             Ok(UploadReply::Done { .. }) => return self.done(),
-            Ok(UploadReply::Refused { reason, retry: true }) => return Outcome::Again(reason),
-            Ok(UploadReply::Refused { reason, retry: false }) => return Outcome::Refused(reason),
-            Ok(other) => return Outcome::Again(format!("an answer out of turn: {other:?}")),
-            Err(e) => {
-                self.stats.link_failures.fetch_add(1, Ordering::Relaxed);
-                return Outcome::Again(e);
-            }
+            Ok(other) => return self.settle(other),
+            Err(e) => return self.link_failed(e),
         };
         let (robot, sequence) = (m.robot.clone(), m.sequence.clone());
         for h in missing {
@@ -239,6 +301,12 @@ impl Uploader {
             loop {
                 let bytes = match self.current.as_ref().expect("set").2.read(&h) {
                     Ok(b) => b,
+                    Err(_) if !dir.exists() => return Outcome::Dropped,
+                    // A chunk the manifest does not hold: the store's confusion, not the
+                    // sequence's fault (the next attempt offers again).
+                    Err(e) if !self.current.as_ref().expect("set").2.has(&h) => {
+                        return Outcome::Again(format!("the store asked for {e:#}"))
+                    }
                     Err(e) => return Outcome::Refused(format!("unreadable on the robot: {e:#}")),
                 };
                 let mut sent = bytes;
@@ -247,16 +315,16 @@ impl Uploader {
                     sent[0] ^= 0x5a;
                 }
                 let req = Upload::Chunk { robot: robot.clone(), sequence: sequence.clone(), hash: h, bytes: sent };
-                let req = match wire::encode(&Message::Upload(req)) {
-                    Ok(b) => b,
-                    Err(e) => return Outcome::Refused(format!("encoding a chunk: {e}")),
+                let (req, nonce) = match self.request(req) {
+                    Ok(v) => v,
+                    Err(e) => return Outcome::Refused(e),
                 };
                 if !self.pace.wait(req.len(), stop) {
                     return Outcome::Again("stopping".into());
                 }
                 self.stats.chunks_sent.fetch_add(1, Ordering::Relaxed);
                 self.stats.bytes_sent.fetch_add(req.len() as u64, Ordering::Relaxed);
-                match self.ask_bytes(&req) {
+                match self.ask_bytes(&req, &nonce) {
                     Ok(UploadReply::Stored { hash }) if hash == h => break,
                     Ok(UploadReply::Refused { reason, retry: true }) if tries + 1 < CHUNK_TRIES => {
                         self.stats.chunks_refused.fetch_add(1, Ordering::Relaxed);
@@ -267,29 +335,48 @@ impl Uploader {
                         self.stats.chunks_refused.fetch_add(1, Ordering::Relaxed);
                         return Outcome::Again(reason);
                     }
-                    Ok(UploadReply::Refused { reason, retry: false }) => return Outcome::Refused(reason),
-                    Ok(other) => return Outcome::Again(format!("an answer out of turn: {other:?}")),
-                    Err(e) => {
-                        self.stats.link_failures.fetch_add(1, Ordering::Relaxed);
-                        return Outcome::Again(e);
-                    }
+                    Ok(other) => return self.settle(other),
+                    Err(e) => return self.link_failed(e),
                 }
             }
         }
-        match self.ask(Upload::Commit { robot, sequence }) {
-            Ok(UploadReply::Done { .. }) => self.done(),
-            Ok(UploadReply::Refused { reason, retry: true }) => Outcome::Again(reason),
-            Ok(UploadReply::Refused { reason, retry: false }) => Outcome::Refused(reason),
-            Ok(other) => Outcome::Again(format!("an answer out of turn: {other:?}")),
-            Err(e) => {
-                self.stats.link_failures.fetch_add(1, Ordering::Relaxed);
-                Outcome::Again(e)
+        // The store assembles off its request path: asked again while it says Pending.
+        let since = Instant::now();
+        loop {
+            match self.ask(Upload::Commit { robot: robot.clone(), sequence: sequence.clone() }) {
+                Ok(UploadReply::Done { .. }) => return self.done(),
+                Ok(UploadReply::Pending { .. }) if since.elapsed() < self.cfg.commit_wait => {
+                    let until = Instant::now() + Duration::from_millis(250);
+                    while Instant::now() < until {
+                        if stop.load(Ordering::Relaxed) {
+                            return Outcome::Again("stopping".into());
+                        }
+                        std::thread::sleep(Duration::from_millis(25));
+                    }
+                }
+                Ok(other) => return self.settle(other),
+                Err(e) => return self.link_failed(e),
             }
         }
     }
 
+    /// What an answer other than the one hoped for means for the attempt.
+    fn settle(&self, reply: UploadReply) -> Outcome {
+        match reply {
+            UploadReply::Refused { reason, retry: true } => Outcome::Again(reason),
+            UploadReply::Refused { reason, retry: false } => Outcome::Refused(reason),
+            UploadReply::Done { .. } => Outcome::Again("a Done out of turn".into()),
+            other => Outcome::Again(format!("an answer out of turn: {other:?}")),
+        }
+    }
+
+    fn link_failed(&self, e: String) -> Outcome {
+        self.stats.link_failures.fetch_add(1, Ordering::Relaxed);
+        Outcome::Again(e)
+    }
+
     fn done(&mut self) -> Outcome {
-        if let Some((dir, m, _, _, c)) = &self.current {
+        if let Some((dir, m, _, c)) = &self.current {
             self.stats.sequences.fetch_add(1, Ordering::Relaxed);
             self.stats.raw_bytes.fetch_add(c.raw_bytes, Ordering::Relaxed);
             self.stats.file_bytes.fetch_add(m.bytes(), Ordering::Relaxed);

@@ -62,3 +62,67 @@ pub fn write<T: Pixel>(path: &Path, img: &Image<T>) -> Result<()> {
     }
     Ok(())
 }
+
+/// What a PNG file says of itself in its first 33 bytes (signature and IHDR), read before any
+/// decoder sees it.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub struct PngHeader {
+    pub width: u32,
+    pub height: u32,
+    /// Bits per sample (1, 2, 4, 8 or 16).
+    pub bits: u8,
+    /// PNG colour type: 0 grey, 2 RGB, 3 palette, 4 grey and alpha, 6 RGBA.
+    pub colour: u8,
+}
+
+const PNG_SIGNATURE: [u8; 8] = [0x89, b'P', b'N', b'G', b'\r', b'\n', 0x1a, b'\n'];
+
+/// The header of PNG `bytes` (only their first 33 are looked at); an error naming `origin` when
+/// they are no PNG (a TIFF, a JPEG 2000, an EXR: codecs OpenCV would otherwise pick from the
+/// content) or the IHDR is malformed.
+pub fn png_header(bytes: &[u8], origin: &Path) -> Result<PngHeader> {
+    let not = |got: String| Error::ImageFormat { path: origin.into(), expected: "a PNG file".into(), got };
+    if bytes.len() < 33 || bytes[..8] != PNG_SIGNATURE {
+        let head: String = bytes.iter().take(4).map(|b| format!("{b:02x}")).collect();
+        return Err(not(format!("{} bytes starting {head}", bytes.len())));
+    }
+    if bytes[8..12] != [0, 0, 0, 13] || &bytes[12..16] != b"IHDR" {
+        return Err(not("a PNG whose first chunk is no 13-byte IHDR".into()));
+    }
+    let be = |i: usize| u32::from_be_bytes(bytes[i..i + 4].try_into().expect("4 bytes"));
+    Ok(PngHeader { width: be(16), height: be(20), bits: bytes[24], colour: bytes[25] })
+}
+
+/// Reads a 16-bit (or 8-bit) grey PNG whose header must say exactly `width` x `height` at `bits`
+/// (what a robot's manifest declared), checked before the decoder runs: a file that declares
+/// 60000 x 60000 or is no PNG costs 33 bytes of reading, not a decode.
+pub fn read_png_declared(path: &Path, width: u32, height: u32, bits: u8) -> Result<Image<u16>> {
+    let bytes = std::fs::read(path).map_err(|e| Error::io(path, e))?;
+    let h = png_header(&bytes, path)?;
+    if (h.width, h.height, h.bits, h.colour) != (width, height, bits, 0) {
+        return Err(Error::ImageFormat {
+            path: path.into(),
+            expected: format!("a {width}x{height} {bits}-bit grey PNG (as declared)"),
+            got: format!("{}x{} {}-bit, colour type {}", h.width, h.height, h.bits, h.colour),
+        });
+    }
+    let buf = Vector::<u8>::from_slice(&bytes);
+    let mat = opencv::imgcodecs::imdecode(&buf, opencv::imgcodecs::IMREAD_UNCHANGED)
+        .map_err(Error::cv(format!("decoding {}", path.display())))?;
+    if mat.empty() || mat.channels() != 1 || mat.cols() as u32 != width || mat.rows() as u32 != height {
+        return Err(Error::ImageFormat {
+            path: path.into(),
+            expected: format!("a {width}x{height} grey PNG that decodes"),
+            got: if mat.empty() { "a file OpenCV cannot decode".into() } else { describe(&mat) },
+        });
+    }
+    if bits == 8 {
+        let img: Image<u8> = from_mat(&mat)?;
+        return Ok(Image {
+            width: img.width,
+            height: img.height,
+            data: img.data.iter().map(|&v| v as u16 * 257).collect(),
+        });
+    }
+    from_mat(&mat)
+}

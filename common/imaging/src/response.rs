@@ -37,6 +37,9 @@ struct GFuncFile {
     g_func: Vec<f64>,
 }
 
+/// The largest response file read (bytes).
+pub const MAX_RESPONSE_FILE: u64 = 1 << 20;
+
 impl Response {
     /// Checks 256 finite, strictly increasing samples. `origin` names the file in errors.
     pub fn from_samples(g: Vec<f64>, origin: &Path) -> Result<Self> {
@@ -105,6 +108,15 @@ impl Response {
         let mut values = Vec::with_capacity(LEVELS);
         for (lineno, line) in text.lines().enumerate() {
             for tok in line.split_whitespace() {
+                // Bounded by count before anything is kept: a file of a million tokens (a
+                // robot's upload, a peer's file) is refused at the first one past the curve.
+                if values.len() == LEVELS {
+                    return Err(Error::Field {
+                        path: origin.into(),
+                        field: "pcalib".into(),
+                        msg: format!("more than the {LEVELS} values a curve has (line {})", lineno + 1),
+                    });
+                }
                 let v: f64 = tok.parse().map_err(|_| Error::Parse {
                     path: origin.into(),
                     line: lineno + 1,
@@ -135,6 +147,15 @@ impl Response {
 
     /// Reads either format: a `.yaml`/`.yml` g_func file, anything else as a pcalib file.
     pub fn from_file(path: &Path) -> Result<Self> {
+        // A curve is 256 numbers: a file of more than a MiB is no curve, and is not read.
+        let len = std::fs::metadata(path).map_err(|e| Error::io(path, e))?.len();
+        if len > MAX_RESPONSE_FILE {
+            return Err(Error::Field {
+                path: path.into(),
+                field: "size".into(),
+                msg: format!("{len} bytes: a response file is at most {MAX_RESPONSE_FILE}"),
+            });
+        }
         match path.extension().and_then(|e| e.to_str()) {
             Some("yaml" | "yml") => Self::from_g_func_yaml(path),
             _ => Self::from_pcalib(path),

@@ -122,8 +122,12 @@ pub struct ActorsConfig {
     pub metrics_every_s: f64,
     pub restart: Restart,
     /// Take in, while running, the sequences a dataset store (`expo dataset serve`) announces
-    /// (robots' bursts), fetched over the bus when the store's folder is not on this host.
+    /// (robots' bursts), fetched over the bus; needs `trust_store`.
     pub follow_dataset: bool,
+    /// The dataset store's public key (`expo keys generate --name store`): only entries it
+    /// signed are taken, and every fetched file is checked against the manifest they name.
+    /// Setting it turns `follow_dataset` on.
+    pub trust_store: Option<PathBuf>,
     /// The share of episodes played on those sequences once there are any (0 to 1); the rest
     /// play on `seq`.
     pub new_data_share: f64,
@@ -146,7 +150,8 @@ impl Default for ActorsConfig {
             weights_timeout_s: 2.0,
             metrics_every_s: 1.0,
             restart: Restart::Always,
-            follow_dataset: true,
+            follow_dataset: false,
+            trust_store: None,
             new_data_share: 0.5,
             dataset_cache: None,
         }

@@ -25,7 +25,12 @@ pub const MAGIC: [u8; 4] = *b"EXPO";
 /// 4: a camera's frames and telemetry say whether the frame was taken for data collection (a
 /// burst of brackets, `collecting`: its exposure is no controller's, unfit for VO); uploads to
 /// the dataset store (`Upload`, `UploadReply`, `Dataset`) came with it.
-pub const PROTOCOL_VERSION: u16 = 4;
+/// 5: the dataset store has a key of its own. A robot's request carries a nonce and the store's
+/// answer is signed over it (`UploadRequest`, `UploadAnswer`); an offer carries its own nonce
+/// and expiry under the robot's signature and the frames' declared size; a commit may answer
+/// `Pending` (the store assembles off the request path); a `DatasetEntry` carries its
+/// manifest's digest and the store's signature.
+pub const PROTOCOL_VERSION: u16 = 5;
 const HEADER: usize = 12;
 
 /// Largest payload per kind, bytes.
@@ -307,6 +312,11 @@ pub struct Manifest {
     pub brightness: [f64; 2],
     /// Full brackets in it, and the chunk size its files were cut at.
     pub brackets: u32,
+    /// The frames' size and bit depth as the camera gave them: every image of the sequence
+    /// must declare exactly these in its PNG header (checked before anything decodes it).
+    pub width: u32,
+    pub height: u32,
+    pub bits: u8,
     pub chunk_size: u32,
     pub files: Vec<ManifestFile>,
 }
@@ -333,15 +343,38 @@ impl Manifest {
     pub fn encoded(&self) -> Vec<u8> {
         bincode::serde::encode_to_vec(self, config()).unwrap_or_default()
     }
+
+    /// A manifest read back from its encoding (the store keeps it as `manifest.bin` beside the
+    /// sequence; an actor fetches it and checks it against the entry's digest), checked as an
+    /// offer's is.
+    pub fn decode(bytes: &[u8]) -> Result<Manifest, WireError> {
+        let name = "manifest";
+        if bytes.len() > MAX_UPLOAD {
+            return Err(WireError::TooLarge { kind: name, len: bytes.len(), limit: MAX_UPLOAD });
+        }
+        let m: Manifest = body(bytes, name)?;
+        check_manifest(name, &m)?;
+        Ok(m)
+    }
 }
+
+/// 16 random bytes, used once: a request's (the store's answer names it) or an offer's.
+pub type Nonce = [u8; 16];
+
+/// The largest frame side a manifest may declare.
+pub const MAX_SIDE: u32 = 16_384;
 
 /// A robot's upload to a dataset store, one request per message (a query with this payload on
 /// `keys::upload`); the store answers each with an `UploadReply`.
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 pub enum Upload {
-    /// A sequence offered, signed (ed25519 over `collect`'s statement of the manifest).
+    /// A sequence offered, signed (ed25519 over `collect`'s statement of the manifest, the
+    /// offer's nonce and its expiry): the store keeps it open until `expires_unix_ms` at most,
+    /// and never takes the same nonce twice.
     Offer {
         manifest: Manifest,
+        nonce: Nonce,
+        expires_unix_ms: u64,
         #[serde(with = "bytes")]
         signature: Vec<u8>,
     },
@@ -353,8 +386,27 @@ pub enum Upload {
         #[serde(with = "bytes")]
         bytes: Vec<u8>,
     },
-    /// Every chunk sent: assemble, check and keep the sequence.
+    /// Every chunk sent: assemble, check and keep the sequence. Asked again while the store
+    /// answers `Pending`.
     Commit { robot: String, sequence: String },
+}
+
+/// One request of a robot (the payload of a query on `keys::upload`): the upload and a fresh
+/// nonce, which the store's signed answer names, so an answer counts only for this request.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct UploadRequest {
+    pub nonce: Nonce,
+    pub upload: Upload,
+}
+
+impl Upload {
+    /// The robot the request is from (as it says).
+    pub fn robot(&self) -> &str {
+        match self {
+            Upload::Offer { manifest, .. } => &manifest.robot,
+            Upload::Chunk { robot, .. } | Upload::Commit { robot, .. } => robot,
+        }
+    }
 }
 
 /// A dataset store's answer to one `Upload`.
@@ -364,15 +416,40 @@ pub enum UploadReply {
     Need { missing: Vec<Hash> },
     /// The chunk is kept.
     Stored { hash: Hash },
-    /// The sequence is in the dataset (now, or already: a second commit changes nothing).
+    /// The sequence is in the dataset (now, or already: a second commit changes nothing);
+    /// its files and folder are on the store's disk (fsynced) when this is sent.
     Done { sequence: String, frames: u32 },
+    /// The commit is taken and under way (assembly and checks run off the request path): ask
+    /// again.
+    Pending { sequence: String },
     /// Refused, with the reason the robot logs; `retry`: the same request may pass later (the
     /// store was busy, the offer was forgotten), else the robot gives the sequence up.
     Refused { reason: String, retry: bool },
 }
 
+/// A store's answer to one `UploadRequest`: the reply, the request's nonce, and the store's
+/// signature over both (ed25519 over `collect`'s statement: the prefix, the robot, the nonce and
+/// the reply's encoding). A robot takes an answer only when it verifies under the store key it
+/// was given and names its own request's nonce.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct UploadAnswer {
+    pub nonce: Nonce,
+    pub reply: UploadReply,
+    #[serde(with = "bytes")]
+    pub signature: Vec<u8>,
+}
+
+impl UploadReply {
+    /// The bytes a store signs of its reply (bincode, as on the wire).
+    pub fn encoded(&self) -> Vec<u8> {
+        bincode::serde::encode_to_vec(self, config()).unwrap_or_default()
+    }
+}
+
 /// A sequence a dataset store took in: announced on `keys::dataset_new`, and the store's list
-/// (`keys::dataset_list`) answers with one per sequence.
+/// (`keys::dataset_list`) answers with one per sequence. Signed by the store (`signature`, over
+/// the entry's encoding with the signature empty); `manifest` is the digest of the sequence's
+/// manifest, which names every file's chunks: an actor checks each file it fetches against it.
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 pub struct DatasetEntry {
     /// The store's node name, and the sequence's folder name under its directory.
@@ -388,55 +465,75 @@ pub struct DatasetEntry {
     pub brackets: u32,
     pub frames: u32,
     pub bytes: u64,
+    pub manifest: Hash,
+    #[serde(with = "bytes")]
+    pub signature: Vec<u8>,
 }
 
-/// Whether `p` is a relative path of plain chunks of `[A-Za-z0-9-_.]` (no `.` or `..` chunk,
-/// at most 4 deep): what an uploaded sequence may name.
+impl DatasetEntry {
+    /// The bytes a store signs: the entry's encoding with its signature left empty.
+    pub fn signed_bytes(&self) -> Vec<u8> {
+        let unsigned = DatasetEntry { signature: Vec::new(), ..self.clone() };
+        bincode::serde::encode_to_vec(&unsigned, config()).unwrap_or_default()
+    }
+}
+
+/// Whether `p` is a relative path of plain chunks of `[A-Za-z0-9-_.]`, none starting with a
+/// dot (so no `.`, `..` or hidden name), at most 4 deep: what an uploaded sequence may name.
 pub fn safe_relative_path(p: &str) -> bool {
     let parts: Vec<&str> = p.split('/').collect();
     p.len() <= 200
         && parts.len() <= 4
         && parts.iter().all(|c| {
-            !c.is_empty()
-                && *c != "."
-                && *c != ".."
-                && c.chars().all(|c| c.is_ascii_alphanumeric() || "-_.".contains(c))
+            !c.is_empty() && !c.starts_with('.') && c.chars().all(|c| c.is_ascii_alphanumeric() || "-_.".contains(c))
         })
+}
+
+fn check_manifest(name: &'static str, f: &Manifest) -> Result<(), WireError> {
+    let bad = |field: &str, msg: String| WireError::Invalid { kind: name, field: field.into(), msg };
+    name_ok(name, "robot", &f.robot)?;
+    name_ok(name, "sequence", &f.sequence)?;
+    for (k, v) in f.brightness.iter().enumerate() {
+        finite(name, &format!("brightness[{k}]"), *v)?;
+    }
+    if f.width == 0 || f.height == 0 || f.width > MAX_SIDE || f.height > MAX_SIDE {
+        return Err(bad("width", format!("{}x{}: each side 1 to {MAX_SIDE}", f.width, f.height)));
+    }
+    if f.bits != 8 && f.bits != 16 {
+        return Err(bad("bits", format!("{}: 8 or 16", f.bits)));
+    }
+    if f.chunk_size == 0 || f.chunk_size as usize > MAX_CHUNK {
+        return Err(bad("chunk_size", format!("{}: 1 to {MAX_CHUNK}", f.chunk_size)));
+    }
+    if f.files.is_empty() || f.files.len() > MAX_FILES {
+        return Err(bad("files", format!("{} files: 1 to {MAX_FILES}", f.files.len())));
+    }
+    let mut paths = std::collections::HashSet::new();
+    for (i, file) in f.files.iter().enumerate() {
+        if !safe_relative_path(&file.path) {
+            return Err(bad(&format!("files[{i}].path"), format!("`{}` is no plain relative path", file.path)));
+        }
+        if !paths.insert(file.path.as_str()) {
+            return Err(bad(&format!("files[{i}].path"), format!("`{}` twice", file.path)));
+        }
+        let want = file.size.div_ceil(f.chunk_size as u64);
+        if file.chunks.len() as u64 != want {
+            return Err(bad(
+                &format!("files[{i}].chunks"),
+                format!("{} chunks for {} bytes at {} per chunk", file.chunks.len(), file.size, f.chunk_size),
+            ));
+        }
+    }
+    Ok(())
 }
 
 fn check_upload(name: &'static str, m: &Upload) -> Result<(), WireError> {
     let bad = |field: &str, msg: String| WireError::Invalid { kind: name, field: field.into(), msg };
     match m {
-        Upload::Offer { manifest: f, signature } => {
-            name_ok(name, "robot", &f.robot)?;
-            name_ok(name, "sequence", &f.sequence)?;
+        Upload::Offer { manifest: f, signature, .. } => {
+            check_manifest(name, f)?;
             if signature.len() != SIGNATURE_LEN {
                 return Err(bad("signature", format!("{} bytes, expected {SIGNATURE_LEN}", signature.len())));
-            }
-            for (k, v) in f.brightness.iter().enumerate() {
-                finite(name, &format!("brightness[{k}]"), *v)?;
-            }
-            if f.chunk_size == 0 || f.chunk_size as usize > MAX_CHUNK {
-                return Err(bad("chunk_size", format!("{}: 1 to {MAX_CHUNK}", f.chunk_size)));
-            }
-            if f.files.is_empty() || f.files.len() > MAX_FILES {
-                return Err(bad("files", format!("{} files: 1 to {MAX_FILES}", f.files.len())));
-            }
-            let mut paths = std::collections::HashSet::new();
-            for (i, file) in f.files.iter().enumerate() {
-                if !safe_relative_path(&file.path) {
-                    return Err(bad(&format!("files[{i}].path"), format!("`{}` is no plain relative path", file.path)));
-                }
-                if !paths.insert(file.path.as_str()) {
-                    return Err(bad(&format!("files[{i}].path"), format!("`{}` twice", file.path)));
-                }
-                let want = file.size.div_ceil(f.chunk_size as u64);
-                if file.chunks.len() as u64 != want {
-                    return Err(bad(
-                        &format!("files[{i}].chunks"),
-                        format!("{} chunks for {} bytes at {} per chunk", file.chunks.len(), file.size, f.chunk_size),
-                    ));
-                }
             }
         }
         Upload::Chunk { robot, sequence, bytes, .. } => {
@@ -463,8 +560,8 @@ pub enum Message {
     Preview(Preview),
     Image(ImageFrame),
     Credit(Credit),
-    Upload(Upload),
-    UploadReply(UploadReply),
+    Upload(UploadRequest),
+    UploadReply(UploadAnswer),
     Dataset(DatasetEntry),
 }
 
@@ -602,8 +699,18 @@ fn finite(kind: &'static str, field: &str, v: f64) -> Result<(), WireError> {
 }
 
 fn name_ok(kind: &'static str, field: &str, s: &str) -> Result<(), WireError> {
-    if s.is_empty() || s.len() > 64 || !s.chars().all(|c| c.is_ascii_alphanumeric() || "-_.".contains(c)) {
-        return Err(WireError::Invalid { kind, field: field.into(), msg: format!("`{s}`: 1 to 64 of [A-Za-z0-9-_.]") });
+    // No leading dot: a name becomes a key chunk and, on a store or an actor, a folder's name
+    // (`.` and `..` would be the folder itself or its parent; a hidden name is the store's own).
+    if s.is_empty()
+        || s.len() > 64
+        || s.starts_with('.')
+        || !s.chars().all(|c| c.is_ascii_alphanumeric() || "-_.".contains(c))
+    {
+        return Err(WireError::Invalid {
+            kind,
+            field: field.into(),
+            msg: format!("`{s}`: 1 to 64 of [A-Za-z0-9-_.], not starting with a dot"),
+        });
     }
     Ok(())
 }
@@ -773,13 +880,23 @@ pub fn decode(bytes: &[u8]) -> Result<Message, WireError> {
             Ok(Message::Image(m))
         }
         Kind::Upload => {
-            let m: Upload = body(payload, name)?;
-            check_upload(name, &m)?;
+            let m: UploadRequest = body(payload, name)?;
+            check_upload(name, &m.upload)?;
             Ok(Message::Upload(m))
         }
         Kind::UploadReply => {
-            let m: UploadReply = body(payload, name)?;
-            if let UploadReply::Refused { reason, .. } = &m {
+            let m: UploadAnswer = body(payload, name)?;
+            if m.signature.len() != SIGNATURE_LEN {
+                return Err(WireError::Invalid {
+                    kind: name,
+                    field: "signature".into(),
+                    msg: format!("{} bytes, expected {SIGNATURE_LEN}", m.signature.len()),
+                });
+            }
+            if let UploadReply::Pending { sequence } | UploadReply::Done { sequence, .. } = &m.reply {
+                name_ok(name, "sequence", sequence)?;
+            }
+            if let UploadReply::Refused { reason, .. } = &m.reply {
                 if reason.len() > 4096 {
                     return Err(WireError::Invalid {
                         kind: name,
@@ -797,6 +914,13 @@ pub fn decode(bytes: &[u8]) -> Result<Message, WireError> {
             name_ok(name, "store", &m.store)?;
             for (f, v) in [("brightness[0]", m.brightness[0]), ("brightness[1]", m.brightness[1])] {
                 finite(name, f, v)?;
+            }
+            if m.signature.len() != SIGNATURE_LEN {
+                return Err(WireError::Invalid {
+                    kind: name,
+                    field: "signature".into(),
+                    msg: format!("{} bytes, expected {SIGNATURE_LEN}", m.signature.len()),
+                });
             }
             Ok(Message::Dataset(m))
         }
@@ -926,7 +1050,8 @@ pub mod keys {
     }
 }
 
-/// Whether `s` can name a node (and so be a key chunk): 1 to 64 of `[A-Za-z0-9-_.]`.
+/// Whether `s` can name a node (and so be a key chunk and a folder): 1 to 64 of
+/// `[A-Za-z0-9-_.]`, not starting with a dot.
 pub fn check_name(s: &str) -> Result<(), String> {
     name_ok("node", "name", s).map_err(|e| e.to_string())
 }
@@ -1062,6 +1187,64 @@ mod tests {
     }
 
     #[test]
+    fn no_name_that_a_folder_or_its_parent_would_take_passes() {
+        for bad in [".", "..", ".staging", ".x.partial"] {
+            assert!(check_name(bad).is_err(), "`{bad}` passed as a name");
+            assert!(!safe_relative_path(bad), "`{bad}` passed as a path");
+            assert!(!safe_relative_path(&format!("cam0/{bad}")), "`cam0/{bad}` passed as a path");
+        }
+        for good in ["robot1-1700000000000", "a.b", "x_y-z"] {
+            assert!(check_name(good).is_ok(), "{good}");
+        }
+        assert!(safe_relative_path("cam0/00000001.png"));
+        // An entry naming `..` does not decode: no follower ever sees it.
+        let e = DatasetEntry {
+            store: "store".into(),
+            sequence: "..".into(),
+            path: "/x".into(),
+            robot: "robot1".into(),
+            collected_unix_ms: 1,
+            stored_unix_ms: 2,
+            policy_version: None,
+            brightness: [0.1, 0.2],
+            brackets: 2,
+            frames: 10,
+            bytes: 100,
+            manifest: [0; 32],
+            signature: vec![0; SIGNATURE_LEN],
+        };
+        let b = encode(&Message::Dataset(e.clone())).unwrap();
+        assert!(matches!(decode(&b), Err(WireError::Invalid { field, .. }) if field == "sequence"));
+        let ok = encode(&Message::Dataset(DatasetEntry { sequence: "robot1-1".into(), ..e })).unwrap();
+        assert!(decode(&ok).is_ok());
+    }
+
+    #[test]
+    fn a_manifest_reads_back_from_its_encoding_with_the_offers_checks() {
+        let m = Manifest {
+            robot: "robot1".into(),
+            sequence: "robot1-1".into(),
+            collected_unix_ms: 5,
+            policy_version: Some(2),
+            brightness: [0.1, 0.9],
+            brackets: 2,
+            width: 64,
+            height: 48,
+            bits: 16,
+            chunk_size: 4,
+            files: vec![ManifestFile { path: "cam0.txt".into(), size: 6, chunks: vec![[1; 32], [2; 32]] }],
+        };
+        assert_eq!(Manifest::decode(&m.encoded()).unwrap(), m);
+        let wide = Manifest { width: MAX_SIDE + 1, ..m.clone() };
+        assert!(matches!(Manifest::decode(&wide.encoded()), Err(WireError::Invalid { field, .. }) if field == "width"));
+        let up = Manifest { files: vec![ManifestFile { path: "../x".into(), ..m.files[0].clone() }], ..m.clone() };
+        assert!(Manifest::decode(&up.encoded()).is_err());
+        let mut trailing = m.encoded();
+        trailing.push(0);
+        assert!(Manifest::decode(&trailing).is_err());
+    }
+
+    #[test]
     fn bad_headers_and_payloads_are_named() {
         let good = encode(&batch()).unwrap();
         assert_eq!(decode(&good[..5]), Err(WireError::Short(5)));
@@ -1070,13 +1253,13 @@ mod tests {
         assert!(matches!(decode(&b), Err(WireError::Magic(_))));
         let mut b = good.clone();
         b[4] = 9;
-        assert_eq!(decode(&b), Err(WireError::Version { got: 9, expected: 4 }));
+        assert_eq!(decode(&b), Err(WireError::Version { got: 9, expected: 5 }));
         // A node of the first protocol (credit as a metrics map) is refused by name, one of the
-        // second (version 0 for "no policy" in a camera's frames), and one of the third (frames
-        // without the `collecting` mark).
-        for old in 1..=3 {
+        // second (version 0 for "no policy" in a camera's frames), one of the third (frames
+        // without the `collecting` mark), and one of the fourth (unsigned store answers).
+        for old in 1..=4 {
             b[4] = old;
-            assert_eq!(decode(&b), Err(WireError::Version { got: old as u16, expected: 4 }));
+            assert_eq!(decode(&b), Err(WireError::Version { got: old as u16, expected: 5 }));
         }
         let mut b = good.clone();
         b[6] = 42;
