@@ -210,7 +210,7 @@ fn a_robot_collects_bursts_and_the_store_keeps_each_whole_with_its_provenance() 
     store.join().unwrap().unwrap();
 }
 
-fn actor_launch(seq: &Path, prefix: &str, cache: &Path) -> String {
+pub(crate) fn actor_launch(seq: &Path, prefix: &str, cache: &Path) -> String {
     format!(
         r#"
 [bus]

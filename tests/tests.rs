@@ -29,6 +29,8 @@ mod eval;
 mod features;
 /// Structure-aware fuzzing of every parser of outside input, on a short budget.
 mod fuzz;
+/// The loop back from the robot against a hostile peer (a Python Zenoh session) and a full disk.
+mod hostile;
 /// The table's judges: ORB-SLAM3 with our vocabulary, saved frames, exposure sensitivity.
 mod judge;
 /// The crate layers Cargo enforces, read from `cargo tree`.

@@ -226,39 +226,48 @@ impl Follow {
         Ok(replies)
     }
 
-    /// The manifest the entry names: the first reply that hashes to its digest and decodes.
+    /// The manifest the entry names: the reply that hashes to its digest (every other reply
+    /// counted as a rogue's), decoded and bounded.
     fn manifest(&self, e: &DatasetEntry) -> anyhow::Result<(Manifest, Vec<u8>)> {
-        for b in self.replies(&e.sequence, collect::store::MANIFEST)? {
-            if blake3::hash(&b).as_bytes() != &e.manifest {
+        let b = self
+            .pick(self.replies(&e.sequence, collect::store::MANIFEST)?, |b| blake3::hash(b).as_bytes() == &e.manifest)
+            .ok_or_else(|| anyhow!("{}: no reply is the manifest the store signed", e.sequence))?;
+        let m = Manifest::decode(&b).map_err(|err| anyhow!("{}/{}: {err}", e.sequence, collect::store::MANIFEST))?;
+        anyhow::ensure!(
+            m.sequence == e.sequence && m.robot == e.robot,
+            "{}: the manifest is of {} from {}",
+            e.sequence,
+            m.sequence,
+            m.robot
+        );
+        anyhow::ensure!(m.files.len() <= MAX_FILES, "{}: {} files, at most {MAX_FILES}", e.sequence, m.files.len());
+        anyhow::ensure!(
+            m.bytes() <= MAX_SEQUENCE_BYTES,
+            "{}: {} bytes, at most {MAX_SEQUENCE_BYTES}",
+            e.sequence,
+            m.bytes()
+        );
+        anyhow::ensure!(
+            m.width as u64 * m.height as u64 <= MAX_FRAME_PIXELS,
+            "{}: {}x{} frames, at most {MAX_FRAME_PIXELS} pixels",
+            e.sequence,
+            m.width,
+            m.height
+        );
+        Ok((m, b))
+    }
+
+    /// The first reply `ok` takes; every reply it does not is counted (another peer's).
+    fn pick(&self, replies: Vec<Vec<u8>>, ok: impl Fn(&[u8]) -> bool) -> Option<Vec<u8>> {
+        let mut chosen = None;
+        for b in replies {
+            if chosen.is_none() && ok(&b) {
+                chosen = Some(b);
+            } else if !ok(&b) {
                 self.stats.rogue_files.fetch_add(1, Ordering::Relaxed);
-                continue;
             }
-            let m =
-                Manifest::decode(&b).map_err(|err| anyhow!("{}/{}: {err}", e.sequence, collect::store::MANIFEST))?;
-            anyhow::ensure!(
-                m.sequence == e.sequence && m.robot == e.robot,
-                "{}: the manifest is of {} from {}",
-                e.sequence,
-                m.sequence,
-                m.robot
-            );
-            anyhow::ensure!(m.files.len() <= MAX_FILES, "{}: {} files, at most {MAX_FILES}", e.sequence, m.files.len());
-            anyhow::ensure!(
-                m.bytes() <= MAX_SEQUENCE_BYTES,
-                "{}: {} bytes, at most {MAX_SEQUENCE_BYTES}",
-                e.sequence,
-                m.bytes()
-            );
-            anyhow::ensure!(
-                m.width as u64 * m.height as u64 <= MAX_FRAME_PIXELS,
-                "{}: {}x{} frames, at most {MAX_FRAME_PIXELS} pixels",
-                e.sequence,
-                m.width,
-                m.height
-            );
-            return Ok((m, b));
         }
-        anyhow::bail!("{}: no reply is the manifest the store signed", e.sequence)
+        chosen
     }
 
     /// Whether `b` is the file `f` of `m` (its size and every chunk's digest).
@@ -271,29 +280,25 @@ impl Follow {
     /// One file of `m`: the first reply that is it byte for byte; an image's header checked
     /// against the manifest's frame size before it is written.
     fn file(&self, m: &Manifest, f: &ManifestFile) -> anyhow::Result<Vec<u8>> {
-        for b in self.replies(&m.sequence, &f.path)? {
-            if !Self::matches(m, f, &b) {
-                self.stats.rogue_files.fetch_add(1, Ordering::Relaxed);
-                continue;
-            }
-            if f.path.ends_with(".png") {
-                let h = imaging::imageio::png_header(&b, Path::new(&f.path))?;
-                anyhow::ensure!(
-                    (h.width, h.height, h.bits, h.colour) == (m.width, m.height, m.bits, 0),
-                    "{}/{}: a {}x{} {}-bit PNG, the manifest declares {}x{} {}-bit grey",
-                    m.sequence,
-                    f.path,
-                    h.width,
-                    h.height,
-                    h.bits,
-                    m.width,
-                    m.height,
-                    m.bits
-                );
-            }
-            return Ok(b);
+        let b = self
+            .pick(self.replies(&m.sequence, &f.path)?, |b| Self::matches(m, f, b))
+            .ok_or_else(|| anyhow!("{}/{}: no reply matches the manifest", m.sequence, f.path))?;
+        if f.path.ends_with(".png") {
+            let h = imaging::imageio::png_header(&b, Path::new(&f.path))?;
+            anyhow::ensure!(
+                (h.width, h.height, h.bits, h.colour) == (m.width, m.height, m.bits, 0),
+                "{}/{}: a {}x{} {}-bit PNG, the manifest declares {}x{} {}-bit grey",
+                m.sequence,
+                f.path,
+                h.width,
+                h.height,
+                h.bits,
+                m.width,
+                m.height,
+                m.bits
+            );
         }
-        anyhow::bail!("{}/{}: no reply matches the manifest", m.sequence, f.path)
+        Ok(b)
     }
 
     /// Whether the cached folder `dir` holds exactly what `m` lists (checked again each time:

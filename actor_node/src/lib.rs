@@ -108,6 +108,10 @@ pub struct ActorMetrics {
     /// The share of episodes begun on them since the first came (`actors.new_data_share` is
     /// the share asked for).
     pub new_data_share: f64,
+    /// Dataset entries not signed by the trusted store, and file replies that did not match
+    /// the manifest it signed: other peers' words, ignored.
+    pub new_rogue_entries: u64,
+    pub new_rogue_files: u64,
 }
 
 /// Opens the bus the arguments describe and runs the actor on it.
@@ -294,6 +298,8 @@ impl<'a> Reporter<'a> {
             new_fetched_bytes: f(|s| &s.fetched_bytes),
             new_newest_collected_unix_ms: f(|s| &s.newest_collected_unix_ms),
             new_data_share: envs.new_share(),
+            new_rogue_entries: f(|s| &s.rogue_entries),
+            new_rogue_files: f(|s| &s.rogue_files),
         };
         if let Err(e) = self.bus.publish_metrics(&self.key, &self.name, "actor", &m) {
             tracing::warn!("metrics: {e}");

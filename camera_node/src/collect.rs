@@ -536,6 +536,10 @@ pub struct CollectFigures {
     pub upload_refused: u64,
     /// 1 while an upload is under way.
     pub upload_active: u64,
+    /// Answers to the robot's requests that the store did not sign for them (another peer
+    /// answering: ignored), and sequences the spool dropped while they were uploaded.
+    pub upload_rogue_answers: u64,
+    pub upload_dropped_mid_upload: u64,
 }
 
 impl Collecting {
@@ -570,6 +574,8 @@ impl Collecting {
             f.upload_link_failures = n(&u.link_failures);
             f.upload_refused = n(&u.refused);
             f.upload_active = n(&u.active);
+            f.upload_rogue_answers = n(&u.rogue_answers);
+            f.upload_dropped_mid_upload = n(&u.dropped_mid_upload);
         }
         f
     }

@@ -118,6 +118,16 @@ pub const FIGURES: &[Figure] = &[
         "expo_new_data_share_ratio",
         "Share of the actor's episodes on new sequences since the first came",
     ),
+    count(
+        "new_rogue_entries",
+        "expo_new_rogue_entries",
+        "Dataset entries the actor ignored: not signed by the store it trusts",
+    ),
+    count(
+        "new_rogue_files",
+        "expo_new_rogue_files",
+        "Fetched file replies the actor ignored: not the bytes the store's manifest names",
+    ),
     // The learner.
     count("updates", "expo_updates", "SAC updates the learner made"),
     count(
@@ -236,6 +246,16 @@ pub const FIGURES: &[Figure] = &[
     count("upload_link_failures", "expo_upload_link_failures", "Upload attempts lost on the link (resumed)"),
     count("upload_refused", "expo_upload_refused_sequences", "Sequences the store refused for good"),
     gauge("upload_active", "expo_upload_active", "1 while an upload is under way"),
+    count(
+        "upload_rogue_answers",
+        "expo_upload_rogue_answers",
+        "Answers to the robot's uploads not signed by its store for that request (ignored)",
+    ),
+    count(
+        "upload_dropped_mid_upload",
+        "expo_upload_dropped_mid_upload",
+        "Sequences the spool dropped while they were uploaded",
+    ),
     // The dataset store (expo dataset serve).
     gauge("dataset_sequences", "expo_dataset_sequences", "Sequences the dataset store holds"),
     bytes("dataset_bytes", "expo_dataset", "Bytes of the sequences the dataset store holds"),
@@ -258,7 +278,28 @@ pub const FIGURES: &[Figure] = &[
     count(
         "store_offers_refused",
         "expo_store_offers_refused",
-        "Offers refused: untrusted robot, bad signature, malformed",
+        "Offers refused: untrusted robot, bad signature, expired, replayed, too large",
+    ),
+    count("store_offers_expired", "expo_store_offers_expired", "Offers forgotten past their expiry"),
+    count(
+        "store_offers_evicted",
+        "expo_store_offers_evicted",
+        "A robot's oldest offers forgotten for its newest (count or staging quota)",
+    ),
+    count(
+        "store_chunks_collected",
+        "expo_store_chunks_collected",
+        "Staged chunks removed once no open offer named them",
+    ),
+    count(
+        "store_commit_faults",
+        "expo_store_commit_faults",
+        "Commits that failed on the store's side (I/O, a full disk); the robot keeps its copy",
+    ),
+    count(
+        "store_requests_malformed",
+        "expo_store_requests_malformed",
+        "Upload requests that did not decode (unanswered)",
     ),
     gauge("store_open_offers", "expo_store_open_offers", "Offers whose chunks are still coming"),
     count("store_chunks_stored", "expo_store_chunks_stored", "Chunks the store kept"),

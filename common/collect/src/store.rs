@@ -622,6 +622,13 @@ impl Store {
             tracing::warn!("refused an offer of {} from {}: {why}", m.sequence, m.robot);
             return refuse(why, false);
         }
+        // A replay (of an offer that ended: committed, expired, forgotten) is refused before
+        // anything else; the robot itself signs a fresh offer, nonce and all, every attempt.
+        if lock(&self.spent).contains_key(&nonce) {
+            self.stats.offers_refused.fetch_add(1, Ordering::Relaxed);
+            tracing::warn!("refused a replayed offer of {} from {}", m.sequence, m.robot);
+            return refuse("a replayed offer (its nonce was used before)", false);
+        }
         if let Some(e) = self.has(&m.sequence) {
             return UploadReply::Done { sequence: e.sequence, frames: e.frames };
         }

@@ -426,8 +426,12 @@ fn an_offer_past_its_expiry_or_replayed_is_refused_and_an_expired_one_is_forgott
     let _serving = store.serve(&Bus::memory(&bed.hub)).unwrap();
     let fresh = offer_of(&bed, &name, crate::unix_ms() + 60_000);
     let mut up = bed.uploader("robot1", 1);
+    assert!(matches!(reply(&store, UP1, &fresh), wire::UploadReply::Need { .. }));
     assert_eq!(up.upload(&bed.spool.dir().join(&name), &AtomicBool::new(false)), Outcome::Done);
-    assert!(matches!(reply(&store, UP1, &fresh), wire::UploadReply::Done { .. }));
+    match reply(&store, UP1, &fresh) {
+        wire::UploadReply::Refused { reason, retry: false } => assert!(reason.contains("replayed"), "{reason}"),
+        other => panic!("a replay after the commit: {other:?}"),
+    }
     assert_eq!(store.open_offers(), 0, "a replay after the commit opens nothing");
 }
 
@@ -549,7 +553,7 @@ fn frames_that_are_no_png_of_the_declared_size_are_refused_before_any_decoding()
     std::fs::write(bed.spool.dir().join(&name).join("cam0/00000002.png"), b"II*\0 a tiff named png, long enough")
         .unwrap();
     match up.upload(&bed.spool.dir().join(&name), &stop) {
-        Outcome::Refused(why) => assert!(why.contains("a PNG file"), "{why}"),
+        Outcome::Refused(why) => assert!(why.contains("expected a PNG image"), "{why}"),
         other => panic!("{other:?}"),
     }
     assert!(store.entries().is_empty());

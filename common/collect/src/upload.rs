@@ -283,6 +283,11 @@ impl Uploader {
                 Err(_) if !dir.exists() => return Outcome::Dropped,
                 Err(e) => return Outcome::Refused(format!("unreadable on the robot: {e:#}")),
             };
+            // Held to the store's own checks first: an offer it could not even decode would go
+            // unanswered, and be sent again, for ever.
+            if let Err(e) = wire::Manifest::decode(&m.encoded()) {
+                return Outcome::Refused(format!("no store takes it: {e}"));
+            }
             let chunks = Chunks::new(dir, &m);
             self.current = Some((dir.to_path_buf(), m, chunks, c));
         }

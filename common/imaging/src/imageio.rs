@@ -81,7 +81,7 @@ const PNG_SIGNATURE: [u8; 8] = [0x89, b'P', b'N', b'G', b'\r', b'\n', 0x1a, b'\n
 /// they are no PNG (a TIFF, a JPEG 2000, an EXR: codecs OpenCV would otherwise pick from the
 /// content) or the IHDR is malformed.
 pub fn png_header(bytes: &[u8], origin: &Path) -> Result<PngHeader> {
-    let not = |got: String| Error::ImageFormat { path: origin.into(), expected: "a PNG file".into(), got };
+    let not = |got: String| Error::ImageFormat { path: origin.into(), expected: "PNG".into(), got };
     if bytes.len() < 33 || bytes[..8] != PNG_SIGNATURE {
         let head: String = bytes.iter().take(4).map(|b| format!("{b:02x}")).collect();
         return Err(not(format!("{} bytes starting {head}", bytes.len())));
@@ -102,7 +102,7 @@ pub fn read_png_declared(path: &Path, width: u32, height: u32, bits: u8) -> Resu
     if (h.width, h.height, h.bits, h.colour) != (width, height, bits, 0) {
         return Err(Error::ImageFormat {
             path: path.into(),
-            expected: format!("a {width}x{height} {bits}-bit grey PNG (as declared)"),
+            expected: format!("{width}x{height} {bits}-bit grey PNG (as declared)"),
             got: format!("{}x{} {}-bit, colour type {}", h.width, h.height, h.bits, h.colour),
         });
     }
@@ -112,7 +112,7 @@ pub fn read_png_declared(path: &Path, width: u32, height: u32, bits: u8) -> Resu
     if mat.empty() || mat.channels() != 1 || mat.cols() as u32 != width || mat.rows() as u32 != height {
         return Err(Error::ImageFormat {
             path: path.into(),
-            expected: format!("a {width}x{height} grey PNG that decodes"),
+            expected: format!("{width}x{height} grey PNG that decodes"),
             got: if mat.empty() { "a file OpenCV cannot decode".into() } else { describe(&mat) },
         });
     }
