@@ -163,14 +163,7 @@ impl Follow {
             }
             // Only the store's own entries: a peer's (unsigned, or signed by another key) is
             // never fetched, whatever name it takes.
-            todo.retain(|e| match self.store.verify_entry(&self.prefix, e) {
-                Ok(()) => true,
-                Err(why) => {
-                    self.stats.rogue_entries.fetch_add(1, Ordering::Relaxed);
-                    tracing::debug!("{why}; ignored");
-                    false
-                }
-            });
+            todo.retain(|e| self.signed(e));
             todo.sort_by_key(|e| e.collected_unix_ms);
             for e in todo {
                 if stop.load(Ordering::Relaxed)
@@ -204,6 +197,18 @@ impl Follow {
                 }
             }
             std::thread::sleep(Duration::from_millis(200));
+        }
+    }
+
+    /// Whether the trusted store signed `e` (else counted and ignored).
+    fn signed(&self, e: &DatasetEntry) -> bool {
+        match self.store.verify_entry(&self.prefix, e) {
+            Ok(()) => true,
+            Err(why) => {
+                self.stats.rogue_entries.fetch_add(1, Ordering::Relaxed);
+                tracing::debug!("{why}; ignored");
+                false
+            }
         }
     }
 
@@ -345,7 +350,166 @@ impl Follow {
 
 #[cfg(test)]
 mod tests {
-    use super::inside;
+    use super::{inside, Follow, FollowStats};
+    use collect::spool::Spool;
+    use rand::{Rng, SeedableRng};
+    use std::sync::{Arc, Mutex};
+    use wire::{DatasetEntry, Message};
+
+    fn key(seed: u8) -> ed25519_dalek::SigningKey {
+        ed25519_dalek::SigningKey::from_bytes(&[seed; 32])
+    }
+
+    /// A real sequence taken in by a real store (in process, commits inline): the store, its
+    /// signed entry, the robot's files.
+    fn stored(work: &std::path::Path) -> (Arc<collect::store::Store>, DatasetEntry) {
+        let spool = Spool::open(&work.join("spool"), 1 << 30).unwrap();
+        let name = "robot1-1700000000001";
+        let dir = spool.begin(name).unwrap();
+        let mut w = imaging::dataset::SequenceWriter::new(&dir).unwrap();
+        std::fs::write(dir.join("crf.yaml"), imaging::Response::linear().to_g_func_yaml()).unwrap();
+        for b in 0..2 {
+            for (k, t) in [100.0, 1000.0, 10_000.0].into_iter().enumerate() {
+                let data = (0..16 * 12).map(|i| ((i * 37 + b * 11) % 4096 * (k + 1) * 4) as u16).collect();
+                w.write_stamped(&imaging::Image::from_vec(16, 12, data).unwrap(), b as f64 * 0.1, t, 0.0).unwrap();
+            }
+        }
+        let c = collect::pack::Collected {
+            robot: "robot1".into(),
+            sequence: name.into(),
+            collected_unix_ms: 1_700_000_000_001,
+            policy_version: None,
+            brightness: [0.2, 0.6],
+            brackets: 2,
+            raw_bytes: 6 * 16 * 12 * 2,
+        };
+        spool.finish(&c).unwrap();
+        let dir = spool.dir().join(name);
+        let m = collect::pack::manifest(&dir, &c, 256).unwrap();
+        let robots = collect::Robots::from_keys(vec![("robot1".into(), key(1).verifying_key())]);
+        let cfg = collect::store::StoreConfig::new(
+            &work.join("store"),
+            "expo",
+            "store",
+            robots,
+            collect::StoreKey::from_key(key(2)),
+        );
+        let store = Arc::new(collect::store::Store::open(cfg).unwrap());
+        let ask = |up: wire::Upload| {
+            let req =
+                wire::encode(&Message::Upload(wire::UploadRequest { nonce: collect::nonce(), upload: up })).unwrap();
+            store.handle("expo/dataset/upload/robot1", &req).unwrap().reply
+        };
+        let offer = collect::RobotKey::from_key(key(1)).offer("expo", &m, collect::unix_ms() + 60_000);
+        let wire::UploadReply::Need { missing } = ask(offer) else { panic!("no Need") };
+        let chunks = collect::pack::Chunks::new(&dir, &m);
+        for h in missing {
+            let bytes = chunks.read(&h).unwrap();
+            ask(wire::Upload::Chunk { robot: "robot1".into(), sequence: name.into(), hash: h, bytes });
+        }
+        assert!(matches!(
+            ask(wire::Upload::Commit { robot: "robot1".into(), sequence: name.into() }),
+            wire::UploadReply::Done { .. }
+        ));
+        let e = store.entries()[0].clone();
+        (store, e)
+    }
+
+    /// The follower's fetch fed by a peer that answers each file query with the store's bytes,
+    /// mutated ones (flipped, cut, grown, another file's, a PNG header declaring 60000 x 60000),
+    /// several replies in any order, or none; and entries with their fields changed. Whatever it
+    /// is sent: no panic, nothing written outside the cache, and a sequence taken is exactly the
+    /// robot's bytes.
+    #[test]
+    fn the_follower_fed_mutated_replies_takes_only_the_robots_bytes_and_writes_only_in_its_cache() {
+        let work = tempfile::tempdir().unwrap();
+        let (store, entry) = stored(work.path());
+        let original = work.path().join("store").join(&entry.sequence);
+        let hub = bus::MemoryHub::new();
+        let rng = Arc::new(Mutex::new(rand_chacha::ChaCha8Rng::seed_from_u64(11)));
+        let (st, r2) = (store.clone(), rng.clone());
+        let _peer = bus::Bus::memory(&hub)
+            .respond(&wire::keys::all_dataset_files("expo"), move |k, _| {
+                let mut rng = r2.lock().unwrap();
+                let real = st.file(k).unwrap_or_default();
+                let mut out = Vec::new();
+                // Mostly the store's bytes among others', in any order; sometimes none of them.
+                let with_real = rng.gen_bool(0.85);
+                for _ in 0..rng.gen_range(0..3) {
+                    let mut b = real.clone();
+                    match rng.gen_range(0..8) {
+                        0 if !b.is_empty() => {
+                            let i = rng.gen_range(0..b.len());
+                            b[i] ^= 1 << rng.gen_range(0..8);
+                        }
+                        1 => b.truncate(rng.gen_range(0..=b.len())),
+                        2 => b.extend_from_slice(&[0; 7]),
+                        3 if b.len() > 24 && b.starts_with(b"\x89PNG") => {
+                            b[16..20].copy_from_slice(&60000u32.to_be_bytes());
+                            b[20..24].copy_from_slice(&60000u32.to_be_bytes());
+                        }
+                        4 => b = st.file("expo/dataset/file/robot1-1700000000001/cam0.txt").unwrap_or_default(),
+                        _ => {}
+                    }
+                    out.push(b);
+                }
+                if with_real {
+                    let at = rng.gen_range(0..=out.len());
+                    out.insert(at, real);
+                }
+                out
+            })
+            .unwrap();
+        let cache = work.path().join("run/cache");
+        std::fs::create_dir_all(&cache).unwrap();
+        let sentinel = work.path().join("run/sentinel");
+        std::fs::write(&sentinel, b"x").unwrap();
+        let f = Follow {
+            bus: bus::Bus::memory(&hub),
+            prefix: "expo".into(),
+            cache: cache.clone(),
+            store: collect::TrustedStore::from_key(key(2).verifying_key()),
+            stats: Arc::new(FollowStats::default()),
+        };
+        let (mut taken, mut refused) = (0, 0);
+        for i in 0..300 {
+            let mut e = entry.clone();
+            match rng.lock().unwrap().gen_range(0..10) {
+                0 => e.manifest[i % 32] ^= 1,
+                1 => e.sequence = ["..", ".", "a/b", "robot1-2", ""][i % 5].into(),
+                2 => e.robot = "robot2".into(),
+                _ => {}
+            }
+            match if f.signed(&e) { f.take(&e) } else { Err(anyhow::anyhow!("unsigned")) } {
+                Ok(_) => {
+                    taken += 1;
+                    assert_eq!(e, entry, "took an entry the store did not sign");
+                    let got = cache.join(&entry.sequence);
+                    for p in
+                        ["cam0.txt", "crf.yaml", "cam0/00000000.png", "cam0/00000005.png", collect::store::MANIFEST]
+                    {
+                        assert_eq!(
+                            std::fs::read(got.join(p)).unwrap(),
+                            std::fs::read(original.join(p)).unwrap(),
+                            "{p}"
+                        );
+                    }
+                    // The next take fetches again rather than trusting the folder blindly.
+                    std::fs::remove_dir_all(&got).unwrap();
+                }
+                Err(_) => refused += 1,
+            }
+            assert!(sentinel.is_file());
+            for e in std::fs::read_dir(work.path().join("run")).unwrap().flatten() {
+                let n = e.file_name().to_string_lossy().into_owned();
+                assert!(n == "cache" || n == "sentinel", "{n} written beside the cache");
+            }
+        }
+        eprintln!("{taken} taken, {refused} refused, {:?}", f.stats);
+        // Both happen: the fuzz reaches past the checks, and the checks refuse.
+        assert!(taken > 10 && refused > 10, "{taken} taken, {refused} refused");
+        assert!(f.stats.rogue_files.load(std::sync::atomic::Ordering::Relaxed) > 0);
+    }
 
     #[test]
     fn inside_keeps_every_path_in_its_folder_whatever_the_name_says() {
