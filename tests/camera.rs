@@ -447,7 +447,7 @@ fn bracketing_capture_writes_a_dataset_ready_for_training_and_recording_keeps_th
 
 /// One of the shipped Zenoh configurations (configs/zenoh/) with this test's certificate
 /// folder, key prefix and listen endpoint, and `cert` in place of its own certificate name.
-fn zenoh_file(dir: &Path, example: &str, cert: &str, prefix: &str, listen: &str) -> PathBuf {
+pub(crate) fn zenoh_file(dir: &Path, example: &str, cert: &str, prefix: &str, listen: &str) -> PathBuf {
     let text = fixture::zenoh_example(example, dir, cert)
         .replace("\"tls/0.0.0.0:7447\"", &format!("\"{listen}\""))
         .replace("\"tls/0.0.0.0:7448\"", &format!("\"{listen}\""))

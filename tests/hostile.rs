@@ -557,3 +557,68 @@ fn a_slow_commit_holds_up_no_other_robots_requests() {
     assert_eq!(n(&st1.link_failures), 0, "robot1 polled its commit, no request timed out");
     assert!(n(&st2.chunks_sent) > 0);
 }
+
+/// The shipped robot-side access control (configs/zenoh/robot-mtls.json5) on the robot's own
+/// session, over mutual TLS: the store's certificate may answer its uploads, another
+/// certificate the same CA signed may not even declare that it does, so it never sees a query.
+#[test]
+fn over_mutual_tls_only_the_stores_certificate_sees_and_answers_a_robots_uploads() {
+    use bus::{Bus, BusConfig};
+    let d = fixture::tempdir();
+    let tls = d.path().join("tls");
+    let names = ["robot", "store", "intruder"].map(String::from).to_vec();
+    launch::tls::init(&launch::tls::TlsInitArgs { out: tls.clone(), names, san: vec![] }).unwrap();
+    let prefix = "hostile-acl";
+    let tls_ep = || bus::free_loopback_endpoint().unwrap().replacen("tcp/", "tls/", 1);
+    let robot_ep = tls_ep();
+    let robot_cfg = crate::camera::zenoh_file(&tls, "robot-mtls.json5", "robot", prefix, &robot_ep);
+    let robot_bus =
+        Bus::open(&BusConfig { prefix: prefix.into(), zenoh_config: Some(robot_cfg), ..BusConfig::default() }).unwrap();
+    let peer = |cert: &str| {
+        let cfg = crate::camera::zenoh_file(&tls, "learner-mtls.json5", cert, prefix, &tls_ep());
+        let c = BusConfig {
+            prefix: prefix.into(),
+            connect: vec![robot_ep.clone()],
+            zenoh_config: Some(cfg),
+            ..BusConfig::default()
+        };
+        Bus::open_within(&c, Duration::from_secs(20)).unwrap()
+    };
+    let k = keys(d.path(), &["robot1"]);
+    // The intruder first: it declares the upload queryable and counts what reaches it.
+    let intruder = peer("intruder");
+    let seen = Arc::new(std::sync::atomic::AtomicU64::new(0));
+    let s2 = seen.clone();
+    let _rogue = intruder
+        .respond(&keys::all_uploads(prefix), move |_, _| {
+            s2.fetch_add(1, Ordering::Relaxed);
+            Vec::new()
+        })
+        .unwrap();
+    let store_bus = peer("store");
+    let pubs = vec![k.robots[0].1.clone()];
+    let cfg = collect::store::StoreConfig::new(
+        &d.path().join("store"),
+        prefix,
+        "store",
+        collect::Robots::read(&pubs).unwrap(),
+        collect::StoreKey::read(&k.store_key).unwrap(),
+    );
+    let store = Arc::new(collect::store::Store::open(cfg).unwrap());
+    let _served = store.serve(&store_bus).unwrap();
+    let spool = Arc::new(Spool::open(&d.path().join("spool"), 1 << 30).unwrap());
+    burst(&spool, "robot1", 1, 2, (64, 48));
+    let mut ucfg = collect::upload::UploadConfig::new(prefix, "robot1", 0.0);
+    ucfg.retry = Duration::from_millis(500);
+    let up = collect::upload::Uploader::new(
+        robot_bus,
+        ucfg,
+        collect::RobotKey::read(&k.robots[0].0).unwrap(),
+        collect::TrustedStore::read(&k.store_pub).unwrap(),
+        spool.clone(),
+    );
+    let stats = upload_all(up, &spool, 60);
+    assert_eq!(store.entries().len(), 1, "the store's certificate answered the robot");
+    assert_eq!(seen.load(Ordering::Relaxed), 0, "the intruder's queryable saw a robot's query");
+    assert_eq!(stats.rogue_answers.load(Ordering::Relaxed), 0);
+}
