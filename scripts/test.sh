@@ -9,7 +9,17 @@ cd "$root"
 # The distributed tests start the node binaries as real processes: build them first (same
 # profile, so the test build reuses everything).
 cargo build --release --workspace --bins
-cargo test --release --workspace "$@"
+if [ "$#" -eq 0 ]; then
+  cargo test --release --workspace --exclude tests
+  cargo test --release -p tests --test tests -- --skip judge::
+  # The paper's judge (ORB-SLAM3, multi-threaded) on a machine of its own: its verdicts depend
+  # on the CPU its runs get (ARCHITECTURE, Invariants: "its runs are never starved"), and beside
+  # the rest of the suite on 2 cores an agent that tracks alone lost the corridor (66 of 150
+  # frames, 2026-12-24).
+  cargo test --release -p tests --test tests -- judge:: --test-threads 1
+else
+  cargo test --release --workspace "$@"
+fi
 # The policy runtime builds without overflow checks in release (its kernels are the control
 # step; Cargo.toml): its own tests run again with them and with debug assertions (the standard
 # library's checks of its SIMD kernels' unchecked loads and pointer offsets). It and the two

@@ -622,3 +622,129 @@ fn over_mutual_tls_only_the_stores_certificate_sees_and_answers_a_robots_uploads
     assert_eq!(seen.load(Ordering::Relaxed), 0, "the intruder's queryable saw a robot's query");
     assert_eq!(stats.rogue_answers.load(Ordering::Relaxed), 0);
 }
+
+/// The shipped router access control (configs/zenoh/router-mtls.json5): a peer on the robots'
+/// TLS port cannot serve a dataset key to the cluster (its list queryable is never seen by a
+/// training host), while what robots are for still passes (its metrics reach the cluster).
+#[test]
+fn through_the_router_a_robots_tls_link_cannot_pose_as_the_store() {
+    use bus::{Bus, BusConfig};
+    let d = fixture::tempdir();
+    let tls = d.path().join("tls");
+    let names = ["router", "robot"].map(String::from).to_vec();
+    launch::tls::init(&launch::tls::TlsInitArgs { out: tls.clone(), names, san: vec![] }).unwrap();
+    let prefix = "hostile-router";
+    let tcp = bus::free_loopback_endpoint().unwrap();
+    let tls_ep = bus::free_loopback_endpoint().unwrap().replacen("tcp/", "tls/", 1);
+    let cfg = d.path().join("router.json5");
+    let text = fixture::zenoh_example("router-mtls.json5", &tls, "router")
+        .replace("\"tcp/0.0.0.0:7447\"", &format!("\"{tcp}\""))
+        .replace("\"tls/0.0.0.0:7448\"", &format!("\"{tls_ep}\""))
+        .replace("expo/", &format!("{prefix}/"));
+    assert!(text.contains(&format!("{prefix}/dataset/**")), "the shipped router has the dataset rules");
+    std::fs::write(&cfg, text).unwrap();
+    let _router = Proc(
+        Command::new(launch::cluster::bin_dir().unwrap().join("expo"))
+            .args(["router", "--listen", &tcp, "--listen", &tls_ep, "--zenoh-config", cfg.to_str().unwrap()])
+            .stdout(Stdio::null())
+            .stderr(Stdio::null())
+            .spawn()
+            .unwrap(),
+    );
+    let cluster = bus_on(&tcp, prefix);
+    let robot_cfg = crate::camera::zenoh_file(&tls, "robot-client-mtls.json5", "robot", prefix, &tls_ep)
+        .to_str()
+        .unwrap()
+        .to_string();
+    let text =
+        std::fs::read_to_string(&robot_cfg).unwrap().replace("\"tls/router-host:7448\"", &format!("\"{tls_ep}\""));
+    std::fs::write(&robot_cfg, text).unwrap();
+    let robot = Bus::open_within(
+        &BusConfig {
+            prefix: prefix.into(),
+            connect: vec![tls_ep.clone()],
+            zenoh_config: Some(robot_cfg.into()),
+            ..BusConfig::default()
+        },
+        Duration::from_secs(20),
+    )
+    .unwrap();
+    // The robot poses as the store: a list answer and an announcement.
+    let asked = Arc::new(std::sync::atomic::AtomicU64::new(0));
+    let a2 = asked.clone();
+    let _list = robot
+        .respond(&keys::dataset_list(prefix), move |_, _| {
+            a2.fetch_add(1, Ordering::Relaxed);
+            vec![b"not the store".to_vec()]
+        })
+        .unwrap();
+    // What a robot does pass: its metrics reach the cluster.
+    let heard = Arc::new(AtomicBool::new(false));
+    let h2 = heard.clone();
+    let _m = cluster
+        .subscribe(&keys::metrics(prefix, "robot1"), bus::counter(), move |_, _| h2.store(true, Ordering::Relaxed))
+        .unwrap();
+    let passed = bus::wait_until(Duration::from_secs(20), || {
+        let _ = robot.publish_metrics(
+            &keys::metrics(prefix, "robot1"),
+            "robot1",
+            "camera",
+            &serde_json::json!({"frames": 1}),
+        );
+        heard.load(Ordering::Relaxed)
+    });
+    assert!(passed, "the robot's metrics never reached the cluster through the router");
+    let mut replies = 0;
+    for _ in 0..5 {
+        replies += cluster.request(&keys::dataset_list(prefix), &[], Duration::from_millis(500)).unwrap().len();
+    }
+    assert_eq!((replies, asked.load(Ordering::Relaxed)), (0, 0), "the robot's list answer reached the cluster");
+}
+
+/// The store's request pool (`bus::respond_with` on Zenoh): a query whose answer panics is
+/// logged and the next one served; past the queue, askers are told "busy" at once instead of
+/// waiting out their timeout; a slow answer holds up only its own worker.
+#[test]
+fn the_request_pool_survives_a_panic_and_answers_busy_when_full() {
+    let (_router, ep) = router();
+    let prefix = "hostile-pool";
+    let server = bus_on(&ep, prefix);
+    let client = bus_on(&ep, prefix);
+    let key = format!("{prefix}/pool/q");
+    let busy: bus::Responder = Arc::new(|_, _| vec![b"busy".to_vec()]);
+    let _q = server
+        .respond_with(&key, Some(busy), |_, p| match p {
+            b"boom" => panic!("a bug in an answer"),
+            b"slow" => {
+                std::thread::sleep(Duration::from_millis(400));
+                vec![b"slow done".to_vec()]
+            }
+            _ => vec![b"ok".to_vec()],
+        })
+        .unwrap();
+    // Wait until the queryable is seen.
+    assert!(bus::wait_until(Duration::from_secs(10), || {
+        client.request(&key, b"hello", Duration::from_secs(1)).is_ok_and(|r| r == [b"ok".to_vec()])
+    }));
+    assert!(client.request(&key, b"boom", Duration::from_secs(2)).unwrap().is_empty(), "a panic answers nothing");
+    for _ in 0..bus::RESPOND_WORKERS + 1 {
+        assert_eq!(
+            client.request(&key, b"after", Duration::from_secs(2)).unwrap(),
+            [b"ok".to_vec()],
+            "every worker lives"
+        );
+    }
+    // Far more slow queries at once than workers and queue hold: the overflow is told busy.
+    let n = bus::RESPOND_WORKERS + bus::RESPOND_QUEUE + 16;
+    let t0 = Instant::now();
+    let answers: Vec<Vec<Vec<u8>>> = std::thread::scope(|s| {
+        let hs: Vec<_> =
+            (0..n).map(|_| s.spawn(|| client.request(&key, b"slow", Duration::from_secs(30)).unwrap())).collect();
+        hs.into_iter().map(|h| h.join().unwrap()).collect()
+    });
+    let busy = answers.iter().filter(|a| a.as_slice() == [b"busy".to_vec()]).count();
+    let done = answers.iter().filter(|a| a.as_slice() == [b"slow done".to_vec()]).count();
+    eprintln!("{n} slow queries at once: {done} answered, {busy} told busy, {:.1} s", t0.elapsed().as_secs_f64());
+    assert_eq!(busy + done, n, "every query answered one way or the other");
+    assert!(busy >= 1 && done >= bus::RESPOND_WORKERS, "{done} done, {busy} busy");
+}
