@@ -314,8 +314,8 @@ impl Follow {
     }
 
     /// Fetches `e`'s sequence into `cache/<sequence>`: the manifest, then every file it lists,
-    /// written into a partial folder renamed into place once whole; the entry itself as its
-    /// provenance.
+    /// written into `cache/.partial/<sequence>` and renamed into place once whole; the entry
+    /// itself as its provenance.
     fn fetch(&self, e: &DatasetEntry) -> anyhow::Result<PathBuf> {
         wire::check_name(&e.sequence).map_err(|m| anyhow!("sequence `{}`: {m}", e.sequence))?;
         let to = inside(&self.cache, &e.sequence)?;
@@ -323,7 +323,8 @@ impl Follow {
         if Self::cached(&m, &raw, &to) {
             return Ok(to);
         }
-        let part = inside(&self.cache, &format!("{}.partial", e.sequence))?;
+        // Under `.partial/`: no sequence name starts with a dot, so none is ever this folder.
+        let part = inside(&self.cache, &format!(".partial/{}", e.sequence))?;
         if part.exists() {
             std::fs::remove_dir_all(&part).with_context(|| format!("clearing {}", part.display()))?;
         }
