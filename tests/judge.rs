@@ -116,11 +116,22 @@ fn saved_frames_read_back_as_the_run_made_them() {
     assert_eq!(cam.split_whitespace().count(), 6);
     let yaml = std::fs::read_to_string(frames.join("orbslam3.yaml")).unwrap();
     assert!(yaml.contains("ORBextractor.nFeatures: 1000") && yaml.contains("Camera.fps: 2.000"), "{yaml}");
-    // A listing that names a missing frame is an error naming the line.
+    // As ORB-SLAM3's mono_tum reads it: three lines skipped, then frame 0 first.
     let listing = std::fs::read_to_string(frames.join("rgb.txt")).unwrap();
+    let lines: Vec<&str> = listing.lines().collect();
+    assert!(lines[..3].iter().all(|l| l.starts_with('#')), "{listing}");
+    assert!(lines[3].ends_with("frames/000000.png") && lines.len() == 3 + saved.len(), "{listing}");
+    // TUM-mono's times.txt: id, seconds, exposure in ms.
+    let times = std::fs::read_to_string(frames.join("times.txt")).unwrap();
+    assert_eq!(times.lines().count(), saved.len());
+    for (l, f) in times.lines().zip(&saved) {
+        let v: Vec<f64> = l.split_whitespace().map(|x| x.parse().unwrap()).collect();
+        assert!((v[1] - f.timestamp).abs() < 1e-6 && (v[2] - f.time_us / 1000.0).abs() < 1e-6, "{l} against {f:?}");
+    }
+    // A listing that names a missing frame is an error naming the line.
     std::fs::write(frames.join("rgb.txt"), listing.replace("frames/000003.png", "frames/gone.png")).unwrap();
     let e = format!("{:#}", launch::judge::read_frames(&frames).unwrap_err());
-    assert!(e.contains("rgb.txt:6") && e.contains("gone.png"), "{e}");
+    assert!(e.contains("rgb.txt:7") && e.contains("gone.png"), "{e}");
 }
 
 /// table.json without what the clock decides (the controllers' ms per frame, the judge's wall time).
@@ -300,4 +311,32 @@ fn orbslam3_judges_every_shipped_agent_better_than_an_exposure_held_for_either_h
             assert!(judged_worse(cell(h), agent), "{h} is not judged worse than {a}:\n{md}");
         }
     }
+}
+
+/// No quiet change of judge: a table asked for without `--judge` is ORB-SLAM3's or an error that
+/// names the set-up step (and says how to ask for expo's VO by name).
+#[test]
+fn a_table_without_orbslam3_installed_is_an_error_naming_the_setup_not_another_judge() {
+    let d = fixture::tempdir();
+    let seq = fixture::scene("switch", 40);
+    let run = |env: &[(&str, &str)], extra: &[&str]| {
+        let mut c = std::process::Command::new(launch::cluster::bin_dir().unwrap().join("expo"));
+        c.args(["eval", "table", "--seq", seq.to_str().unwrap(), "--controllers", "builtin", "--speeds", "1"])
+            .args(["--out", d.path().join("t").to_str().unwrap()])
+            .args(extra);
+        for (k, v) in env {
+            c.env(k, v);
+        }
+        c.output().unwrap()
+    };
+    let o = run(&[("EXPO_ORBSLAM3_PYTHON", "/nonexistent/python")], &[]);
+    let err = String::from_utf8_lossy(&o.stderr);
+    assert!(!o.status.success(), "a table without its judge ran: {err}");
+    assert!(err.contains("scripts/setup.sh") && err.contains("--judge expo"), "{err}");
+    assert!(!d.path().join("t/table.md").exists(), "nothing judged by another judge was written");
+    // ORB-SLAM3 there, its vocabulary not: the error says how to make it.
+    let missing = d.path().join("none.txt");
+    let o = run(&[], &["--vocab", missing.to_str().unwrap()]);
+    let err = String::from_utf8_lossy(&o.stderr);
+    assert!(!o.status.success() && err.contains("expo vo vocabulary"), "{err}");
 }

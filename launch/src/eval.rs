@@ -59,8 +59,9 @@ pub struct TableArgs {
 /// Which judge scores the runs, and how.
 #[derive(Args, Debug, Clone)]
 pub struct JudgeArgs {
-    /// The judge: orbslam3 (the paper's; the default when scripts/setup.sh installed it and a
-    /// vocabulary exists) or expo (its own VO).
+    /// The judge: orbslam3 (the paper's, the default: an error naming the set-up step when
+    /// ORB-SLAM3 or its vocabulary is missing, never a quiet change of judge) or expo (its own
+    /// VO, asked for by name).
     #[arg(long, value_enum)]
     pub judge: Option<JudgeKind>,
     /// Runs of the judge per cell (ORB-SLAM3 is multi-threaded and not deterministic); the
@@ -113,14 +114,9 @@ pub enum Judge {
 impl JudgeArgs {
     pub fn resolve(&self) -> anyhow::Result<(Judge, usize)> {
         let vocab = self.vocab.clone().unwrap_or_else(default_vocabulary);
-        let kind = self.judge.unwrap_or(if judge::orbslam3_python().is_some() && vocab.is_file() {
-            JudgeKind::Orbslam3
-        } else {
-            tracing::warn!(
-                "ORB-SLAM3 or its vocabulary is missing (scripts/setup.sh, expo vo vocabulary): judging with expo's VO"
-            );
-            JudgeKind::Expo
-        });
+        // The paper's judge unless another is named: a table that quietly switched judges would
+        // read like the paper's and not be it.
+        let kind = self.judge.unwrap_or(JudgeKind::Orbslam3);
         let repeats = self.repeats.unwrap_or(if kind == JudgeKind::Orbslam3 { 3 } else { 1 });
         anyhow::ensure!(repeats >= 1, "--repeats must be at least 1");
         Ok(match kind {

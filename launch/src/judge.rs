@@ -7,7 +7,8 @@
 //!   states and poses come back as JSON and are scored here ([`score`]).
 //!
 //! A saved run (`expo eval --save-frames DIR`, `expo eval table --save-frames DIR`) is a folder
-//! any VO or SLAM can read: `rgb.txt` (TUM's layout: `timestamp frames/NNNNNN.png`), the 8-bit
+//! any VO or SLAM can read: `rgb.txt` (TUM's layout: its three header lines, then `timestamp
+//! frames/NNNNNN.png`), `times.txt` (TUM-mono's: `id timestamp exposure_ms`), the 8-bit
 //! frames as the judge saw them, `exposure.txt` (`timestamp exposure_us time_us gain_db`),
 //! `groundtruth.txt` (TUM, when the sequence has poses), `camera.txt` (`fx fy cx cy width
 //! height` at the frames' size) and `orbslam3.yaml` (ORB-SLAM3's settings for them).
@@ -107,17 +108,23 @@ pub fn save_frames(dir: &Path, run: &EvalRun, intrinsics: Option<&Intrinsics>) -
     anyhow::ensure!(!run.frames.is_empty(), "the run kept no frames (EvalConfig::keep_all_frames)");
     let frames_dir = dir.join("frames");
     io(std::fs::create_dir_all(&frames_dir), "creating", &frames_dir)?;
-    let mut listing =
-        String::from("# the frames as the exposure controller made them, 8-bit grey\n# timestamp filename\n");
+    // TUM's three header lines exactly: ORB-SLAM3's mono_tum skips three lines, no more, no less.
+    let mut listing = String::from(
+        "# grey images: the frames as the exposure controller made them, 8-bit\n# file: expo eval --save-frames\n# timestamp filename\n",
+    );
     let mut exposures = String::from("# timestamp exposure_us time_us gain_db\n");
+    // TUM-mono's (and DSO's) times.txt: frame id, timestamp in seconds, exposure time in ms.
+    let mut times = String::new();
     for (i, (f, r)) in run.frames.iter().zip(&run.records).enumerate() {
         let name = format!("frames/{i:06}.png");
         imaging::imageio::write(&dir.join(&name), &f.image)?;
         let _ = writeln!(listing, "{:.6} {name}", f.timestamp);
         let _ = writeln!(exposures, "{:.6} {} {} {}", f.timestamp, r.exposure, r.time_us, r.gain_db);
+        let _ = writeln!(times, "{i:06} {:.6} {:.6}", f.timestamp, r.time_us / 1000.0);
     }
     io(std::fs::write(dir.join("rgb.txt"), listing), "writing", &dir.join("rgb.txt"))?;
     io(std::fs::write(dir.join("exposure.txt"), exposures), "writing", &dir.join("exposure.txt"))?;
+    io(std::fs::write(dir.join("times.txt"), times), "writing", &dir.join("times.txt"))?;
     if run.frames.iter().all(|f| f.pose.is_some()) {
         let gt: Vec<StampedPose> =
             run.frames.iter().filter_map(|f| f.pose.map(|pose| StampedPose { timestamp: f.timestamp, pose })).collect();
@@ -344,11 +351,14 @@ pub struct Orbslam3 {
 impl Orbslam3 {
     pub fn new(vocabulary: &Path, period_ms: f64, jobs: usize) -> anyhow::Result<Self> {
         anyhow::ensure!(jobs >= 1, "--judge-jobs must be at least 1");
-        let python = orbslam3_python()
-            .context("ORB-SLAM3 is not installed: run scripts/setup.sh (it makes the pyorbslam3 venv), or set EXPO_ORBSLAM3_PYTHON")?;
+        let python = orbslam3_python().context(
+            "ORB-SLAM3 (the table's judge) is not installed: run scripts/setup.sh (it makes the pyorbslam3 venv), \
+             or set EXPO_ORBSLAM3_PYTHON; --judge expo judges with expo's own VO instead",
+        )?;
         anyhow::ensure!(
             vocabulary.is_file(),
-            "vocabulary {} does not exist (make one: expo vo vocabulary)",
+            "ORB-SLAM3's vocabulary {} does not exist: make it with `expo vo vocabulary` (scripts/demo.sh does), \
+             or give --vocab; --judge expo judges with expo's own VO instead",
             vocabulary.display()
         );
         anyhow::ensure!(period_ms.is_finite() && period_ms >= 0.0, "--judge-period-ms must be a non-negative number");
