@@ -26,6 +26,7 @@ pub mod synthetic;
 pub mod tls;
 pub mod train;
 pub mod validate;
+pub mod verdict;
 pub mod vo;
 
 use clap::{Parser, Subcommand};
