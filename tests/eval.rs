@@ -297,3 +297,66 @@ fn the_shipped_agents_load_and_beat_a_fixed_exposure_on_inliers_on_the_held_out_
     }
     assert!(fixed.settle_frames.iter().any(|r| r.is_none()), "{:?}", fixed.settle_frames);
 }
+
+/// Worlds, not only runs: two seeds of one scene, named `<scene>-s<seed>`, make one row over
+/// worlds whose figures are the medians of the per-world cells (computed here from the cells,
+/// not by the code under test), with the same verdict twice.
+#[test]
+fn sequences_of_one_scene_make_a_row_over_worlds_with_figures_from_their_cells() {
+    let d = fixture::tempdir();
+    let mut seqs = Vec::new();
+    for seed in [11u64, 12] {
+        let to = d.path().join(format!("switch-s{seed}"));
+        fixture::copy_seq(fixture::scene_seeded("switch", 60, 60, seed), &to);
+        seqs.push(to);
+    }
+    let methods = ["builtin", "zhang24", "fixed:100", "fixed:20000"];
+    let args = |out: &str| launch::eval::TableArgs {
+        seq: seqs.clone(),
+        speeds: vec![2],
+        controllers: methods.iter().map(|s| s.to_string()).collect(),
+        out: d.path().join(out),
+        json: true,
+        size: (256, 192),
+        judge: launch::eval::JudgeArgs { judge: Some(launch::judge::JudgeKind::Expo), ..Default::default() },
+    };
+    let (md, cells) = launch::eval::table(&args("a")).unwrap();
+    assert!(md.contains("Over worlds"), "{md}");
+    let json: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(d.path().join("a/table.json")).unwrap()).unwrap();
+    let worlds = json["worlds"].as_array().unwrap();
+    assert_eq!(worlds.len(), 1, "{worlds:?}");
+    assert_eq!(worlds[0]["scene"], "switch");
+    assert_eq!(worlds[0]["worlds"], serde_json::json!(["switch-s11", "switch-s12"]));
+    for (i, m) in methods.iter().enumerate() {
+        // One run per cell (expo's VO): the row figure is the mean of the two worlds' RMSE,
+        // a failure counting as the failure threshold.
+        let per: Vec<f64> = ["switch-s11", "switch-s12"]
+            .iter()
+            .map(|w| {
+                let c = cells.iter().find(|c| c.seq == *w && c.controller == *m).unwrap();
+                if c.failed {
+                    launch::eval::FAILURE_RMSE
+                } else {
+                    c.rpe_trans_rmse_all.unwrap().min(launch::eval::FAILURE_RMSE)
+                }
+            })
+            .collect();
+        let got = worlds[0]["cells"][i]["summary"]["median"].as_f64().unwrap();
+        assert!((got - (per[0] + per[1]) / 2.0).abs() < 1e-9, "{m}: {got} against {per:?}");
+        let failed = per.iter().filter(|&&p| p >= launch::eval::FAILURE_RMSE).count() as u64;
+        assert_eq!(worlds[0]["cells"][i]["summary"]["worlds_failed"], failed, "{m}");
+    }
+    let best = worlds[0]["best"].as_str().map(String::from);
+    assert!(best.is_none() || worlds[0]["leading"].as_array().unwrap().iter().any(|l| l.as_str() == best.as_deref()));
+    // The same command, the same verdict over worlds.
+    launch::eval::table(&args("b")).unwrap();
+    let again: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(d.path().join("b/table.json")).unwrap()).unwrap();
+    assert_eq!(again["worlds"], json["worlds"]);
+    // Folder names: only a trailing -s<digits> makes a world.
+    assert_eq!(launch::eval::world_of("corridor-s11"), Some("corridor"));
+    assert_eq!(launch::eval::world_of("hallway-seq"), None);
+    assert_eq!(launch::eval::world_of("switch"), None);
+    assert_eq!(launch::eval::world_of("-s3"), None);
+}

@@ -521,6 +521,148 @@ pub struct TableJson {
     pub agreement: Vec<Agreement>,
     /// Per row, the best controller and those the judge cannot tell from it.
     pub rows: Vec<RowVerdict>,
+    /// Rows over worlds (`verdict`): sequences named `<scene>-s<seed>` make one row per scene
+    /// and speed; empty when no scene has two worlds.
+    pub worlds: Vec<WorldRow>,
+}
+
+/// One controller on a row over worlds.
+#[derive(Clone, Debug, serde::Serialize)]
+pub struct WorldCell {
+    pub controller: String,
+    pub summary: crate::verdict::Summary,
+    /// Against the first controller of the table (Built-in, when it leads the list) and
+    /// against the row's best.
+    pub against_first: crate::verdict::Paired,
+    pub against_best: Option<crate::verdict::Paired>,
+}
+
+/// A scene at a speed over its worlds: the verdict of `verdict::leading`.
+#[derive(Clone, Debug, serde::Serialize)]
+pub struct WorldRow {
+    pub scene: String,
+    pub speed: usize,
+    /// The sequences (worlds) in it, in order.
+    pub worlds: Vec<String>,
+    pub best: Option<String>,
+    pub leading: Vec<String>,
+    pub cells: Vec<WorldCell>,
+}
+
+/// The scene a sequence's folder is a world of: its name without a trailing `-s<seed>`
+/// (`corridor-s11` is a world of `corridor`); none when it has no such suffix.
+pub fn world_of(name: &str) -> Option<&str> {
+    let (scene, seed) = name.rsplit_once("-s")?;
+    (!scene.is_empty() && !seed.is_empty() && seed.bytes().all(|b| b.is_ascii_digit())).then_some(scene)
+}
+
+/// A cell's runs as `verdict` takes them: each repeat's all-pairs RMSE, `None` for a failed one.
+fn runs_of(c: &Cell) -> Vec<Option<f64>> {
+    if c.repeats.is_empty() {
+        vec![if c.failed { None } else { c.rpe_trans_rmse_all }]
+    } else {
+        c.repeats.iter().map(|r| if r.failed { None } else { Some(r.rpe_trans_rmse_all) }).collect()
+    }
+}
+
+/// Rows over worlds from a table's cells (scenes with at least two worlds), and their markdown.
+pub fn world_rows(
+    cells: &[Cell],
+    seqs: &[String],
+    speeds: &[usize],
+    controllers: &[String],
+) -> (Vec<WorldRow>, String) {
+    let mut scenes: Vec<(String, Vec<String>)> = Vec::new();
+    for s in seqs {
+        if let Some(scene) = world_of(s) {
+            match scenes.iter_mut().find(|(n, _)| n == scene) {
+                Some((_, w)) => w.push(s.clone()),
+                None => scenes.push((scene.to_string(), vec![s.clone()])),
+            }
+        }
+    }
+    scenes.retain(|(_, w)| w.len() >= 2);
+    let mut out = Vec::new();
+    let mut md = String::new();
+    if scenes.is_empty() {
+        return (out, md);
+    }
+    let labels: Vec<String> = controllers.iter().map(|c| label(c)).collect();
+    let _ = write!(md, "\nOver worlds (sequences `<scene>-s<seed>`; `verdict`'s rule):\n\n| scene | speed | worlds | {} |\n|---|---|---|", labels.join(" | "));
+    md += &"---|".repeat(controllers.len());
+    md.push('\n');
+    for (scene, worlds) in &scenes {
+        for &speed in speeds {
+            let runs: Vec<crate::verdict::Runs> = controllers
+                .iter()
+                .map(|c| crate::verdict::Runs {
+                    worlds: worlds
+                        .iter()
+                        .map(|w| {
+                            cells
+                                .iter()
+                                .find(|x| &x.seq == w && x.speed == speed && &x.controller == c)
+                                .map_or_else(Vec::new, runs_of)
+                        })
+                        .collect(),
+                })
+                .collect();
+            // One seed per row: the same row, the same verdict.
+            let seed = scene.bytes().fold(speed as u64, |h, b| h.wrapping_mul(131).wrapping_add(b as u64));
+            let verdict = crate::verdict::leading(&runs, seed);
+            let best = verdict.as_ref().map(|v| v.0);
+            let group = verdict.as_ref().map(|v| v.1.clone()).unwrap_or_default();
+            let mut row_cells = Vec::new();
+            let _ = write!(md, "| {scene} | x{speed} | {} |", worlds.len());
+            for (i, r) in runs.iter().enumerate() {
+                let summary = crate::verdict::summarise(r);
+                let against_first = crate::verdict::paired(r, &runs[0], seed ^ 0x5eed ^ i as u64);
+                let against_best = best.map(|b| crate::verdict::paired(r, &runs[b], seed ^ i as u64));
+                let failed = if summary.worlds_failed > 0 {
+                    format!(", {}/{} failed", summary.worlds_failed, summary.worlds)
+                } else {
+                    String::new()
+                };
+                let vs = |p: &crate::verdict::Paired| format!("{}/{}/{}", p.world_wins, p.world_ties, p.world_losses);
+                let t = format!(
+                    "{:.3} [{:.3}-{:.3}] ±{:.3}{failed}; vs {} {}",
+                    summary.median,
+                    summary.world_spread.0,
+                    summary.world_spread.1,
+                    summary.thread_spread / 2.0,
+                    labels[0],
+                    vs(&against_first)
+                );
+                let t = if best == Some(i) {
+                    format!("**{t}**")
+                } else if group.contains(&i) {
+                    format!("≈ {t}")
+                } else {
+                    t
+                };
+                let _ = write!(md, " {t} |");
+                row_cells.push(WorldCell { controller: controllers[i].clone(), summary, against_first, against_best });
+            }
+            md.push('\n');
+            out.push(WorldRow {
+                scene: scene.clone(),
+                speed,
+                worlds: worlds.clone(),
+                best: best.map(|b| controllers[b].clone()),
+                leading: group.iter().map(|&g| controllers[g].clone()).collect(),
+                cells: row_cells,
+            });
+        }
+    }
+    let _ = writeln!(
+        md,
+        "\nA cell: the median over worlds of each world's median run (a failed run counts as RMSE {FAILURE_RMSE}), [the lowest-highest world], ±half the median range of one world's runs (the judge's threads), the worlds failed, and world wins/ties/losses against {} (ties within {:.0}%). Bold: the lowest figure among controllers that failed in at most half the worlds; ≈: the leading group, every controller whose bootstrap {:.0}% interval against the best (worlds and runs resampled, {} times, seeded per row) reaches zero.",
+        labels[0],
+        crate::verdict::TIE * 100.0,
+        crate::verdict::CONFIDENCE * 100.0,
+        crate::verdict::RESAMPLES
+    );
+    (out, md)
 }
 
 /// What a row says: the controller with the lowest median RMSE, and the leading group, the
@@ -860,6 +1002,10 @@ pub fn table(a: &TableArgs) -> anyhow::Result<(String, Vec<Cell>)> {
             list.join("; ")
         );
     }
+    let seq_names: Vec<String> =
+        a.seq.iter().map(|s| s.file_name().map(|n| n.to_string_lossy().into_owned()).unwrap_or_default()).collect();
+    let (worlds, worlds_md) = world_rows(&cells, &seq_names, &a.speeds, &a.controllers);
+    md += &worlds_md;
     let (judge_kind, period_ms, jobs, vocabulary) = match &judge {
         Judge::Expo => (JudgeKind::Expo, None, None, None),
         Judge::Orbslam3(j) => {
@@ -896,6 +1042,7 @@ pub fn table(a: &TableArgs) -> anyhow::Result<(String, Vec<Cell>)> {
         no_motion,
         agreement,
         rows,
+        worlds,
     };
     std::fs::write(a.out.join("table.json"), serde_json::to_string_pretty(&doc)?).context("writing table.json")?;
     // Reaction: per controller, frames to recover after each light step (x1 runs).
