@@ -305,7 +305,8 @@ fn the_shipped_agents_load_and_beat_a_fixed_exposure_on_inliers_on_the_held_out_
 fn sequences_of_one_scene_make_a_row_over_worlds_with_figures_from_their_cells() {
     let d = fixture::tempdir();
     let mut seqs = Vec::new();
-    for seed in [11u64, 12] {
+    // Dev seeds (docs/seeds.md): the test seeds 11-13 are for the table alone.
+    for seed in [3u64, 4] {
         let to = d.path().join(format!("switch-s{seed}"));
         fixture::copy_seq(fixture::scene_seeded("switch", 60, 60, seed), &to);
         seqs.push(to);
@@ -327,11 +328,11 @@ fn sequences_of_one_scene_make_a_row_over_worlds_with_figures_from_their_cells()
     let worlds = json["worlds"].as_array().unwrap();
     assert_eq!(worlds.len(), 1, "{worlds:?}");
     assert_eq!(worlds[0]["scene"], "switch");
-    assert_eq!(worlds[0]["worlds"], serde_json::json!(["switch-s11", "switch-s12"]));
+    assert_eq!(worlds[0]["worlds"], serde_json::json!(["switch-s3", "switch-s4"]));
     for (i, m) in methods.iter().enumerate() {
         // One run per cell (expo's VO): the row figure is the mean of the two worlds' RMSE,
         // a failure counting as the failure threshold.
-        let per: Vec<f64> = ["switch-s11", "switch-s12"]
+        let per: Vec<f64> = ["switch-s3", "switch-s4"]
             .iter()
             .map(|w| {
                 let c = cells.iter().find(|c| c.seq == *w && c.controller == *m).unwrap();
