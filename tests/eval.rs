@@ -162,6 +162,7 @@ fn the_table_has_every_cell_for_every_method_and_marks_the_best_and_the_failures
         out: out.clone(),
         json: true,
         size: (256, 192),
+        no_cache: false,
         judge: launch::eval::JudgeArgs { judge: Some(launch::judge::JudgeKind::Expo), ..Default::default() },
     };
     let (md, cells) = launch::eval::table(&args).unwrap();
@@ -319,6 +320,7 @@ fn sequences_of_one_scene_make_a_row_over_worlds_with_figures_from_their_cells()
         out: d.path().join(out),
         json: true,
         size: (256, 192),
+        no_cache: false,
         judge: launch::eval::JudgeArgs { judge: Some(launch::judge::JudgeKind::Expo), ..Default::default() },
     };
     let (md, cells) = launch::eval::table(&args("a")).unwrap();
@@ -360,4 +362,80 @@ fn sequences_of_one_scene_make_a_row_over_worlds_with_figures_from_their_cells()
     assert_eq!(launch::eval::world_of("hallway-seq"), None);
     assert_eq!(launch::eval::world_of("switch"), None);
     assert_eq!(launch::eval::world_of("-s3"), None);
+}
+
+/// The table keeps each judged cell in OUT/cells/: the same command again reads every cell back
+/// (the same table.json), a run cut short resumes from the cells it finished, and the key moves
+/// with anything that moves a verdict (weights, judge settings, size, speed, sequence).
+#[test]
+fn a_table_run_again_or_cut_short_picks_up_its_cells_and_their_key_moves_with_the_inputs() {
+    let d = fixture::tempdir();
+    let seq = fixture::scene("switch", 40);
+    let args = launch::eval::TableArgs {
+        seq: vec![seq.to_path_buf()],
+        speeds: vec![1, 2],
+        controllers: vec!["builtin".into(), "zhang24".into()],
+        out: d.path().join("t"),
+        json: true,
+        size: (256, 192),
+        no_cache: false,
+        judge: launch::eval::JudgeArgs { judge: Some(launch::judge::JudgeKind::Expo), ..Default::default() },
+    };
+    launch::eval::table(&args).unwrap();
+    let cells_dir = d.path().join("t/cells");
+    let files = |dir: &Path| {
+        let mut v: Vec<(String, std::time::SystemTime)> = std::fs::read_dir(dir)
+            .unwrap()
+            .flatten()
+            .map(|e| (e.file_name().to_string_lossy().into_owned(), e.metadata().unwrap().modified().unwrap()))
+            .collect();
+        v.sort();
+        v
+    };
+    let first = files(&cells_dir);
+    assert_eq!(first.len(), 4, "one file per cell: {first:?}");
+    let json1 = std::fs::read_to_string(d.path().join("t/table.json")).unwrap();
+    // Run again: every cell read back, nothing judged or written again, the same table.
+    launch::eval::table(&args).unwrap();
+    assert_eq!(files(&cells_dir), first);
+    assert_eq!(std::fs::read_to_string(d.path().join("t/table.json")).unwrap(), json1);
+    // Cut short: one cell never finished. The next run judges it alone.
+    std::fs::remove_file(cells_dir.join(&first[2].0)).unwrap();
+    launch::eval::table(&args).unwrap();
+    let after = files(&cells_dir);
+    assert_eq!(after.len(), 4);
+    for (i, (a, b)) in first.iter().zip(&after).enumerate() {
+        assert_eq!(a.0, b.0, "the same keys");
+        assert_eq!(a.1 == b.1, i != 2, "only the missing cell was judged again");
+    }
+    // The key.
+    let w1 = d.path().join("a.safetensors");
+    let w2 = d.path().join("b.safetensors");
+    std::fs::write(&w1, b"weights one").unwrap();
+    std::fs::write(&w2, b"weights two").unwrap();
+    let key = |spec: &str, size, speed, judge: &str| launch::eval::cell_key("seq", spec, size, speed, judge).unwrap();
+    let base = key(&format!("policy:{}", w1.display()), (256, 192), 2, "expo repeats=1");
+    std::fs::write(&w2, b"weights one").unwrap();
+    let same_bytes = key(&format!("policy:{}", w2.display()), (256, 192), 2, "expo repeats=1");
+    assert_ne!(base, same_bytes, "the controller's spec is in the key too");
+    std::fs::write(&w1, b"weights one, retrained").unwrap();
+    assert_ne!(key(&format!("policy:{}", w1.display()), (256, 192), 2, "expo repeats=1"), base, "weights");
+    std::fs::write(&w1, b"weights one").unwrap();
+    assert_eq!(key(&format!("policy:{}", w1.display()), (256, 192), 2, "expo repeats=1"), base, "stable");
+    assert_ne!(key(&format!("policy:{}", w1.display()), (256, 192), 2, "expo repeats=3"), base, "judge settings");
+    assert_ne!(key(&format!("policy:{}", w1.display()), (512, 384), 2, "expo repeats=1"), base, "size");
+    assert_ne!(key(&format!("policy:{}", w1.display()), (256, 192), 1, "expo repeats=1"), base, "speed");
+    assert_ne!(
+        launch::eval::cell_key("other", "builtin", (256, 192), 2, "j").unwrap(),
+        launch::eval::cell_key("seq", "builtin", (256, 192), 2, "j").unwrap()
+    );
+    // The sequence's digest moves with any byte of it.
+    let copy = d.path().join("copy");
+    fixture::copy_seq(seq, &copy);
+    let before = launch::eval::dir_digest(&copy).unwrap();
+    assert_eq!(before, launch::eval::dir_digest(seq).unwrap(), "the same bytes under another folder");
+    let mut cam0 = std::fs::read_to_string(copy.join("cam0.txt")).unwrap();
+    cam0.push('\n');
+    std::fs::write(copy.join("cam0.txt"), cam0).unwrap();
+    assert_ne!(launch::eval::dir_digest(&copy).unwrap(), before);
 }

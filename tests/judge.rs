@@ -172,6 +172,8 @@ fn the_expo_judge_gives_the_same_table_twice() {
             out: out.clone(),
             json: true,
             size: (256, 192),
+            // Both tables judged afresh (their folders differ anyway): the judge is what is compared.
+            no_cache: true,
             judge: launch::eval::JudgeArgs { judge: Some(launch::judge::JudgeKind::Expo), ..Default::default() },
         };
         launch::eval::table(&args).unwrap();
@@ -205,6 +207,7 @@ fn held_exposures_are_judged_worse(judge: &str, repeats: usize) {
         out: d.path().join("table"),
         json: true,
         size: (256, 192),
+        no_cache: false,
         judge: launch::eval::JudgeArgs {
             judge: None,
             repeats: Some(repeats),
@@ -295,6 +298,7 @@ fn orbslam3_judges_every_shipped_agent_better_than_an_exposure_held_for_either_h
         out: d.path().join("table"),
         json: true,
         size: (256, 192),
+        no_cache: false,
         judge: launch::eval::JudgeArgs {
             judge: Some(launch::judge::JudgeKind::Orbslam3),
             repeats: Some(2),

@@ -52,8 +52,88 @@ pub struct TableArgs {
     /// 512x384`; a smaller one would be upsampled).
     #[arg(long, default_value = WORK_SIZE_ARG, value_parser = crate::parse_size)]
     pub size: (usize, usize),
+    /// Judge every cell again, ignoring the cells kept in OUT/cells/ by an earlier run (by
+    /// default a cell already judged with the same sequence, controller, weights, size, speed
+    /// and judge settings is read back: a re-run or an interrupted run picks up where it was).
+    #[arg(long)]
+    pub no_cache: bool,
     #[command(flatten)]
     pub judge: JudgeArgs,
+}
+
+/// Bump when what a cell's figures mean changes (scoring, evaluation, rendering): cells kept by
+/// an older expo are then never read back.
+pub const CELL_CACHE_VERSION: u32 = 1;
+
+/// BLAKE3 of every file under `dir` (relative path, length and bytes, in sorted order), hex.
+pub fn dir_digest(dir: &Path) -> anyhow::Result<String> {
+    fn walk(root: &Path, d: &Path, out: &mut Vec<PathBuf>) -> anyhow::Result<()> {
+        for e in std::fs::read_dir(d).with_context(|| format!("reading {}", d.display()))? {
+            let p = e.with_context(|| format!("reading {}", d.display()))?.path();
+            if p.is_dir() {
+                walk(root, &p, out)?;
+            } else {
+                out.push(p);
+            }
+        }
+        Ok(())
+    }
+    let mut files = Vec::new();
+    walk(dir, dir, &mut files)?;
+    files.sort();
+    let mut h = blake3::Hasher::new();
+    for f in files {
+        let rel = f.strip_prefix(dir).unwrap_or(&f).to_string_lossy().into_owned();
+        let bytes = std::fs::read(&f).with_context(|| format!("reading {}", f.display()))?;
+        h.update(&(rel.len() as u64).to_le_bytes());
+        h.update(rel.as_bytes());
+        h.update(&(bytes.len() as u64).to_le_bytes());
+        h.update(&bytes);
+    }
+    Ok(h.finalize().to_hex().to_string())
+}
+
+/// What a cell's verdict depends on besides its sequence: the judge, its runs and pace, its
+/// vocabulary's bytes, how many runs share the machine.
+pub fn judge_settings(judge: &Judge, repeats: usize) -> anyhow::Result<String> {
+    Ok(match judge {
+        Judge::Expo => format!("expo repeats={repeats}"),
+        Judge::Orbslam3(j) => {
+            let vocab = std::fs::read(&j.vocabulary).with_context(|| format!("reading {}", j.vocabulary.display()))?;
+            format!(
+                "orbslam3 repeats={repeats} period_ms={} jobs={} vocabulary={}",
+                j.period_ms,
+                j.jobs,
+                blake3::hash(&vocab).to_hex()
+            )
+        }
+    })
+}
+
+/// The key of one cell in OUT/cells: the cache's version, the sequence's digest, the controller
+/// (and for `policy:FILE` its weights' digest), the frame size, the speed and the judge's
+/// settings. Anything else that moves a verdict must be in one of them.
+pub fn cell_key(
+    seq_digest: &str,
+    spec: &str,
+    size: (usize, usize),
+    speed: usize,
+    judge: &str,
+) -> anyhow::Result<String> {
+    let weights = match spec.strip_prefix("policy:") {
+        Some(f) => {
+            let b = std::fs::read(f).with_context(|| format!("reading {f}"))?;
+            blake3::hash(&b).to_hex().to_string()
+        }
+        None => String::new(),
+    };
+    let text = format!(
+        "v{CELL_CACHE_VERSION}\nexpo {}\nseq {seq_digest}\ncontroller {spec}\nweights {weights}\nsize {}x{}\nspeed {speed}\njudge {judge}",
+        env!("CARGO_PKG_VERSION"),
+        size.0,
+        size.1
+    );
+    Ok(blake3::hash(text.as_bytes()).to_hex().to_string())
 }
 
 /// Which judge scores the runs, and how.
@@ -132,7 +212,7 @@ pub use crate::judge::FAILURE_RMSE;
 
 /// One cell of the table: a controller on a sequence at a speed. With ORB-SLAM3 the figures
 /// are those of the median repeat (`repeats` holds every one).
-#[derive(Clone, Debug, serde::Serialize)]
+#[derive(Clone, Debug, serde::Serialize, serde::Deserialize)]
 pub struct Cell {
     pub seq: String,
     pub speed: usize,
@@ -838,6 +918,32 @@ pub fn table(a: &TableArgs) -> anyhow::Result<(String, Vec<Cell>)> {
     let jobs: Vec<(usize, usize, &String)> = (0..data.len())
         .flat_map(|i| a.speeds.iter().flat_map(move |&sp| a.controllers.iter().map(move |c| (i, sp, c))))
         .collect();
+    // Cells judged before with the same inputs are read back (OUT/cells/<key>.json).
+    let cache = a.out.join("cells");
+    let settings = judge_settings(&judge, repeats)?;
+    let digests: Vec<String> = a.seq.iter().map(|s| dir_digest(s)).collect::<anyhow::Result<_>>()?;
+    let keys: Vec<String> = jobs
+        .iter()
+        .map(|&(i, speed, spec)| cell_key(&digests[i], spec, a.size, speed, &settings))
+        .collect::<anyhow::Result<_>>()?;
+    if !a.no_cache {
+        std::fs::create_dir_all(&cache).with_context(|| format!("creating {}", cache.display()))?;
+    }
+    let cached = |k: &str| -> Option<Cell> {
+        if a.no_cache {
+            return None;
+        }
+        let text = std::fs::read(cache.join(format!("{k}.json"))).ok()?;
+        serde_json::from_slice(&text).ok()
+    };
+    let reused = keys.iter().filter(|k| cached(k).is_some()).count();
+    if reused > 0 {
+        eprintln!(
+            "expo: {reused} of {} cells judged before with the same inputs, read back from {} (--no-cache judges them again)",
+            jobs.len(),
+            cache.display()
+        );
+    }
     // Frames for ORB-SLAM3 go where the user asked, else into a folder that goes when we do.
     let scratch = tempfile::tempdir().context("a temporary folder for the judge's frames")?;
     let frames_root = a.judge.save_frames.clone().unwrap_or_else(|| scratch.path().to_path_buf());
@@ -857,9 +963,16 @@ pub fn table(a: &TableArgs) -> anyhow::Result<(String, Vec<Cell>)> {
         .context("the table's worker threads")?;
     let cells: Vec<Cell> = pool.install(|| {
         jobs.par_iter()
-            .map(|&(i, speed, spec)| -> anyhow::Result<Cell> {
-                let d = &data[i];
+            .zip(&keys)
+            .map(|(&(i, speed, spec), key)| -> anyhow::Result<Cell> {
                 let seq = a.seq[i].file_name().map(|n| n.to_string_lossy().into_owned()).unwrap_or_default();
+                if let Some(mut c) = cached(key) {
+                    // The same inputs under another folder name: the row is named by this one.
+                    c.seq = seq;
+                    pb.inc(1);
+                    return Ok(c);
+                }
+                let d = &data[i];
                 let (mut c, side) = controller(spec, d)?;
                 let cfg = EvalConfig {
                     speed,
@@ -884,6 +997,14 @@ pub fn table(a: &TableArgs) -> anyhow::Result<(String, Vec<Cell>)> {
                         // Judged: the frames need not wait for the whole table (GBs at 512x384).
                         let _ = std::fs::remove_dir_all(&dir);
                     }
+                }
+                if !a.no_cache {
+                    // Written whole (a temporary file renamed): a kill leaves a cell or none.
+                    let f = cache.join(format!("{key}.json"));
+                    let tmp = cache.join(format!("{key}.tmp{}", std::process::id()));
+                    std::fs::write(&tmp, serde_json::to_vec(&cell)?)
+                        .and_then(|_| std::fs::rename(&tmp, &f))
+                        .with_context(|| format!("keeping the cell in {}", f.display()))?;
                 }
                 pb.inc(1);
                 Ok(cell)

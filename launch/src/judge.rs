@@ -26,7 +26,7 @@ use std::time::{Duration, Instant};
 use vision::geometry::Intrinsics;
 
 /// Which judge scores the table.
-#[derive(Clone, Copy, Debug, PartialEq, Eq, clap::ValueEnum, Serialize)]
+#[derive(Clone, Copy, Debug, PartialEq, Eq, clap::ValueEnum, Serialize, Deserialize)]
 #[serde(rename_all = "lowercase")]
 pub enum JudgeKind {
     /// expo's own keyframe VO (deterministic, in-process).
@@ -469,7 +469,7 @@ impl Drop for Slot<'_> {
 }
 
 /// What one judge run says of a controller's frames.
-#[derive(Clone, Debug, Serialize)]
+#[derive(Clone, Debug, Serialize, Deserialize)]
 pub struct Score {
     pub frames: usize,
     /// Frames tracked (ORB-SLAM3's state OK).
