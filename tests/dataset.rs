@@ -127,7 +127,7 @@ fn the_switch_scene_turns_the_lights_off_and_on() {
 
 #[test]
 fn corridor_and_parking_spend_half_their_path_far_darker_than_the_other_half() {
-    // What makes exposure decide on them (README, "The table"): no held exposure serves both
+    // What makes exposure decide on them (docs/judge.md, "The table"): no held exposure serves both
     // halves. The corridor's lamp-lit first half and parking's hall have a mid-grey exposure over
     // 5 EV above the sunlit alley's and yard's (6.5 measured on both at 512x384), and the bright
     // part holds the whole second half of the path.

@@ -275,7 +275,7 @@ fn judged_worse(h: &launch::eval::Cell, b: &launch::eval::Cell) -> bool {
 /// where the run starts (the corridor's first reference exposure), and right for where it ends
 /// (the alley's last). ORB-SLAM3 must judge both held exposures worse than every agent. A held
 /// exposure between the two (5 ms, the corridor 3.6 EV under) ties some agents on the demo's
-/// corridor x2 (README, "The table"): ORB-SLAM3 forgives under-exposure; this test is about the
+/// corridor x2 (docs/judge.md, "The table"): ORB-SLAM3 forgives under-exposure; this test is about the
 /// camera set for one half of the scene, which an agent must beat.
 #[test]
 fn orbslam3_judges_every_shipped_agent_better_than_an_exposure_held_for_either_half_of_the_corridor() {
