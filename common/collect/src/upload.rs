@@ -138,6 +138,9 @@ pub struct Uploader {
     /// The sequence under way: its folder, manifest, chunks (made once per sequence, not per
     /// attempt).
     current: Option<(PathBuf, wire::Manifest, Chunks, pack::Collected)>,
+    /// Ignored answers are logged at most this often (a peer answering every chunk would
+    /// otherwise fill the robot's log); all are counted.
+    rogue_log: std::sync::Mutex<bus::Every>,
 }
 
 impl Uploader {
@@ -154,6 +157,7 @@ impl Uploader {
             stats: Arc::default(),
             corrupt_next: Arc::default(),
             current: None,
+            rogue_log: std::sync::Mutex::new(bus::Every::secs(10.0)),
         }
     }
 
@@ -194,7 +198,11 @@ impl Uploader {
                 Err(e) => format!("an answer that does not decode: {e}"),
             };
             ignored += 1;
-            tracing::warn!("{key}: {why}; ignored");
+            let total = self.stats.rogue_answers.load(Ordering::Relaxed) + ignored;
+            // The first at once, then one line per period.
+            if total == 1 || self.rogue_log.lock().is_ok_and(|mut e| e.due().is_some()) {
+                tracing::warn!("{key}: {why}; ignored ({total} answers from other peers so far)");
+            }
         }
         self.stats.rogue_answers.fetch_add(ignored, Ordering::Relaxed);
         answer.ok_or_else(|| {
