@@ -748,3 +748,50 @@ fn the_request_pool_survives_a_panic_and_answers_busy_when_full() {
     assert_eq!(busy + done, n, "every query answered one way or the other");
     assert!(busy >= 1 && done >= bus::RESPOND_WORKERS, "{done} done, {busy} busy");
 }
+
+/// Without the store's key, neither side starts trusting the network: a robot asked to upload
+/// and an actor asked to follow both refuse, saying how to make the pair.
+#[test]
+fn a_robot_or_an_actor_without_the_stores_key_refuses_to_start_and_says_how_to_make_one() {
+    use clap::Parser;
+    let d = fixture::tempdir();
+    let k = keys(d.path(), &["robot1"]);
+    let seq = format!("sim:{}", fixture::hallway().display());
+    let spool = d.path().join("spool");
+    let argv = [
+        "camera_node",
+        "--camera",
+        &seq,
+        "--frames",
+        "5",
+        "--collect",
+        "burst:2,every:1",
+        "--spool",
+        spool.to_str().unwrap(),
+        "--robot-key",
+        k.robots[0].0.to_str().unwrap(),
+        "--name",
+        "robot1",
+    ];
+    let e = camera_node::run(camera_node::Args::try_parse_from(argv).unwrap(), Arc::new(AtomicBool::new(false)))
+        .expect_err("a robot uploading with no store key started");
+    let e = format!("{e:#}");
+    assert!(e.contains("--store-key") && e.contains("expo keys generate --name store"), "{e}");
+    let launch = d.path().join("actor.toml");
+    let text =
+        crate::collect::actor_launch(fixture::hallway(), "no-key", &d.path().join("cache")) + "follow_dataset = true\n";
+    std::fs::write(&launch, text).unwrap();
+    let args = actor_node::Args {
+        bus: node::BusArgs { config: Some(launch), name: Some("actor-0".into()), ..Default::default() },
+        seq: vec![],
+        envs: Some(1),
+        seed: Some(1),
+        steps: Some(1),
+        trust_store: None,
+    };
+    let e = format!(
+        "{:#}",
+        actor_node::run(args, Arc::new(AtomicBool::new(false))).expect_err("an actor followed with no key")
+    );
+    assert!(e.contains("trust_store") && e.contains("expo keys generate --name store"), "{e}");
+}
