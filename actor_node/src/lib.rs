@@ -157,6 +157,7 @@ pub fn run_on(args: Args, mut cfg: ClusterConfig, bus: &Bus, stop: Arc<AtomicBoo
             };
             let store =
                 collect::TrustedStore::read(k).with_context(|| format!("actors.trust_store {}", k.display()))?;
+            tracing::info!("following the dataset store whose key is {} ({})", store.fingerprint(), k.display());
             // Each actor fetches into a folder of its own (two on one host never share one).
             let cache = a
                 .dataset_cache

@@ -602,13 +602,15 @@ fn start_collecting(
                 )
             };
             let store = ::collect::TrustedStore::read(sk).with_context(|| format!("--store-key {}", sk.display()))?;
+            let print = store.fingerprint();
             let cfg = ::collect::upload::UploadConfig::new(prefix, name, a.upload_kbps);
             let mut up = ::collect::upload::Uploader::new(bus.clone(), cfg, key, store, spool);
             handles.upload = Some(up.stats.clone());
             let stop = stop.clone();
             tracing::info!(
-                "uploading the spool {} to the dataset store as robot `{name}` at {} kbit/s",
+                "uploading the spool {} to the dataset store (key {}) as robot `{name}` at {} kbit/s",
                 dir.display(),
+                print,
                 a.upload_kbps
             );
             Some(std::thread::Builder::new().name("upload".into()).spawn(move || up.run(&stop))?)

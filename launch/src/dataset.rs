@@ -337,6 +337,7 @@ pub fn serve(a: &ServeArgs, stop: &std::sync::atomic::AtomicBool) -> anyhow::Res
     let prefix = c.bus.prefix.clone();
     let robots = collect::Robots::read(&a.robots)?;
     let key = collect::StoreKey::read(&a.key).with_context(|| format!("--key {}", a.key.display()))?;
+    let print = collect::fingerprint(&key.verifying_key());
     let mut cfg = collect::store::StoreConfig::new(&a.dir, &prefix, &name, robots.clone(), key);
     cfg.max_sequence_bytes = a.max_sequence_mb.saturating_mul(1 << 20);
     cfg.robot_quota_bytes = a.robot_quota_mb.saturating_mul(1 << 20);
@@ -347,7 +348,7 @@ pub fn serve(a: &ServeArgs, stop: &std::sync::atomic::AtomicBool) -> anyhow::Res
     let _alive = bus.alive(&prefix, &name)?;
     let m = store.metrics();
     eprintln!(
-        "expo: dataset store `{name}` at {} ({} sequences, {} MiB), taking uploads from {} on `{}`",
+        "expo: dataset store `{name}` (key {print}) at {} ({} sequences, {} MiB), taking uploads from {} on `{}`",
         a.dir.display(),
         m.dataset_sequences,
         m.dataset_bytes >> 20,

@@ -137,6 +137,13 @@ impl StoreKey {
     }
 }
 
+/// A public key's short fingerprint (the first 16 hex digits of BLAKE3 over its 32 bytes): what
+/// the store prints at start and a robot or an actor logs, so an operator can see both hold the
+/// same pair.
+pub fn fingerprint(key: &VerifyingKey) -> String {
+    blake3::hash(key.as_bytes()).to_hex()[..16].to_string()
+}
+
 /// The store a robot or an actor trusts: its public key (`--store-key`, `[actors] trust_store`).
 #[derive(Clone)]
 pub struct TrustedStore {
@@ -154,6 +161,10 @@ impl TrustedStore {
 
     pub fn from_key(key: VerifyingKey) -> Self {
         TrustedStore { key }
+    }
+
+    pub fn fingerprint(&self) -> String {
+        fingerprint(&self.key)
     }
 
     /// The reply, when `a` verifies under the store's key for this robot's request `nonce`.

@@ -558,3 +558,14 @@ fn frames_that_are_no_png_of_the_declared_size_are_refused_before_any_decoding()
     }
     assert!(store.entries().is_empty());
 }
+
+#[test]
+fn the_store_and_those_trusting_it_print_the_same_short_fingerprint() {
+    let store = StoreKey::from_key(key(STORE_SEED));
+    let trusted = TrustedStore::from_key(key(STORE_SEED).verifying_key());
+    let f = crate::fingerprint(&store.verifying_key());
+    assert_eq!(f, trusted.fingerprint());
+    assert_eq!(f.len(), 16);
+    assert!(f.chars().all(|c| c.is_ascii_hexdigit()));
+    assert_ne!(f, TrustedStore::from_key(key(1).verifying_key()).fingerprint());
+}
