@@ -112,3 +112,12 @@ pub fn shout(what: &str) {
     use std::io::Write;
     let _ = writeln!(std::io::stderr(), "\n!!! NOT CHECKED: {what}\n");
 }
+
+/// The Python of the independent checkers (PyPI's eclipse-zenoh, rosbags, mcap), set by
+/// scripts/setup.sh in .cargo/config.toml.
+pub fn ros_python() -> String {
+    std::env::var("EXPO_ROS_PYTHON")
+        .ok()
+        .or_else(|| option_env!("EXPO_ROS_PYTHON").map(String::from))
+        .expect("EXPO_ROS_PYTHON is set by scripts/setup.sh (.cargo/config.toml)")
+}

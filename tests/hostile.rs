@@ -16,13 +16,6 @@ use std::sync::{Arc, Mutex};
 use std::time::{Duration, Instant};
 use wire::{keys, Message};
 
-fn ros_python() -> String {
-    std::env::var("EXPO_ROS_PYTHON")
-        .ok()
-        .or_else(|| option_env!("EXPO_ROS_PYTHON").map(String::from))
-        .expect("EXPO_ROS_PYTHON is set by scripts/setup.sh (.cargo/config.toml)")
-}
-
 /// A process killed when dropped (also when the test fails).
 struct Proc(Child);
 
@@ -61,7 +54,7 @@ struct Rogue {
 impl Rogue {
     fn start(ep: &str, prefix: &str, args: &[&str]) -> Rogue {
         let script = Path::new(env!("CARGO_MANIFEST_DIR")).join("py/rogue_store.py");
-        let mut child = Command::new(ros_python())
+        let mut child = Command::new(fixture::ros_python())
             .arg(script)
             .args([ep, prefix])
             .args(args)

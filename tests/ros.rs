@@ -10,13 +10,6 @@ use std::process::{Command, Stdio};
 use std::sync::atomic::{AtomicBool, Ordering};
 use std::sync::Arc;
 
-fn ros_python() -> String {
-    std::env::var("EXPO_ROS_PYTHON")
-        .ok()
-        .or_else(|| option_env!("EXPO_ROS_PYTHON").map(String::from))
-        .expect("EXPO_ROS_PYTHON is set by scripts/setup.sh (.cargo/config.toml)")
-}
-
 fn script(name: &str) -> PathBuf {
     Path::new(env!("CARGO_MANIFEST_DIR")).join("py").join(name)
 }
@@ -49,7 +42,7 @@ fn field<'a>(v: &'a serde_json::Value, k: &str) -> &'a serde_json::Value {
 fn ros2_nodes_and_mcap_readers_take_the_camera_nodes_frames() {
     let d = fixture::tempdir();
     let ep = bus::free_loopback_endpoint().unwrap();
-    let mut py = Command::new(ros_python())
+    let mut py = Command::new(fixture::ros_python())
         .arg(script("ros2_listen.py"))
         .args([ep.as_str(), "0", "/cam0/image_raw", "20", "60"])
         .stdout(Stdio::piped())
@@ -123,7 +116,7 @@ fn ros2_nodes_and_mcap_readers_take_the_camera_nodes_frames() {
         .any(|t| t.contains("/MP/%/%/expo_cam0/%cam0%camera_info/sensor_msgs::msg::dds_::CameraInfo_/")));
 
     // The recording, as Foxglove's Python tools read it: every controlled frame, its telemetry.
-    let out = Command::new(ros_python()).arg(script("mcap_read.py")).arg(&mcap).output().unwrap();
+    let out = Command::new(fixture::ros_python()).arg(script("mcap_read.py")).arg(&mcap).output().unwrap();
     assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
     let rec: serde_json::Value = serde_json::from_slice(&out.stdout).unwrap();
     assert_eq!(field(&rec, "profile"), "ros2");
@@ -225,7 +218,7 @@ fn expo_record_takes_a_cameras_frames_from_the_bus_to_mcap_and_to_a_sequence() {
     let img: imaging::Image<u16> = imaging::imageio::read_u16(&folder.join("cam0/00000029.png")).unwrap();
     assert_eq!((img.width, img.height), (160, 120));
     // The MCAP file, read by Foxglove's Python tools.
-    let out = Command::new(ros_python()).arg(script("mcap_read.py")).arg(&mcap).output().unwrap();
+    let out = Command::new(fixture::ros_python()).arg(script("mcap_read.py")).arg(&mcap).output().unwrap();
     assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
     let v: serde_json::Value = serde_json::from_slice(&out.stdout).unwrap();
     let images = field(&v, "images").as_array().unwrap();

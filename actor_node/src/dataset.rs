@@ -266,10 +266,10 @@ impl Follow {
     fn pick(&self, replies: Vec<Vec<u8>>, ok: impl Fn(&[u8]) -> bool) -> Option<Vec<u8>> {
         let mut chosen = None;
         for b in replies {
-            if chosen.is_none() && ok(&b) {
-                chosen = Some(b);
-            } else if !ok(&b) {
+            if !ok(&b) {
                 self.stats.rogue_files.fetch_add(1, Ordering::Relaxed);
+            } else if chosen.is_none() {
+                chosen = Some(b);
             }
         }
         chosen

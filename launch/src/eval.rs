@@ -761,11 +761,7 @@ pub struct RowVerdict {
 
 /// A cell's RMSE over its runs, a failed run as infinite.
 fn run_rmses(c: &Cell) -> Vec<f64> {
-    if c.repeats.is_empty() {
-        vec![if c.failed { f64::INFINITY } else { c.rpe_trans_rmse_all.unwrap_or(f64::INFINITY) }]
-    } else {
-        c.repeats.iter().map(|r| if r.failed { f64::INFINITY } else { r.rpe_trans_rmse_all }).collect()
-    }
+    runs_of(c).into_iter().map(|r| r.unwrap_or(f64::INFINITY)).collect()
 }
 
 /// The row's best (lowest median RMSE among the cells that did not fail) and its leading group

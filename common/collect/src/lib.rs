@@ -254,29 +254,34 @@ pub fn unix_ms() -> u64 {
     std::time::SystemTime::now().duration_since(std::time::UNIX_EPOCH).map(|d| d.as_millis() as u64).unwrap_or(0)
 }
 
-/// A digest as 64 hex digits (a chunk's file name in the store).
-pub fn hex(h: &wire::Hash) -> String {
+/// Bytes as lower-case hex digits (a chunk's digest is its file name in the store, a nonce its
+/// line in `.staging/spent`).
+pub fn hex(h: &[u8]) -> String {
     h.iter().map(|b| format!("{b:02x}")).collect()
 }
 
 /// Writes `bytes` to `path` through a temporary file and a rename: readers see the whole file
 /// or none.
 pub fn write_atomic(path: &Path, bytes: &[u8]) -> Result<()> {
-    let tmp = path.with_extension(format!("tmp{}", std::process::id()));
-    std::fs::write(&tmp, bytes).with_context(|| format!("writing {}", tmp.display()))?;
-    std::fs::rename(&tmp, path).with_context(|| format!("renaming {} to {}", tmp.display(), path.display()))
+    write_renamed(path, bytes, false)
 }
 
 #[cfg(test)]
 mod tests;
 
-/// Writes `bytes` to `path` through a temporary file, fsynced before the rename: after a power
-/// cut the file is whole or absent (the folder's own fsync, `sync_dir`, keeps the rename).
+/// `write_atomic` with the temporary file fsynced before the rename: after a power cut the file
+/// is whole or absent (the folder's own fsync, `sync_dir`, keeps the rename).
 pub fn write_durable(path: &Path, bytes: &[u8]) -> Result<()> {
+    write_renamed(path, bytes, true)
+}
+
+fn write_renamed(path: &Path, bytes: &[u8], durable: bool) -> Result<()> {
     use std::io::Write as _;
     let tmp = path.with_extension(format!("tmp{}", std::process::id()));
     let mut f = std::fs::File::create(&tmp).with_context(|| format!("creating {}", tmp.display()))?;
-    f.write_all(bytes).and_then(|_| f.sync_all()).with_context(|| format!("writing {}", tmp.display()))?;
+    f.write_all(bytes)
+        .and_then(|_| if durable { f.sync_all() } else { Ok(()) })
+        .with_context(|| format!("writing {}", tmp.display()))?;
     std::fs::rename(&tmp, path).with_context(|| format!("renaming {} to {}", tmp.display(), path.display()))
 }
 

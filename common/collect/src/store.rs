@@ -188,10 +188,6 @@ fn lock<T>(m: &Mutex<T>) -> std::sync::MutexGuard<'_, T> {
     m.lock().unwrap_or_else(|p| p.into_inner())
 }
 
-fn hex16(n: &Nonce) -> String {
-    n.iter().map(|b| format!("{b:02x}")).collect()
-}
-
 fn unhex16(s: &str) -> Option<Nonce> {
     if s.len() != 32 {
         return None;
@@ -280,7 +276,10 @@ impl Store {
                         ))
                     } else {
                         // Checked again as if it came now: a key no longer trusted loses its offers.
-                        s.take_offer(&manifest, nonce, expires_unix_ms, &signature, now)
+                        s.cfg
+                            .robots
+                            .verify(&s.cfg.prefix, &manifest, &nonce, expires_unix_ms, &signature)
+                            .and_then(|()| s.take_offer(&manifest, nonce, expires_unix_ms, now))
                     }
                 }
                 _ => Err("not an offer".into()),
@@ -512,24 +511,22 @@ impl Store {
     }
 
     fn save_spent(&self) {
-        let text: String = lock(&self.spent).iter().map(|(n, t)| format!("{} {t}\n", hex16(n))).collect();
+        let text: String = lock(&self.spent).iter().map(|(n, t)| format!("{} {t}\n", crate::hex(n))).collect();
         if let Err(e) = crate::write_atomic(&self.spent_path(), text.as_bytes()) {
             tracing::warn!("{e:#}: spent offers kept in memory only");
         }
     }
 
-    /// Checks an offer (trust, signature, expiry, nonce, names, size, frame size, chunk lengths)
-    /// and keeps it in memory, forgetting the robot's oldest offers while it holds too many or
-    /// stages too much.
+    /// Checks an offer whose signature its caller verified (expiry, nonce, names, size, frame
+    /// size, chunk lengths) and keeps it in memory, forgetting the robot's oldest offers while it
+    /// holds too many or stages too much.
     fn take_offer(
         &self,
         m: &Manifest,
         nonce: Nonce,
         expires_unix_ms: u64,
-        signature: &[u8],
         now: u64,
     ) -> std::result::Result<(), String> {
-        self.cfg.robots.verify(&self.cfg.prefix, m, &nonce, expires_unix_ms, signature)?;
         if expires_unix_ms <= now {
             return Err(format!("an offer that expired {} s ago", (now - expires_unix_ms) / 1000));
         }
@@ -632,7 +629,7 @@ impl Store {
         if let Some(e) = self.has(&m.sequence) {
             return UploadReply::Done { sequence: e.sequence, frames: e.frames };
         }
-        if let Err(why) = self.take_offer(&m, nonce, expires, &signature, crate::unix_ms()) {
+        if let Err(why) = self.take_offer(&m, nonce, expires, crate::unix_ms()) {
             self.stats.offers_refused.fetch_add(1, Ordering::Relaxed);
             tracing::warn!("refused an offer of {} from {}: {why}", m.sequence, m.robot);
             // The robot may try again after an expiry question (a clock) or a quota; a
@@ -644,15 +641,16 @@ impl Store {
         if let Err(e) = crate::write_atomic(&self.offer_path(&m.robot, &m.sequence), raw) {
             tracing::warn!("{e:#}: the offer is kept in memory only");
         }
-        let missing: Vec<Hash> = m.chunks().into_iter().filter(|h| !self.chunk_path(h).is_file()).collect();
+        let all = m.chunks();
+        let total = all.len();
+        let missing: Vec<Hash> = all.into_iter().filter(|h| !self.chunk_path(h).is_file()).collect();
         tracing::info!(
-            "{} offers {} ({} files, {} kB): {} of {} chunks to come",
+            "{} offers {} ({} files, {} kB): {} of {total} chunks to come",
             m.robot,
             m.sequence,
             m.files.len(),
             m.bytes() / 1000,
-            missing.len(),
-            m.chunks().len()
+            missing.len()
         );
         UploadReply::Need { missing }
     }
@@ -801,7 +799,8 @@ impl Store {
     /// that ended while the store was down, temporary files of a write cut short).
     fn collect_orphans(&self) {
         let dir = self.cfg.dir.join(".staging/chunks");
-        let used: HashSet<String> = lock(&self.offers).values().flat_map(|o| o.chunks.keys().map(crate::hex)).collect();
+        let used: HashSet<String> =
+            lock(&self.offers).values().flat_map(|o| o.chunks.keys().map(|h| crate::hex(h))).collect();
         let Ok(rd) = std::fs::read_dir(&dir) else { return };
         let mut n = 0;
         for e in rd.flatten() {
