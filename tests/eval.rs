@@ -163,6 +163,7 @@ fn the_table_has_every_cell_for_every_method_and_marks_the_best_and_the_failures
         json: true,
         size: (256, 192),
         no_cache: false,
+        plan: false,
         judge: launch::eval::JudgeArgs { judge: Some(launch::judge::JudgeKind::Expo), ..Default::default() },
     };
     let (md, cells) = launch::eval::table(&args).unwrap();
@@ -321,6 +322,7 @@ fn sequences_of_one_scene_make_a_row_over_worlds_with_figures_from_their_cells()
         json: true,
         size: (256, 192),
         no_cache: false,
+        plan: false,
         judge: launch::eval::JudgeArgs { judge: Some(launch::judge::JudgeKind::Expo), ..Default::default() },
     };
     let (md, cells) = launch::eval::table(&args("a")).unwrap();
@@ -379,6 +381,7 @@ fn a_table_run_again_or_cut_short_picks_up_its_cells_and_their_key_moves_with_th
         json: true,
         size: (256, 192),
         no_cache: false,
+        plan: false,
         judge: launch::eval::JudgeArgs { judge: Some(launch::judge::JudgeKind::Expo), ..Default::default() },
     };
     launch::eval::table(&args).unwrap();

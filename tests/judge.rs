@@ -112,8 +112,14 @@ fn saved_frames_read_back_as_the_run_made_them() {
         let csv_mean: f64 = r[5].parse().unwrap();
         assert!((mean - csv_mean).abs() < 0.01, "the saved frame is the one measured: {mean} against {csv_mean}");
     }
+    // DSO's pinhole calibration: model and K in pixels, input size, no rectification, output size.
     let cam = std::fs::read_to_string(frames.join("camera.txt")).unwrap();
-    assert_eq!(cam.split_whitespace().count(), 6);
+    let lines: Vec<Vec<&str>> = cam.lines().map(|l| l.split_whitespace().collect()).collect();
+    assert_eq!(lines.len(), 4, "{cam}");
+    assert_eq!((lines[0][0], lines[0].len(), lines[0][5]), ("Pinhole", 6, "0"), "{cam}");
+    let k: Vec<f64> = lines[0][1..5].iter().map(|v| v.parse().unwrap()).collect();
+    assert!(k.iter().all(|&v| v > 1.0) && (k[2] - 128.0).abs() < 16.0 && (k[3] - 96.0).abs() < 12.0, "{cam}");
+    assert_eq!((lines[1].clone(), lines[2].clone(), lines[3].clone()), (vec!["256", "192"], vec!["none"], vec!["256", "192"]));
     let yaml = std::fs::read_to_string(frames.join("orbslam3.yaml")).unwrap();
     assert!(yaml.contains("ORBextractor.nFeatures: 1000") && yaml.contains("Camera.fps: 2.000"), "{yaml}");
     // As ORB-SLAM3's mono_tum reads it: three lines skipped, then frame 0 first.
@@ -174,6 +180,7 @@ fn the_expo_judge_gives_the_same_table_twice() {
             size: (256, 192),
             // Both tables judged afresh (their folders differ anyway): the judge is what is compared.
             no_cache: true,
+            plan: false,
             judge: launch::eval::JudgeArgs { judge: Some(launch::judge::JudgeKind::Expo), ..Default::default() },
         };
         launch::eval::table(&args).unwrap();
@@ -208,6 +215,7 @@ fn held_exposures_are_judged_worse(judge: &str, repeats: usize) {
         json: true,
         size: (256, 192),
         no_cache: false,
+        plan: false,
         judge: launch::eval::JudgeArgs {
             judge: None,
             repeats: Some(repeats),
@@ -299,6 +307,7 @@ fn orbslam3_judges_every_shipped_agent_better_than_an_exposure_held_for_either_h
         json: true,
         size: (256, 192),
         no_cache: false,
+        plan: false,
         judge: launch::eval::JudgeArgs {
             judge: Some(launch::judge::JudgeKind::Orbslam3),
             repeats: Some(2),

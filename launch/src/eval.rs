@@ -12,6 +12,7 @@ use sim::reward::RewardKind;
 use std::fmt::Write as _;
 use std::path::{Path, PathBuf};
 use std::sync::Arc;
+use std::time::Instant;
 
 #[derive(Args, Debug)]
 #[command(args_conflicts_with_subcommands = true)]
@@ -29,6 +30,10 @@ pub enum EvalSub {
     /// The paper's comparison table: every controller on every sequence at every speed, VO
     /// relative pose error MAX / RMSE, failures, reaction times; markdown and JSON.
     Table(TableArgs),
+    /// The verdict of one or more tables (their table.json) as a page: rows over worlds, the
+    /// leading groups, the held exposures, each controller's record; with `--again`, whether a
+    /// second run of the same command contradicts the first (`crate::results`).
+    Results(crate::results::ResultsArgs),
 }
 
 #[derive(Args, Debug)]
@@ -57,6 +62,10 @@ pub struct TableArgs {
     /// and judge settings is read back: a re-run or an interrupted run picks up where it was).
     #[arg(long)]
     pub no_cache: bool,
+    /// Say what the table will take (cells, those read back, frames to judge, the expected
+    /// time) and stop.
+    #[arg(long)]
+    pub plan: bool,
     #[command(flatten)]
     pub judge: JudgeArgs,
 }
@@ -111,7 +120,7 @@ pub fn judge_settings(judge: &Judge, repeats: usize) -> anyhow::Result<String> {
 }
 
 /// The key of one cell in OUT/cells: the cache's version, the sequence's digest, the controller
-/// (and for `policy:FILE` its weights' digest), the frame size, the speed and the judge's
+/// (for `policy:FILE` its column's name, the file's stem, and its weights' digest), the frame size, the speed and the judge's
 /// settings. Anything else that moves a verdict must be in one of them.
 pub fn cell_key(
     seq_digest: &str,
@@ -127,8 +136,11 @@ pub fn cell_key(
         }
         None => String::new(),
     };
+    // A policy by its column's name and its weights, not by where the file lies: a clone
+    // elsewhere (or a relative path) reads back the same cells.
+    let controller = if spec.starts_with("policy:") { format!("policy:{}", label(spec)) } else { spec.to_string() };
     let text = format!(
-        "v{CELL_CACHE_VERSION}\nexpo {}\nseq {seq_digest}\ncontroller {spec}\nweights {weights}\nsize {}x{}\nspeed {speed}\njudge {judge}",
+        "v{CELL_CACHE_VERSION}\nexpo {}\nseq {seq_digest}\ncontroller {controller}\nweights {weights}\nsize {}x{}\nspeed {speed}\njudge {judge}",
         env!("CARGO_PKG_VERSION"),
         size.0,
         size.1
@@ -155,12 +167,13 @@ pub struct JudgeArgs {
     /// Wall-clock milliseconds between frames handed to ORB-SLAM3 (0: as fast as it tracks).
     #[arg(long, default_value_t = judge::DEFAULT_PERIOD_MS)]
     pub judge_period_ms: f64,
-    /// ORB-SLAM3 runs at a time. Default 1: each run has the machine, the table's other work
-    /// waits at the lowest priority (on 2 cores, sharing them changed the verdict).
-    #[arg(long, default_value_t = judge::DEFAULT_JOBS)]
+    /// ORB-SLAM3 runs at a time: a number, or auto (the default), one run for every 4 cores
+    /// and at least one (`judge::auto_jobs`: a run keeps about two busy, and one squeezed onto
+    /// fewer changed the verdict); the table's other work waits at the lowest priority.
+    #[arg(long, default_value = "auto", value_parser = judge::parse_jobs)]
     pub judge_jobs: usize,
     /// Keep the frames as the judge saw them (one folder per run: rgb.txt, frames/,
-    /// exposure.txt, groundtruth.txt, camera.txt, orbslam3.yaml).
+    /// exposure.txt, groundtruth.txt, times.txt and camera.txt as TUM-mono and DSO read them, orbslam3.yaml).
     #[arg(long)]
     pub save_frames: Option<PathBuf>,
 }
@@ -173,7 +186,7 @@ impl Default for JudgeArgs {
             repeats: None,
             vocab: None,
             judge_period_ms: judge::DEFAULT_PERIOD_MS,
-            judge_jobs: judge::DEFAULT_JOBS,
+            judge_jobs: judge::auto_jobs(),
             save_frames: None,
         }
     }
@@ -319,6 +332,7 @@ pub fn run(cmd: EvalCmd) -> anyhow::Result<()> {
             }
             Ok(())
         }
+        Some(EvalSub::Results(a)) => crate::results::run(&a),
         Some(EvalSub::Compare(a)) => {
             let table = compare(&a)?;
             print!("{table}");
@@ -576,7 +590,7 @@ pub fn compare(a: &CompareArgs) -> anyhow::Result<String> {
 }
 
 /// The RPE of a camera estimated never to move, per sequence and speed: the table's scale.
-#[derive(Clone, Debug, serde::Serialize)]
+#[derive(Clone, Debug, serde::Serialize, serde::Deserialize)]
 pub struct NoMotion {
     pub seq: String,
     pub speed: usize,
@@ -585,7 +599,7 @@ pub struct NoMotion {
 }
 
 /// `table.json`.
-#[derive(Debug, serde::Serialize)]
+#[derive(Debug, serde::Serialize, serde::Deserialize)]
 pub struct TableJson {
     pub judge: JudgeKind,
     pub repeats: usize,
@@ -607,7 +621,7 @@ pub struct TableJson {
 }
 
 /// One controller on a row over worlds.
-#[derive(Clone, Debug, serde::Serialize)]
+#[derive(Clone, Debug, serde::Serialize, serde::Deserialize)]
 pub struct WorldCell {
     pub controller: String,
     pub summary: crate::verdict::Summary,
@@ -618,7 +632,7 @@ pub struct WorldCell {
 }
 
 /// A scene at a speed over its worlds: the verdict of `verdict::leading`.
-#[derive(Clone, Debug, serde::Serialize)]
+#[derive(Clone, Debug, serde::Serialize, serde::Deserialize)]
 pub struct WorldRow {
     pub scene: String,
     pub speed: usize,
@@ -634,6 +648,41 @@ pub struct WorldRow {
 pub fn world_of(name: &str) -> Option<&str> {
     let (scene, seed) = name.rsplit_once("-s")?;
     (!scene.is_empty() && !seed.is_empty() && seed.bytes().all(|b| b.is_ascii_digit())).then_some(scene)
+}
+
+/// One row over worlds from its controllers' runs (in `controllers`' order, each over `worlds`
+/// in order): `verdict`'s best and leading group, each controller's summary and its paired
+/// comparisons against the first controller and the best. The bootstraps are seeded by the
+/// scene and speed: the same row, the same verdict.
+pub fn world_row(
+    scene: &str,
+    speed: usize,
+    worlds: Vec<String>,
+    controllers: &[String],
+    runs: &[crate::verdict::Runs],
+) -> WorldRow {
+    let seed = scene.bytes().fold(speed as u64, |h, b| h.wrapping_mul(131).wrapping_add(b as u64));
+    let verdict = crate::verdict::leading(runs, seed);
+    let best = verdict.as_ref().map(|v| v.0);
+    let group = verdict.as_ref().map(|v| v.1.clone()).unwrap_or_default();
+    let cells = runs
+        .iter()
+        .enumerate()
+        .map(|(i, r)| WorldCell {
+            controller: controllers[i].clone(),
+            summary: crate::verdict::summarise(r),
+            against_first: crate::verdict::paired(r, &runs[0], seed ^ 0x5eed ^ i as u64),
+            against_best: best.map(|b| crate::verdict::paired(r, &runs[b], seed ^ i as u64)),
+        })
+        .collect();
+    WorldRow {
+        scene: scene.to_string(),
+        speed,
+        worlds,
+        best: best.map(|b| controllers[b].clone()),
+        leading: group.iter().map(|&g| controllers[g].clone()).collect(),
+        cells,
+    }
 }
 
 /// A cell's runs as `verdict` takes them: each repeat's all-pairs RMSE, `None` for a failed one.
@@ -687,51 +736,38 @@ pub fn world_rows(
                         .collect(),
                 })
                 .collect();
-            // One seed per row: the same row, the same verdict.
-            let seed = scene.bytes().fold(speed as u64, |h, b| h.wrapping_mul(131).wrapping_add(b as u64));
-            let verdict = crate::verdict::leading(&runs, seed);
-            let best = verdict.as_ref().map(|v| v.0);
-            let group = verdict.as_ref().map(|v| v.1.clone()).unwrap_or_default();
-            let mut row_cells = Vec::new();
+            let row = world_row(scene, speed, worlds.clone(), controllers, &runs);
             let _ = write!(md, "| {scene} | x{speed} | {} |", worlds.len());
-            for (i, r) in runs.iter().enumerate() {
-                let summary = crate::verdict::summarise(r);
-                let against_first = crate::verdict::paired(r, &runs[0], seed ^ 0x5eed ^ i as u64);
-                let against_best = best.map(|b| crate::verdict::paired(r, &runs[b], seed ^ i as u64));
+            for c in &row.cells {
+                let summary = &c.summary;
                 let failed = if summary.worlds_failed > 0 {
                     format!(", {}/{} failed", summary.worlds_failed, summary.worlds)
                 } else {
                     String::new()
                 };
-                let vs = |p: &crate::verdict::Paired| format!("{}/{}/{}", p.world_wins, p.world_ties, p.world_losses);
+                let p = &c.against_first;
                 let t = format!(
-                    "{:.3} [{:.3}-{:.3}] ±{:.3}{failed}; vs {} {}",
+                    "{:.3} [{:.3}-{:.3}] ±{:.3}{failed}; vs {} {}/{}/{}",
                     summary.median,
                     summary.world_spread.0,
                     summary.world_spread.1,
                     summary.thread_spread / 2.0,
                     labels[0],
-                    vs(&against_first)
+                    p.world_wins,
+                    p.world_ties,
+                    p.world_losses
                 );
-                let t = if best == Some(i) {
+                let t = if row.best.as_ref() == Some(&c.controller) {
                     format!("**{t}**")
-                } else if group.contains(&i) {
+                } else if row.leading.contains(&c.controller) {
                     format!("≈ {t}")
                 } else {
                     t
                 };
                 let _ = write!(md, " {t} |");
-                row_cells.push(WorldCell { controller: controllers[i].clone(), summary, against_first, against_best });
             }
             md.push('\n');
-            out.push(WorldRow {
-                scene: scene.clone(),
-                speed,
-                worlds: worlds.clone(),
-                best: best.map(|b| controllers[b].clone()),
-                leading: group.iter().map(|&g| controllers[g].clone()).collect(),
-                cells: row_cells,
-            });
+            out.push(row);
         }
     }
     let _ = writeln!(
@@ -750,7 +786,7 @@ pub fn world_rows(
 /// run counts as worst of all; a controller whose every run failed is never in it). With one run a cell (expo's deterministic VO) the group is the
 /// best and its ties; with ORB-SLAM3's repeats, a controller outside it lost to the best on
 /// every pair of runs, and one inside could have taken the row in another set of runs.
-#[derive(Clone, Debug, PartialEq, serde::Serialize)]
+#[derive(Clone, Debug, PartialEq, serde::Serialize, serde::Deserialize)]
 pub struct RowVerdict {
     pub seq: String,
     pub speed: usize,
@@ -762,6 +798,42 @@ pub struct RowVerdict {
 /// A cell's RMSE over its runs, a failed run as infinite.
 fn run_rmses(c: &Cell) -> Vec<f64> {
     runs_of(c).into_iter().map(|r| r.unwrap_or(f64::INFINITY)).collect()
+}
+
+/// Wall milliseconds a judged frame costs beyond ORB-SLAM3's pace (rendering, expo's VO beside
+/// it, the judge's start and scoring): measured on the 2-core EPYC of 2026-12-24, 32 s for 900
+/// frames at 512x384 with a 25 ms pace. expo's VO alone: about this much a frame at 256x192.
+const FRAME_OVERHEAD_MS: f64 = 10.5;
+
+/// `--plan`: the cells, those read back, the frames still to judge and the time they should
+/// take, at the measured cost of a frame.
+fn plan_text(
+    a: &TableArgs,
+    judge: &Judge,
+    repeats: usize,
+    data: &[Arc<SequenceData>],
+    jobs: &[(usize, usize, &String)],
+    keys: &[String],
+    cached: &dyn Fn(&str) -> Option<Cell>,
+) -> String {
+    let todo: Vec<usize> = (0..jobs.len()).filter(|&j| cached(&keys[j]).is_none()).collect();
+    let frames: usize = todo.iter().map(|&j| data[jobs[j].0].brackets.len().div_ceil(jobs[j].1)).sum();
+    let (runs, per_frame_ms) = match judge {
+        Judge::Orbslam3(j) => (frames * repeats, j.period_ms + FRAME_OVERHEAD_MS),
+        Judge::Expo => (frames, FRAME_OVERHEAD_MS),
+    };
+    let minutes = runs as f64 * per_frame_ms / 60_000.0;
+    format!(
+        "table {}: {} cells ({} sequences x {} speeds x {} controllers), {} read back from {}, {} to judge: {frames} frames, {runs} judged with {repeats} run(s) each, about {minutes:.0} min at {per_frame_ms:.1} ms a frame\n",
+        a.out.display(),
+        jobs.len(),
+        a.seq.len(),
+        a.speeds.len(),
+        a.controllers.len(),
+        jobs.len() - todo.len(),
+        a.out.join("cells").display(),
+        todo.len()
+    )
 }
 
 /// The row's best (lowest median RMSE among the cells that did not fail) and its leading group
@@ -783,7 +855,7 @@ pub fn leading_group(row: &[&Cell]) -> Option<(usize, Vec<usize>)> {
 }
 
 /// The judges' agreement on one row.
-#[derive(Clone, Debug, serde::Serialize)]
+#[derive(Clone, Debug, serde::Serialize, serde::Deserialize)]
 pub struct Agreement {
     pub seq: String,
     pub speed: usize,
@@ -940,10 +1012,28 @@ pub fn table(a: &TableArgs) -> anyhow::Result<(String, Vec<Cell>)> {
             cache.display()
         );
     }
+    if a.plan {
+        return Ok((plan_text(a, &judge, repeats, &data, &jobs, &keys, &cached), Vec::new()));
+    }
     // Frames for ORB-SLAM3 go where the user asked, else into a folder that goes when we do.
     let scratch = tempfile::tempdir().context("a temporary folder for the judge's frames")?;
     let frames_root = a.judge.save_frames.clone().unwrap_or_else(|| scratch.path().to_path_buf());
     let pb = crate::progress(jobs.len(), "table");
+    // Without a terminal (a script's log, a background run) the bar is hidden: a line per
+    // judged cell instead, with the time left at the pace so far.
+    let quiet_bar = !std::io::IsTerminal::is_terminal(&std::io::stderr());
+    let started = Instant::now();
+    let judged = std::sync::atomic::AtomicUsize::new(0);
+    let to_judge = jobs.len() - reused;
+    let tick = |what: &str| {
+        pb.inc(1);
+        if quiet_bar && what != "read back" {
+            let k = judged.fetch_add(1, std::sync::atomic::Ordering::Relaxed) + 1;
+            let spent = started.elapsed().as_secs_f64() / 60.0;
+            let left = spent / k as f64 * to_judge.saturating_sub(k) as f64;
+            eprintln!("table {}: {what}, {k} of {to_judge} judged, {spent:.1} min so far, about {left:.0} min left", a.out.display());
+        }
+    };
     // With ORB-SLAM3, rendering and expo's VO run at the lowest priority beside its runs (which
     // its own thread starts at ours): the judge's verdict depends on the CPU it gets.
     let orbslam3 = matches!(judge, Judge::Orbslam3(_));
@@ -965,7 +1055,7 @@ pub fn table(a: &TableArgs) -> anyhow::Result<(String, Vec<Cell>)> {
                 if let Some(mut c) = cached(key) {
                     // The same inputs under another folder name: the row is named by this one.
                     c.seq = seq;
-                    pb.inc(1);
+                    tick("read back");
                     return Ok(c);
                 }
                 let d = &data[i];
@@ -1002,7 +1092,7 @@ pub fn table(a: &TableArgs) -> anyhow::Result<(String, Vec<Cell>)> {
                         .and_then(|_| std::fs::rename(&tmp, &f))
                         .with_context(|| format!("keeping the cell in {}", f.display()))?;
                 }
-                pb.inc(1);
+                tick(&format!("{seq} x{speed} {}", label(spec)));
                 Ok(cell)
             })
             .collect::<anyhow::Result<_>>()

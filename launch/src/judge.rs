@@ -10,8 +10,10 @@
 //! any VO or SLAM can read: `rgb.txt` (TUM's layout: its three header lines, then `timestamp
 //! frames/NNNNNN.png`), `times.txt` (TUM-mono's: `id timestamp exposure_ms`), the 8-bit
 //! frames as the judge saw them, `exposure.txt` (`timestamp exposure_us time_us gain_db`),
-//! `groundtruth.txt` (TUM, when the sequence has poses), `camera.txt` (`fx fy cx cy width
-//! height` at the frames' size) and `orbslam3.yaml` (ORB-SLAM3's settings for them).
+//! `groundtruth.txt` (TUM, when the sequence has poses), `camera.txt` (DSO's and TUM-mono's
+//! pinhole layout at the frames' size: `Pinhole fx fy cx cy 0`, `width height`, `none`,
+//! `width height`; with `times.txt` and `frames/`, DSO's `files=`, `calib=` read the folder) and
+//! `orbslam3.yaml` (ORB-SLAM3's settings for them).
 
 use anyhow::{bail, Context};
 use imaging::trajectory::StampedPose;
@@ -134,7 +136,16 @@ pub fn save_frames(dir: &Path, run: &EvalRun, intrinsics: Option<&Intrinsics>) -
     if let Some(k) = intrinsics {
         let p = dir.join("camera.txt");
         io(
-            std::fs::write(&p, format!("{} {} {} {} {} {}\n", k.fx, k.fy, k.cx, k.cy, k.width, k.height)),
+            // DSO's (TUM-mono's) pinhole calibration for images already rectified: the model
+            // and K in pixels (cx, cy > 1 tell DSO they are not relative), the input size, no
+            // rectification, the output size.
+            std::fs::write(
+                &p,
+                format!(
+                    "Pinhole {} {} {} {} 0\n{} {}\nnone\n{} {}\n",
+                    k.fx, k.fy, k.cx, k.cy, k.width, k.height, k.width, k.height
+                ),
+            ),
             "writing",
             &p,
         )?;
@@ -313,6 +324,34 @@ pub fn orbslam3_python() -> Option<PathBuf> {
 /// 140 of 150 frames tracked; pinned to one core 74, 82 and 124 (one a failure); in a table
 /// running two cells at a time beside their evaluations, a failure.
 pub const DEFAULT_JOBS: usize = 1;
+
+/// Cores one ORB-SLAM3 run is given by `--judge-jobs auto`: its tracking and local-mapping
+/// threads keep about two busy, and the table renders beside them.
+pub const CORES_PER_JOB: usize = 4;
+
+/// `--judge-jobs auto`: one run for every [`CORES_PER_JOB`] cores this process may use, at least
+/// [`DEFAULT_JOBS`] (so 1 on the 2-core machines here, where it is the measured setting; more
+/// on a bigger machine, where `expo eval results --again` on two tables tells whether the
+/// verdict moved).
+pub fn auto_jobs() -> usize {
+    jobs_for(std::thread::available_parallelism().map_or(1, |n| n.get()))
+}
+
+/// `--judge-jobs auto` on a machine with `cores`.
+pub fn jobs_for(cores: usize) -> usize {
+    (cores / CORES_PER_JOB).max(DEFAULT_JOBS)
+}
+
+/// `--judge-jobs`: `auto` or a count of at least 1.
+pub fn parse_jobs(s: &str) -> Result<usize, String> {
+    if s == "auto" {
+        return Ok(auto_jobs());
+    }
+    match s.parse::<usize>() {
+        Ok(n) if n >= 1 => Ok(n),
+        _ => Err(format!("`{s}`: auto or a count of at least 1")),
+    }
+}
 
 /// Lowers the calling thread's scheduling priority to the least (nice 19; Linux applies it to
 /// the thread alone). The table's workers call it so that rendering and expo's own VO never take

@@ -21,6 +21,7 @@ pub mod npy;
 pub mod plot;
 pub mod policy;
 pub mod record;
+pub mod results;
 pub mod sim;
 pub mod synthetic;
 pub mod tls;

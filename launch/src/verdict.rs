@@ -82,7 +82,7 @@ pub fn median(v: &[f64]) -> f64 {
 }
 
 /// A controller on a row, over its worlds.
-#[derive(Clone, Debug, PartialEq, serde::Serialize)]
+#[derive(Clone, Debug, PartialEq, serde::Serialize, serde::Deserialize)]
 pub struct Summary {
     /// The median over worlds of the per-world median run (failures as `FAILURE_RMSE`).
     pub median: f64,
@@ -127,7 +127,7 @@ pub fn summarise(r: &Runs) -> Summary {
 }
 
 /// `a` against `b` on the same worlds.
-#[derive(Clone, Debug, PartialEq, serde::Serialize)]
+#[derive(Clone, Debug, PartialEq, serde::Serialize, serde::Deserialize)]
 pub struct Paired {
     /// Every pair of runs within a world: `a` lower (a win for `a`), within `TIE`, higher.
     pub wins: usize,
