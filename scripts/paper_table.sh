@@ -12,7 +12,7 @@
 # (300), EXPO_SIZE (512x384), EXPO_JUDGE (orbslam3; expo for its own VO), EXPO_TEST_DATA
 # (data/test-<size>), EXPO_CONTROLLERS (the list below), EXPO_SCENES_X1 ("switch tunnel corridor"),
 # EXPO_SCENES_X2 ("corridor courtyard parking"), EXPO_SKIP_SETUP=1 (no set-up, no build: the
-# binary in target/release as it is).
+# binary in target/release as it is), EXPO_BIN (another expo binary).
 set -euo pipefail
 root="$(cd "$(dirname "${BASH_SOURCE[0]}")/.." && pwd)"
 cd "$root"
@@ -20,7 +20,7 @@ if [ "${EXPO_SKIP_SETUP:-0}" != 1 ]; then
   bash scripts/setup.sh
   cargo build --release --workspace --bins
 fi
-expo="$root/target/release/expo"
+expo="${EXPO_BIN:-$root/target/release/expo}"
 out="${1:-$root/out/paper-table}"
 seeds="${EXPO_TEST_SEEDS:-11 12 13}"
 repeats="${EXPO_REPEATS:-2}"

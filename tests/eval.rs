@@ -442,3 +442,81 @@ fn a_table_run_again_or_cut_short_picks_up_its_cells_and_their_key_moves_with_th
     std::fs::write(copy.join("cam0.txt"), cam0).unwrap();
     assert_ne!(launch::eval::dir_digest(&copy).unwrap(), before);
 }
+
+/// scripts/paper_table.sh killed part-way and started again picks up where it stopped: the
+/// cells it had judged are read back (not judged again: the same bytes), the rest judged, and
+/// it ends with its results page. expo's own VO as judge, two dev worlds a scene, 40 brackets.
+#[test]
+fn the_paper_table_script_resumes_after_a_kill() {
+    use std::os::unix::process::CommandExt;
+    let d = fixture::tempdir();
+    let out = d.path().join("out");
+    let root = Path::new(env!("CARGO_MANIFEST_DIR")).join("..");
+    let expo_bin = launch::cluster::bin_dir().expect("expo built (cargo build --release --workspace)").join("expo");
+    let data = d.path().join("worlds");
+    let start = |log: &Path| {
+        std::process::Command::new("bash")
+            .arg(root.join("scripts/paper_table.sh"))
+            .arg(&out)
+            .envs([
+                ("EXPO_SKIP_SETUP", "1"),
+                ("EXPO_TEST_SEEDS", "3 4"),
+                ("EXPO_REPEATS", "1"),
+                ("EXPO_BRACKETS", "40"),
+                ("EXPO_SIZE", "256x192"),
+                ("EXPO_JUDGE", "expo"),
+                ("EXPO_CONTROLLERS", "builtin,fixed:1000,fixed:20000"),
+                ("EXPO_SCENES_X1", "switch"),
+                ("EXPO_SCENES_X2", "corridor"),
+            ])
+            .env("EXPO_BIN", &expo_bin)
+            .env("EXPO_TEST_DATA", &data)
+            .stdout(std::fs::File::create(log.with_extension("out")).unwrap())
+            .stderr(std::fs::File::create(log).unwrap())
+            .process_group(0)
+            .spawn()
+            .unwrap()
+    };
+    let cells = |part: &str| -> std::collections::BTreeMap<String, Vec<u8>> {
+        std::fs::read_dir(out.join(part).join("cells"))
+            .map(|rd| {
+                rd.flatten()
+                    .filter(|e| e.path().extension().is_some_and(|x| x == "json"))
+                    .map(|e| (e.file_name().to_string_lossy().into_owned(), std::fs::read(e.path()).unwrap()))
+                    .collect()
+            })
+            .unwrap_or_default()
+    };
+    let log1 = d.path().join("first.log");
+    let mut first = start(&log1);
+    let t0 = std::time::Instant::now();
+    while cells("x1").len() < 2 {
+        assert!(first.try_wait().unwrap().is_none(), "ended before it was killed: {}", std::fs::read_to_string(&log1).unwrap());
+        assert!(t0.elapsed().as_secs() < 300, "no cell kept in 5 min: {}", std::fs::read_to_string(&log1).unwrap());
+        std::thread::sleep(std::time::Duration::from_millis(50));
+    }
+    // The script and the expo it runs, at once.
+    unsafe {
+        libc::kill(-(first.id() as i32), libc::SIGKILL);
+    }
+    first.wait().unwrap();
+    let kept = cells("x1");
+    assert!((2..6).contains(&kept.len()), "killed part-way through x1's 6 cells: {} kept", kept.len());
+    assert!(!out.join("results.md").exists());
+    let log2 = d.path().join("second.log");
+    let status = start(&log2).wait().unwrap();
+    let second = std::fs::read_to_string(log2.with_extension("out")).unwrap() + &std::fs::read_to_string(&log2).unwrap();
+    assert!(status.success(), "{second}");
+    // It said what it would take, and what it read back, first.
+    assert!(second.contains(&format!("6 cells (2 sequences x 1 speeds x 3 controllers), {} read back", kept.len())), "{second}");
+    assert!(second.contains(&format!("expo: {} of 6 cells judged before with the same inputs", kept.len())), "{second}");
+    let after = cells("x1");
+    assert_eq!(after.len(), 6);
+    for (k, v) in &kept {
+        assert_eq!(after.get(k), Some(v), "cell {k} read back, not judged again");
+    }
+    assert_eq!(cells("x2").len(), 6);
+    let page = std::fs::read_to_string(out.join("results.md")).unwrap();
+    assert!(page.contains("| switch x1 | 2 |") && page.contains("| corridor x2 | 2 |"), "{page}");
+    assert!(page.contains("Held all the way: fixed:1000, fixed:20000."), "{page}");
+}

@@ -710,6 +710,16 @@ mod tests {
     }
 
     #[test]
+    fn judge_jobs_auto_gives_a_run_four_cores_and_counts_must_be_positive() {
+        assert_eq!((jobs_for(1), jobs_for(2), jobs_for(7), jobs_for(8), jobs_for(16)), (1, 1, 1, 2, 4));
+        assert_eq!(parse_jobs("3"), Ok(3));
+        assert_eq!(parse_jobs("auto"), Ok(auto_jobs()));
+        for bad in ["0", "-1", "two", ""] {
+            assert!(parse_jobs(bad).unwrap_err().contains("auto or a count"), "{bad}");
+        }
+    }
+
+    #[test]
     fn maps_relocalisations_and_per_map_scale() {
         let gt = walk(10, 0.1);
         use State::*;
