@@ -70,7 +70,7 @@ pub fn scene_part(name: &'static str, brackets: usize, path: usize) -> &'static 
 }
 
 /// As `scene_part`, from generator seed `seed` (1 is the agents' training seed; 2 gives the
-/// held-out versions the README's table judges, other textures on the same geometry).
+/// dev versions the older tables of docs/judge.md judged, other textures on the same geometry).
 pub fn scene_seeded(name: &'static str, brackets: usize, path: usize, seed: u64) -> &'static Path {
     use std::collections::HashMap;
     use std::sync::Mutex;

@@ -153,7 +153,7 @@ pub struct Args {
     /// than a factor F, 2 by default, since the last burst; with `,every:T` at most one per T
     /// seconds), or `burst:K,continuous` (one burst after the other: a second camera that only
     /// brackets, as in the paper's rig). Needs --spool; frames of a burst are marked
-    /// `collecting` (see README).
+    /// `collecting` (see docs/loop.md).
     #[arg(long, requires = "spool", conflicts_with = "bracket")]
     pub collect: Option<collect::CollectSpec>,
     /// The camera's response curve (pcalib.txt, or a g_func crf.yaml as `expo crf calibrate`

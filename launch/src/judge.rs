@@ -371,7 +371,7 @@ pub fn lower_this_threads_priority() {
 /// Pace: ORB-SLAM3's monocular tracker makes no keyframe while its local mapper is busy, so how
 /// fast frames arrive changes what it tracks. Frames are handed over no faster than one per
 /// `period_ms` of wall clock (default [`DEFAULT_PERIOD_MS`], 25 ms), each with the sequence's own
-/// timestamp; the README ("Pace", "CPU") gives the verdict measured at other paces and CPU.
+/// timestamp; docs/judge.md ("Pace", "CPU") gives the verdict measured at other paces and CPU.
 pub struct Orbslam3 {
     python: PathBuf,
     script: PathBuf,

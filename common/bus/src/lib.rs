@@ -7,7 +7,7 @@
 //! Default session: peer mode, multicast scouting off, listening on loopback only
 //! (`tcp/127.0.0.1:0`, a free port), connecting to the endpoints given. Machines join with
 //! `connect` endpoints (or a `zenohd` router); a Zenoh JSON5 file replaces the defaults entirely
-//! (TLS, user/password, access control live there). See README.md for examples.
+//! (TLS, user/password, access control live there). See docs/cluster.md for examples.
 //! `EXPO_ZENOH_SET="key=json5;key=json5"` sets single Zenoh options on top, in every node (e.g.
 //! `transport/link/tx/threads=2`), for experiments without a config file.
 
