@@ -149,7 +149,59 @@ pub fn summary(tables: &[TableJson]) -> anyhow::Result<String> {
     let mut md = grid(&rows, &labels);
     md.push('\n');
     md += &record_lines(&rows, &labels);
+    md.push('\n');
+    md += &held_line(&rows, &labels);
+    md.push('\n');
+    md += &kinds_line(&rows);
     Ok(md)
+}
+
+/// Which rows exposure decides: those where every held exposure is out of the leading group.
+fn held_line(rows: &[&WorldRow], labels: &[String]) -> String {
+    let held_labels: Vec<&String> =
+        rows[0].cells.iter().zip(labels).filter(|(c, _)| held(&c.controller)).map(|(_, l)| l).collect();
+    if held_labels.is_empty() {
+        return "No exposure held in this table.\n".to_string();
+    }
+    let (mut decides, mut not) = (Vec::new(), Vec::new());
+    for r in rows {
+        let inside: Vec<String> = r
+            .cells
+            .iter()
+            .filter(|c| held(&c.controller) && r.leading.contains(&c.controller))
+            .map(|c| label(&c.controller))
+            .collect();
+        if inside.is_empty() {
+            decides.push(format!("{} x{}", r.scene, r.speed));
+        } else {
+            not.push(format!("{} x{} ({} in the group)", r.scene, r.speed, inside.join(", ")));
+        }
+    }
+    let list = |v: &[String]| if v.is_empty() { "none".to_string() } else { v.join(", ") };
+    format!(
+        "Held all the way: {}. Rows where exposure decides (every held exposure out of the leading group): {}. Rows it does not decide: {}.\n",
+        held_labels.iter().map(|l| l.as_str()).collect::<Vec<_>>().join(", "),
+        list(&decides),
+        list(&not)
+    )
+}
+
+/// The learned columns (`policy:`) against the hand-made ones (the rest but the held): rows
+/// each kind is best of, and rows where some controller of the kind is in the group.
+fn kinds_line(rows: &[&WorldRow]) -> String {
+    let learned = |c: &str| c.starts_with("policy:");
+    let hand = |c: &str| !c.starts_with("policy:") && !held(c);
+    let count = |kind: &dyn Fn(&str) -> bool| {
+        let best = rows.iter().filter(|r| r.best.as_deref().is_some_and(kind)).count();
+        let group = rows.iter().filter(|r| r.leading.iter().any(|c| kind(c))).count();
+        (best, group)
+    };
+    let (lb, lg) = count(&learned);
+    let (hb, hg) = count(&hand);
+    let n = rows.len();
+    format!(
+        "Learned controllers (the policies) are the best of {lb} of {n} rows and in the leading group of {lg}; hand-made ones (the camera's AE and the published methods) the best of {hb} and in the group of {hg}.\n"
+    )
 }
 
 /// Per controller: rows it is best of, rows it is in the group of, and world wins/ties/losses
@@ -222,30 +274,9 @@ pub fn page(
         let _ = writeln!(md, "| {} x{} | {} | {w:.3} | {t:.3} | {wider} |", r.scene, r.speed, r.worlds.len());
     }
     md += "\n## Held exposures\n\n";
-    let held_labels: Vec<&String> =
-        rows[0].cells.iter().zip(&labels).filter(|(c, _)| held(&c.controller)).map(|(_, l)| l).collect();
-    if held_labels.is_empty() {
-        md += "No exposure held in this table.\n";
-    } else {
-        let (mut decides, mut not) = (Vec::new(), Vec::new());
-        for r in &rows {
-            let inside: Vec<String> =
-                r.cells.iter().filter(|c| held(&c.controller) && r.leading.contains(&c.controller)).map(|c| label(&c.controller)).collect();
-            if inside.is_empty() {
-                decides.push(format!("{} x{}", r.scene, r.speed));
-            } else {
-                not.push(format!("{} x{} ({} in the group)", r.scene, r.speed, inside.join(", ")));
-            }
-        }
-        let list = |v: &[String]| if v.is_empty() { "none".to_string() } else { v.join(", ") };
-        let _ = writeln!(
-            md,
-            "Held all the way: {}. Rows where exposure decides (every held exposure out of the leading group): {}. Rows it does not decide: {}.",
-            held_labels.iter().map(|l| l.as_str()).collect::<Vec<_>>().join(", "),
-            list(&decides),
-            list(&not)
-        );
-    }
+    md += &held_line(&rows, &labels);
+    md += "\n## Learned against hand-made\n\n";
+    md += &kinds_line(&rows);
     if !again.is_empty() {
         let (rows2, labels2) = self::rows(again)?;
         anyhow::ensure!(labels2 == labels, "--again: other controllers ({labels2:?} against {labels:?})");
@@ -401,6 +432,9 @@ mod tests {
         assert!(text.contains("Rows where exposure decides (every held exposure out of the leading group): corridor x2."), "{text}");
         assert!(text.contains("Rows it does not decide: parking x2 (fixed:1000 in the group)."), "{text}");
         assert!(text.contains("| corridor x2 | 3 | 0.081 | **0.045** | 0.310 |"), "{text}");
+        assert!(text.contains("Learned controllers (the policies) are the best of 2 of 2 rows and in the leading group of 2; hand-made ones (the camera's AE and the published methods) the best of 0 and in the group of 1."), "{text}");
+        let block = summary(std::slice::from_ref(&table)).unwrap();
+        assert!(block.contains("| drl-x | 2 of 2 | 2 of 2 |") && block.contains("Rows it does not decide: parking x2"), "{block}");
         // The same tables again: no contradiction, every group identical.
         let twice = page_again(&table, &table);
         assert!(twice.contains("2 of 2 rows' leading groups came out identical; 0 contradiction(s)"), "{twice}");
