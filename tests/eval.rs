@@ -520,3 +520,41 @@ fn the_paper_table_script_resumes_after_a_kill() {
     assert!(page.contains("| switch x1 | 2 |") && page.contains("| corridor x2 | 2 |"), "{page}");
     assert!(page.contains("Held all the way: fixed:1000, fixed:20000."), "{page}");
 }
+
+/// docs/results.md and the README's results block are what `expo eval results` makes from the
+/// committed tables (docs/results/*.table.json): the prose about the test table cannot drift
+/// from it.
+#[test]
+fn the_committed_results_page_and_readme_block_are_what_the_committed_tables_say() {
+    let root = Path::new(env!("CARGO_MANIFEST_DIR")).join("..");
+    let dir = root.join("docs/results");
+    let t = |n: &str| dir.join(n).to_string_lossy().into_owned();
+    let d = fixture::tempdir();
+    let page = d.path().join("results.md");
+    let readme = d.path().join("README.md");
+    std::fs::copy(root.join("README.md"), &readme).unwrap();
+    expo(&[
+        "eval",
+        "results",
+        "--table",
+        &t("x1.table.json"),
+        "--table",
+        &t("x2.table.json"),
+        "--again",
+        &t("again-x1.table.json"),
+        "--again",
+        &t("again-x2.table.json"),
+        "--out",
+        page.to_str().unwrap(),
+        "--readme",
+        readme.to_str().unwrap(),
+    ])
+    .unwrap();
+    let committed = std::fs::read_to_string(root.join("docs/results.md")).unwrap();
+    assert_eq!(std::fs::read_to_string(&page).unwrap(), committed, "docs/results.md: run the command in docs/results/README");
+    assert_eq!(
+        std::fs::read_to_string(&readme).unwrap(),
+        std::fs::read_to_string(root.join("README.md")).unwrap(),
+        "README.md's results block: run the command in docs/results/README"
+    );
+}

@@ -893,8 +893,8 @@ pub fn spearman(a: &[f64], b: &[f64]) -> Option<f64> {
     (va > 0.0 && vb > 0.0).then(|| cov / (va * vb).sqrt())
 }
 
-/// A policy's column is named by its file (models/drl-feat.safetensors: drl-feat).
-fn label(spec: &str) -> String {
+/// A controller's column name: a policy's file stem (models/drl-feat.safetensors: drl-feat), else the spec.
+pub fn label(spec: &str) -> String {
     match spec.strip_prefix("policy:") {
         Some(p) => Path::new(p).file_stem().map_or(spec.to_string(), |s| s.to_string_lossy().into_owned()),
         None => spec.to_string(),

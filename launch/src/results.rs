@@ -6,11 +6,11 @@
 //! the two runs contradict each other: a controller out of a row's leading group in one run that
 //! is that row's best in the other. A rule that repeats has none.
 
-use crate::eval::{TableJson, WorldRow};
+use crate::eval::{label, TableJson, WorldRow};
 use anyhow::Context;
 use clap::Args;
 use std::fmt::Write as _;
-use std::path::{Path, PathBuf};
+use std::path::PathBuf;
 
 #[derive(Args, Debug)]
 pub struct ResultsArgs {
@@ -42,8 +42,13 @@ pub fn run(a: &ResultsArgs) -> anyhow::Result<()> {
         again.len(),
         tables.len()
     );
-    let names: Vec<String> = a.table.iter().map(|p| p.display().to_string()).collect();
-    let again_names: Vec<String> = a.again.iter().map(|p| p.display().to_string()).collect();
+    // By folder and file name: the page is the same wherever the folder lies.
+    let name = |p: &PathBuf| {
+        let parts: Vec<String> = p.components().rev().take(2).map(|c| c.as_os_str().to_string_lossy().into_owned()).collect();
+        parts.into_iter().rev().collect::<Vec<_>>().join("/")
+    };
+    let names: Vec<String> = a.table.iter().map(name).collect();
+    let again_names: Vec<String> = a.again.iter().map(name).collect();
     let page = page(&tables, &names, &again, &again_names)?;
     match &a.out {
         Some(p) => std::fs::write(p, &page).with_context(|| format!("writing {}", p.display()))?,
@@ -75,13 +80,6 @@ pub fn replace_block(text: &str, block: &str) -> anyhow::Result<String> {
     Ok(format!("{}{BEGIN}\n{block}{}", &text[..b], &text[e..]))
 }
 
-/// A column's name: a policy's file stem, else the spec.
-fn label(spec: &str) -> String {
-    match spec.strip_prefix("policy:") {
-        Some(p) => Path::new(p).file_stem().map_or(spec.to_string(), |s| s.to_string_lossy().into_owned()),
-        None => spec.to_string(),
-    }
-}
 
 /// Every row over worlds of the tables, in order, and the controllers' labels (the first
 /// table's columns; every table must have the same).
