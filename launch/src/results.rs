@@ -56,7 +56,7 @@ pub fn run(a: &ResultsArgs) -> anyhow::Result<()> {
     }
     if let Some(readme) = &a.readme {
         let text = std::fs::read_to_string(readme).with_context(|| format!("reading {}", readme.display()))?;
-        let block = summary(&tables)?;
+        let block = summary(&tables, &again)?;
         let new = replace_block(&text, &block).with_context(|| format!("{}", readme.display()))?;
         std::fs::write(readme, new).with_context(|| format!("writing {}", readme.display()))?;
     }
@@ -141,8 +141,9 @@ fn grid(rows: &[&WorldRow], labels: &[String]) -> String {
     md
 }
 
-/// The README's block: the grid and what it says, in a few lines.
-pub fn summary(tables: &[TableJson]) -> anyhow::Result<String> {
+/// The README's block: the grid and what it says, in a few lines; with `again` (a second run's
+/// tables), whether the two agree.
+pub fn summary(tables: &[TableJson], again: &[TableJson]) -> anyhow::Result<String> {
     let (rows, labels) = rows(tables)?;
     let mut md = grid(&rows, &labels);
     md.push('\n');
@@ -151,7 +152,23 @@ pub fn summary(tables: &[TableJson]) -> anyhow::Result<String> {
     md += &held_line(&rows, &labels);
     md.push('\n');
     md += &kinds_line(&rows);
+    if !again.is_empty() {
+        let (rows2, _) = self::rows(again)?;
+        let r = repeatability(&rows, &rows2)?;
+        md.push('\n');
+        md += &repeat_line(&r, rows.len());
+    }
     Ok(md)
+}
+
+/// What a second run said of the first.
+fn repeat_line(r: &Repeatability, rows: usize) -> String {
+    format!(
+        "The same command run a second time, every cell judged again: {} of {rows} rows' leading groups came out identical; {} contradiction(s) (a controller out of a row's group in one run and that row's best in the other){}.\n",
+        r.identical,
+        r.contradictions,
+        if r.contradictions == 0 { "" } else { ": this rule does not yet repeat" }
+    )
 }
 
 /// Which rows exposure decides: those where every held exposure is out of the leading group.
@@ -237,7 +254,7 @@ pub fn page(
     let mut md = String::from("# Results\n\n");
     let _ = writeln!(
         md,
-        "Made by `expo eval results` from {} (do not edit: run `scripts/paper_table.sh`, which writes it again).\n",
+        "Made by `expo eval results` from {} (generated: do not edit by hand; `scripts/paper_table.sh` makes its tables and this page).\n",
         names.iter().map(|n| format!("`{n}`")).collect::<Vec<_>>().join(", ")
     );
     let judge = match t0.judge {
@@ -286,13 +303,8 @@ pub fn page(
         );
         let r = repeatability(&rows, &rows2)?;
         md += &r.md;
-        let _ = writeln!(
-            md,
-            "\n{} of {} rows' leading groups came out identical; {} contradiction(s) (a controller out of a row's group in one run and that row's best in the other).",
-            r.identical,
-            rows.len(),
-            r.contradictions
-        );
+        md.push('\n');
+        md += &repeat_line(&r, rows.len());
     }
     Ok(md)
 }
@@ -431,11 +443,12 @@ mod tests {
         assert!(text.contains("Rows it does not decide: parking x2 (fixed:1000 in the group)."), "{text}");
         assert!(text.contains("| corridor x2 | 3 | 0.081 | **0.045** | 0.310 |"), "{text}");
         assert!(text.contains("Learned controllers (the policies) are the best of 2 of 2 rows and in the leading group of 2; hand-made ones (the camera's AE and the published methods) the best of 0 and in the group of 1."), "{text}");
-        let block = summary(std::slice::from_ref(&table)).unwrap();
+        let block = summary(std::slice::from_ref(&table), &[]).unwrap();
         assert!(block.contains("| drl-x | 2 of 2 | 2 of 2 |") && block.contains("Rows it does not decide: parking x2"), "{block}");
         // The same tables again: no contradiction, every group identical.
         let twice = page_again(&table, &table);
         assert!(twice.contains("2 of 2 rows' leading groups came out identical; 0 contradiction(s)"), "{twice}");
+        assert!(!twice.contains("does not yet repeat"), "{twice}");
         // A second run where Built-in is corridor's best and the agent out of its group: two
         // contradictions (each run's best out of the other's group), parking still identical.
         let mut other = table.clone_rows();
@@ -446,6 +459,9 @@ mod tests {
         let twice = page_again(&table, &other);
         assert!(twice.contains("1 of 2 rows' leading groups came out identical; 2 contradiction(s)"), "{twice}");
         assert!(twice.contains("builtin best in one, out of the first's group"), "{twice}");
+        assert!(twice.contains("this rule does not yet repeat"), "{twice}");
+        let block = summary(std::slice::from_ref(&table), std::slice::from_ref(&other)).unwrap();
+        assert!(block.contains("1 of 2 rows' leading groups came out identical; 2 contradiction(s)"), "{block}");
         // Rows of other worlds are not the same command.
         let mut moved = table.clone_rows();
         moved.worlds[0].worlds[0] = "corridor-s9".into();
