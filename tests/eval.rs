@@ -491,7 +491,11 @@ fn the_paper_table_script_resumes_after_a_kill() {
     let mut first = start(&log1);
     let t0 = std::time::Instant::now();
     while cells("x1").len() < 2 {
-        assert!(first.try_wait().unwrap().is_none(), "ended before it was killed: {}", std::fs::read_to_string(&log1).unwrap());
+        assert!(
+            first.try_wait().unwrap().is_none(),
+            "ended before it was killed: {}",
+            std::fs::read_to_string(&log1).unwrap()
+        );
         assert!(t0.elapsed().as_secs() < 300, "no cell kept in 5 min: {}", std::fs::read_to_string(&log1).unwrap());
         std::thread::sleep(std::time::Duration::from_millis(50));
     }
@@ -505,11 +509,18 @@ fn the_paper_table_script_resumes_after_a_kill() {
     assert!(!out.join("results.md").exists());
     let log2 = d.path().join("second.log");
     let status = start(&log2).wait().unwrap();
-    let second = std::fs::read_to_string(log2.with_extension("out")).unwrap() + &std::fs::read_to_string(&log2).unwrap();
+    let second =
+        std::fs::read_to_string(log2.with_extension("out")).unwrap() + &std::fs::read_to_string(&log2).unwrap();
     assert!(status.success(), "{second}");
     // It said what it would take, and what it read back, first.
-    assert!(second.contains(&format!("6 cells (2 sequences x 1 speeds x 3 controllers), {} read back", kept.len())), "{second}");
-    assert!(second.contains(&format!("expo: {} of 6 cells judged before with the same inputs", kept.len())), "{second}");
+    assert!(
+        second.contains(&format!("6 cells (2 sequences x 1 speeds x 3 controllers), {} read back", kept.len())),
+        "{second}"
+    );
+    assert!(
+        second.contains(&format!("expo: {} of 6 cells judged before with the same inputs", kept.len())),
+        "{second}"
+    );
     let after = cells("x1");
     assert_eq!(after.len(), 6);
     for (k, v) in &kept {
@@ -551,7 +562,11 @@ fn the_committed_results_page_and_readme_block_are_what_the_committed_tables_say
     ])
     .unwrap();
     let committed = std::fs::read_to_string(root.join("docs/results.md")).unwrap();
-    assert_eq!(std::fs::read_to_string(&page).unwrap(), committed, "docs/results.md: run the command in docs/results/README");
+    assert_eq!(
+        std::fs::read_to_string(&page).unwrap(),
+        committed,
+        "docs/results.md: run the command in docs/results/README"
+    );
     assert_eq!(
         std::fs::read_to_string(&readme).unwrap(),
         std::fs::read_to_string(root.join("README.md")).unwrap(),

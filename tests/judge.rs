@@ -119,7 +119,10 @@ fn saved_frames_read_back_as_the_run_made_them() {
     assert_eq!((lines[0][0], lines[0].len(), lines[0][5]), ("Pinhole", 6, "0"), "{cam}");
     let k: Vec<f64> = lines[0][1..5].iter().map(|v| v.parse().unwrap()).collect();
     assert!(k.iter().all(|&v| v > 1.0) && (k[2] - 128.0).abs() < 16.0 && (k[3] - 96.0).abs() < 12.0, "{cam}");
-    assert_eq!((lines[1].clone(), lines[2].clone(), lines[3].clone()), (vec!["256", "192"], vec!["none"], vec!["256", "192"]));
+    assert_eq!(
+        (lines[1].clone(), lines[2].clone(), lines[3].clone()),
+        (vec!["256", "192"], vec!["none"], vec!["256", "192"])
+    );
     let yaml = std::fs::read_to_string(frames.join("orbslam3.yaml")).unwrap();
     assert!(yaml.contains("ORBextractor.nFeatures: 1000") && yaml.contains("Camera.fps: 2.000"), "{yaml}");
     // As ORB-SLAM3's mono_tum reads it: three lines skipped, then frame 0 first.

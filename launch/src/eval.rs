@@ -1031,7 +1031,10 @@ pub fn table(a: &TableArgs) -> anyhow::Result<(String, Vec<Cell>)> {
             let k = judged.fetch_add(1, std::sync::atomic::Ordering::Relaxed) + 1;
             let spent = started.elapsed().as_secs_f64() / 60.0;
             let left = spent / k as f64 * to_judge.saturating_sub(k) as f64;
-            eprintln!("table {}: {what}, {k} of {to_judge} judged, {spent:.1} min so far, about {left:.0} min left", a.out.display());
+            eprintln!(
+                "table {}: {what}, {k} of {to_judge} judged, {spent:.1} min so far, about {left:.0} min left",
+                a.out.display()
+            );
         }
     };
     // With ORB-SLAM3, rendering and expo's VO run at the lowest priority beside its runs (which

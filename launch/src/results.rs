@@ -44,7 +44,8 @@ pub fn run(a: &ResultsArgs) -> anyhow::Result<()> {
     );
     // By folder and file name: the page is the same wherever the folder lies.
     let name = |p: &PathBuf| {
-        let parts: Vec<String> = p.components().rev().take(2).map(|c| c.as_os_str().to_string_lossy().into_owned()).collect();
+        let parts: Vec<String> =
+            p.components().rev().take(2).map(|c| c.as_os_str().to_string_lossy().into_owned()).collect();
         parts.into_iter().rev().collect::<Vec<_>>().join("/")
     };
     let names: Vec<String> = a.table.iter().map(name).collect();
@@ -68,7 +69,8 @@ fn read(paths: &[PathBuf]) -> anyhow::Result<Vec<TableJson>> {
         .iter()
         .map(|p| {
             let bytes = std::fs::read(p).with_context(|| format!("reading {}", p.display()))?;
-            serde_json::from_slice(&bytes).with_context(|| format!("{}: not a table.json of expo eval table", p.display()))
+            serde_json::from_slice(&bytes)
+                .with_context(|| format!("{}: not a table.json of expo eval table", p.display()))
         })
         .collect()
 }
@@ -79,7 +81,6 @@ pub fn replace_block(text: &str, block: &str) -> anyhow::Result<String> {
     let e = text[b..].find(END).map(|e| b + e).with_context(|| format!("no `{END}` after `{BEGIN}`"))?;
     Ok(format!("{}{BEGIN}\n{block}{}", &text[..b], &text[e..]))
 }
-
 
 /// Every row over worlds of the tables, in order, and the controllers' labels (the first
 /// table's columns; every table must have the same).
@@ -318,7 +319,8 @@ pub struct Repeatability {
 
 pub fn repeatability(a: &[&WorldRow], b: &[&WorldRow]) -> anyhow::Result<Repeatability> {
     anyhow::ensure!(a.len() == b.len(), "the second run has {} rows, the first {}", b.len(), a.len());
-    let mut md = String::from("| row | best (first) | best (second) | groups | contradictions |\n|---|---|---|---|---|\n");
+    let mut md =
+        String::from("| row | best (first) | best (second) | groups | contradictions |\n|---|---|---|---|---|\n");
     let (mut identical, mut contradictions) = (0, 0);
     for (x, y) in a.iter().zip(b) {
         anyhow::ensure!(
@@ -352,7 +354,8 @@ pub fn repeatability(a: &[&WorldRow], b: &[&WorldRow]) -> anyhow::Result<Repeata
         let groups = if same {
             "identical".to_string()
         } else {
-            let only = |p: &[String], q: &[String]| -> Vec<String> { p.iter().filter(|c| !q.contains(c)).cloned().collect() };
+            let only =
+                |p: &[String], q: &[String]| -> Vec<String> { p.iter().filter(|c| !q.contains(c)).cloned().collect() };
             format!("first only: {:?}; second only: {:?}", only(&ga, &gb), only(&gb, &ga))
         };
         let _ = writeln!(
@@ -409,7 +412,11 @@ mod tests {
     fn the_made_up_rows_say_what_they_were_made_to() {
         let d = decided();
         assert_eq!(d.best.as_deref(), Some("policy:/somewhere/drl-x.safetensors"));
-        assert_eq!(d.leading, vec!["policy:/somewhere/drl-x.safetensors".to_string()], "Built-in behind in two worlds of three is out? {d:?}");
+        assert_eq!(
+            d.leading,
+            vec!["policy:/somewhere/drl-x.safetensors".to_string()],
+            "Built-in behind in two worlds of three is out? {d:?}"
+        );
         assert!(undecided().leading.contains(&"fixed:1000".to_string()));
     }
 
@@ -439,12 +446,18 @@ mod tests {
             worlds: rows_.to_vec(),
         };
         let text = page(std::slice::from_ref(&table), &["t.json".into()], &[], &[]).unwrap();
-        assert!(text.contains("Rows where exposure decides (every held exposure out of the leading group): corridor x2."), "{text}");
+        assert!(
+            text.contains("Rows where exposure decides (every held exposure out of the leading group): corridor x2."),
+            "{text}"
+        );
         assert!(text.contains("Rows it does not decide: parking x2 (fixed:1000 in the group)."), "{text}");
         assert!(text.contains("| corridor x2 | 3 | 0.081 | **0.045** | 0.310 |"), "{text}");
         assert!(text.contains("Learned controllers (the policies) are the best of 2 of 2 rows and in the leading group of 2; hand-made ones (the camera's AE and the published methods) the best of 0 and in the group of 1."), "{text}");
         let block = summary(std::slice::from_ref(&table), &[]).unwrap();
-        assert!(block.contains("| drl-x | 2 of 2 | 2 of 2 |") && block.contains("Rows it does not decide: parking x2"), "{block}");
+        assert!(
+            block.contains("| drl-x | 2 of 2 | 2 of 2 |") && block.contains("Rows it does not decide: parking x2"),
+            "{block}"
+        );
         // The same tables again: no contradiction, every group identical.
         let twice = page_again(&table, &table);
         assert!(twice.contains("2 of 2 rows' leading groups came out identical; 0 contradiction(s)"), "{twice}");
@@ -455,7 +468,8 @@ mod tests {
         let builtin = runs(&[&[0.030, 0.031], &[0.030, 0.032], &[0.031, 0.030]]);
         let agent = runs(&[&[0.051, 0.051], &[0.040, 0.040], &[0.045, 0.045]]);
         let held = runs(&[&[0.300, 0.300], &[0.320, 0.320], &[0.310, 0.310]]);
-        other.worlds[0] = crate::eval::world_row("corridor", 2, worlds("corridor"), &controllers(), &[builtin, agent, held]);
+        other.worlds[0] =
+            crate::eval::world_row("corridor", 2, worlds("corridor"), &controllers(), &[builtin, agent, held]);
         let twice = page_again(&table, &other);
         assert!(twice.contains("1 of 2 rows' leading groups came out identical; 2 contradiction(s)"), "{twice}");
         assert!(twice.contains("builtin best in one, out of the first's group"), "{twice}");
