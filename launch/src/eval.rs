@@ -76,11 +76,11 @@ pub const CELL_CACHE_VERSION: u32 = 1;
 
 /// BLAKE3 of every file under `dir` (relative path, length and bytes, in sorted order), hex.
 pub fn dir_digest(dir: &Path) -> anyhow::Result<String> {
-    fn walk(root: &Path, d: &Path, out: &mut Vec<PathBuf>) -> anyhow::Result<()> {
+    fn walk(d: &Path, out: &mut Vec<PathBuf>) -> anyhow::Result<()> {
         for e in std::fs::read_dir(d).with_context(|| format!("reading {}", d.display()))? {
             let p = e.with_context(|| format!("reading {}", d.display()))?.path();
             if p.is_dir() {
-                walk(root, &p, out)?;
+                walk(&p, out)?;
             } else {
                 out.push(p);
             }
@@ -88,7 +88,7 @@ pub fn dir_digest(dir: &Path) -> anyhow::Result<String> {
         Ok(())
     }
     let mut files = Vec::new();
-    walk(dir, dir, &mut files)?;
+    walk(dir, &mut files)?;
     files.sort();
     let mut h = blake3::Hasher::new();
     for f in files {
@@ -643,6 +643,25 @@ pub struct WorldRow {
     pub cells: Vec<WorldCell>,
 }
 
+/// A table cell's text as a row shows it: bold for the row's best, "≈ " before it in the
+/// leading group.
+pub fn mark(text: String, best: bool, in_group: bool) -> String {
+    if best {
+        format!("**{text}**")
+    } else if in_group {
+        format!("≈ {text}")
+    } else {
+        text
+    }
+}
+
+impl WorldRow {
+    /// `text` marked as `controller`'s place in this row ([`mark`]).
+    pub fn marked(&self, controller: &str, text: String) -> String {
+        mark(text, self.best.as_deref() == Some(controller), self.leading.iter().any(|c| c == controller))
+    }
+}
+
 /// The scene a sequence's folder is a world of: its name without a trailing `-s<seed>`
 /// (`corridor-s11` is a world of `corridor`); none when it has no such suffix.
 pub fn world_of(name: &str) -> Option<&str> {
@@ -757,14 +776,7 @@ pub fn world_rows(
                     p.world_ties,
                     p.world_losses
                 );
-                let t = if row.best.as_ref() == Some(&c.controller) {
-                    format!("**{t}**")
-                } else if row.leading.contains(&c.controller) {
-                    format!("≈ {t}")
-                } else {
-                    t
-                };
-                let _ = write!(md, " {t} |");
+                let _ = write!(md, " {} |", row.marked(&c.controller, t));
             }
             md.push('\n');
             out.push(row);
@@ -813,10 +825,9 @@ fn plan_text(
     repeats: usize,
     data: &[Arc<SequenceData>],
     jobs: &[(usize, usize, &String)],
-    keys: &[String],
-    cached: &dyn Fn(&str) -> Option<Cell>,
+    kept: &[Option<Cell>],
 ) -> String {
-    let todo: Vec<usize> = (0..jobs.len()).filter(|&j| cached(&keys[j]).is_none()).collect();
+    let todo: Vec<usize> = (0..jobs.len()).filter(|&j| kept[j].is_none()).collect();
     let frames: usize = todo.iter().map(|&j| data[jobs[j].0].brackets.len().div_ceil(jobs[j].1)).sum();
     let (runs, per_frame_ms) = match judge {
         Judge::Orbslam3(j) => (frames * repeats, j.period_ms + FRAME_OVERHEAD_MS),
@@ -997,14 +1008,18 @@ pub fn table(a: &TableArgs) -> anyhow::Result<(String, Vec<Cell>)> {
     if !a.no_cache {
         std::fs::create_dir_all(&cache).with_context(|| format!("creating {}", cache.display()))?;
     }
-    let cached = |k: &str| -> Option<Cell> {
-        if a.no_cache {
-            return None;
-        }
-        let text = std::fs::read(cache.join(format!("{k}.json"))).ok()?;
-        serde_json::from_slice(&text).ok()
-    };
-    let reused = keys.iter().filter(|k| cached(k).is_some()).count();
+    // Each kept cell read once, here: the count, the plan and the run below use what was read.
+    let kept: Vec<Option<Cell>> = keys
+        .iter()
+        .map(|k| {
+            if a.no_cache {
+                return None;
+            }
+            let text = std::fs::read(cache.join(format!("{k}.json"))).ok()?;
+            serde_json::from_slice(&text).ok()
+        })
+        .collect();
+    let reused = kept.iter().flatten().count();
     if reused > 0 {
         eprintln!(
             "expo: {reused} of {} cells judged before with the same inputs, read back from {} (--no-cache judges them again)",
@@ -1013,7 +1028,7 @@ pub fn table(a: &TableArgs) -> anyhow::Result<(String, Vec<Cell>)> {
         );
     }
     if a.plan {
-        return Ok((plan_text(a, &judge, repeats, &data, &jobs, &keys, &cached), Vec::new()));
+        return Ok((plan_text(a, &judge, repeats, &data, &jobs, &kept), Vec::new()));
     }
     // Frames for ORB-SLAM3 go where the user asked, else into a folder that goes when we do.
     let scratch = tempfile::tempdir().context("a temporary folder for the judge's frames")?;
@@ -1025,9 +1040,10 @@ pub fn table(a: &TableArgs) -> anyhow::Result<(String, Vec<Cell>)> {
     let started = Instant::now();
     let judged = std::sync::atomic::AtomicUsize::new(0);
     let to_judge = jobs.len() - reused;
-    let tick = |what: &str| {
+    // `judged_now`: the cell just judged, none for one read back.
+    let tick = |judged_now: Option<&str>| {
         pb.inc(1);
-        if quiet_bar && what != "read back" {
+        if let (true, Some(what)) = (quiet_bar, judged_now) {
             let k = judged.fetch_add(1, std::sync::atomic::Ordering::Relaxed) + 1;
             let spent = started.elapsed().as_secs_f64() / 60.0;
             let left = spent / k as f64 * to_judge.saturating_sub(k) as f64;
@@ -1053,12 +1069,13 @@ pub fn table(a: &TableArgs) -> anyhow::Result<(String, Vec<Cell>)> {
     let cells: Vec<Cell> = pool.install(|| {
         jobs.par_iter()
             .zip(&keys)
-            .map(|(&(i, speed, spec), key)| -> anyhow::Result<Cell> {
+            .zip(&kept)
+            .map(|((&(i, speed, spec), key), kept)| -> anyhow::Result<Cell> {
                 let seq = a.seq[i].file_name().map(|n| n.to_string_lossy().into_owned()).unwrap_or_default();
-                if let Some(mut c) = cached(key) {
+                if let Some(c) = kept {
                     // The same inputs under another folder name: the row is named by this one.
-                    c.seq = seq;
-                    tick("read back");
+                    let c = Cell { seq, ..c.clone() };
+                    tick(None);
                     return Ok(c);
                 }
                 let d = &data[i];
@@ -1095,7 +1112,7 @@ pub fn table(a: &TableArgs) -> anyhow::Result<(String, Vec<Cell>)> {
                         .and_then(|_| std::fs::rename(&tmp, &f))
                         .with_context(|| format!("keeping the cell in {}", f.display()))?;
                 }
-                tick(&format!("{seq} x{speed} {}", label(spec)));
+                tick(Some(&format!("{seq} x{speed} {}", label(spec))));
                 Ok(cell)
             })
             .collect::<anyhow::Result<_>>()
@@ -1141,13 +1158,7 @@ pub fn table(a: &TableArgs) -> anyhow::Result<(String, Vec<Cell>)> {
                                 c.rpe_trans_rmse.unwrap_or(f64::NAN)
                             ),
                         };
-                        if best == Some(i) {
-                            format!("**{t}{spread}**")
-                        } else if group.contains(&i) {
-                            format!("≈ {t}{spread}")
-                        } else {
-                            t
-                        }
+                        mark(format!("{t}{spread}"), best == Some(i), group.contains(&i))
                     }
                     _ if c.judge == JudgeKind::Orbslam3 => {
                         let mark = if group.contains(&i) { "≈ " } else { "" };

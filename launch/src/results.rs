@@ -127,15 +127,7 @@ fn grid(rows: &[&WorldRow], labels: &[String]) -> String {
             let s = &c.summary;
             let failed =
                 if s.worlds_failed > 0 { format!(" ({}/{} failed)", s.worlds_failed, s.worlds) } else { String::new() };
-            let t = format!("{:.3}{failed}", s.median);
-            let t = if r.best.as_deref() == Some(&c.controller) {
-                format!("**{t}**")
-            } else if r.leading.contains(&c.controller) {
-                format!("≈ {t}")
-            } else {
-                t
-            };
-            let _ = write!(md, " {t} |");
+            let _ = write!(md, " {} |", r.marked(&c.controller, format!("{:.3}{failed}", s.median)));
         }
         md.push('\n');
     }
