@@ -265,10 +265,11 @@ pub fn page(
     md += &grid(&rows, &labels);
     let _ = writeln!(
         md,
-        "\nA figure: the median over a row's worlds of each world's median run, the translation RPE RMSE (m) over every consecutive pair, a failed run counted as {} (`launch/src/verdict.rs`). Bold: the row's best among controllers that failed in at most half the worlds; ≈: the leading group, every controller whose seeded bootstrap {:.0}% interval of the difference to the best (worlds and runs resampled {} times) reaches zero.\n",
+        "\nA figure: the median over a row's worlds of each world's median run, the translation RPE RMSE (m) over every consecutive pair, a failed run counted as {} (`launch/src/verdict.rs`). Bold: the row's best among controllers that failed in at most half the worlds; ≈: the leading group, every controller whose seeded bootstrap {:.0}% interval of the difference to the best (worlds and runs resampled {} times) reaches {:.0}% of the best's figure (the judge's resolution, measured on dev seeds).\n",
         crate::verdict::FAILURE_RMSE,
         crate::verdict::CONFIDENCE * 100.0,
-        crate::verdict::RESAMPLES
+        crate::verdict::RESAMPLES,
+        crate::verdict::MARGIN * 100.0
     );
     md += "## Each controller's record\n\n";
     md += &record_lines(&rows, &labels);
@@ -382,10 +383,10 @@ mod tests {
     }
 
     /// A row where the held exposure is far worse in every world (exposure decides), the agent
-    /// best and Built-in close behind it in one world and clearly behind in two.
+    /// best and Built-in behind it in every world by more than the judge's resolution.
     fn decided() -> WorldRow {
-        // Built-in ties the agent in the first world (within 1%) and loses the other two.
-        let builtin = runs(&[&[0.0514, 0.0514], &[0.080, 0.082], &[0.090, 0.091]]);
+        // Built-in 28% behind the agent in the first world, twice as far in the other two.
+        let builtin = runs(&[&[0.065, 0.066], &[0.080, 0.082], &[0.090, 0.091]]);
         let agent = runs(&[&[0.051, 0.051], &[0.040, 0.040], &[0.045, 0.045]]);
         let held = runs(&[&[0.300, 0.300], &[0.320, 0.320], &[0.310, 0.310]]);
         crate::eval::world_row("corridor", 2, worlds("corridor"), &controllers(), &[builtin, agent, held])
@@ -407,7 +408,7 @@ mod tests {
         assert_eq!(
             d.leading,
             vec!["policy:/somewhere/drl-x.safetensors".to_string()],
-            "Built-in behind in two worlds of three is out? {d:?}"
+            "Built-in behind past the resolution in every world is out? {d:?}"
         );
         assert!(undecided().leading.contains(&"fixed:1000".to_string()));
     }
@@ -418,12 +419,12 @@ mod tests {
         let refs: Vec<&WorldRow> = rows_.iter().collect();
         let labels = vec!["builtin".to_string(), "drl-x".to_string(), "fixed:1000".to_string()];
         let rec = record_lines(&refs, &labels);
-        // The agent: best of both rows, in both groups; against Built-in on corridor it won two
-        // worlds and tied one (within 1%).
+        // The agent: best of both rows, in both groups; against Built-in on corridor it won
+        // every world.
         assert!(rec.contains("| drl-x | 2 of 2 | 2 of 2 |"), "{rec}");
         assert!(rec.contains("| fixed:1000 | 0 of 2 | 1 of 2 |"), "{rec}");
         let c = &d_cell(&rows_[0], 1).against_first;
-        assert_eq!((c.world_wins, c.world_ties, c.world_losses), (2, 1, 0));
+        assert_eq!((c.world_wins, c.world_ties, c.world_losses), (3, 0, 0));
         let table = TableJson {
             judge: crate::judge::JudgeKind::Expo,
             repeats: 2,

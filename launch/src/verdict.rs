@@ -20,13 +20,24 @@
 //!   scene): every pair of their runs in a world counts a win, a tie (within `TIE` relative, or
 //!   both failed) or a loss; over worlds the per-world medians give world wins, ties and
 //!   losses, with the two-sided sign test's p over the worlds that did not tie.
-//! - The leading group: the best, and every controller that the data cannot tell from it. A
-//!   controller is out only when a bootstrap of the difference of its row figure and the best's
-//!   (worlds resampled with replacement, and runs within each world, `RESAMPLES` times, seeded:
-//!   the same input gives the same verdict) puts the 95% interval's lower end above zero: it is
-//!   worse than the best with about 97.5% one-sided confidence. One lucky run cannot take a
+//! - The leading group: the best, and every controller that the data cannot tell from it at the
+//!   judge's resolution. A controller is out only when a bootstrap of the difference of its row
+//!   figure and the best's (worlds resampled with replacement, and runs within each world,
+//!   `RESAMPLES` times, seeded: the same input gives the same verdict) puts the 95% interval's
+//!   lower end above `MARGIN` times the best's figure: it is worse than the best by more than
+//!   the judge's resolution with about 97.5% one-sided confidence. One lucky run cannot take a
 //!   controller in (its median over runs hides it), and one unlucky world cannot throw the best
 //!   out (resampling worlds shows how much one world moves the figure).
+//! - Why a margin: the bootstrap sees only the runs of one table, and ORB-SLAM3's run-to-run
+//!   noise is heavy-tailed (most runs within a few percent, now and then one 50% off), so two
+//!   runs a world rarely show the tail. With the margin at zero, the same table command run
+//!   twice on dev seeds 11-13 (docs/seeds.md) contradicted itself on one row of six: a
+//!   controller out of corridor x1's group in one run (Zhang, 0.021 against Kim's 0.016, worse
+//!   in all three worlds) was that row's best in the other (0.018 against Kim's 0.018). Between
+//!   the two runs a row figure moved by a median 5% and a quarter of them by more than 22%;
+//!   `MARGIN` is that resolution, rounded down. On those runs it gives no contradiction at 0.15
+//!   and above; 0.2 is kept for headroom. Held far-off exposures stay out where exposure
+//!   decides (they are 2-4 times the best, or failed).
 
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
@@ -40,6 +51,10 @@ pub const TIE: f64 = 0.01;
 pub const RESAMPLES: usize = 2000;
 /// The interval the leading group is drawn with (two-sided).
 pub const CONFIDENCE: f64 = 0.95;
+/// The judge's resolution, relative to the best's figure: a controller is out of the leading
+/// group only when it is worse than the best by more than this (with `CONFIDENCE`). Measured on
+/// dev seeds (the module's notes).
+pub const MARGIN: f64 = 0.2;
 
 /// One controller's runs on one row: per world (in the row's world order, the same for every
 /// controller), the RMSE of each run, `None` for a failed run.
@@ -236,16 +251,18 @@ pub fn paired(a: &Runs, b: &Runs, seed: u64) -> Paired {
 
 /// A row's best and leading group (indices into `row`): the best is the lowest row figure among
 /// the controllers that did not fail in most worlds; a controller is in the group unless its
-/// bootstrap interval against the best lies wholly above zero. `None` when every controller
+/// bootstrap interval against the best lies wholly above `MARGIN` times the best's figure. `None` when every controller
 /// failed in most worlds. `seed` seeds the bootstraps (one per row: the same row, the same
 /// verdict).
 pub fn leading(row: &[Runs], seed: u64) -> Option<(usize, Vec<usize>)> {
     let s: Vec<Summary> = row.iter().map(summarise).collect();
     let best =
         (0..row.len()).filter(|&i| !s[i].mostly_failed()).min_by(|&x, &y| s[x].median.total_cmp(&s[y].median))?;
+    let resolution = MARGIN * s[best].median;
     let group = (0..row.len())
         .filter(|&i| {
-            i == best || (!s[i].mostly_failed() && paired(&row[i], &row[best], seed ^ i as u64).interval.0 <= 0.0)
+            i == best
+                || (!s[i].mostly_failed() && paired(&row[i], &row[best], seed ^ i as u64).interval.0 <= resolution)
         })
         .collect();
     Some((best, group))
@@ -326,6 +343,18 @@ mod tests {
         let (best, group) = leading(&[b, a], 5).unwrap();
         assert_eq!(best, 0, "the lower median over worlds");
         assert_eq!(group, vec![0, 1], "resampling the failed world keeps the steady one in the group");
+    }
+
+    #[test]
+    fn a_controller_worse_everywhere_by_less_than_the_judges_resolution_stays_in() {
+        // Every run of `near` is 10% above the best's (under `MARGIN`), of `far` 40% above: the
+        // bootstrap is sure of both differences, and only the one past the resolution is out.
+        let best = runs(&[&[0.10, 0.10], &[0.12, 0.12], &[0.09, 0.09]]);
+        let scaled = |k: f64| runs(&[&[0.10 * k, 0.10 * k], &[0.12 * k, 0.12 * k], &[0.09 * k, 0.09 * k]]);
+        let row = [best.clone(), scaled(1.1), scaled(1.4)];
+        assert!(paired(&row[1], &best, 1).interval.0 > 0.0, "the bootstrap alone would throw it out");
+        let (b, group) = leading(&row, 3).unwrap();
+        assert_eq!((b, group), (0, vec![0, 1]));
     }
 
     #[test]
