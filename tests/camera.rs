@@ -376,6 +376,7 @@ fps = 20
         budget_updates: None,
         budget_minutes: Some(3.0),
         progress: false,
+        resumed_at: None,
     };
     let status = Arc::new(Mutex::new(launch::cluster::LaunchStatus::default()));
     let stop = Arc::new(AtomicBool::new(false));

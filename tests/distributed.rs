@@ -235,6 +235,7 @@ fn the_launcher_restarts_a_killed_actor_and_stops_on_its_budget_with_a_policy_an
         budget_updates: Some(400),
         budget_minutes: Some(4.0),
         progress: false,
+        resumed_at: None,
     };
     let status = Arc::new(Mutex::new(launch::cluster::LaunchStatus::default()));
     let stop = Arc::new(AtomicBool::new(false));
@@ -627,4 +628,92 @@ fn bench_train_runs_a_shipped_configuration_as_it_ships() {
     assert!((2.5..8.0).contains(&spi), "samples per insert {spi}: {v}");
     assert_eq!(feat["batch"], 64, "{v}");
     assert_eq!(feat["precision"], if agent::cpu::native_bf16() { "bfloat16" } else { "float32" }, "{v}");
+}
+
+/// The `update` column of losses.csv (or `updates` of returns.csv) as the learner wrote it.
+fn column(path: &Path, name: &str) -> Vec<u64> {
+    let text = std::fs::read_to_string(path).unwrap_or_default();
+    let mut lines = text.lines();
+    let Some(at) = lines.next().and_then(|h| h.split(',').position(|c| c == name)) else { return Vec::new() };
+    lines.filter_map(|l| l.split(',').nth(at)?.parse().ok()).collect()
+}
+
+#[test]
+fn a_launch_killed_at_a_random_moment_resumes_from_its_checkpoint_and_its_curves_go_on() {
+    use rand::{Rng, SeedableRng};
+    use std::os::unix::process::CommandExt;
+    let d = fixture::tempdir();
+    let file = launch_file(d.path(), fixture::hallway(), "t-resume", "count = 2");
+    let out = d.path().join("run");
+    let expo = bin("expo");
+    let budget = 500u64;
+    let log = std::fs::File::create(d.path().join("first.log")).unwrap();
+    // Its own process group: the kill takes the launcher and every node at once, as a machine
+    // taken away would.
+    let mut first = Command::new(&expo)
+        .args(["train", "--launch", file.to_str().unwrap(), "--out", out.to_str().unwrap()])
+        .args(["--budget-updates", &budget.to_string()])
+        .stdout(Stdio::null())
+        .stderr(log)
+        .process_group(0)
+        .spawn()
+        .unwrap();
+    let logs = out.join("logs");
+    let losses = out.join("losses.csv");
+    wait_for(120, "a second checkpoint", d.path(), || {
+        (launch::train::checkpointed_updates(&out).ok()?? >= 100).then_some(())
+    });
+    // A moment drawn at random past it (seeded, so a failure repeats): anywhere between two
+    // checkpoints, mid-write of a curve or of a checkpoint included.
+    let pause = rand_chacha::ChaCha8Rng::seed_from_u64(0x6b11).gen_range(0..2500);
+    std::thread::sleep(Duration::from_millis(pause));
+    // SAFETY: kill(2) on the process group of a child we spawned and reap below.
+    unsafe {
+        libc::kill(-(first.id() as i32), libc::SIGKILL);
+    }
+    first.wait().unwrap();
+    std::thread::sleep(Duration::from_millis(300));
+    let ck = launch::train::checkpointed_updates(&out).unwrap().unwrap();
+    let written = column(&losses, "update").last().copied().unwrap_or(0);
+    assert!(ck >= 100 && ck < budget, "killed at checkpoint {ck}, losses written to {written}");
+
+    // Started again as new, the folder is refused: two runs never mix in one.
+    let again = Command::new(&expo)
+        .args(["train", "--launch", file.to_str().unwrap(), "--out", out.to_str().unwrap()])
+        .output()
+        .unwrap();
+    let e = String::from_utf8_lossy(&again.stderr);
+    assert!(
+        !again.status.success() && e.contains(&format!("checkpointed at update {ck}")) && e.contains("--resume"),
+        "{e}"
+    );
+
+    // `--resume DIR` alone: the run's own launch file and budget.
+    let resumed = Command::new(&expo).args(["train", "--resume", out.to_str().unwrap()]).output().unwrap();
+    let (o, e) = (String::from_utf8_lossy(&resumed.stdout), String::from_utf8_lossy(&resumed.stderr));
+    assert!(resumed.status.success(), "{o}\n{e}");
+    assert!(e.contains(&format!("resuming {} at update {ck} of {budget}", out.display())), "{e}");
+    assert!(o.contains(&format!("update budget of {budget} spent")), "{o}");
+    assert_eq!(launch::policy::inspect(&out.join("policy.safetensors")).unwrap()["version"], budget);
+    let learner = std::fs::read_to_string(logs.join("learner.log")).unwrap();
+    assert!(learner.contains(&format!("at update {ck}")), "the learner resumed from the checkpoint\n{learner}");
+    // The curve goes on from the checkpoint: every update's losses exactly once, in order (the
+    // rows the kill wrote past the checkpoint dropped, the resumed ones after them).
+    assert_eq!(column(&losses, "update"), (1..=budget).collect::<Vec<_>>(), "killed at {ck}, written to {written}");
+    // Returns in the order of their updates, and the frame count never starts over.
+    let returns = out.join("returns.csv");
+    for c in ["updates", "inserted"] {
+        let v = column(&returns, c);
+        assert!(v.len() > 4 && v.windows(2).all(|w| w[0] <= w[1]), "returns.csv `{c}` goes back: {v:?}");
+    }
+    let record: launch::train::RunRecord =
+        serde_json::from_str(&std::fs::read_to_string(out.join("run.json")).unwrap()).unwrap();
+    assert_eq!((record.budget_updates, record.starts), (budget, vec![0, ck]));
+
+    // Nothing to resume is an error naming the folder.
+    let empty = d.path().join("empty");
+    std::fs::create_dir_all(&empty).unwrap();
+    let o = Command::new(&expo).args(["train", "--resume", empty.to_str().unwrap()]).output().unwrap();
+    let e = String::from_utf8_lossy(&o.stderr);
+    assert!(!o.status.success() && e.contains("no checkpoint to resume from") && e.contains("empty"), "{e}");
 }

@@ -490,6 +490,7 @@ fn watch_launch(file: std::path::PathBuf, out: &Path, seconds: f64) -> anyhow::R
         budget_updates: None,
         budget_minutes: Some(10.0),
         progress: false,
+        resumed_at: None,
     };
     let (st, sp) = (status.clone(), stop.clone());
     let started = Instant::now();

@@ -26,6 +26,33 @@ pub struct LaunchOptions {
     pub budget_minutes: Option<f64>,
     /// Show progress bars (else a status line in the log every 10 s).
     pub progress: bool,
+    /// The checkpoint's update count when the run resumes one (the bar and the ETA start there).
+    pub resumed_at: Option<u64>,
+}
+
+/// The time left of a run at `updates` of `budget` that went from `from` to `updates` in
+/// `elapsed_s`, and of a minutes budget when there is one (the sooner of the two); `None` until
+/// there is a rate to go by.
+pub fn eta_s(from: u64, updates: u64, budget: u64, elapsed_s: f64, minutes: Option<f64>) -> Option<f64> {
+    let by_minutes = minutes.map(|m| (m * 60.0 - elapsed_s).max(0.0));
+    let done = updates.saturating_sub(from);
+    let by_updates =
+        (done > 0 && elapsed_s > 0.0).then(|| budget.saturating_sub(updates) as f64 * elapsed_s / done as f64);
+    match (by_updates, by_minutes) {
+        (Some(u), Some(m)) => Some(u.min(m)),
+        (u, m) => u.or(m),
+    }
+}
+
+/// `1h02m`, `4m05s`, `9s`; `-` for none.
+pub fn clock(s: Option<f64>) -> String {
+    let Some(s) = s.filter(|s| s.is_finite()) else { return "-".into() };
+    let s = s.round() as u64;
+    match s {
+        0..=59 => format!("{s}s"),
+        60..=3599 => format!("{}m{:02}s", s / 60, s % 60),
+        _ => format!("{}h{:02}m", s / 3600, s % 3600 / 60),
+    }
 }
 
 /// What the launcher knows, shared with callers that embed it (tests).
@@ -267,11 +294,12 @@ pub fn launch(
     let pb = if opts.progress {
         let pb = crate::progress(budget as usize, "updates");
         pb.set_style(
-            indicatif::ProgressStyle::with_template("{msg:>10} [{bar:30}] {pos}/{len} updates ({eta}) {prefix}")
+            indicatif::ProgressStyle::with_template("{msg:>10} [{bar:30}] {pos}/{len} updates {prefix}")
                 .expect("valid template")
                 .progress_chars("=> "),
         );
         pb.set_message("training");
+        pb.set_position(opts.resumed_at.unwrap_or(0));
         Some(pb)
     } else {
         None
@@ -279,7 +307,7 @@ pub fn launch(
     let mut last_line = Instant::now();
     let (mut last_round, mut round) = (Instant::now(), 0u32);
     let store_metrics = wire::keys::metrics(&prefix, "store");
-    let mut updates = 0u64;
+    let mut updates = opts.resumed_at.unwrap_or(0);
     let reason;
     loop {
         if stop.load(Ordering::Relaxed) {
@@ -343,10 +371,15 @@ pub fn launch(
             let s = status.lock().map_err(|_| anyhow::anyhow!("status lock"))?;
             let l = s.metrics.get("learner").map(|m| &m.values);
             let get = |k: &str| l.and_then(|v| v.get(k)).copied();
-            updates = get("updates").unwrap_or(0.0) as u64;
+            updates = get("updates").map_or(updates, |u| u as u64);
             let actors: usize = nodes.iter().filter(|n| n.role == "actor" && n.child.is_some()).count();
+            let from = opts.resumed_at.unwrap_or(0);
+            let eta = eta_s(from, updates, budget, started.elapsed().as_secs_f64(), opts.budget_minutes);
             format!(
-                "replay {:.0}% | {:.0} frames/s | {:.1} updates/s | return {} | version {} | actors {actors}/{}",
+                "ETA {} | frames {:.0} | episodes {:.0} | replay {:.0}% | {:.0} frames/s | {:.1} updates/s | return {} | version {} | actors {actors}/{}",
+                clock(eta),
+                get("inserted").unwrap_or(0.0),
+                get("episodes").unwrap_or(0.0),
                 100.0 * get("replay_fill").unwrap_or(0.0),
                 get("frames_per_s").unwrap_or(0.0),
                 get("updates_per_s").unwrap_or(0.0),
@@ -519,4 +552,30 @@ fn shutdown(nodes: &mut [Node], grace: Duration) {
 fn last_learner_updates(out: &Path) -> Option<u64> {
     let name = std::fs::read_to_string(out.join("checkpoints/LATEST")).ok()?;
     name.trim().strip_prefix("ckpt-")?.parse().ok()
+}
+
+#[cfg(test)]
+mod tests {
+    use super::{clock, eta_s};
+
+    #[test]
+    fn the_eta_goes_by_this_starts_rate_and_the_sooner_budget() {
+        // Resumed at 1000, 500 more in 100 s: 2500 left at 5 a second.
+        assert_eq!(eta_s(1000, 1500, 4000, 100.0, None), Some(500.0));
+        // A 5-minute budget ends first.
+        assert_eq!(eta_s(1000, 1500, 4000, 100.0, Some(5.0)), Some(200.0));
+        // No update yet since this start: only the minutes say.
+        assert_eq!(eta_s(1000, 1000, 4000, 30.0, None), None);
+        assert_eq!(eta_s(1000, 0, 4000, 30.0, Some(1.0)), Some(30.0));
+        assert_eq!(eta_s(0, 4000, 4000, 10.0, None), Some(0.0));
+    }
+
+    #[test]
+    fn a_clock_reads_as_hours_minutes_or_seconds() {
+        assert_eq!(clock(None), "-");
+        assert_eq!(clock(Some(9.4)), "9s");
+        assert_eq!(clock(Some(245.0)), "4m05s");
+        assert_eq!(clock(Some(3720.0)), "1h02m");
+        assert_eq!(clock(Some(f64::INFINITY)), "-");
+    }
 }

@@ -175,6 +175,7 @@ fn run_loop(a: LoopArgs) -> anyhow::Result<()> {
         budget_updates: a.budget_updates,
         budget_minutes: a.budget_minutes,
         progress: false,
+        resumed_at: None,
     };
     let status = std::sync::Arc::new(std::sync::Mutex::new(cluster::LaunchStatus::default()));
     let s = cluster::launch(&opts, stop, status)?;

@@ -79,9 +79,104 @@ pub struct TrainArgs {
     /// Output folder: returns.csv, losses.csv, training.png, policy.safetensors, checkpoints/.
     #[arg(long, default_value = "out/train")]
     pub out: PathBuf,
-    /// Continue from the newest checkpoint in OUT/checkpoints when there is one.
-    #[arg(long)]
-    pub resume: bool,
+    /// Continue a run from the newest checkpoint in DIR/checkpoints (DIR: --out's folder when
+    /// left out). With --launch runs, the launch file and the update budget are the run's own
+    /// (DIR/launch-file.toml, DIR/run.json), so `expo train --resume DIR` alone continues a run
+    /// stopped or killed anywhere, here or on another machine; the update count, the curves and
+    /// the frame and episode counts go on from the checkpoint.
+    #[arg(long, value_name = "DIR", num_args = 0..=1)]
+    pub resume: Option<Option<PathBuf>>,
+}
+
+/// What `expo train --launch` keeps beside a run so that `--resume` needs nothing else.
+#[derive(serde::Serialize, serde::Deserialize, Debug, Clone, PartialEq)]
+pub struct RunRecord {
+    /// The update budget the run was started with (the launch file's, or --budget-updates).
+    pub budget_updates: u64,
+    /// The launch file it was started from, as given.
+    pub launch_file: PathBuf,
+    /// Each start's update count: 0 for the first, then where each resume took up.
+    pub starts: Vec<u64>,
+}
+
+/// The file the launch's configuration is kept in, inside the run's folder.
+pub const RUN_LAUNCH_FILE: &str = "launch-file.toml";
+/// The run's record.
+pub const RUN_RECORD: &str = "run.json";
+
+/// The update count of the newest checkpoint under `out/checkpoints`, if any.
+pub fn checkpointed_updates(out: &Path) -> anyhow::Result<Option<u64>> {
+    let latest = out.join("checkpoints").join("LATEST");
+    if !latest.is_file() {
+        return Ok(None);
+    }
+    let name = std::fs::read_to_string(&latest).with_context(|| format!("reading {}", latest.display()))?;
+    let n = name.trim().strip_prefix("ckpt-").and_then(|n| n.parse::<u64>().ok());
+    n.map(Some).with_context(|| format!("{}: `{}` is not a checkpoint's name", latest.display(), name.trim()))
+}
+
+impl TrainArgs {
+    /// The run's folder: --resume's DIR when given, else --out.
+    pub fn out_dir(&self) -> anyhow::Result<PathBuf> {
+        match &self.resume {
+            Some(Some(d)) => {
+                let default_out = Path::new("out/train");
+                anyhow::ensure!(
+                    self.out == *d || self.out == default_out,
+                    "--resume {} and --out {} name two folders: give one",
+                    d.display(),
+                    self.out.display()
+                );
+                Ok(d.clone())
+            }
+            _ => Ok(self.out.clone()),
+        }
+    }
+}
+
+/// The launch file and update budget of a `--launch` start or resume, after the checks that keep
+/// two runs out of one folder; writes the run's record.
+fn launch_plan(a: &TrainArgs, out: &Path) -> anyhow::Result<(PathBuf, u64, Option<u64>)> {
+    let record_path = out.join(RUN_RECORD);
+    let kept = out.join(RUN_LAUNCH_FILE);
+    let at = checkpointed_updates(out)?;
+    if a.resume.is_none() {
+        let file = a.launch.clone().context("--launch FILE.toml")?;
+        if let Some(u) = at {
+            anyhow::bail!(
+                "{} holds a run checkpointed at update {u}: `expo train --resume {}` continues it; another --out starts a new one",
+                out.display(),
+                out.display()
+            );
+        }
+        let text = std::fs::read(&file).with_context(|| format!("reading {}", file.display()))?;
+        let cfg = node::cluster::ClusterConfig::read(&file)?;
+        let budget = a.budget_updates.unwrap_or(cfg.train.updates);
+        std::fs::create_dir_all(out).with_context(|| format!("creating {}", out.display()))?;
+        agent::checkpoint::write_atomic(&kept, &text)?;
+        let record = RunRecord { budget_updates: budget, launch_file: file, starts: vec![0] };
+        agent::checkpoint::write_atomic(&record_path, serde_json::to_string_pretty(&record)?.as_bytes())?;
+        return Ok((kept, budget, None));
+    }
+    let u = at.with_context(|| {
+        format!(
+            "{}: no checkpoint to resume from (a run checkpoints every train.checkpoint_every updates and learner.checkpoint_every_s seconds; one stopped before its first starts again with --launch)",
+            out.join("checkpoints").display()
+        )
+    })?;
+    let text = std::fs::read_to_string(&record_path)
+        .with_context(|| format!("reading {} (not a run of `expo train --launch`?)", record_path.display()))?;
+    let mut record: RunRecord =
+        serde_json::from_str(&text).with_context(|| format!("{}: not a run record", record_path.display()))?;
+    // A launch file given again wins (a run moved to a machine whose paths differ); else the kept copy.
+    let file = a.launch.clone().unwrap_or_else(|| kept.clone());
+    node::cluster::ClusterConfig::read(&file)?;
+    if let Some(b) = a.budget_updates {
+        record.budget_updates = b;
+    }
+    record.starts.push(u);
+    agent::checkpoint::write_atomic(&record_path, serde_json::to_string_pretty(&record)?.as_bytes())?;
+    Ok((file, record.budget_updates, Some(u)))
 }
 
 /// The configuration after the file and the flags.
@@ -137,21 +232,27 @@ pub fn config(a: &TrainArgs) -> anyhow::Result<TrainConfig> {
 }
 
 pub fn run(a: TrainArgs) -> anyhow::Result<()> {
-    if let Some(file) = &a.launch {
-        if a.print_config {
+    if a.launch.is_some() || (a.resume.is_some() && !a.local) {
+        if let (Some(file), true) = (&a.launch, a.print_config) {
             print!("{}", node::cluster::ClusterConfig::read(file)?.to_toml());
             return Ok(());
+        }
+        let out = a.out_dir()?;
+        let (file, budget, resumed_at) = launch_plan(&a, &out)?;
+        if let Some(u) = resumed_at {
+            eprintln!("expo: resuming {} at update {u} of {budget}", out.display());
         }
         let stop = Arc::new(std::sync::atomic::AtomicBool::new(false));
         let s = stop.clone();
         ctrlc::set_handler(move || s.store(true, std::sync::atomic::Ordering::Relaxed))
             .context("installing the Ctrl-C handler")?;
         let opts = crate::cluster::LaunchOptions {
-            file: file.clone(),
-            out: a.out.clone(),
-            budget_updates: a.budget_updates,
+            file,
+            out,
+            budget_updates: Some(budget),
             budget_minutes: a.budget_minutes,
             progress: std::io::IsTerminal::is_terminal(&std::io::stderr()),
+            resumed_at,
         };
         let status = Arc::new(std::sync::Mutex::new(crate::cluster::LaunchStatus::default()));
         let s = crate::cluster::launch(&opts, stop, status)?;
@@ -169,6 +270,7 @@ pub fn run(a: TrainArgs) -> anyhow::Result<()> {
         anyhow::bail!("expo train needs --local (one process) or --launch FILE.toml (learner and actors over Zenoh)");
     }
     anyhow::ensure!(!a.seq.is_empty(), "--local needs at least one --seq");
+    let a = TrainArgs { out: a.out_dir()?, ..a };
     let cfg = config(&a)?;
     if a.print_config {
         print!("{}", toml::to_string_pretty(&cfg)?);
@@ -195,7 +297,7 @@ pub fn train(a: &TrainArgs, cfg: TrainConfig) -> anyhow::Result<String> {
     std::fs::write(a.out.join("config.toml"), toml::to_string_pretty(&cfg)?).context("writing config.toml")?;
     let ckpt = a.out.join("checkpoints");
     let mut t = Trainer::new(&data, cfg.clone())?;
-    if a.resume && t.resume(&ckpt)? {
+    if a.resume.is_some() && t.resume(&ckpt)? {
         tracing::info!("resumed at update {} (step {})", t.sac.updates, t.steps);
     }
     let pb = crate::progress(cfg.updates as usize, "training");

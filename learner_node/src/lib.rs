@@ -64,6 +64,9 @@ pub struct Args {
 #[derive(Clone, Debug, Default, Serialize, Deserialize)]
 struct Saved {
     inserted_before: u64,
+    /// Episodes finished by earlier runs (absent from checkpoints made before it was kept).
+    #[serde(default)]
+    episodes_before: u64,
 }
 
 /// The learner's metrics, about once a second on `<prefix>/metrics/<name>`.
@@ -73,6 +76,8 @@ pub struct LearnerMetrics {
     pub updates_per_s: f64,
     /// Transitions inserted, earlier runs of this learner included.
     pub inserted: u64,
+    /// Episodes finished, earlier runs included.
+    pub episodes: u64,
     pub frames_per_s: f64,
     pub replay_len: usize,
     pub replay_fill: f64,
@@ -109,6 +114,8 @@ pub struct Learner {
     rng: ChaCha8Rng,
     /// Inserted by earlier runs of this learner (the replay restarts empty on resume).
     pub(crate) inserted_before: u64,
+    /// Episodes finished and written to returns.csv, earlier runs included.
+    pub(crate) episodes_written: u64,
     losses: Vec<(u64, UpdateStats)>,
     pub(crate) returns_window: VecDeque<f64>,
     pub published_version: u64,
@@ -143,6 +150,21 @@ impl Learner {
                 saved = serde_json::from_value(ck.trainer.get("learner").cloned().unwrap_or_default())
                     .with_context(|| format!("{}: learner state", ck.dir.display()))?;
                 tracing::info!("resumed from {} at update {}", ck.dir.display(), ck.sac.updates);
+                // What was written after this checkpoint belongs to updates that are lost: the
+                // curves go on from the checkpoint, not from where the kill left them. A loss row
+                // at the checkpoint's update is in it; an episode that ended at that update may
+                // have ended after it was written (its frames are not counted in it), so returns
+                // keep only what ended before.
+                let u = ck.sac.updates;
+                for (file, column, last) in
+                    [("returns.csv", "updates", u.saturating_sub(1)), ("losses.csv", "update", u)]
+                {
+                    let path = out.join(file);
+                    let dropped = trim_curve(&path, column, last)?;
+                    if dropped > 0 {
+                        tracing::info!("{}: {dropped} row(s) past update {} dropped", path.display(), ck.sac.updates);
+                    }
+                }
                 sac = ck.sac;
                 // The replay is not in the checkpoint: it fills again from a fresh warm-up, and
                 // the limiter (from the configuration) counts samples from zero.
@@ -170,6 +192,7 @@ impl Learner {
             limiter,
             rng,
             inserted_before: saved.inserted_before,
+            episodes_written: saved.episodes_before,
             losses: Vec::new(),
             returns_window: VecDeque::new(),
             published_version: 0,
@@ -206,16 +229,33 @@ impl Learner {
         Ok(s)
     }
 
-    pub fn checkpoint(&self) -> anyhow::Result<PathBuf> {
-        let saved = Saved { inserted_before: self.inserted_before + self.ingest.replay.inserted() };
+    /// Writes a checkpoint, the curves first: a resumed run's curves then hold every update up
+    /// to its checkpoint (written once a second otherwise, a kill would leave a gap).
+    pub fn checkpoint(&mut self) -> anyhow::Result<PathBuf> {
+        self.write_curves()?;
+        let saved = Saved {
+            inserted_before: self.inserted_before + self.ingest.replay.inserted(),
+            episodes_before: self.episodes(),
+        };
         let state = serde_json::json!({ "learner": saved, "config": self.cfg });
         Ok(checkpoint::save(&self.out.join("checkpoints"), &self.sac, self.sac.updates, &state, None)?)
     }
 
+    /// Episodes finished, earlier runs included.
+    pub fn episodes(&self) -> u64 {
+        self.episodes_written + self.ingest.finished.len() as u64
+    }
+
     /// returns.csv and losses.csv (appended across restarts; `expo train --launch` draws them).
     pub(crate) fn write_curves(&mut self) -> anyhow::Result<()> {
-        append_rows(&self.out.join("returns.csv"), self.ingest.finished.iter().map(ReturnRow::from))?;
+        // Frames count from the run's start, earlier runs of this learner included.
+        let before = self.inserted_before;
+        append_rows(
+            &self.out.join("returns.csv"),
+            self.ingest.finished.iter().map(|e| ReturnRow { inserted: before + e.inserted, ..ReturnRow::from(e) }),
+        )?;
         append_rows(&self.out.join("losses.csv"), self.losses.iter().map(|(u, s)| LossRow::new(*u, s)))?;
+        self.episodes_written += self.ingest.finished.len() as u64;
         self.ingest.finished.clear();
         self.losses.clear();
         Ok(())
@@ -245,6 +285,53 @@ impl<'a> From<&'a EpisodeRecord> for ReturnRow<'a> {
             ret: e.ret,
         }
     }
+}
+
+/// Drops the rows of a curve (a CSV file the learner appends to) whose `column` is past
+/// `updates`, keeping the header and every other row as they were; returns how many went. A
+/// file that is absent is left so; one whose header lacks `column` is an error naming it.
+pub fn trim_curve(path: &Path, column: &str, updates: u64) -> anyhow::Result<usize> {
+    let text = match std::fs::read_to_string(path) {
+        Ok(t) => t,
+        Err(e) if e.kind() == std::io::ErrorKind::NotFound => return Ok(0),
+        Err(e) => return Err(e).with_context(|| format!("reading {}", path.display())),
+    };
+    let mut lines = text.lines();
+    let Some(header) = lines.next() else { return Ok(0) };
+    let at = header
+        .split(',')
+        .position(|h| h == column)
+        .with_context(|| format!("{}: no `{column}` column in its header", path.display()))?;
+    let fields = header.split(',').count();
+    let rows: Vec<&str> = lines.collect();
+    let (mut kept, mut dropped) = (format!("{header}\n"), 0);
+    for (i, line) in rows.iter().enumerate() {
+        // Rows are ours (numbers and actor names, no quoted commas). A kill mid-write leaves a
+        // torn last line (no newline, or too few fields): it goes.
+        let f: Vec<&str> = line.split(',').collect();
+        if i + 1 == rows.len() && (!text.ends_with('\n') || f.len() != fields) {
+            dropped += 1;
+            continue;
+        }
+        anyhow::ensure!(
+            f.len() == fields,
+            "{}: line {}: {} fields, its header has {fields}",
+            path.display(),
+            i + 2,
+            f.len()
+        );
+        let u: u64 = f[at].parse().with_context(|| format!("{}: line {}: `{column}`", path.display(), i + 2))?;
+        if u <= updates {
+            kept += line;
+            kept.push('\n');
+        } else {
+            dropped += 1;
+        }
+    }
+    if dropped > 0 {
+        checkpoint::write_atomic(path, kept.as_bytes())?;
+    }
+    Ok(dropped)
 }
 
 /// Appends rows to a CSV file, with the header when the file is new.
@@ -345,4 +432,47 @@ pub fn run_on(args: Args, mut cfg: ClusterConfig, bus: &Bus, stop: Arc<AtomicBoo
     tracing::info!("learner stopped at update {} ({}); policy {}", l.sac.updates, dir.display(), policy.display());
     drop(inbox);
     Ok(l)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::trim_curve;
+
+    fn file(name: &str, text: &str) -> std::path::PathBuf {
+        let d = std::env::temp_dir().join(format!("expo-trim-{}-{name}", std::process::id()));
+        std::fs::create_dir_all(&d).unwrap();
+        let p = d.join("returns.csv");
+        std::fs::write(&p, text).unwrap();
+        p
+    }
+
+    #[test]
+    fn a_curve_keeps_its_rows_up_to_the_checkpoint_and_loses_a_torn_last_line() {
+        let p = file(
+            "keep",
+            "actor,episode,updates,return\nactor-0,1,10,0.5\nactor-1,1,40,0.6\nactor-0,2,25,0.7\nactor-0,3,4",
+        );
+        // Rows at updates 40 (past the checkpoint at 30) and the torn one go; order is kept.
+        assert_eq!(trim_curve(&p, "updates", 30).unwrap(), 2);
+        assert_eq!(
+            std::fs::read_to_string(&p).unwrap(),
+            "actor,episode,updates,return\nactor-0,1,10,0.5\nactor-0,2,25,0.7\n"
+        );
+        assert_eq!(trim_curve(&p, "updates", 30).unwrap(), 0, "nothing more to drop");
+        assert_eq!(trim_curve(&p.with_file_name("absent.csv"), "updates", 1).unwrap(), 0);
+    }
+
+    #[test]
+    fn a_curve_that_is_not_ours_is_an_error_naming_the_file_and_line() {
+        let p = file("bad", "actor,episode,updates\nactor-0,1,ten\nactor-0,2,3\n");
+        let e = format!("{:#}", trim_curve(&p, "updates", 5).unwrap_err());
+        assert!(e.contains("returns.csv: line 2: `updates`"), "{e}");
+        let e = format!("{:#}", trim_curve(&p, "update", 5).unwrap_err());
+        assert!(e.contains("no `update` column"), "{e}");
+        assert_eq!(
+            std::fs::read_to_string(&p).unwrap(),
+            "actor,episode,updates\nactor-0,1,ten\nactor-0,2,3\n",
+            "left as it was"
+        );
+    }
 }

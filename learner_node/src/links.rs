@@ -152,6 +152,7 @@ impl Reporter {
             updates: l.sac.updates,
             updates_per_s: self.updates.per_s(l.sac.updates, dt),
             inserted: l.inserted_before + inserted,
+            episodes: l.episodes(),
             frames_per_s: self.frames.per_s(inserted, dt),
             replay_len: l.ingest.replay.len(),
             replay_fill: l.ingest.replay.len() as f64 / l.cfg.train.replay.capacity as f64,
