@@ -81,7 +81,11 @@ pub const FIGURES: &[Figure] = &[
     seconds("uptime_s", "expo_uptime", Type::Gauge, 1.0, "Time since the node started"),
     // The actor.
     count("steps", "expo_steps", "Environment steps the actor made"),
-    count("episodes", "expo_episodes", "Episodes the actor finished"),
+    count(
+        "episodes",
+        "expo_episodes",
+        "Episodes finished: an actor's own; the learner's, every actor's it received, earlier runs included",
+    ),
     count("dropped", "expo_dropped_transitions", "Transitions the actor dropped from a full outbox (drop-oldest)"),
     seconds(
         "blocked_s",
