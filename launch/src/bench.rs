@@ -352,18 +352,12 @@ fn feat_reward_parts(data: &Arc<SequenceData>, iters: usize) -> anyhow::Result<s
     }))
 }
 
-/// Replay memory, SAC update (float32 and bf16, batch 256, paper sizes, 2 threads), and the
-/// actor's one-frame forward on 1 thread.
-fn agent_figures(iters: usize) -> anyhow::Result<serde_json::Value> {
-    use agent::replay::{Quant, ReplayBuffer, ReplayConfig};
-    use agent::{Precision, Sac, SacConfig};
-    let side = 84;
-    let frame_len = side * side;
-    // A buffer filled with episodes of 500 steps; sized to 6 000 so the fill stays quick, and the
-    // per-transition figure is the same at any capacity.
-    let mut replay = ReplayBuffer::new(ReplayConfig { capacity: 6_000, ..ReplayConfig::default() })?;
-    let mut rng = ChaCha8Rng::seed_from_u64(11);
-    let mut frame = vec![0f32; frame_len];
+/// A replay of `side`-pixel frames filled with 6 000 transitions in episodes of 500 steps (the
+/// per-transition figures are the same at any capacity; 6 000 keeps the fill quick).
+fn bench_replay(side: usize, rng: &mut ChaCha8Rng) -> anyhow::Result<agent::replay::ReplayBuffer> {
+    use agent::replay::{ReplayBuffer, ReplayConfig};
+    let mut replay = ReplayBuffer::new(ReplayConfig { capacity: 6_000, side, ..ReplayConfig::default() })?;
+    let mut frame = vec![0f32; side * side];
     let mut cursor = None;
     for k in 0..6_000usize {
         for v in frame.iter_mut() {
@@ -377,29 +371,66 @@ fn agent_figures(iters: usize) -> anyhow::Result<serde_json::Value> {
             cursor = None;
         }
     }
+    Ok(replay)
+}
+
+/// One SAC update (the batch drawn, and the update alone), median ms over `reps` after one
+/// warm-up update (libtorch's kernels), for `cfg` on `replay`.
+fn update_ms(
+    cfg: agent::SacConfig,
+    replay: &agent::replay::ReplayBuffer,
+    reps: usize,
+    rng: &mut ChaCha8Rng,
+) -> anyhow::Result<(f64, f64)> {
+    let mut sac = agent::Sac::new(cfg)?;
+    let (mut total, mut only) = (Vec::new(), Vec::new());
+    for _ in 0..reps + 1 {
+        let t0 = Instant::now();
+        let batch = replay.sample(sac.cfg.batch, rng, sac.device)?;
+        let t1 = Instant::now();
+        sac.update(&batch)?;
+        total.push(t0.elapsed().as_secs_f64() * 1e3);
+        only.push(t1.elapsed().as_secs_f64() * 1e3);
+    }
+    let (mut total, mut only) = (total.split_off(1), only.split_off(1));
+    total.sort_by(f64::total_cmp);
+    only.sort_by(f64::total_cmp);
+    Ok((total[total.len() / 2], only[only.len() / 2]))
+}
+
+/// The network the shipped agents train (`configs/train/drl-*.toml`: 42 px, 16/32/32, 64
+/// hidden, batch 64, one libtorch thread), beside the paper's.
+pub fn shipped_sac(precision: agent::Precision) -> agent::SacConfig {
+    agent::SacConfig {
+        net: policy::NetConfig { input: 42, frames: 4, channels: [16, 32, 32], hidden: 64 },
+        batch: 64,
+        threads: 1,
+        precision,
+        cuda: false,
+        ..agent::SacConfig::default()
+    }
+}
+
+/// Replay memory, SAC updates (float32 and bf16: the paper's network at batch 256 on 2
+/// threads, and the shipped agents' as they train), and the actor's one-frame forward on 1
+/// thread.
+fn agent_figures(iters: usize) -> anyhow::Result<serde_json::Value> {
+    use agent::replay::{Quant, ReplayBuffer, ReplayConfig};
+    use agent::{Precision, Sac, SacConfig};
+    let side = 84;
+    let frame_len = side * side;
+    let mut rng = ChaCha8Rng::seed_from_u64(11);
+    let replay = bench_replay(side, &mut rng)?;
     let u16_bytes = ReplayBuffer::new(ReplayConfig { capacity: 6_000, quant: Quant::U16, ..ReplayConfig::default() })?
         .bytes_per_transition();
     let naive_bytes = 2 * 4 * frame_len * 8;
-    let mut update_ms = |precision: Precision| -> anyhow::Result<(f64, f64)> {
-        let mut sac = Sac::new(SacConfig { precision, threads: 2, cuda: false, ..SacConfig::default() })?;
-        let reps = (iters / 400).clamp(3, 8);
-        let (mut total, mut only) = (Vec::new(), Vec::new());
-        for _ in 0..reps + 1 {
-            let t0 = Instant::now();
-            let batch = replay.sample(256, &mut rng, sac.device)?;
-            let t1 = Instant::now();
-            sac.update(&batch)?;
-            total.push(t0.elapsed().as_secs_f64() * 1e3);
-            only.push(t1.elapsed().as_secs_f64() * 1e3);
-        }
-        // The first update warms libtorch's kernels up; it is not counted.
-        let (mut total, mut only) = (total.split_off(1), only.split_off(1));
-        total.sort_by(f64::total_cmp);
-        only.sort_by(f64::total_cmp);
-        Ok((total[total.len() / 2], only[only.len() / 2]))
-    };
-    let (f32_ms, f32_only) = update_ms(Precision::F32)?;
-    let (bf16_ms, bf16_only) = update_ms(Precision::Bf16)?;
+    let reps = (iters / 400).clamp(3, 8);
+    let paper = |precision| SacConfig { precision, threads: 2, cuda: false, ..SacConfig::default() };
+    let (f32_ms, f32_only) = update_ms(paper(Precision::F32), &replay, reps, &mut rng)?;
+    let (bf16_ms, bf16_only) = update_ms(paper(Precision::Bf16), &replay, reps, &mut rng)?;
+    let small = bench_replay(42, &mut rng)?;
+    let (shipped_ms, _) = update_ms(shipped_sac(Precision::F32), &small, reps * 4, &mut rng)?;
+    let (shipped_bf16_ms, _) = update_ms(shipped_sac(Precision::Bf16), &small, reps * 4, &mut rng)?;
     let sac = Sac::new(SacConfig { threads: 1, cuda: false, ..SacConfig::default() })?;
     tch::set_num_threads(1);
     let weights = agent::policy_weights(&sac.cfg.net, &sac.actor, 1);
@@ -477,6 +508,9 @@ fn agent_figures(iters: usize) -> anyhow::Result<serde_json::Value> {
         "sac_update_bf16_ms": bf16_ms,
         "sac_update_bf16_only_ms": bf16_only,
         "sac_threads": 2,
+        "sac_update_shipped_ms": shipped_ms,
+        "sac_update_shipped_bf16_ms": shipped_bf16_ms,
+        "sac_update_shipped_is": "the shipped agents' network and batch (42 px, 16/32/32, 64 hidden, batch 64, 1 thread); sac_update_* without it: the paper's (84 px, 32/64/64, 512, batch 256, 2 threads)",
         "actor_forward_ms": fast_ms,
         "actor_forward_kernel": fast.describe(),
         "actor_forward_exact_ms": exact_ms,
