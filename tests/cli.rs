@@ -145,7 +145,7 @@ fn train_locally_writes_its_outputs_and_resumes() {
 #[test]
 fn every_controller_of_the_registry_is_in_every_binarys_help() {
     use clap::CommandFactory;
-    use imaging::control::{LEARNED_USAGE, REGISTRY};
+    use imaging::registry::{LEARNED_USAGE, REGISTRY};
     fn help(cmd: &mut clap::Command, path: &[&str]) -> String {
         let mut c = cmd;
         for p in path {
@@ -175,6 +175,6 @@ fn every_controller_of_the_registry_is_in_every_binarys_help() {
     // And what the help lists parses: every usage with its argument filled in.
     for r in REGISTRY {
         let spec = r.usage().replace("<us>", "2500");
-        spec.parse::<imaging::control::ControllerSpec>().unwrap_or_else(|e| panic!("{spec}: {e}"));
+        spec.parse::<imaging::registry::ControllerSpec>().unwrap_or_else(|e| panic!("{spec}: {e}"));
     }
 }

@@ -1,5 +1,8 @@
 use crate::fixture;
-use imaging::control::{classical, Allocation, Controller};
+use imaging::{
+    control::{Allocation, Controller},
+    registry::classical,
+};
 use sim::eval::{evaluate, EvalConfig};
 
 fn data_for(scene: &'static str) -> std::sync::Arc<sim::env::SequenceData> {
@@ -94,7 +97,7 @@ fn zhang24_jumps_to_a_good_exposure_from_its_bracket_and_reacts_to_each_light_st
     }
     // Without a bracket (a camera that cannot capture one) it still holds mid-grey.
     let data = data_for("corridor");
-    let mut c = imaging::control::Zhang24::new(&data.response);
+    let mut c = imaging::zhang24::Zhang24::new(&data.response);
     let frame = &data.brackets[0].images[2];
     let obs = imaging::control::Observation { frame, stack: &[], bracket: None };
     let e = imaging::Exposure(1000.0);
@@ -135,14 +138,14 @@ fn kim_reaches_the_target_range_and_reacts_to_each_light_step() {
 fn a_controller_aiming_low_is_timed_back_to_its_own_level_and_a_held_exposure_never_gets_there() {
     let data = data_for("switch");
     let cfg = EvalConfig { vo: false, ..EvalConfig::default() };
-    let mut low = imaging::control::BuiltIn { target: 0.2, ..Default::default() };
+    let mut low = imaging::builtin::BuiltIn { target: 0.2, ..Default::default() };
     let s = evaluate(&data, &mut low, &cfg).unwrap().summary;
     assert_eq!(s.settle_frames.len(), 2, "{s:?}");
     assert!(s.mean_intensity < 0.35, "it aims low: {}", s.mean_intensity);
     assert!(s.settle_frames.iter().all(|f| f.is_some_and(|f| f > 0 && f < 60)), "{:?}", s.settle_frames);
     // Mid-grey is not its target: the mid-grey reaction cannot time it.
     assert!(s.on_target_fraction < 0.5, "{s:?}");
-    let mut held = imaging::control::Fixed(imaging::Exposure(data.expo_ref[0].0));
+    let mut held = imaging::fixed::Fixed(imaging::Exposure(data.expo_ref[0].0));
     let h = evaluate(&data, &mut held, &cfg).unwrap().summary;
     assert!(h.settle_frames.iter().all(|f| f.is_none_or(|f| f >= 60)), "{:?}", h.settle_frames);
     assert!(h.settle_frames.iter().any(|f| f.is_none()), "{:?}", h.settle_frames);

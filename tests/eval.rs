@@ -213,7 +213,7 @@ fn the_table_has_every_cell_for_every_method_and_marks_the_best_and_the_failures
 
 /// Built-in auto exposure except for frames `dark`, where it holds 30 µs (black on these scenes).
 struct Blackout {
-    inner: imaging::control::BuiltIn,
+    inner: imaging::builtin::BuiltIn,
     dark: std::ops::Range<usize>,
     frame: usize,
 }
@@ -244,10 +244,10 @@ fn the_vo_loses_track_on_black_frames_counts_it_and_tracks_again() {
     let seq = fixture::scene("hallway", 120);
     let data = std::sync::Arc::new(sim::env::SequenceData::load(seq, (256, 192), None).unwrap());
     let cfg = sim::eval::EvalConfig { reward: sim::reward::RewardKind::Stat, ..Default::default() };
-    let mut bright = imaging::control::BuiltIn::default();
+    let mut bright = imaging::builtin::BuiltIn::default();
     let clean = sim::eval::evaluate(&data, &mut bright, &cfg).unwrap().summary.vo.unwrap();
     assert!(!clean.stays_lost && clean.lost_pairs < 30, "auto exposure over the hallway keeps track: {clean:?}");
-    let mut dark = Blackout { inner: imaging::control::BuiltIn::default(), dark: 50..65, frame: 0 };
+    let mut dark = Blackout { inner: imaging::builtin::BuiltIn::default(), dark: 50..65, frame: 0 };
     let run = sim::eval::evaluate(&data, &mut dark, &cfg).unwrap();
     let means: Vec<f64> = run.records[50..65].iter().map(|r| r.mean_intensity).collect();
     assert!(means.iter().all(|&m| m < 0.02), "the dark frames are black: {means:?}");
@@ -258,7 +258,7 @@ fn the_vo_loses_track_on_black_frames_counts_it_and_tracks_again() {
     assert!(vo.lost_pairs >= 16 && vo.lost_pairs >= clean.lost_pairs + 10, "{vo:?} vs {clean:?}");
     assert!(!vo.stays_lost, "{vo:?}");
     // Held black throughout, it never starts: a failure.
-    let mut black = imaging::control::Fixed(imaging::Exposure(30.0));
+    let mut black = imaging::fixed::Fixed(imaging::Exposure(30.0));
     let vo = sim::eval::evaluate(&data, &mut black, &cfg).unwrap().summary.vo.unwrap();
     assert!(vo.stays_lost && vo.lost_pairs * 10 >= vo.pairs * 9, "{vo:?}");
 }

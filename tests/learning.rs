@@ -185,9 +185,9 @@ fn imitation_copies_a_classical_controller_into_a_policy_that_controls() {
     let cfg = EvalConfig { vo: false, state_size: 42, initial: Some(start), ..EvalConfig::default() };
     let mut copy = Policy::load(&d.path().join("policy.safetensors")).unwrap().into_controller();
     let c = evaluate(&held_out, &mut copy, &cfg).unwrap().summary;
-    let mut teacher = imaging::control::BuiltIn::default();
+    let mut teacher = imaging::builtin::BuiltIn::default();
     let t = evaluate(&held_out, &mut teacher, &cfg).unwrap().summary;
-    let mut still = imaging::control::Fixed(start);
+    let mut still = imaging::fixed::Fixed(start);
     let s = evaluate(&held_out, &mut still, &cfg).unwrap().summary;
     eprintln!(
         "on target: copy {:.2}, Built-in {:.2}, held {:.2}",

@@ -38,7 +38,7 @@ pub mod weights;
 use anyhow::Context;
 use bus::Bus;
 use camera::Limits;
-use imaging::control::{Allocation, ControllerSpec};
+use imaging::{control::Allocation, registry::ControllerSpec};
 use node::BusArgs;
 use policy::signing::Trust;
 use policy::swap::{Accept, Swap};
@@ -63,7 +63,7 @@ pub struct Args {
     pub camera: String,
     /// The controller (`--help` lists them; `topic` follows the weights topic, Built-in until
     /// valid weights arrive)
-    #[arg(long, default_value = "builtin", long_help = imaging::control::help_text("The controller, one of:"))]
+    #[arg(long, default_value = "builtin", long_help = imaging::registry::help_text("The controller, one of:"))]
     pub controller: ControllerSpec,
     /// Stop after this many frames.
     #[arg(long)]

@@ -4,7 +4,7 @@
 //! - `synth_ms`: one 256x192 frame synthesised to a new exposure and resized to 84x84;
 //! - `env_step_{stat,feat,pose}_ms`: one environment step (render, stack, reward);
 //!   `feat_reward_ms` the feature reward's parts (ORB, matching, RANSAC) on its frames;
-//! - `<name>_ms` for every controller of `imaging::control::REGISTRY` that takes no argument
+//! - `<name>_ms` for every controller of `imaging::registry::REGISTRY` that takes no argument
 //!   (`builtin_ms`, `shim_ms`, `zhang_ms`, ...): one controller decision on a 256x192 frame;
 //!   `zhang24_ms` one bracket decision of Zhang 2024 (40 candidates from a 5-image bracket);
 //!   `kim_ms` one decision of Kim 2020 (10 synthesised images, a GP fitted to each new one);
@@ -124,7 +124,7 @@ pub fn figures(iters: usize, seq: Option<&std::path::Path>) -> anyhow::Result<se
         let cfg = EnvConfig { augment: Augment::none(), reward: RewardConfig::with_kind(kind), ..EnvConfig::default() };
         let mut env = Env::new(data.clone(), cfg, 1)?;
         env.reset()?;
-        let mut driver = imaging::control::classical("builtin", &data.response)?;
+        let mut driver = imaging::registry::classical("builtin", &data.response)?;
         let mut since_reset = 0usize;
         let mut times = Vec::with_capacity(iters);
         while times.len() < iters {
@@ -163,7 +163,7 @@ pub fn figures(iters: usize, seq: Option<&std::path::Path>) -> anyhow::Result<se
     let stack = env.state().to_vec();
     let bracket = env.bracket().clone();
     let controller_ms = |spec: &str, iters: usize| -> anyhow::Result<f64> {
-        let mut c = imaging::control::classical(spec, &data.response)?;
+        let mut c = imaging::registry::classical(spec, &data.response)?;
         let obs = Observation { frame: &frame, stack: &stack, bracket: Some(&bracket) };
         let e = env.exposure();
         Ok(time_ms(iters, || {
@@ -174,14 +174,14 @@ pub fn figures(iters: usize, seq: Option<&std::path::Path>) -> anyhow::Result<se
     // Every registered controller that takes no argument, `<name>_ms`; Built-in, the cheapest,
     // with the most repetitions. Zhang 2024 is timed below, at its worst case.
     let mut per_controller = serde_json::Map::new();
-    for r in imaging::control::REGISTRY.iter().filter(|r| r.arg.is_none() && r.name != "zhang24") {
+    for r in imaging::registry::REGISTRY.iter().filter(|r| r.arg.is_none() && r.name != "zhang24") {
         let reps = if r.name == "builtin" { iters } else { (iters / 20).max(20) };
         per_controller.insert(format!("{}_ms", r.name), json!(controller_ms(r.name, reps)?));
     }
     // Every decision a bracket decision (the worst case; between brackets it is Built-in's cost).
     let zhang24_ms = {
         use imaging::control::Controller as _;
-        let mut c = imaging::control::Zhang24::new(&data.response);
+        let mut c = imaging::zhang24::Zhang24::new(&data.response);
         c.period = 1;
         let obs = Observation { frame: &frame, stack: &stack, bracket: Some(&bracket) };
         let e = env.exposure();
@@ -194,7 +194,7 @@ pub fn figures(iters: usize, seq: Option<&std::path::Path>) -> anyhow::Result<se
     // own ORB and tracking) at 512x384, the paper's working size; the same frames upsampled.
     let vo_ms = {
         let big = Arc::new(SequenceData::load(&seq_dir, (512, 384), None)?);
-        let mut c = imaging::control::classical("builtin", &big.response)?;
+        let mut c = imaging::registry::classical("builtin", &big.response)?;
         let cfg = sim::eval::EvalConfig { reward: RewardKind::Stat, ..Default::default() };
         sim::eval::evaluate(&big, c.as_mut(), &cfg)?;
         let t = Instant::now();
@@ -288,7 +288,7 @@ fn feat_reward_parts(data: &Arc<SequenceData>, iters: usize) -> anyhow::Result<s
     let cfg = RewardConfig::with_kind(RewardKind::Feat);
     let mut env = Env::new(data.clone(), EnvConfig { augment: Augment::none(), ..EnvConfig::default() }, 1)?;
     env.reset()?;
-    let mut driver = imaging::control::classical("builtin", &data.response)?;
+    let mut driver = imaging::registry::classical("builtin", &data.response)?;
     let mut frames = Vec::new();
     for k in 0..(ENV_WARMUP_STEPS + 24) {
         let e = driver.next_exposure(
@@ -546,7 +546,7 @@ fn orbslam3_cell() -> anyhow::Result<Option<(f64, serde_json::Value)>> {
     crate::synthetic::generate(&gen, &dir.path().join("seq"), &|| {})?;
     let data = Arc::new(SequenceData::load(&dir.path().join("seq"), (256, 192), None)?);
     let t = Instant::now();
-    let mut c = imaging::control::classical("builtin", &data.response)?;
+    let mut c = imaging::registry::classical("builtin", &data.response)?;
     let cfg = sim::eval::EvalConfig { vo: false, keep_all_frames: true, ..Default::default() };
     let run = sim::eval::evaluate(&data, c.as_mut(), &cfg)?;
     let frames = dir.path().join("frames");

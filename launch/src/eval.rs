@@ -4,8 +4,8 @@ use crate::judge::{self, JudgeKind, Score};
 use crate::plot::{line_chart, Series};
 use anyhow::Context;
 use clap::{Args, Subcommand};
-use imaging::control::{Controller, ControllerSpec};
 use imaging::image::contact_sheet;
+use imaging::{control::Controller, registry::ControllerSpec};
 use sim::env::SequenceData;
 use sim::eval::{evaluate, EvalConfig, EvalRun, Summary};
 use sim::reward::RewardKind;
@@ -275,7 +275,7 @@ pub struct EvalArgs {
     #[arg(long)]
     pub seq: Option<PathBuf>,
     /// The controller to run (`--help` lists them)
-    #[arg(long, long_help = imaging::control::help_text("The controller to run, one of:"))]
+    #[arg(long, long_help = imaging::registry::help_text("The controller to run, one of:"))]
     pub controller: Option<String>,
     /// Playback speed, brackets per frame.
     #[arg(long, default_value_t = 1)]
@@ -380,7 +380,7 @@ fn load_at(seq: &Path, crf: Option<&str>, size: (usize, usize)) -> anyhow::Resul
 
 /// `--controllers`' long help: every controller, from the registry.
 fn controllers_help() -> String {
-    imaging::control::help_text("Comma-separated controllers, any of:")
+    imaging::registry::help_text("Comma-separated controllers, any of:")
 }
 
 /// A controller from its command-line name, with the side of the stacked input it takes.

@@ -28,7 +28,7 @@ use tch::{Kind, Tensor};
 #[derive(Args, Debug, Clone)]
 pub struct ImitateArgs {
     /// The classical controller to copy (`--help` lists them)
-    #[arg(long, default_value = "zhang24", long_help = imaging::control::help_text("The classical controller to copy, one of:"))]
+    #[arg(long, default_value = "zhang24", long_help = imaging::registry::help_text("The classical controller to copy, one of:"))]
     pub teacher: String,
     /// Training sequences; episodes take them in turn.
     #[arg(long, required = true)]

@@ -7,18 +7,24 @@
 //! and Zenoh out of this crate: it opens no socket and runs no network.
 
 pub mod borealhdr;
+pub mod builtin;
 pub mod control;
 pub mod dataset;
 pub mod error;
 pub mod exposure;
+pub mod fixed;
 pub mod image;
 pub mod imageio;
 pub mod intrinsics;
 pub mod kim;
+pub mod registry;
 pub mod response;
 pub mod sequence;
+pub mod shim;
 pub mod synth;
 pub mod trajectory;
+pub mod zhang;
+pub mod zhang24;
 
 pub use error::{Error, Result};
 pub use exposure::{Exposure, ExposureBounds};

@@ -164,7 +164,7 @@ impl Default for ActorsConfig {
 pub struct CameraConfig {
     /// `aravis`, `aravis:ID` or `sim:SEQ_DIR`; empty: no camera node.
     pub camera: String,
-    /// What camera_node's --controller takes (`imaging::control::REGISTRY`, a policy file, or
+    /// What camera_node's --controller takes (`imaging::registry::REGISTRY`, a policy file, or
     /// `topic`, which follows the learner).
     pub controller: String,
     pub fps: f64,
@@ -322,7 +322,7 @@ impl ClusterConfig {
             check_fps("camera.fps", self.camera.fps)?;
             self.camera
                 .controller
-                .parse::<imaging::control::ControllerSpec>()
+                .parse::<imaging::registry::ControllerSpec>()
                 .map_err(|e| ("camera.controller".to_string(), e.to_string()))?;
         }
         check_seconds("actors.weights_timeout_s", self.actors.weights_timeout_s, 0.0)?;

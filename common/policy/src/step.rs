@@ -2,9 +2,12 @@
 //! exposure out, through a policy when one is loaded (what `control_step_ms` times).
 
 use crate::PolicyController as Policy;
-use imaging::control::{Allocation, BuiltIn, Controller, Observation};
 use imaging::dataset::Bracket;
 use imaging::image::{resize_into, Interpolation};
+use imaging::{
+    builtin::BuiltIn,
+    control::{Allocation, Controller, Observation},
+};
 use imaging::{Exposure, ExposureBounds, Image, Result};
 
 /// Below this (16-bit; level 2 of 255) a pixel is under-exposed.
