@@ -145,3 +145,158 @@ fn the_robot_build_compiles_none_of_what_only_launch_and_the_trainers_use() {
     let full = tree(&["-p", "launch"]);
     assert!(["vision", "sim", "imaging"].iter().all(|c| full.iter().any(|d| d == c)), "{full:?}");
 }
+
+/// Our library and binary crates, as folders of the workspace.
+const CRATE_DIRS: [&str; 15] = [
+    "common/wire",
+    "common/ros",
+    "common/imaging",
+    "common/vision",
+    "common/policy",
+    "common/settings",
+    "common/sim",
+    "common/agent",
+    "common/bus",
+    "common/collect",
+    "common/node",
+    "actor_node",
+    "learner_node",
+    "camera_node",
+    "launch",
+];
+
+fn workspace() -> std::path::PathBuf {
+    std::path::Path::new(env!("CARGO_MANIFEST_DIR")).parent().unwrap().to_path_buf()
+}
+
+/// A source file without its line comments (docs name modules freely) and without its unit
+/// tests (a test may reach anywhere in its crate).
+fn code_of(path: &std::path::Path) -> String {
+    let text = std::fs::read_to_string(path).unwrap();
+    let text = match text.find("#[cfg(test)]\nmod tests") {
+        Some(i) => &text[..i],
+        None => &text[..],
+    };
+    text.lines().map(|l| l.split("//").next().unwrap_or("")).collect::<Vec<_>>().join("\n")
+}
+
+/// Identifiers that follow `prefix` in `code` (`crate::` → `eval`, `verdict`, ...).
+fn after(code: &str, prefix: &str) -> BTreeSet<String> {
+    let mut out = BTreeSet::new();
+    let mut rest = code;
+    while let Some(i) = rest.find(prefix) {
+        let before = rest[..i].chars().next_back();
+        rest = &rest[i + prefix.len()..];
+        if before.is_some_and(|c| c.is_alphanumeric() || c == '_' || c == ':') {
+            continue;
+        }
+        let id: String = rest.chars().take_while(|c| c.is_alphanumeric() || *c == '_').collect();
+        if !id.is_empty() {
+            out.insert(id);
+        }
+    }
+    out
+}
+
+/// ARCHITECTURE.md, "no module cycles": within a crate, following `crate::` paths (and, from
+/// the crate root, `module::` paths) never comes back to where it started. An item of the root
+/// (`lib.rs`) used from a module is an arrow to the root, so helpers that every module uses
+/// live in a module of their own, below them.
+#[test]
+fn no_module_of_a_crate_reaches_back_to_itself() {
+    let mut circles = Vec::new();
+    for dir in CRATE_DIRS {
+        let src = workspace().join(dir).join("src");
+        let mut files = std::collections::BTreeMap::new();
+        for e in std::fs::read_dir(&src).unwrap().flatten() {
+            let p = e.path();
+            let name = p.file_stem().unwrap().to_string_lossy().to_string();
+            if p.extension().is_some_and(|x| x == "rs") {
+                files.insert(name, p);
+            } else if p.join("mod.rs").is_file() {
+                files.insert(name, p.join("mod.rs"));
+            }
+        }
+        let root = if files.contains_key("lib") { "lib" } else { "main" };
+        let mut edges: std::collections::BTreeMap<String, BTreeSet<String>> = Default::default();
+        for (name, path) in &files {
+            let code = code_of(path);
+            let mut to: BTreeSet<String> = after(&code, "crate::")
+                .into_iter()
+                .map(|m| if files.contains_key(&m) { m } else { root.to_string() })
+                .collect();
+            if name == root {
+                for m in files.keys().filter(|m| *m != root) {
+                    if after(&code, &format!("{m}::")).iter().next().is_some() {
+                        to.insert(m.clone());
+                    }
+                }
+            }
+            to.remove(name);
+            edges.insert(name.clone(), to);
+        }
+        // A path from each module back to itself, depth first.
+        for start in edges.keys() {
+            let mut stack = vec![(start.clone(), vec![start.clone()])];
+            let mut seen = BTreeSet::new();
+            while let Some((at, path)) = stack.pop() {
+                for next in &edges[&at] {
+                    if next == start {
+                        circles.push(format!("{dir}: {} -> {start}", path.join(" -> ")));
+                    } else if seen.insert(next.clone()) {
+                        let mut p = path.clone();
+                        p.push(next.clone());
+                        stack.push((next.clone(), p));
+                    }
+                }
+            }
+        }
+    }
+    assert!(circles.is_empty(), "module circles:\n{}", circles.join("\n"));
+}
+
+/// Every dependency a crate lists is named in its code: no crate compiles (or makes the robot
+/// compile) a library it does not use. `cargo machete` does the same from crates.io; this check
+/// needs no install. Build-dependencies are the build script's and not read here.
+#[test]
+fn no_crate_lists_a_dependency_its_code_never_names() {
+    let mut unused = Vec::new();
+    for dir in CRATE_DIRS.iter().chain(&["tests"]) {
+        let root = workspace().join(dir);
+        let manifest = std::fs::read_to_string(root.join("Cargo.toml")).unwrap();
+        let mut code = String::new();
+        let mut stack = vec![root.clone()];
+        while let Some(d) = stack.pop() {
+            for e in std::fs::read_dir(&d).unwrap().flatten() {
+                let p = e.path();
+                if p.is_dir() && !p.ends_with("target") {
+                    stack.push(p);
+                } else if p.extension().is_some_and(|x| x == "rs") && !p.ends_with("build.rs") {
+                    code += &std::fs::read_to_string(&p).unwrap();
+                }
+            }
+        }
+        let mut section = String::new();
+        for line in manifest.lines() {
+            let l = line.trim();
+            if let Some(s) = l.strip_prefix('[').and_then(|s| s.strip_suffix(']')) {
+                section = s.to_string();
+                continue;
+            }
+            if section != "dependencies" && section != "dev-dependencies" {
+                continue;
+            }
+            let Some(name) = l.split(['.', '=', ' ']).next().filter(|n| !n.is_empty() && !n.starts_with('#')) else {
+                continue;
+            };
+            let id = name.replace('-', "_");
+            let used = [format!("{id}::"), format!("{id}!"), format!("use {id};"), format!("extern crate {id}")]
+                .iter()
+                .any(|p| code.contains(p.as_str()));
+            if !used {
+                unused.push(format!("{dir} [{section}] {name}"));
+            }
+        }
+    }
+    assert!(unused.is_empty(), "listed but never named in the code:\n{}", unused.join("\n"));
+}

@@ -29,6 +29,7 @@
 pub mod aravis_cam;
 pub mod camera;
 pub mod collect;
+pub mod report;
 pub mod ros2;
 pub mod sinks;
 pub mod source;
@@ -43,7 +44,7 @@ use node::BusArgs;
 use policy::signing::Trust;
 use policy::swap::{Accept, Swap};
 use policy::{PolicyController as Policy, PolicyWeights};
-use sinks::{FrameRecord, SinkReport};
+use sinks::{FrameRecord, SinkPlan};
 use source::{CameraOpts, Next, Source};
 use stage::Stage;
 use std::path::PathBuf;
@@ -51,6 +52,7 @@ use std::sync::atomic::{AtomicBool, Ordering};
 use std::sync::Arc;
 use std::time::Instant;
 
+pub use report::{image_message, CameraMetrics, Summary};
 pub use source::MAX_LATENCY_FRAMES;
 pub use stage::{BracketStep, Bracketer, LiveBracket, BRACKET_MAX_FRAMES, BRACKET_TOLERANCE, BRACKET_US};
 pub use weights::PullStats;
@@ -267,151 +269,24 @@ pub fn allocation(
     Ok(Allocation { min_time_us: limits.exposure_us.0.max(1.0), max_time_us: t, max_gain_db: g.max(limits.gain_db.0) })
 }
 
-/// What a run did.
-#[derive(Clone, Debug, Default)]
-pub struct Summary {
-    pub frames: u64,
-    pub skipped: u64,
-    /// Frames that never became complete (packets lost): not controlled on, not published.
-    pub incomplete: u64,
-    /// Frames from a command to the first frame taken with it (measured or given).
-    pub command_latency: u64,
-    /// Frames put on `<prefix>/image/<node>`.
-    pub published: u64,
-    pub rejected: u64,
-    /// Of those: [unsigned, untrusted, stale, invalid] (see `CameraMetrics`).
-    pub rejected_by: [u64; 4],
-    pub reconnects: u64,
-    /// Times no frame came for a second or more (reported in the log and the metrics).
-    pub outages: u64,
-    pub versions: Vec<u64>,
-    pub last_exposure: (f64, f64),
-    pub read_back: Option<(f64, f64)>,
-    pub mean_intensity: f64,
-    pub max_swap_pause_ms: f64,
-    /// Brackets captured for the controller (Zhang 2024).
-    pub brackets: u64,
-    /// Publishes that failed, over every best-effort sink.
-    pub publish_failures: u64,
-    /// Frames some recording did not record (it stopped at a failed write).
-    pub frames_unrecorded: u64,
-    /// What each sink did (frames taken, failed publishes, a recording stopped and why), filled
-    /// in when the run ends.
-    pub sinks: Vec<SinkReport>,
-    /// `--collect` and the upload: bursts, frames off target, spool, upload (at the end).
-    pub collect: collect::CollectFigures,
-}
-
-impl Summary {
-    /// The source's counts and the newest frame's figures.
-    fn tally(&mut self, src: &Source, mean: f64, setting: (f64, f64), brackets: u64) {
-        let c = src.counts;
-        (self.skipped, self.incomplete, self.outages, self.reconnects) =
-            (c.skipped, c.incomplete, c.outages, c.reconnects);
-        (self.mean_intensity, self.last_exposure, self.brackets) = (mean, setting, brackets);
+impl Args {
+    /// The sinks' part of the arguments.
+    pub fn sink_plan(&self) -> SinkPlan {
+        SinkPlan {
+            record: self.record.clone(),
+            bracket: self.bracket.clone(),
+            camera_info: self.camera_info.clone(),
+            record_mcap: self.record_mcap.clone(),
+            telemetry_csv: self.telemetry_csv.clone(),
+            publish: self.publish,
+            publish_every: self.publish_every,
+            ros2: self.ros2,
+            ros_domain: self.ros_domain,
+            ros_topic: self.ros_topic.clone(),
+            frame_id: self.frame_id.clone(),
+            preview_every: self.preview_every,
+        }
     }
-
-    /// An error naming every recording that stopped: the run controlled the camera to its
-    /// end, but the user's data is not whole.
-    pub fn check_recordings(&self) -> anyhow::Result<()> {
-        let stopped: Vec<String> = self
-            .sinks
-            .iter()
-            .filter_map(|s| {
-                let (at, why) = s.stopped.as_ref()?;
-                let at = if *at == u64::MAX { "its end".to_string() } else { format!("frame {at}") };
-                Some(format!("{}: stopped at {at} ({why}); {} frames not recorded", s.name, s.unrecorded))
-            })
-            .collect();
-        anyhow::ensure!(stopped.is_empty(), "{}", stopped.join("; "));
-        Ok(())
-    }
-}
-
-/// A frame as the wire carries it: pixels as acquired (8-bit frames back to 8 bits).
-pub fn image_message(
-    node: &str,
-    id: u64,
-    f: &camera::Frame,
-    (exposure_us, gain_db, meta): (f64, f64, wire::FrameMeta),
-    policy_version: Option<u64>,
-    collecting: bool,
-) -> wire::ImageFrame {
-    let pixels = wire::mono_pixels(&f.image.data, f.bits);
-    wire::ImageFrame {
-        node: node.to_string(),
-        frame: id,
-        camera_stamp_ns: f.camera_stamp_ns,
-        host_stamp_ns: f.host_stamp_ns,
-        width: f.image.width as u32,
-        height: f.image.height as u32,
-        bits: f.bits,
-        exposure_us,
-        gain_db,
-        meta,
-        policy_version,
-        collecting,
-        pixels,
-    }
-}
-
-/// The camera node's metrics, about once a second on `<prefix>/metrics/<name>`.
-#[derive(Clone, Debug, Default, serde::Serialize)]
-pub struct CameraMetrics {
-    pub frames: u64,
-    pub fps: f64,
-    /// Frames that came while a step ran (the loop takes the newest).
-    pub skipped: u64,
-    /// Frames that never became complete (packets lost past the resends).
-    pub incomplete: u64,
-    /// Frames from an exposure command to the first frame taken with it.
-    pub command_latency_frames: u64,
-    /// Frames put on `<prefix>/image/<name>`.
-    pub published: u64,
-    /// Network publishes (frames, ROS 2, telemetry, preview, metrics) that failed.
-    pub publish_failures: u64,
-    /// Frames a recording (`--record`, `--record-mcap`, `--telemetry-csv`) missed after a
-    /// failed write stopped it.
-    pub frames_unrecorded: u64,
-    pub weights_rejected: u64,
-    /// Of those: unsigned (while keys are trusted), signed by no trusted key, not newer than
-    /// the running weights (replays, older runs), malformed or of another architecture.
-    pub weights_unsigned: u64,
-    pub weights_untrusted: u64,
-    pub weights_stale: u64,
-    pub weights_invalid: u64,
-    /// `--weights-pull`: weights pulled whole, pulls that failed, the last one's seconds and
-    /// bytes.
-    pub weights_pulls: u64,
-    pub weights_pull_failed: u64,
-    pub weights_pull_s: f64,
-    pub weights_pull_bytes: u64,
-    /// The learner run of the running weights (0: none from the topic yet).
-    pub policy_run: u64,
-    /// The version of the policy that steers the camera; absent while none does (Built-in,
-    /// a classical controller, or the topic before valid weights came), so that no figure
-    /// stands for both "none" and a policy of version 0 (`expo policy publish` of a file at
-    /// version 0 runs as `policy_run` = the publish's run, version 0).
-    #[serde(skip_serializing_if = "Option::is_none")]
-    pub policy_version: Option<u64>,
-    pub latency_ms: f64,
-    pub mean_intensity: f64,
-    pub exposure_us: f64,
-    pub gain_db: f64,
-    pub reconnects: u64,
-    pub outages: u64,
-    /// What the camera reports it runs at, when it can say.
-    #[serde(skip_serializing_if = "Option::is_none")]
-    pub exposure_readback_us: Option<f64>,
-    #[serde(skip_serializing_if = "Option::is_none")]
-    pub gain_readback_db: Option<f64>,
-    /// `--collect`, the spool and the upload.
-    #[serde(flatten)]
-    pub collect: collect::CollectFigures,
-    /// The share of controlled frames (a burst's not counted) since the last report whose mean
-    /// intensity is within `sinks::ON_TARGET` (0.2) of mid-grey; absent when none came.
-    #[serde(skip_serializing_if = "Option::is_none")]
-    pub on_target_share: Option<f64>,
 }
 
 /// Opens the bus the arguments describe and runs the camera node on it.
@@ -482,7 +357,7 @@ pub fn run_on(
     let follow = a.controller == ControllerSpec::Topic && a.bracket.is_none();
     let weights = weights::Follow::start(bus, prefix, swap, follow, a.weights_pull, &stop)?;
     let (mut collector, collecting, uploader) = start_collecting(&a, bus, prefix, &name, &stop)?;
-    let mut sinks = sinks::open(&a, bus, prefix, &name, (&weights.swap, &weights.pulls), &collecting)?;
+    let mut sinks = sinks::open(&a.sink_plan(), bus, prefix, &name, (&weights.swap, &weights.pulls), &collecting)?;
     let latency = src.start(stage.first_setting(), a.command_latency, stage.hold());
     if let Some(c) = collector.as_mut() {
         c.set_latency(latency);

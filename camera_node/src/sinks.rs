@@ -15,8 +15,9 @@
 //!   continued safely. The CSV is flushed every row, so the frame it stopped at is the first
 //!   one missing from it.
 
+use crate::report::{CameraMetrics, OnError, SinkReport, Summary};
 use crate::source::Shown;
-use crate::{CameraMetrics, PullStats, Summary};
+use crate::weights::PullStats;
 use anyhow::Context;
 use bus::{Bus, Publisher};
 use policy::step::{ControlStep, StepOut};
@@ -99,7 +100,7 @@ impl<'a> FrameRecord<'a> {
     /// The frame as the wire carries it (made on first use, once for every sink that sends it).
     pub fn image_message(&self) -> &Message {
         self.image.get_or_init(|| {
-            Message::Image(crate::image_message(
+            Message::Image(crate::report::image_message(
                 self.node,
                 self.id,
                 self.frame,
@@ -152,15 +153,6 @@ impl<'a> FrameRecord<'a> {
     }
 }
 
-/// What a sink's failure does (module docs).
-#[derive(Clone, Copy, Debug, PartialEq, Eq)]
-pub enum OnError {
-    /// Best effort: count, warn, go on with the next frame.
-    Count,
-    /// The user's data: stop this sink, count every frame it then misses, report it.
-    Stop,
-}
-
 pub trait Sink {
     /// How the user named it (`--record-mcap run.mcap`, `ROS 2 /camera/image_raw`).
     fn name(&self) -> String;
@@ -171,21 +163,6 @@ pub trait Sink {
     fn finish(&mut self) -> anyhow::Result<()> {
         Ok(())
     }
-}
-
-/// What a sink did over the run.
-#[derive(Clone, Debug, Default, PartialEq)]
-pub struct SinkReport {
-    pub name: String,
-    pub on_error: Option<OnError>,
-    /// Frames it took (sent or written).
-    pub delivered: u64,
-    /// Best effort: frames it failed to send.
-    pub failed: u64,
-    /// A recording: the frame it stopped at and why.
-    pub stopped: Option<(u64, String)>,
-    /// A recording: frames it did not record (from the one it stopped at).
-    pub unrecorded: u64,
 }
 
 struct Slot {
@@ -621,9 +598,35 @@ impl Sink for MetricsSink {
     }
 }
 
-/// The sinks the arguments ask for, recordings first, then the publishes.
+/// What the camera node records and publishes, each its own field: made once from the
+/// arguments (`Args::sink_plan`), read by `open`. A new output is a sink and a field here.
+#[derive(Clone, Debug, Default)]
+pub struct SinkPlan {
+    /// `--record DIR`: every controlled frame as a dataset.
+    pub record: Option<PathBuf>,
+    /// `--bracket DIR`: the brackets as a dataset.
+    pub bracket: Option<PathBuf>,
+    /// `--camera-info FILE`: intrinsics for the MCAP and ROS 2 camera info.
+    pub camera_info: Option<PathBuf>,
+    /// `--record-mcap FILE`: a ROS 2 bag.
+    pub record_mcap: Option<PathBuf>,
+    /// `--telemetry-csv FILE`: one row a frame.
+    pub telemetry_csv: Option<PathBuf>,
+    /// Frames on `<prefix>/image/<node>`: `publish`, or every Nth with `publish_every`.
+    pub publish: bool,
+    pub publish_every: Option<u64>,
+    /// ROS 2 through rmw_zenoh: on, its domain, topic and frame id.
+    pub ros2: bool,
+    pub ros_domain: u32,
+    pub ros_topic: String,
+    pub frame_id: String,
+    /// A preview every Nth frame (0: none).
+    pub preview_every: u64,
+}
+
+/// The sinks the plan asks for, recordings first, then the publishes.
 pub fn open(
-    a: &crate::Args,
+    a: &SinkPlan,
     bus: &Bus,
     prefix: &str,
     node: &str,

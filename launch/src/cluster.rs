@@ -292,7 +292,7 @@ pub fn launch(
 
     let started = Instant::now();
     let pb = if opts.progress {
-        let pb = crate::progress(budget as usize, "updates");
+        let pb = crate::ui::progress(budget as usize, "updates");
         pb.set_style(
             indicatif::ProgressStyle::with_template("{msg:>10} [{bar:30}] {pos}/{len} updates {prefix}")
                 .expect("valid template")

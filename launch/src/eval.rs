@@ -3,7 +3,7 @@
 use crate::judge::{self, JudgeKind, Score};
 use crate::plot::{line_chart, Series};
 use anyhow::Context;
-use clap::{Args, Subcommand};
+use clap::Args;
 use imaging::image::contact_sheet;
 use imaging::{control::Controller, registry::ControllerSpec};
 use sim::env::SequenceData;
@@ -13,28 +13,6 @@ use std::fmt::Write as _;
 use std::path::{Path, PathBuf};
 use std::sync::Arc;
 use std::time::Instant;
-
-#[derive(Args, Debug)]
-#[command(args_conflicts_with_subcommands = true)]
-pub struct EvalCmd {
-    #[command(subcommand)]
-    pub sub: Option<EvalSub>,
-    #[command(flatten)]
-    pub run: EvalArgs,
-}
-
-#[derive(Subcommand, Debug)]
-pub enum EvalSub {
-    /// Several controllers on one sequence: shared charts, a markdown table, an image strip.
-    Compare(CompareArgs),
-    /// The paper's comparison table: every controller on every sequence at every speed, VO
-    /// relative pose error MAX / RMSE, failures, reaction times; markdown and JSON.
-    Table(TableArgs),
-    /// The verdict of one or more tables (their table.json) as a page: rows over worlds, the
-    /// leading groups, the held exposures, each controller's record; with `--again`, whether a
-    /// second run of the same command contradicts the first (`crate::results`).
-    Results(crate::results::ResultsArgs),
-}
 
 #[derive(Args, Debug)]
 pub struct TableArgs {
@@ -55,7 +33,7 @@ pub struct TableArgs {
     /// The size frames are rendered, controlled and judged at, WIDTHxHEIGHT (a sequence made
     /// at 512x384, the paper's camera after binning, is judged at that size with `--size
     /// 512x384`; a smaller one would be upsampled).
-    #[arg(long, default_value = WORK_SIZE_ARG, value_parser = crate::parse_size)]
+    #[arg(long, default_value = WORK_SIZE_ARG, value_parser = crate::ui::parse_size)]
     pub size: (usize, usize),
     /// Judge every cell again, ignoring the cells kept in OUT/cells/ by an earlier run (by
     /// default a cell already judged with the same sequence, controller, weights, size, speed
@@ -293,7 +271,7 @@ pub struct EvalArgs {
     pub crf: Option<String>,
     /// The size frames are rendered, controlled and judged at, WIDTHxHEIGHT (as `eval table
     /// --size`; a sequence made at 512x384 is judged at the paper's size with `--size 512x384`).
-    #[arg(long, default_value = WORK_SIZE_ARG, value_parser = crate::parse_size)]
+    #[arg(long, default_value = WORK_SIZE_ARG, value_parser = crate::ui::parse_size)]
     pub size: (usize, usize),
     /// `--judge orbslam3` also runs ORB-SLAM3 over the frames (OUT/orbslam3.json); `--save-frames
     /// DIR` keeps them as it saw them.
@@ -321,44 +299,43 @@ pub struct CompareArgs {
     pub crf: Option<String>,
 }
 
-pub fn run(cmd: EvalCmd) -> anyhow::Result<()> {
-    match cmd.sub {
-        Some(EvalSub::Table(a)) => {
-            let (md, cells) = table(&a)?;
-            if a.json {
-                println!("{}", serde_json::to_string_pretty(&cells)?);
-            } else {
-                print!("{md}");
-            }
-            Ok(())
-        }
-        Some(EvalSub::Results(a)) => crate::results::run(&a),
-        Some(EvalSub::Compare(a)) => {
-            let table = compare(&a)?;
-            print!("{table}");
-            println!("charts, table and image strip in {}", a.out.display());
-            Ok(())
-        }
-        None => {
-            let a = &cmd.run;
-            let missing: Vec<&str> =
-                [("--seq", a.seq.is_none()), ("--controller", a.controller.is_none()), ("--out", a.out.is_none())]
-                    .iter()
-                    .filter(|(_, m)| *m)
-                    .map(|(n, _)| *n)
-                    .collect();
-            if !missing.is_empty() {
-                anyhow::bail!("expo eval needs {} (or use `expo eval compare`)", missing.join(", "));
-            }
-            let run = eval_one(a)?;
-            if a.json {
-                println!("{}", serde_json::to_string(&run.summary)?);
-            } else {
-                println!("{}", human(&run.summary));
-            }
-            Ok(())
-        }
+/// `expo eval` without a subcommand: one controller over one sequence, its summary printed.
+pub fn run_one(a: &EvalArgs) -> anyhow::Result<()> {
+    let missing: Vec<&str> =
+        [("--seq", a.seq.is_none()), ("--controller", a.controller.is_none()), ("--out", a.out.is_none())]
+            .iter()
+            .filter(|(_, m)| *m)
+            .map(|(n, _)| *n)
+            .collect();
+    if !missing.is_empty() {
+        anyhow::bail!("expo eval needs {} (or use `expo eval compare`)", missing.join(", "));
     }
+    let run = eval_one(a)?;
+    if a.json {
+        println!("{}", serde_json::to_string(&run.summary)?);
+    } else {
+        println!("{}", human(&run.summary));
+    }
+    Ok(())
+}
+
+/// `expo eval table`: the table made, its JSON or markdown printed.
+pub fn run_table(a: &TableArgs) -> anyhow::Result<()> {
+    let (md, cells) = table(a)?;
+    if a.json {
+        println!("{}", serde_json::to_string_pretty(&cells)?);
+    } else {
+        print!("{md}");
+    }
+    Ok(())
+}
+
+/// `expo eval compare`: the comparison made, its table printed.
+pub fn run_compare(a: &CompareArgs) -> anyhow::Result<()> {
+    let table = compare(a)?;
+    print!("{table}");
+    println!("charts, table and image strip in {}", a.out.display());
+    Ok(())
 }
 
 /// The working size frames are rendered, controlled and judged at unless `--size` says otherwise.
@@ -1033,7 +1010,7 @@ pub fn table(a: &TableArgs) -> anyhow::Result<(String, Vec<Cell>)> {
     // Frames for ORB-SLAM3 go where the user asked, else into a folder that goes when we do.
     let scratch = tempfile::tempdir().context("a temporary folder for the judge's frames")?;
     let frames_root = a.judge.save_frames.clone().unwrap_or_else(|| scratch.path().to_path_buf());
-    let pb = crate::progress(jobs.len(), "table");
+    let pb = crate::ui::progress(jobs.len(), "table");
     // Without a terminal (a script's log, a background run) the bar is hidden: a line per
     // judged cell instead, with the time left at the pace so far.
     let quiet_bar = !std::io::IsTerminal::is_terminal(&std::io::stderr());
@@ -1385,7 +1362,7 @@ mod tests {
 
     #[test]
     fn the_size_flags_default_is_the_working_size() {
-        assert_eq!(crate::parse_size(WORK_SIZE_ARG).unwrap(), WORK_SIZE);
+        assert_eq!(crate::ui::parse_size(WORK_SIZE_ARG).unwrap(), WORK_SIZE);
     }
 
     #[test]

@@ -118,7 +118,7 @@ fn collect(a: &ImitateArgs, data: &[Arc<SequenceData>], net: &NetConfig) -> anyh
     let empty = || Labelled { per, states: Vec::new(), actions: Vec::new() };
     let (mut train, mut held) = (empty(), empty());
     let mut rng = ChaCha8Rng::seed_from_u64(a.seed ^ 0x0141_7a7e);
-    let pb = crate::progress(a.samples, "collecting");
+    let pb = crate::ui::progress(a.samples, "collecting");
     let mut episode = 0usize;
     let mut total = 0usize;
     while total < a.samples {
@@ -201,7 +201,7 @@ pub fn run(a: ImitateArgs) -> anyhow::Result<()> {
     let mut rows = Vec::new();
     let mut running = 0.0;
     let every = (a.steps / 50).max(1);
-    let pb = crate::progress(a.steps as usize, "imitating");
+    let pb = crate::ui::progress(a.steps as usize, "imitating");
     let t1 = std::time::Instant::now();
     for step in 1..=a.steps {
         let idx: Vec<usize> = (0..a.batch).map(|_| rng.gen_range(0..train.len())).collect();

@@ -23,14 +23,16 @@ pub mod policy;
 pub mod record;
 pub mod results;
 pub mod sim;
+pub mod snapshot;
 pub mod synthetic;
 pub mod tls;
 pub mod train;
+pub mod ui;
 pub mod validate;
 pub mod verdict;
 pub mod vo;
 
-use clap::{Parser, Subcommand};
+use clap::{Args, Parser, Subcommand};
 
 #[derive(Parser, Debug)]
 #[command(name = "expo", version, about = "Learned camera exposure control: datasets, simulator, training, camera")]
@@ -51,7 +53,7 @@ pub enum Command {
     #[command(subcommand)]
     Sim(sim::SimCmd),
     /// Run exposure controllers over a sequence and measure them.
-    Eval(eval::EvalCmd),
+    Eval(EvalCmd),
     /// Visual odometry's parts: `vocabulary` (ORB-SLAM3's bag of words, from training scenes).
     #[command(subcommand)]
     Vo(vo::VoCmd),
@@ -128,12 +130,39 @@ pub enum TlsCmd {
     Init(tls::TlsInitArgs),
 }
 
+#[derive(Args, Debug)]
+#[command(args_conflicts_with_subcommands = true)]
+pub struct EvalCmd {
+    #[command(subcommand)]
+    pub sub: Option<EvalSub>,
+    #[command(flatten)]
+    pub run: eval::EvalArgs,
+}
+
+#[derive(Subcommand, Debug)]
+pub enum EvalSub {
+    /// Several controllers on one sequence: shared charts, a markdown table, an image strip.
+    Compare(eval::CompareArgs),
+    /// The paper's comparison table: every controller on every sequence at every speed, VO
+    /// relative pose error MAX / RMSE, failures, reaction times; markdown and JSON.
+    Table(eval::TableArgs),
+    /// The verdict of one or more tables (their table.json) as a page: rows over worlds, the
+    /// leading groups, the held exposures, each controller's record; with `--again`, whether a
+    /// second run of the same command contradicts the first (`crate::results`).
+    Results(results::ResultsArgs),
+}
+
 pub fn run(cli: Cli) -> anyhow::Result<()> {
     match cli.command {
         Command::Dataset(c) => dataset::run(c),
         Command::Crf(c) => crf::run(c),
         Command::Sim(c) => sim::run(c),
-        Command::Eval(c) => eval::run(c),
+        Command::Eval(c) => match c.sub {
+            Some(EvalSub::Table(a)) => eval::run_table(&a),
+            Some(EvalSub::Compare(a)) => eval::run_compare(&a),
+            Some(EvalSub::Results(a)) => results::run(&a),
+            None => eval::run_one(&c.run),
+        },
         Command::Vo(c) => vo::run(c),
         Command::Train(a) => train::run(a),
         Command::Imitate(a) => imitate::run(a),
@@ -188,21 +217,4 @@ fn run_loop(a: LoopArgs) -> anyhow::Result<()> {
         a.out.join("dataset").display()
     );
     Ok(())
-}
-
-/// A progress bar on stderr for `n` steps of work (hidden when stderr is not a terminal).
-pub fn progress(n: usize, what: &str) -> indicatif::ProgressBar {
-    let pb = indicatif::ProgressBar::new(n as u64);
-    pb.set_style(
-        indicatif::ProgressStyle::with_template("{msg:>12} [{bar:40}] {pos}/{len} ({eta})")
-            .expect("valid template")
-            .progress_chars("=> "),
-    );
-    pb.set_message(what.to_string());
-    pb
-}
-
-/// Parses `WIDTHxHEIGHT` (at least 8x8).
-pub fn parse_size(s: &str) -> Result<(usize, usize), String> {
-    imaging::image::parse_size(s, 8)
 }

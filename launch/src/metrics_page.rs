@@ -7,7 +7,7 @@
 //! Prometheus does, and the Prometheus text format (0.0.4) otherwise: what `promtool check
 //! metrics` and `curl` read.
 
-use crate::monitor::Snapshot;
+use crate::snapshot::Snapshot;
 use prometheus_client::metrics::counter::Counter;
 use prometheus_client::metrics::family::Family;
 use prometheus_client::metrics::gauge::Gauge;

@@ -8,7 +8,6 @@
 use anyhow::Context;
 use bus::{Bus, BusConfig, Declared};
 use clap::Args;
-use serde::Serialize;
 use std::collections::BTreeMap;
 use std::sync::{Arc, Mutex};
 use std::time::{Duration, Instant};
@@ -46,23 +45,7 @@ pub struct MonitorArgs {
     pub wait: f64,
 }
 
-#[derive(Clone, Debug, Serialize)]
-pub struct NodeView {
-    pub name: String,
-    pub role: String,
-    pub alive: bool,
-    /// Seconds since its last metrics (absent: none seen).
-    pub age_s: Option<f64>,
-    pub values: BTreeMap<String, f64>,
-}
-
-#[derive(Clone, Debug, Serialize)]
-pub struct Snapshot {
-    pub prefix: String,
-    pub nodes: Vec<NodeView>,
-    /// The newest sequence a dataset store announced while the monitor watched.
-    pub newest_sequence: Option<wire::DatasetEntry>,
-}
+pub use crate::snapshot::{NodeView, Snapshot};
 
 type Seen = Arc<Mutex<BTreeMap<String, (Instant, wire::Metrics)>>>;
 

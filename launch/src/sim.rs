@@ -25,7 +25,7 @@ pub struct RenderArgs {
     #[arg(long)]
     pub out: PathBuf,
     /// Working size the seeds are resized to first, WIDTHxHEIGHT.
-    #[arg(long, default_value = "256x192", value_parser = crate::parse_size)]
+    #[arg(long, default_value = "256x192", value_parser = crate::ui::parse_size)]
     pub size: (usize, usize),
     /// Response file; default: the sequence's own pcalib.txt or crf.yaml.
     #[arg(long)]
@@ -52,7 +52,7 @@ pub fn render(a: &RenderArgs) -> anyhow::Result<PathBuf> {
     let lut = resp.lut();
     std::fs::create_dir_all(&a.out).with_context(|| format!("creating {}", a.out.display()))?;
     let target = Exposure(a.exposure_us);
-    let pb = crate::progress(seq.len(), "rendering");
+    let pb = crate::ui::progress(seq.len(), "rendering");
     let frames: Vec<anyhow::Result<imaging::Image<u8>>> = (0..seq.len())
         .into_par_iter()
         .map(|b| {

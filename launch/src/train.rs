@@ -300,7 +300,7 @@ pub fn train(a: &TrainArgs, cfg: TrainConfig) -> anyhow::Result<String> {
     if a.resume.is_some() && t.resume(&ckpt)? {
         tracing::info!("resumed at update {} (step {})", t.sac.updates, t.steps);
     }
-    let pb = crate::progress(cfg.updates as usize, "training");
+    let pb = crate::ui::progress(cfg.updates as usize, "training");
     pb.set_position(t.sac.updates);
     let mut last_ret = f64::NAN;
     t.run(Some(&ckpt), &mut |t| {

@@ -5,7 +5,7 @@
 //! with AVX2 and no AVX-512: one SAC update (batch 256, the paper's network, 2 threads) took
 //! 7 753 ms in bf16 against 543 ms in float32 (`expo bench`; 8 316 against 634 in another run).
 
-use crate::sac::Precision;
+use settings::train::Precision;
 
 /// Whether this CPU has bfloat16 arithmetic units (AVX512-BF16, or AMX-BF16 as the kernel's
 /// flags list it: Rust cannot detect AMX on stable yet).

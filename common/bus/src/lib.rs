@@ -204,8 +204,7 @@ pub const RESPOND_WORKERS: usize = 4;
 /// A query that waited this long for a thread is skipped: its asker (10 s timeouts) is gone.
 pub const RESPOND_STALE: Duration = Duration::from_secs(10);
 
-/// Answers a query: its key and payload to the replies.
-pub type Responder = Arc<dyn Fn(&str, &[u8]) -> Vec<Vec<u8>> + Send + Sync>;
+pub use memory::Responder;
 
 /// One of a `respond` queryable's threads: takes the next query, skips it when stale, answers
 /// it, and keeps going past a panic of the answer (logged with the key).

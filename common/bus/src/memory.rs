@@ -8,8 +8,9 @@ use std::sync::{Arc, Mutex};
 /// A subscriber's callback: key, payload.
 pub(crate) type Callback = Arc<dyn Fn(&str, &[u8]) + Send + Sync>;
 /// A newest-value slot behind a queryable.
-pub(crate) type Slot = Arc<crate::Newest<Vec<u8>>>;
-pub(crate) use crate::Responder;
+pub(crate) type Slot = Arc<crate::newest::Newest<Vec<u8>>>;
+/// Answers a query: its key and payload to the replies (Zenoh's queryables and the hub's).
+pub type Responder = Arc<dyn Fn(&str, &[u8]) -> Vec<Vec<u8>> + Send + Sync>;
 
 #[derive(Default)]
 struct State {

@@ -6,7 +6,7 @@
 //! is wrong; a file without metadata (e.g. converted from the reference's PyTorch `state_dict`)
 //! loads with the architecture read off its shapes.
 
-use crate::NetConfig;
+use crate::net::NetConfig;
 use imaging::{Error, Result};
 use safetensors::tensor::{Dtype, SafeTensors, TensorView};
 use std::collections::HashMap;
