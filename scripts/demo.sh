@@ -43,7 +43,7 @@ if [ ! -f "$vocab" ] || [ "$data/corridor/generator.txt" -nt "$vocab" ] || [ "$d
   "$expo" vo vocabulary --seq "$data/corridor" --seq "$data/tunnel" --seq "$data/courtyard" \
     --seq "$root/../shared/data/borealhdr_sample" --out "$vocab"
 fi
-# The short table: one world of each row (test seed 11, docs/seeds.md), 256x192, one ORB-SLAM3
+# The short table: one world of each row (seed 11, dev: docs/seeds.md), 256x192, one ORB-SLAM3
 # run a cell, the baselines that lead somewhere in the paper table, the shipped agents and two
 # exposures held far off. One world and one run decide nothing (docs/judge.md, "Worlds"): it
 # shows what a table is; scripts/paper_table.sh gives the verdict (docs/results.md).

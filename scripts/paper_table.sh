@@ -1,6 +1,6 @@
 #!/usr/bin/env bash
 # The paper's table on the test worlds: every controller (the paper's baselines, expo's agents,
-# two exposures held far off) on three worlds of each scene (seeds 11-13, docs/seeds.md: nobody
+# two exposures held far off) on three worlds of each scene (seeds 21-23, docs/seeds.md: nobody
 # tuned on them), judged by ORB-SLAM3 at the paper's 512x384, two runs a cell. Rows over worlds
 # follow `launch/src/verdict.rs`. It prints its expected time first, keeps every judged cell in
 # OUT/<part>/cells/ (a kill loses at most the cells in flight; running it again picks up where it
@@ -8,7 +8,7 @@
 #
 #   scripts/paper_table.sh [OUT]        default OUT: out/paper-table
 #
-# Environment (each optional): EXPO_TEST_SEEDS ("11 12 13"), EXPO_REPEATS (2), EXPO_BRACKETS
+# Environment (each optional): EXPO_TEST_SEEDS ("21 22 23"), EXPO_REPEATS (2), EXPO_BRACKETS
 # (300), EXPO_SIZE (512x384), EXPO_JUDGE (orbslam3; expo for its own VO), EXPO_TEST_DATA
 # (data/test-<size>), EXPO_CONTROLLERS (the list below), EXPO_SCENES_X1 ("switch tunnel corridor"),
 # EXPO_SCENES_X2 ("corridor courtyard parking"), EXPO_SKIP_SETUP=1 (no set-up, no build: the
@@ -22,7 +22,7 @@ if [ "${EXPO_SKIP_SETUP:-0}" != 1 ]; then
 fi
 expo="${EXPO_BIN:-$root/target/release/expo}"
 out="${1:-$root/out/paper-table}"
-seeds="${EXPO_TEST_SEEDS:-11 12 13}"
+seeds="${EXPO_TEST_SEEDS:-21 22 23}"
 repeats="${EXPO_REPEATS:-2}"
 brackets="${EXPO_BRACKETS:-300}"
 size="${EXPO_SIZE:-512x384}"
