@@ -661,7 +661,7 @@ fn a_launch_killed_at_a_random_moment_resumes_from_its_checkpoint_and_its_curves
     let logs = out.join("logs");
     let losses = out.join("losses.csv");
     wait_for(120, "a second checkpoint", d.path(), || {
-        (launch::train::checkpointed_updates(&out).ok()?? >= 100).then_some(())
+        (agent::checkpoint::latest_updates(&out.join("checkpoints")).ok()?? >= 100).then_some(())
     });
     // A moment drawn at random past it (seeded, so a failure repeats): anywhere between two
     // checkpoints, mid-write of a curve or of a checkpoint included.
@@ -673,7 +673,7 @@ fn a_launch_killed_at_a_random_moment_resumes_from_its_checkpoint_and_its_curves
     }
     first.wait().unwrap();
     std::thread::sleep(Duration::from_millis(300));
-    let ck = launch::train::checkpointed_updates(&out).unwrap().unwrap();
+    let ck = agent::checkpoint::latest_updates(&out.join("checkpoints")).unwrap().unwrap();
     let written = column(&losses, "update").last().copied().unwrap_or(0);
     assert!(ck >= 100 && ck < budget, "killed at checkpoint {ck}, losses written to {written}");
 

@@ -14,7 +14,7 @@ fn tree(args: &[&str]) -> Vec<String> {
 /// `cargo tree`'s lines as it prints them.
 fn tree_lines(args: &[&str]) -> Vec<String> {
     let cargo = std::env::var("CARGO").unwrap_or_else(|_| "cargo".into());
-    let root = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).parent().unwrap().to_path_buf();
+    let root = workspace();
     let out = Command::new(cargo)
         .current_dir(&root)
         .args(["tree", "--offline", "-e", "normal", "--prefix", "none"])
@@ -127,7 +127,7 @@ fn the_robot_build_compiles_none_of_what_only_launch_and_the_trainers_use() {
         "the robot builds OpenCV's feature modules: {line}"
     );
     // Where the launch-only modules live (the crates above, which the robot does not build).
-    let root = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).parent().unwrap().to_path_buf();
+    let root = workspace();
     for (m, home) in [
         ("synthetic", "launch"),
         ("calibrate", "launch"),

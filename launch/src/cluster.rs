@@ -550,8 +550,7 @@ fn shutdown(nodes: &mut [Node], grace: Duration) {
 
 /// The update count of the newest checkpoint the learner wrote.
 fn last_learner_updates(out: &Path) -> Option<u64> {
-    let name = std::fs::read_to_string(out.join("checkpoints/LATEST")).ok()?;
-    name.trim().strip_prefix("ckpt-")?.parse().ok()
+    agent::checkpoint::latest_updates(&out.join("checkpoints")).ok().flatten()
 }
 
 #[cfg(test)]

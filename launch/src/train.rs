@@ -99,21 +99,16 @@ pub struct RunRecord {
     pub starts: Vec<u64>,
 }
 
+impl RunRecord {
+    fn write(&self, path: &Path) -> anyhow::Result<()> {
+        Ok(agent::checkpoint::write_atomic(path, serde_json::to_string_pretty(self)?.as_bytes())?)
+    }
+}
+
 /// The file the launch's configuration is kept in, inside the run's folder.
 pub const RUN_LAUNCH_FILE: &str = "launch-file.toml";
 /// The run's record.
 pub const RUN_RECORD: &str = "run.json";
-
-/// The update count of the newest checkpoint under `out/checkpoints`, if any.
-pub fn checkpointed_updates(out: &Path) -> anyhow::Result<Option<u64>> {
-    let latest = out.join("checkpoints").join("LATEST");
-    if !latest.is_file() {
-        return Ok(None);
-    }
-    let name = std::fs::read_to_string(&latest).with_context(|| format!("reading {}", latest.display()))?;
-    let n = name.trim().strip_prefix("ckpt-").and_then(|n| n.parse::<u64>().ok());
-    n.map(Some).with_context(|| format!("{}: `{}` is not a checkpoint's name", latest.display(), name.trim()))
-}
 
 impl TrainArgs {
     /// The run's folder: --resume's DIR when given, else --out.
@@ -139,7 +134,7 @@ impl TrainArgs {
 fn launch_plan(a: &TrainArgs, out: &Path) -> anyhow::Result<(PathBuf, u64, Option<u64>)> {
     let record_path = out.join(RUN_RECORD);
     let kept = out.join(RUN_LAUNCH_FILE);
-    let at = checkpointed_updates(out)?;
+    let at = agent::checkpoint::latest_updates(&out.join("checkpoints"))?;
     if a.resume.is_none() {
         let file = a.launch.clone().context("--launch FILE.toml")?;
         if let Some(u) = at {
@@ -154,8 +149,7 @@ fn launch_plan(a: &TrainArgs, out: &Path) -> anyhow::Result<(PathBuf, u64, Optio
         let budget = a.budget_updates.unwrap_or(cfg.train.updates);
         std::fs::create_dir_all(out).with_context(|| format!("creating {}", out.display()))?;
         agent::checkpoint::write_atomic(&kept, &text)?;
-        let record = RunRecord { budget_updates: budget, launch_file: file, starts: vec![0] };
-        agent::checkpoint::write_atomic(&record_path, serde_json::to_string_pretty(&record)?.as_bytes())?;
+        RunRecord { budget_updates: budget, launch_file: file, starts: vec![0] }.write(&record_path)?;
         return Ok((kept, budget, None));
     }
     let u = at.with_context(|| {
@@ -175,7 +169,7 @@ fn launch_plan(a: &TrainArgs, out: &Path) -> anyhow::Result<(PathBuf, u64, Optio
         record.budget_updates = b;
     }
     record.starts.push(u);
-    agent::checkpoint::write_atomic(&record_path, serde_json::to_string_pretty(&record)?.as_bytes())?;
+    record.write(&record_path)?;
     Ok((file, record.budget_updates, Some(u)))
 }
 

@@ -126,6 +126,24 @@ pub fn save(
     Ok(dir)
 }
 
+/// The update count of the newest complete checkpoint under `root` (from `LATEST`, without
+/// loading it), if any.
+pub fn latest_updates(root: &Path) -> Result<Option<u64>> {
+    let latest = root.join("LATEST");
+    if !latest.is_file() {
+        return Ok(None);
+    }
+    let name = std::fs::read_to_string(&latest).map_err(|e| Error::io(&latest, e))?;
+    let name = name.trim();
+    match name.strip_prefix("ckpt-").and_then(|n| n.parse::<u64>().ok()) {
+        Some(u) => Ok(Some(u)),
+        None => Err(Error::Weights {
+            origin: latest.display().to_string(),
+            msg: format!("`{name}` is not a checkpoint's name"),
+        }),
+    }
+}
+
 /// The newest complete checkpoint under `root`, if any.
 pub fn load_latest(root: &Path) -> Result<Option<Checkpoint>> {
     let latest = root.join("LATEST");

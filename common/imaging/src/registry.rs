@@ -171,6 +171,14 @@ pub fn classical(spec: &str, response: &Response) -> Result<Box<dyn Controller>>
 mod tests {
     use super::*;
 
+    /// A row as a command line writes it, an argument of 2500 where it takes one.
+    fn written(c: &Registered) -> String {
+        match c.arg {
+            Some(_) => format!("{}:2500", c.name),
+            None => c.name.to_string(),
+        }
+    }
+
     #[test]
     fn unknown_controllers_are_named() {
         let r = Response::linear();
@@ -186,10 +194,7 @@ mod tests {
     fn every_registered_controller_parses_builds_and_prints_as_written() {
         let r = Response::linear();
         for c in REGISTRY {
-            let text = match c.arg {
-                Some(_) => format!("{}:2500", c.name),
-                None => c.name.to_string(),
-            };
+            let text = written(c);
             let spec: ControllerSpec = text.parse().unwrap();
             assert_eq!(spec.to_string(), text);
             assert!(spec.classical(&r).is_some(), "{text} builds");
@@ -203,10 +208,7 @@ mod tests {
     fn every_row_builds_a_controller_that_calls_itself_by_the_rows_name() {
         let r = Response::linear();
         for c in REGISTRY {
-            let text = match c.arg {
-                Some(_) => format!("{}:2500", c.name),
-                None => c.name.to_string(),
-            };
+            let text = written(c);
             let built = (c.build)(c.arg.map(|_| "2500"), &r).unwrap();
             // `name()` is what tables and telemetry print: the command line's spelling.
             assert_eq!(built.name(), text, "the row `{}` builds a controller named otherwise", c.name);
