@@ -681,6 +681,22 @@ pub fn world_row(
     }
 }
 
+/// A controller's runs on a row over `worlds` at `speed`, world by world (a world without its
+/// cell has no runs).
+pub fn runs_over(cells: &[Cell], worlds: &[String], speed: usize, controller: &str) -> crate::verdict::Runs {
+    crate::verdict::Runs {
+        worlds: worlds
+            .iter()
+            .map(|w| {
+                cells
+                    .iter()
+                    .find(|x| &x.seq == w && x.speed == speed && x.controller == controller)
+                    .map_or_else(Vec::new, runs_of)
+            })
+            .collect(),
+    }
+}
+
 /// A cell's runs as `verdict` takes them: each repeat's all-pairs RMSE, `None` for a failed one.
 fn runs_of(c: &Cell) -> Vec<Option<f64>> {
     if c.repeats.is_empty() {
@@ -718,20 +734,8 @@ pub fn world_rows(
     md.push('\n');
     for (scene, worlds) in &scenes {
         for &speed in speeds {
-            let runs: Vec<crate::verdict::Runs> = controllers
-                .iter()
-                .map(|c| crate::verdict::Runs {
-                    worlds: worlds
-                        .iter()
-                        .map(|w| {
-                            cells
-                                .iter()
-                                .find(|x| &x.seq == w && x.speed == speed && &x.controller == c)
-                                .map_or_else(Vec::new, runs_of)
-                        })
-                        .collect(),
-                })
-                .collect();
+            let runs: Vec<crate::verdict::Runs> =
+                controllers.iter().map(|c| runs_over(cells, worlds, speed, c)).collect();
             let row = world_row(scene, speed, worlds.clone(), controllers, &runs);
             let _ = write!(md, "| {scene} | x{speed} | {} |", worlds.len());
             for c in &row.cells {

@@ -23,6 +23,11 @@ pub struct ResultsArgs {
     /// Where the page goes (else stdout).
     #[arg(long)]
     pub out: Option<PathBuf>,
+    /// `NEW=BASE` (controller labels, as the page's columns name them; repeatable): the two
+    /// compared by the paired rule on every row, world by world and run by run, in a section
+    /// of its own. How a lever is judged against the agent it changes.
+    #[arg(long, value_name = "NEW=BASE")]
+    pub versus: Vec<String>,
     /// A markdown file whose block between `<!-- results:begin -->` and `<!-- results:end -->`
     /// is replaced by the page's summary (the README's table).
     #[arg(long)]
@@ -50,7 +55,10 @@ pub fn run(a: &ResultsArgs) -> anyhow::Result<()> {
     };
     let names: Vec<String> = a.table.iter().map(name).collect();
     let again_names: Vec<String> = a.again.iter().map(name).collect();
-    let page = page(&tables, &names, &again, &again_names)?;
+    let mut page = page(&tables, &names, &again, &again_names)?;
+    if !a.versus.is_empty() {
+        page += &versus(&tables, &a.versus)?;
+    }
     match &a.out {
         Some(p) => std::fs::write(p, &page).with_context(|| format!("writing {}", p.display()))?,
         None => print!("{page}"),
@@ -303,6 +311,64 @@ pub fn page(
     Ok(md)
 }
 
+/// The `--versus` section: each `NEW=BASE` pair on every row over worlds, by
+/// `verdict::paired` (world wins/ties/losses by the per-world medians, the same for every pair
+/// of runs within a world, the bootstrap interval of NEW's figure minus BASE's), and the
+/// totals over rows.
+pub fn versus(tables: &[TableJson], pairs: &[String]) -> anyhow::Result<String> {
+    let mut md = String::from("\n## Paired comparisons\n\n");
+    md += "| new | base | row | new | base | worlds W/T/L | runs W/T/L | new - base, 95% |\n|---|---|---|---|---|---|---|---|\n";
+    let mut totals = String::new();
+    for pair in pairs {
+        let (new, base) =
+            pair.split_once('=').with_context(|| format!("--versus {pair}: NEW=BASE, two controllers' labels"))?;
+        let (mut ww, mut wt, mut wl) = (0, 0, 0);
+        for t in tables {
+            let spec = |l: &str| t.cells.iter().map(|c| c.controller.as_str()).find(|c| label(c) == l);
+            let (Some(n), Some(b)) = (spec(new), spec(base)) else {
+                let known: std::collections::BTreeSet<String> = t.cells.iter().map(|c| label(&c.controller)).collect();
+                anyhow::bail!("--versus {pair}: a table without both (its controllers: {known:?})");
+            };
+            for r in &t.worlds {
+                let (rn, rb) = (
+                    crate::eval::runs_over(&t.cells, &r.worlds, r.speed, n),
+                    crate::eval::runs_over(&t.cells, &r.worlds, r.speed, b),
+                );
+                let p = crate::verdict::paired(&rn, &rb, 0x7e25 ^ r.speed as u64);
+                let (sn, sb) = (crate::verdict::summarise(&rn), crate::verdict::summarise(&rb));
+                let _ = writeln!(
+                    md,
+                    "| {new} | {base} | {} x{} | {:.3} | {:.3} | {}/{}/{} | {}/{}/{} | [{:+.3}, {:+.3}] |",
+                    r.scene,
+                    r.speed,
+                    sn.median,
+                    sb.median,
+                    p.world_wins,
+                    p.world_ties,
+                    p.world_losses,
+                    p.wins,
+                    p.ties,
+                    p.losses,
+                    p.interval.0,
+                    p.interval.1
+                );
+                (ww, wt, wl) = (ww + p.world_wins, wt + p.world_ties, wl + p.world_losses);
+            }
+        }
+        let _ = writeln!(
+            totals,
+            "- {new} against {base}: worlds {ww} won, {wt} tied, {wl} lost (sign test p = {:.2}).",
+            crate::verdict::sign_test(ww, wl)
+        );
+    }
+    let _ = writeln!(
+        md,
+        "\nWorld by world (the same seed, so the same world) by each world's median run, and over every pair of the two's runs within a world; a tie is within {:.0}%; the interval is the seeded bootstrap of the row figures' difference (negative: new is better).\n\n{totals}",
+        crate::verdict::TIE * 100.0
+    );
+    Ok(md)
+}
+
 /// Two runs of the same rows compared.
 pub struct Repeatability {
     pub identical: usize,
@@ -473,6 +539,36 @@ mod tests {
         let mut moved = table.clone_rows();
         moved.worlds[0].worlds[0] = "corridor-s9".into();
         assert!(page(std::slice::from_ref(&table), &["a".into()], &[moved], &["b".into()]).is_err());
+    }
+
+    #[test]
+    fn versus_pairs_two_columns_world_by_world_and_swapping_them_swaps_wins_for_losses() {
+        let path = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("../docs/results/x1.table.json");
+        let t: TableJson = serde_json::from_str(&std::fs::read_to_string(&path).unwrap()).unwrap();
+        let tables = std::slice::from_ref(&t);
+        let line = |md: &str, row: &str| -> Vec<String> {
+            let l = md.lines().find(|l| l.contains(&format!("| {row} |"))).unwrap_or_else(|| panic!("{row}: {md}"));
+            l.split('|').map(|c| c.trim().to_string()).collect()
+        };
+        let ab = versus(tables, &["kim=zhang".into()]).unwrap();
+        let ba = versus(tables, &["zhang=kim".into()]).unwrap();
+        let rev = |w: &str| w.split('/').rev().collect::<Vec<_>>().join("/");
+        for row in ["switch x1", "tunnel x1", "corridor x1"] {
+            let (x, y) = (line(&ab, row), line(&ba, row));
+            assert_eq!((&x[4], &x[5]), (&y[5], &y[4]), "the figures trade places: {row}");
+            assert_eq!(x[6], rev(&y[6]), "world wins become losses: {row}");
+            assert_eq!(x[7], rev(&y[7]), "run wins become losses: {row}");
+        }
+        // A column against itself ties every world and every pair of runs.
+        let same = versus(tables, &["kim=kim".into()]).unwrap();
+        let c = line(&same, "corridor x1");
+        assert_eq!(c[6], "0/3/0", "{same}");
+        assert_eq!(c[7], rev(&c[7]), "as many run wins as losses against itself: {same}");
+        assert!(same.contains("worlds 0 won, 9 tied, 0 lost"), "{same}");
+        // A label the table does not hold is named, with the ones it does.
+        let e = versus(tables, &["drl-nope=kim".into()]).unwrap_err().to_string();
+        assert!(e.contains("drl-nope") && e.contains("\"kim\""), "{e}");
+        assert!(versus(tables, &["kim".into()]).is_err(), "NEW=BASE or an error");
     }
 
     fn d_cell(r: &WorldRow, i: usize) -> &crate::eval::WorldCell {

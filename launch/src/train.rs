@@ -144,11 +144,18 @@ fn launch_plan(a: &TrainArgs, out: &Path) -> anyhow::Result<(PathBuf, u64, Optio
                 out.display()
             );
         }
-        let text = std::fs::read(&file).with_context(|| format!("reading {}", file.display()))?;
         let cfg = node::cluster::ClusterConfig::read(&file)?;
+        // Kept as resolved (relative paths made the launch file's), so the copy in OUT names the
+        // same scenes, keys and prior as the file did.
+        let text = format!(
+            "# {} as `expo train --launch` resolved it at the run's start.\n{}",
+            file.display(),
+            toml::to_string(&cfg).context("writing the launch file's copy")?
+        );
+        node::cluster::ClusterConfig::parse(&text, &kept).context("the launch file's copy does not read back")?;
         let budget = a.budget_updates.unwrap_or(cfg.train.updates);
         std::fs::create_dir_all(out).with_context(|| format!("creating {}", out.display()))?;
-        agent::checkpoint::write_atomic(&kept, &text)?;
+        agent::checkpoint::write_atomic(&kept, text.as_bytes())?;
         RunRecord { budget_updates: budget, launch_file: file, starts: vec![0] }.write(&record_path)?;
         return Ok((kept, budget, None));
     }

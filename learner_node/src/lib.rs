@@ -166,6 +166,7 @@ impl Learner {
                     }
                 }
                 sac = ck.sac;
+                sac.attach_prior(t.sac.prior.clone(), false)?;
                 // The replay is not in the checkpoint: it fills again from a fresh warm-up, and
                 // the limiter (from the configuration) counts samples from zero.
             }

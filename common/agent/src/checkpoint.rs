@@ -13,7 +13,7 @@
 use crate::adam::Adam;
 use crate::nets::{tensor_values, Params};
 use crate::replay::ReplayBuffer;
-use crate::sac::{Sac, SacConfig};
+use crate::sac::{PriorConfig, Sac, SacConfig};
 use imaging::{Error, Result};
 pub use policy::weights::write_atomic;
 use policy::weights::{f32_values, serialize_f32};
@@ -165,7 +165,9 @@ pub fn load(dir: &Path) -> Result<Checkpoint> {
     let origin = mp.display().to_string();
     let st = SafeTensors::deserialize(&bytes)
         .map_err(|e| Error::Weights { origin: origin.clone(), msg: format!("truncated or corrupt: {e:?}") })?;
-    let mut sac = Sac::new(state.sac.clone())?;
+    // The warm start's prior is not in a checkpoint: whoever resumes attaches it again from
+    // their configuration (`Sac::attach_prior`), so a run moved elsewhere finds its file there.
+    let mut sac = Sac::new(SacConfig { prior: PriorConfig::default(), ..state.sac.clone() })?;
     let device = sac.device;
     let mut loaded: HashMap<String, Tensor> = HashMap::new();
     for (name, t) in named_tensors(&sac) {

@@ -10,10 +10,11 @@
 use crate::adam::Adam;
 use crate::nets::{actor_forward, channels_last, critic_forward, squash, Params};
 use imaging::{Error, Result};
+use policy::PolicyWeights;
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 use serde::Serialize;
-pub use settings::train::{Precision, SacConfig};
+pub use settings::train::{Precision, PriorConfig, SacConfig};
 use tch::{Device, Kind, Tensor};
 
 /// The tch kind of a compute precision (`Auto` unresolved: float32; `Sac::new` resolves it).
@@ -83,6 +84,8 @@ pub struct Sac {
     /// Policy noise for the updates (its state is checkpointed).
     pub rng: ChaCha8Rng,
     pub updates: u64,
+    /// The warm start's policy, frozen (`cfg.prior.actor`); none: pure SAC.
+    prior: Option<Params>,
 }
 
 /// Standard normal samples from `rng` (Box-Muller), as a `[n, 1]` tensor.
@@ -117,7 +120,52 @@ impl Sac {
         let opt_actor = Adam::new(&actor.tensors, cfg.lr);
         let opt_critic = Adam::new(&critic.tensors, cfg.lr);
         let opt_alpha = Adam::new(std::slice::from_ref(&log_alpha), cfg.alpha_lr);
-        Ok(Sac { cfg, device, actor, critic, target, log_alpha, opt_actor, opt_critic, opt_alpha, rng, updates: 0 })
+        let prior_cfg = std::mem::take(&mut cfg.prior);
+        let mut sac = Sac {
+            cfg,
+            device,
+            actor,
+            critic,
+            target,
+            log_alpha,
+            opt_actor,
+            opt_critic,
+            opt_alpha,
+            rng,
+            updates: 0,
+            prior: None,
+        };
+        sac.attach_prior(prior_cfg, true)?;
+        Ok(sac)
+    }
+
+    /// Loads the warm start's policy (`prior.actor`) as the frozen prior; `start`: the actor
+    /// begins as it too (a fresh run; a resumed one keeps its checkpointed actor). Errors name
+    /// the file; on error nothing is changed.
+    pub fn attach_prior(&mut self, prior: PriorConfig, start: bool) -> Result<()> {
+        let Some(path) = prior.actor.as_deref() else {
+            self.cfg.prior = prior;
+            self.prior = None;
+            return Ok(());
+        };
+        let w = PolicyWeights::read(path, Some(&self.cfg.net))
+            .map_err(|e| Error::Weights { origin: "train.sac.prior.actor".into(), msg: e.to_string() })?;
+        let mut frozen = self.actor.copy(false);
+        frozen.load_from(&crate::nets::to_tensors(&w, self.device));
+        if start {
+            self.actor.load_from(&frozen.tensors);
+            if let Some(v) = prior.log_std {
+                // The log-std head: zero weights, the constant as its bias.
+                let n = self.actor.tensors.len();
+                tch::no_grad(|| {
+                    let _ = self.actor.tensors[n - 2].zero_();
+                    let _ = self.actor.tensors[n - 1].fill_(v);
+                });
+            }
+        }
+        self.prior = Some(frozen);
+        self.cfg.prior = prior;
+        Ok(())
     }
 
     pub fn alpha(&self) -> f64 {
@@ -156,24 +204,45 @@ impl Sac {
         critic_loss.backward();
         self.opt_critic.step(&mut self.critic.tensors);
 
-        // Actor against the updated critic, whose parameters take no gradient here.
+        // Actor against the updated critic, whose parameters take no gradient here. A warm
+        // start's first updates move the critics alone (the actor's loss is still reported).
         let noise = gaussian(&mut self.rng, n, self.device);
+        let critic_only = self.cfg.prior.critic_only(self.updates);
+        let bc = self.cfg.prior.bc_weight_at(self.updates);
         self.critic.set_requires_grad(false);
+        if critic_only {
+            self.actor.set_requires_grad(false);
+        }
         let (m, ls) = actor_forward(&self.actor, &s, kind);
         let (a, logp) = squash(&m, &ls, &noise);
         let (pq1, pq2) = critic_forward(&self.critic, &s, &a, kind);
         let q = pq1.minimum(&pq2);
-        let actor_loss = (&logp * alpha - &q).mean(Kind::Float);
-        self.actor.zero_grad();
-        actor_loss.backward();
+        let mut actor_loss = (&logp * alpha - &q).mean(Kind::Float);
+        if let (Some(prior), true) = (&self.prior, bc > 0.0) {
+            // TD3+BC's normalisation: the pull is weighed against the batch's mean |Q|.
+            let target = tch::no_grad(|| actor_forward(prior, &s, kind).0.tanh());
+            let scale = q.abs().mean(Kind::Float).detach();
+            let gap = m.tanh().mse_loss(&target, tch::Reduction::Mean);
+            actor_loss = actor_loss + gap * scale * bc;
+        }
+        if critic_only {
+            self.actor.set_requires_grad(true);
+        } else {
+            self.actor.zero_grad();
+            actor_loss.backward();
+        }
         self.critic.set_requires_grad(true);
-        self.opt_actor.step(&mut self.actor.tensors);
+        if !critic_only {
+            self.opt_actor.step(&mut self.actor.tensors);
+        }
 
         let logp_d = logp.detach();
         let alpha_loss = -(self.log_alpha.exp() * (&logp_d + self.cfg.target_entropy)).mean(Kind::Float);
-        self.log_alpha.zero_grad();
-        alpha_loss.backward();
-        self.opt_alpha.step(std::slice::from_mut(&mut self.log_alpha));
+        if !critic_only {
+            self.log_alpha.zero_grad();
+            alpha_loss.backward();
+            self.opt_alpha.step(std::slice::from_mut(&mut self.log_alpha));
+        }
 
         tch::no_grad(|| {
             for (t, p) in self.target.tensors.iter_mut().zip(&self.critic.tensors) {
@@ -219,5 +288,108 @@ impl Sac {
         let mut out = vec![0f32; n];
         a.to_device(Device::Cpu).to_kind(Kind::Float).copy_data(&mut out, n);
         Ok(out)
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::nets::NetConfig;
+
+    fn small() -> SacConfig {
+        SacConfig {
+            net: NetConfig { input: 42, frames: 4, channels: [16, 32, 32], hidden: 64 },
+            batch: 16,
+            lr: 1e-3,
+            threads: 1,
+            cuda: false,
+            precision: Precision::F32,
+            ..SacConfig::default()
+        }
+    }
+
+    /// A seeded batch whose reward pays for pushing exposure up (action +1), so an unchecked
+    /// actor drifts away from any prior that says otherwise.
+    fn batch(seed: u64) -> Batch {
+        tch::manual_seed(seed as i64);
+        let s = Tensor::rand([16, 4, 42, 42], (Kind::Float, Device::Cpu));
+        let a = Tensor::rand([16, 1], (Kind::Float, Device::Cpu)) * 2.0 - 1.0;
+        let r = a.shallow_clone() * 5.0;
+        let s2 = Tensor::rand([16, 4, 42, 42], (Kind::Float, Device::Cpu));
+        let done = Tensor::zeros([16, 1], (Kind::Float, Device::Cpu));
+        Batch { s, a, r, s2, done }
+    }
+
+    fn gap(a: &Sac, b: &Sac, states: &[f32], n: usize) -> f32 {
+        let (x, y) = (a.act(states, n, None).unwrap(), b.act(states, n, None).unwrap());
+        x.iter().zip(&y).map(|(p, q)| (p - q).abs()).fold(0.0, f32::max)
+    }
+
+    #[test]
+    fn a_warm_start_begins_as_its_prior_holds_it_while_the_critic_learns_and_is_pulled_back_to_it() {
+        let dir = tempfile::tempdir().unwrap();
+        // The prior: another seed's actor, written as a policy file.
+        let teacher = Sac::new(SacConfig { seed: 7, ..small() }).unwrap();
+        let file = dir.path().join("prior.safetensors");
+        crate::policy_weights(&teacher.cfg.net, &teacher.actor, 0).write(&file).unwrap();
+        let states: Vec<f32> = (0..8 * 4 * 42 * 42).map(|i| ((i * 37) % 101) as f32 / 100.0).collect();
+
+        let prior = |bc_weight: f64| PriorConfig {
+            actor: Some(file.clone()),
+            critic_updates: 5,
+            bc_weight,
+            bc_updates: 0,
+            log_std: Some(-1.0),
+        };
+        let mut pulled = Sac::new(SacConfig { prior: prior(5.0), ..small() }).unwrap();
+        let mut free = Sac::new(SacConfig { prior: prior(0.0), ..small() }).unwrap();
+        let plain = Sac::new(small()).unwrap();
+        assert_eq!(gap(&pulled, &teacher, &states, 8), 0.0, "the actor starts as the prior");
+        assert!(gap(&plain, &teacher, &states, 8) > 1e-3, "without a prior it does not");
+        let alpha = pulled.alpha();
+        for i in 0..5 {
+            pulled.update(&batch(i)).unwrap();
+        }
+        assert_eq!(gap(&pulled, &teacher, &states, 8), 0.0, "critic-only updates leave the actor");
+        assert_eq!(pulled.alpha(), alpha, "and the temperature");
+        for i in 0..60 {
+            pulled.update(&batch(i)).unwrap();
+            free.update(&batch(i)).unwrap();
+        }
+        let (near, far) = (gap(&pulled, &teacher, &states, 8), gap(&free, &teacher, &states, 8));
+        assert!(far > 0.05, "the reward moves an unchecked actor off its prior ({far})");
+        assert!(near < far / 2.0, "the cloning term holds it near ({near} against {far})");
+    }
+
+    #[test]
+    fn a_prior_of_another_network_is_refused_naming_the_setting() {
+        let dir = tempfile::tempdir().unwrap();
+        let other = Sac::new(SacConfig {
+            net: NetConfig { input: 42, frames: 4, channels: [8, 16, 16], hidden: 32 },
+            ..small()
+        })
+        .unwrap();
+        let file = dir.path().join("other.safetensors");
+        crate::policy_weights(&other.cfg.net, &other.actor, 0).write(&file).unwrap();
+        let cfg = SacConfig { prior: PriorConfig { actor: Some(file), ..PriorConfig::default() }, ..small() };
+        let e = Sac::new(cfg).err().expect("a mismatched prior is an error").to_string();
+        assert!(e.contains("train.sac.prior.actor") && e.contains("other.safetensors"), "{e}");
+    }
+
+    #[test]
+    fn the_cloning_weight_waits_for_the_critic_then_falls_to_zero() {
+        let p = PriorConfig {
+            actor: Some("p".into()),
+            critic_updates: 100,
+            bc_weight: 2.0,
+            bc_updates: 1000,
+            log_std: None,
+        };
+        assert!(p.critic_only(99) && !p.critic_only(100));
+        assert_eq!(p.bc_weight_at(50), 0.0);
+        assert_eq!(p.bc_weight_at(100), 2.0);
+        assert_eq!(p.bc_weight_at(600), 1.0);
+        assert_eq!(p.bc_weight_at(5000), 0.0);
+        assert_eq!(PriorConfig::default().bc_weight_at(500), 0.0, "no prior, no term");
     }
 }

@@ -209,7 +209,9 @@ impl Trainer {
         }
         let counters: Counters = serde_json::from_value(ck.trainer.get("counters").cloned().unwrap_or_default())
             .map_err(|e| Error::Weights { origin: ck.dir.display().to_string(), msg: format!("trainer state: {e}") })?;
-        self.sac = ck.sac;
+        let mut sac = ck.sac;
+        sac.attach_prior(self.cfg.sac.prior.clone(), false)?;
+        self.sac = sac;
         let replay_restored = ck.replay.is_some();
         if let Some(r) = ck.replay {
             self.replay = r;

@@ -233,7 +233,11 @@ impl ClusterConfig {
             msg: e.to_string().trim_end().to_string(),
         })?;
         // Relative sequence paths are relative to the launch file.
-        let base = path.parent().unwrap_or(Path::new("."));
+        // Made absolute, so a node started in another folder (the launcher runs each in its
+        // own) and the run's kept copy name the same files.
+        let parent = path.parent().filter(|p| !p.as_os_str().is_empty()).unwrap_or(Path::new("."));
+        let base_abs = std::path::absolute(parent).unwrap_or_else(|_| parent.to_path_buf());
+        let base = base_abs.as_path();
         for s in &mut c.actors.seq {
             if s.is_relative() && !s.exists() {
                 *s = base.join(&*s);
@@ -242,8 +246,8 @@ impl ClusterConfig {
         if let Some(d) = c.actors.dataset_cache.as_mut().filter(|d| d.is_relative()) {
             *d = base.join(&*d);
         }
-        // So are key files.
-        for k in c.bus.trust.iter_mut().chain(c.learner.signing_key.as_mut()) {
+        // So are key files and the policy a warm start begins from.
+        for k in c.bus.trust.iter_mut().chain(c.learner.signing_key.as_mut()).chain(c.train.sac.prior.actor.as_mut()) {
             if k.is_relative() {
                 *k = base.join(&*k);
             }

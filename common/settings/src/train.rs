@@ -6,6 +6,7 @@ use crate::env::EnvConfig;
 use imaging::{Error, Result};
 use policy::NetConfig;
 use serde::{Deserialize, Serialize};
+use std::path::PathBuf;
 
 /// Arithmetic of forward and backward passes. Master weights and optimiser state stay float32.
 #[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize, clap::ValueEnum)]
@@ -58,6 +59,48 @@ pub struct SacConfig {
     pub cuda: bool,
     /// Seeds initial weights and the policy noise.
     pub seed: u64,
+    /// A policy the actor starts from and is pulled toward (none: the paper's pure SAC).
+    pub prior: PriorConfig,
+}
+
+/// Warm start from a policy file (`[train.sac.prior]`): the actor starts as that policy, the
+/// critic learns it first, and the actor loss carries a behaviour-cloning term that pulls
+/// `tanh(mean)` toward the prior's action, scaled by the batch's mean |Q| (so `bc_weight` is
+/// free of the reward's scale) and annealed to zero.
+#[derive(Clone, Debug, Default, PartialEq, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct PriorConfig {
+    /// The policy file (relative: to the launch file). The network must be the configured one.
+    pub actor: Option<PathBuf>,
+    /// Updates at the start that move the critics alone (the actor and temperature held).
+    pub critic_updates: u64,
+    /// Weight of the behaviour-cloning term when the actor starts moving.
+    pub bc_weight: f64,
+    /// Updates over which that weight falls linearly to zero after `critic_updates` (0: it
+    /// never falls).
+    pub bc_updates: u64,
+    /// The starting policy's log standard deviation (its log-std layer set to this constant),
+    /// so exploration begins near the prior rather than with its untrained spread; none: kept.
+    pub log_std: Option<f64>,
+}
+
+impl PriorConfig {
+    /// The behaviour-cloning weight at update `u`.
+    pub fn bc_weight_at(&self, u: u64) -> f64 {
+        if self.actor.is_none() || u < self.critic_updates {
+            return 0.0;
+        }
+        if self.bc_updates == 0 {
+            return self.bc_weight;
+        }
+        let t = (u - self.critic_updates) as f64 / self.bc_updates as f64;
+        self.bc_weight * (1.0 - t).max(0.0)
+    }
+
+    /// Whether update `u` moves the critics alone.
+    pub fn critic_only(&self, u: u64) -> bool {
+        self.actor.is_some() && u < self.critic_updates
+    }
 }
 
 impl Default for SacConfig {
@@ -75,6 +118,7 @@ impl Default for SacConfig {
             threads: 2,
             cuda: true,
             seed: 0,
+            prior: PriorConfig::default(),
         }
     }
 }
@@ -188,6 +232,16 @@ impl TrainConfig {
         within("train.sac.tau", c.tau, 1e-9, 1.0)?;
         within("train.sac.batch", c.batch as f64, 1.0, MAX_BATCH as f64)?;
         within("train.sac.threads", c.threads as f64, 1.0, 1024.0)?;
+        within("train.sac.prior.bc_weight", c.prior.bc_weight, 0.0, 1e3)?;
+        if let Some(v) = c.prior.log_std {
+            within("train.sac.prior.log_std", v, -20.0, 2.0)?;
+        }
+        if c.prior.actor.is_none() && c.prior != PriorConfig::default() {
+            return Err(Error::invalid(
+                "train.sac.prior",
+                "settings without `actor`: name the policy file to start from",
+            ));
+        }
         n.validate()
     }
 }
