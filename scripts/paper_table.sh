@@ -2,7 +2,7 @@
 # The paper's table on the test worlds: every controller (the paper's baselines, expo's agents,
 # two exposures held far off) on three worlds of each scene (seeds 21-23, docs/seeds.md: nobody
 # tuned on them), judged by ORB-SLAM3 at the paper's 512x384, two runs a cell. Rows over worlds
-# follow `launch/src/verdict.rs`. It prints its expected time first, keeps every judged cell in
+# follow `common/evaluation/src/verdict.rs`. It prints its expected time first, keeps every judged cell in
 # OUT/<part>/cells/ (a kill loses at most the cells in flight; running it again picks up where it
 # stopped), and ends by writing OUT/results.md (`expo eval results`).
 #

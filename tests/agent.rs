@@ -310,13 +310,13 @@ fn policy_tools_act_export_and_inspect() {
     let mut rng = ChaCha8Rng::seed_from_u64(4);
     let stacks: Vec<f32> = (0..3 * 4 * 42 * 42).map(|_| rng.gen()).collect();
     let npy = d.path().join("stacks.npy");
-    launch::npy::write_f32(&npy, &[3, 4, 42, 42], &stacks).unwrap();
+    policy::npy::write_f32(&npy, &[3, 4, 42, 42], &stacks).unwrap();
     let args =
         launch::policy::ActArgs { weights: pol.clone(), stack: npy.clone(), inference: Default::default(), json: true };
     let acts = launch::policy::act(&args).unwrap();
     assert_eq!(acts, sac.act(&stacks, 3, None).unwrap());
     let one = d.path().join("one.npy");
-    launch::npy::write_f32(&one, &[4, 42, 42], &stacks[..4 * 42 * 42]).unwrap();
+    policy::npy::write_f32(&one, &[4, 42, 42], &stacks[..4 * 42 * 42]).unwrap();
     let a1 = launch::policy::act(&launch::policy::ActArgs {
         weights: pol.clone(),
         stack: one,
@@ -326,7 +326,7 @@ fn policy_tools_act_export_and_inspect() {
     .unwrap();
     assert_eq!(a1, vec![acts[0]]);
     let wrong = d.path().join("wrong.npy");
-    launch::npy::write_f32(&wrong, &[4, 84, 84], &vec![0.5; 4 * 84 * 84]).unwrap();
+    policy::npy::write_f32(&wrong, &[4, 84, 84], &vec![0.5; 4 * 84 * 84]).unwrap();
     let e = launch::policy::act(&launch::policy::ActArgs {
         weights: pol.clone(),
         stack: wrong,

@@ -1,8 +1,8 @@
 use crate::fixture;
 use imaging::dataset::Sequence;
 use imaging::Response;
-use launch::calibrate::{calibrate, CalibrateConfig};
-use launch::validate::{validate, ValidateConfig};
+use scenes::calibrate::{calibrate, CalibrateConfig};
+use scenes::validate::{validate, ValidateConfig};
 
 #[test]
 fn the_datasets_own_pcalib_predicts_real_brackets() {

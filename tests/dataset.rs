@@ -2,9 +2,9 @@ use crate::fixture;
 use imaging::borealhdr::{import, ImportConfig};
 use imaging::dataset::Sequence;
 use imaging::{imageio, Image};
-use launch::synthetic::{generate, GeneratorConfig, SceneKind};
 use opencv::core::{KeyPoint, Mat, Vector};
 use opencv::prelude::*;
+use scenes::synthetic::{generate, GeneratorConfig, SceneKind};
 
 #[test]
 fn real_sample_groups_into_nine_full_brackets() {
@@ -107,7 +107,7 @@ fn generate_if_stale_keeps_a_current_sequence_and_remakes_a_stale_one() {
     assert_ne!(second, first, "a sequence with another seed was kept");
     std::thread::sleep(std::time::Duration::from_millis(20));
     let old = std::fs::read_to_string(d.path().join("generator.txt")).unwrap().replacen(
-        &format!("generator {}:", launch::synthetic::GENERATOR_VERSION),
+        &format!("generator {}:", scenes::synthetic::GENERATOR_VERSION),
         "generator 1:",
         1,
     );

@@ -4,7 +4,7 @@
 
 use crate::fixture;
 use bus::{self, BusConfig};
-use launch::monitor::Monitor;
+use monitor::monitor::Monitor;
 use std::path::{Path, PathBuf};
 use std::process::{Child, Command, Stdio};
 use std::sync::atomic::AtomicBool;
@@ -147,7 +147,7 @@ fn learner_and_actors_train_survive_garbage_late_joiners_and_a_learner_restart()
     for (n, role) in [("learner", "learner"), ("actor-0", "actor"), ("actor-1", "actor")] {
         assert!(snap.nodes.iter().any(|x| x.name == n && x.role == role && x.alive), "{n} missing from the monitor");
     }
-    assert!(launch::monitor::table(&snap).contains("actor-1"));
+    assert!(monitor::monitor::table(&snap).contains("actor-1"));
 
     // A late joiner gets the current weights before its first step.
     let learner_version = value(&monitor, "learner", "version").unwrap();
@@ -488,9 +488,9 @@ fn a_node_without_a_policy_reports_none_rather_than_version_0() {
     let v0 = camera_node::CameraMetrics { policy_version: Some(0), policy_run: 7, ..Default::default() };
     let v0 = none(bus::metrics_message("camera", "camera", &v0));
     assert_eq!((v0.get("policy_version"), v0.get("policy_run")), (Some(&0.0), Some(&7.0)));
-    let snapshot = launch::monitor::Snapshot {
+    let snapshot = monitor::monitor::Snapshot {
         prefix: "p".into(),
-        nodes: vec![launch::monitor::NodeView {
+        nodes: vec![monitor::monitor::NodeView {
             name: "camera".into(),
             role: "camera".into(),
             alive: true,
@@ -499,7 +499,7 @@ fn a_node_without_a_policy_reports_none_rather_than_version_0() {
         }],
         newest_sequence: None,
     };
-    let table = launch::monitor::table(&snapshot);
+    let table = monitor::monitor::table(&snapshot);
     let (head, row) = (table.lines().next().unwrap(), table.lines().nth(1).unwrap());
     // The version column (right-aligned, 8 wide) ends where the header's `version` ends.
     let end = head.find("version").unwrap() + "version".len();
@@ -508,13 +508,13 @@ fn a_node_without_a_policy_reports_none_rather_than_version_0() {
 
 #[test]
 fn every_figure_the_nodes_publish_has_a_type_a_unit_and_help_on_the_metrics_page() {
-    use launch::metrics_page::{describe, RATES};
+    use monitor::metrics_page::{describe, RATES};
     for (role, m) in every_nodes_metrics() {
         assert!(m.values.len() > 5, "{role}: {:?}", m.values);
         for k in m.values.keys() {
             assert!(
                 RATES.contains(&k.as_str()) || describe(k).is_some(),
-                "the {role}'s figure `{k}` has no row in launch::metrics_page::FIGURES"
+                "the {role}'s figure `{k}` has no row in monitor::metrics_page::FIGURES"
             );
         }
     }
@@ -534,7 +534,7 @@ fn the_monitor_serves_every_nodes_figures_as_prometheus_text_and_openmetrics_tha
     let addr = l.local_addr().unwrap();
     let stop = Arc::new(AtomicBool::new(false));
     let (m2, st) = (m.clone(), stop.clone());
-    let h = std::thread::spawn(move || launch::monitor::serve(l, m2, st));
+    let h = std::thread::spawn(move || monitor::monitor::serve(l, m2, st));
     let get = |path: &str, accept: &str| {
         use std::io::{Read, Write};
         let mut s = std::net::TcpStream::connect(addr).unwrap();

@@ -35,7 +35,7 @@ fn eval_writes_its_outputs_and_our_rpe_matches_evos() {
     let d = fixture::tempdir();
     let out = d.path().join("eval");
     let seq = fixture::scene("courtyard", 60);
-    let args = launch::eval::EvalArgs {
+    let args = evaluation::eval::EvalArgs {
         seq: Some(seq.into()),
         controller: Some("builtin".into()),
         speed: 2,
@@ -43,10 +43,10 @@ fn eval_writes_its_outputs_and_our_rpe_matches_evos() {
         out: Some(out.clone()),
         json: true,
         crf: None,
-        size: launch::eval::WORK_SIZE,
+        size: evaluation::eval::WORK_SIZE,
         judge: Default::default(),
     };
-    let run = launch::eval::eval_one(&args).unwrap();
+    let run = evaluation::eval::eval_one(&args).unwrap();
     assert_eq!(run.summary.frames, 30, "speed 2 shows every other bracket");
     let csv = std::fs::read_to_string(out.join("frames.csv")).unwrap();
     let header = csv.lines().next().unwrap();
@@ -155,7 +155,7 @@ fn the_table_has_every_cell_for_every_method_and_marks_the_best_and_the_failures
     let out = d.path().join("table");
     let (a, b) = (fixture::scene("switch", 160), fixture::scene("corridor", 100));
     let methods = ["builtin", "zhang24", "kim", "fixed:30"];
-    let args = launch::eval::TableArgs {
+    let args = evaluation::eval::TableArgs {
         seq: vec![a.to_path_buf(), b.to_path_buf()],
         speeds: vec![1, 2],
         controllers: methods.iter().map(|s| s.to_string()).collect(),
@@ -164,9 +164,9 @@ fn the_table_has_every_cell_for_every_method_and_marks_the_best_and_the_failures
         size: (256, 192),
         no_cache: false,
         plan: false,
-        judge: launch::eval::JudgeArgs { judge: Some(launch::judge::JudgeKind::Expo), ..Default::default() },
+        judge: evaluation::eval::JudgeArgs { judge: Some(evaluation::judge::JudgeKind::Expo), ..Default::default() },
     };
-    let (md, cells) = launch::eval::table(&args).unwrap();
+    let (md, cells) = evaluation::eval::table(&args).unwrap();
     assert_eq!(cells.len(), 2 * 2 * methods.len(), "{cells:?}");
     let json: serde_json::Value =
         serde_json::from_str(&std::fs::read_to_string(out.join("table.json")).unwrap()).unwrap();
@@ -195,7 +195,7 @@ fn the_table_has_every_cell_for_every_method_and_marks_the_best_and_the_failures
         }
     }
     // 30 µs, held, is black on these scenes: its VO cannot track, and the table says so.
-    let dark: Vec<&launch::eval::Cell> = cells.iter().filter(|c| c.controller == "fixed:30").collect();
+    let dark: Vec<&evaluation::eval::Cell> = cells.iter().filter(|c| c.controller == "fixed:30").collect();
     assert!(dark.iter().all(|c| c.failed), "{dark:?}");
     // One bold cell per row that has a cell that did not fail.
     for line in md.lines().filter(|l| l.contains(" | x")) {
@@ -269,7 +269,7 @@ fn the_shipped_agents_load_and_beat_a_fixed_exposure_on_inliers_on_the_held_out_
     let seq = fixture::scene("switch", 160);
     let data = std::sync::Arc::new(sim::env::SequenceData::load(seq, (256, 192), None).unwrap());
     let run = |spec: &str| {
-        let (mut c, side) = launch::eval::controller(spec, &data).unwrap();
+        let (mut c, side) = evaluation::eval::controller(spec, &data).unwrap();
         let cfg = sim::eval::EvalConfig {
             reward: sim::reward::RewardKind::Feat,
             state_size: side,
@@ -314,7 +314,7 @@ fn sequences_of_one_scene_make_a_row_over_worlds_with_figures_from_their_cells()
         seqs.push(to);
     }
     let methods = ["builtin", "zhang24", "fixed:100", "fixed:20000"];
-    let args = |out: &str| launch::eval::TableArgs {
+    let args = |out: &str| evaluation::eval::TableArgs {
         seq: seqs.clone(),
         speeds: vec![2],
         controllers: methods.iter().map(|s| s.to_string()).collect(),
@@ -323,9 +323,9 @@ fn sequences_of_one_scene_make_a_row_over_worlds_with_figures_from_their_cells()
         size: (256, 192),
         no_cache: false,
         plan: false,
-        judge: launch::eval::JudgeArgs { judge: Some(launch::judge::JudgeKind::Expo), ..Default::default() },
+        judge: evaluation::eval::JudgeArgs { judge: Some(evaluation::judge::JudgeKind::Expo), ..Default::default() },
     };
-    let (md, cells) = launch::eval::table(&args("a")).unwrap();
+    let (md, cells) = evaluation::eval::table(&args("a")).unwrap();
     assert!(md.contains("Over worlds"), "{md}");
     let json: serde_json::Value =
         serde_json::from_str(&std::fs::read_to_string(d.path().join("a/table.json")).unwrap()).unwrap();
@@ -341,29 +341,29 @@ fn sequences_of_one_scene_make_a_row_over_worlds_with_figures_from_their_cells()
             .map(|w| {
                 let c = cells.iter().find(|c| c.seq == *w && c.controller == *m).unwrap();
                 if c.failed {
-                    launch::eval::FAILURE_RMSE
+                    evaluation::eval::FAILURE_RMSE
                 } else {
-                    c.rpe_trans_rmse_all.unwrap().min(launch::eval::FAILURE_RMSE)
+                    c.rpe_trans_rmse_all.unwrap().min(evaluation::eval::FAILURE_RMSE)
                 }
             })
             .collect();
         let got = worlds[0]["cells"][i]["summary"]["median"].as_f64().unwrap();
         assert!((got - (per[0] + per[1]) / 2.0).abs() < 1e-9, "{m}: {got} against {per:?}");
-        let failed = per.iter().filter(|&&p| p >= launch::eval::FAILURE_RMSE).count() as u64;
+        let failed = per.iter().filter(|&&p| p >= evaluation::eval::FAILURE_RMSE).count() as u64;
         assert_eq!(worlds[0]["cells"][i]["summary"]["worlds_failed"], failed, "{m}");
     }
     let best = worlds[0]["best"].as_str().map(String::from);
     assert!(best.is_none() || worlds[0]["leading"].as_array().unwrap().iter().any(|l| l.as_str() == best.as_deref()));
     // The same command, the same verdict over worlds.
-    launch::eval::table(&args("b")).unwrap();
+    evaluation::eval::table(&args("b")).unwrap();
     let again: serde_json::Value =
         serde_json::from_str(&std::fs::read_to_string(d.path().join("b/table.json")).unwrap()).unwrap();
     assert_eq!(again["worlds"], json["worlds"]);
     // Folder names: only a trailing -s<digits> makes a world.
-    assert_eq!(launch::eval::world_of("corridor-s11"), Some("corridor"));
-    assert_eq!(launch::eval::world_of("hallway-seq"), None);
-    assert_eq!(launch::eval::world_of("switch"), None);
-    assert_eq!(launch::eval::world_of("-s3"), None);
+    assert_eq!(evaluation::eval::world_of("corridor-s11"), Some("corridor"));
+    assert_eq!(evaluation::eval::world_of("hallway-seq"), None);
+    assert_eq!(evaluation::eval::world_of("switch"), None);
+    assert_eq!(evaluation::eval::world_of("-s3"), None);
 }
 
 /// The table keeps each judged cell in OUT/cells/: the same command again reads every cell back
@@ -373,7 +373,7 @@ fn sequences_of_one_scene_make_a_row_over_worlds_with_figures_from_their_cells()
 fn a_table_run_again_or_cut_short_picks_up_its_cells_and_their_key_moves_with_the_inputs() {
     let d = fixture::tempdir();
     let seq = fixture::scene("switch", 40);
-    let args = launch::eval::TableArgs {
+    let args = evaluation::eval::TableArgs {
         seq: vec![seq.to_path_buf()],
         speeds: vec![1, 2],
         controllers: vec!["builtin".into(), "zhang24".into()],
@@ -382,9 +382,9 @@ fn a_table_run_again_or_cut_short_picks_up_its_cells_and_their_key_moves_with_th
         size: (256, 192),
         no_cache: false,
         plan: false,
-        judge: launch::eval::JudgeArgs { judge: Some(launch::judge::JudgeKind::Expo), ..Default::default() },
+        judge: evaluation::eval::JudgeArgs { judge: Some(evaluation::judge::JudgeKind::Expo), ..Default::default() },
     };
-    launch::eval::table(&args).unwrap();
+    evaluation::eval::table(&args).unwrap();
     let cells_dir = d.path().join("t/cells");
     let files = |dir: &Path| {
         let mut v: Vec<(String, std::time::SystemTime)> = std::fs::read_dir(dir)
@@ -399,12 +399,12 @@ fn a_table_run_again_or_cut_short_picks_up_its_cells_and_their_key_moves_with_th
     assert_eq!(first.len(), 4, "one file per cell: {first:?}");
     let json1 = std::fs::read_to_string(d.path().join("t/table.json")).unwrap();
     // Run again: every cell read back, nothing judged or written again, the same table.
-    launch::eval::table(&args).unwrap();
+    evaluation::eval::table(&args).unwrap();
     assert_eq!(files(&cells_dir), first);
     assert_eq!(std::fs::read_to_string(d.path().join("t/table.json")).unwrap(), json1);
     // Cut short: one cell never finished. The next run judges it alone.
     std::fs::remove_file(cells_dir.join(&first[2].0)).unwrap();
-    launch::eval::table(&args).unwrap();
+    evaluation::eval::table(&args).unwrap();
     let after = files(&cells_dir);
     assert_eq!(after.len(), 4);
     for (i, (a, b)) in first.iter().zip(&after).enumerate() {
@@ -416,7 +416,8 @@ fn a_table_run_again_or_cut_short_picks_up_its_cells_and_their_key_moves_with_th
     let w2 = d.path().join("b.safetensors");
     std::fs::write(&w1, b"weights one").unwrap();
     std::fs::write(&w2, b"weights two").unwrap();
-    let key = |spec: &str, size, speed, judge: &str| launch::eval::cell_key("seq", spec, size, speed, judge).unwrap();
+    let key =
+        |spec: &str, size, speed, judge: &str| evaluation::eval::cell_key("seq", spec, size, speed, judge).unwrap();
     let base = key(&format!("policy:{}", w1.display()), (256, 192), 2, "expo repeats=1");
     std::fs::write(&w2, b"weights one").unwrap();
     let same_bytes = key(&format!("policy:{}", w2.display()), (256, 192), 2, "expo repeats=1");
@@ -429,18 +430,18 @@ fn a_table_run_again_or_cut_short_picks_up_its_cells_and_their_key_moves_with_th
     assert_ne!(key(&format!("policy:{}", w1.display()), (512, 384), 2, "expo repeats=1"), base, "size");
     assert_ne!(key(&format!("policy:{}", w1.display()), (256, 192), 1, "expo repeats=1"), base, "speed");
     assert_ne!(
-        launch::eval::cell_key("other", "builtin", (256, 192), 2, "j").unwrap(),
-        launch::eval::cell_key("seq", "builtin", (256, 192), 2, "j").unwrap()
+        evaluation::eval::cell_key("other", "builtin", (256, 192), 2, "j").unwrap(),
+        evaluation::eval::cell_key("seq", "builtin", (256, 192), 2, "j").unwrap()
     );
     // The sequence's digest moves with any byte of it.
     let copy = d.path().join("copy");
     fixture::copy_seq(seq, &copy);
-    let before = launch::eval::dir_digest(&copy).unwrap();
-    assert_eq!(before, launch::eval::dir_digest(seq).unwrap(), "the same bytes under another folder");
+    let before = evaluation::eval::dir_digest(&copy).unwrap();
+    assert_eq!(before, evaluation::eval::dir_digest(seq).unwrap(), "the same bytes under another folder");
     let mut cam0 = std::fs::read_to_string(copy.join("cam0.txt")).unwrap();
     cam0.push('\n');
     std::fs::write(copy.join("cam0.txt"), cam0).unwrap();
-    assert_ne!(launch::eval::dir_digest(&copy).unwrap(), before);
+    assert_ne!(evaluation::eval::dir_digest(&copy).unwrap(), before);
 }
 
 /// scripts/paper_table.sh killed part-way and started again picks up where it stopped: the

@@ -28,8 +28,8 @@ pub fn hallway() -> &'static Path {
     static DIR: OnceLock<tempfile::TempDir> = OnceLock::new();
     DIR.get_or_init(|| {
         let d = tempdir();
-        let cfg = launch::synthetic::GeneratorConfig::new(launch::synthetic::SceneKind::Hallway, 12, 3);
-        launch::synthetic::generate(&cfg, d.path(), &|| {}).expect("generate hallway");
+        let cfg = scenes::synthetic::GeneratorConfig::new(scenes::synthetic::SceneKind::Hallway, 12, 3);
+        scenes::synthetic::generate(&cfg, d.path(), &|| {}).expect("generate hallway");
         d
     })
     .path()
@@ -79,10 +79,10 @@ pub fn scene_seeded(name: &'static str, brackets: usize, path: usize, seed: u64)
     let mut dirs = DIRS.get_or_init(Default::default).lock().unwrap();
     let d = dirs.entry((name, brackets, path, seed)).or_insert_with(|| {
         let d = Box::leak(Box::new(tempdir()));
-        let kind = launch::synthetic::SceneKind::parse(name).unwrap();
-        let mut cfg = launch::synthetic::GeneratorConfig::new(kind, brackets, seed);
+        let kind = scenes::synthetic::SceneKind::parse(name).unwrap();
+        let mut cfg = scenes::synthetic::GeneratorConfig::new(kind, brackets, seed);
         cfg.path_brackets = Some(path);
-        launch::synthetic::generate(&cfg, d.path(), &|| {}).expect("generate scene");
+        scenes::synthetic::generate(&cfg, d.path(), &|| {}).expect("generate scene");
         d
     });
     d.path()

@@ -3,7 +3,7 @@
 //! is the long run.
 
 use crate::fixture;
-use launch::fuzz::{run_target, Target};
+use fuzz::{run_target, Target};
 
 #[test]
 fn no_fuzzed_input_panics_and_inputs_reach_every_layer_of_checks() {

@@ -12,7 +12,7 @@ fn vocabulary() -> &'static Path {
         let d = Box::leak(Box::new(fixture::tempdir()));
         let out = d.path().join("voc.txt");
         // Training scenes only (seed 1; the sequences judged below are other parts or scenes).
-        let a = launch::vo::VocabularyArgs {
+        let a = evaluation::vo::VocabularyArgs {
             seq: vec![
                 fixture::scene_part("courtyard", 100, 300).to_path_buf(),
                 fixture::scene("corridor", 200).to_path_buf(),
@@ -24,7 +24,7 @@ fn vocabulary() -> &'static Path {
             max_descriptors: 100_000,
             seed: 1,
         };
-        let r = launch::vo::vocabulary(&a).expect("vocabulary");
+        let r = evaluation::vo::vocabulary(&a).expect("vocabulary");
         assert!(r.words > 1000 && r.descriptors > 10_000, "{r:?}");
         out
     })
@@ -95,7 +95,7 @@ fn saved_frames_read_back_as_the_run_made_them() {
         out.to_str().unwrap(),
     ])
     .unwrap();
-    let (saved, gt) = launch::judge::read_frames(&frames).unwrap();
+    let (saved, gt) = evaluation::judge::read_frames(&frames).unwrap();
     let csv = std::fs::read_to_string(out.join("frames.csv")).unwrap();
     let rows: Vec<Vec<String>> = csv.lines().skip(1).map(|l| l.split(',').map(String::from).collect()).collect();
     assert_eq!(saved.len(), rows.len());
@@ -139,7 +139,7 @@ fn saved_frames_read_back_as_the_run_made_them() {
     }
     // A listing that names a missing frame is an error naming the line.
     std::fs::write(frames.join("rgb.txt"), listing.replace("frames/000003.png", "frames/gone.png")).unwrap();
-    let e = format!("{:#}", launch::judge::read_frames(&frames).unwrap_err());
+    let e = format!("{:#}", evaluation::judge::read_frames(&frames).unwrap_err());
     assert!(e.contains("rgb.txt:7") && e.contains("gone.png"), "{e}");
 }
 
@@ -171,7 +171,7 @@ fn the_expo_judge_gives_the_same_table_twice() {
     let d = fixture::tempdir();
     let run = |name: &str| {
         let out = d.path().join(name);
-        let args = launch::eval::TableArgs {
+        let args = evaluation::eval::TableArgs {
             seq: seqs.clone(),
             speeds: vec![1, 2],
             controllers: ["builtin", "shim", "zhang", "kim", "zhang24", policy.as_str()]
@@ -184,9 +184,12 @@ fn the_expo_judge_gives_the_same_table_twice() {
             // Both tables judged afresh (their folders differ anyway): the judge is what is compared.
             no_cache: true,
             plan: false,
-            judge: launch::eval::JudgeArgs { judge: Some(launch::judge::JudgeKind::Expo), ..Default::default() },
+            judge: evaluation::eval::JudgeArgs {
+                judge: Some(evaluation::judge::JudgeKind::Expo),
+                ..Default::default()
+            },
         };
-        launch::eval::table(&args).unwrap();
+        evaluation::eval::table(&args).unwrap();
         let text = std::fs::read_to_string(out.join("table.json")).unwrap();
         without_timings(serde_json::from_str(&text).unwrap())
     };
@@ -210,7 +213,7 @@ fn held_exposures_are_judged_worse(judge: &str, repeats: usize) {
     let e0 = data.expo_ref[0].0;
     let (dark, bright) = (format!("fixed:{:.0}", e0 / 8.0), format!("fixed:{:.0}", e0 * 8.0));
     let d = fixture::tempdir();
-    let mut args = launch::eval::TableArgs {
+    let mut args = evaluation::eval::TableArgs {
         seq: vec![seq.to_path_buf()],
         speeds: vec![2],
         controllers: vec!["builtin".into(), dark.clone(), bright.clone()],
@@ -219,15 +222,15 @@ fn held_exposures_are_judged_worse(judge: &str, repeats: usize) {
         size: (256, 192),
         no_cache: false,
         plan: false,
-        judge: launch::eval::JudgeArgs {
+        judge: evaluation::eval::JudgeArgs {
             judge: None,
             repeats: Some(repeats),
             vocab: Some(vocabulary().to_path_buf()),
             ..Default::default()
         },
     };
-    args.judge.judge = Some(<launch::judge::JudgeKind as clap::ValueEnum>::from_str(judge, true).unwrap());
-    let (md, cells) = launch::eval::table(&args).unwrap();
+    args.judge.judge = Some(<evaluation::judge::JudgeKind as clap::ValueEnum>::from_str(judge, true).unwrap());
+    let (md, cells) = evaluation::eval::table(&args).unwrap();
     let cell = |c: &str| cells.iter().find(|x| x.controller == c).unwrap();
     // The row's verdict in table.json: the best leads its group, and a controller every one of
     // whose runs failed is not in it.
@@ -252,7 +255,7 @@ fn held_exposures_are_judged_worse(judge: &str, repeats: usize) {
     let (b_lo, b_hi) = b.rmse_spread.unwrap_or((b.rpe_trans_rmse_all.unwrap(), b.rpe_trans_rmse_all.unwrap()));
     for held in [&dark, &bright] {
         let h = cell(held);
-        let losses = |c: &launch::eval::Cell| c.losses.unwrap_or(0) + c.relocalisations.unwrap_or(0);
+        let losses = |c: &evaluation::eval::Cell| c.losses.unwrap_or(0) + c.relocalisations.unwrap_or(0);
         let worse_rmse = h.rmse_spread.map_or(h.rpe_trans_rmse_all.unwrap_or(f64::INFINITY), |s| s.0) > b_hi;
         assert!(
             h.failed || losses(h) > losses(b) || worse_rmse,
@@ -274,9 +277,9 @@ fn expos_vo_judges_a_held_exposure_worse_than_auto_exposure() {
 
 /// Whether `h` is judged worse than `b`: it failed where `b` did not, lost track or relocalised
 /// more often, or its all-pairs RMSE is above `b`'s by more than their repeats' spread.
-fn judged_worse(h: &launch::eval::Cell, b: &launch::eval::Cell) -> bool {
-    let losses = |c: &launch::eval::Cell| c.losses.unwrap_or(0) + c.relocalisations.unwrap_or(0);
-    let rmse = |c: &launch::eval::Cell| c.rpe_trans_rmse_all.unwrap_or(f64::INFINITY);
+fn judged_worse(h: &evaluation::eval::Cell, b: &evaluation::eval::Cell) -> bool {
+    let losses = |c: &evaluation::eval::Cell| c.losses.unwrap_or(0) + c.relocalisations.unwrap_or(0);
+    let rmse = |c: &evaluation::eval::Cell| c.rpe_trans_rmse_all.unwrap_or(f64::INFINITY);
     let (h_lo, b_hi) = (h.rmse_spread.map_or(rmse(h), |s| s.0), b.rmse_spread.map_or(rmse(b), |s| s.1));
     !b.failed && (h.failed || losses(h) > losses(b) || h_lo > b_hi)
 }
@@ -302,7 +305,7 @@ fn orbslam3_judges_every_shipped_agent_better_than_an_exposure_held_for_either_h
         .map(|a| format!("policy:{}", repo.join(format!("models/{a}.safetensors")).display()))
         .collect();
     let d = fixture::tempdir();
-    let args = launch::eval::TableArgs {
+    let args = evaluation::eval::TableArgs {
         seq: vec![seq.to_path_buf()],
         speeds: vec![2],
         controllers: agents.iter().chain(&held).cloned().collect(),
@@ -311,14 +314,14 @@ fn orbslam3_judges_every_shipped_agent_better_than_an_exposure_held_for_either_h
         size: (256, 192),
         no_cache: false,
         plan: false,
-        judge: launch::eval::JudgeArgs {
-            judge: Some(launch::judge::JudgeKind::Orbslam3),
+        judge: evaluation::eval::JudgeArgs {
+            judge: Some(evaluation::judge::JudgeKind::Orbslam3),
             repeats: Some(2),
             vocab: Some(vocabulary().to_path_buf()),
             ..Default::default()
         },
     };
-    let (md, cells) = launch::eval::table(&args).unwrap();
+    let (md, cells) = evaluation::eval::table(&args).unwrap();
     let cell = |c: &str| cells.iter().find(|x| x.controller == c).unwrap();
     for a in &agents {
         let agent = cell(a);

@@ -25,7 +25,7 @@ fn tree_lines(args: &[&str]) -> Vec<String> {
     String::from_utf8_lossy(&out.stdout).lines().map(str::to_string).collect()
 }
 
-const OURS: [&str; 16] = [
+const OURS: [&str; 20] = [
     "wire",
     "ros",
     "imaging",
@@ -37,10 +37,14 @@ const OURS: [&str; 16] = [
     "bus",
     "collect",
     "node",
+    "scenes",
+    "evaluation",
     "actor_node",
     "learner_node",
     "camera_node",
     "launch",
+    "fuzz",
+    "monitor",
     "tests",
 ];
 
@@ -110,12 +114,12 @@ fn the_camera_node_builds_without_libtorch_when_asked() {
 
 /// The robot's build compiles what a camera needs and nothing only the trainers and `expo`
 /// use: no features, geometry or VO (`vision`), no environment, rewards or evaluation (`sim`),
-/// no synthetic scenes or calibration (`launch`), and OpenCV without its feature and geometry
+/// no synthetic scenes or calibration (`scenes`), and OpenCV without its feature and geometry
 /// modules.
 #[test]
 fn the_robot_build_compiles_none_of_what_only_launch_and_the_trainers_use() {
     let lean = tree(&["-p", "camera_node", "--no-default-features"]);
-    for banned in ["vision", "sim", "agent", "launch", "actor_node", "learner_node"] {
+    for banned in ["vision", "sim", "scenes", "evaluation", "agent", "launch", "actor_node", "learner_node"] {
         assert!(!lean.iter().any(|d| d == banned), "the robot's camera node builds {banned}");
     }
     let opencv =
@@ -129,9 +133,9 @@ fn the_robot_build_compiles_none_of_what_only_launch_and_the_trainers_use() {
     // Where the launch-only modules live (the crates above, which the robot does not build).
     let root = workspace();
     for (m, home) in [
-        ("synthetic", "launch"),
-        ("calibrate", "launch"),
-        ("validate", "launch"),
+        ("synthetic", "common/scenes"),
+        ("calibrate", "common/scenes"),
+        ("validate", "common/scenes"),
         ("eval", "common/sim"),
         ("env", "common/sim"),
         ("reward", "common/sim"),
@@ -143,11 +147,11 @@ fn the_robot_build_compiles_none_of_what_only_launch_and_the_trainers_use() {
     }
     // The full build has them all.
     let full = tree(&["-p", "launch"]);
-    assert!(["vision", "sim", "imaging"].iter().all(|c| full.iter().any(|d| d == c)), "{full:?}");
+    assert!(["vision", "sim", "scenes", "imaging"].iter().all(|c| full.iter().any(|d| d == c)), "{full:?}");
 }
 
 /// Our library and binary crates, as folders of the workspace.
-const CRATE_DIRS: [&str; 15] = [
+const CRATE_DIRS: [&str; 19] = [
     "common/wire",
     "common/ros",
     "common/imaging",
@@ -159,10 +163,14 @@ const CRATE_DIRS: [&str; 15] = [
     "common/bus",
     "common/collect",
     "common/node",
+    "common/scenes",
+    "common/evaluation",
     "actor_node",
     "learner_node",
     "camera_node",
     "launch",
+    "fuzz",
+    "monitor",
 ];
 
 fn workspace() -> std::path::PathBuf {

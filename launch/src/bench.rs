@@ -21,12 +21,12 @@ use clap::Args;
 
 /// The weight scale of a trained actor relative to a fresh one (as `tests/agent.rs` uses).
 const TRAINED_SCALE: f32 = 2.6;
-use crate::synthetic::{render_bracket, GeneratorConfig, SceneCache, SceneKind};
 use imaging::control::Observation;
 use imaging::synth::{synthesize_into, Renderer};
 use imaging::{Exposure, Image};
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
+use scenes::synthetic::{render_bracket, GeneratorConfig, SceneCache, SceneKind};
 use serde_json::json;
 use sim::env::{Augment, Env, EnvConfig, SequenceData};
 use sim::reward::{RewardConfig, RewardKind};
@@ -112,7 +112,7 @@ pub fn figures(iters: usize, seq: Option<&std::path::Path>) -> anyhow::Result<se
         Some(s) => s.to_path_buf(),
         None => {
             let gen = GeneratorConfig::new(SceneKind::Corridor, 40, 7);
-            crate::synthetic::generate(&gen, dir.path(), &|| {})?;
+            scenes::synthetic::generate(&gen, dir.path(), &|| {})?;
             dir.path().to_path_buf()
         }
     };
@@ -533,8 +533,8 @@ fn agent_figures(iters: usize) -> anyhow::Result<serde_json::Value> {
 /// at the default pace, with the shipped vocabulary. Seconds, and what it tracked. `None` (with
 /// a warning) when ORB-SLAM3 or the vocabulary is missing.
 fn orbslam3_cell() -> anyhow::Result<Option<(f64, serde_json::Value)>> {
-    let vocab = crate::eval::default_vocabulary();
-    let judge = match crate::judge::Orbslam3::new(&vocab, crate::judge::DEFAULT_PERIOD_MS, 1) {
+    let vocab = evaluation::eval::default_vocabulary();
+    let judge = match evaluation::judge::Orbslam3::new(&vocab, evaluation::judge::DEFAULT_PERIOD_MS, 1) {
         Ok(j) => j,
         Err(e) => {
             tracing::warn!("orbslam3_cell_s not measured: {e:#}");
@@ -543,15 +543,15 @@ fn orbslam3_cell() -> anyhow::Result<Option<(f64, serde_json::Value)>> {
     };
     let dir = tempfile::tempdir()?;
     let gen = GeneratorConfig::new(SceneKind::Corridor, 300, 2);
-    crate::synthetic::generate(&gen, &dir.path().join("seq"), &|| {})?;
+    scenes::synthetic::generate(&gen, &dir.path().join("seq"), &|| {})?;
     let data = Arc::new(SequenceData::load(&dir.path().join("seq"), (256, 192), None)?);
     let t = Instant::now();
     let mut c = imaging::registry::classical("builtin", &data.response)?;
     let cfg = sim::eval::EvalConfig { vo: false, keep_all_frames: true, ..Default::default() };
     let run = sim::eval::evaluate(&data, c.as_mut(), &cfg)?;
     let frames = dir.path().join("frames");
-    crate::judge::save_frames(&frames, &run, data.intrinsics.as_ref())?;
-    let score = crate::judge::judge_run(&judge, &frames, &run, &dir.path().join("seq"), 1)?.remove(0);
+    evaluation::judge::save_frames(&frames, &run, data.intrinsics.as_ref())?;
+    let score = evaluation::judge::judge_run(&judge, &frames, &run, &dir.path().join("seq"), 1)?.remove(0);
     Ok(Some((t.elapsed().as_secs_f64(), serde_json::to_value(&score)?)))
 }
 
@@ -564,7 +564,7 @@ pub fn run(a: BenchArgs) -> anyhow::Result<()> {
                 Some(s) => s.clone(),
                 None => {
                     let gen = GeneratorConfig::new(SceneKind::Corridor, 60, 7);
-                    crate::synthetic::generate(&gen, &dir.path().join("corridor"), &|| {})?;
+                    scenes::synthetic::generate(&gen, &dir.path().join("corridor"), &|| {})?;
                     dir.path().join("corridor")
                 }
             };

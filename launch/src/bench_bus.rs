@@ -404,8 +404,8 @@ pub fn control_step_times(policy: &mut policy::PolicyController, iters: usize) -
 /// (the demo generates `data/synthetic/`) is generated short (60 brackets, seed 1) in `out`:
 /// the per-frame cost does not depend on the sequence's length.
 pub fn shipped_figures(configs: &[std::path::PathBuf], seconds: f64, out: &Path) -> anyhow::Result<serde_json::Value> {
-    use crate::synthetic::{generate, GeneratorConfig, SceneKind};
     use node::cluster::ClusterConfig;
+    use scenes::synthetic::{generate, GeneratorConfig, SceneKind};
     let mut rows = serde_json::Map::new();
     for file in configs {
         let name = file.file_stem().map(|s| s.to_string_lossy().into_owned()).unwrap_or_default();

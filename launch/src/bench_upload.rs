@@ -48,9 +48,9 @@ fn fill_spool(spool: &Spool, robot: &str, work: &Path) -> anyhow::Result<String>
     let (dir, what) = match real_sequence() {
         Some(p) => (p, "BorealHDR sample (real frames), 16-bit PNG"),
         None => {
-            let gen = crate::synthetic::GeneratorConfig::new(crate::synthetic::SceneKind::Corridor, BRACKETS, 7);
+            let gen = scenes::synthetic::GeneratorConfig::new(scenes::synthetic::SceneKind::Corridor, BRACKETS, 7);
             let d = work.join("corridor");
-            crate::synthetic::generate(&gen, &d, &|| {})?;
+            scenes::synthetic::generate(&gen, &d, &|| {})?;
             (d, "generated corridor 512x384 (no ../shared), 16-bit PNG")
         }
     };

@@ -292,7 +292,7 @@ pub fn launch(
 
     let started = Instant::now();
     let pb = if opts.progress {
-        let pb = crate::ui::progress(budget as usize, "updates");
+        let pb = evaluation::ui::progress(budget as usize, "updates");
         pb.set_style(
             indicatif::ProgressStyle::with_template("{msg:>10} [{bar:30}] {pos}/{len} updates {prefix}")
                 .expect("valid template")
@@ -425,7 +425,7 @@ pub fn launch(
     if let Some(pb) = &pb {
         pb.finish_and_clear();
     }
-    if let Err(e) = crate::plot::training_curves(&opts.out) {
+    if let Err(e) = evaluation::plot::training_curves(&opts.out) {
         tracing::warn!("drawing {}: {e:#}", opts.out.join("training.png").display());
     }
     let summary = LaunchSummary {

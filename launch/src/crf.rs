@@ -1,12 +1,11 @@
 //! `expo crf calibrate | validate`.
 
-use crate::calibrate::{calibrate, CalibrateConfig};
-use crate::validate::{validate, ValidateConfig, Validation};
 use anyhow::Context;
 use clap::{Args, Subcommand};
 use imaging::dataset::Sequence;
-use imaging::Response;
-use std::path::{Path, PathBuf};
+use scenes::calibrate::{calibrate, CalibrateConfig};
+use scenes::validate::{validate, ValidateConfig, Validation};
+use std::path::PathBuf;
 
 #[derive(Subcommand, Debug)]
 pub enum CrfCmd {
@@ -81,7 +80,7 @@ pub fn run(cmd: CrfCmd) -> anyhow::Result<()> {
     }
 }
 
-pub fn calibrate_cmd(a: &CalibrateArgs) -> anyhow::Result<crate::calibrate::Calibration> {
+pub fn calibrate_cmd(a: &CalibrateArgs) -> anyhow::Result<scenes::calibrate::Calibration> {
     let seq = Sequence::open(&a.seq)?;
     let cfg = CalibrateConfig { lambda: a.lambda, samples_per_bracket: a.samples, ..Default::default() };
     let cal = calibrate(&seq, &cfg).with_context(|| format!("calibrating from {}", a.seq.display()))?;
@@ -92,23 +91,9 @@ pub fn calibrate_cmd(a: &CalibrateArgs) -> anyhow::Result<crate::calibrate::Cali
     Ok(cal)
 }
 
-/// Loads the response `validate` uses; returns it with a description of where it came from.
-pub fn resolve_response(seq_dir: &Path, crf: Option<&str>) -> anyhow::Result<(Response, String)> {
-    match crf {
-        Some("linear") => Ok((Response::linear(), "linear".into())),
-        Some(p) => Ok((Response::from_file(Path::new(p))?, p.to_string())),
-        None => {
-            let p = Response::find_beside(seq_dir).with_context(|| {
-                format!("{} has no pcalib.txt or crf.yaml; pass --crf FILE (or --crf linear)", seq_dir.display())
-            })?;
-            Ok((Response::from_file(&p)?, p.display().to_string()))
-        }
-    }
-}
-
 pub fn validate_cmd(a: &ValidateArgs) -> anyhow::Result<(Validation, String)> {
     let seq = Sequence::open(&a.seq)?;
-    let (resp, source) = resolve_response(&a.seq, a.crf.as_deref())?;
+    let (resp, source) = scenes::resolve_response(&a.seq, a.crf.as_deref())?;
     let v = validate(&seq, &resp, &ValidateConfig::default())
         .with_context(|| format!("validating on {}", a.seq.display()))?;
     Ok((v, source))

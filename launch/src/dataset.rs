@@ -1,10 +1,10 @@
 //! `expo dataset generate | import-borealhdr | check`.
 
-use crate::synthetic::{self, GeneratorConfig, SceneKind};
 use anyhow::Context;
 use clap::{Args, Subcommand};
 use imaging::dataset::Sequence;
 use imaging::image::{contact_sheet, Image};
+use scenes::synthetic::{self, GeneratorConfig, SceneKind};
 use serde::Serialize;
 use std::path::{Path, PathBuf};
 
@@ -87,7 +87,7 @@ pub struct GenerateArgs {
     #[arg(long)]
     pub out: PathBuf,
     /// Image size, WIDTHxHEIGHT.
-    #[arg(long, default_value = "256x192", value_parser = crate::ui::parse_size)]
+    #[arg(long, default_value = "256x192", value_parser = evaluation::ui::parse_size)]
     pub size: (usize, usize),
     /// Render through this response (g_func YAML or pcalib) instead of the built-in one.
     #[arg(long)]
@@ -132,7 +132,7 @@ pub fn run(cmd: DatasetCmd) -> anyhow::Result<()> {
             Ok(())
         }
         DatasetCmd::ImportBorealhdr(a) => {
-            let pb = crate::ui::progress(0, "importing");
+            let pb = evaluation::ui::progress(0, "importing");
             let cfg =
                 imaging::borealhdr::ImportConfig { camera: a.camera.clone(), bin: a.bin, pcalib: a.pcalib.clone() };
             let s = imaging::borealhdr::import(&a.src, &a.out, &cfg, &|| pb.inc(1))
@@ -185,7 +185,7 @@ pub fn generate(a: &GenerateArgs) -> anyhow::Result<PathBuf> {
         println!("{}: up to date ({})", a.out.display(), cfg.describe().trim_end());
         return Ok(a.out.join("contact_sheet.png"));
     }
-    let pb = crate::ui::progress(a.brackets, scene.name());
+    let pb = evaluation::ui::progress(a.brackets, scene.name());
     synthetic::generate(&cfg, &a.out, &|| pb.inc(1)).with_context(|| format!("generating into {}", a.out.display()))?;
     pb.finish_and_clear();
     let sheet = bracket_sheet(&a.out, 8)?;

@@ -12,11 +12,11 @@
 //! environment's ±2 EV a step). The network is trained on `tanh(mean)` against the label by
 //! mean squared error; a tenth of the episodes is held back and scored.
 
-use crate::plot::{line_chart, Series};
 use agent::nets::actor_forward;
 use agent::{NetConfig, Precision, Sac, SacConfig};
 use anyhow::Context;
 use clap::Args;
+use evaluation::plot::{line_chart, Series};
 use imaging::control::Observation;
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
@@ -109,7 +109,8 @@ fn collect(a: &ImitateArgs, data: &[Arc<SequenceData>], net: &NetConfig) -> anyh
     let mut teachers = Vec::new();
     for (k, d) in data.iter().enumerate() {
         envs.push(Env::new(d.clone(), cfg.clone(), a.seed.wrapping_mul(1000) + k as u64)?);
-        teachers.push(crate::eval::controller(&a.teacher, d).with_context(|| format!("teacher `{}`", a.teacher))?.0);
+        teachers
+            .push(evaluation::eval::controller(&a.teacher, d).with_context(|| format!("teacher `{}`", a.teacher))?.0);
     }
     if teachers[0].name().starts_with("policy:") {
         anyhow::bail!("teacher `{}`: imitate copies a classical controller, not a policy", a.teacher);
@@ -118,7 +119,7 @@ fn collect(a: &ImitateArgs, data: &[Arc<SequenceData>], net: &NetConfig) -> anyh
     let empty = || Labelled { per, states: Vec::new(), actions: Vec::new() };
     let (mut train, mut held) = (empty(), empty());
     let mut rng = ChaCha8Rng::seed_from_u64(a.seed ^ 0x0141_7a7e);
-    let pb = crate::ui::progress(a.samples, "collecting");
+    let pb = evaluation::ui::progress(a.samples, "collecting");
     let mut episode = 0usize;
     let mut total = 0usize;
     while total < a.samples {
@@ -201,7 +202,7 @@ pub fn run(a: ImitateArgs) -> anyhow::Result<()> {
     let mut rows = Vec::new();
     let mut running = 0.0;
     let every = (a.steps / 50).max(1);
-    let pb = crate::ui::progress(a.steps as usize, "imitating");
+    let pb = evaluation::ui::progress(a.steps as usize, "imitating");
     let t1 = std::time::Instant::now();
     for step in 1..=a.steps {
         let idx: Vec<usize> = (0..a.batch).map(|_| rng.gen_range(0..train.len())).collect();

@@ -1,36 +1,22 @@
 //! The `expo` command line. Each subcommand is a function from typed arguments to a result that
 //! tests call directly; `run` only dispatches and prints.
 
+use evaluation::{eval, results, vo};
 pub mod bench;
 pub mod bench_bus;
 pub mod bench_cluster;
 pub mod bench_upload;
-pub mod calibrate;
 pub mod cluster;
 pub mod crf;
 pub mod dataset;
-pub mod eval;
-pub mod fuzz;
 pub mod imitate;
-pub mod judge;
 pub mod keys;
-pub mod metrics_page;
-pub mod monitor;
 pub mod netbed;
-pub mod npy;
-pub mod plot;
 pub mod policy;
 pub mod record;
-pub mod results;
 pub mod sim;
-pub mod snapshot;
-pub mod synthetic;
 pub mod tls;
 pub mod train;
-pub mod ui;
-pub mod validate;
-pub mod verdict;
-pub mod vo;
 
 use clap::{Args, Parser, Subcommand};
 
@@ -69,7 +55,7 @@ pub enum Command {
     /// the version deployed, the robot's on-target share.
     Loop(LoopArgs),
     /// Watch a running cluster: every node's role, rates, returns, versions, lag and drops.
-    Monitor(monitor::MonitorArgs),
+    Monitor(monitor::monitor::MonitorArgs),
     /// A Zenoh router (Zenoh's own router mode) for nodes on other hosts to join in client mode
     /// (`--mode client --connect tcp/ROUTER:7447`, or `mode = "client"` in the launch file).
     Router(RouterArgs),
@@ -172,7 +158,7 @@ pub fn run(cli: Cli) -> anyhow::Result<()> {
         Command::Bench(a) => bench::run(a),
         Command::BenchNode(a) => bench_cluster::node(a),
         Command::Loop(a) => run_loop(a),
-        Command::Monitor(a) => monitor::run(a),
+        Command::Monitor(a) => monitor::monitor::run(a),
         Command::Record(a) => record::run(a),
         Command::Router(a) => {
             let stop = std::sync::Arc::new(std::sync::atomic::AtomicBool::new(false));

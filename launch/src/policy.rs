@@ -142,7 +142,7 @@ pub fn act(a: &ActArgs) -> anyhow::Result<Vec<f32>> {
 pub fn act_on_kernel(a: &ActArgs) -> anyhow::Result<(Vec<f32>, &'static str)> {
     tch::set_num_threads(1);
     let mut p = Policy::load(&a.weights)?;
-    let (shape, data) = crate::npy::read_f32(&a.stack)?;
+    let (shape, data) = policy::npy::read_f32(&a.stack)?;
     let (f, n) = (p.net.frames, p.net.input);
     let stacks = match shape.as_slice() {
         [c, h, w] if (*c, *h, *w) == (f, n, n) => 1,

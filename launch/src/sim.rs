@@ -25,7 +25,7 @@ pub struct RenderArgs {
     #[arg(long)]
     pub out: PathBuf,
     /// Working size the seeds are resized to first, WIDTHxHEIGHT.
-    #[arg(long, default_value = "256x192", value_parser = crate::ui::parse_size)]
+    #[arg(long, default_value = "256x192", value_parser = evaluation::ui::parse_size)]
     pub size: (usize, usize),
     /// Response file; default: the sequence's own pcalib.txt or crf.yaml.
     #[arg(long)]
@@ -48,11 +48,11 @@ pub fn render(a: &RenderArgs) -> anyhow::Result<PathBuf> {
         anyhow::bail!("--exposure-us {} must be a positive number of µs", a.exposure_us);
     }
     let seq = Sequence::open(&a.seq)?;
-    let (resp, _) = crate::crf::resolve_response(&a.seq, a.crf.as_deref())?;
+    let (resp, _) = scenes::resolve_response(&a.seq, a.crf.as_deref())?;
     let lut = resp.lut();
     std::fs::create_dir_all(&a.out).with_context(|| format!("creating {}", a.out.display()))?;
     let target = Exposure(a.exposure_us);
-    let pb = crate::ui::progress(seq.len(), "rendering");
+    let pb = evaluation::ui::progress(seq.len(), "rendering");
     let frames: Vec<anyhow::Result<imaging::Image<u8>>> = (0..seq.len())
         .into_par_iter()
         .map(|b| {

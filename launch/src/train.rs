@@ -2,12 +2,12 @@
 //! episode returns and losses, a PNG training curve, checkpoints and the final policy.
 //! `expo train --launch FILE.toml`: the distributed trainer (see `cluster`).
 
-use crate::plot::{line_chart, Series};
 use agent::replay::Quant;
 use agent::trainer::{TrainConfig, Trainer};
 use agent::Precision;
 use anyhow::Context;
 use clap::Args;
+use evaluation::plot::{line_chart, Series};
 use sim::env::SequenceData;
 use sim::reward::{RewardConfig, RewardKind};
 use std::path::{Path, PathBuf};
@@ -301,7 +301,7 @@ pub fn train(a: &TrainArgs, cfg: TrainConfig) -> anyhow::Result<String> {
     if a.resume.is_some() && t.resume(&ckpt)? {
         tracing::info!("resumed at update {} (step {})", t.sac.updates, t.steps);
     }
-    let pb = crate::ui::progress(cfg.updates as usize, "training");
+    let pb = evaluation::ui::progress(cfg.updates as usize, "training");
     pb.set_position(t.sac.updates);
     let mut last_ret = f64::NAN;
     t.run(Some(&ckpt), &mut |t| {
@@ -338,7 +338,7 @@ fn write_outputs(t: &Trainer, out: &Path) -> anyhow::Result<()> {
         ret: f64,
         mean_intensity: f64,
     }
-    crate::plot::write_csv(
+    evaluation::plot::write_csv(
         &out.join("returns.csv"),
         t.episode_log.iter().map(|e| ReturnRow {
             episode: e.episode,
@@ -349,7 +349,10 @@ fn write_outputs(t: &Trainer, out: &Path) -> anyhow::Result<()> {
             mean_intensity: e.mean_intensity,
         }),
     )?;
-    crate::plot::write_csv(&out.join("losses.csv"), t.update_log.iter().map(|(u, s)| agent::sac::LossRow::new(*u, s)))?;
+    evaluation::plot::write_csv(
+        &out.join("losses.csv"),
+        t.update_log.iter().map(|(u, s)| agent::sac::LossRow::new(*u, s)),
+    )?;
     let per_step = Series {
         name: "return per step".into(),
         points: t.episode_log.iter().map(|e| (e.steps as f64, e.ret / e.length.max(1) as f64)).collect(),

@@ -13,6 +13,7 @@
 
 pub mod fast;
 pub mod net;
+pub mod npy;
 pub mod runtime;
 pub mod signing;
 pub mod step;

@@ -273,7 +273,7 @@ pub fn page(
     md += &grid(&rows, &labels);
     let _ = writeln!(
         md,
-        "\nA figure: the median over a row's worlds of each world's median run, the translation RPE RMSE (m) over every consecutive pair, a failed run counted as {} (`launch/src/verdict.rs`). Bold: the row's best among controllers that failed in at most half the worlds; ≈: the leading group, every controller whose seeded bootstrap {:.0}% interval of the difference to the best (worlds and runs resampled {} times) reaches {:.0}% of the best's figure (the judge's resolution, measured on dev seeds).\n",
+        "\nA figure: the median over a row's worlds of each world's median run, the translation RPE RMSE (m) over every consecutive pair, a failed run counted as {} (`common/evaluation/src/verdict.rs`). Bold: the row's best among controllers that failed in at most half the worlds; ≈: the leading group, every controller whose seeded bootstrap {:.0}% interval of the difference to the best (worlds and runs resampled {} times) reaches {:.0}% of the best's figure (the judge's resolution, measured on dev seeds).\n",
         crate::verdict::FAILURE_RMSE,
         crate::verdict::CONFIDENCE * 100.0,
         crate::verdict::RESAMPLES,
@@ -543,7 +543,7 @@ mod tests {
 
     #[test]
     fn versus_pairs_two_columns_world_by_world_and_swapping_them_swaps_wins_for_losses() {
-        let path = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("../docs/results/x1.table.json");
+        let path = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("../../docs/results/x1.table.json");
         let t: TableJson = serde_json::from_str(&std::fs::read_to_string(&path).unwrap()).unwrap();
         let tables = std::slice::from_ref(&t);
         let line = |md: &str, row: &str| -> Vec<String> {

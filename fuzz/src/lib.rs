@@ -951,7 +951,7 @@ pub fn run_target(
     let mcap_lengths = mcap_length_fields(&ros[ROS_MCAP_SEED]);
     // A stack as `expo policy act` takes it (stacks x frames x side x side), small.
     let mut store_bed = if target == Target::Store { Some(StoreBed::new()?) } else { None };
-    let npy_seed = crate::npy::to_bytes(&[2, 3, 4, 4], &(0..96).map(|x| x as f32 / 96.0).collect::<Vec<_>>());
+    let npy_seed = policy::npy::to_bytes(&[2, 3, 4, 4], &(0..96).map(|x| x as f32 / 96.0).collect::<Vec<_>>());
     // Panics are findings, not crashes of the fuzzer: keep the default hook quiet meanwhile.
     let hook = std::panic::take_hook();
     std::panic::set_hook(Box::new(|_| {}));
@@ -1089,7 +1089,7 @@ pub fn run_target(
                         .map_err(|e| e.to_string())
                 }
                 Target::Store => store_bed.as_ref().expect("made for this target").run(&input),
-                Target::Npy => crate::npy::parse_f32(&input, Path::new("stack.npy"))
+                Target::Npy => policy::npy::parse_f32(&input, Path::new("stack.npy"))
                     .map(|(shape, data)| std::hint::black_box((shape, data.len())))
                     .map(|_| ())
                     .map_err(|e| e.to_string()),

@@ -173,7 +173,7 @@ impl Default for JudgeArgs {
 /// The vocabulary scripts/demo.sh makes (`expo vo vocabulary` over the agents' training scenes,
 /// seed 1, and the BorealHDR sample; 12 MB of text, so made, not committed).
 pub fn default_vocabulary() -> PathBuf {
-    Path::new(env!("CARGO_MANIFEST_DIR")).join("../data/vocabulary/orbvoc-expo.txt")
+    Path::new(env!("CARGO_MANIFEST_DIR")).join("../../data/vocabulary/orbvoc-expo.txt")
 }
 
 /// A judge resolved from its arguments.
@@ -349,7 +349,7 @@ fn load(seq: &Path, crf: Option<&str>) -> anyhow::Result<Arc<SequenceData>> {
 
 fn load_at(seq: &Path, crf: Option<&str>, size: (usize, usize)) -> anyhow::Result<Arc<SequenceData>> {
     let resp = match crf {
-        Some(_) => Some(crate::crf::resolve_response(seq, crf)?.0),
+        Some(_) => Some(scenes::resolve_response(seq, crf)?.0),
         None => None,
     };
     Ok(Arc::new(SequenceData::load(seq, size, resp).with_context(|| format!("loading {}", seq.display()))?))

@@ -2,7 +2,7 @@
 //!
 //! - `expo`: the keyframe VO of `vision::vo`, run inside `sim::eval::evaluate`.
 //! - `orbslam3`: the paper's judge, ORB-SLAM3 v1.0 in monocular mode (PyPI's `pyorbslam3`,
-//!   GPL-3.0), run by `launch/judge/orbslam3_judge.py` as a separate process per run, never
+//!   GPL-3.0), run by `common/evaluation/judge/orbslam3_judge.py` as a separate process per run, never
 //!   linked into expo. It reads a folder written by [`save_frames`]; its per-frame tracking
 //!   states and poses come back as JSON and are scored here ([`score`]).
 //!

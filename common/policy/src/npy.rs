@@ -1,63 +1,63 @@
-//! Reading float32 `.npy` arrays (NumPy's format 1.0-3.0, little-endian, C order), for
-//! `expo policy act`.
+//! Reading float32 `.npy` arrays (NumPy's format 1.0-3.0, little-endian, C order): stacks of
+//! frames for `expo policy act`, as NumPy writes them. Errors name the file.
 
-use anyhow::{bail, Context};
+use imaging::{Error, Result};
 use std::path::Path;
 
 /// Shape and values of a little-endian float32 C-order array.
-pub fn read_f32(path: &Path) -> anyhow::Result<(Vec<usize>, Vec<f32>)> {
-    let bytes = std::fs::read(path).with_context(|| format!("reading {}", path.display()))?;
+pub fn read_f32(path: &Path) -> Result<(Vec<usize>, Vec<f32>)> {
+    let bytes = std::fs::read(path).map_err(|e| Error::io(path, e))?;
     parse_f32(&bytes, path)
 }
 
 /// `read_f32` on a file in memory (`path` names it in errors).
-pub fn parse_f32(bytes: &[u8], path: &Path) -> anyhow::Result<(Vec<usize>, Vec<f32>)> {
-    let what = |m: &str| format!("{}: {m}", path.display());
+pub fn parse_f32(bytes: &[u8], path: &Path) -> Result<(Vec<usize>, Vec<f32>)> {
+    let what = |m: &str| Error::Dataset { path: path.to_path_buf(), msg: m.to_string() };
     if bytes.len() < 10 || &bytes[..6] != b"\x93NUMPY" {
-        bail!(what("not a .npy file (bad magic)"));
+        return Err(what("not a .npy file (bad magic)"));
     }
     let major = bytes[6];
     let (hlen, start) = match major {
         1 => (u16::from_le_bytes([bytes[8], bytes[9]]) as usize, 10),
         2 | 3 if bytes.len() >= 12 => (u32::from_le_bytes([bytes[8], bytes[9], bytes[10], bytes[11]]) as usize, 12),
-        _ => bail!(what(&format!("unsupported .npy version {major}"))),
+        _ => return Err(what(&format!("unsupported .npy version {major}"))),
     };
-    let header = std::str::from_utf8(bytes.get(start..start + hlen).context(what("truncated header"))?)
-        .context(what("header is not text"))?;
-    let field = |key: &str| -> anyhow::Result<&str> {
-        let k = header.find(&format!("'{key}'")).with_context(|| what(&format!("header lacks '{key}'")))?;
+    let header = std::str::from_utf8(bytes.get(start..start + hlen).ok_or_else(|| what("truncated header"))?)
+        .map_err(|_| what("header is not text"))?;
+    let field = |key: &str| -> Result<&str> {
+        let k = header.find(&format!("'{key}'")).ok_or_else(|| what(&format!("header lacks '{key}'")))?;
         Ok(header[k + key.len() + 2..].trim_start().trim_start_matches(':').trim_start())
     };
     let descr = field("descr")?;
     if !descr.starts_with("'<f4'") {
-        bail!(what(&format!("dtype {} ; expected float32 ('<f4')", descr.split(',').next().unwrap_or(descr))));
+        return Err(what(&format!("dtype {} ; expected float32 ('<f4')", descr.split(',').next().unwrap_or(descr))));
     }
     if field("fortran_order")?.starts_with("True") {
-        bail!(what("Fortran-ordered arrays are not supported"));
+        return Err(what("Fortran-ordered arrays are not supported"));
     }
     let shape_txt = field("shape")?;
-    let open = shape_txt.find('(').context(what("bad shape: no `(`"))?;
-    let close = open + shape_txt[open..].find(')').context(what("bad shape: no `)`"))?;
+    let open = shape_txt.find('(').ok_or_else(|| what("bad shape: no `(`"))?;
+    let close = open + shape_txt[open..].find(')').ok_or_else(|| what("bad shape: no `)`"))?;
     let shape: Vec<usize> = shape_txt[open + 1..close]
         .split(',')
         .map(str::trim)
         .filter(|s| !s.is_empty())
-        .map(|s| s.parse::<usize>().with_context(|| what(&format!("bad dimension `{s}`"))))
-        .collect::<anyhow::Result<_>>()?;
+        .map(|s| s.parse::<usize>().map_err(|_| what(&format!("bad dimension `{s}`"))))
+        .collect::<Result<_>>()?;
     let want = shape
         .iter()
         .try_fold(4usize, |n, &d| n.checked_mul(d))
-        .with_context(|| what(&format!("shape {shape:?} overflows")))?;
+        .ok_or_else(|| what(&format!("shape {shape:?} overflows")))?;
     let data = &bytes[start + hlen..];
     if data.len() != want {
-        bail!(what(&format!("{} data bytes for shape {shape:?} ({want} expected)", data.len())));
+        return Err(what(&format!("{} data bytes for shape {shape:?} ({want} expected)", data.len())));
     }
     Ok((shape, data.chunks_exact(4).map(|c| f32::from_le_bytes([c[0], c[1], c[2], c[3]])).collect()))
 }
 
 /// Writes a float32 array (tests and tools that record stacks).
-pub fn write_f32(path: &Path, shape: &[usize], data: &[f32]) -> anyhow::Result<()> {
-    std::fs::write(path, to_bytes(shape, data)).with_context(|| format!("writing {}", path.display()))
+pub fn write_f32(path: &Path, shape: &[usize], data: &[f32]) -> Result<()> {
+    std::fs::write(path, to_bytes(shape, data)).map_err(|e| Error::io(path, e))
 }
 
 /// A float32 array in `.npy` format 1.0 (the header padded to 64 bytes, as NumPy writes it).
