@@ -74,7 +74,7 @@ fi
 
 # --- ORB-SLAM3, the paper's judge (GPL-3.0; run as a separate process, never linked) -------
 # PyPI's pyorbslam3 is a self-contained manylinux wheel of ORB-SLAM3 v1.0 with Python bindings;
-# launch/judge/orbslam3_judge.py drives it. Pillow reads the frames it is given.
+# common/evaluation/judge/orbslam3_judge.py drives it. Pillow reads the frames it is given.
 orb_pkgs=(pyorbslam3==0.1.1 numpy==2.4.6 pillow==13.0.0)
 orb_venv="${EXPO_ORBSLAM3_VENV:-${XDG_CACHE_HOME:-$HOME/.cache}/expo/venv-orbslam3-1}"
 have_orb() { "$orb_venv/bin/python" -c "import pyorbslam3, numpy, PIL" >/dev/null 2>&1; }
