@@ -414,9 +414,17 @@ fn a_learner_and_an_actor_train_over_the_in_memory_bus() {
     assert!(a.versions_applied.windows(2).all(|w| w[0] < w[1]), "versions {:?}", a.versions_applied);
     assert_eq!(a.dropped, 0);
     // Held by its own credit: no more than the default window (in_flight 64 and a batch of 32)
-    // beyond what the learner took in.
-    let taken = l.ingest.counters.transitions;
-    assert!(a.steps <= taken + 64 + 32, "{} steps made, {taken} taken in: credit did not hold the actor", a.steps);
+    // beyond what the learner received and acknowledged. (Not what it inserted: under load a
+    // step can arrive more than `max_lag` versions old and be received, credited and dropped,
+    // which once made 648 steps against 534 inserted.)
+    let received: u64 = l.ingest.received().iter().map(|(_, r)| r).sum();
+    assert!(
+        a.steps <= received + 64 + 32,
+        "{} steps made, {received} received ({} inserted, {} dropped as lagging): credit did not hold the actor",
+        a.steps,
+        l.ingest.counters.transitions,
+        l.ingest.counters.dropped_lag
+    );
     assert!(hub.puts() > 10, "traffic went through the hub");
     assert!(out.join("policy.safetensors").exists());
 }
