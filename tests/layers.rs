@@ -75,8 +75,14 @@ fn the_core_crates_have_neither_libtorch_nor_zenoh() {
     }
     let wire: BTreeSet<String> = tree(&["-p", "wire", "--depth", "1"]).into_iter().skip(1).collect();
     assert_eq!(wire, BTreeSet::from(["bincode".to_string(), "serde".to_string()]), "the wire's dependencies");
-    // The agent may use libtorch, never the network.
-    assert!(!tree(&["-p", "agent"]).iter().any(|d| d == "zenoh"));
+    // The agent may use libtorch, never the network; nor may the judging above it. The worlds
+    // need neither.
+    for c in ["agent", "evaluation", "scenes"] {
+        assert!(!tree(&["-p", c]).iter().any(|d| d == "zenoh"), "{c} depends on zenoh");
+    }
+    for c in ["scenes", "fuzz", "monitor"] {
+        assert!(!tree(&["-p", c]).iter().any(|d| d == "tch" || d == "torch-sys"), "{c} depends on libtorch");
+    }
     for c in OURS {
         assert!(!tree(&["-p", c]).iter().any(|d| d == "common"), "{c} still depends on the old `common`");
     }
