@@ -309,6 +309,42 @@ fn pose_reward_tracks_ground_truth_and_has_a_documented_failure_value() {
 }
 
 #[test]
+fn the_track_reward_pays_only_for_features_kept_through_its_window() {
+    // A held exposure on the corridor: no feature has a 3-frame track (the default window)
+    // after one step, many after two, and the reward is `w_track` per track. Then one burnt-out
+    // frame (64x the exposure) breaks the tracks: the step after it has few again.
+    let reward = RewardConfig { kind: RewardKind::Track, ..RewardConfig::default() };
+    assert_eq!(reward.track_frames, 3);
+    let cfg = EnvConfig { augment: Augment::none(), reward, ..EnvConfig::default() };
+    let mut e = Env::new(fixture::data(fixture::scene("corridor", 60)), cfg, 0).unwrap();
+    let data = e.data().clone();
+    let at = data.expo_ref[0];
+    e.reset_with(Episode { start: 0, hflip: false, vflip: false, reverse: false, speed: 1, initial: at }).unwrap();
+    let first = e.step_to(at).unwrap();
+    assert!(first.info.n_inliers > 30, "the first link is verified: {:?}", first.info);
+    assert_eq!(first.info.n_tracks, 0, "a track of two frames is not one of three: {:?}", first.info);
+    assert_eq!(first.reward, 0.0);
+    let second = e.step_to(at).unwrap();
+    assert!(second.info.n_tracks > 20, "{:?}", second.info);
+    assert!(second.info.n_tracks <= first.info.n_inliers, "a 3-frame track has a verified first link");
+    assert!((second.reward - 0.02 * second.info.n_tracks as f64).abs() < 1e-12);
+    let held = e.step_to(at).unwrap();
+    assert!(held.info.n_tracks > 20, "{:?}", held.info);
+    let burnt = e.step_to(Exposure(at.0 * 64.0)).unwrap();
+    assert!(burnt.info.n_tracks < held.info.n_tracks / 4, "glare keeps {:?} of {:?}", burnt.info, held.info);
+    let after = e.step_to(at).unwrap();
+    assert!(
+        after.info.n_tracks < held.info.n_tracks / 4,
+        "tracks through the burnt frame broke and have not regrown: {:?}",
+        after.info
+    );
+    // Too short a window is refused, naming the field.
+    let bad = RewardConfig { kind: RewardKind::Track, track_frames: 1, ..RewardConfig::default() };
+    let err = sim::reward::Reward::new(bad, None).err().expect("refused").to_string();
+    assert!(err.contains("reward.track_frames"), "{err}");
+}
+
+#[test]
 fn the_pose_reward_needs_ground_truth() {
     let data = fixture::data(&fixture::boreal());
     let cfg = EnvConfig { reward: RewardConfig::with_kind(RewardKind::Pose), ..EnvConfig::default() };

@@ -359,6 +359,54 @@ fn sequences_of_one_scene_make_a_row_over_worlds_with_figures_from_their_cells()
     let again: serde_json::Value =
         serde_json::from_str(&std::fs::read_to_string(d.path().join("b/table.json")).unwrap()).unwrap();
     assert_eq!(again["worlds"], json["worlds"]);
+    // How each reward ranks what the judge ranked (`expo eval rewards`): every controller of
+    // each world run again under each reward, beside the judge's median of that cell.
+    let r = evaluation::rewards::RewardsArgs {
+        table: vec![d.path().join("a/table.json")],
+        data: d.path().to_path_buf(),
+        scenes: Vec::new(),
+        controllers: Vec::new(),
+        rewards: Vec::new(),
+        out: d.path().join("rewards"),
+    };
+    let page = evaluation::rewards::measure(&r).unwrap();
+    assert_eq!(page.rewards, ["stat", "feat", "pose", "track"]);
+    assert_eq!(page.measured.len(), 2 * methods.len());
+    for m in &page.measured {
+        let c = cells.iter().find(|c| c.seq == m.world && c.controller == m.controller).unwrap();
+        let want = if c.failed {
+            evaluation::eval::FAILURE_RMSE
+        } else {
+            c.rpe_trans_rmse_all.unwrap().min(evaluation::eval::FAILURE_RMSE)
+        };
+        assert!(
+            (m.judge_median - want).abs() < 1e-12,
+            "{}: {} against the cell's {want}",
+            m.controller,
+            m.judge_median
+        );
+        assert_eq!(m.rewards.len(), 4);
+        assert!(m.rewards.iter().all(|v| v.is_finite()), "{m:?}");
+    }
+    let at = |w: &str, c: &str| page.measured.iter().find(|m| m.world == w && m.controller == c).unwrap();
+    for w in ["switch-s3", "switch-s4"] {
+        // 100 us is near black on the switch scene: a mean far from mid-grey (stat), few
+        // detections (feat), no pose (pose), no tracks (track), each below Built-in's. (20 ms
+        // is not burnt out here: the switch's lamps are dim, and the judge keeps it.)
+        let (b, dark) = (at(w, "builtin"), at(w, "fixed:100"));
+        for k in 0..4 {
+            assert!(b.rewards[k] > dark.rewards[k], "{w}, {}: {b:?} against {dark:?}", page.rewards[k]);
+        }
+        assert!(dark.rewards[3] < b.rewards[3] / 10.0, "{w}: near-black frames keep next to no track");
+    }
+    assert_eq!(page.agreement.len(), 4, "one row, four rewards");
+    assert!(page.agreement.iter().all(|a| a.rho.len() == 2), "{:?}", page.agreement);
+    let md = evaluation::rewards::page(&page);
+    assert!(md.contains("| switch x2 |") && md.contains("rho"), "{md}");
+    // An unknown scene is an error naming it, not an empty page.
+    let none = evaluation::rewards::RewardsArgs { scenes: vec!["attic".into()], ..r.clone() };
+    let err = evaluation::rewards::measure(&none).err().expect("no row").to_string();
+    assert!(err.contains("attic"), "{err}");
     // Folder names: only a trailing -s<digits> makes a world.
     assert_eq!(evaluation::eval::world_of("corridor-s11"), Some("corridor"));
     assert_eq!(evaluation::eval::world_of("hallway-seq"), None);

@@ -136,6 +136,10 @@ pub enum EvalSub {
     /// leading groups, the held exposures, each controller's record; with `--again`, whether a
     /// second run of the same command contradicts the first (`crate::results`).
     Results(results::ResultsArgs),
+    /// How each reward ranks the runs a judged table ranked: every controller of its worlds run
+    /// again under each reward, Spearman's rho with the judge per world and the share of
+    /// kept-vs-rejected pairs it orders as the judge does (`evaluation::rewards`).
+    Rewards(evaluation::rewards::RewardsArgs),
 }
 
 pub fn run(cli: Cli) -> anyhow::Result<()> {
@@ -147,6 +151,7 @@ pub fn run(cli: Cli) -> anyhow::Result<()> {
             Some(EvalSub::Table(a)) => eval::run_table(&a),
             Some(EvalSub::Compare(a)) => eval::run_compare(&a),
             Some(EvalSub::Results(a)) => results::run(&a),
+            Some(EvalSub::Rewards(a)) => evaluation::rewards::run(&a),
             None => eval::run_one(&c.run),
         },
         Command::Vo(c) => vo::run(c),

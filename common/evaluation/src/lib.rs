@@ -7,7 +7,8 @@
 //!   pair, maps fitted to ground truth); `vo`: the judge's vocabulary and expo's own VO as a
 //!   deterministic second judge.
 //! - `verdict`: the rule over worlds (the leading group, the paired comparison, the margin the
-//!   judge resolves); `results`: the page a table's verdict is read from.
+//!   judge resolves); `results`: the page a table's verdict is read from; `rewards`: how each
+//!   reward ranks the runs the judge ranked.
 //! - `plot`: the charts of training curves and evaluations; `ui`: progress bars and sizes.
 //!
 //! Above `scenes`, `sim`, `vision` and `agent`; below the command line. The robot never builds it.
@@ -16,6 +17,7 @@ pub mod eval;
 pub mod judge;
 pub mod plot;
 pub mod results;
+pub mod rewards;
 pub mod ui;
 pub mod verdict;
 pub mod vo;

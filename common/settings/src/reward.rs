@@ -1,4 +1,5 @@
-//! The reward's kind and weights (the paper's three rewards; `sim::reward` computes them).
+//! The reward's kind and weights (the paper's three rewards and expo's tracking reward;
+//! `sim::reward` computes them).
 
 use imaging::{Error, Result};
 use serde::{Deserialize, Serialize};
@@ -9,6 +10,9 @@ pub enum RewardKind {
     Stat,
     Feat,
     Pose,
+    /// Features tracked, geometrically verified, through the last `track_frames` frames (not
+    /// the paper's: what a VO's tracking needs, without ground truth).
+    Track,
 }
 
 impl RewardKind {
@@ -17,6 +21,7 @@ impl RewardKind {
             RewardKind::Stat => "stat",
             RewardKind::Feat => "feat",
             RewardKind::Pose => "pose",
+            RewardKind::Track => "track",
         }
     }
     /// Whether the reward needs ORB features of every frame.
@@ -50,6 +55,12 @@ pub struct RewardConfig {
     pub rot_cap: f64,
     /// Weight of the over-exposure term (any kind; 0 is the paper's reward).
     pub w_over: f64,
+    /// Reward per feature tracked through the last `track_frames` frames (track).
+    pub w_track: f64,
+    /// Frames a feature must have been tracked through to count (track; at least 2).
+    pub track_frames: usize,
+    /// Distance from its epipolar line within which a match is verified, pixels (track).
+    pub epipolar_px: f64,
 }
 
 impl Default for RewardConfig {
@@ -66,6 +77,9 @@ impl Default for RewardConfig {
             w_trans: 1.0,
             rot_cap: 1.0,
             w_over: 0.0,
+            w_track: 0.02,
+            track_frames: 3,
+            epipolar_px: 2.0,
         }
     }
 }
@@ -86,6 +100,8 @@ impl RewardConfig {
             ("w_trans", self.w_trans),
             ("rot_cap", self.rot_cap),
             ("w_over", self.w_over),
+            ("w_track", self.w_track),
+            ("epipolar_px", self.epipolar_px),
         ];
         for (name, v) in weights {
             if !v.is_finite() {
@@ -100,6 +116,15 @@ impl RewardConfig {
                 "reward.w_over",
                 format!("{} would reward burnt-out pixels; use 0 (the paper's reward) or more", self.w_over),
             ));
+        }
+        if self.track_frames < 2 {
+            return Err(Error::invalid(
+                "reward.track_frames",
+                format!("{} frames make no track: a track links at least 2", self.track_frames),
+            ));
+        }
+        if self.epipolar_px <= 0.0 {
+            return Err(Error::invalid("reward.epipolar_px", format!("{} px verifies nothing", self.epipolar_px)));
         }
         Ok(())
     }

@@ -8,6 +8,16 @@
 //!   relative pose. When no pose can be recovered the reward is [`RewardConfig::pose_failure`],
 //!   the worst value the formula can take (`-(w_rot * rot_cap + 2 w_trans)`), never NaN.
 //!
+//! - track (expo's, not the paper's): `w_track * n_tracks`, `n_tracks` the features of the
+//!   current frame tracked through the last `track_frames` frames: each link a cross-checked
+//!   match verified by a RANSAC fundamental matrix (`epipolar_px`). A feature matched and
+//!   verified against the previous frame continues that feature's track; any other starts one
+//!   of length 1. What it prices is what a VO's tracking needs: the same points found again,
+//!   frame after frame, where they should be. A frame the exposure jumped on (descriptors
+//!   change) or burnt out (corners move with the glare's edge, and fail the epipolar check)
+//!   breaks tracks, and a held frame's detections alone earn nothing. It needs no ground truth,
+//!   so it trains on a robot's own brackets as well.
+//!
 //! Beyond the paper, any kind may add `-w_over * over^0.5`, `over` the fraction of pixels above
 //! 98% of full scale (what the evaluation counts as over-exposed). Its default weight is 0, the
 //! paper's rewards. A mean-intensity reward alone is blind to where the light is: a dark corridor
@@ -19,7 +29,7 @@ use imaging::image::Image;
 use imaging::{Error, Result};
 use nalgebra::Isometry3;
 pub use settings::reward::{RewardConfig, RewardKind, OVER_LEVEL};
-use vision::features::{homography_inliers, Features, Match, Matcher, Orb};
+use vision::features::{fundamental_inliers, homography_inliers, Features, Match, Matcher, Orb};
 use vision::geometry::{pose_errors, relative_pose, Intrinsics};
 
 /// What one reward evaluation measured, beside the reward itself.
@@ -32,6 +42,8 @@ pub struct RewardInfo {
     pub over: Option<f64>,
     pub n_detect: usize,
     pub n_inliers: usize,
+    /// Features tracked through the last `track_frames` frames (track reward).
+    pub n_tracks: usize,
     /// Rotation and translation errors (pose reward, when a pose was recovered).
     pub rot_err: Option<f64>,
     pub trans_err: Option<f64>,
@@ -49,6 +61,10 @@ pub struct Reward {
     u8buf: Image<u8>,
     intrinsics: Option<Intrinsics>,
     described: usize,
+    /// Track lengths (frames) of the previous and current frame's features (track reward).
+    prev_len: Vec<u32>,
+    cur_len: Vec<u32>,
+    verified: Vec<bool>,
 }
 
 impl Reward {
@@ -69,6 +85,9 @@ impl Reward {
             u8buf: Image::default(),
             intrinsics,
             described: 0,
+            prev_len: Vec::new(),
+            cur_len: Vec::new(),
+            verified: Vec::new(),
         })
     }
 
@@ -99,6 +118,8 @@ impl Reward {
         self.prev_mean = frame.mean_normalised();
         self.features_of(frame)?;
         std::mem::swap(&mut self.prev, &mut self.cur);
+        self.prev_len.clear();
+        self.prev_len.resize(self.prev.len(), 1);
         Ok(())
     }
 
@@ -112,6 +133,26 @@ impl Reward {
         match c.kind {
             RewardKind::Stat => {
                 info.reward = -(mean - c.mean_target).abs().sqrt() - c.w_flicker * (mean - self.prev_mean).abs().sqrt();
+            }
+            RewardKind::Track => {
+                self.features_of(frame)?;
+                self.matcher.match_cross_checked(&self.cur.descriptors, &self.prev.descriptors, &mut self.matches);
+                info.n_detect = self.cur.len();
+                info.n_inliers =
+                    fundamental_inliers(&self.cur, &self.prev, &self.matches, c.epipolar_px, &mut self.verified)?;
+                self.cur_len.clear();
+                self.cur_len.resize(self.cur.len(), 1);
+                for (m, &ok) in self.matches.iter().zip(&self.verified) {
+                    if ok {
+                        // `prev_len` has the previous frame's length (begin or the last step).
+                        self.cur_len[m.query] = self.prev_len.get(m.train).copied().unwrap_or(1) + 1;
+                    }
+                }
+                let k = c.track_frames as u32;
+                info.n_tracks = self.cur_len.iter().filter(|&&l| l >= k).count();
+                info.reward = c.w_track * info.n_tracks as f64;
+                std::mem::swap(&mut self.prev, &mut self.cur);
+                std::mem::swap(&mut self.prev_len, &mut self.cur_len);
             }
             RewardKind::Feat | RewardKind::Pose => {
                 self.features_of(frame)?;

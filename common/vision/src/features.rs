@@ -1,5 +1,6 @@
 //! Image features for the feat and pose rewards and for visual odometry: OpenCV ORB detection,
-//! our own cross-checked brute-force Hamming matcher, and OpenCV's RANSAC homography.
+//! our own cross-checked brute-force Hamming matcher, and OpenCV's RANSAC homography and
+//! fundamental matrix (the track reward's verification).
 //!
 //! The matcher reproduces `cv::BFMatcher(NORM_HAMMING, crossCheck=true)` exactly (query i's best
 //! train j, lowest index on ties, kept when j's best query is i; see the test against OpenCV) but
@@ -174,6 +175,47 @@ pub fn homography_inliers(query: &Features, train: &Features, matches: &[Match],
         return Ok(0);
     }
     Ok(mask.data_bytes().map_err(Error::cv("homography mask"))?.iter().filter(|&&m| m != 0).count())
+}
+
+/// Which of `matches` (query side the newer frame) a RANSAC fundamental matrix keeps (OpenCV
+/// `FM_RANSAC`, `epipolar_px` from the epipolar line, confidence 0.99): `out[i]` for
+/// `matches[i]`. Below 8 matches, or when no matrix is found, none is verified (a track cannot be
+/// told from a coincidence). Returns how many were kept.
+pub fn fundamental_inliers(
+    query: &Features,
+    train: &Features,
+    matches: &[Match],
+    epipolar_px: f64,
+    out: &mut Vec<bool>,
+) -> Result<usize> {
+    out.clear();
+    out.resize(matches.len(), false);
+    if matches.len() < 8 {
+        return Ok(0);
+    }
+    let (src, dst) = matched_points(query, train, matches);
+    let mut mask = Mat::default();
+    let f = opencv::calib3d::find_fundamental_mat(
+        &dst,
+        &src,
+        opencv::calib3d::FM_RANSAC,
+        epipolar_px,
+        0.99,
+        1000,
+        &mut mask,
+    )
+    .map_err(Error::cv("findFundamentalMat"))?;
+    if f.empty() || mask.empty() {
+        return Ok(0);
+    }
+    let mask = mask.data_bytes().map_err(Error::cv("fundamental mask"))?;
+    if mask.len() != matches.len() {
+        return Ok(0);
+    }
+    for (o, &m) in out.iter_mut().zip(mask) {
+        *o = m != 0;
+    }
+    Ok(out.iter().filter(|&&v| v).count())
 }
 
 /// The matched point pairs as OpenCV vectors (query side, train side).
