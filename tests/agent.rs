@@ -338,7 +338,7 @@ fn policy_tools_act_export_and_inspect() {
     assert!(e.contains("shape [4, 84, 84]; this policy takes (4, 42, 42)"), "{e}");
     // The fast path from the command line, each kernel chosen by EXPO_SIMD (in a child process,
     // so the variable touches no other test).
-    let expo_bin = launch::cluster::bin_dir().unwrap().join("expo");
+    let expo_bin = launcher::bin_dir().unwrap().join("expo");
     let run = |simd: &str| {
         std::process::Command::new(&expo_bin)
             .args(["policy", "act", "--weights", pol.to_str().unwrap(), "--stack", npy.to_str().unwrap()])

@@ -370,7 +370,7 @@ fps = 20
     let file = d.path().join("launch.toml");
     std::fs::write(&file, text).unwrap();
     let out: PathBuf = d.path().join("run");
-    let opts = launch::cluster::LaunchOptions {
+    let opts = launcher::LaunchOptions {
         file,
         out: out.clone(),
         budget_updates: None,
@@ -378,10 +378,10 @@ fps = 20
         progress: false,
         resumed_at: None,
     };
-    let status = Arc::new(Mutex::new(launch::cluster::LaunchStatus::default()));
+    let status = Arc::new(Mutex::new(launcher::LaunchStatus::default()));
     let stop = Arc::new(AtomicBool::new(false));
     let (st, sp) = (status.clone(), stop.clone());
-    let h = std::thread::spawn(move || launch::cluster::launch(&opts, sp, st));
+    let h = std::thread::spawn(move || launcher::launch(&opts, sp, st));
     let value = |node: &str, k: &str| status.lock().unwrap().metrics.get(node).and_then(|m| m.values.get(k).copied());
     let end = Instant::now() + Duration::from_secs(120);
     let mut target = None;
@@ -853,7 +853,7 @@ fn zhang24_captures_its_brackets_from_the_live_camera_and_holds_mid_grey_between
 fn a_recording_that_fails_stops_alone_and_the_node_says_so_when_it_ends() {
     let d = fixture::tempdir();
     let mcap = d.path().join("run.mcap");
-    let bin = launch::cluster::bin_dir().expect("node binaries built").join("camera_node");
+    let bin = launcher::bin_dir().expect("node binaries built").join("camera_node");
     let cam = format!("sim:{}", fixture::hallway().display());
     let out = Command::new(bin)
         .args(["--camera", &cam, "--sim-size", "160x120", "--fps", "60", "--frames", "120"])

@@ -51,7 +51,7 @@ fn unknown_scene_and_bad_exposure_are_clear_errors() {
 
 #[test]
 fn bench_reports_the_synthesis_figure() {
-    let v = launch::bench::figures(50, None).unwrap();
+    let v = bench::figures(50, None).unwrap();
     for k in
         ["synth_ms", "env_step_stat_ms", "env_step_feat_ms", "env_step_pose_ms", "builtin_ms", "shim_ms", "zhang_ms"]
     {

@@ -307,10 +307,10 @@ fn a_store_refuses_a_robot_it_was_not_given_the_key_of() {
 /// judged here).
 #[test]
 fn the_upload_bench_uploads_everything_within_its_pace() {
-    let v = launch::bench_upload::figures(100).unwrap();
+    let v = bench::upload::figures(100).unwrap();
     assert_eq!(v["upload_sequences"], 3, "{v}");
     let kbps = v["upload_kbps"].as_f64().unwrap();
-    assert!(kbps > 0.0 && kbps <= launch::bench_upload::PACE_KBPS * 1.05, "{kbps} kbit/s: {v}");
+    assert!(kbps > 0.0 && kbps <= bench::upload::PACE_KBPS * 1.05, "{kbps} kbit/s: {v}");
     let ratio = v["collect_png_ratio"].as_f64().unwrap();
     assert!(ratio > 0.0 && ratio < 1.0, "PNG does not compress: {v}");
     for k in ["control_step_p99_ms", "control_step_p99_during_upload_ms", "collect_bytes_per_bracket"] {
@@ -332,7 +332,7 @@ fn expo_loop_runs_the_whole_loop_on_one_machine_and_prints_its_rounds() {
     let file = d.path().join("loop.toml");
     std::fs::write(&file, text).unwrap();
     let out = d.path().join("run");
-    let o = std::process::Command::new(launch::cluster::bin_dir().unwrap().join("expo"))
+    let o = std::process::Command::new(launcher::bin_dir().unwrap().join("expo"))
         .args(["loop", "--launch", file.to_str().unwrap(), "--out", out.to_str().unwrap(), "--budget-minutes", "1"])
         .output()
         .unwrap();

@@ -54,7 +54,7 @@ weights_timeout_s = 3.0
 }
 
 fn bin(name: &str) -> PathBuf {
-    launch::cluster::bin_dir().expect("node binaries built (cargo build --release --workspace)").join(name)
+    launcher::bin_dir().expect("node binaries built (cargo build --release --workspace)").join(name)
 }
 
 struct Proc(Child);
@@ -229,7 +229,7 @@ fn the_launcher_restarts_a_killed_actor_and_stops_on_its_budget_with_a_policy_an
     let prefix = "t-launch";
     let file = launch_file(d.path(), fixture::hallway(), prefix, "count = 2");
     let out = d.path().join("run");
-    let opts = launch::cluster::LaunchOptions {
+    let opts = launcher::LaunchOptions {
         file,
         out: out.clone(),
         budget_updates: Some(400),
@@ -237,12 +237,12 @@ fn the_launcher_restarts_a_killed_actor_and_stops_on_its_budget_with_a_policy_an
         progress: false,
         resumed_at: None,
     };
-    let status = Arc::new(Mutex::new(launch::cluster::LaunchStatus::default()));
+    let status = Arc::new(Mutex::new(launcher::LaunchStatus::default()));
     let stop = Arc::new(AtomicBool::new(false));
     let (st, sp) = (status.clone(), stop.clone());
-    let h = std::thread::spawn(move || launch::cluster::launch(&opts, sp, st));
+    let h = std::thread::spawn(move || launcher::launch(&opts, sp, st));
     let logs = out.join("logs");
-    let updates = |s: &Mutex<launch::cluster::LaunchStatus>| {
+    let updates = |s: &Mutex<launcher::LaunchStatus>| {
         s.lock().unwrap().metrics.get("learner").and_then(|m| m.values.get("updates").copied())
     };
     let pid = wait_for(90, "training with actor-0 running", d.path(), || {
@@ -609,7 +609,7 @@ fn the_monitor_serves_every_nodes_figures_as_prometheus_text_and_openmetrics_tha
 fn a_one_shot_monitor_whose_router_is_down_says_so_instead_of_waiting_for_ever() {
     let dead = bus::free_loopback_endpoint().unwrap();
     let t = Instant::now();
-    let out = std::process::Command::new(launch::cluster::bin_dir().unwrap().join("expo"))
+    let out = std::process::Command::new(launcher::bin_dir().unwrap().join("expo"))
         .args(["monitor", "--once", "--json", "--mode", "client", "--connect", &dead])
         .output()
         .unwrap();
@@ -626,8 +626,8 @@ fn a_one_shot_monitor_whose_router_is_down_says_so_instead_of_waiting_for_ever()
 #[test]
 fn bench_train_runs_a_shipped_configuration_as_it_ships() {
     let d = fixture::tempdir();
-    let config = launch::bench::shipped_train_configs().into_iter().find(|p| p.ends_with("drl-feat.toml")).unwrap();
-    let v = launch::bench_bus::shipped_figures(&[config], 4.0, d.path()).unwrap();
+    let config = bench::shipped_train_configs().into_iter().find(|p| p.ends_with("drl-feat.toml")).unwrap();
+    let v = bench::nodes::shipped_figures(&[config], 4.0, d.path()).unwrap();
     let feat = &v["feat"];
     let (frames, updates) = (feat["frames_per_s"].as_f64().unwrap(), feat["updates_per_s"].as_f64().unwrap());
     assert!(frames > 0.0 && updates > 0.0, "{v}");

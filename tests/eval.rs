@@ -501,7 +501,7 @@ fn the_paper_table_script_resumes_after_a_kill() {
     let d = fixture::tempdir();
     let out = d.path().join("out");
     let root = Path::new(env!("CARGO_MANIFEST_DIR")).join("..");
-    let expo_bin = launch::cluster::bin_dir().expect("expo built (cargo build --release --workspace)").join("expo");
+    let expo_bin = launcher::bin_dir().expect("expo built (cargo build --release --workspace)").join("expo");
     let data = d.path().join("worlds");
     let start = |log: &Path| {
         std::process::Command::new("bash")

@@ -29,7 +29,7 @@ impl Drop for Proc {
 /// `expo router` listening on a free loopback port: everyone in a test connects to it.
 fn router() -> (Proc, String) {
     let ep = bus::free_loopback_endpoint().unwrap();
-    let child = Command::new(launch::cluster::bin_dir().unwrap().join("expo"))
+    let child = Command::new(launcher::bin_dir().unwrap().join("expo"))
         .args(["router", "--listen", &ep])
         .stdout(Stdio::null())
         .stderr(Stdio::null())
@@ -462,7 +462,7 @@ fn frames_declaring_60000_by_60000_or_in_tiff_are_refused_before_decoding_with_m
     let prefix = "hostile-bomb";
     let k = keys(d.path(), &["robot1"]);
     let store_dir = d.path().join("store");
-    let serve = Command::new(launch::cluster::bin_dir().unwrap().join("expo"))
+    let serve = Command::new(launcher::bin_dir().unwrap().join("expo"))
         .args(["dataset", "serve", "--connect", &ep, "--prefix", prefix, "--dir", store_dir.to_str().unwrap()])
         .args(["--key", k.store_key.to_str().unwrap(), "--robots", k.robots[0].1.to_str().unwrap()])
         .stdout(Stdio::null())
@@ -637,7 +637,7 @@ fn through_the_router_a_robots_tls_link_cannot_pose_as_the_store() {
     assert!(text.contains(&format!("{prefix}/dataset/**")), "the shipped router has the dataset rules");
     std::fs::write(&cfg, text).unwrap();
     let _router = Proc(
-        Command::new(launch::cluster::bin_dir().unwrap().join("expo"))
+        Command::new(launcher::bin_dir().unwrap().join("expo"))
             .args(["router", "--listen", &tcp, "--listen", &tls_ep, "--zenoh-config", cfg.to_str().unwrap()])
             .stdout(Stdio::null())
             .stderr(Stdio::null())

@@ -339,7 +339,7 @@ fn a_table_without_orbslam3_installed_is_an_error_naming_the_setup_not_another_j
     let d = fixture::tempdir();
     let seq = fixture::scene("switch", 40);
     let run = |env: &[(&str, &str)], extra: &[&str]| {
-        let mut c = std::process::Command::new(launch::cluster::bin_dir().unwrap().join("expo"));
+        let mut c = std::process::Command::new(launcher::bin_dir().unwrap().join("expo"));
         c.args(["eval", "table", "--seq", seq.to_str().unwrap(), "--controllers", "builtin", "--speeds", "1"])
             .args(["--out", d.path().join("t").to_str().unwrap()])
             .args(extra);

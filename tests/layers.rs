@@ -25,7 +25,7 @@ fn tree_lines(args: &[&str]) -> Vec<String> {
     String::from_utf8_lossy(&out.stdout).lines().map(str::to_string).collect()
 }
 
-const OURS: [&str; 20] = [
+const OURS: [&str; 22] = [
     "wire",
     "ros",
     "imaging",
@@ -42,6 +42,8 @@ const OURS: [&str; 20] = [
     "actor_node",
     "learner_node",
     "camera_node",
+    "launcher",
+    "bench",
     "launch",
     "fuzz",
     "monitor",
@@ -90,9 +92,12 @@ fn the_core_crates_have_neither_libtorch_nor_zenoh() {
 
 #[test]
 fn the_command_line_tool_and_its_bench_depend_on_no_node_crate() {
-    let deps = tree(&["-p", "launch"]);
-    for node in ["actor_node", "learner_node", "camera_node"] {
-        assert!(!deps.iter().any(|d| d == node), "launch depends on {node}");
+    // The launcher starts the nodes' binaries; it never links their crates.
+    for c in ["launch", "launcher", "bench"] {
+        let deps = tree(&["-p", c]);
+        for node in ["actor_node", "learner_node", "camera_node"] {
+            assert!(!deps.iter().any(|d| d == node), "{c} depends on {node}");
+        }
     }
 }
 
@@ -125,7 +130,9 @@ fn the_camera_node_builds_without_libtorch_when_asked() {
 #[test]
 fn the_robot_build_compiles_none_of_what_only_launch_and_the_trainers_use() {
     let lean = tree(&["-p", "camera_node", "--no-default-features"]);
-    for banned in ["vision", "sim", "scenes", "evaluation", "agent", "launch", "actor_node", "learner_node"] {
+    for banned in
+        ["vision", "sim", "scenes", "evaluation", "agent", "launcher", "bench", "launch", "actor_node", "learner_node"]
+    {
         assert!(!lean.iter().any(|d| d == banned), "the robot's camera node builds {banned}");
     }
     let opencv =
@@ -157,7 +164,7 @@ fn the_robot_build_compiles_none_of_what_only_launch_and_the_trainers_use() {
 }
 
 /// Our library and binary crates, as folders of the workspace.
-const CRATE_DIRS: [&str; 19] = [
+const CRATE_DIRS: [&str; 21] = [
     "common/wire",
     "common/ros",
     "common/imaging",
@@ -174,6 +181,8 @@ const CRATE_DIRS: [&str; 19] = [
     "actor_node",
     "learner_node",
     "camera_node",
+    "launcher",
+    "bench",
     "launch",
     "fuzz",
     "monitor",

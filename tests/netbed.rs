@@ -1,9 +1,9 @@
-//! Separate hosts on one machine (`launch::netbed::Bed`: network namespaces on a bridge,
+//! Separate hosts on one machine (`launcher::netbed::Bed`: network namespaces on a bridge,
 //! 198.18.0.0/24, always removed), joined through a Zenoh router, under faults. Needs root, as
 //! CI and the developers' shells here are.
 
 use crate::fixture;
-use launch::netbed::Bed;
+use launcher::netbed::Bed;
 use proxy::{Faults, Proxy};
 use std::path::{Path, PathBuf};
 use std::process::Command;
@@ -13,7 +13,7 @@ use std::time::{Duration, Instant};
 mod proxy;
 
 fn bin(name: &str) -> PathBuf {
-    launch::cluster::bin_dir().expect("node binaries built").join(name)
+    launcher::bin_dir().expect("node binaries built").join(name)
 }
 
 fn logs_tail(dir: &Path) -> String {

@@ -2,16 +2,10 @@
 //! tests call directly; `run` only dispatches and prints.
 
 use evaluation::{eval, results, vo};
-pub mod bench;
-pub mod bench_bus;
-pub mod bench_cluster;
-pub mod bench_upload;
-pub mod cluster;
 pub mod crf;
 pub mod dataset;
 pub mod imitate;
 pub mod keys;
-pub mod netbed;
 pub mod policy;
 pub mod record;
 pub mod sim;
@@ -73,10 +67,10 @@ pub enum Command {
     #[command(subcommand)]
     Tls(TlsCmd),
     /// Benchmarks of the hot paths, as one JSON object of named figures.
-    Bench(bench::BenchArgs),
+    Bench(::bench::BenchArgs),
     /// One host's part of `expo bench cluster` (started by it on each host of the bed).
     #[command(hide = true)]
-    BenchNode(bench_cluster::BenchNodeArgs),
+    BenchNode(::bench::cluster::BenchNodeArgs),
     /// Structure-aware fuzzing of every parser of outside input (wire messages, weights, cam0,
     /// pcalib, g_func, launch files); fails when an input panics.
     Fuzz(fuzz::FuzzArgs),
@@ -160,8 +154,8 @@ pub fn run(cli: Cli) -> anyhow::Result<()> {
         Command::Policy(c) => policy::run(c),
         Command::Keys(c) => keys::run(c),
         Command::Tls(TlsCmd::Init(a)) => tls::run(a),
-        Command::Bench(a) => bench::run(a),
-        Command::BenchNode(a) => bench_cluster::node(a),
+        Command::Bench(a) => ::bench::run(a),
+        Command::BenchNode(a) => ::bench::cluster::node(a),
         Command::Loop(a) => run_loop(a),
         Command::Monitor(a) => monitor::monitor::run(a),
         Command::Record(a) => record::run(a),
@@ -189,7 +183,7 @@ fn run_loop(a: LoopArgs) -> anyhow::Result<()> {
     let stop = std::sync::Arc::new(std::sync::atomic::AtomicBool::new(false));
     let s = stop.clone();
     ctrlc::set_handler(move || s.store(true, std::sync::atomic::Ordering::Relaxed))?;
-    let opts = cluster::LaunchOptions {
+    let opts = launcher::LaunchOptions {
         file: a.launch.clone(),
         out: a.out.clone(),
         budget_updates: a.budget_updates,
@@ -197,8 +191,8 @@ fn run_loop(a: LoopArgs) -> anyhow::Result<()> {
         progress: false,
         resumed_at: None,
     };
-    let status = std::sync::Arc::new(std::sync::Mutex::new(cluster::LaunchStatus::default()));
-    let s = cluster::launch(&opts, stop, status)?;
+    let status = std::sync::Arc::new(std::sync::Mutex::new(launcher::LaunchStatus::default()));
+    let s = launcher::launch(&opts, stop, status)?;
     println!(
         "{}: {} updates in {:.0} s; policy {}, the robot's sequences in {}",
         s.reason,

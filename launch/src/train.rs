@@ -247,7 +247,7 @@ pub fn run(a: TrainArgs) -> anyhow::Result<()> {
         let s = stop.clone();
         ctrlc::set_handler(move || s.store(true, std::sync::atomic::Ordering::Relaxed))
             .context("installing the Ctrl-C handler")?;
-        let opts = crate::cluster::LaunchOptions {
+        let opts = launcher::LaunchOptions {
             file,
             out,
             budget_updates: Some(budget),
@@ -255,8 +255,8 @@ pub fn run(a: TrainArgs) -> anyhow::Result<()> {
             progress: std::io::IsTerminal::is_terminal(&std::io::stderr()),
             resumed_at,
         };
-        let status = Arc::new(std::sync::Mutex::new(crate::cluster::LaunchStatus::default()));
-        let s = crate::cluster::launch(&opts, stop, status)?;
+        let status = Arc::new(std::sync::Mutex::new(launcher::LaunchStatus::default()));
+        let s = launcher::launch(&opts, stop, status)?;
         println!(
             "{}: {} updates in {:.0} s; policy {}, curves {}",
             s.reason,

@@ -482,9 +482,9 @@ struct LaunchRate {
 /// logs may be in a temporary folder that goes with the caller).
 fn watch_launch(file: std::path::PathBuf, out: &Path, seconds: f64) -> anyhow::Result<LaunchRate> {
     let stop = Arc::new(AtomicBool::new(false));
-    let status = Arc::new(Mutex::new(crate::cluster::LaunchStatus::default()));
+    let status = Arc::new(Mutex::new(launcher::LaunchStatus::default()));
     let logs = out.join("cluster/logs");
-    let opts = crate::cluster::LaunchOptions {
+    let opts = launcher::LaunchOptions {
         file,
         out: out.join("cluster"),
         budget_updates: None,
@@ -494,7 +494,7 @@ fn watch_launch(file: std::path::PathBuf, out: &Path, seconds: f64) -> anyhow::R
     };
     let (st, sp) = (status.clone(), stop.clone());
     let started = Instant::now();
-    let h = std::thread::spawn(move || crate::cluster::launch(&opts, sp, st));
+    let h = std::thread::spawn(move || launcher::launch(&opts, sp, st));
     let learner = |k: &str| status.lock().ok()?.metrics.get("learner")?.values.get(k).copied();
     let deadline = Instant::now() + Duration::from_secs(300);
     while learner("updates").unwrap_or(0.0) < 2.0 {

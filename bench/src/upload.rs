@@ -84,10 +84,10 @@ fn fill_spool(spool: &Spool, robot: &str, work: &Path) -> anyhow::Result<String>
     Ok(what.to_string())
 }
 
-/// `bench_bus::control_step_times` on `kernel` with the policy `w` (the paper's actor).
+/// `nodes::control_step_times` on `kernel` with the policy `w` (the paper's actor).
 fn control_times(w: &policy::PolicyWeights, iters: usize, kernel: policy::fast::Kernel) -> anyhow::Result<Vec<f64>> {
     let mut policy = policy::PolicyController::fast_with(w, "bench", kernel)?;
-    crate::bench_bus::control_step_times(&mut policy, iters)
+    crate::nodes::control_step_times(&mut policy, iters)
 }
 
 fn p99(t: &[f64]) -> f64 {

@@ -13,9 +13,16 @@
 //! - `orbslam3_cell_s`: one 300-frame cell of the ORB-SLAM3 table (render, save, one judge run at
 //!   the default pace), with what it tracked in `orbslam3_cell`;
 //! - the agent's figures (replay bytes, SAC update, actor forward) and the bus's
-//!   (`learner_ingest_per_s`, `weights_broadcast_ms`; see `bench_bus`);
+//!   (`learner_ingest_per_s`, `weights_broadcast_ms`; see `nodes`);
 //! - the loop back from the robot: bytes per bracket, the paced upload's throughput, the control
-//!   step's p99 idle and during an upload (`bench_upload`).
+//!   step's p99 idle and during an upload (`upload`).
+//! - `expo bench cluster` (`cluster`): the bus across hosts of a `launcher::netbed` bed.
+//!
+//! Above every library it times and `launcher`; the `expo` command line only dispatches here.
+
+pub mod cluster;
+pub mod nodes;
+pub mod upload;
 
 use clap::Args;
 
@@ -35,9 +42,9 @@ use std::time::Instant;
 
 #[derive(Args, Debug)]
 pub struct BenchArgs {
-    /// `train`: only the end-to-end training figure (minutes; see bench_bus.rs). `cluster`: the
+    /// `train`: only the end-to-end training figure (minutes; see nodes.rs). `cluster`: the
     /// transport across separate hosts through a router (network namespaces; needs root; see
-    /// bench_cluster.rs). `upload`: only the robot's upload figures (bench_upload.rs).
+    /// cluster.rs). `upload`: only the robot's upload figures (upload.rs).
     pub what: Option<String>,
     /// With `train`: seconds each of the two loops is measured; with `cluster`: seconds of
     /// ingest (at most 30).
@@ -230,15 +237,15 @@ pub fn figures(iters: usize, seq: Option<&std::path::Path>) -> anyhow::Result<se
         }
     }
     // Twice the replay's capacity, so eviction and retirement are timed too.
-    let ingest = crate::bench_bus::ingest_per_s(2 * agent::replay::ReplayConfig::default().capacity)?;
-    let (broadcast, bytes) = crate::bench_bus::weights_broadcast_ms(4, 10)?;
-    let apply = crate::bench_bus::weights_apply_ms(10)?;
-    let (frame_median, frame_p90, frame_bytes) = crate::bench_bus::frame_publish_latency_ms(100)?;
+    let ingest = crate::nodes::ingest_per_s(2 * agent::replay::ReplayConfig::default().capacity)?;
+    let (broadcast, bytes) = crate::nodes::weights_broadcast_ms(4, 10)?;
+    let apply = crate::nodes::weights_apply_ms(10)?;
+    let (frame_median, frame_p90, frame_bytes) = crate::nodes::frame_publish_latency_ms(100)?;
     let best = policy::fast::Kernel::from_env().map_err(|e| anyhow::anyhow!(e))?;
-    let (control_step, swap_pause) = crate::bench_bus::camera_figures(iters.min(1000), best)?;
+    let (control_step, swap_pause) = crate::nodes::camera_figures(iters.min(1000), best)?;
     let avx2 = policy::fast::Kernel::Avx2;
     let control_avx2 = match avx2.available() {
-        true => Some(crate::bench_bus::camera_figures(iters.min(1000), avx2)?.0),
+        true => Some(crate::nodes::camera_figures(iters.min(1000), avx2)?.0),
         false => None,
     };
     if let Some(o) = out.as_object_mut() {
@@ -261,7 +268,7 @@ pub fn figures(iters: usize, seq: Option<&std::path::Path>) -> anyhow::Result<se
             json!("512x384 u16 -> 84x84 stack -> policy (fast path, the *_kernel named) -> allocation, one thread"),
         );
         o.insert("swap_pause_ms".into(), json!(swap_pause));
-        if let serde_json::Value::Object(u) = crate::bench_upload::figures(iters.min(1000))? {
+        if let serde_json::Value::Object(u) = crate::upload::figures(iters.min(1000))? {
             o.extend(u);
         }
         o.insert("frame_publish_latency_ms".into(), json!(frame_median));
@@ -569,8 +576,8 @@ pub fn run(a: BenchArgs) -> anyhow::Result<()> {
                 }
             };
             let configs = if a.config.is_empty() { shipped_train_configs() } else { a.config.clone() };
-            let mut v = crate::bench_bus::train_figures(&seq, a.seconds, &dir.path().join("run"))?;
-            let shipped = crate::bench_bus::shipped_figures(&configs, a.seconds, &dir.path().join("shipped"))?;
+            let mut v = crate::nodes::train_figures(&seq, a.seconds, &dir.path().join("run"))?;
+            let shipped = crate::nodes::shipped_figures(&configs, a.seconds, &dir.path().join("shipped"))?;
             if let Some(m) = v.as_object_mut() {
                 m.insert("cpu".into(), json!(agent::cpu::model()));
                 m.insert("cpu_native_bf16".into(), json!(agent::cpu::native_bf16()));
@@ -580,12 +587,12 @@ pub fn run(a: BenchArgs) -> anyhow::Result<()> {
             return Ok(());
         }
         Some("cluster") => {
-            let v = crate::bench_cluster::figures(a.seconds.min(30.0))?;
+            let v = crate::cluster::figures(a.seconds.min(30.0))?;
             println!("{}", serde_json::to_string_pretty(&v)?);
             return Ok(());
         }
         Some("upload") => {
-            let mut v = crate::bench_upload::figures(a.iters.min(1000))?;
+            let mut v = crate::upload::figures(a.iters.min(1000))?;
             if let Some(m) = v.as_object_mut() {
                 m.insert("cpu".into(), json!(agent::cpu::model()));
             }

@@ -16,11 +16,11 @@
 //!
 //! Each role runs as `expo bench-node ROLE` on its host and writes its figures to a JSON file.
 
-use crate::netbed::Bed;
 use agent::ingest::Ingest;
 use agent::replay::{ReplayBuffer, ReplayConfig};
 use anyhow::Context;
 use bus::{Bus, BusConfig};
+use launcher::netbed::Bed;
 use policy::PolicyWeights;
 use rand::{Rng, SeedableRng};
 use serde_json::json;
@@ -163,7 +163,7 @@ pub fn node(a: BenchNodeArgs) -> anyhow::Result<()> {
             anyhow::ensure!(up, "fewer than {want} subscribers came up in 60 s");
             std::thread::sleep(Duration::from_secs(1));
             let sac = agent::Sac::new(agent::SacConfig { threads: 1, cuda: false, ..agent::SacConfig::default() })?;
-            let signer = crate::bench_bus::bench_signer(&a.prefix).0;
+            let signer = crate::nodes::bench_signer(&a.prefix).0;
             let mut puts = Vec::new();
             let mut bytes = 0;
             for v in 1..=a.reps {
@@ -179,7 +179,7 @@ pub fn node(a: BenchNodeArgs) -> anyhow::Result<()> {
         Role::WeightsSub => {
             let loaded: Arc<Mutex<Vec<serde_json::Value>>> = Arc::default();
             let (l2, prefix) = (loaded.clone(), a.prefix.clone());
-            let trust = crate::bench_bus::bench_signer(&a.prefix).1;
+            let trust = crate::nodes::bench_signer(&a.prefix).1;
             let net = policy::NetConfig::default();
             let _sub = bus.subscribe_bytes(&keys::weights(&a.prefix), move |_, bytes| {
                 let Ok(w) = wire::decode_weights(bytes) else { return };

@@ -6,6 +6,12 @@
 //!
 //! The launcher holds a Zenoh session of its own that every node connects to (the hub; Zenoh's
 //! gossip then links the nodes directly), so nothing needs a fixed port on one machine.
+//!
+//! `netbed`: separate hosts on one machine (network namespaces on a bridge) for the tests and
+//! `expo bench cluster`. Above `collect` (the loop's store) and `evaluation` (the curves drawn
+//! at the end); below the benches and the `expo` command line.
+
+pub mod netbed;
 
 use anyhow::Context;
 use bus;
