@@ -6,7 +6,10 @@
 # models/<agent>-returns.csv); the model cards (models/<agent>.md) are written from these.
 # `bc-zhang24` and `bc-kim` are not SAC agents: `expo imitate` copies the classical controller
 # into the same network from single frames (behaviour cloning; about 15 minutes each).
-# Usage: scripts/train_agents.sh [stat|feat|pose|bc-zhang24|bc-kim ...]   (default: the three SAC agents)
+# The levers (models/drl-bc.md, drl-track.md, drl-pose-worlds.md): stat-bc, feat-bc, pose-bc,
+# track, pose-worlds (its sixteen worlds made first: seeds 5-7 of four families, docs/seeds.md).
+# Usage: scripts/train_agents.sh [stat|feat|pose|track|pose-worlds|stat-bc|...|bc-zhang24|bc-kim ...]
+#   (default: the three SAC agents)
 set -euo pipefail
 root="$(cd "$(dirname "${BASH_SOURCE[0]}")/.." && pwd)"
 cd "$root"
@@ -31,6 +34,14 @@ for reward in "${@:-stat feat pose}"; do
       cp "$out/imitate.json" "models/$r-imitate.json"
       "$expo" policy inspect "models/$r.safetensors"
       continue
+    fi
+    if [[ "$r" == *-worlds ]]; then
+      "$expo" dataset generate --if-stale --scene parking --brackets 300 --seed 1 --out data/synthetic/parking
+      for scene in corridor tunnel courtyard parking; do
+        for seed in 5 6 7; do
+          "$expo" dataset generate --if-stale --scene "$scene" --brackets 300 --seed "$seed" --out "data/worlds/$scene-s$seed"
+        done
+      done
     fi
     out="out/agents/drl-$r"
     rm -rf "$out"

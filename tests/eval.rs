@@ -368,6 +368,7 @@ fn sequences_of_one_scene_make_a_row_over_worlds_with_figures_from_their_cells()
         controllers: Vec::new(),
         rewards: Vec::new(),
         out: d.path().join("rewards"),
+        measured: None,
     };
     let page = evaluation::rewards::measure(&r).unwrap();
     assert_eq!(page.rewards, ["stat", "feat", "pose", "track"]);
@@ -401,8 +402,14 @@ fn sequences_of_one_scene_make_a_row_over_worlds_with_figures_from_their_cells()
     }
     assert_eq!(page.agreement.len(), 4, "one row, four rewards");
     assert!(page.agreement.iter().all(|a| a.rho.len() == 2), "{:?}", page.agreement);
+    // Two held exposures a world: too few for a ranking of their own.
+    assert!(page.held.iter().all(|a| a.rho_mean.is_none()), "{:?}", page.held);
     let md = evaluation::rewards::page(&page);
     assert!(md.contains("| switch x2 |") && md.contains("rho"), "{md}");
+    // The page again from its JSON, without running anything: the same page.
+    evaluation::rewards::run(&r).unwrap();
+    let again = evaluation::rewards::remake(&d.path().join("rewards/rewards.json")).unwrap();
+    assert_eq!(evaluation::rewards::page(&again), md);
     // An unknown scene is an error naming it, not an empty page.
     let none = evaluation::rewards::RewardsArgs { scenes: vec!["attic".into()], ..r.clone() };
     let err = evaluation::rewards::measure(&none).err().expect("no row").to_string();

@@ -19,7 +19,7 @@ use anyhow::Context;
 use clap::Args;
 use imaging::sequence::SequenceData;
 use rayon::prelude::*;
-use serde::Serialize;
+use serde::{Deserialize, Serialize};
 use sim::eval::{evaluate, EvalConfig};
 use sim::reward::RewardKind;
 use std::fmt::Write as _;
@@ -29,11 +29,11 @@ use std::sync::Arc;
 #[derive(Args, Debug, Clone)]
 pub struct RewardsArgs {
     /// A judged table (`expo eval table`'s OUT/table.json); repeatable.
-    #[arg(long, required = true)]
+    #[arg(long, required_unless_present = "measured")]
     pub table: Vec<PathBuf>,
     /// The folder holding the tables' worlds, by the name the table gives each
     /// (data/test-512x384 for scripts/paper_table.sh's).
-    #[arg(long)]
+    #[arg(long, default_value = "data/test-512x384")]
     pub data: PathBuf,
     /// Only these scenes (default: every scene of the tables with two worlds or more).
     #[arg(long, value_delimiter = ',')]
@@ -47,10 +47,14 @@ pub struct RewardsArgs {
     /// Where the page (rewards.md) and the figures (rewards.json) go.
     #[arg(long)]
     pub out: PathBuf,
+    /// The page again from a rewards.json made before (its measured runs; nothing is run, the
+    /// tables are not read).
+    #[arg(long, conflicts_with = "table")]
+    pub measured: Option<PathBuf>,
 }
 
 /// One controller on one world: the judge's median and each reward's mean.
-#[derive(Clone, Debug, Serialize)]
+#[derive(Clone, Debug, Serialize, Deserialize)]
 pub struct Measured {
     pub world: String,
     pub speed: usize,
@@ -62,7 +66,7 @@ pub struct Measured {
 }
 
 /// One row's agreement for one reward.
-#[derive(Clone, Debug, Serialize)]
+#[derive(Clone, Debug, Serialize, Deserialize)]
 pub struct Agreement {
     pub scene: String,
     pub speed: usize,
@@ -75,12 +79,17 @@ pub struct Agreement {
     pub rejects_pairs: usize,
 }
 
-#[derive(Clone, Debug, Serialize)]
+#[derive(Clone, Debug, Serialize, Deserialize)]
 pub struct RewardsPage {
     pub rewards: Vec<String>,
     pub size: (usize, usize),
     pub measured: Vec<Measured>,
+    /// Over every controller of a world.
     pub agreement: Vec<Agreement>,
+    /// Over the held exposures (`fixed:<us>`) alone: how a reward orders exposures the judge
+    /// tells apart by exposure only.
+    #[serde(default)]
+    pub held: Vec<Agreement>,
 }
 
 /// The fraction of (kept, rejected) pairs whose reward the kept one wins (ties a half).
@@ -181,15 +190,61 @@ pub fn measure(a: &RewardsArgs) -> anyhow::Result<RewardsPage> {
         })
         .collect::<anyhow::Result<_>>()?;
     bar.finish_and_clear();
+    Ok(assemble(kinds.iter().map(|k| k.name().to_string()).collect(), measured, &rows))
+}
+
+/// The page of `measured` runs over `rows` (scene, speed, worlds).
+fn assemble(rewards: Vec<String>, measured: Vec<Measured>, rows: &[(String, usize, Vec<String>)]) -> RewardsPage {
+    let agreement = agree(&measured, rows, &rewards, &|_| true);
+    let held = agree(&measured, rows, &rewards, &|m| m.controller.starts_with("fixed:"));
+    RewardsPage { rewards, size: WORK_SIZE, measured, agreement, held }
+}
+
+/// The page again from a rewards.json's measured runs: rows by scene (`<scene>-s<seed>`
+/// worlds) and speed, in the order the runs were measured.
+pub fn remake(json: &Path) -> anyhow::Result<RewardsPage> {
+    let text = std::fs::read_to_string(json).with_context(|| format!("reading {}", json.display()))?;
+    let old: RewardsPage =
+        serde_json::from_str(&text).with_context(|| format!("{}: not a rewards.json", json.display()))?;
+    let mut rows: Vec<(String, usize, Vec<String>)> = Vec::new();
+    for m in &old.measured {
+        anyhow::ensure!(
+            m.rewards.len() == old.rewards.len(),
+            "{}: {} on {} has {} rewards for {} kinds",
+            json.display(),
+            m.controller,
+            m.world,
+            m.rewards.len(),
+            old.rewards.len()
+        );
+        let scene = crate::eval::world_of(&m.world).unwrap_or(&m.world).to_string();
+        match rows.iter_mut().find(|r| r.0 == scene && r.1 == m.speed) {
+            Some(r) if !r.2.contains(&m.world) => r.2.push(m.world.clone()),
+            Some(_) => {}
+            None => rows.push((scene, m.speed, vec![m.world.clone()])),
+        }
+    }
+    Ok(assemble(old.rewards, old.measured, &rows))
+}
+
+/// Per row and reward, the agreement over the runs `keep` chooses (a world with fewer than 3
+/// such runs has no rho).
+fn agree(
+    measured: &[Measured],
+    rows: &[(String, usize, Vec<String>)],
+    rewards: &[String],
+    keep: &dyn Fn(&Measured) -> bool,
+) -> Vec<Agreement> {
     let mut agreement = Vec::new();
-    for (scene, speed, worlds) in &rows {
-        for (k, kind) in kinds.iter().enumerate() {
+    for (scene, speed, worlds) in rows {
+        for (k, name) in rewards.iter().enumerate() {
             let (mut rho, mut agree, mut pairs) = (Vec::new(), 0.0, 0);
             for world in worlds {
-                let here: Vec<&Measured> = measured.iter().filter(|m| &m.world == world && m.speed == *speed).collect();
+                let here: Vec<&Measured> =
+                    measured.iter().filter(|m| &m.world == world && m.speed == *speed && keep(m)).collect();
                 let reward: Vec<f64> = here.iter().map(|m| m.rewards[k]).collect();
                 let judge: Vec<f64> = here.iter().map(|m| -m.judge_median).collect();
-                rho.push(crate::eval::spearman(&reward, &judge));
+                rho.push(if here.len() >= 3 { crate::eval::spearman(&reward, &judge) } else { None });
                 let failed: Vec<bool> = here.iter().map(|m| m.judge_failed).collect();
                 let (a, n) = rejects_agreement(&reward, &failed);
                 agree += a;
@@ -199,7 +254,7 @@ pub fn measure(a: &RewardsArgs) -> anyhow::Result<RewardsPage> {
             agreement.push(Agreement {
                 scene: scene.clone(),
                 speed: *speed,
-                reward: kind.name().into(),
+                reward: name.clone(),
                 rho_mean: (!known.is_empty()).then(|| known.iter().sum::<f64>() / known.len() as f64),
                 rho,
                 rejects_agree: (pairs > 0).then(|| agree / pairs as f64),
@@ -207,12 +262,7 @@ pub fn measure(a: &RewardsArgs) -> anyhow::Result<RewardsPage> {
             });
         }
     }
-    Ok(RewardsPage {
-        rewards: kinds.iter().map(|k| k.name().to_string()).collect(),
-        size: WORK_SIZE,
-        measured,
-        agreement,
-    })
+    agreement
 }
 
 /// The page: per row and reward, rho's mean and range over worlds, and the rejects' agreement.
@@ -227,16 +277,25 @@ pub fn page(p: &RewardsPage) -> String {
         p.size.0,
         p.size.1
     );
-    let _ = writeln!(s, "| row | {} |", p.rewards.join(" | "));
-    let _ = writeln!(s, "|---|{}", "---|".repeat(p.rewards.len()));
+    table(&mut s, &p.rewards, &p.agreement);
+    if p.held.iter().any(|a| a.rho_mean.is_some()) {
+        let _ = writeln!(s, "\nThe held exposures alone (`fixed:<us>`, three or more in a world):\n");
+        table(&mut s, &p.rewards, &p.held);
+    }
+    s
+}
+
+fn table(s: &mut String, rewards: &[String], agreement: &[Agreement]) {
+    let _ = writeln!(s, "| row | {} |", rewards.join(" | "));
+    let _ = writeln!(s, "|---|{}", "---|".repeat(rewards.len()));
     let mut seen = Vec::new();
-    for a in &p.agreement {
+    for a in agreement {
         if seen.contains(&(&a.scene, a.speed)) {
             continue;
         }
         seen.push((&a.scene, a.speed));
         let mut line = format!("| {} x{} |", a.scene, a.speed);
-        for b in p.agreement.iter().filter(|b| b.scene == a.scene && b.speed == a.speed) {
+        for b in agreement.iter().filter(|b| b.scene == a.scene && b.speed == a.speed) {
             let known: Vec<f64> = b.rho.iter().flatten().copied().collect();
             let rho = match b.rho_mean {
                 Some(m) => format!(
@@ -254,12 +313,14 @@ pub fn page(p: &RewardsPage) -> String {
         }
         let _ = writeln!(s, "{line}");
     }
-    s
 }
 
 /// `expo eval rewards`: measures, writes OUT/rewards.md and OUT/rewards.json, prints the page.
 pub fn run(a: &RewardsArgs) -> anyhow::Result<()> {
-    let p = measure(a)?;
+    let p = match &a.measured {
+        Some(json) => remake(json)?,
+        None => measure(a)?,
+    };
     std::fs::create_dir_all(&a.out).with_context(|| format!("creating {}", a.out.display()))?;
     let md = page(&p);
     std::fs::write(a.out.join("rewards.md"), &md).context("writing rewards.md")?;
