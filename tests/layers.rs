@@ -323,3 +323,26 @@ fn no_crate_lists_a_dependency_its_code_never_names() {
     }
     assert!(unused.is_empty(), "listed but never named in the code:\n{}", unused.join("\n"));
 }
+
+/// The lines of `fn <name>` in `file` (from its signature to its closing brace in column 0).
+fn fn_lines(file: &str, name: &str) -> usize {
+    let text = std::fs::read_to_string(workspace().join(file)).unwrap();
+    let lines: Vec<&str> = text.lines().collect();
+    let start = lines
+        .iter()
+        .position(|l| l.starts_with(&format!("pub fn {name}(")) || l.starts_with(&format!("fn {name}(")))
+        .unwrap_or_else(|| panic!("no fn {name} in {file}"));
+    let end = lines[start..].iter().position(|l| *l == "}").unwrap_or_else(|| panic!("fn {name} in {file} never ends"));
+    end + 1
+}
+
+/// ARCHITECTURE.md, "the loops read as a plan": the camera node's and the actor's `run_on`
+/// compose parts named elsewhere and stay under 80 lines; a stage or a sink that grows goes into
+/// its own function, not into the loop.
+#[test]
+fn the_node_loops_stay_under_80_lines() {
+    for file in ["camera_node/src/lib.rs", "actor_node/src/lib.rs"] {
+        let n = fn_lines(file, "run_on");
+        assert!(n < 80, "{file}: run_on is {n} lines");
+    }
+}

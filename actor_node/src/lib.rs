@@ -126,48 +126,13 @@ pub fn run(args: Args, stop: Arc<AtomicBool>) -> anyhow::Result<Summary> {
 /// while the learner's credit allows, queue each batch in the outbox, report.
 pub fn run_on(args: Args, mut cfg: ClusterConfig, bus: &Bus, stop: Arc<AtomicBool>) -> anyhow::Result<Summary> {
     let name = args.bus.name_or("actor-0")?;
-    if !args.seq.is_empty() {
-        cfg.actors.seq = args.seq.clone();
-    }
-    if let Some(k) = args.envs {
-        anyhow::ensure!(k > 0, "--envs must be positive");
-        cfg.actors.envs = k;
-    }
-    if let Some(k) = &args.trust_store {
-        cfg.actors.trust_store = Some(k.clone());
-        cfg.actors.follow_dataset = true;
-    }
-    anyhow::ensure!(
-        !cfg.actors.seq.is_empty(),
-        "actors.seq: no training sequence (give --seq or set it in the launch file)"
-    );
+    merge_flags(&args, &mut cfg)?;
     let (a, env_cfg, prefix) = (cfg.actors.clone(), cfg.train.env.clone(), cfg.bus.prefix.clone());
     tch::set_num_threads(a.threads as i32);
     let mut envs = Envs::load(&a.seq, a.envs, &env_cfg, args.seed.unwrap_or_else(|| fnv(&name)))?;
     envs.new_data_share = a.new_data_share;
     let _alive = bus.alive(&prefix, &name)?;
-    let mut follower = match a.follow_dataset || a.trust_store.is_some() {
-        true => {
-            let Some(k) = &a.trust_store else {
-                anyhow::bail!(
-                    "actors.follow_dataset: the store's public key is needed to follow it (actors.trust_store or \
-                     --trust-store); {}",
-                    collect::MAKE_STORE_KEY
-                )
-            };
-            let store =
-                collect::TrustedStore::read(k).with_context(|| format!("actors.trust_store {}", k.display()))?;
-            tracing::info!("following the dataset store whose key is {} ({})", store.fingerprint(), k.display());
-            // Each actor fetches into a folder of its own (two on one host never share one).
-            let cache = a
-                .dataset_cache
-                .clone()
-                .unwrap_or_else(|| std::env::temp_dir().join("expo-dataset").join(&prefix))
-                .join(&name);
-            Some(dataset::Follower::start(bus, &prefix, cache, store)?)
-        }
-        false => None,
-    };
+    let mut follower = follow_store(bus, &a, &prefix, &name)?;
     let mut weights = weights::Follow::start(bus, &cfg, a.weights_timeout_s)?;
     // Flow control: the learner's count of our steps it took in, and its run id.
     let credit: Arc<bus::Newest<(u64, u64)>> = Arc::default();
@@ -201,14 +166,8 @@ pub fn run_on(args: Args, mut cfg: ClusterConfig, bus: &Bus, stop: Arc<AtomicBoo
         }
         // New weights, validated (names, shapes, finite values, checksum) before use.
         weights.update();
-        // New sequences from the dataset store, loaded on the follower's thread.
         if let Some(f) = &follower {
-            while let Ok(arrived) = f.rx.try_recv() {
-                if let Err(e) = envs.add(arrived.data) {
-                    f.stats.failed.fetch_add(1, Ordering::Relaxed);
-                    tracing::warn!("new sequence {}: {e}; not used", arrived.entry.sequence);
-                }
-            }
+            add_arrivals(f, &mut envs);
         }
         let actions = envs.act(weights.policy.as_ref())?;
         envs.step(&actions, weights.version().unwrap_or(0), &mut steps_out)?;
@@ -236,14 +195,65 @@ pub fn run_on(args: Args, mut cfg: ClusterConfig, bus: &Bus, stop: Arc<AtomicBoo
     if let Some(f) = follower.as_mut() {
         f.stop();
     }
-    tracing::info!(
-        "actor `{name}` stopped: {} steps, {} episodes, policy version {}, {} dropped",
-        s.steps,
-        s.episodes,
-        s.policy_version,
-        s.dropped
-    );
+    let (st, ep, v, d) = (s.steps, s.episodes, s.policy_version, s.dropped);
+    tracing::info!("actor `{name}` stopped: {st} steps, {ep} episodes, policy version {v}, {d} dropped");
     Ok(s)
+}
+
+/// The node's own flags over the launch file's `[actors]` (a flag wins), checked.
+fn merge_flags(args: &Args, cfg: &mut ClusterConfig) -> anyhow::Result<()> {
+    if !args.seq.is_empty() {
+        cfg.actors.seq = args.seq.clone();
+    }
+    if let Some(k) = args.envs {
+        anyhow::ensure!(k > 0, "--envs must be positive");
+        cfg.actors.envs = k;
+    }
+    if let Some(k) = &args.trust_store {
+        cfg.actors.trust_store = Some(k.clone());
+        cfg.actors.follow_dataset = true;
+    }
+    anyhow::ensure!(
+        !cfg.actors.seq.is_empty(),
+        "actors.seq: no training sequence (give --seq or set it in the launch file)"
+    );
+    Ok(())
+}
+
+/// The dataset store's follower when the actor follows it (its key is needed), else `None`.
+fn follow_store(
+    bus: &Bus,
+    a: &node::cluster::ActorsConfig,
+    prefix: &str,
+    name: &str,
+) -> anyhow::Result<Option<dataset::Follower>> {
+    if !(a.follow_dataset || a.trust_store.is_some()) {
+        return Ok(None);
+    }
+    let Some(k) = &a.trust_store else {
+        anyhow::bail!(
+            "actors.follow_dataset: the store's public key is needed to follow it (actors.trust_store or \
+             --trust-store); {}",
+            collect::MAKE_STORE_KEY
+        )
+    };
+    let store = collect::TrustedStore::read(k).with_context(|| format!("actors.trust_store {}", k.display()))?;
+    tracing::info!("following the dataset store whose key is {} ({})", store.fingerprint(), k.display());
+    // Each actor fetches into a folder of its own (two on one host never share one).
+    let cache =
+        a.dataset_cache.clone().unwrap_or_else(|| std::env::temp_dir().join("expo-dataset").join(prefix)).join(name);
+    Ok(Some(dataset::Follower::start(bus, prefix, cache, store)?))
+}
+
+/// New sequences from the dataset store (loaded on the follower's thread) into the
+/// environments; one that does not fit is counted and left out.
+fn add_arrivals(f: &dataset::Follower, envs: &mut Envs) {
+    while let Ok(arrived) = f.rx.try_recv() {
+        if let Err(e) = envs.add(arrived.data) {
+            f.stats.failed.fetch_add(1, Ordering::Relaxed);
+            tracing::warn!("new sequence {}: {e}; not used", arrived.entry.sequence);
+        }
+    }
 }
 
 /// Publishes the actor's metrics about every `every` seconds.

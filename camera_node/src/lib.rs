@@ -335,33 +335,15 @@ pub fn run_on(
     let name = a.bus.name_or("camera")?;
     let spec = a.camera.parse()?;
     let pinned = pinned_policy(&a)?;
-    let opts = CameraOpts { fps: a.fps, packet_size: a.packet_size, sim_size: a.sim_size };
-    let mut src = Source::open(spec, opts)?;
+    let mut src = Source::open(spec, CameraOpts { fps: a.fps, packet_size: a.packet_size, sim_size: a.sim_size })?;
     let alloc = allocation(&src.limits(), a.max_exposure_us, a.max_gain_db)?;
-    let mut stage = match a.bracket {
-        Some(_) => Stage::Capture(Bracketer::new(&BRACKET_US)),
-        None => {
-            let classical = if pinned.is_none() { a.controller.classical(&imaging::Response::linear()) } else { None };
-            stage::control(alloc, pinned, classical, &cfg.train.sac.net)
-        }
-    };
+    let mut stage = first_stage(&a, alloc, pinned, cfg);
     let _alive = bus.alive(prefix, &name)?;
-    let mode = a.inference;
-    let swap = Swap::new(
-        Box::new(move |w, name| {
-            build_policy(w, name, mode)
-                .map_err(|e| imaging::Error::Weights { origin: name.to_string(), msg: format!("{e:#}") })
-        }),
-        accept,
-    );
-    let follow = a.controller == ControllerSpec::Topic && a.bracket.is_none();
-    let weights = weights::Follow::start(bus, prefix, swap, follow, a.weights_pull, &stop)?;
+    let weights = follow_weights(&a, accept, bus, prefix, &stop)?;
     let (mut collector, collecting, uploader) = start_collecting(&a, bus, prefix, &name, &stop)?;
     let mut sinks = sinks::open(&a.sink_plan(), bus, prefix, &name, (&weights.swap, &weights.pulls), &collecting)?;
     let latency = src.start(stage.first_setting(), a.command_latency, stage.hold());
-    if let Some(c) = collector.as_mut() {
-        c.set_latency(latency);
-    }
+    collector.iter_mut().for_each(|c| c.set_latency(latency));
     let mut s = Summary { command_latency: latency, ..Summary::default() };
     let started = Instant::now();
     let max_frames = a.frames.map(|n| if a.bracket.is_some() { n * 5 } else { n }).unwrap_or(u64::MAX);
@@ -383,13 +365,7 @@ pub fn run_on(
         };
         let t0 = Instant::now();
         // A burst of data collection takes the frame before the controller does.
-        let (burst, collecting) = match collector.as_mut() {
-            Some(c) => {
-                let now = if s.frames == 0 { stage.first_setting() } else { s.last_exposure };
-                c.frame(&f, started.elapsed().as_secs_f64(), ::collect::unix_ms(), now, stage.policy_version())
-            }
-            None => (None, false),
-        };
+        let (burst, collecting) = claim(collector.as_mut(), &f, &s, &stage, started);
         let out = match burst {
             Some(out) => out,
             None => match stage.process(&f)? {
@@ -409,9 +385,7 @@ pub fn run_on(
         sinks.frame(&record);
         sinks.tally(&mut s);
     }
-    if let Some(c) = collector.as_mut() {
-        c.finish();
-    }
+    collector.iter_mut().for_each(|c| c.finish());
     finish_uploads(&a, uploader, &collecting, &stop);
     s.collect = collecting.figures();
     sinks.finish();
@@ -423,15 +397,62 @@ pub fn run_on(
     s.rejected_by = [&r.unsigned, &r.untrusted, &r.stale, &r.invalid].map(|c| c.load(Ordering::Relaxed));
     stop.store(true, Ordering::Relaxed);
     weights.join();
+    let (n, sk, rj, rc, un) = (s.frames, s.skipped, s.rejected, s.reconnects, s.frames_unrecorded);
     tracing::info!(
-        "camera node stopped: {} frames, {} skipped, {} weights rejected, {} reconnects, {} frames unrecorded",
-        s.frames,
-        s.skipped,
-        s.rejected,
-        s.reconnects,
-        s.frames_unrecorded
+        "camera node stopped: {n} frames, {sk} skipped, {rj} weights rejected, {rc} reconnects, {un} frames unrecorded"
     );
     Ok(s)
+}
+
+/// The stage the loop starts with: bracket capture (`--bracket`), else control by the pinned
+/// policy, the classical controller named, or Built-in until the topic's first weights.
+fn first_stage(a: &Args, alloc: Allocation, pinned: Option<Policy>, cfg: &node::ClusterConfig) -> Stage {
+    match a.bracket {
+        Some(_) => Stage::Capture(Bracketer::new(&BRACKET_US)),
+        None => {
+            let classical = if pinned.is_none() { a.controller.classical(&imaging::Response::linear()) } else { None };
+            stage::control(alloc, pinned, classical, &cfg.train.sac.net)
+        }
+    }
+}
+
+/// The weights topic followed (when the controller is `topic` and the node does not capture
+/// brackets): each message checked by `accept`, built by `--inference`'s runtime on its thread.
+fn follow_weights(
+    a: &Args,
+    accept: Accept,
+    bus: &Bus,
+    prefix: &str,
+    stop: &Arc<AtomicBool>,
+) -> anyhow::Result<weights::Follow> {
+    let mode = a.inference;
+    let swap = Swap::new(
+        Box::new(move |w, name| {
+            build_policy(w, name, mode)
+                .map_err(|e| imaging::Error::Weights { origin: name.to_string(), msg: format!("{e:#}") })
+        }),
+        accept,
+    );
+    let follow = a.controller == ControllerSpec::Topic && a.bracket.is_none();
+    weights::Follow::start(bus, prefix, swap, follow, a.weights_pull, stop)
+}
+
+/// The collector's claim on a frame, before the controller's: `Some(out)` when a burst takes
+/// it, and whether the frame was taken for collection.
+fn claim(
+    collector: Option<&mut collect::Collector>,
+    f: &source::Arrival,
+    s: &Summary,
+    stage: &Stage,
+    started: Instant,
+) -> (Option<policy::step::StepOut>, bool) {
+    match collector {
+        Some(c) => {
+            let now = if s.frames == 0 { stage.first_setting() } else { s.last_exposure };
+            c.frame(f, started.elapsed().as_secs_f64(), ::collect::unix_ms(), now, stage.policy_version())
+        }
+        None => (None, false),
+    }
 }
 
 /// `--collect`'s state machine and writer, and `--robot-key`'s uploader on a thread of its own.
