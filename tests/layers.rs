@@ -75,6 +75,8 @@ fn the_core_crates_have_neither_libtorch_nor_zenoh() {
             assert!(!deps.iter().any(|d| d == banned), "{c} depends on {banned}");
         }
     }
+    // The network's shape is a setting: settings sits below the policy runtime, not above it.
+    assert!(!tree(&["-p", "settings"]).iter().any(|d| d == "policy"), "settings depends on policy");
     let wire: BTreeSet<String> = tree(&["-p", "wire", "--depth", "1"]).into_iter().skip(1).collect();
     assert_eq!(wire, BTreeSet::from(["bincode".to_string(), "serde".to_string()]), "the wire's dependencies");
     // The agent may use libtorch, never the network; nor may the judging above it. The worlds

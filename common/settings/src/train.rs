@@ -3,8 +3,8 @@
 //! camera node's lean build included. Defaults are the paper's.
 
 use crate::env::EnvConfig;
+use crate::net::NetConfig;
 use imaging::{Error, Result};
-use policy::NetConfig;
 use serde::{Deserialize, Serialize};
 use std::path::PathBuf;
 
