@@ -211,7 +211,7 @@ fn parse_non_negative(s: &str) -> Result<f64, String> {
 
 fn parse_fps(s: &str) -> Result<f64, String> {
     let v: f64 = s.trim().parse().map_err(|_| format!("`{s}` is not a number"))?;
-    node::cluster::check_fps("--fps", v).map_err(|(_, m)| m)?;
+    node::cluster::check_fps("--fps", v).map_err(|e| e.message())?;
     Ok(v)
 }
 

@@ -206,7 +206,7 @@ pub struct Published {
 /// for `a.wait_s` more (a node that joins late asks for the current weights).
 pub fn publish(a: &PublishArgs) -> anyhow::Result<Published> {
     wire::keys::check_prefix(&a.prefix).map_err(|m| anyhow::anyhow!("--prefix: {m}"))?;
-    node::cluster::check_seconds("--wait-s", a.wait_s, 0.0).map_err(|(f, m)| anyhow::anyhow!("{f}: {m}"))?;
+    node::cluster::check_seconds("--wait-s", a.wait_s, 0.0)?;
     let w = PolicyWeights::read(&a.weights, None)?;
     let run = policy::signing::run_id_now();
     let signer = policy::signing::Signer::read(&a.key, &a.prefix, run)?;

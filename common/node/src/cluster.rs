@@ -3,7 +3,7 @@
 //! `expo train --launch` reads it to know what to start. Every section and field is optional
 //! (defaults are the paper's settings); unknown fields are errors naming the field.
 
-use imaging::{Error, Result};
+use crate::error::{Error, Result};
 use serde::{Deserialize, Serialize};
 use settings::train::TrainConfig;
 use std::path::{Path, PathBuf};
@@ -18,20 +18,20 @@ pub const FPS_RANGE: (f64, f64) = (0.01, 10_000.0);
 
 /// A duration in seconds that `Duration::from_secs_f64` takes: finite, at least `min`, at most
 /// `MAX_SECONDS`.
-pub fn check_seconds(name: &str, v: f64, min: f64) -> std::result::Result<(), (String, String)> {
+pub fn check_seconds(name: &str, v: f64, min: f64) -> Result<()> {
     if v.is_finite() && v >= min && v <= MAX_SECONDS {
         Ok(())
     } else {
-        Err((name.to_string(), format!("{v} s: must be between {min} and {MAX_SECONDS} s")))
+        Err(Error::invalid(name, format!("{v} s: must be between {min} and {MAX_SECONDS} s")))
     }
 }
 
 /// A frame rate within `FPS_RANGE`.
-pub fn check_fps(name: &str, v: f64) -> std::result::Result<(), (String, String)> {
+pub fn check_fps(name: &str, v: f64) -> Result<()> {
     if v.is_finite() && (FPS_RANGE.0..=FPS_RANGE.1).contains(&v) {
         Ok(())
     } else {
-        Err((name.to_string(), format!("{v}: must be between {} and {} frames/s", FPS_RANGE.0, FPS_RANGE.1)))
+        Err(Error::invalid(name, format!("{v}: must be between {} and {} frames/s", FPS_RANGE.0, FPS_RANGE.1)))
     }
 }
 
@@ -221,7 +221,7 @@ impl Default for ClusterConfig {
 impl ClusterConfig {
     /// Reads and checks a launch file; errors name the file and the field.
     pub fn read(path: &Path) -> Result<Self> {
-        let text = std::fs::read_to_string(path).map_err(|e| Error::io(path, e))?;
+        let text = std::fs::read_to_string(path).map_err(|source| Error::Io { path: path.to_path_buf(), source })?;
         Self::parse(&text, path)
     }
 
@@ -258,7 +258,7 @@ impl ClusterConfig {
                 c.camera.camera = format!("sim:{}", base.join(d).display());
             }
         }
-        c.check().map_err(|e| Error::Field { path: path.to_path_buf(), field: e.0, msg: e.1 })?;
+        c.check().map_err(|e| e.in_file(path))?;
         Ok(c)
     }
 
@@ -274,7 +274,7 @@ impl ClusterConfig {
             Some(p) => Self::read(p)?,
             None => {
                 let mut c = ClusterConfig::default();
-                c.check().map_err(|(f, m)| Error::invalid(&f, m))?;
+                c.check()?;
                 c
             }
         };
@@ -297,19 +297,19 @@ impl ClusterConfig {
     }
 
     /// Makes the parts agree (environment renders what the network takes) and checks ranges.
-    pub fn check(&mut self) -> std::result::Result<(), (String, String)> {
+    pub fn check(&mut self) -> Result<()> {
         let t = &mut self.train;
         t.env.state_size = t.sac.net.input;
         t.env.frame_stack = t.sac.net.frames;
         t.replay.side = t.sac.net.input;
         t.replay.frames = t.sac.net.frames;
-        t.validate().map_err(|e| ("train".to_string(), e.to_string()))?;
-        keys::check_prefix(&self.bus.prefix).map_err(|m| ("bus.prefix".to_string(), m))?;
+        t.validate().map_err(|e| Error::invalid("train", e.to_string()))?;
+        keys::check_prefix(&self.bus.prefix).map_err(|m| Error::invalid("bus.prefix", m))?;
         let pos = |name: &str, v: f64| {
             if v.is_finite() && v > 0.0 {
                 Ok(())
             } else {
-                Err((name.to_string(), format!("{v}: must be positive")))
+                Err(Error::invalid(name, format!("{v}: must be positive")))
             }
         };
         pos("learner.publish_every", self.learner.publish_every as f64)?;
@@ -327,12 +327,12 @@ impl ClusterConfig {
             self.camera
                 .controller
                 .parse::<imaging::registry::ControllerSpec>()
-                .map_err(|e| ("camera.controller".to_string(), e.to_string()))?;
+                .map_err(|e| Error::invalid("camera.controller", e.to_string()))?;
         }
         check_seconds("actors.weights_timeout_s", self.actors.weights_timeout_s, 0.0)?;
         let share = self.actors.new_data_share;
         if !(0.0..=1.0).contains(&share) {
-            return Err(("actors.new_data_share".into(), format!("{share}: a share from 0 to 1")));
+            return Err(Error::invalid("actors.new_data_share", format!("{share}: a share from 0 to 1")));
         }
         Ok(())
     }

@@ -5,9 +5,11 @@
 //! are checked against the environment's and the controllers' types).
 
 pub mod cluster;
+pub mod error;
 
 pub use bus::{BusConfig, BusMode};
 pub use cluster::ClusterConfig;
+pub use error::{Error, Result};
 
 use std::path::PathBuf;
 use wire::keys;
@@ -78,28 +80,27 @@ pub struct BusArgs {
 
 impl BusArgs {
     /// The launch file (or the defaults) with these flags on top, checked.
-    pub fn cluster(&self) -> anyhow::Result<ClusterConfig> {
+    pub fn cluster(&self) -> Result<ClusterConfig> {
         let mut c =
             ClusterConfig::for_node(self.config.as_deref(), &self.connect, &self.listen, self.zenoh_config.as_deref())?;
         if let Some(p) = &self.prefix {
-            keys::check_prefix(p).map_err(|m| anyhow::anyhow!("--prefix: {m}"))?;
+            keys::check_prefix(p).map_err(|m| Error::invalid("--prefix", m))?;
             c.bus.prefix = p.clone();
         }
         if let Some(m) = self.mode {
             c.bus.mode = m;
-            anyhow::ensure!(
-                m != BusMode::Client || !c.bus.connect.is_empty() || c.bus.zenoh_config.is_some(),
-                "--mode client: give the router's endpoint with --connect"
-            );
+            if m == BusMode::Client && c.bus.connect.is_empty() && c.bus.zenoh_config.is_none() {
+                return Err(Error::invalid("--mode", "client mode: give the router's endpoint with --connect"));
+            }
         }
         c.bus.trust.extend(self.trust.iter().cloned());
         Ok(c)
     }
 
     /// `--name`, or `default`; checked as a key chunk.
-    pub fn name_or(&self, default: &str) -> bus::Result<String> {
+    pub fn name_or(&self, default: &str) -> Result<String> {
         let n = self.name.clone().unwrap_or_else(|| default.to_string());
-        wire::check_name(&n).map_err(|m| bus::Error::invalid("--name", m))?;
+        wire::check_name(&n).map_err(|m| Error::invalid("--name", m))?;
         Ok(n)
     }
 }
