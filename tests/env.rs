@@ -345,6 +345,36 @@ fn the_track_reward_pays_only_for_features_kept_through_its_window() {
 }
 
 #[test]
+fn a_lost_pose_can_pay_for_the_links_it_kept() {
+    // The same frame twice: no motion, so no pose is recovered (no baseline), while every
+    // feature matches itself. The paper's reward is the flat failure value; with
+    // `w_fail_links` it is that plus w per verified link, never less.
+    let mut e = env(fixture::hallway(), RewardKind::Pose, Augment::none(), 0);
+    let data = e.data().clone();
+    let k = data.intrinsics.unwrap();
+    e.reset_with(Episode { start: 0, hflip: false, vflip: false, reverse: false, speed: 1, initial: data.expo_ref[0] })
+        .unwrap();
+    let frame = e.frame_image().clone();
+    let gt = nalgebra::Isometry3::translation(0.0, 0.0, 0.1);
+    let paper = RewardConfig::with_kind(RewardKind::Pose);
+    let mut flat = sim::reward::Reward::new(paper.clone(), Some(k)).unwrap();
+    flat.begin(&frame).unwrap();
+    let a = flat.step(&frame, Some(&gt)).unwrap();
+    assert!(a.rot_err.is_none(), "no baseline, no pose: {a:?}");
+    assert_eq!(a.reward, paper.pose_failure());
+    let links = RewardConfig { w_fail_links: 0.02, ..paper.clone() };
+    let mut r = sim::reward::Reward::new(links.clone(), Some(k)).unwrap();
+    r.begin(&frame).unwrap();
+    let b = r.step(&frame, Some(&gt)).unwrap();
+    eprintln!("LINKS {b:?}");
+    assert!(b.n_inliers > 30, "the frame's features verified against themselves: {b:?}");
+    assert!((b.reward - (paper.pose_failure() + 0.02 * b.n_inliers as f64)).abs() < 1e-12, "{b:?}");
+    let bad = RewardConfig { w_fail_links: -1.0, ..paper };
+    let err = sim::reward::Reward::new(bad, Some(k)).err().expect("refused").to_string();
+    assert!(err.contains("reward.w_fail_links"), "{err}");
+}
+
+#[test]
 fn the_pose_reward_needs_ground_truth() {
     let data = fixture::data(&fixture::boreal());
     let cfg = EnvConfig { reward: RewardConfig::with_kind(RewardKind::Pose), ..EnvConfig::default() };

@@ -59,8 +59,13 @@ pub struct RewardConfig {
     pub w_track: f64,
     /// Frames a feature must have been tracked through to count (track; at least 2).
     pub track_frames: usize,
-    /// Distance from its epipolar line within which a match is verified, pixels (track).
+    /// Distance from its epipolar line within which a match is verified, pixels (track, and
+    /// pose's `w_fail_links`).
     pub epipolar_px: f64,
+    /// Pose: where no pose is recovered, the failure value plus this per match with the previous
+    /// frame that a fundamental matrix verifies (0, the paper's: a flat failure value); at most
+    /// `pose_failure() + w_fail_links * orb_features`.
+    pub w_fail_links: f64,
 }
 
 impl Default for RewardConfig {
@@ -80,6 +85,7 @@ impl Default for RewardConfig {
             w_track: 0.02,
             track_frames: 3,
             epipolar_px: 2.0,
+            w_fail_links: 0.0,
         }
     }
 }
@@ -102,6 +108,7 @@ impl RewardConfig {
             ("w_over", self.w_over),
             ("w_track", self.w_track),
             ("epipolar_px", self.epipolar_px),
+            ("w_fail_links", self.w_fail_links),
         ];
         for (name, v) in weights {
             if !v.is_finite() {
@@ -121,6 +128,12 @@ impl RewardConfig {
             return Err(Error::invalid(
                 "reward.track_frames",
                 format!("{} frames make no track: a track links at least 2", self.track_frames),
+            ));
+        }
+        if self.w_fail_links < 0.0 {
+            return Err(Error::invalid(
+                "reward.w_fail_links",
+                format!("{} would pay less for a frame that keeps features", self.w_fail_links),
             ));
         }
         if self.epipolar_px <= 0.0 {

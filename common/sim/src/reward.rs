@@ -6,7 +6,9 @@
 //!   step, never recomputed) and RANSAC-homography inliers;
 //! - pose: `-w_rot * min(rot_err, rot_cap) - w_trans * trans_err` against the ground-truth
 //!   relative pose. When no pose can be recovered the reward is [`RewardConfig::pose_failure`],
-//!   the worst value the formula can take (`-(w_rot * rot_cap + 2 w_trans)`), never NaN.
+//!   the worst value the formula can take (`-(w_rot * rot_cap + 2 w_trans)`), never NaN; with
+//!   `w_fail_links` > 0 (not the paper's) plus that per match a fundamental matrix verifies,
+//!   so a policy that lost the pose still learns which way keeps the features.
 //!
 //! - track (expo's, not the paper's): `w_track * n_tracks`, `n_tracks` the features of the
 //!   current frame tracked through the last `track_frames` frames: each link a cross-checked
@@ -171,6 +173,18 @@ impl Reward {
                             info.rot_err = Some(rot);
                             info.trans_err = Some(trans);
                             -c.w_rot * rot.min(c.rot_cap) - c.w_trans * trans
+                        }
+                        // The paper's flat failure value, plus (when asked) the links a
+                        // fundamental matrix verifies: a way back toward a pose.
+                        None if c.w_fail_links > 0.0 => {
+                            info.n_inliers = fundamental_inliers(
+                                &self.cur,
+                                &self.prev,
+                                &self.matches,
+                                c.epipolar_px,
+                                &mut self.verified,
+                            )?;
+                            c.pose_failure() + c.w_fail_links * info.n_inliers as f64
                         }
                         None => c.pose_failure(),
                     };
