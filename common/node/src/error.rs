@@ -1,5 +1,5 @@
 //! What reading a launch file or a node's flags can fail at. Each variant names the file and
-//! field, or the flag or setting, that was wrong; a bus error is held as its source.
+//! field, or the flag or setting, that was wrong; an I/O error is held as its source.
 
 use std::path::{Path, PathBuf};
 
@@ -18,9 +18,6 @@ pub enum Error {
     /// A setting or a flag, outside any file, is wrong.
     #[error("invalid argument `{field}`: {msg}")]
     Invalid { field: String, msg: String },
-    /// The bus refused a name or a key.
-    #[error(transparent)]
-    Bus(#[from] bus::Error),
 }
 
 pub type Result<T> = std::result::Result<T, Error>;
