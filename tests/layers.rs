@@ -338,9 +338,9 @@ fn fn_lines(file: &str, name: &str) -> usize {
     end + 1
 }
 
-/// ARCHITECTURE.md, "the loops read as a plan": the camera node's and the actor's `run_on`
-/// compose parts named elsewhere and stay under 80 lines; a stage or a sink that grows goes into
-/// its own function, not into the loop.
+/// ARCHITECTURE.md, "Must hold": the camera node's and the actor's `run_on` compose parts named
+/// elsewhere and stay under 80 lines; a stage or a sink that grows goes into its own function,
+/// not into the loop.
 #[test]
 fn the_node_loops_stay_under_80_lines() {
     for file in ["camera_node/src/lib.rs", "actor_node/src/lib.rs"] {
