@@ -115,6 +115,27 @@ impl Reward {
         (&self.prev, &self.cur, &self.matches)
     }
 
+    /// Which of the newest matches a fundamental matrix keeps (into `verified`), and how many.
+    fn verify(&mut self, epipolar_px: f64) -> Result<usize> {
+        fundamental_inliers(&self.cur, &self.prev, &self.matches, epipolar_px, &mut self.verified)
+    }
+
+    /// Track lengths of the newest features from the verified matches (a verified match
+    /// continues the previous feature's track, any other feature starts one), made the previous
+    /// frame's for the next step; returns how many reach `frames`.
+    fn extend_tracks(&mut self, frames: usize) -> usize {
+        self.cur_len.clear();
+        self.cur_len.resize(self.cur.len(), 1);
+        for (m, &ok) in self.matches.iter().zip(&self.verified) {
+            if ok {
+                // `prev_len` has the previous frame's lengths (begin or the last step).
+                self.cur_len[m.query] = self.prev_len.get(m.train).copied().unwrap_or(1) + 1;
+            }
+        }
+        std::mem::swap(&mut self.prev_len, &mut self.cur_len);
+        self.prev_len.iter().filter(|&&l| l as usize >= frames).count()
+    }
+
     /// Starts an episode at `frame` (its features become the "previous" ones).
     pub fn begin(&mut self, frame: &Image<u16>) -> Result<()> {
         self.prev_mean = frame.mean_normalised();
@@ -136,58 +157,42 @@ impl Reward {
             RewardKind::Stat => {
                 info.reward = -(mean - c.mean_target).abs().sqrt() - c.w_flicker * (mean - self.prev_mean).abs().sqrt();
             }
-            RewardKind::Track => {
+            RewardKind::Feat | RewardKind::Pose | RewardKind::Track => {
                 self.features_of(frame)?;
                 self.matcher.match_cross_checked(&self.cur.descriptors, &self.prev.descriptors, &mut self.matches);
                 info.n_detect = self.cur.len();
-                info.n_inliers =
-                    fundamental_inliers(&self.cur, &self.prev, &self.matches, c.epipolar_px, &mut self.verified)?;
-                self.cur_len.clear();
-                self.cur_len.resize(self.cur.len(), 1);
-                for (m, &ok) in self.matches.iter().zip(&self.verified) {
-                    if ok {
-                        // `prev_len` has the previous frame's length (begin or the last step).
-                        self.cur_len[m.query] = self.prev_len.get(m.train).copied().unwrap_or(1) + 1;
+                match c.kind {
+                    RewardKind::Feat => {
+                        info.n_inliers = homography_inliers(&self.cur, &self.prev, &self.matches, c.ransac_px)?;
+                        info.reward = c.w_detect * info.n_detect as f64 + c.w_match * info.n_inliers as f64;
                     }
-                }
-                let k = c.track_frames as u32;
-                info.n_tracks = self.cur_len.iter().filter(|&&l| l >= k).count();
-                info.reward = c.w_track * info.n_tracks as f64;
-                std::mem::swap(&mut self.prev, &mut self.cur);
-                std::mem::swap(&mut self.prev_len, &mut self.cur_len);
-            }
-            RewardKind::Feat | RewardKind::Pose => {
-                self.features_of(frame)?;
-                self.matcher.match_cross_checked(&self.cur.descriptors, &self.prev.descriptors, &mut self.matches);
-                info.n_detect = self.cur.len();
-                if c.kind == RewardKind::Feat {
-                    info.n_inliers = homography_inliers(&self.cur, &self.prev, &self.matches, c.ransac_px)?;
-                    info.reward = c.w_detect * info.n_detect as f64 + c.w_match * info.n_inliers as f64;
-                } else {
-                    let k = self.intrinsics.as_ref().expect("checked in new");
-                    let gt = gt.ok_or_else(|| Error::invalid("reward", "the pose reward needs ground-truth poses"))?;
-                    info.reward = match relative_pose(&self.cur, &self.prev, &self.matches, k)? {
-                        Some(rel) => {
-                            info.n_inliers = rel.inliers;
-                            let (rot, trans) = pose_errors(&rel, gt);
-                            info.rot_err = Some(rot);
-                            info.trans_err = Some(trans);
-                            -c.w_rot * rot.min(c.rot_cap) - c.w_trans * trans
-                        }
-                        // The paper's flat failure value, plus (when asked) the links a
-                        // fundamental matrix verifies: a way back toward a pose.
-                        None if c.w_fail_links > 0.0 => {
-                            info.n_inliers = fundamental_inliers(
-                                &self.cur,
-                                &self.prev,
-                                &self.matches,
-                                c.epipolar_px,
-                                &mut self.verified,
-                            )?;
-                            c.pose_failure() + c.w_fail_links * info.n_inliers as f64
-                        }
-                        None => c.pose_failure(),
-                    };
+                    RewardKind::Track => {
+                        info.n_inliers = self.verify(c.epipolar_px)?;
+                        info.n_tracks = self.extend_tracks(c.track_frames);
+                        info.reward = c.w_track * info.n_tracks as f64;
+                    }
+                    _ => {
+                        // Pose (Stat is the arm above).
+                        let k = self.intrinsics.as_ref().expect("checked in new");
+                        let gt =
+                            gt.ok_or_else(|| Error::invalid("reward", "the pose reward needs ground-truth poses"))?;
+                        info.reward = match relative_pose(&self.cur, &self.prev, &self.matches, k)? {
+                            Some(rel) => {
+                                info.n_inliers = rel.inliers;
+                                let (rot, trans) = pose_errors(&rel, gt);
+                                info.rot_err = Some(rot);
+                                info.trans_err = Some(trans);
+                                -c.w_rot * rot.min(c.rot_cap) - c.w_trans * trans
+                            }
+                            // The paper's flat failure value, plus (when asked) the links a
+                            // fundamental matrix verifies: a way back toward a pose.
+                            None if c.w_fail_links > 0.0 => {
+                                info.n_inliers = self.verify(c.epipolar_px)?;
+                                c.pose_failure() + c.w_fail_links * info.n_inliers as f64
+                            }
+                            None => c.pose_failure(),
+                        };
+                    }
                 }
                 std::mem::swap(&mut self.prev, &mut self.cur);
             }
