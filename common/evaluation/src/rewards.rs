@@ -14,7 +14,7 @@
 //! pooled fraction. Nothing random: the same tables give the same page.
 
 use crate::eval::{controller, runs_over, TableJson, WORK_SIZE};
-use crate::verdict::{median, FAILURE_RMSE};
+use crate::verdict::FAILURE_RMSE;
 use anyhow::Context;
 use clap::Args;
 use imaging::sequence::SequenceData;
@@ -114,16 +114,21 @@ fn load(dir: &Path) -> anyhow::Result<Arc<SequenceData>> {
     Ok(Arc::new(SequenceData::load(dir, WORK_SIZE, None).with_context(|| format!("loading {}", dir.display()))?))
 }
 
-/// The mean reward per step of `spec` on `world` under each of `kinds`.
-fn rewards_of(world: &Path, spec: &str, speed: usize, kinds: &[RewardKind]) -> anyhow::Result<Vec<f64>> {
-    let data = load(world)?;
+/// The mean reward per step of `spec` on the world `data` (named `world`) under each of `kinds`.
+fn rewards_of(
+    data: &Arc<SequenceData>,
+    world: &str,
+    spec: &str,
+    speed: usize,
+    kinds: &[RewardKind],
+) -> anyhow::Result<Vec<f64>> {
     kinds
         .iter()
         .map(|&kind| {
-            let (mut c, side) = controller(spec, &data)?;
+            let (mut c, side) = controller(spec, data)?;
             let cfg = EvalConfig { speed, reward: kind, vo: false, state_size: side, ..EvalConfig::default() };
-            let run = evaluate(&data, c.as_mut(), &cfg)
-                .with_context(|| format!("{spec} on {} with the {} reward", world.display(), kind.name()))?;
+            let run = evaluate(data, c.as_mut(), &cfg)
+                .with_context(|| format!("{spec} on {world} with the {} reward", kind.name()))?;
             Ok(run.summary.mean_reward)
         })
         .collect()
@@ -162,10 +167,7 @@ pub fn measure(a: &RewardsArgs) -> anyhow::Result<RewardsPage> {
             );
             for (w, world) in row.worlds.iter().enumerate() {
                 for name in &names {
-                    let runs = runs_over(&t.cells, &row.worlds, row.speed, name);
-                    let scores: Vec<f64> =
-                        runs.worlds[w].iter().map(|r| r.filter(|v| v.is_finite()).unwrap_or(FAILURE_RMSE)).collect();
-                    let m = median(&scores);
+                    let m = runs_over(&t.cells, &row.worlds, row.speed, name).world_median(w);
                     jobs.push((world.clone(), row.speed, name.clone(), m));
                 }
             }
@@ -173,11 +175,17 @@ pub fn measure(a: &RewardsArgs) -> anyhow::Result<RewardsPage> {
         }
     }
     anyhow::ensure!(!rows.is_empty(), "no row of the tables has the scenes asked for ({:?})", a.scenes);
+    // Each world loaded once, whichever controllers run on it.
+    let mut names: Vec<&String> = jobs.iter().map(|j| &j.0).collect();
+    names.sort();
+    names.dedup();
+    let worlds: std::collections::HashMap<&String, Arc<SequenceData>> =
+        names.par_iter().map(|w| Ok((*w, load(&a.data.join(w))?))).collect::<anyhow::Result<_>>()?;
     let bar = crate::ui::progress(jobs.len(), "rewards");
     let measured: Vec<Measured> = jobs
         .par_iter()
         .map(|(world, speed, name, m)| {
-            let rewards = rewards_of(&a.data.join(world), name, *speed, &kinds)?;
+            let rewards = rewards_of(&worlds[world], world, name, *speed, &kinds)?;
             bar.inc(1);
             Ok(Measured {
                 world: world.clone(),

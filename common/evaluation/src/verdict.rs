@@ -69,7 +69,8 @@ impl Runs {
         self.worlds[w].iter().map(|r| score(*r)).collect()
     }
 
-    fn world_median(&self, w: usize) -> f64 {
+    /// World `w`'s median run, a failed run as `FAILURE_RMSE` (the figure a row takes per world).
+    pub fn world_median(&self, w: usize) -> f64 {
         median(&self.scores(w))
     }
 }
