@@ -23,7 +23,7 @@
 //! given up rather than the loop wait.
 
 use crate::source::Arrival;
-use crate::stage::{Bracketer, BRACKET_MAX_FRAMES, BRACKET_US};
+use crate::stage::{Bracketer, Claim, Now, BRACKET_MAX_FRAMES, BRACKET_US};
 use collect::pack::Collected;
 use collect::spool::Spool;
 use policy::step::StepOut;
@@ -497,6 +497,21 @@ impl Collector {
             self.end(false);
         }
         self.writer.finish();
+    }
+}
+
+/// The collector is the stage ahead of the controller: a burst claims its frames.
+impl Claim for Collector {
+    fn set_latency(&mut self, frames: u64) {
+        Collector::set_latency(self, frames);
+    }
+
+    fn claim(&mut self, f: &Arrival, now: &Now) -> (Option<StepOut>, bool) {
+        self.frame(f, now.seconds, now.unix_ms, now.setting, now.policy_version)
+    }
+
+    fn finish(&mut self) {
+        Collector::finish(self);
     }
 }
 

@@ -74,6 +74,13 @@ impl Summary {
         (self.mean_intensity, self.last_exposure, self.brackets) = (mean, setting, brackets);
     }
 
+    /// The weights the swap refused, in all and by why (unsigned, untrusted, stale, invalid).
+    pub(crate) fn count_rejected(&mut self, r: &policy::swap::Rejections) {
+        use std::sync::atomic::Ordering::Relaxed;
+        self.rejected = r.total();
+        self.rejected_by = [&r.unsigned, &r.untrusted, &r.stale, &r.invalid].map(|c| c.load(Relaxed));
+    }
+
     /// An error naming every recording that stopped: the run controlled the camera to its
     /// end, but the user's data is not whole.
     pub fn check_recordings(&self) -> anyhow::Result<()> {

@@ -4,6 +4,7 @@
 //! incomplete frame, a timeout, a camera being reopened).
 
 use crate::camera::{self, Camera, Commands, FrameError, FrameIds, Grab, Limits};
+use imaging::control::Allocation;
 use std::path::PathBuf;
 use std::sync::atomic::{AtomicBool, Ordering};
 use std::time::{Duration, Instant};
@@ -18,6 +19,30 @@ const REOPEN_EVERY: Duration = Duration::from_millis(500);
 const READ_BACK_EVERY: Duration = Duration::from_secs(1);
 /// The longest command-to-frame latency the start-up measurement looks for, frames.
 pub const MAX_LATENCY_FRAMES: u64 = 8;
+
+/// The allocation the arguments ask for, within what the camera can do.
+pub fn allocation(
+    limits: &Limits,
+    max_exposure_us: Option<f64>,
+    max_gain_db: Option<f64>,
+) -> anyhow::Result<Allocation> {
+    let d = Allocation::default();
+    let t = max_exposure_us.unwrap_or(d.max_time_us.min(limits.exposure_us.1));
+    let g = max_gain_db.unwrap_or(d.max_gain_db.min(limits.gain_db.1));
+    anyhow::ensure!(
+        t >= limits.exposure_us.0 && t <= limits.exposure_us.1,
+        "--max-exposure-us {t}: the camera's exposure time is {:.0} to {:.0} µs",
+        limits.exposure_us.0,
+        limits.exposure_us.1
+    );
+    anyhow::ensure!(
+        g >= limits.gain_db.0 && g <= limits.gain_db.1,
+        "--max-gain-db {g}: the camera's gain is {:.1} to {:.1} dB",
+        limits.gain_db.0,
+        limits.gain_db.1
+    );
+    Ok(Allocation { min_time_us: limits.exposure_us.0.max(1.0), max_time_us: t, max_gain_db: g.max(limits.gain_db.0) })
+}
 
 /// Which camera: `aravis` (the first one found), `aravis:ID`, or `sim:SEQ_DIR`.
 #[derive(Clone, Debug, PartialEq)]

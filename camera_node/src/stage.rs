@@ -1,7 +1,10 @@
-//! The stage of the frame loop: what a frame does to the exposure. Either control (the
-//! `ControlStep` with the running policy or a classical controller, and the live bracket a
-//! controller such as Zhang 2024 asks for) or bracket capture (the paper's five exposures in
-//! turn, each frame kept once it shows the one asked for). No camera, no bus, no clock.
+//! The stages of the frame loop: what a frame does to the exposure. [`Stages`] is the list a
+//! frame goes through: first the stages that may [`Claim`] it (data collection's bursts,
+//! `collect::Collector`), then the controlling [`Stage`]: either control (the `ControlStep`
+//! with the running policy or a classical controller, and the live bracket a controller such
+//! as Zhang 2024 asks for) or bracket capture (the paper's five exposures in turn, each frame
+//! kept once it shows the one asked for). No camera, no bus, no clock: the loop tells them the
+//! time ([`Now`]).
 
 use crate::source::Arrival;
 use imaging::control::Allocation;
@@ -231,6 +234,80 @@ impl Stage {
                 Ok(Some(out))
             }
         }
+    }
+}
+
+/// What the loop tells a claiming stage with each frame.
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct Now {
+    /// Seconds since the node started, and the wall clock (ms since 1970, for names).
+    pub seconds: f64,
+    pub unix_ms: u64,
+    /// The setting the camera runs now (time µs, gain dB): what to go back to.
+    pub setting: (f64, f64),
+    /// The version of the policy steering the camera, if one does.
+    pub policy_version: Option<u64>,
+}
+
+/// A stage ahead of the controller that may take a frame for itself.
+pub trait Claim: Send {
+    /// The command-to-frame latency measured at start-up, frames.
+    fn set_latency(&mut self, frames: u64);
+    /// One frame in. `Some(out)`: the frame is this stage's (command `out`; the stages after it
+    /// do not see it). The flag: whether the frame was taken for it (also on frames it lets
+    /// through, such as the tail of a burst still at its exposures).
+    fn claim(&mut self, f: &Arrival, now: &Now) -> (Option<StepOut>, bool);
+    /// At the end of the run.
+    fn finish(&mut self);
+}
+
+/// The stages a frame goes through, in order: the claims, then the controlling stage.
+pub struct Stages {
+    claims: Vec<Box<dyn Claim>>,
+    /// The controlling stage (policies swap into it; the loop's figures come from it).
+    pub main: Stage,
+}
+
+impl Stages {
+    /// `main` alone.
+    pub fn new(main: Stage) -> Self {
+        Stages { claims: Vec::new(), main }
+    }
+
+    /// A stage ahead of the ones already claiming.
+    pub fn claim_first(&mut self, c: Box<dyn Claim>) {
+        self.claims.push(c);
+    }
+
+    /// Tells every claiming stage the command latency.
+    pub fn set_latency(&mut self, frames: u64) {
+        self.claims.iter_mut().for_each(|c| c.set_latency(frames));
+    }
+
+    /// What the loop tells the claims, `started` and `setting` its own.
+    pub fn now(&self, started: std::time::Instant, setting: (f64, f64)) -> Now {
+        let unix_ms = if self.claims.is_empty() { 0 } else { ::collect::unix_ms() };
+        let policy_version = self.main.policy_version();
+        Now { seconds: started.elapsed().as_secs_f64(), unix_ms, setting, policy_version }
+    }
+
+    /// One frame through the stages: the setting to command, and whether the frame was taken
+    /// for a claim. `None`: the frame passes (nothing commanded, nothing recorded).
+    pub fn process(&mut self, f: &Arrival, now: &Now) -> imaging::Result<Option<(StepOut, bool)>> {
+        let mut taken = false;
+        for c in &mut self.claims {
+            let (out, t) = c.claim(f, now);
+            taken |= t;
+            if let Some(out) = out {
+                return Ok(Some((out, taken)));
+            }
+        }
+        Ok(self.main.process(f)?.map(|out| (out, taken)))
+    }
+
+    /// At the end of the run: every claim finished.
+    pub fn finish(&mut self) {
+        self.claims.iter_mut().for_each(|c| c.finish());
     }
 }
 

@@ -3,11 +3,42 @@
 
 use bus::{Bus, Declared};
 use policy::swap::Swap;
+use policy::{PolicyController as Policy, PolicyWeights};
 use std::sync::atomic::{AtomicBool, AtomicU64, Ordering};
 use std::sync::Arc;
 use std::thread::JoinHandle;
 use std::time::{Duration, Instant};
 use wire::keys;
+
+/// How the camera node computes a policy's action.
+#[derive(clap::ValueEnum, Clone, Copy, Debug, Default, PartialEq, Eq)]
+pub enum InferenceMode {
+    /// The policy runtime's one-stack path (16-bit integer hidden layers), any CPU, no libtorch.
+    #[default]
+    Fast,
+    /// libtorch, float32 throughout (builds with the `exact` feature, on by default).
+    Exact,
+}
+
+/// Whether this build links libtorch (`--inference exact`).
+pub const HAS_EXACT: bool = cfg!(feature = "exact");
+
+/// A validated policy as the camera's controller, computed the way `mode` says.
+pub fn build_policy(w: &PolicyWeights, name: &str, mode: InferenceMode) -> anyhow::Result<Policy> {
+    match mode {
+        InferenceMode::Fast => Ok(Policy::fast(w, name)?),
+        #[cfg(feature = "exact")]
+        InferenceMode::Exact => {
+            let exact = agent::policy::Policy::from_weights(w, name)?;
+            Ok(exact.into_controller())
+        }
+        #[cfg(not(feature = "exact"))]
+        InferenceMode::Exact => anyhow::bail!(
+            "--inference exact: this camera_node was built without libtorch (--no-default-features); \
+             use --inference fast, or build it with the default features"
+        ),
+    }
+}
 
 /// How long a node following the topic waits for a learner's current weights at start.
 const WEIGHTS_QUERY_TIMEOUT: Duration = Duration::from_secs(2);
