@@ -134,22 +134,16 @@ impl<'a> FrameRecord<'a> {
         }
     }
 
-    /// The frame's figures as ROS 2 messages carry them (`expo_msgs/FrameTelemetry`).
+    /// The frame's figures as ROS 2 messages carry them (`expo_msgs/FrameTelemetry`), made from
+    /// `telemetry`.
     pub fn ros_telemetry(&self, frame_id: &str) -> ros::msg::FrameTelemetry {
-        ros::msg::FrameTelemetry {
-            stamp: ros::msg::Time::from_ns(self.frame.host_stamp_ns),
-            frame_id: frame_id.to_string(),
-            frame: self.id,
-            exposure_us: self.shown.exposure_us,
-            gain_db: self.shown.gain_db,
-            from_chunk_data: self.shown.meta == wire::FrameMeta::Chunk,
-            mean_intensity: self.out.mean,
-            under_fraction: self.out.under,
-            over_fraction: self.out.over,
-            latency_ms: self.latency_ms,
-            policy_version: self.policy_version,
-            collecting: self.collecting,
-        }
+        let stamp = ros::msg::Time::from_ns(self.frame.host_stamp_ns);
+        ros::msg::FrameTelemetry::from_wire(
+            &self.telemetry(),
+            stamp,
+            frame_id,
+            self.shown.meta == wire::FrameMeta::Chunk,
+        )
     }
 }
 
@@ -326,7 +320,8 @@ impl Sink for McapSink {
     }
 }
 
-/// One row of `--telemetry-csv`.
+/// One row of `--telemetry-csv`: the frame's `telemetry` (its node apart; `under_fraction` and
+/// `over_fraction` as `under` and `over`) and what only the file keeps.
 #[derive(serde::Serialize)]
 struct TelemetryRow {
     frame: u64,
@@ -345,6 +340,28 @@ struct TelemetryRow {
     /// 1: taken during a burst of data collection (the bracket's exposure, not the
     /// controller's).
     collecting: u8,
+}
+
+impl TelemetryRow {
+    fn new(t: &wire::CameraTelemetry, r: &FrameRecord) -> Self {
+        TelemetryRow {
+            frame: t.frame,
+            exposure_us: t.exposure_us,
+            gain_db: t.gain_db,
+            mean_intensity: t.mean_intensity,
+            under: t.under_fraction,
+            over: t.over_fraction,
+            latency_ms: t.latency_ms,
+            policy_version: t.policy_version,
+            skipped: r.skipped,
+            incomplete: r.incomplete,
+            meta: match r.shown.meta {
+                wire::FrameMeta::Chunk => "chunk",
+                wire::FrameMeta::Commanded => "commanded",
+            },
+            collecting: t.collecting as u8,
+        }
+    }
 }
 
 /// `--telemetry-csv FILE`: one row per frame, flushed every row.
@@ -368,23 +385,7 @@ impl Sink for CsvSink {
         OnError::Stop
     }
     fn frame(&mut self, r: &FrameRecord) -> anyhow::Result<bool> {
-        self.w.serialize(TelemetryRow {
-            frame: r.id,
-            exposure_us: r.shown.exposure_us,
-            gain_db: r.shown.gain_db,
-            mean_intensity: r.out.mean,
-            under: r.out.under,
-            over: r.out.over,
-            latency_ms: r.latency_ms,
-            policy_version: r.policy_version,
-            skipped: r.skipped,
-            incomplete: r.incomplete,
-            meta: match r.shown.meta {
-                wire::FrameMeta::Chunk => "chunk",
-                wire::FrameMeta::Commanded => "commanded",
-            },
-            collecting: r.collecting as u8,
-        })?;
+        self.w.serialize(TelemetryRow::new(&r.telemetry(), r))?;
         self.w.flush()?;
         Ok(true)
     }
@@ -737,6 +738,50 @@ mod tests {
         sinks.push(Box::new(CsvSink::create(&p).unwrap()));
         run(&mut sinks, 1, Some(0), None);
         assert!(std::fs::read_to_string(&p).unwrap().contains(",0.5,0,0,1,commanded"), "version 0 is a version");
+    }
+
+    #[test]
+    fn every_telemetry_figure_reaches_the_csv_and_the_ros_message_with_its_value() {
+        // The figures are declared once (`wire::CameraTelemetry`); a field added there and not
+        // carried to the file or the ROS message fails here.
+        let a = arrival(7, 20_000, 700.0);
+        let out = StepOut { time_us: 999.0, gain_db: 0.0, mean: 0.3, under: 0.01, over: 0.02 };
+        let summary = Summary::default();
+        let mut r = FrameRecord::new("cam", &a, out, (1000.0, 0.0), 0.5, Some(4), None, &summary);
+        r.collecting = true;
+        let t = r.telemetry();
+        let mut w = csv::Writer::from_writer(Vec::new());
+        w.serialize(&t).unwrap();
+        let wire_csv = String::from_utf8(w.into_inner().unwrap()).unwrap();
+        let mut w = csv::Writer::from_writer(Vec::new());
+        w.serialize(TelemetryRow::new(&t, &r)).unwrap();
+        let row_csv = String::from_utf8(w.into_inner().unwrap()).unwrap();
+        let table = |text: &str| -> Vec<(String, String)> {
+            let mut l = text.lines();
+            let (h, v) = (l.next().unwrap(), l.next().unwrap());
+            h.split(',').map(String::from).zip(v.split(',').map(String::from)).collect()
+        };
+        let row = table(&row_csv);
+        let column = |name: &str| row.iter().find(|(h, _)| h == name).map(|(_, v)| v.clone());
+        for (field, value) in table(&wire_csv) {
+            let (name, value) = match field.as_str() {
+                "node" => continue,
+                "under_fraction" => ("under", value),
+                "over_fraction" => ("over", value),
+                // csv writes a bool as `true`; the file's column is 0/1.
+                "collecting" => ("collecting", if value == "true" { "1".into() } else { "0".into() }),
+                f => (f, value),
+            };
+            assert_eq!(column(name), Some(value), "`{field}` in the CSV row");
+        }
+        let ros = r.ros_telemetry("camera");
+        assert_eq!(
+            (ros.frame, ros.exposure_us, ros.gain_db, ros.mean_intensity, ros.under_fraction, ros.over_fraction),
+            (t.frame, t.exposure_us, t.gain_db, t.mean_intensity, t.under_fraction, t.over_fraction)
+        );
+        assert_eq!((ros.latency_ms, ros.policy_version, ros.collecting), (t.latency_ms, Some(4), true));
+        assert_eq!(ros.stamp, ros::msg::Time::from_ns(a.frame.host_stamp_ns));
+        assert!(!ros.from_chunk_data, "a commanded frame");
     }
 
     #[test]

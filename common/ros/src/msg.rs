@@ -220,6 +220,26 @@ pub struct FrameTelemetry {
 }
 
 impl FrameTelemetry {
+    /// A frame's figures as the camera node keeps them (`wire::CameraTelemetry`, the one
+    /// struct they are declared in), as this message: stamped, under `frame_id`, and whether
+    /// the exposure was the camera's own (chunk data).
+    pub fn from_wire(t: &wire::CameraTelemetry, stamp: Time, frame_id: &str, from_chunk_data: bool) -> Self {
+        FrameTelemetry {
+            stamp,
+            frame_id: frame_id.to_string(),
+            frame: t.frame,
+            exposure_us: t.exposure_us,
+            gain_db: t.gain_db,
+            from_chunk_data,
+            mean_intensity: t.mean_intensity,
+            under_fraction: t.under_fraction,
+            over_fraction: t.over_fraction,
+            latency_ms: t.latency_ms,
+            policy_version: t.policy_version,
+            collecting: t.collecting,
+        }
+    }
+
     pub fn to_cdr(&self) -> Vec<u8> {
         let mut w = Writer::default();
         w.i32(self.stamp.sec).u32(self.stamp.nanosec).string(&self.frame_id);
