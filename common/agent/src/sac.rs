@@ -223,7 +223,7 @@ impl Sac {
             let target = tch::no_grad(|| actor_forward(prior, &s, kind).0.tanh());
             let scale = q.abs().mean(Kind::Float).detach();
             let gap = m.tanh().mse_loss(&target, tch::Reduction::Mean);
-            actor_loss = actor_loss + gap * scale * bc;
+            actor_loss += gap * scale * bc;
         }
         if critic_only {
             self.actor.set_requires_grad(true);
