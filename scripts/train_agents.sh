@@ -6,9 +6,11 @@
 # models/<agent>-returns.csv); the model cards (models/<agent>.md) are written from these.
 # `bc-zhang24` and `bc-kim` are not SAC agents: `expo imitate` copies the classical controller
 # into the same network from single frames (behaviour cloning; about 15 minutes each).
-# The levers (models/drl-bc.md, drl-track.md, drl-pose-worlds.md, drl-pose-links.md): stat-bc,
-# feat-bc, pose-bc, track, pose-links, pose-worlds (its sixteen worlds made first: seeds 5-7 of
-# four families, docs/seeds.md).
+# The levers (models/drl-bc.md, drl-track.md, drl-pose-worlds.md, drl-pose-links.md,
+# drl-pose-links2.md, drl-pose-warm.md, drl-pose-s2.md): stat-bc, feat-bc, pose-bc, track,
+# pose-links, pose-links2, pose-warm (after pose: it starts from models/drl-pose.safetensors),
+# pose-s2 (DRL-pose with training seed 2), pose-worlds (its sixteen worlds made first: seeds 5-7
+# of four families, docs/seeds.md).
 # Usage: scripts/train_agents.sh [stat|feat|pose|track|pose-links|pose-worlds|stat-bc|...|bc-zhang24|bc-kim ...]
 #   (default: the three SAC agents)
 set -euo pipefail
