@@ -348,3 +348,40 @@ fn the_node_loops_stay_under_80_lines() {
         assert!(n < 80, "{file}: run_on is {n} lines");
     }
 }
+
+/// ARCHITECTURE.md, "Must hold": the library crates under the nodes each have their own error
+/// type (or share the core's), never anyhow's: anyhow is for the binaries, the CLI and the
+/// crates that only they call. `node` names anyhow for `node_main` alone (the binaries' entry);
+/// `evaluation` still uses it throughout (issue 38, left).
+#[test]
+fn the_library_crates_use_their_own_errors_not_anyhow() {
+    let libraries = [
+        "common/wire",
+        "common/ros",
+        "common/imaging",
+        "common/vision",
+        "common/policy",
+        "common/settings",
+        "common/sim",
+        "common/agent",
+        "common/bus",
+        "common/collect",
+        "common/scenes",
+    ];
+    let mut users = Vec::new();
+    for dir in libraries {
+        let manifest = std::fs::read_to_string(workspace().join(dir).join("Cargo.toml")).unwrap();
+        if manifest.lines().any(|l| l.trim_start().starts_with("anyhow")) {
+            users.push(dir);
+        }
+    }
+    assert!(users.is_empty(), "library crates on anyhow: {users:?}");
+    let node = std::fs::read_to_string(workspace().join("common/node/src/lib.rs")).unwrap();
+    let (before, from_main) = node.split_once("pub fn node_main").expect("node_main in common/node/src/lib.rs");
+    let after_main = from_main.split_once("\n}\n").map_or("", |(_, rest)| rest);
+    assert!(!before.contains("anyhow") && !after_main.contains("anyhow"), "common/node names anyhow outside node_main");
+    for f in std::fs::read_dir(workspace().join("common/node/src")).unwrap().flatten() {
+        let text = std::fs::read_to_string(f.path()).unwrap();
+        assert!(f.file_name() == "lib.rs" || !text.contains("anyhow"), "{:?} names anyhow", f.path());
+    }
+}

@@ -103,7 +103,7 @@ pub fn figures(iters: usize) -> anyhow::Result<serde_json::Value> {
         .sequences()?
         .iter()
         .map(|d| Spool::collected(d).map(|c| (collect::spool::size_of(d), c.raw_bytes)))
-        .collect::<anyhow::Result<Vec<_>>>()?
+        .collect::<collect::Result<Vec<_>>>()?
         .into_iter()
         .fold((0, 0), |a, b| (a.0 + b.0, a.1 + b.1));
     let brackets = (SEQUENCES * BRACKETS) as f64;

@@ -157,10 +157,12 @@ fn write_jobs(rx: Receiver<Job>, spool: Arc<Spool>, stats: Arc<CollectStats>) {
                     spool.abandon(&old);
                 }
                 failed = false;
-                match spool.begin(&name).and_then(|dir| {
-                    std::fs::write(dir.join(&response.0), &response.1)?;
-                    imaging::dataset::SequenceWriter::new(&dir).map(|w| (dir, w)).map_err(anyhow::Error::from)
-                }) {
+                let begun = spool.begin(&name).map_err(anyhow::Error::from).and_then(|dir| {
+                    let curve = dir.join(&response.0);
+                    std::fs::write(&curve, &response.1).map_err(|e| anyhow::anyhow!("{}: {e}", curve.display()))?;
+                    Ok(imaging::dataset::SequenceWriter::new(&dir).map(|w| (dir, w))?)
+                });
+                match begun {
                     Ok((dir, w)) => open = Some((name, dir, w)),
                     Err(e) => {
                         tracing::error!("collect: {e:#}; this burst is not kept");

@@ -22,11 +22,44 @@ pub mod spool;
 pub mod store;
 pub mod upload;
 
-use anyhow::{anyhow, Context as _, Result};
 use ed25519_dalek::{Signature, Signer as _, SigningKey, VerifyingKey};
 use std::path::{Path, PathBuf};
 use wire::{DatasetEntry, Hash, Manifest, Nonce, Upload, UploadAnswer, UploadReply};
 
+/// What failed in collecting, spooling, uploading or storing a sequence.
+#[derive(Debug, thiserror::Error)]
+pub enum Error {
+    /// A file or folder operation: what was being done (naming the path), and why it failed.
+    #[error("{what}: {source}")]
+    Io {
+        what: String,
+        #[source]
+        source: std::io::Error,
+    },
+    /// A key file that cannot be used, or a frame that is not a PNG (the checks of `policy`
+    /// and `imaging`).
+    #[error(transparent)]
+    Checked(#[from] imaging::Error),
+    /// Something given or found on disk that is not what it must be: named, with why.
+    #[error("{0}")]
+    Invalid(String),
+    /// The bus would not serve the store.
+    #[error(transparent)]
+    Bus(#[from] bus::Error),
+}
+
+pub type Result<T, E = Error> = std::result::Result<T, E>;
+
+/// An I/O result with what was being done, as this crate's error.
+pub(crate) trait Doing<T> {
+    fn doing(self, what: impl FnOnce() -> String) -> Result<T>;
+}
+
+impl<T> Doing<T> for std::io::Result<T> {
+    fn doing(self, what: impl FnOnce() -> String) -> Result<T> {
+        self.map_err(|source| Error::Io { what: what(), source })
+    }
+}
 /// The first bytes of every signed statement, by what it signs (the scheme and its version).
 pub const OFFER_TAG: &[u8] = b"expo-upload-offer-v2\0";
 pub const ANSWER_TAG: &[u8] = b"expo-store-answer-v1\0";
@@ -88,7 +121,7 @@ pub struct RobotKey {
 impl RobotKey {
     /// Reads a secret key file (PKCS#8 PEM, as `expo keys generate` writes it).
     pub fn read(path: &Path) -> Result<Self> {
-        Ok(RobotKey { key: policy::signing::read_signing_key(path).map_err(|e| anyhow!("{e}"))? })
+        Ok(RobotKey { key: policy::signing::read_signing_key(path)? })
     }
 
     pub fn from_key(key: SigningKey) -> Self {
@@ -115,7 +148,7 @@ pub struct StoreKey {
 
 impl StoreKey {
     pub fn read(path: &Path) -> Result<Self> {
-        Ok(StoreKey { key: policy::signing::read_signing_key(path).map_err(|e| anyhow!("{e}"))? })
+        Ok(StoreKey { key: policy::signing::read_signing_key(path)? })
     }
 
     pub fn from_key(key: SigningKey) -> Self {
@@ -156,7 +189,7 @@ pub const MAKE_STORE_KEY: &str = "make the store's key pair with `expo keys gene
 
 impl TrustedStore {
     pub fn read(path: &Path) -> Result<Self> {
-        Ok(TrustedStore { key: policy::signing::read_verifying_key(path).map_err(|e| anyhow!("{e}"))? })
+        Ok(TrustedStore { key: policy::signing::read_verifying_key(path)? })
     }
 
     pub fn from_key(key: VerifyingKey) -> Self {
@@ -206,15 +239,20 @@ impl Robots {
     /// nobody takes nothing.
     pub fn read(files: &[PathBuf]) -> Result<Self> {
         if files.is_empty() {
-            anyhow::bail!("no robot public key given (--robots FILE.pub, its stem the robot's name)");
+            return Err(Error::Invalid(
+                "no robot public key given (--robots FILE.pub, its stem the robot's name)".into(),
+            ));
         }
         let mut keys = Vec::new();
         for f in files {
             let name =
                 f.file_stem().and_then(|s| s.to_str()).filter(|s| wire::check_name(s).is_ok()).ok_or_else(|| {
-                    anyhow!("{}: the file's stem names the robot: 1 to 64 of [A-Za-z0-9-_.]", f.display())
+                    Error::Invalid(format!(
+                        "{}: the file's stem names the robot: 1 to 64 of [A-Za-z0-9-_.]",
+                        f.display()
+                    ))
                 })?;
-            let k = policy::signing::read_verifying_key(f).map_err(|e| anyhow!("{e}"))?;
+            let k = policy::signing::read_verifying_key(f)?;
             keys.push((name.to_string(), k));
         }
         Ok(Robots { keys })
@@ -278,14 +316,14 @@ pub fn write_durable(path: &Path, bytes: &[u8]) -> Result<()> {
 fn write_renamed(path: &Path, bytes: &[u8], durable: bool) -> Result<()> {
     use std::io::Write as _;
     let tmp = path.with_extension(format!("tmp{}", std::process::id()));
-    let mut f = std::fs::File::create(&tmp).with_context(|| format!("creating {}", tmp.display()))?;
+    let mut f = std::fs::File::create(&tmp).doing(|| format!("creating {}", tmp.display()))?;
     f.write_all(bytes)
         .and_then(|_| if durable { f.sync_all() } else { Ok(()) })
-        .with_context(|| format!("writing {}", tmp.display()))?;
-    std::fs::rename(&tmp, path).with_context(|| format!("renaming {} to {}", tmp.display(), path.display()))
+        .doing(|| format!("writing {}", tmp.display()))?;
+    std::fs::rename(&tmp, path).doing(|| format!("renaming {} to {}", tmp.display(), path.display()))
 }
 
 /// Fsyncs a folder: the names in it (a rename, a new file) survive a power cut.
 pub fn sync_dir(dir: &Path) -> Result<()> {
-    std::fs::File::open(dir).and_then(|d| d.sync_all()).with_context(|| format!("syncing the folder {}", dir.display()))
+    std::fs::File::open(dir).and_then(|d| d.sync_all()).doing(|| format!("syncing the folder {}", dir.display()))
 }

@@ -1,6 +1,6 @@
 //! A sequence folder as a manifest of content-addressed chunks, and a chunk read back from it.
 
-use anyhow::{bail, Context as _, Result};
+use crate::{Doing as _, Error, Result};
 use std::collections::HashMap;
 use std::io::{Read as _, Seek as _, SeekFrom};
 use std::path::{Path, PathBuf};
@@ -27,14 +27,15 @@ pub const COLLECTED: &str = "collected.json";
 /// Every regular file under `dir` as a relative path with `/`, sorted.
 fn files(dir: &Path) -> Result<Vec<String>> {
     fn walk(root: &Path, d: &Path, out: &mut Vec<String>) -> Result<()> {
-        for e in std::fs::read_dir(d).with_context(|| format!("reading {}", d.display()))? {
-            let e = e.with_context(|| format!("reading {}", d.display()))?;
+        for e in std::fs::read_dir(d).doing(|| format!("reading {}", d.display()))? {
+            let e = e.doing(|| format!("reading {}", d.display()))?;
             let p = e.path();
             if p.is_dir() {
                 walk(root, &p, out)?;
             } else {
                 let rel = p.strip_prefix(root).expect("under root");
-                let rel = rel.to_str().with_context(|| format!("{}: a name that is not UTF-8", p.display()))?;
+                let rel =
+                    rel.to_str().ok_or_else(|| Error::Invalid(format!("{}: a name that is not UTF-8", p.display())))?;
                 out.push(rel.replace(std::path::MAIN_SEPARATOR, "/"));
             }
         }
@@ -54,17 +55,17 @@ pub fn manifest(dir: &Path, c: &Collected, chunk_size: u32) -> Result<Manifest> 
     let mut frame = None;
     for rel in files(dir)? {
         if !wire::safe_relative_path(&rel) {
-            bail!("{}: `{rel}` is not a name an upload may carry", dir.display());
+            return Err(Error::Invalid(format!("{}: `{rel}` is not a name an upload may carry", dir.display())));
         }
         let p = dir.join(&rel);
-        let bytes = std::fs::read(&p).with_context(|| format!("reading {}", p.display()))?;
+        let bytes = std::fs::read(&p).doing(|| format!("reading {}", p.display()))?;
         if frame.is_none() && rel.starts_with("cam0/") && rel.ends_with(".png") {
             frame = Some(imaging::imageio::png_header(&bytes, &p)?);
         }
         let chunks = bytes.chunks(chunk_size as usize).map(|c| *blake3::hash(c).as_bytes()).collect();
         out.push(ManifestFile { path: rel, size: bytes.len() as u64, chunks });
     }
-    let frame = frame.with_context(|| format!("{}: no frame (cam0/*.png) to upload", dir.display()))?;
+    let frame = frame.ok_or_else(|| Error::Invalid(format!("{}: no frame (cam0/*.png) to upload", dir.display())))?;
     Ok(Manifest {
         robot: c.robot.clone(),
         sequence: c.sequence.clone(),
@@ -105,14 +106,15 @@ impl Chunks {
     /// The chunk's bytes, read from its file again (checked against its digest: a file changed
     /// since the manifest was made is an error, not a chunk the store would refuse).
     pub fn read(&self, h: &Hash) -> Result<Vec<u8>> {
-        let (rel, offset, len) = self.at.get(h).with_context(|| format!("chunk {} is in no file", crate::hex(h)))?;
+        let (rel, offset, len) =
+            self.at.get(h).ok_or_else(|| Error::Invalid(format!("chunk {} is in no file", crate::hex(h))))?;
         let p = self.dir.join(rel);
-        let mut f = std::fs::File::open(&p).with_context(|| format!("opening {}", p.display()))?;
-        f.seek(SeekFrom::Start(*offset)).with_context(|| format!("reading {}", p.display()))?;
+        let mut f = std::fs::File::open(&p).doing(|| format!("opening {}", p.display()))?;
+        f.seek(SeekFrom::Start(*offset)).doing(|| format!("reading {}", p.display()))?;
         let mut b = vec![0; *len as usize];
-        f.read_exact(&mut b).with_context(|| format!("reading {} at {offset}", p.display()))?;
+        f.read_exact(&mut b).doing(|| format!("reading {} at {offset}", p.display()))?;
         if blake3::hash(&b).as_bytes() != h {
-            bail!("{} changed since it was collected (chunk at {offset})", p.display());
+            return Err(Error::Invalid(format!("{} changed since it was collected (chunk at {offset})", p.display())));
         }
         Ok(b)
     }

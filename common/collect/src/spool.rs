@@ -6,7 +6,7 @@
 //! logged, until it fits again.
 
 use crate::pack::{Collected, COLLECTED};
-use anyhow::{Context as _, Result};
+use crate::{Doing as _, Error, Result};
 use std::path::{Path, PathBuf};
 use std::sync::atomic::{AtomicU64, Ordering};
 use std::sync::Arc;
@@ -44,9 +44,9 @@ impl Spool {
     pub fn open(dir: &Path, limit: u64) -> Result<Spool> {
         let partial = dir.join(PARTIAL);
         if partial.exists() {
-            std::fs::remove_dir_all(&partial).with_context(|| format!("clearing {}", partial.display()))?;
+            std::fs::remove_dir_all(&partial).doing(|| format!("clearing {}", partial.display()))?;
         }
-        std::fs::create_dir_all(&partial).with_context(|| format!("creating the spool {}", partial.display()))?;
+        std::fs::create_dir_all(&partial).doing(|| format!("creating the spool {}", partial.display()))?;
         let held = AtomicU64::new(size_of(dir));
         Ok(Spool { dir: dir.to_path_buf(), limit, dropped: Arc::new(AtomicU64::new(0)), held })
     }
@@ -58,7 +58,7 @@ impl Spool {
     /// Where a burst named `sequence` is written while it is collected.
     pub fn begin(&self, sequence: &str) -> Result<PathBuf> {
         let p = self.dir.join(PARTIAL).join(sequence);
-        std::fs::create_dir_all(&p).with_context(|| format!("creating {}", p.display()))?;
+        std::fs::create_dir_all(&p).doing(|| format!("creating {}", p.display()))?;
         Ok(p)
     }
 
@@ -74,7 +74,7 @@ impl Spool {
         let json = serde_json::to_vec_pretty(c).expect("plain data");
         crate::write_atomic(&from.join(COLLECTED), &json)?;
         let to = self.dir.join(&c.sequence);
-        std::fs::rename(&from, &to).with_context(|| format!("moving {} to {}", from.display(), to.display()))?;
+        std::fs::rename(&from, &to).doing(|| format!("moving {} to {}", from.display(), to.display()))?;
         self.trim()
     }
 
@@ -86,7 +86,7 @@ impl Spool {
         while total > self.limit && !all.is_empty() {
             let oldest = all.remove(0);
             let n = size_of(&oldest);
-            std::fs::remove_dir_all(&oldest).with_context(|| format!("dropping {}", oldest.display()))?;
+            std::fs::remove_dir_all(&oldest).doing(|| format!("dropping {}", oldest.display()))?;
             total = total.saturating_sub(n);
             dropped += 1;
             let count = self.dropped.fetch_add(1, Ordering::Relaxed) + 1;
@@ -105,7 +105,7 @@ impl Spool {
     /// The whole sequences waiting, oldest first.
     pub fn sequences(&self) -> Result<Vec<PathBuf>> {
         let mut v: Vec<PathBuf> = std::fs::read_dir(&self.dir)
-            .with_context(|| format!("reading the spool {}", self.dir.display()))?
+            .doing(|| format!("reading the spool {}", self.dir.display()))?
             .flatten()
             .map(|e| e.path())
             .filter(|p| p.is_dir() && p.join(COLLECTED).is_file())
@@ -117,14 +117,15 @@ impl Spool {
     /// A sequence's provenance, as the robot wrote it.
     pub fn collected(dir: &Path) -> Result<Collected> {
         let p = dir.join(COLLECTED);
-        let text = std::fs::read(&p).with_context(|| format!("reading {}", p.display()))?;
-        serde_json::from_slice(&text).with_context(|| format!("{}: not a collected sequence's provenance", p.display()))
+        let text = std::fs::read(&p).doing(|| format!("reading {}", p.display()))?;
+        serde_json::from_slice(&text)
+            .map_err(|e| Error::Invalid(format!("{}: not a collected sequence's provenance: {e}", p.display())))
     }
 
     /// A sequence uploaded (or refused for good) leaves the spool.
     pub fn remove(&self, dir: &Path) -> Result<()> {
         let n = size_of(dir);
-        std::fs::remove_dir_all(dir).with_context(|| format!("removing {}", dir.display()))?;
+        std::fs::remove_dir_all(dir).doing(|| format!("removing {}", dir.display()))?;
         // Saturating: a trim on the writer's thread may have stored a total meanwhile.
         let _ = self.held.fetch_update(Ordering::Relaxed, Ordering::Relaxed, |h| Some(h.saturating_sub(n)));
         Ok(())

@@ -24,8 +24,8 @@
 //! `retry: false`. Images are checked by their PNG header against the manifest's declared
 //! size before anything decodes them, one frame at a time.
 
+use crate::{Doing as _, Result};
 use crate::{Robots, StoreKey};
-use anyhow::{Context as _, Result};
 use bus::{Bus, Declared};
 use std::collections::{HashMap, HashSet};
 use std::path::{Path, PathBuf};
@@ -207,11 +207,11 @@ impl Store {
     pub fn open(cfg: StoreConfig) -> Result<Store> {
         for d in ["offers", "chunks"] {
             let p = cfg.dir.join(".staging").join(d);
-            std::fs::create_dir_all(&p).with_context(|| format!("creating {}", p.display()))?;
+            std::fs::create_dir_all(&p).doing(|| format!("creating {}", p.display()))?;
         }
         let assemble = cfg.dir.join(".staging/assemble");
         if assemble.exists() {
-            std::fs::remove_dir_all(&assemble).with_context(|| format!("clearing {}", assemble.display()))?;
+            std::fs::remove_dir_all(&assemble).doing(|| format!("clearing {}", assemble.display()))?;
         }
         let s = Store {
             cfg,
@@ -226,13 +226,13 @@ impl Store {
             commit_delay_ms: AtomicU64::new(0),
         };
         let mut entries = Vec::new();
-        for e in std::fs::read_dir(&s.cfg.dir).with_context(|| format!("reading {}", s.cfg.dir.display()))?.flatten() {
+        for e in std::fs::read_dir(&s.cfg.dir).doing(|| format!("reading {}", s.cfg.dir.display()))?.flatten() {
             if e.file_name().to_string_lossy().starts_with('.') {
                 continue;
             }
             let p = e.path().join(PROVENANCE);
             if p.is_file() {
-                let text = std::fs::read(&p).with_context(|| format!("reading {}", p.display()))?;
+                let text = std::fs::read(&p).doing(|| format!("reading {}", p.display()))?;
                 match serde_json::from_slice::<DatasetEntry>(&text) {
                     Ok(mut entry) => {
                         // Signed again under this store's key (the key may have been renewed).
@@ -262,7 +262,7 @@ impl Store {
             }
         }
         let offers = s.cfg.dir.join(".staging/offers");
-        for e in std::fs::read_dir(&offers).with_context(|| format!("reading {}", offers.display()))?.flatten() {
+        for e in std::fs::read_dir(&offers).doing(|| format!("reading {}", offers.display()))?.flatten() {
             let bytes = std::fs::read(e.path()).unwrap_or_default();
             let taken = match wire::decode(&bytes) {
                 Ok(Message::Upload(UploadRequest {
@@ -358,17 +358,20 @@ impl Store {
         let (tx, rx) = sync_channel::<Key>(COMMIT_QUEUE);
         if self.commits.set(tx).is_ok() {
             let weak = Arc::downgrade(self);
-            std::thread::Builder::new().name("store-commit".into()).spawn(move || {
-                for key in rx {
-                    let Some(me) = weak.upgrade() else { return };
-                    let out = std::panic::catch_unwind(std::panic::AssertUnwindSafe(|| me.run_commit(&key)));
-                    let reply = out.unwrap_or_else(|_| {
-                        tracing::error!("committing {} panicked; the robot is told to try again", key.1);
-                        refuse("the store failed while assembling it; commit again", true)
-                    });
-                    lock(&me.jobs).insert(key, Job::Finished(reply, Instant::now()));
-                }
-            })?;
+            std::thread::Builder::new()
+                .name("store-commit".into())
+                .spawn(move || {
+                    for key in rx {
+                        let Some(me) = weak.upgrade() else { return };
+                        let out = std::panic::catch_unwind(std::panic::AssertUnwindSafe(|| me.run_commit(&key)));
+                        let reply = out.unwrap_or_else(|_| {
+                            tracing::error!("committing {} panicked; the robot is told to try again", key.1);
+                            refuse("the store failed while assembling it; commit again", true)
+                        });
+                        lock(&me.jobs).insert(key, Job::Finished(reply, Instant::now()));
+                    }
+                })
+                .doing(|| "starting the store's commit thread".into())?;
         }
         let me = self.clone();
         let busy = self.clone();
@@ -851,11 +854,11 @@ impl Store {
         };
         self.cfg.key.sign_entry(&self.cfg.prefix, &mut entry);
         let json = serde_json::to_vec_pretty(&entry).expect("plain data");
-        let io = |e: anyhow::Error| Fault::Store(format!("the store cannot keep it: {e:#}"));
+        let io = |e: crate::Error| Fault::Store(format!("the store cannot keep it: {e}"));
         crate::write_durable(&tmp.join(MANIFEST), &m.encoded()).map_err(io)?;
         crate::write_durable(&tmp.join(PROVENANCE), &json).map_err(io)?;
         crate::sync_dir(tmp).map_err(io)?;
-        std::fs::rename(tmp, &to).with_context(|| format!("renaming into {}", to.display())).map_err(io)?;
+        std::fs::rename(tmp, &to).doing(|| format!("renaming into {}", to.display())).map_err(io)?;
         crate::sync_dir(&self.cfg.dir).map_err(io)?;
         Ok(entry)
     }
