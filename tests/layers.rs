@@ -385,3 +385,36 @@ fn the_library_crates_use_their_own_errors_not_anyhow() {
         assert!(f.file_name() == "lib.rs" || !text.contains("anyhow"), "{:?} names anyhow", f.path());
     }
 }
+
+/// ARCHITECTURE.md, "Must hold": no crate re-exports another crate's error as its own (a crate
+/// either has its error type or names the one it uses where it uses it).
+#[test]
+fn no_crate_re_exports_another_crates_error() {
+    let mut found = Vec::new();
+    for dir in CRATE_DIRS {
+        let mut stack = vec![workspace().join(dir).join("src")];
+        while let Some(d) = stack.pop() {
+            for e in std::fs::read_dir(&d).unwrap().flatten() {
+                let p = e.path();
+                if p.is_dir() {
+                    stack.push(p);
+                    continue;
+                }
+                if p.extension().is_none_or(|x| x != "rs") {
+                    continue;
+                }
+                for l in std::fs::read_to_string(&p).unwrap().lines() {
+                    let Some(path) = l.trim().strip_prefix("pub use ") else { continue };
+                    let local = ["crate::", "self::", "super::"].iter().any(|s| path.starts_with(s))
+                        || !path.contains("::")
+                        || std::fs::metadata(p.with_file_name(format!("{}.rs", path.split("::").next().unwrap())))
+                            .is_ok();
+                    if !local && path.contains("Error") {
+                        found.push(format!("{}: {}", p.display(), l.trim()));
+                    }
+                }
+            }
+        }
+    }
+    assert!(found.is_empty(), "another crate's error re-exported:\n{}", found.join("\n"));
+}

@@ -6,5 +6,3 @@
 pub mod env;
 pub mod eval;
 pub mod reward;
-
-pub use imaging::{Error, Result};

@@ -8,5 +8,3 @@ pub mod features;
 pub mod geometry;
 pub mod vo;
 pub mod vocabulary;
-
-pub use imaging::{Error, Result};
