@@ -194,6 +194,22 @@ fn workspace() -> std::path::PathBuf {
     std::path::Path::new(env!("CARGO_MANIFEST_DIR")).parent().unwrap().to_path_buf()
 }
 
+/// Every `.rs` file under `root` but build scripts and anything in a `target` folder.
+fn rs_files(root: &std::path::Path) -> Vec<std::path::PathBuf> {
+    let (mut out, mut stack) = (Vec::new(), vec![root.to_path_buf()]);
+    while let Some(d) = stack.pop() {
+        for e in std::fs::read_dir(&d).unwrap().flatten() {
+            let p = e.path();
+            if p.is_dir() && !p.ends_with("target") {
+                stack.push(p);
+            } else if p.extension().is_some_and(|x| x == "rs") && !p.ends_with("build.rs") {
+                out.push(p);
+            }
+        }
+    }
+    out
+}
+
 /// A source file without its line comments (docs name modules freely) and without its unit
 /// tests (a test may reach anywhere in its crate).
 fn code_of(path: &std::path::Path) -> String {
@@ -289,18 +305,7 @@ fn no_crate_lists_a_dependency_its_code_never_names() {
     for dir in CRATE_DIRS.iter().chain(&["tests"]) {
         let root = workspace().join(dir);
         let manifest = std::fs::read_to_string(root.join("Cargo.toml")).unwrap();
-        let mut code = String::new();
-        let mut stack = vec![root.clone()];
-        while let Some(d) = stack.pop() {
-            for e in std::fs::read_dir(&d).unwrap().flatten() {
-                let p = e.path();
-                if p.is_dir() && !p.ends_with("target") {
-                    stack.push(p);
-                } else if p.extension().is_some_and(|x| x == "rs") && !p.ends_with("build.rs") {
-                    code += &std::fs::read_to_string(&p).unwrap();
-                }
-            }
-        }
+        let code: String = rs_files(&root).iter().map(|p| std::fs::read_to_string(p).unwrap()).collect();
         let mut section = String::new();
         for line in manifest.lines() {
             let l = line.trim();
@@ -355,19 +360,9 @@ fn the_node_loops_stay_under_80_lines() {
 /// `evaluation` still uses it throughout (issue 38, left).
 #[test]
 fn the_library_crates_use_their_own_errors_not_anyhow() {
-    let libraries = [
-        "common/wire",
-        "common/ros",
-        "common/imaging",
-        "common/vision",
-        "common/policy",
-        "common/settings",
-        "common/sim",
-        "common/agent",
-        "common/bus",
-        "common/collect",
-        "common/scenes",
-    ];
+    // Every crate under common/ but node (checked below) and evaluation (not yet).
+    let libraries =
+        CRATE_DIRS.iter().filter(|d| d.starts_with("common/") && !["common/node", "common/evaluation"].contains(d));
     let mut users = Vec::new();
     for dir in libraries {
         let manifest = std::fs::read_to_string(workspace().join(dir).join("Cargo.toml")).unwrap();
@@ -392,26 +387,14 @@ fn the_library_crates_use_their_own_errors_not_anyhow() {
 fn no_crate_re_exports_another_crates_error() {
     let mut found = Vec::new();
     for dir in CRATE_DIRS {
-        let mut stack = vec![workspace().join(dir).join("src")];
-        while let Some(d) = stack.pop() {
-            for e in std::fs::read_dir(&d).unwrap().flatten() {
-                let p = e.path();
-                if p.is_dir() {
-                    stack.push(p);
-                    continue;
-                }
-                if p.extension().is_none_or(|x| x != "rs") {
-                    continue;
-                }
-                for l in std::fs::read_to_string(&p).unwrap().lines() {
-                    let Some(path) = l.trim().strip_prefix("pub use ") else { continue };
-                    let local = ["crate::", "self::", "super::"].iter().any(|s| path.starts_with(s))
-                        || !path.contains("::")
-                        || std::fs::metadata(p.with_file_name(format!("{}.rs", path.split("::").next().unwrap())))
-                            .is_ok();
-                    if !local && path.contains("Error") {
-                        found.push(format!("{}: {}", p.display(), l.trim()));
-                    }
+        for p in rs_files(&workspace().join(dir).join("src")) {
+            for l in std::fs::read_to_string(&p).unwrap().lines() {
+                let Some(path) = l.trim().strip_prefix("pub use ") else { continue };
+                let local = ["crate::", "self::", "super::"].iter().any(|s| path.starts_with(s))
+                    || !path.contains("::")
+                    || std::fs::metadata(p.with_file_name(format!("{}.rs", path.split("::").next().unwrap()))).is_ok();
+                if !local && path.contains("Error") {
+                    found.push(format!("{}: {}", p.display(), l.trim()));
                 }
             }
         }
