@@ -360,9 +360,8 @@ fn the_node_loops_stay_under_80_lines() {
 /// `evaluation` still uses it throughout (issue 38, left).
 #[test]
 fn the_library_crates_use_their_own_errors_not_anyhow() {
-    // Every crate under common/ but node (checked below) and evaluation (not yet).
-    let libraries =
-        CRATE_DIRS.iter().filter(|d| d.starts_with("common/") && !["common/node", "common/evaluation"].contains(d));
+    // Every crate under common/ but node (checked below).
+    let libraries = CRATE_DIRS.iter().filter(|d| d.starts_with("common/") && **d != "common/node");
     let mut users = Vec::new();
     for dir in libraries {
         let manifest = std::fs::read_to_string(workspace().join(dir).join("Cargo.toml")).unwrap();

@@ -141,14 +141,14 @@ pub fn run(cli: Cli) -> anyhow::Result<()> {
         Command::Dataset(c) => dataset::run(c),
         Command::Crf(c) => crf::run(c),
         Command::Sim(c) => sim::run(c),
-        Command::Eval(c) => match c.sub {
+        Command::Eval(c) => Ok(match c.sub {
             Some(EvalSub::Table(a)) => eval::run_table(&a),
             Some(EvalSub::Compare(a)) => eval::run_compare(&a),
             Some(EvalSub::Results(a)) => results::run(&a),
             Some(EvalSub::Rewards(a)) => evaluation::rewards::run(&a),
             None => eval::run_one(&c.run),
-        },
-        Command::Vo(c) => vo::run(c),
+        }?),
+        Command::Vo(c) => Ok(vo::run(c)?),
         Command::Train(a) => train::run(a),
         Command::Imitate(a) => imitate::run(a),
         Command::Policy(c) => policy::run(c),

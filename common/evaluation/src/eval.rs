@@ -2,7 +2,7 @@
 
 use crate::judge::{self, JudgeKind, Score};
 use crate::plot::{line_chart, Series};
-use anyhow::Context;
+use crate::{bail, ensure, Context, Result};
 use clap::Args;
 use imaging::image::contact_sheet;
 use imaging::{control::Controller, registry::ControllerSpec};
@@ -53,8 +53,8 @@ pub struct TableArgs {
 pub const CELL_CACHE_VERSION: u32 = 1;
 
 /// BLAKE3 of every file under `dir` (relative path, length and bytes, in sorted order), hex.
-pub fn dir_digest(dir: &Path) -> anyhow::Result<String> {
-    fn walk(d: &Path, out: &mut Vec<PathBuf>) -> anyhow::Result<()> {
+pub fn dir_digest(dir: &Path) -> Result<String> {
+    fn walk(d: &Path, out: &mut Vec<PathBuf>) -> Result<()> {
         for e in std::fs::read_dir(d).with_context(|| format!("reading {}", d.display()))? {
             let p = e.with_context(|| format!("reading {}", d.display()))?.path();
             if p.is_dir() {
@@ -82,7 +82,7 @@ pub fn dir_digest(dir: &Path) -> anyhow::Result<String> {
 
 /// What a cell's verdict depends on besides its sequence: the judge, its runs and pace, its
 /// vocabulary's bytes, how many runs share the machine.
-pub fn judge_settings(judge: &Judge, repeats: usize) -> anyhow::Result<String> {
+pub fn judge_settings(judge: &Judge, repeats: usize) -> Result<String> {
     Ok(match judge {
         Judge::Expo => format!("expo repeats={repeats}"),
         Judge::Orbslam3(j) => {
@@ -100,13 +100,7 @@ pub fn judge_settings(judge: &Judge, repeats: usize) -> anyhow::Result<String> {
 /// The key of one cell in OUT/cells: the cache's version, the sequence's digest, the controller
 /// (for `policy:FILE` its column's name, the file's stem, and its weights' digest), the frame size, the speed and the judge's
 /// settings. Anything else that moves a verdict must be in one of them.
-pub fn cell_key(
-    seq_digest: &str,
-    spec: &str,
-    size: (usize, usize),
-    speed: usize,
-    judge: &str,
-) -> anyhow::Result<String> {
+pub fn cell_key(seq_digest: &str, spec: &str, size: (usize, usize), speed: usize, judge: &str) -> Result<String> {
     let weights = match spec.strip_prefix("policy:") {
         Some(f) => {
             let b = std::fs::read(f).with_context(|| format!("reading {f}"))?;
@@ -183,13 +177,13 @@ pub enum Judge {
 }
 
 impl JudgeArgs {
-    pub fn resolve(&self) -> anyhow::Result<(Judge, usize)> {
+    pub fn resolve(&self) -> Result<(Judge, usize)> {
         let vocab = self.vocab.clone().unwrap_or_else(default_vocabulary);
         // The paper's judge unless another is named: a table that quietly switched judges would
         // read like the paper's and not be it.
         let kind = self.judge.unwrap_or(JudgeKind::Orbslam3);
         let repeats = self.repeats.unwrap_or(if kind == JudgeKind::Orbslam3 { 3 } else { 1 });
-        anyhow::ensure!(repeats >= 1, "--repeats must be at least 1");
+        ensure!(repeats >= 1, "--repeats must be at least 1");
         Ok(match kind {
             JudgeKind::Expo => (Judge::Expo, repeats),
             JudgeKind::Orbslam3 => {
@@ -300,7 +294,7 @@ pub struct CompareArgs {
 }
 
 /// `expo eval` without a subcommand: one controller over one sequence, its summary printed.
-pub fn run_one(a: &EvalArgs) -> anyhow::Result<()> {
+pub fn run_one(a: &EvalArgs) -> Result<()> {
     let missing: Vec<&str> =
         [("--seq", a.seq.is_none()), ("--controller", a.controller.is_none()), ("--out", a.out.is_none())]
             .iter()
@@ -308,7 +302,7 @@ pub fn run_one(a: &EvalArgs) -> anyhow::Result<()> {
             .map(|(n, _)| *n)
             .collect();
     if !missing.is_empty() {
-        anyhow::bail!("expo eval needs {} (or use `expo eval compare`)", missing.join(", "));
+        bail!("expo eval needs {} (or use `expo eval compare`)", missing.join(", "));
     }
     let run = eval_one(a)?;
     if a.json {
@@ -320,7 +314,7 @@ pub fn run_one(a: &EvalArgs) -> anyhow::Result<()> {
 }
 
 /// `expo eval table`: the table made, its JSON or markdown printed.
-pub fn run_table(a: &TableArgs) -> anyhow::Result<()> {
+pub fn run_table(a: &TableArgs) -> Result<()> {
     let (md, cells) = table(a)?;
     if a.json {
         println!("{}", serde_json::to_string_pretty(&cells)?);
@@ -331,7 +325,7 @@ pub fn run_table(a: &TableArgs) -> anyhow::Result<()> {
 }
 
 /// `expo eval compare`: the comparison made, its table printed.
-pub fn run_compare(a: &CompareArgs) -> anyhow::Result<()> {
+pub fn run_compare(a: &CompareArgs) -> Result<()> {
     let table = compare(a)?;
     print!("{table}");
     println!("charts, table and image strip in {}", a.out.display());
@@ -343,11 +337,11 @@ pub const WORK_SIZE: (usize, usize) = (256, 192);
 /// `WORK_SIZE` as `--size` spells it (the default of `eval` and `eval table`).
 const WORK_SIZE_ARG: &str = "256x192";
 
-fn load(seq: &Path, crf: Option<&str>) -> anyhow::Result<Arc<SequenceData>> {
+fn load(seq: &Path, crf: Option<&str>) -> Result<Arc<SequenceData>> {
     load_at(seq, crf, WORK_SIZE)
 }
 
-fn load_at(seq: &Path, crf: Option<&str>, size: (usize, usize)) -> anyhow::Result<Arc<SequenceData>> {
+fn load_at(seq: &Path, crf: Option<&str>, size: (usize, usize)) -> Result<Arc<SequenceData>> {
     let resp = match crf {
         Some(_) => Some(scenes::resolve_response(seq, crf)?.0),
         None => None,
@@ -361,7 +355,7 @@ fn controllers_help() -> String {
 }
 
 /// A controller from its command-line name, with the side of the stacked input it takes.
-pub fn controller(spec: &str, data: &SequenceData) -> anyhow::Result<(Box<dyn Controller>, usize)> {
+pub fn controller(spec: &str, data: &SequenceData) -> Result<(Box<dyn Controller>, usize)> {
     let parsed: ControllerSpec = spec.parse()?;
     if let ControllerSpec::Policy(file) = &parsed {
         let p = agent::policy::Policy::load(file).with_context(|| format!("controller `{spec}`"))?;
@@ -396,7 +390,7 @@ fn human(s: &Summary) -> String {
 }
 
 /// Writes a run's CSV, summary, plots and trajectories into `out`.
-fn write_run(run: &EvalRun, out: &Path) -> anyhow::Result<()> {
+fn write_run(run: &EvalRun, out: &Path) -> Result<()> {
     std::fs::create_dir_all(out).with_context(|| format!("creating {}", out.display()))?;
     crate::plot::write_csv(&out.join("frames.csv"), run.records.iter())?;
     std::fs::write(out.join("summary.json"), serde_json::to_string_pretty(&run.summary)?)
@@ -422,13 +416,13 @@ fn write_run(run: &EvalRun, out: &Path) -> anyhow::Result<()> {
     Ok(())
 }
 
-fn config(speed: usize, reward: RewardKind) -> anyhow::Result<EvalConfig> {
-    anyhow::ensure!(speed >= 1, "--speed must be at least 1");
+fn config(speed: usize, reward: RewardKind) -> Result<EvalConfig> {
+    ensure!(speed >= 1, "--speed must be at least 1");
     Ok(EvalConfig { speed, reward, ..EvalConfig::default() })
 }
 
 /// `expo eval`: runs one controller and writes its outputs.
-pub fn eval_one(a: &EvalArgs) -> anyhow::Result<EvalRun> {
+pub fn eval_one(a: &EvalArgs) -> Result<EvalRun> {
     let (seq, spec, out) = (
         a.seq.as_ref().context("--seq")?,
         a.controller.as_ref().context("--controller")?,
@@ -472,9 +466,9 @@ pub fn eval_one(a: &EvalArgs) -> anyhow::Result<EvalRun> {
 }
 
 /// `expo eval compare`: returns the markdown table it wrote.
-pub fn compare(a: &CompareArgs) -> anyhow::Result<String> {
+pub fn compare(a: &CompareArgs) -> Result<String> {
     if a.controllers.is_empty() {
-        anyhow::bail!("--controllers needs at least one controller");
+        bail!("--controllers needs at least one controller");
     }
     let data = load(&a.seq, a.crf.as_deref())?;
     let mut controllers = Vec::new();
@@ -957,13 +951,13 @@ fn apply_scores(cell: &mut Cell, scores: Vec<Score>) {
 /// cannot tell from it marked "≈" (`leading_group`), "-" for a failure),
 /// `table.json` (every cell), and `reaction.png` (frames to return on target after each step of
 /// light, per controller, on the sequences that have steps). Returns the markdown and the cells.
-pub fn table(a: &TableArgs) -> anyhow::Result<(String, Vec<Cell>)> {
+pub fn table(a: &TableArgs) -> Result<(String, Vec<Cell>)> {
     use rayon::prelude::*;
-    anyhow::ensure!(!a.speeds.is_empty() && a.speeds.iter().all(|&s| s >= 1), "--speeds: each at least 1");
+    ensure!(!a.speeds.is_empty() && a.speeds.iter().all(|&s| s >= 1), "--speeds: each at least 1");
     let names: std::collections::BTreeSet<_> = a.seq.iter().map(|s| s.file_name()).collect();
-    anyhow::ensure!(names.len() == a.seq.len(), "--seq: two sequences share a folder name (rows are named by it)");
+    ensure!(names.len() == a.seq.len(), "--seq: two sequences share a folder name (rows are named by it)");
     let (judge, repeats) = a.judge.resolve()?;
-    let data: Vec<Arc<SequenceData>> = a.seq.iter().map(|s| load_at(s, None, a.size)).collect::<anyhow::Result<_>>()?;
+    let data: Vec<Arc<SequenceData>> = a.seq.iter().map(|s| load_at(s, None, a.size)).collect::<Result<_>>()?;
     // Every controller builds on every sequence before anything runs: a bad name fails at once.
     for d in &data {
         for spec in &a.controllers {
@@ -973,7 +967,7 @@ pub fn table(a: &TableArgs) -> anyhow::Result<(String, Vec<Cell>)> {
     // A column (and the folder of its frames) is named by its label: no two alike.
     let mut seen = std::collections::BTreeSet::new();
     for spec in &a.controllers {
-        anyhow::ensure!(seen.insert(label(spec)), "--controllers: two share the column name `{}`", label(spec));
+        ensure!(seen.insert(label(spec)), "--controllers: two share the column name `{}`", label(spec));
     }
     let jobs: Vec<(usize, usize, &String)> = (0..data.len())
         .flat_map(|i| a.speeds.iter().flat_map(move |&sp| a.controllers.iter().map(move |c| (i, sp, c))))
@@ -981,11 +975,11 @@ pub fn table(a: &TableArgs) -> anyhow::Result<(String, Vec<Cell>)> {
     // Cells judged before with the same inputs are read back (OUT/cells/<key>.json).
     let cache = a.out.join("cells");
     let settings = judge_settings(&judge, repeats)?;
-    let digests: Vec<String> = a.seq.iter().map(|s| dir_digest(s)).collect::<anyhow::Result<_>>()?;
+    let digests: Vec<String> = a.seq.iter().map(|s| dir_digest(s)).collect::<Result<_>>()?;
     let keys: Vec<String> = jobs
         .iter()
         .map(|&(i, speed, spec)| cell_key(&digests[i], spec, a.size, speed, &settings))
-        .collect::<anyhow::Result<_>>()?;
+        .collect::<Result<_>>()?;
     if !a.no_cache {
         std::fs::create_dir_all(&cache).with_context(|| format!("creating {}", cache.display()))?;
     }
@@ -1046,12 +1040,13 @@ pub fn table(a: &TableArgs) -> anyhow::Result<(String, Vec<Cell>)> {
             }
         })
         .build()
+        .map_err(std::io::Error::other)
         .context("the table's worker threads")?;
     let cells: Vec<Cell> = pool.install(|| {
         jobs.par_iter()
             .zip(&keys)
             .zip(&kept)
-            .map(|((&(i, speed, spec), key), kept)| -> anyhow::Result<Cell> {
+            .map(|((&(i, speed, spec), key), kept)| -> Result<Cell> {
                 let seq = a.seq[i].file_name().map(|n| n.to_string_lossy().into_owned()).unwrap_or_default();
                 if let Some(c) = kept {
                     // The same inputs under another folder name: the row is named by this one.
@@ -1077,7 +1072,7 @@ pub fn table(a: &TableArgs) -> anyhow::Result<(String, Vec<Cell>)> {
                 }
                 let mut cell = cell_of(&seq, speed, spec, &run);
                 if let Judge::Orbslam3(j) = &judge {
-                    anyhow::ensure!(d.intrinsics.is_some(), "{}: no camera.txt for ORB-SLAM3", a.seq[i].display());
+                    ensure!(d.intrinsics.is_some(), "{}: no camera.txt for ORB-SLAM3", a.seq[i].display());
                     let scores = judge::judge_run(j, &dir, &run, &a.seq[i], repeats)?;
                     apply_scores(&mut cell, scores);
                     if a.judge.save_frames.is_none() {
@@ -1096,7 +1091,7 @@ pub fn table(a: &TableArgs) -> anyhow::Result<(String, Vec<Cell>)> {
                 tick(Some(&format!("{seq} x{speed} {}", label(spec))));
                 Ok(cell)
             })
-            .collect::<anyhow::Result<_>>()
+            .collect::<Result<_>>()
     })?;
     pb.finish_and_clear();
     std::fs::create_dir_all(&a.out).with_context(|| format!("creating {}", a.out.display()))?;

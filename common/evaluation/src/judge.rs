@@ -15,7 +15,7 @@
 //! `width height`; with `times.txt` and `frames/`, DSO's `files=`, `calib=` read the folder) and
 //! `orbslam3.yaml` (ORB-SLAM3's settings for them).
 
-use anyhow::{bail, Context};
+use crate::{bail, ensure, Context, Error, Result};
 use imaging::trajectory::StampedPose;
 use nalgebra::{Isometry3, Matrix3, Rotation3, Translation3, UnitQuaternion};
 use serde::{Deserialize, Serialize};
@@ -64,7 +64,7 @@ pub const FAILURE_TRACKED_FRACTION: f64 = 0.5;
 
 const SCRIPT: &str = include_str!("../judge/orbslam3_judge.py");
 
-fn io<T>(r: std::io::Result<T>, what: &str, path: &Path) -> anyhow::Result<T> {
+fn io<T>(r: std::io::Result<T>, what: &str, path: &Path) -> Result<T> {
     r.with_context(|| format!("{what} {}", path.display()))
 }
 
@@ -106,8 +106,8 @@ fn fps_of(stamps: &[f64]) -> f64 {
 
 /// Writes a run's frames as the judge sees them into `dir` (see the module's docs).
 /// `intrinsics` are the frames' (at the working size).
-pub fn save_frames(dir: &Path, run: &EvalRun, intrinsics: Option<&Intrinsics>) -> anyhow::Result<()> {
-    anyhow::ensure!(!run.frames.is_empty(), "the run kept no frames (EvalConfig::keep_all_frames)");
+pub fn save_frames(dir: &Path, run: &EvalRun, intrinsics: Option<&Intrinsics>) -> Result<()> {
+    ensure!(!run.frames.is_empty(), "the run kept no frames (EvalConfig::keep_all_frames)");
     let frames_dir = dir.join("frames");
     io(std::fs::create_dir_all(&frames_dir), "creating", &frames_dir)?;
     // TUM's three header lines exactly: ORB-SLAM3's mono_tum skips three lines, no more, no less.
@@ -168,8 +168,8 @@ pub struct SavedFrame {
 
 /// Reads a folder written by [`save_frames`]: every listed frame with its exposure, and the
 /// ground truth when there is one. Errors name the file and line.
-pub fn read_frames(dir: &Path) -> anyhow::Result<(Vec<SavedFrame>, Option<Vec<StampedPose>>)> {
-    let rows = |name: &str, fields: usize| -> anyhow::Result<Vec<(usize, Vec<String>)>> {
+pub fn read_frames(dir: &Path) -> Result<(Vec<SavedFrame>, Option<Vec<StampedPose>>)> {
+    let rows = |name: &str, fields: usize| -> Result<Vec<(usize, Vec<String>)>> {
         let p = dir.join(name);
         let text = io(std::fs::read_to_string(&p), "reading", &p)?;
         let mut out = Vec::new();
@@ -186,12 +186,12 @@ pub fn read_frames(dir: &Path) -> anyhow::Result<(Vec<SavedFrame>, Option<Vec<St
         }
         Ok(out)
     };
-    let num = |s: &str, file: &str, line: usize| -> anyhow::Result<f64> {
+    let num = |s: &str, file: &str, line: usize| -> Result<f64> {
         s.parse::<f64>().ok().filter(|v| v.is_finite()).with_context(|| format!("{file}:{line}: `{s}` is not a number"))
     };
     let listed = rows("rgb.txt", 2)?;
     let exposures = rows("exposure.txt", 4)?;
-    anyhow::ensure!(
+    ensure!(
         listed.len() == exposures.len(),
         "{}: {} frames listed but exposure.txt has {}",
         dir.display(),
@@ -201,13 +201,13 @@ pub fn read_frames(dir: &Path) -> anyhow::Result<(Vec<SavedFrame>, Option<Vec<St
     let mut frames = Vec::new();
     for ((li, l), (ei, e)) in listed.iter().zip(&exposures) {
         let t = num(&l[0], "rgb.txt", *li)?;
-        anyhow::ensure!(
+        ensure!(
             (num(&e[0], "exposure.txt", *ei)? - t).abs() < 1e-6,
             "exposure.txt:{ei}: timestamp {} is not rgb.txt's {t}",
             e[0]
         );
         let path = dir.join(&l[1]);
-        anyhow::ensure!(path.is_file(), "rgb.txt:{li}: {} does not exist", path.display());
+        ensure!(path.is_file(), "rgb.txt:{li}: {} does not exist", path.display());
         frames.push(SavedFrame {
             timestamp: t,
             path,
@@ -288,7 +288,7 @@ fn isometry(m: &[f64]) -> Option<Isometry3<f64>> {
 
 impl TrackRun {
     /// Parses the judge script's JSON; nothing in it is trusted (states known, poses rigid).
-    pub fn parse(bytes: &[u8], origin: &Path) -> anyhow::Result<TrackRun> {
+    pub fn parse(bytes: &[u8], origin: &Path) -> Result<TrackRun> {
         let run: JsonRun =
             serde_json::from_slice(bytes).with_context(|| format!("{}: not the judge's JSON", origin.display()))?;
         let mut states = Vec::with_capacity(run.frames.len());
@@ -388,19 +388,19 @@ pub struct Orbslam3 {
 }
 
 impl Orbslam3 {
-    pub fn new(vocabulary: &Path, period_ms: f64, jobs: usize) -> anyhow::Result<Self> {
-        anyhow::ensure!(jobs >= 1, "--judge-jobs must be at least 1");
+    pub fn new(vocabulary: &Path, period_ms: f64, jobs: usize) -> Result<Self> {
+        ensure!(jobs >= 1, "--judge-jobs must be at least 1");
         let python = orbslam3_python().context(
             "ORB-SLAM3 (the table's judge) is not installed: run scripts/setup.sh (it makes the pyorbslam3 venv), \
              or set EXPO_ORBSLAM3_PYTHON; --judge expo judges with expo's own VO instead",
         )?;
-        anyhow::ensure!(
+        ensure!(
             vocabulary.is_file(),
             "ORB-SLAM3's vocabulary {} does not exist: make it with `expo vo vocabulary` (scripts/demo.sh does), \
              or give --vocab; --judge expo judges with expo's own VO instead",
             vocabulary.display()
         );
-        anyhow::ensure!(period_ms.is_finite() && period_ms >= 0.0, "--judge-period-ms must be a non-negative number");
+        ensure!(period_ms.is_finite() && period_ms >= 0.0, "--judge-period-ms must be a non-negative number");
         let dir = tempfile::tempdir().context("a temporary folder for the judge's script")?;
         let script = dir.path().join("orbslam3_judge.py");
         io(std::fs::write(&script, SCRIPT), "writing", &script)?;
@@ -439,7 +439,7 @@ impl Orbslam3 {
 
     /// One run over a folder from [`save_frames`]; `tag` names its JSON and log beside the
     /// frames. Err: the run crashed, timed out or said nothing readable (its log says why).
-    pub fn track(&self, frames: &Path, tag: &str) -> anyhow::Result<TrackRun> {
+    pub fn track(&self, frames: &Path, tag: &str) -> Result<TrackRun> {
         let out = frames.join(format!("orbslam3-{tag}.json"));
         let log_path = frames.join(format!("orbslam3-{tag}.log"));
         let log = io(std::fs::File::create(&log_path), "creating", &log_path)?;
@@ -461,11 +461,10 @@ impl Orbslam3 {
             .stderr(log);
         let _slot = self.slot();
         let (reply, spawned) = mpsc::channel();
-        self.spawner.send((cmd, reply)).ok().context("the judge's spawner thread is gone")?;
-        let mut child = spawned
-            .recv()
-            .context("the judge's spawner thread is gone")?
-            .with_context(|| format!("starting {}", self.python.display()))?;
+        let gone = || Error::Judge("the judge's spawner thread is gone".into());
+        self.spawner.send((cmd, reply)).map_err(|_| gone())?;
+        let mut child =
+            spawned.recv().map_err(|_| gone())?.with_context(|| format!("starting {}", self.python.display()))?;
         let start = Instant::now();
         let status = loop {
             if let Some(s) = child.try_wait().context("waiting for ORB-SLAM3")? {
@@ -474,12 +473,12 @@ impl Orbslam3 {
             if start.elapsed() > RUN_TIMEOUT {
                 let _ = child.kill();
                 let _ = child.wait();
-                bail!(
+                return Err(Error::Judge(format!(
                     "ORB-SLAM3 ran over {} s on {} (log: {})",
                     RUN_TIMEOUT.as_secs(),
                     frames.display(),
                     log_path.display()
-                );
+                )));
             }
             std::thread::sleep(Duration::from_millis(20));
         };
@@ -491,7 +490,11 @@ impl Orbslam3 {
                 .take(3)
                 .collect::<Vec<_>>()
                 .join(" | ");
-            bail!("ORB-SLAM3 exited with {status} on {} (log {}: {tail})", frames.display(), log_path.display());
+            return Err(Error::Judge(format!(
+                "ORB-SLAM3 exited with {status} on {} (log {}: {tail})",
+                frames.display(),
+                log_path.display()
+            )));
         }
         TrackRun::parse(&io(std::fs::read(&out), "reading", &out)?, &out)
     }
@@ -667,13 +670,7 @@ pub fn score(gt: &[Isometry3<f64>], run: &TrackRun, wall_s: f64) -> Score {
 
 /// Runs ORB-SLAM3 `repeats` times over `dir`, where `run`'s frames were saved, scoring each run
 /// against their ground truth; `seq` names the sequence in the error when it has none.
-pub fn judge_run(
-    judge: &Orbslam3,
-    dir: &Path,
-    run: &EvalRun,
-    seq: &Path,
-    repeats: usize,
-) -> anyhow::Result<Vec<Score>> {
+pub fn judge_run(judge: &Orbslam3, dir: &Path, run: &EvalRun, seq: &Path, repeats: usize) -> Result<Vec<Score>> {
     let gt: Option<Vec<Isometry3<f64>>> = run.frames.iter().map(|f| f.pose).collect();
     let gt =
         gt.with_context(|| format!("{}: ORB-SLAM3 is judged against ground truth, and there is none", seq.display()))?;

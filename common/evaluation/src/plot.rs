@@ -1,14 +1,14 @@
 //! PNG line charts (plotters) for training and evaluation curves: output files, like the
 //! dataset writers.
 
-use anyhow::Context;
+use crate::{Context, Error, Result};
 use plotters::prelude::*;
 use std::path::Path;
 use std::sync::OnceLock;
 
 /// The font plots use: `$EXPO_FONT`, else DejaVu Sans (Debian's fonts-dejavu-core, installed by
 /// scripts/setup.sh). Registered once per process.
-fn init_font() -> anyhow::Result<()> {
+fn init_font() -> Result<()> {
     static FONT: OnceLock<Result<(), String>> = OnceLock::new();
     FONT.get_or_init(|| {
         let path =
@@ -20,7 +20,12 @@ fn init_font() -> anyhow::Result<()> {
             .map_err(|_| format!("plot font {path}: not a TrueType/OpenType font"))
     })
     .clone()
-    .map_err(anyhow::Error::msg)
+    .map_err(Error::Plot)
+}
+
+/// A plotters error as this crate's, with what was being drawn.
+fn plotting<E: std::fmt::Display>(what: &str) -> impl FnOnce(E) -> Error + '_ {
+    move |e| Error::Plot(format!("{what}: {e}"))
 }
 
 /// One named curve.
@@ -37,7 +42,7 @@ pub fn line_chart(
     y_label: &str,
     series: &[Series],
     log_y: bool,
-) -> anyhow::Result<()> {
+) -> Result<()> {
     init_font()?;
     let pts = || {
         series
@@ -62,12 +67,12 @@ pub fn line_chart(
         (y0, y1) = (y0 - pad, y1 + pad);
     }
     let root = BitMapBackend::new(path, (1000, 500)).into_drawing_area();
-    root.fill(&WHITE).context("plot background")?;
+    root.fill(&WHITE).map_err(plotting("plot background"))?;
     // The two axis kinds are different types; one macro body serves both.
     macro_rules! finish {
         ($chart:expr) => {{
-            let mut chart = $chart.context("plot axes")?;
-            chart.configure_mesh().x_desc(x_label).y_desc(y_label).draw().context("plot mesh")?;
+            let mut chart = $chart.map_err(plotting("plot axes"))?;
+            chart.configure_mesh().x_desc(x_label).y_desc(y_label).draw().map_err(plotting("plot mesh"))?;
             for (i, s) in series.iter().enumerate() {
                 let color = Palette99::pick(i).to_rgba();
                 chart
@@ -75,7 +80,7 @@ pub fn line_chart(
                         s.points.iter().copied().filter(|p| !log_y || p.1 > 0.0),
                         color.stroke_width(2),
                     ))
-                    .context("plot series")?
+                    .map_err(plotting("plot series"))?
                     .label(s.name.clone())
                     .legend(move |(x, y)| PathElement::new(vec![(x, y), (x + 20, y)], color.stroke_width(2)));
             }
@@ -84,7 +89,7 @@ pub fn line_chart(
                 .background_style(WHITE.mix(0.8))
                 .border_style(BLACK)
                 .draw()
-                .context("plot legend")?;
+                .map_err(plotting("plot legend"))?;
         }};
     }
     let mut builder = ChartBuilder::on(&root);
@@ -94,12 +99,12 @@ pub fn line_chart(
     } else {
         finish!(builder.build_cartesian_2d(x0..x1, y0..y1));
     }
-    root.present().with_context(|| format!("writing {}", path.display()))?;
+    root.present().map_err(plotting(&format!("writing {}", path.display())))?;
     Ok(())
 }
 
 /// Writes rows (`#[derive(Serialize)]` structs; their field names are the header) as a CSV file.
-pub fn write_csv<T: serde::Serialize>(path: &Path, rows: impl Iterator<Item = T>) -> anyhow::Result<()> {
+pub fn write_csv<T: serde::Serialize>(path: &Path, rows: impl Iterator<Item = T>) -> Result<()> {
     let mut w = csv::Writer::from_path(path).with_context(|| format!("creating {}", path.display()))?;
     for r in rows {
         w.serialize(r).with_context(|| format!("writing {}", path.display()))?;
@@ -109,7 +114,7 @@ pub fn write_csv<T: serde::Serialize>(path: &Path, rows: impl Iterator<Item = T>
 
 /// The rows of a CSV file with a header, by column name; a missing file is no rows, a bad row
 /// an error naming the file and line.
-pub fn read_csv<T: serde::de::DeserializeOwned>(path: &Path) -> anyhow::Result<Vec<T>> {
+pub fn read_csv<T: serde::de::DeserializeOwned>(path: &Path) -> Result<Vec<T>> {
     if !path.exists() {
         return Ok(Vec::new());
     }
@@ -118,14 +123,14 @@ pub fn read_csv<T: serde::de::DeserializeOwned>(path: &Path) -> anyhow::Result<V
         .map(|row| {
             row.map_err(|e| {
                 let line = e.position().map_or(0, |p| p.line());
-                anyhow::anyhow!("{}:{line}: {e}", path.display())
+                Error::Invalid(format!("{}:{line}: {e}", path.display()))
             })
         })
         .collect()
 }
 
 /// Draws training.png from a learner's returns.csv and losses.csv in `out`.
-pub fn training_curves(out: &Path) -> anyhow::Result<()> {
+pub fn training_curves(out: &Path) -> Result<()> {
     /// The columns of the learner's returns.csv the chart uses.
     #[derive(serde::Deserialize)]
     struct Ret {

@@ -7,7 +7,7 @@
 //! is that row's best in the other. A rule that repeats has none.
 
 use crate::eval::{label, TableJson, WorldRow};
-use anyhow::Context;
+use crate::{bail, ensure, Context, Result};
 use clap::Args;
 use std::fmt::Write as _;
 use std::path::PathBuf;
@@ -38,10 +38,10 @@ pub struct ResultsArgs {
 pub const BEGIN: &str = "<!-- results:begin -->";
 pub const END: &str = "<!-- results:end -->";
 
-pub fn run(a: &ResultsArgs) -> anyhow::Result<()> {
+pub fn run(a: &ResultsArgs) -> Result<()> {
     let tables = read(&a.table)?;
     let again = read(&a.again)?;
-    anyhow::ensure!(
+    ensure!(
         again.is_empty() || again.len() == tables.len(),
         "--again: {} tables for {} (one per --table, in the same order)",
         again.len(),
@@ -72,7 +72,7 @@ pub fn run(a: &ResultsArgs) -> anyhow::Result<()> {
     Ok(())
 }
 
-fn read(paths: &[PathBuf]) -> anyhow::Result<Vec<TableJson>> {
+fn read(paths: &[PathBuf]) -> Result<Vec<TableJson>> {
     paths
         .iter()
         .map(|p| {
@@ -84,7 +84,7 @@ fn read(paths: &[PathBuf]) -> anyhow::Result<Vec<TableJson>> {
 }
 
 /// `text` with the block between [`BEGIN`] and [`END`] replaced by `block`.
-pub fn replace_block(text: &str, block: &str) -> anyhow::Result<String> {
+pub fn replace_block(text: &str, block: &str) -> Result<String> {
     let b = text.find(BEGIN).with_context(|| format!("no `{BEGIN}` line"))?;
     let e = text[b..].find(END).map(|e| b + e).with_context(|| format!("no `{END}` after `{BEGIN}`"))?;
     Ok(format!("{}{BEGIN}\n{block}{}", &text[..b], &text[e..]))
@@ -92,7 +92,7 @@ pub fn replace_block(text: &str, block: &str) -> anyhow::Result<String> {
 
 /// Every row over worlds of the tables, in order, and the controllers' labels (the first
 /// table's columns; every table must have the same).
-fn rows(tables: &[TableJson]) -> anyhow::Result<(Vec<&WorldRow>, Vec<String>)> {
+fn rows(tables: &[TableJson]) -> Result<(Vec<&WorldRow>, Vec<String>)> {
     let mut out = Vec::new();
     let mut labels: Option<Vec<String>> = None;
     for (i, t) in tables.iter().enumerate() {
@@ -100,7 +100,7 @@ fn rows(tables: &[TableJson]) -> anyhow::Result<(Vec<&WorldRow>, Vec<String>)> {
             let these: Vec<String> = r.cells.iter().map(|c| label(&c.controller)).collect();
             match &labels {
                 None => labels = Some(these),
-                Some(l) => anyhow::ensure!(
+                Some(l) => ensure!(
                     *l == these,
                     "table {}: row {} x{} has the controllers {:?}, another row {:?} (one set of columns for the page)",
                     i + 1,
@@ -113,7 +113,7 @@ fn rows(tables: &[TableJson]) -> anyhow::Result<(Vec<&WorldRow>, Vec<String>)> {
             out.push(r);
         }
     }
-    anyhow::ensure!(!out.is_empty(), "no rows over worlds (sequences named `<scene>-s<seed>`, two or more a scene)");
+    ensure!(!out.is_empty(), "no rows over worlds (sequences named `<scene>-s<seed>`, two or more a scene)");
     Ok((out, labels.unwrap_or_default()))
 }
 
@@ -144,7 +144,7 @@ fn grid(rows: &[&WorldRow], labels: &[String]) -> String {
 
 /// The README's block: the grid and what it says, in a few lines; with `again` (a second run's
 /// tables), whether the two agree.
-pub fn summary(tables: &[TableJson], again: &[TableJson]) -> anyhow::Result<String> {
+pub fn summary(tables: &[TableJson], again: &[TableJson]) -> Result<String> {
     let (rows, labels) = rows(tables)?;
     let mut md = grid(&rows, &labels);
     md.push('\n');
@@ -244,12 +244,7 @@ fn record_lines(rows: &[&WorldRow], labels: &[String]) -> String {
 }
 
 /// The whole page.
-pub fn page(
-    tables: &[TableJson],
-    names: &[String],
-    again: &[TableJson],
-    again_names: &[String],
-) -> anyhow::Result<String> {
+pub fn page(tables: &[TableJson], names: &[String], again: &[TableJson], again_names: &[String]) -> Result<String> {
     let (rows, labels) = rows(tables)?;
     let t0 = &tables[0];
     let mut md = String::from("# Results\n\n");
@@ -296,7 +291,7 @@ pub fn page(
     md += &kinds_line(&rows);
     if !again.is_empty() {
         let (rows2, labels2) = self::rows(again)?;
-        anyhow::ensure!(labels2 == labels, "--again: other controllers ({labels2:?} against {labels:?})");
+        ensure!(labels2 == labels, "--again: other controllers ({labels2:?} against {labels:?})");
         md += "\n## The same command again\n\n";
         let _ = writeln!(
             md,
@@ -315,7 +310,7 @@ pub fn page(
 /// `verdict::paired` (world wins/ties/losses by the per-world medians, the same for every pair
 /// of runs within a world, the bootstrap interval of NEW's figure minus BASE's), and the
 /// totals over rows.
-pub fn versus(tables: &[TableJson], pairs: &[String]) -> anyhow::Result<String> {
+pub fn versus(tables: &[TableJson], pairs: &[String]) -> Result<String> {
     let mut md = String::from("\n## Paired comparisons\n\n");
     md += "| new | base | row | new | base | worlds W/T/L | runs W/T/L | new - base, 95% |\n|---|---|---|---|---|---|---|---|\n";
     let mut totals = String::new();
@@ -327,7 +322,7 @@ pub fn versus(tables: &[TableJson], pairs: &[String]) -> anyhow::Result<String> 
             let spec = |l: &str| t.cells.iter().map(|c| c.controller.as_str()).find(|c| label(c) == l);
             let (Some(n), Some(b)) = (spec(new), spec(base)) else {
                 let known: std::collections::BTreeSet<String> = t.cells.iter().map(|c| label(&c.controller)).collect();
-                anyhow::bail!("--versus {pair}: a table without both (its controllers: {known:?})");
+                bail!("--versus {pair}: a table without both (its controllers: {known:?})");
             };
             for r in &t.worlds {
                 let (rn, rb) = (
@@ -376,13 +371,13 @@ pub struct Repeatability {
     pub md: String,
 }
 
-pub fn repeatability(a: &[&WorldRow], b: &[&WorldRow]) -> anyhow::Result<Repeatability> {
-    anyhow::ensure!(a.len() == b.len(), "the second run has {} rows, the first {}", b.len(), a.len());
+pub fn repeatability(a: &[&WorldRow], b: &[&WorldRow]) -> Result<Repeatability> {
+    ensure!(a.len() == b.len(), "the second run has {} rows, the first {}", b.len(), a.len());
     let mut md =
         String::from("| row | best (first) | best (second) | groups | contradictions |\n|---|---|---|---|---|\n");
     let (mut identical, mut contradictions) = (0, 0);
     for (x, y) in a.iter().zip(b) {
-        anyhow::ensure!(
+        ensure!(
             x.scene == y.scene && x.speed == y.speed && x.worlds == y.worlds,
             "the second run's row {} x{} is not the first's {} x{} on the same worlds",
             y.scene,

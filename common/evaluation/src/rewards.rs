@@ -15,7 +15,7 @@
 
 use crate::eval::{controller, runs_over, TableJson, WORK_SIZE};
 use crate::verdict::FAILURE_RMSE;
-use anyhow::Context;
+use crate::{ensure, Context, Result};
 use clap::Args;
 use imaging::sequence::SequenceData;
 use rayon::prelude::*;
@@ -110,7 +110,7 @@ pub fn rejects_agreement(reward: &[f64], failed: &[bool]) -> (f64, usize) {
     (agree, n)
 }
 
-fn load(dir: &Path) -> anyhow::Result<Arc<SequenceData>> {
+fn load(dir: &Path) -> Result<Arc<SequenceData>> {
     Ok(Arc::new(SequenceData::load(dir, WORK_SIZE, None).with_context(|| format!("loading {}", dir.display()))?))
 }
 
@@ -121,7 +121,7 @@ fn rewards_of(
     spec: &str,
     speed: usize,
     kinds: &[RewardKind],
-) -> anyhow::Result<Vec<f64>> {
+) -> Result<Vec<f64>> {
     kinds
         .iter()
         .map(|&kind| {
@@ -135,7 +135,7 @@ fn rewards_of(
 }
 
 /// Measures every (world, controller) of the tables and the agreement per row.
-pub fn measure(a: &RewardsArgs) -> anyhow::Result<RewardsPage> {
+pub fn measure(a: &RewardsArgs) -> Result<RewardsPage> {
     let kinds: Vec<RewardKind> = if a.rewards.is_empty() {
         vec![RewardKind::Stat, RewardKind::Feat, RewardKind::Pose, RewardKind::Track]
     } else {
@@ -157,7 +157,7 @@ pub fn measure(a: &RewardsArgs) -> anyhow::Result<RewardsPage> {
                 .map(|c| c.controller.clone())
                 .filter(|c| a.controllers.is_empty() || a.controllers.contains(c))
                 .collect();
-            anyhow::ensure!(
+            ensure!(
                 names.len() >= 3,
                 "{}: row {} x{} has {} of the controllers asked for; a ranking needs 3",
                 path.display(),
@@ -174,13 +174,13 @@ pub fn measure(a: &RewardsArgs) -> anyhow::Result<RewardsPage> {
             rows.push((row.scene.clone(), row.speed, row.worlds.clone()));
         }
     }
-    anyhow::ensure!(!rows.is_empty(), "no row of the tables has the scenes asked for ({:?})", a.scenes);
+    ensure!(!rows.is_empty(), "no row of the tables has the scenes asked for ({:?})", a.scenes);
     // Each world loaded once, whichever controllers run on it.
     let mut names: Vec<&String> = jobs.iter().map(|j| &j.0).collect();
     names.sort();
     names.dedup();
     let worlds: std::collections::HashMap<&String, Arc<SequenceData>> =
-        names.par_iter().map(|w| Ok((*w, load(&a.data.join(w))?))).collect::<anyhow::Result<_>>()?;
+        names.par_iter().map(|w| Ok((*w, load(&a.data.join(w))?))).collect::<Result<_>>()?;
     let bar = crate::ui::progress(jobs.len(), "rewards");
     let measured: Vec<Measured> = jobs
         .par_iter()
@@ -196,7 +196,7 @@ pub fn measure(a: &RewardsArgs) -> anyhow::Result<RewardsPage> {
                 rewards,
             })
         })
-        .collect::<anyhow::Result<_>>()?;
+        .collect::<Result<_>>()?;
     bar.finish_and_clear();
     Ok(assemble(kinds.iter().map(|k| k.name().to_string()).collect(), measured, &rows))
 }
@@ -210,13 +210,13 @@ fn assemble(rewards: Vec<String>, measured: Vec<Measured>, rows: &[(String, usiz
 
 /// The page again from a rewards.json's measured runs: rows by scene (`<scene>-s<seed>`
 /// worlds) and speed, in the order the runs were measured.
-pub fn remake(json: &Path) -> anyhow::Result<RewardsPage> {
+pub fn remake(json: &Path) -> Result<RewardsPage> {
     let text = std::fs::read_to_string(json).with_context(|| format!("reading {}", json.display()))?;
     let old: RewardsPage =
         serde_json::from_str(&text).with_context(|| format!("{}: not a rewards.json", json.display()))?;
     let mut rows: Vec<(String, usize, Vec<String>)> = Vec::new();
     for m in &old.measured {
-        anyhow::ensure!(
+        ensure!(
             m.rewards.len() == old.rewards.len(),
             "{}: {} on {} has {} rewards for {} kinds",
             json.display(),
@@ -324,7 +324,7 @@ fn table(s: &mut String, rewards: &[String], agreement: &[Agreement]) {
 }
 
 /// `expo eval rewards`: measures, writes OUT/rewards.md and OUT/rewards.json, prints the page.
-pub fn run(a: &RewardsArgs) -> anyhow::Result<()> {
+pub fn run(a: &RewardsArgs) -> Result<()> {
     let p = match &a.measured {
         Some(json) => remake(json)?,
         None => measure(a)?,

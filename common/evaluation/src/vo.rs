@@ -1,7 +1,7 @@
 //! `expo vo vocabulary`: a DBoW2 vocabulary of ORB descriptors from training sequences, the file
 //! ORB-SLAM3 (the table's judge) loads in place of its ORBvoc.txt.
 
-use anyhow::Context;
+use crate::{ensure, Context, Result};
 use clap::{Args, Subcommand};
 use sim::env::SequenceData;
 use std::path::PathBuf;
@@ -53,7 +53,7 @@ pub struct VocabularyReport {
     pub levels: usize,
 }
 
-pub fn run(cmd: VoCmd) -> anyhow::Result<()> {
+pub fn run(cmd: VoCmd) -> Result<()> {
     match cmd {
         VoCmd::Vocabulary(a) => {
             let r = vocabulary(&a)?;
@@ -72,17 +72,17 @@ pub fn run(cmd: VoCmd) -> anyhow::Result<()> {
     }
 }
 
-pub fn vocabulary(a: &VocabularyArgs) -> anyhow::Result<VocabularyReport> {
+pub fn vocabulary(a: &VocabularyArgs) -> Result<VocabularyReport> {
     use rayon::prelude::*;
-    anyhow::ensure!(a.every >= 1, "--every must be at least 1");
-    anyhow::ensure!(a.levels >= 5, "--levels {}: ORB-SLAM3 needs at least 5 (see --help)", a.levels);
+    ensure!(a.every >= 1, "--every must be at least 1");
+    ensure!(a.levels >= 5, "--levels {}: ORB-SLAM3 needs at least 5 (see --help)", a.levels);
     let mut images: Vec<Vec<vision::features::Descriptor>> = Vec::new();
     for seq in &a.seq {
         let data = SequenceData::load(seq, (256, 192), None).with_context(|| format!("loading {}", seq.display()))?;
         let picked: Vec<usize> = (0..data.len()).step_by(a.every).collect();
         let per: Vec<Vec<Vec<vision::features::Descriptor>>> = picked
             .par_iter()
-            .map(|&b| -> anyhow::Result<_> {
+            .map(|&b| -> Result<_> {
                 // ORB-SLAM3's extractor settings: 1000 features, scale 1.2, 8 levels, FAST 20.
                 let mut orb = Orb::with_levels(crate::judge::ORB_FEATURES, crate::judge::ORB_LEVELS)?;
                 let mut f = Features::default();
@@ -93,7 +93,7 @@ pub fn vocabulary(a: &VocabularyArgs) -> anyhow::Result<VocabularyReport> {
                 }
                 Ok(out)
             })
-            .collect::<anyhow::Result<_>>()?;
+            .collect::<Result<_>>()?;
         images.extend(per.into_iter().flatten());
     }
     let total: usize = images.iter().map(Vec::len).sum();
