@@ -516,13 +516,13 @@ fn a_node_without_a_policy_reports_none_rather_than_version_0() {
 
 #[test]
 fn every_figure_the_nodes_publish_has_a_type_a_unit_and_help_on_the_metrics_page() {
-    use monitor::metrics_page::{describe, RATES};
+    use monitor::metrics_page::{describe, rates};
     for (role, m) in every_nodes_metrics() {
         assert!(m.values.len() > 5, "{role}: {:?}", m.values);
         for k in m.values.keys() {
             assert!(
-                RATES.contains(&k.as_str()) || describe(k).is_some(),
-                "the {role}'s figure `{k}` has no row in monitor::metrics_page::FIGURES"
+                rates().contains(&k.as_str()) || describe(k).is_some(),
+                "the {role}'s figure `{k}` has no figure in wire::metrics (the monitor's page)"
             );
         }
     }

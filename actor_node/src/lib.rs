@@ -22,7 +22,6 @@ use envs::Envs;
 use flow::Credit;
 use node::cluster::{Backpressure, ClusterConfig};
 use node::BusArgs;
-use serde::Serialize;
 use std::path::PathBuf;
 use std::sync::atomic::{AtomicBool, Ordering};
 use std::sync::Arc;
@@ -75,44 +74,8 @@ fn fnv(s: &str) -> u64 {
     s.bytes().fold(0xcbf2_9ce4_8422_2325u64, |h, b| (h ^ b as u64).wrapping_mul(0x100_0000_01b3))
 }
 
-/// The actor's metrics, about once a second on `<prefix>/metrics/<name>`.
-#[derive(Clone, Debug, Default, Serialize)]
-pub struct ActorMetrics {
-    pub steps: u64,
-    pub steps_per_s: f64,
-    pub episodes: u64,
-    /// The version of the weights the actor acts with; absent while it has none (random
-    /// actions), so that no figure stands for both "none" and a policy of version 0.
-    #[serde(skip_serializing_if = "Option::is_none")]
-    pub policy_version: Option<u64>,
-    /// Transitions dropped by `drop-oldest`.
-    pub dropped: u64,
-    /// Seconds spent waiting for credit or for room in the outbox.
-    pub blocked_s: f64,
-    /// Batches waiting in the outbox.
-    pub outbox: usize,
-    /// Transitions put on the bus.
-    pub sent: u64,
-    pub weights_rejected: u64,
-    /// Messages on the weights key that did not decode.
-    pub bad_messages: u64,
-    /// Mean return of the last episodes (absent before the first ends).
-    #[serde(skip_serializing_if = "Option::is_none")]
-    pub mean_return: Option<f64>,
-    /// Sequences taken in from the dataset store while running, those that could not be
-    /// (fetch or load failed), bytes fetched, and the newest one's collection time.
-    pub new_sequences: u64,
-    pub new_sequences_failed: u64,
-    pub new_fetched_bytes: u64,
-    pub new_newest_collected_unix_ms: u64,
-    /// The share of episodes begun on them since the first came (`actors.new_data_share` is
-    /// the share asked for).
-    pub new_data_share: f64,
-    /// Dataset entries not signed by the trusted store, and file replies that did not match
-    /// the manifest it signed: other peers' words, ignored.
-    pub new_rogue_entries: u64,
-    pub new_rogue_files: u64,
-}
+/// The actor's metrics (declared with how each is exported in `wire::metrics`).
+pub use wire::metrics::ActorMetrics;
 
 /// Opens the bus the arguments describe and runs the actor on it.
 pub fn run(args: Args, stop: Arc<AtomicBool>) -> anyhow::Result<Summary> {

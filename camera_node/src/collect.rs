@@ -525,39 +525,7 @@ pub struct Collecting {
     pub spool: Option<Arc<Spool>>,
 }
 
-/// The collection's figures in the camera node's metrics (all 0 without `--collect`/`--spool`).
-#[derive(Clone, Debug, Default, PartialEq, serde::Serialize)]
-pub struct CollectFigures {
-    /// Bursts begun, written whole into the spool, given up.
-    pub collect_bursts: u64,
-    pub collect_bursts_written: u64,
-    pub collect_bursts_abandoned: u64,
-    /// Frames taken for collection: off the controller's target (a burst's cost).
-    pub collect_frames: u64,
-    /// Frames off target per burst kept whole, its command-latency tail included.
-    pub collect_frames_per_burst: f64,
-    pub collect_brackets: u64,
-    /// PNG bytes per kept bracket, and PNG bytes over raw 16-bit bytes (the compression).
-    pub collect_bytes_per_bracket: f64,
-    pub collect_png_ratio: f64,
-    /// Bytes in the spool now, and sequences dropped from it (oldest first) for its limit.
-    pub spool_bytes: u64,
-    pub spool_dropped: u64,
-    /// Sequences the dataset store took, chunks and bytes sent, chunks refused (bad digest,
-    /// sent again), attempts lost on the link (resumed), sequences refused for good.
-    pub upload_sequences: u64,
-    pub upload_chunks: u64,
-    pub upload_bytes: u64,
-    pub upload_chunks_refused: u64,
-    pub upload_link_failures: u64,
-    pub upload_refused: u64,
-    /// 1 while an upload is under way.
-    pub upload_active: u64,
-    /// Answers to the robot's requests that the store did not sign for them (another peer
-    /// answering: ignored), and sequences the spool dropped while they were uploaded.
-    pub upload_rogue_answers: u64,
-    pub upload_dropped_mid_upload: u64,
-}
+pub use wire::metrics::CollectFigures;
 
 impl Collecting {
     pub fn figures(&self) -> CollectFigures {

@@ -22,7 +22,7 @@ use policy::PolicyWeights;
 use rand::SeedableRng;
 use rand_chacha::ChaCha8Rng;
 use serde::{Deserialize, Serialize};
-use std::collections::{BTreeMap, VecDeque};
+use std::collections::VecDeque;
 use std::path::{Path, PathBuf};
 use std::sync::atomic::{AtomicBool, Ordering};
 use std::sync::Arc;
@@ -69,40 +69,8 @@ struct Saved {
     episodes_before: u64,
 }
 
-/// The learner's metrics, about once a second on `<prefix>/metrics/<name>`.
-#[derive(Clone, Debug, Default, Serialize)]
-pub struct LearnerMetrics {
-    pub updates: u64,
-    pub updates_per_s: f64,
-    /// Transitions inserted, earlier runs of this learner included.
-    pub inserted: u64,
-    /// Episodes finished, earlier runs included.
-    pub episodes: u64,
-    pub frames_per_s: f64,
-    pub replay_len: usize,
-    pub replay_fill: f64,
-    /// The newest version broadcast.
-    pub version: u64,
-    /// Messages that did not decode, or came on the wrong key.
-    pub bad_messages: u64,
-    pub orphans: u64,
-    pub dropped_lag: u64,
-    /// Batches waiting in the queue.
-    pub queue: usize,
-    pub budget_updates: u64,
-    pub samples_per_insert: f64,
-    pub uptime_s: f64,
-    pub run: f64,
-    #[serde(skip_serializing_if = "Option::is_none")]
-    pub mean_return: Option<f64>,
-    #[serde(skip_serializing_if = "Option::is_none")]
-    pub critic_loss: Option<f64>,
-    #[serde(skip_serializing_if = "Option::is_none")]
-    pub alpha: Option<f64>,
-    /// `lag.<actor>` (mean policy lag, versions) and `received.<actor>` (steps) per actor.
-    #[serde(flatten)]
-    pub per_actor: BTreeMap<String, f64>,
-}
+/// The learner's metrics (declared with how each is exported in `wire::metrics`).
+pub use wire::metrics::LearnerMetrics;
 
 pub struct Learner {
     pub cfg: ClusterConfig,

@@ -111,31 +111,9 @@ pub struct StoreStats {
     pub bytes: AtomicU64,
 }
 
-/// The store's figures, published as its metrics (role `store`) for the monitor.
-#[derive(Debug, Clone, PartialEq, serde::Serialize)]
-pub struct StoreMetrics {
-    /// Sequences held, their bytes and brackets.
-    pub dataset_sequences: u64,
-    pub dataset_bytes: u64,
-    pub dataset_brackets: u64,
-    /// The newest sequence's arrival and collection (ms since the Unix epoch; 0: none yet).
-    pub dataset_newest_stored_unix_ms: u64,
-    pub dataset_newest_collected_unix_ms: u64,
-    pub store_offers: u64,
-    pub store_offers_refused: u64,
-    pub store_offers_expired: u64,
-    pub store_offers_evicted: u64,
-    pub store_open_offers: u64,
-    pub store_chunks_stored: u64,
-    pub store_chunks_refused: u64,
-    pub store_duplicate_chunks: u64,
-    pub store_chunks_collected: u64,
-    pub store_sequences_refused: u64,
-    pub store_commit_faults: u64,
-    pub store_requests_malformed: u64,
-    /// Robots whose keys the store trusts.
-    pub store_robots: u64,
-}
+/// The store's figures, published as its metrics (role `store`; declared with how each is
+/// exported in `wire::metrics`).
+pub use wire::metrics::StoreMetrics;
 
 struct Offer {
     manifest: Manifest,

@@ -10,12 +10,15 @@
 //! - actor to learner: [`TransitionBatch`] (each new frame once, never whole stacks);
 //! - learner to everyone: [`Weights`];
 //! - learner to actors: [`Credit`] (flow control: the steps of each actor it took in);
-//! - any node to monitors: [`Metrics`]; camera node: [`CameraTelemetry`] and [`Preview`];
+//! - any node to monitors: [`Metrics`] (what each node's carries, with how it is exported:
+//!   [`metrics`]); camera node: [`CameraTelemetry`] and [`Preview`];
 //! - camera node to the robot's software (visual odometry, recorders): [`ImageFrame`], every
 //!   frame at full resolution with the exposure and gain that made it.
 
 use serde::{Deserialize, Serialize};
 use std::collections::BTreeMap;
+
+pub mod metrics;
 
 pub const MAGIC: [u8; 4] = *b"EXPO";
 /// 2: flow-control credit became a message kind of its own (`Credit`); a node of version 1
