@@ -106,12 +106,14 @@ fn burst(spool: &Spool, robot: &str, n: u64, brackets: usize, (w, h): (usize, us
         }
     }
     let c = collect::pack::Collected {
-        robot: robot.into(),
-        sequence: name.clone(),
-        collected_unix_ms: 1_700_000_000_000 + n,
-        policy_version: Some(3),
-        brightness: [0.2, 0.6],
-        brackets: brackets as u32,
+        provenance: wire::Provenance {
+            robot: robot.into(),
+            sequence: name.clone(),
+            collected_unix_ms: 1_700_000_000_000 + n,
+            policy_version: Some(3),
+            brightness: [0.2, 0.6],
+            brackets: brackets as u32,
+        },
         raw_bytes: (brackets * 3 * w * h * 2) as u64,
     };
     spool.finish(&c).unwrap();

@@ -239,11 +239,11 @@ impl Follow {
             .ok_or_else(|| anyhow!("{}: no reply is the manifest the store signed", e.sequence))?;
         let m = Manifest::decode(&b).map_err(|err| anyhow!("{}/{}: {err}", e.sequence, collect::store::MANIFEST))?;
         anyhow::ensure!(
-            m.sequence == e.sequence && m.robot == e.robot,
+            m.provenance.sequence == e.sequence && m.provenance.robot == e.robot,
             "{}: the manifest is of {} from {}",
             e.sequence,
-            m.sequence,
-            m.robot
+            m.provenance.sequence,
+            m.provenance.robot
         );
         anyhow::ensure!(m.files.len() <= MAX_FILES, "{}: {} files, at most {MAX_FILES}", e.sequence, m.files.len());
         anyhow::ensure!(
@@ -286,14 +286,14 @@ impl Follow {
     /// against the manifest's frame size before it is written.
     fn file(&self, m: &Manifest, f: &ManifestFile) -> anyhow::Result<Vec<u8>> {
         let b = self
-            .pick(self.replies(&m.sequence, &f.path)?, |b| Self::matches(m, f, b))
-            .ok_or_else(|| anyhow!("{}/{}: no reply matches the manifest", m.sequence, f.path))?;
+            .pick(self.replies(&m.provenance.sequence, &f.path)?, |b| Self::matches(m, f, b))
+            .ok_or_else(|| anyhow!("{}/{}: no reply matches the manifest", m.provenance.sequence, f.path))?;
         if f.path.ends_with(".png") {
             let h = imaging::imageio::png_header(&b, Path::new(&f.path))?;
             anyhow::ensure!(
                 (h.width, h.height, h.bits, h.colour) == (m.width, m.height, m.bits, 0),
                 "{}/{}: a {}x{} {}-bit PNG, the manifest declares {}x{} {}-bit grey",
-                m.sequence,
+                m.provenance.sequence,
                 f.path,
                 h.width,
                 h.height,
@@ -376,12 +376,14 @@ mod tests {
             }
         }
         let c = collect::pack::Collected {
-            robot: "robot1".into(),
-            sequence: name.into(),
-            collected_unix_ms: 1_700_000_000_001,
-            policy_version: None,
-            brightness: [0.2, 0.6],
-            brackets: 2,
+            provenance: wire::Provenance {
+                robot: "robot1".into(),
+                sequence: name.into(),
+                collected_unix_ms: 1_700_000_000_001,
+                policy_version: None,
+                brightness: [0.2, 0.6],
+                brackets: 2,
+            },
             raw_bytes: 6 * 16 * 12 * 2,
         };
         spool.finish(&c).unwrap();

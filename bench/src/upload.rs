@@ -71,12 +71,14 @@ fn fill_spool(spool: &Spool, robot: &str, work: &Path) -> anyhow::Result<String>
         }
         drop(w);
         let c = Collected {
-            robot: robot.into(),
-            sequence: name,
-            collected_unix_ms: 1_700_000_000_000 + s as u64,
-            policy_version: None,
-            brightness: [0.0, 1.0],
-            brackets: BRACKETS as u32,
+            provenance: wire::Provenance {
+                robot: robot.into(),
+                sequence: name,
+                collected_unix_ms: 1_700_000_000_000 + s as u64,
+                policy_version: None,
+                brightness: [0.0, 1.0],
+                brackets: BRACKETS as u32,
+            },
             raw_bytes: raw,
         };
         spool.finish(&c)?;

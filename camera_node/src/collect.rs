@@ -181,27 +181,27 @@ fn write_jobs(rx: Receiver<Job>, spool: Arc<Spool>, stats: Arc<CollectStats>) {
                 }
             }
             Job::End(mut c) => match open.take() {
-                Some((name, dir, w)) if !failed && name == c.sequence => {
+                Some((name, dir, w)) if !failed && name == c.provenance.sequence => {
                     drop(w);
                     let png = collect::spool::size_of(&dir);
                     c.raw_bytes = c.raw_bytes.max(1);
                     match spool.finish(&c) {
                         Ok(_) => {
                             stats.bursts_written.fetch_add(1, Ordering::Relaxed);
-                            stats.brackets_written.fetch_add(c.brackets as u64, Ordering::Relaxed);
+                            stats.brackets_written.fetch_add(c.provenance.brackets as u64, Ordering::Relaxed);
                             stats.png_bytes.fetch_add(png, Ordering::Relaxed);
                             stats.raw_bytes.fetch_add(c.raw_bytes, Ordering::Relaxed);
                             tracing::info!(
                                 "collected {} ({} brackets, {} kB as PNG, {:.2} of the raw 16-bit frames) into the spool",
-                                c.sequence,
-                                c.brackets,
+                                c.provenance.sequence,
+                                c.provenance.brackets,
                                 png / 1000,
                                 png as f64 / c.raw_bytes as f64
                             );
                         }
                         Err(e) => {
-                            tracing::error!("collect: {e:#}; {} is not kept", c.sequence);
-                            spool.abandon(&c.sequence);
+                            tracing::error!("collect: {e:#}; {} is not kept", c.provenance.sequence);
+                            spool.abandon(&c.provenance.sequence);
                             stats.bursts_abandoned.fetch_add(1, Ordering::Relaxed);
                         }
                     }
@@ -472,12 +472,14 @@ impl Collector {
         self.tail = tail;
         let sent = if whole {
             let c = Collected {
-                robot: self.robot.clone(),
-                sequence: b.name.clone(),
-                collected_unix_ms: b.started_unix_ms,
-                policy_version: b.policy_version,
-                brightness: if b.brightness[0].is_finite() { b.brightness } else { [0.0, 0.0] },
-                brackets: b.brackets,
+                provenance: wire::Provenance {
+                    robot: self.robot.clone(),
+                    sequence: b.name.clone(),
+                    collected_unix_ms: b.started_unix_ms,
+                    policy_version: b.policy_version,
+                    brightness: if b.brightness[0].is_finite() { b.brightness } else { [0.0, 0.0] },
+                    brackets: b.brackets,
+                },
                 raw_bytes: b.raw_bytes,
             };
             self.writer.send(Job::End(c))
@@ -658,7 +660,10 @@ mod tests {
         assert_eq!(s.len(), 2, "two whole brackets");
         assert_eq!(s.response_path(), Some(seqs[0].join("crf.yaml")), "the camera's response beside them");
         let got = Spool::collected(&seqs[0]).unwrap();
-        assert_eq!((got.brackets, got.policy_version, got.robot.as_str()), (2, Some(3), "robot1"));
+        assert_eq!(
+            (got.provenance.brackets, got.provenance.policy_version, got.provenance.robot.as_str()),
+            (2, Some(3), "robot1")
+        );
         assert_eq!(got.raw_bytes, 10 * 32 * 24 * 2);
         assert!(t < 2.0, "the next burst was not due");
     }

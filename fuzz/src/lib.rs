@@ -436,12 +436,14 @@ fn wire_seeds() -> Vec<Message> {
             nonce: [4; 16],
             upload: wire::Upload::Offer {
                 manifest: wire::Manifest {
-                    robot: "robot1".into(),
-                    sequence: "robot1-0001".into(),
-                    collected_unix_ms: 1_700_000_000_000,
-                    policy_version: Some(4),
-                    brightness: [0.1, 0.7],
-                    brackets: 2,
+                    provenance: wire::Provenance {
+                        robot: "robot1".into(),
+                        sequence: "robot1-0001".into(),
+                        collected_unix_ms: 1_700_000_000_000,
+                        policy_version: Some(4),
+                        brightness: [0.1, 0.7],
+                        brackets: 2,
+                    },
                     width: 64,
                     height: 48,
                     bits: 16,
@@ -572,12 +574,12 @@ fn mutate_message(m: &mut Mutator, msg: &mut Message) {
             upload: wire::Upload::Offer { manifest: f, signature, expires_unix_ms, .. },
             ..
         }) => match m.rng.gen_range(0..9) {
-            0 => m.string(&mut f.sequence),
+            0 => m.string(&mut f.provenance.sequence),
             1 => m.resize(signature),
             2 => f.chunk_size = m.int() as u32,
             7 => (f.width, f.height, f.bits) = (m.int() as u32, m.int() as u32, m.int() as u8),
             8 => *expires_unix_ms = m.int(),
-            3 => f.brightness[m.rng.gen_range(0..2)] = m.float(),
+            3 => f.provenance.brightness[m.rng.gen_range(0..2)] = m.float(),
             4 => m.resize(&mut f.files),
             _ if f.files.is_empty() => {}
             k => {
@@ -778,12 +780,14 @@ impl StoreBed {
             }
         }
         let c = collect::pack::Collected {
-            robot: "robot1".into(),
-            sequence: "robot1-1700000000000".into(),
-            collected_unix_ms: 1_700_000_000_000,
-            policy_version: Some(1),
-            brightness: [0.2, 0.6],
-            brackets: 2,
+            provenance: wire::Provenance {
+                robot: "robot1".into(),
+                sequence: "robot1-1700000000000".into(),
+                collected_unix_ms: 1_700_000_000_000,
+                policy_version: Some(1),
+                brightness: [0.2, 0.6],
+                brackets: 2,
+            },
             raw_bytes: 6 * 16 * 12 * 2,
         };
         // Small chunks: a sequence of many, so chunk requests vary.
@@ -822,7 +826,7 @@ impl StoreBed {
     /// 1 to 12 requests, each `[asker: u8][len: u32 LE][bytes]`.
     fn input(&self, m: &mut Mutator, seeds: &[Message]) -> Vec<u8> {
         let mut out = Vec::new();
-        let seq = self.manifest.sequence.clone();
+        let seq = self.manifest.provenance.sequence.clone();
         for _ in 0..m.rng.gen_range(1..=12) {
             let nonce: wire::Nonce = m.rng.gen();
             let now = collect::unix_ms();
@@ -903,7 +907,7 @@ impl StoreBed {
                 assert!(e.path().join(f).is_file(), "{name} lacks {f}");
             }
         }
-        if listed.contains(&self.manifest.sequence) {
+        if listed.contains(&self.manifest.provenance.sequence) {
             Ok(())
         } else {
             Err(last)

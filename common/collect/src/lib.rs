@@ -279,11 +279,11 @@ impl Robots {
         let (_, key) = self
             .keys
             .iter()
-            .find(|(n, _)| *n == m.robot)
-            .ok_or_else(|| format!("robot `{}` has no trusted key here", m.robot))?;
+            .find(|(n, _)| *n == m.provenance.robot)
+            .ok_or_else(|| format!("robot `{}` has no trusted key here", m.provenance.robot))?;
         let sig = Signature::from_slice(signature).map_err(|e| format!("a malformed signature: {e}"))?;
         key.verify_strict(&offer_statement(prefix, m, nonce, expires_unix_ms), &sig)
-            .map_err(|_| format!("the offer's signature does not verify under robot `{}`'s key", m.robot))
+            .map_err(|_| format!("the offer's signature does not verify under robot `{}`'s key", m.provenance.robot))
     }
 }
 

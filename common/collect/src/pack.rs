@@ -6,15 +6,12 @@ use std::io::{Read as _, Seek as _, SeekFrom};
 use std::path::{Path, PathBuf};
 use wire::{Hash, Manifest, ManifestFile};
 
-/// What a robot knows of a sequence besides its files (the manifest's provenance).
+/// What a robot knows of a sequence besides its files: the manifest's provenance (its fields in
+/// line in `collected.json`), and the frames' raw size.
 #[derive(Clone, Debug, PartialEq, serde::Serialize, serde::Deserialize)]
 pub struct Collected {
-    pub robot: String,
-    pub sequence: String,
-    pub collected_unix_ms: u64,
-    pub policy_version: Option<u64>,
-    pub brightness: [f64; 2],
-    pub brackets: u32,
+    #[serde(flatten)]
+    pub provenance: wire::Provenance,
     /// Bytes of the frames as the camera gave them (width x height x 2 per 16-bit frame),
     /// against the PNG files' bytes: the compression ratio.
     pub raw_bytes: u64,
@@ -67,12 +64,7 @@ pub fn manifest(dir: &Path, c: &Collected, chunk_size: u32) -> Result<Manifest> 
     }
     let frame = frame.ok_or_else(|| Error::Invalid(format!("{}: no frame (cam0/*.png) to upload", dir.display())))?;
     Ok(Manifest {
-        robot: c.robot.clone(),
-        sequence: c.sequence.clone(),
-        collected_unix_ms: c.collected_unix_ms,
-        policy_version: c.policy_version,
-        brightness: c.brightness,
-        brackets: c.brackets,
+        provenance: c.provenance.clone(),
         width: frame.width,
         height: frame.height,
         bits: frame.bits,

@@ -70,10 +70,10 @@ impl Spool {
     /// The burst is whole: its provenance is written beside it and it moves into the spool;
     /// then the oldest sequences go until the spool fits its limit. Returns how many went.
     pub fn finish(&self, c: &Collected) -> Result<u64> {
-        let from = self.dir.join(PARTIAL).join(&c.sequence);
+        let from = self.dir.join(PARTIAL).join(&c.provenance.sequence);
         let json = serde_json::to_vec_pretty(c).expect("plain data");
         crate::write_atomic(&from.join(COLLECTED), &json)?;
-        let to = self.dir.join(&c.sequence);
+        let to = self.dir.join(&c.provenance.sequence);
         std::fs::rename(&from, &to).doing(|| format!("moving {} to {}", from.display(), to.display()))?;
         self.trim()
     }

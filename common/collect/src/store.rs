@@ -247,10 +247,10 @@ impl Store {
                     upload: Upload::Offer { manifest, nonce, expires_unix_ms, signature },
                     ..
                 })) => {
-                    if s.has(&manifest.sequence).is_some() {
+                    if s.has(&manifest.provenance.sequence).is_some() {
                         Err(format!(
                             "{} is held already (the store stopped before it removed the offer)",
-                            manifest.sequence
+                            manifest.provenance.sequence
                         ))
                     } else {
                         // Checked again as if it came now: a key no longer trusted loses its offers.
@@ -521,8 +521,11 @@ impl Store {
         if lock(&self.spent).contains_key(&nonce) {
             return Err("a replayed offer (its nonce was used before)".into());
         }
-        if !m.sequence.starts_with(&format!("{}-", m.robot)) {
-            return Err(format!("sequence `{}` does not start with its robot's name `{}-`", m.sequence, m.robot));
+        if !m.provenance.sequence.starts_with(&format!("{}-", m.provenance.robot)) {
+            return Err(format!(
+                "sequence `{}` does not start with its robot's name `{}-`",
+                m.provenance.sequence, m.provenance.robot
+            ));
         }
         if m.bytes() > self.cfg.max_sequence_bytes {
             return Err(format!("{} bytes, more than this store takes ({})", m.bytes(), self.cfg.max_sequence_bytes));
@@ -542,7 +545,7 @@ impl Store {
                 }
             }
         }
-        let key = (m.robot.clone(), m.sequence.clone());
+        let key = (m.provenance.robot.clone(), m.provenance.sequence.clone());
         let mut evicted = Vec::new();
         {
             let mut offers = lock(&self.offers);
@@ -554,7 +557,7 @@ impl Store {
             // The robot's other offers, oldest first: they make room for this one.
             let mut mine: Vec<(u64, Key, u64)> = offers
                 .iter()
-                .filter(|(k, _)| k.0 == m.robot && **k != key)
+                .filter(|(k, _)| k.0 == m.provenance.robot && **k != key)
                 .map(|(k, o)| (o.taken_unix_ms, k.clone(), o.manifest.bytes()))
                 .collect();
             mine.sort();
@@ -583,7 +586,12 @@ impl Store {
             }
         }
         for k in evicted {
-            tracing::warn!("robot `{}` offered {}: its oldest open offer {} is forgotten", m.robot, m.sequence, k.1);
+            tracing::warn!(
+                "robot `{}` offered {}: its oldest open offer {} is forgotten",
+                m.provenance.robot,
+                m.provenance.sequence,
+                k.1
+            );
             self.stats.offers_evicted.fetch_add(1, Ordering::Relaxed);
             self.forget(&k);
         }
@@ -597,29 +605,29 @@ impl Store {
     fn offer(&self, m: Manifest, nonce: Nonce, expires: u64, signature: Vec<u8>, raw: &[u8]) -> UploadReply {
         if let Err(why) = self.cfg.robots.verify(&self.cfg.prefix, &m, &nonce, expires, &signature) {
             self.stats.offers_refused.fetch_add(1, Ordering::Relaxed);
-            tracing::warn!("refused an offer of {} from {}: {why}", m.sequence, m.robot);
+            tracing::warn!("refused an offer of {} from {}: {why}", m.provenance.sequence, m.provenance.robot);
             return refuse(why, false);
         }
         // A replay (of an offer that ended: committed, expired, forgotten) is refused before
         // anything else; the robot itself signs a fresh offer, nonce and all, every attempt.
         if lock(&self.spent).contains_key(&nonce) {
             self.stats.offers_refused.fetch_add(1, Ordering::Relaxed);
-            tracing::warn!("refused a replayed offer of {} from {}", m.sequence, m.robot);
+            tracing::warn!("refused a replayed offer of {} from {}", m.provenance.sequence, m.provenance.robot);
             return refuse("a replayed offer (its nonce was used before)", false);
         }
-        if let Some(e) = self.has(&m.sequence) {
+        if let Some(e) = self.has(&m.provenance.sequence) {
             return UploadReply::Done { sequence: e.sequence, frames: e.frames };
         }
         if let Err(why) = self.take_offer(&m, nonce, expires, crate::unix_ms()) {
             self.stats.offers_refused.fetch_add(1, Ordering::Relaxed);
-            tracing::warn!("refused an offer of {} from {}: {why}", m.sequence, m.robot);
+            tracing::warn!("refused an offer of {} from {}: {why}", m.provenance.sequence, m.provenance.robot);
             // The robot may try again after an expiry question (a clock) or a quota; a
             // replay's answer goes to whoever replayed it.
             let retry = why.contains("expir") || why.contains("stage here");
             return refuse(why, retry);
         }
         self.stats.offers.fetch_add(1, Ordering::Relaxed);
-        if let Err(e) = crate::write_atomic(&self.offer_path(&m.robot, &m.sequence), raw) {
+        if let Err(e) = crate::write_atomic(&self.offer_path(&m.provenance.robot, &m.provenance.sequence), raw) {
             tracing::warn!("{e:#}: the offer is kept in memory only");
         }
         let all = m.chunks();
@@ -627,8 +635,8 @@ impl Store {
         let missing: Vec<Hash> = all.into_iter().filter(|h| !self.chunk_path(h).is_file()).collect();
         tracing::info!(
             "{} offers {} ({} files, {} kB): {} of {total} chunks to come",
-            m.robot,
-            m.sequence,
+            m.provenance.robot,
+            m.provenance.sequence,
             m.files.len(),
             m.bytes() / 1000,
             missing.len()
@@ -798,7 +806,7 @@ impl Store {
     /// Writes the files from their chunks (each hashed again), checks the sequence, writes its
     /// manifest and provenance, fsyncs it all and renames it into place.
     fn assemble(&self, m: &Manifest) -> std::result::Result<DatasetEntry, Fault> {
-        let tmp = self.cfg.dir.join(".staging/assemble").join(&m.sequence);
+        let tmp = self.cfg.dir.join(".staging/assemble").join(&m.provenance.sequence);
         let _ = std::fs::remove_dir_all(&tmp);
         let out = self.assemble_in(m, &tmp);
         if out.is_err() {
@@ -810,21 +818,21 @@ impl Store {
     fn assemble_in(&self, m: &Manifest, tmp: &Path) -> std::result::Result<DatasetEntry, Fault> {
         self.write_files(m, tmp)?;
         let frames = check_sequence(tmp, m).map_err(Fault::Content)?;
-        let to = self.cfg.dir.join(&m.sequence);
+        let to = self.cfg.dir.join(&m.provenance.sequence);
         let mut entry = DatasetEntry {
             store: self.cfg.name.clone(),
-            sequence: m.sequence.clone(),
+            sequence: m.provenance.sequence.clone(),
             path: std::fs::canonicalize(&self.cfg.dir)
                 .unwrap_or(self.cfg.dir.clone())
-                .join(&m.sequence)
+                .join(&m.provenance.sequence)
                 .display()
                 .to_string(),
-            robot: m.robot.clone(),
-            collected_unix_ms: m.collected_unix_ms,
+            robot: m.provenance.robot.clone(),
+            collected_unix_ms: m.provenance.collected_unix_ms,
             stored_unix_ms: crate::unix_ms(),
-            policy_version: m.policy_version,
-            brightness: m.brightness,
-            brackets: m.brackets,
+            policy_version: m.provenance.policy_version,
+            brightness: m.provenance.brightness,
+            brackets: m.provenance.brackets,
             frames,
             bytes: m.bytes(),
             manifest: crate::manifest_digest(m),
@@ -906,8 +914,8 @@ pub fn check_sequence(dir: &Path, m: &Manifest) -> std::result::Result<u32, Stri
     if seq.len() < 2 {
         return Err(format!("{} whole brackets: at least 2 (the simulator learns from motion)", seq.len()));
     }
-    if seq.len() != m.brackets as usize {
-        return Err(format!("{} whole brackets, the manifest says {}", seq.len(), m.brackets));
+    if seq.len() != m.provenance.brackets as usize {
+        return Err(format!("{} whole brackets, the manifest says {}", seq.len(), m.provenance.brackets));
     }
     let Some(r) = seq.response_path() else {
         return Err("no response curve (pcalib.txt or crf.yaml): the simulator cannot re-expose the frames \

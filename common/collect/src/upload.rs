@@ -308,7 +308,7 @@ impl Uploader {
             Ok(other) => return self.settle(other),
             Err(e) => return self.link_failed(e),
         };
-        let (robot, sequence) = (m.robot.clone(), m.sequence.clone());
+        let (robot, sequence) = (m.provenance.robot.clone(), m.provenance.sequence.clone());
         for h in missing {
             let mut tries = 0;
             loop {
@@ -396,7 +396,7 @@ impl Uploader {
             tracing::info!(
                 "uploaded {} ({} brackets, {} kB; {:.1}x smaller than raw)",
                 dir.display(),
-                m.brackets,
+                m.provenance.brackets,
                 m.bytes() / 1000,
                 c.raw_bytes as f64 / m.bytes().max(1) as f64
             );

@@ -298,10 +298,11 @@ pub struct ManifestFile {
     pub chunks: Vec<Hash>,
 }
 
-/// What a robot collected, as it offers it to a dataset store: the files of one sequence in the
-/// paper's layout and where they came from. The robot signs its encoding (`Upload::Offer`).
+/// Where a collected sequence came from, as the robot knows it: one struct for the manifest it
+/// signs (`Manifest::provenance`) and the provenance file it writes beside the frames
+/// (`collect::pack::Collected`, whose JSON has these fields in line).
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
-pub struct Manifest {
+pub struct Provenance {
     /// The robot (its camera node's name), whose key must have signed the offer.
     pub robot: String,
     /// The sequence's name, unique per robot (the store names its folder by it).
@@ -313,13 +314,23 @@ pub struct Manifest {
     /// The scene's range: the lowest and highest mean intensity (0..1) of the frames the
     /// controller saw during the burst's brackets at their reference exposure.
     pub brightness: [f64; 2],
-    /// Full brackets in it, and the chunk size its files were cut at.
+    /// Full brackets in it.
     pub brackets: u32,
+}
+
+/// What a robot collected, as it offers it to a dataset store: the files of one sequence in the
+/// paper's layout and where they came from. The robot signs its encoding (`Upload::Offer`).
+/// The provenance encodes as its fields in line (bincode frames no nested struct): the bytes of
+/// protocol version 5, when they were this struct's own fields, so signatures made then verify.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct Manifest {
+    pub provenance: Provenance,
     /// The frames' size and bit depth as the camera gave them: every image of the sequence
     /// must declare exactly these in its PNG header (checked before anything decodes it).
     pub width: u32,
     pub height: u32,
     pub bits: u8,
+    /// The chunk size its files were cut at.
     pub chunk_size: u32,
     pub files: Vec<ManifestFile>,
 }
@@ -406,7 +417,7 @@ impl Upload {
     /// The robot the request is from (as it says).
     pub fn robot(&self) -> &str {
         match self {
-            Upload::Offer { manifest, .. } => &manifest.robot,
+            Upload::Offer { manifest, .. } => &manifest.provenance.robot,
             Upload::Chunk { robot, .. } | Upload::Commit { robot, .. } => robot,
         }
     }
@@ -494,9 +505,9 @@ pub fn safe_relative_path(p: &str) -> bool {
 
 fn check_manifest(name: &'static str, f: &Manifest) -> Result<(), WireError> {
     let bad = |field: &str, msg: String| WireError::Invalid { kind: name, field: field.into(), msg };
-    name_ok(name, "robot", &f.robot)?;
-    name_ok(name, "sequence", &f.sequence)?;
-    for (k, v) in f.brightness.iter().enumerate() {
+    name_ok(name, "robot", &f.provenance.robot)?;
+    name_ok(name, "sequence", &f.provenance.sequence)?;
+    for (k, v) in f.provenance.brightness.iter().enumerate() {
         finite(name, &format!("brightness[{k}]"), *v)?;
     }
     if f.width == 0 || f.height == 0 || f.width > MAX_SIDE || f.height > MAX_SIDE {
@@ -1225,12 +1236,14 @@ mod tests {
     #[test]
     fn a_manifest_reads_back_from_its_encoding_with_the_offers_checks() {
         let m = Manifest {
-            robot: "robot1".into(),
-            sequence: "robot1-1".into(),
-            collected_unix_ms: 5,
-            policy_version: Some(2),
-            brightness: [0.1, 0.9],
-            brackets: 2,
+            provenance: Provenance {
+                robot: "robot1".into(),
+                sequence: "robot1-1".into(),
+                collected_unix_ms: 5,
+                policy_version: Some(2),
+                brightness: [0.1, 0.9],
+                brackets: 2,
+            },
             width: 64,
             height: 48,
             bits: 16,
@@ -1245,6 +1258,14 @@ mod tests {
         let mut trailing = m.encoded();
         trailing.push(0);
         assert!(Manifest::decode(&trailing).is_err());
+        // Protocol 5's layout, the provenance's fields in line with the rest: what robots signed
+        // before the provenance was a struct of its own, byte for byte.
+        let p = &m.provenance;
+        let v5 = (
+            (&p.robot, &p.sequence, p.collected_unix_ms, p.policy_version, p.brightness, p.brackets),
+            (m.width, m.height, m.bits, m.chunk_size, &m.files),
+        );
+        assert_eq!(m.encoded(), bincode::serde::encode_to_vec(v5, config()).unwrap());
     }
 
     #[test]
