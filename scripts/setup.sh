@@ -6,6 +6,7 @@
 #     under ~/.cache, so a new clone finds it instead of downloading 4.7 GB again;
 #   - PyPI's evo (trajectory evaluation) in a second virtualenv there, for the test that checks
 #     our relative pose error against evo's own;
+#   - cargo-machete (unused dependencies, for a test) under ~/.cache too;
 #   - .cargo/config.toml in the checkout (git-ignored), pointing tch at that libtorch and giving
 #     every binary an rpath to it, so nobody exports LD_LIBRARY_PATH.
 # A second run checks and returns in about a second.
@@ -85,6 +86,17 @@ if ! have_orb; then
   have_orb || { log "ORB-SLAM3 (pyorbslam3) is not in $orb_venv after installing it"; exit 1; }
 fi
 
+# --- cargo-machete, an independent check that no crate lists a dependency it never uses -------
+# (tests/layers.rs runs it; 0.9.2 is the newest that builds with this toolchain; a few minutes
+# to compile, once per machine.)
+machete_version=0.9.2
+machete_root="${EXPO_MACHETE_ROOT:-${XDG_CACHE_HOME:-$HOME/.cache}/expo/cargo-machete-$machete_version}"
+if [ ! -x "$machete_root/bin/cargo-machete" ]; then
+  log "installing cargo-machete $machete_version into $machete_root"
+  cargo install -q --locked --version "$machete_version" --root "$machete_root" cargo-machete
+  [ -x "$machete_root/bin/cargo-machete" ] || { log "cargo-machete is not in $machete_root after installing it"; exit 1; }
+fi
+
 # --- cargo configuration for this checkout ---------------------------------------------------
 mkdir -p "$root/.cargo"
 cfg="$root/.cargo/config.toml"
@@ -95,6 +107,7 @@ LIBTORCH = "$torch_dir"
 EXPO_EVO_PYTHON = "$evo_venv/bin/python"
 EXPO_ROS_PYTHON = "$ros_venv/bin/python"
 EXPO_ORBSLAM3_PYTHON = "$orb_venv/bin/python"
+EXPO_MACHETE = "$machete_root/bin/cargo-machete"
 
 [target.x86_64-unknown-linux-gnu]
 # Binaries and tests find libtorch (and the CUDA libraries beside it) without LD_LIBRARY_PATH.

@@ -322,13 +322,38 @@ fn no_crate_lists_a_dependency_its_code_never_names() {
             let id = name.replace('-', "_");
             let used = [format!("{id}::"), format!("{id}!"), format!("use {id};"), format!("extern crate {id}")]
                 .iter()
-                .any(|p| code.contains(p.as_str()));
+                .any(|p| names_at_a_path_start(&code, p));
             if !used {
                 unused.push(format!("{dir} [{section}] {name}"));
             }
         }
     }
     assert!(unused.is_empty(), "listed but never named in the code:\n{}", unused.join("\n"));
+}
+
+/// ARCHITECTURE.md, "Must hold": the same, by an independent tool: cargo-machete (installed by
+/// scripts/setup.sh, which names it in .cargo/config.toml as `EXPO_MACHETE`) finds no dependency
+/// a crate of the workspace lists and never uses.
+#[test]
+fn cargo_machete_finds_no_unused_dependency() {
+    let bin = std::env::var("EXPO_MACHETE").expect(
+        "EXPO_MACHETE is not set: run scripts/setup.sh (it installs cargo-machete and names it in .cargo/config.toml)",
+    );
+    let out = std::process::Command::new(&bin)
+        .arg(workspace())
+        .output()
+        .unwrap_or_else(|e| panic!("running {bin}: {e} (scripts/setup.sh installs it)"));
+    let text = String::from_utf8_lossy(&out.stdout);
+    assert!(out.status.success() && !text.contains("found the following unused"), "cargo-machete:\n{text}");
+}
+
+/// Whether `code` has `pattern` where a path starts (`bench::`, `::bench::`): not inside a
+/// longer name or a path (`agent::policy::Policy` does not name the `policy` crate).
+fn names_at_a_path_start(code: &str, pattern: &str) -> bool {
+    code.match_indices(pattern).any(|(i, _)| {
+        let before = code[..i].strip_suffix("::").unwrap_or(&code[..i]).chars().next_back();
+        !before.is_some_and(|c| c.is_alphanumeric() || c == '_' || c == ':')
+    })
 }
 
 /// The lines of `fn <name>` in `file` (from its signature to its closing brace in column 0).
