@@ -10,7 +10,7 @@
 # drl-pose-links2.md, drl-pose-warm.md, drl-pose-s2.md): stat-bc, feat-bc, pose-bc, track,
 # pose-links, pose-links2, pose-warm (after pose: it starts from models/drl-pose.safetensors),
 # pose-s2 and pose-s3 (DRL-pose with training seeds 2 and 3), stat-bc-s2, stat-bc-s3,
-# pose-links-s2, pose-links-s3 (those levers with seeds 2 and 3: models/levers-over-seeds.md),
+# pose-links-s2, pose-links-s3, pose-links-s4 (those levers with seeds 2-4: models/levers-over-seeds.md),
 # pose-worlds (its sixteen worlds made first: seeds 5-7 of four families, docs/seeds.md).
 # The paper's network (models/drl-pose-paper.md) trains past the 25-minute cap: its config says how.
 # Usage: scripts/train_agents.sh [stat|feat|pose|track|pose-links|pose-worlds|stat-bc|...|bc-zhang24|bc-kim ...]
