@@ -33,31 +33,6 @@ pub fn rates() -> &'static [&'static str] {
     ALL.get_or_init(wire::metrics::rates)
 }
 
-/// A figure's names as exported.
-pub trait Exported {
-    /// The family's name with its unit (`expo_blocked_seconds`), as OpenMetrics names it.
-    fn family(&self) -> String;
-    /// The sample's name (a counter's ends in `_total`).
-    fn sample(&self) -> String;
-}
-
-impl Exported for Figure {
-    fn family(&self) -> String {
-        match self.unit {
-            Some(BaseUnit::Seconds) => format!("{}_seconds", self.name),
-            Some(BaseUnit::Bytes) => format!("{}_bytes", self.name),
-            None => self.name.to_string(),
-        }
-    }
-
-    fn sample(&self) -> String {
-        match self.kind {
-            Type::Counter => format!("{}_total", self.family()),
-            Type::Gauge => self.family(),
-        }
-    }
-}
-
 /// The row describing a node's metrics key (`lag.actor-0` is `lag` with peer `actor-0`), or
 /// `None` for a rate or a key no row describes.
 pub fn describe(key: &str) -> Option<(&'static Figure, Option<&str>)> {

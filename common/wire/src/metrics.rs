@@ -44,6 +44,25 @@ pub struct Figure {
     pub help: &'static str,
 }
 
+impl Figure {
+    /// The family's name with its unit (`expo_blocked_seconds`), as OpenMetrics names it.
+    pub fn family(&self) -> String {
+        match self.unit {
+            Some(BaseUnit::Seconds) => format!("{}_seconds", self.name),
+            Some(BaseUnit::Bytes) => format!("{}_bytes", self.name),
+            None => self.name.to_string(),
+        }
+    }
+
+    /// The sample's name (a counter's ends in `_total`).
+    pub fn sample(&self) -> String {
+        match self.kind {
+            Type::Counter => format!("{}_total", self.family()),
+            Type::Gauge => self.family(),
+        }
+    }
+}
+
 /// A count (`_total`).
 pub const fn count(key: &'static str, name: &'static str, help: &'static str) -> Figure {
     Figure { key, name, kind: Type::Counter, unit: None, scale: 1.0, help }
@@ -168,13 +187,19 @@ macro_rules! rate {
     ($v:ident, $field:ident, $ty:ty, $($other:tt)*) => {};
 }
 
+/// Each node's metrics struct's figures and rates, in the order the page lists them.
+fn by_struct() -> [(Vec<Figure>, Vec<&'static str>); 4] {
+    fn of<T: Figures>() -> (Vec<Figure>, Vec<&'static str>) {
+        (T::figures(), T::rates())
+    }
+    [of::<ActorMetrics>(), of::<LearnerMetrics>(), of::<CameraMetrics>(), of::<StoreMetrics>()]
+}
+
 /// Every figure any node publishes, one row a key (a key two structs share is `[common]`, or
 /// the same figure: a test checks), in the order the structs declare them: the monitor's page.
 pub fn figures() -> Vec<Figure> {
     let mut all: Vec<Figure> = Vec::new();
-    for f in
-        [ActorMetrics::figures(), LearnerMetrics::figures(), CameraMetrics::figures(), StoreMetrics::figures()].concat()
-    {
+    for f in by_struct().into_iter().flat_map(|(f, _)| f) {
         if !all.iter().any(|g| g.key == f.key) {
             all.push(f);
         }
@@ -184,8 +209,7 @@ pub fn figures() -> Vec<Figure> {
 
 /// Every rate any node publishes (not exported: PromQL's `rate(...)` of the counters).
 pub fn rates() -> Vec<&'static str> {
-    let mut all =
-        [ActorMetrics::rates(), LearnerMetrics::rates(), CameraMetrics::rates(), StoreMetrics::rates()].concat();
+    let mut all: Vec<&'static str> = by_struct().into_iter().flat_map(|(_, r)| r).collect();
     all.sort_unstable();
     all.dedup();
     all
@@ -549,9 +573,7 @@ mod tests {
 
     #[test]
     fn a_key_two_nodes_publish_is_one_figure() {
-        let all =
-            [ActorMetrics::figures(), LearnerMetrics::figures(), CameraMetrics::figures(), StoreMetrics::figures()]
-                .concat();
+        let all: Vec<Figure> = by_struct().into_iter().flat_map(|(f, _)| f).collect();
         for f in &all {
             for g in all.iter().filter(|g| g.key == f.key) {
                 assert_eq!(f, g, "`{}` is exported two ways", f.key);
