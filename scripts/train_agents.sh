@@ -11,8 +11,9 @@
 # pose-links, pose-links2, pose-warm (after pose: it starts from models/drl-pose.safetensors),
 # pose-s2 and pose-s3 (DRL-pose with training seeds 2 and 3), stat-bc-s2, stat-bc-s3,
 # pose-links-s2, pose-links-s3, pose-links-s4 (those levers with seeds 2-4: models/levers-over-seeds.md),
-# pose-links-s5, pose-links-bc, pose-links-bc-s2, pose-links-bc-s3 (the way back warm-started from
-# BC-Zhang24), pose-links-kim, pose-links-kim-s2, pose-links-kim-s3 (from BC-Kim; models/levers-combined.md),
+# pose-links-s5 (the way back's fifth seed: configured, not yet trained), pose-links-bc,
+# pose-links-bc-s2, pose-links-bc-s3 (the way back warm-started from BC-Zhang24), pose-links-kim,
+# pose-links-kim-s2, pose-links-kim-s3 (from BC-Kim; both in models/levers-combined.md),
 # pose-worlds (its sixteen worlds made first: seeds 5-7 of four families, docs/seeds.md).
 # The paper's network (models/drl-pose-paper.md) trains past the 25-minute cap: its config says how.
 # Usage: scripts/train_agents.sh [stat|feat|pose|track|pose-links|pose-worlds|stat-bc|...|bc-zhang24|bc-kim ...]
